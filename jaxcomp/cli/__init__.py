@@ -1,0 +1,112 @@
+"""The ``jaxcomp`` command line.
+
+Each subcommand lives in its own module under ``jaxcomp.cli`` and exposes two functions:
+
+* ``configure(parser: argparse.ArgumentParser) -> None`` adds its arguments;
+* ``run(args: argparse.Namespace) -> int`` does the work and returns the exit status.
+
+Modules are imported lazily, only for the command that runs, so ``jaxcomp --help`` stays fast
+and a command never pays for another's heavy imports (torch, rosbags, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+# name -> (module, one-line help). Groups map to a dict of sub-commands.
+COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
+    "demo": ("jaxcomp.cli.demo", "render a delay-compensated clip of the built-in synthetic world"),
+    "check": ("jaxcomp.cli.check", "validate a jaxcomp-sequence/1 directory"),
+    "extract": ("jaxcomp.cli.extract", "extract ROS 1/2 bags into jaxcomp-sequence/1 directories"),
+    "bag": ("jaxcomp.cli.bag", "write a sequence back out as a ROS 1 or ROS 2 bag"),
+    "synth": ("jaxcomp.cli.synth", "generate synthetic crop-row sequences"),
+    "depth": ("jaxcomp.cli.depth", "predict metric depth for images or sequences"),
+    "convert": {
+        "depth": ("jaxcomp.cli.convert_depth", "convert Depth Anything V2 weights to a checkpoint"),
+        "lpips": ("jaxcomp.cli.convert_lpips", "convert LPIPS (AlexNet) weights to a torch-free file"),
+    },
+    "eval": {
+        "offline": ("jaxcomp.cli.eval_offline", "paper-style offline evaluation of methods"),
+        "depth": ("jaxcomp.cli.eval_depth", "Table I depth evaluation (AbsRel, delta1, PSNR t+5)"),
+    },
+    "train": {
+        "depth": ("jaxcomp.cli.train_depth", "finetune the metric depth network"),
+    },
+}
+
+
+def _available(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+def _add(subparsers, name: str, spec: tuple[str, str]) -> None:
+    module, help_text = spec
+    p = subparsers.add_parser(name, help=help_text, description=help_text)
+    p.set_defaults(_module=module)
+    # Arguments are configured on demand (see main) so that --help for one command imports
+    # only that command's module.
+    p.set_defaults(_configured=False)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """Builds the parser; configures only the subcommand named in ``argv``."""
+
+    parser = argparse.ArgumentParser(
+        prog="jaxcomp",
+        description="Delay-compensated video feeds for field-robot teleoperation.",
+    )
+    from jaxcomp import __version__
+
+    parser.add_argument("--version", action="version", version=f"jaxcomp {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    words = [a for a in argv if not a.startswith("-")]
+    for name, spec in COMMANDS.items():
+        if isinstance(spec, dict):
+            present = {k: v for k, v in spec.items() if _available(v[0])}
+            if not present:
+                continue
+            gp = sub.add_parser(name, help=f"{name}: " + ", ".join(present))
+            gsub = gp.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+            gp.set_defaults(_group_parser=gp)
+            for sname, sspec in present.items():
+                _add(gsub, sname, sspec)
+                if words[:2] == [name, sname]:
+                    _configure(gsub.choices[sname], sspec[0])
+        elif _available(spec[0]):
+            _add(sub, name, spec)
+            if words[:1] == [name]:
+                _configure(sub.choices[name], spec[0])
+    return parser
+
+
+def _configure(p: argparse.ArgumentParser, module: str) -> None:
+    importlib.import_module(module).configure(p)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``jaxcomp`` console script."""
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    module = getattr(args, "_module", None)
+    if module is None:
+        group = getattr(args, "_group_parser", None)
+        (group or parser).print_help()
+        return 2
+    from jaxcomp.errors import JaxcompError
+
+    try:
+        return int(importlib.import_module(module).run(args) or 0)
+    except JaxcompError as e:
+        print(f"jaxcomp: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("jaxcomp: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

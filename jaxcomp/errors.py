@@ -1,0 +1,17 @@
+"""Exceptions that the CLI turns into one-line error messages and a non-zero exit."""
+
+
+class JaxcompError(Exception):
+    """Base class: a user-facing error with a message that names the file, topic or frame."""
+
+
+class SequenceError(JaxcompError):
+    """A jaxcomp-sequence/1 directory is missing a file or holds invalid data."""
+
+
+class BagError(JaxcompError):
+    """A rosbag cannot be read or lacks what extraction needs."""
+
+
+class CheckpointError(JaxcompError):
+    """A checkpoint or weights file cannot be read or does not match the model."""
