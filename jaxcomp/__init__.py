@@ -1,3 +1,26 @@
-"""jaxcomp: delay-compensated video feeds for field-robot teleoperation, in JAX."""
+"""jaxcomp: delay-compensated video feeds for field-robot teleoperation, in JAX.
+
+The top-level names are imported lazily so that ``import jaxcomp`` (and ``jaxcomp --help``)
+does not pay for importing jax.
+"""
 
 __version__ = "0.1.0"
+
+_LAZY = {
+    "reproject": "jaxcomp.pipeline",
+    "compensate": "jaxcomp.pipeline",
+    "PipelineConfig": "jaxcomp.pipeline",
+    "PoseTarget": "jaxcomp.pipeline",
+    "KinematicPlan": "jaxcomp.pipeline",
+    "default_params": "jaxcomp.pipeline",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'jaxcomp' has no attribute {name!r}")

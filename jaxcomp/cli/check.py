@@ -1,0 +1,48 @@
+"""``jaxcomp check SEQ...``: validate jaxcomp-sequence/1 directories.
+
+Prints ``OK <path>: N frames, WxH, depth yes/no, commands M`` for each valid sequence (M is the
+number of rows of commands.csv, 0 when it is absent) or one line per problem, and exits 1 if any
+sequence has a problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Adds the ``check`` arguments."""
+    parser.add_argument("sequences", nargs="+", metavar="SEQ", help="sequence directories")
+    parser.add_argument(
+        "--no-images",
+        action="store_true",
+        help="skip decoding images (file existence is still checked)",
+    )
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar, even for long sequences"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validates each sequence; returns 0 if all are valid, else 1."""
+    from jaxcomp.data.sequence import load_sequence, validate_sequence
+
+    status = 0
+    for path in args.sequences:
+        errors = validate_sequence(
+            path, check_images=not args.no_images, progress=None if not args.no_progress else False
+        )
+        if errors:
+            status = 1
+            for line in errors:
+                print(line)
+            print(f"FAIL {path}: {len(errors)} problem{'s' * (len(errors) > 1)}", file=sys.stderr)
+            continue
+        seq = load_sequence(path, validate=False)
+        n_cmd = len(seq.commands()[0]) if seq.has_commands_file else 0
+        print(
+            f"OK {path}: {len(seq)} frames, {seq.meta.width}x{seq.meta.height}, "
+            f"depth {'yes' if seq.has_depth else 'no'}, commands {n_cmd}"
+        )
+    return status

@@ -1,0 +1,151 @@
+"""The one definition of the sphere blend, shared by every lowering of the rasterizer.
+
+This follows Pulsar (Lassner & Zollhoefer, CVPR 2021, Eq. 1) as its CPU/CUDA source computes
+it. For a pixel with unit ray direction d and a sphere with camera-frame centre c and radius r:
+
+* closeness  kappa = clamp(1 - ||c - d t|| / r, 0, 1), with t = ||c||;                (B1)
+* a sphere whose projected radius is under 1 px also counts, with kappa = 1, where the
+  pixel centre lies within 0.75 px of its projected centre ("tiny spheres");         (B2)
+* hit distance  z = d.c - sqrt(r^2 - rho^2), rho the centre's distance from the ray, and the
+  normalised depth  delta = (z - near) / (far - near)  (0 near, 1 far; ray distances);   (B3)
+* weight  w = kappa o exp(o (1 - delta) / gamma), opacity o = 1 here; the background
+  weighs exp(eps / gamma) with colour bg;                                              (B4)
+* pixel = (sum_i w_i col_i + exp(eps/gamma) bg) / (sum_i w_i + exp(eps/gamma)).      (B5)
+
+As gamma -> 0 the weights of all but the nearest sphere vanish (a hard z-buffer); a large gamma
+averages the covering spheres weighted by kappa. The sum (B5) is a softmax over the logits
+log kappa + (1 - delta)/gamma, evaluated stably as kappa exp(s - m) with s = (1 - delta)/gamma
+and m the per-pixel maximum of s (and of the background logit); the shift cancels exactly in
+(B5), so it carries no gradient (``stop_gradient``).
+
+Pulsar itself uses fast approximate exp/log and stops early once the remaining spheres could
+change a pixel by less than 1%; jaxcomp evaluates (B1)-(B5) exactly and has no early stop.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+Array = jnp.ndarray
+
+TINY_RADIUS_PX = 1.0  # (B2) applies below this projected radius
+TINY_REACH_PX = 0.75  # (B2) reach of a tiny sphere
+# Covered pairs keep kappa >= this, so that shifting by max s (not max log w) cannot underflow;
+# it changes a weight only where kappa < 1e-6, by less than 1e-6 of the pixel's total.
+KAPPA_FLOOR = 1e-6
+
+
+class Intr(NamedTuple):
+    """Intrinsics as scalars: the pixel -> ray map of the target camera."""
+
+    fx: Array
+    fy: Array
+    cx: Array
+    cy: Array
+
+    @classmethod
+    def from_K(cls, K: Array) -> Intr:
+        return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+
+
+def reach_px(radius_px: Array, tiny_rule: bool) -> Array:
+    """Screen-space reach of a sphere: its projected radius, or 0.75 px under (B2)."""
+    if not tiny_rule:
+        return radius_px
+    return jnp.where(radius_px < TINY_RADIUS_PX, jnp.maximum(radius_px, TINY_REACH_PX),
+                     radius_px)
+
+
+def pair_terms(pu: Array, pv: Array, center: Array, center_uv: Array, radius: Array,
+               radius_px: Array, valid: Array, intr: Intr, gamma: Array, near: float,
+               far: float, tiny_rule: bool) -> tuple[Array, Array, Array]:
+    """Closeness, depth logit and hit depth of every (pixel, sphere) pair, Eqs. (B1)-(B4).
+
+    The weight of (B4) is w = kappa exp(s) with s = (1 - delta) / gamma. It is returned in
+    two factors so that callers can shift s by its per-pixel maximum before the exp; the
+    maximum of s bounds the maximum of log w, and kappa is floored at ``KAPPA_FLOOR`` on covered
+    pairs, so the shifted weight of a pixel's front-most sphere never underflows.
+
+    All arguments broadcast against each other over the pair axes.
+
+    Args:
+      pu, pv: pixel-centre coordinates (integers as floats).
+      center: (..., 3) sphere centre in the target camera frame (OpenCV axes).
+      center_uv: (..., 2) its projection.
+      radius: (...,) sphere radius [m]; radius_px: (...,) its projected radius [px].
+      valid: (...,) bool, False for padding and points behind the camera.
+      intr: target intrinsics.
+      gamma: scalar blending temperature (Pulsar's gamma, in [1e-5, 1]).
+      near, far: the depth normalisation of (B3) [m].
+      tiny_rule: whether (B2) applies.
+
+    Returns:
+      (kappa, s, zdepth): kappa in [KAPPA_FLOOR, 1] on covered pairs and 0 elsewhere;
+      s = (1 - delta) / gamma on covered pairs and -inf elsewhere; zdepth = the hit point's z
+      coordinate [m] (camera z-depth).
+    """
+    rx = (pu - intr.cx) / intr.fx
+    ry = (pv - intr.cy) / intr.fy
+    inv_n = jax.lax.rsqrt(rx * rx + ry * ry + 1.0)
+    dx, dy, dz = rx * inv_n, ry * inv_n, inv_n
+    cx, cy, cz = center[..., 0], center[..., 1], center[..., 2]
+    c2 = cx * cx + cy * cy + cz * cz
+    t = jnp.sqrt(c2)
+    dc = dx * cx + dy * cy + dz * cz
+    # (B1): distance from the centre to the ray point at the centre's range t. Differences
+    # of vectors, not 2 t (t - d.c), which cancels catastrophically in float32.
+    ex, ey, ez = cx - dx * t, cy - dy * t, cz - dz * t
+    dist2 = ex * ex + ey * ey + ez * ez
+    r2 = radius * radius
+    inside = dist2 < r2
+    kappa = 1.0 - jnp.sqrt(jnp.where(inside, dist2, 0.0) / jnp.where(inside, r2, 1.0))
+    kappa = jnp.where(inside, kappa, 0.0)
+    if tiny_rule:
+        du = pu - center_uv[..., 0]
+        dv = pv - center_uv[..., 1]
+        tiny = (radius_px < TINY_RADIUS_PX) & (du * du + dv * dv < TINY_REACH_PX**2)
+        kappa = jnp.where(tiny, 1.0, kappa)
+    covered = valid & (kappa > 0)
+    kappa = jnp.where(covered, jnp.maximum(kappa, KAPPA_FLOOR), 0.0)
+    # (B3): rho^2 = |c|^2 - (d.c)^2; outside the silhouette (tiny spheres) the chord is 0.
+    chord2 = r2 - (c2 - dc * dc)
+    pos = chord2 > 0
+    chord = jnp.where(pos, jnp.sqrt(jnp.where(pos, chord2, 1.0)), 0.0)
+    hit = dc - chord
+    s = (1.0 - (hit - near) / (far - near)) / gamma
+    s = jnp.where(covered, s, -jnp.inf)
+    return kappa, s, hit * dz
+
+
+def background_logit(gamma: Array, eps: float) -> Array:
+    """Log of the background weight exp(eps / gamma) of (B4)."""
+    return eps / gamma
+
+
+def normalise(sum_w: Array, sum_wc: Array, sum_wz: Array | None, bg_w: Array,
+              bg_color: Array, covered: Array) -> tuple[Array, Array | None]:
+    """Eq. (B5) from the accumulated sums.
+
+    Args:
+      sum_w: (...,) sum of the spheres' shifted weights exp(logit - m).
+      sum_wc: (..., 3) the same weights times colour.
+      sum_wz: (...,) weights times z-depth, or None.
+      bg_w: (...,) the shifted background weight exp(eps/gamma - m).
+      bg_color: (3,) background colour.
+      covered: (...,) whether any sphere covers the pixel.
+
+    Returns:
+      (rgb, depth): (..., 3) the blended colour and (...,) the expected z-depth of the spheres
+      (0 where no sphere covers the pixel), or None.
+    """
+    rgb = (sum_wc + bg_w[..., None] * bg_color) / (sum_w + bg_w)[..., None]
+    depth = None
+    if sum_wz is not None:
+        # sum_w can underflow to 0 on a covered pixel when the background dominates (gamma
+        # large and every sphere at the far plane), so guard on it rather than on coverage.
+        ok = covered & (sum_w > 0)
+        depth = jnp.where(ok, sum_wz / jnp.where(ok, sum_w, 1.0), 0.0)
+    return rgb, depth
