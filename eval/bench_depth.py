@@ -4,6 +4,7 @@ Both run the same random ViT-S metric weights (built in transformers, converted 
 ``jaxcomp.models.convert_depth``) on already-sized inputs (the network only, no resize), batch 1.
 The jit time is reported as compile (first call) and the median of ``--repeats`` timed calls;
 torch as the median of ``--repeats`` calls after one warm-up, under ``torch.no_grad``.
+The two are interleaved call by call so that both see the same background load.
 
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
     python eval/bench_depth.py --dtype bfloat16      # flax in bf16 (GPU)
@@ -55,13 +56,10 @@ def _vits_model(torch):
     return DepthAnythingForDepthEstimation(cfg).eval()
 
 
-def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,29 +93,36 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         out = fwd(params, config, xj).block_until_ready()
         compile_s = time.perf_counter() - t0
-        med, times = _median_time(
-            lambda xj=xj: fwd(params, config, xj).block_until_ready(), args.repeats
-        )
-        row = dict(framework="flax-jit", device=str(device.device_kind), dtype=args.dtype,
-                   size=f"{h}x{w}", compile_s=compile_s, median_s=med, times_s=times,
-                   fps=1.0 / med)  # fmt: skip
-        rows.append(row)
-        print(f"flax jit  {h}x{w} {args.dtype}: compile {compile_s:.2f} s, "
-              f"median {med * 1000:.0f} ms ({1 / med:.2f} FPS)", flush=True)  # fmt: skip
+        xt = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+        flax_fn = lambda xj=xj: fwd(params, config, xj).block_until_ready()  # noqa: E731
+        torch_fn = lambda xt=xt: model(pixel_values=xt)  # noqa: E731
+        ft, tt = [], []
+        with torch.no_grad():
+            ref = None if args.no_torch else model(pixel_values=xt).predicted_depth.numpy()
+            # Interleaved so both frameworks see the same background load on a shared machine.
+            for _ in range(args.repeats):
+                ft.append(_timed(flax_fn))
+                if not args.no_torch:
+                    tt.append(_timed(torch_fn))
+        fmed = statistics.median(ft)
+        rows.append(dict(framework="flax-jit", device=str(device.device_kind), dtype=args.dtype,
+                         size=f"{h}x{w}", compile_s=compile_s, median_s=fmed, min_s=min(ft),
+                         times_s=ft, fps=1.0 / fmed))  # fmt: skip
+        print(f"flax jit  {h}x{w} {args.dtype}: compile {compile_s:.2f} s, median "
+              f"{fmed * 1000:.0f} ms (min {min(ft) * 1000:.0f}; {1 / fmed:.2f} FPS)",
+              flush=True)  # fmt: skip
         if args.no_torch:
             continue
-        xt = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-        with torch.no_grad():
-            ref = model(pixel_values=xt).predicted_depth.numpy()  # warm-up
-            tmed, ttimes = _median_time(lambda xt=xt: model(pixel_values=xt), args.repeats)
+        tmed = statistics.median(tt)
         err = float(np.abs(np.asarray(out, np.float32) - ref).max())
         rows.append(dict(framework="torch-eager", device="cpu", dtype="float32", size=f"{h}x{w}",
-                         median_s=tmed, times_s=ttimes, fps=1.0 / tmed,
+                         median_s=tmed, min_s=min(tt), times_s=tt, fps=1.0 / tmed,
                          attn_implementation=model.config._attn_implementation,
                          torch_threads=torch.get_num_threads(),
-                         max_abs_diff_m=err))  # fmt: skip
-        print(f"torch     {h}x{w} float32: median {tmed * 1000:.0f} ms ({1 / tmed:.2f} FPS); "
-              f"torch/flax time ratio {tmed / med:.2f}; max |diff| {err:.2e} m", flush=True)  # fmt: skip
+                         torch_over_flax_time=tmed / fmed, max_abs_diff_m=err))  # fmt: skip
+        print(f"torch     {h}x{w} float32: median {tmed * 1000:.0f} ms (min "
+              f"{min(tt) * 1000:.0f}; {1 / tmed:.2f} FPS); torch/flax time {tmed / fmed:.2f} "
+              f"(min/min {min(tt) / min(ft):.2f}); max |diff| {err:.1e} m", flush=True)  # fmt: skip
 
     result = dict(
         model="Depth Anything V2 ViT-S (random weights, converted)",

@@ -35,10 +35,12 @@ Definitions (data range 1 throughout):
   is none, so results say ``lpips: null`` instead of inventing a number. Needs sides >= 31 px.
 
 Parity (tests/test_metrics.py, float32 on CPU): SSIM and MS-SSIM within 1e-4 absolute of
-``pytorch_msssim`` on random and procedural natural-looking images; LPIPS within 1e-4 absolute of
-the ``lpips`` package with the same (random) AlexNet exported through the converter (measured
-differences are below 3e-6). The AlexNet convolutions use ``Precision.HIGHEST`` so that GPUs'
-TF32 default does not move the numbers; the SSIM blur is elementwise float arithmetic.
+``pytorch_msssim`` (the tests hold 1e-5; measured <= 3e-7) on random and procedural
+natural-looking images; LPIPS within 1e-4 absolute and relative of the ``lpips`` package with
+the same (random) AlexNet exported through the converter (measured <= 1e-7). The Gaussian window
+is pytorch_msssim's float32 window bit for bit (see :data:`GAUSS_WINDOW`). The AlexNet
+convolutions use ``Precision.HIGHEST`` so that GPUs' TF32 default does not move the numbers; the
+SSIM blur is elementwise float arithmetic.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ from jaxcomp.models import lpips as _lp
 
 __all__ = [
     "MS_SSIM_WEIGHTS",
+    "GAUSS_WINDOW",
     "LPIPS_DISABLED_WARNING",
     "psnr",
     "ssim",
@@ -144,11 +147,21 @@ def psnr(x: Any, y: Any, mask: Any | None = None) -> jax.Array:
 # ------------------------------------------------------------------------------ SSIM / MS-SSIM
 
 
-def _gauss_1d(size: int = WIN_SIZE, sigma: float = WIN_SIGMA) -> np.ndarray:
-    # pytorch_msssim._fspecial_gauss_1d, in float32 like torch.
-    coords = np.arange(size, dtype=np.float32) - size // 2
-    g = np.exp(-(coords**2) / np.float32(2 * sigma**2)).astype(np.float32)
-    return g / g.sum()
+# The 11-tap window exactly as pytorch_msssim's ``_fspecial_gauss_1d(11, 1.5)`` computes it on CPU
+# in float32: exp(-(i - 5)^2 / (2 * 1.5^2)) / sum, i = 0..10 (the float32 values, written as the
+# decimals of those floats). Recomputing it with numpy's float32 exp gives a window that differs
+# by 1-2 ulp and sums to 1 + 6e-8 instead of 1 - 3e-8; on flat image regions, where sigma^2 is
+# far below C2, that shifts SSIM by ~1e-5, so the reference's own rounding is kept.
+# tests/test_metrics.py checks these bits against pytorch_msssim.
+_HALF_WINDOW = (
+    0.0010283803567290306,
+    0.0075987582094967365,
+    0.036000773310661316,
+    0.10936068743467331,
+    0.21300552785396576,
+    0.26601171493530273,
+)
+GAUSS_WINDOW = np.array(_HALF_WINDOW + _HALF_WINDOW[-2::-1], dtype=np.float32)
 
 
 def _blur_valid(x: jax.Array) -> jax.Array:
@@ -158,7 +171,7 @@ def _blur_valid(x: jax.Array) -> jax.Array:
     them into one loop, about 40x faster on CPU than ``feature_group_count`` convolutions at
     720p, and exact float32 arithmetic on every backend (no TF32).
     """
-    g = [float(v) for v in _gauss_1d()]
+    g = [float(v) for v in GAUSS_WINDOW]
     n = len(g)
     ho = x.shape[1] - n + 1
     x = sum(g[k] * x[:, k : k + ho] for k in range(n))
@@ -274,7 +287,9 @@ def ms_ssim(x: Any, y: Any, *, scales: int = 5) -> jax.Array:
         needs sides >= 10 * 2**(M-1) + 1. :func:`ms_ssim_max_scales` gives the largest M.
 
     Returns:
-      (B,) float32 MS-SSIM (a scalar for unbatched input).
+      (B,) float32 MS-SSIM (a scalar for unbatched input). As in pytorch_msssim, a scale whose
+      cs is <= 0 clamps to 0 and zeroes the product; relu(.)^w has no finite slope there, so
+      prefer SSIM (or PSNR, LPIPS) as a training loss.
 
     Raises:
       ValueError: shapes differ, ``scales`` is out of range, or the images are too small for it.

@@ -24,7 +24,10 @@ from jaxcomp.models import lpips as lp
 # One MS-SSIM size: > 160 px for 5 scales, odd sides so the padded avg-pool path runs
 # (177 -> 89 -> 45 -> 23 -> 12, 191 -> 96 -> 48 -> 24 -> 12).
 MS_SHAPE = (2, 177, 191, 3)
-TOL = 1e-4
+TOL = 1e-4  # the required parity
+# SSIM/MS-SSIM are held 10x tighter: measured differences are <= 3e-7, and a 1-ulp change of the
+# Gaussian window alone moves SSIM on flat natural images by ~1e-5, which 1e-4 would not see.
+SSIM_TOL = 1e-5
 
 
 def _nchw(torch, a: np.ndarray):
@@ -93,6 +96,18 @@ def test_psnr_known_values_mask_and_unbatched():
 # ---------------------------------------------------------------------------- SSIM, MS-SSIM
 
 
+def test_gaussian_window_is_pytorch_msssims():
+    import_torch()
+    from pytorch_msssim.ssim import _fspecial_gauss_1d
+
+    ref = _fspecial_gauss_1d(M.WIN_SIZE, M.WIN_SIGMA).numpy().reshape(-1)
+    np.testing.assert_array_equal(M.GAUSS_WINDOW.view(np.int32), ref.view(np.int32))
+    # And it is the sampled Gaussian it claims to be.
+    i = np.arange(M.WIN_SIZE) - M.WIN_SIZE // 2
+    g = np.exp(-(i**2) / (2 * M.WIN_SIGMA**2))
+    np.testing.assert_allclose(M.GAUSS_WINDOW, g / g.sum(), rtol=1e-6)
+
+
 def test_ssim_parity_random_small():
     torch = import_torch()
     from pytorch_msssim import ssim as ref_ssim
@@ -104,8 +119,8 @@ def test_ssim_parity_random_small():
     ref = ref_ssim(_nchw(torch, x), _nchw(torch, y), data_range=1, size_average=False).numpy()
     got = np.asarray(jax.jit(M.ssim)(x, y))
     assert got.shape == (3,)
-    np.testing.assert_allclose(got, ref, atol=TOL, rtol=0)
-    np.testing.assert_allclose(M.ssim(x[1], y[1]), ref[1], atol=TOL, rtol=0)
+    np.testing.assert_allclose(got, ref, atol=SSIM_TOL, rtol=0)
+    np.testing.assert_allclose(M.ssim(x[1], y[1]), ref[1], atol=SSIM_TOL, rtol=0)
     np.testing.assert_allclose(M.ssim(x, x), 1.0, atol=1e-5)
 
 
@@ -128,12 +143,12 @@ def test_ssim_and_ms_ssim_parity(kind):
     got_ms = np.asarray(M.ms_ssim(x, y))
     # The pairs are far from trivial agreement (a wrong pooling or weight would show).
     assert (0.2 < ref_ms).all() and (ref_ms < 0.99).all(), ref_ms
-    np.testing.assert_allclose(got_s, ref_s, atol=TOL, rtol=0)
-    np.testing.assert_allclose(got_ms, ref_ms, atol=TOL, rtol=0)
+    np.testing.assert_allclose(got_s, ref_s, atol=SSIM_TOL, rtol=0)
+    np.testing.assert_allclose(got_ms, ref_ms, atol=SSIM_TOL, rtol=0)
     # The fewer-scales fallback equals pytorch_msssim with the renormalised leading weights.
     w = np.array(M.MS_SSIM_WEIGHTS[:3]) / sum(M.MS_SSIM_WEIGHTS[:3])
     ref3 = ref_ms_ssim(tx, ty, data_range=1, size_average=False, weights=list(w)).numpy()
-    np.testing.assert_allclose(M.ms_ssim(x, y, scales=3), ref3, atol=TOL, rtol=0)
+    np.testing.assert_allclose(M.ms_ssim(x, y, scales=3), ref3, atol=SSIM_TOL, rtol=0)
 
 
 def test_ms_ssim_independent_noise_matches_reference():
@@ -145,7 +160,7 @@ def test_ms_ssim_independent_noise_matches_reference():
     x = rng.random(MS_SHAPE, dtype=np.float32)
     y = rng.random(MS_SHAPE, dtype=np.float32)
     ref = ref_ms_ssim(_nchw(torch, x), _nchw(torch, y), data_range=1, size_average=False)
-    np.testing.assert_allclose(M.ms_ssim(x, y), ref.numpy(), atol=TOL, rtol=0)
+    np.testing.assert_allclose(M.ms_ssim(x, y), ref.numpy(), atol=SSIM_TOL, rtol=0)
     np.testing.assert_allclose(M.ms_ssim(x, x), 1.0, atol=1e-4)
 
 

@@ -469,3 +469,12 @@ def test_malformed_rows(tiny_sequence, make_sequence, tmp_path):
     p, _ = make_sequence(tmp_path / "cmd")
     (p / "commands.csv").write_text("timestamp,v,omega\n1,0,0\n0.5,0,0\n")
     _one_error(p, "commands.csv: line 3: non-monotonic timestamp")
+
+
+def test_unvalidated_load_reports_missing_image_on_access(tiny_sequence):
+    (tiny_sequence / "rgb" / "000001.png").unlink()
+    seq = load_sequence(tiny_sequence, validate=False)
+    assert len(seq) == 4
+    with pytest.raises(SequenceError, match="000001.png: missing rgb image"):
+        seq.rgb(1)
+    np.testing.assert_array_equal(seq.rgb(0).shape, (24, 32, 3))

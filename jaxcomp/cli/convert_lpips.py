@@ -72,9 +72,7 @@ def load_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
             obj = obj[wrapper]
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: expected a state dict, got {type(obj).__name__}")
-    return {
-        str(k): v.detach().cpu().float().numpy() for k, v in obj.items() if torch.is_tensor(v)
-    }
+    return {str(k): v.detach().cpu().float().numpy() for k, v in obj.items() if torch.is_tensor(v)}
 
 
 def convert_lpips(

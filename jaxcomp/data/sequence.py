@@ -570,6 +570,8 @@ class Sequence:
           SequenceError: if the file cannot be decoded or has the wrong size/type.
         """
         path = self.rgb_path(i)
+        if not path.is_file():
+            raise SequenceError(f"{path}: missing rgb image (frame {self._index(i)})")
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise SequenceError(f"{path}: cannot decode rgb image (frame {self._index(i)})")
@@ -590,6 +592,8 @@ class Sequence:
         path = self.depth_path(i)
         if path is None:
             return None
+        if not path.is_file():
+            raise SequenceError(f"{path}: missing depth image (frame {self._index(i)})")
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise SequenceError(f"{path}: cannot decode depth image (frame {self._index(i)})")

@@ -50,6 +50,7 @@ __all__ = [
     "synth_intrinsics",
     "synth_T_base_camera",
     "simulate_trajectory",
+    "world_for",
     "integrate_skid_steer",
     "generate_sequence",
 ]
@@ -90,11 +91,11 @@ class StageParams:
 
 STAGE_PARAMS: dict[str, StageParams] = {
     "early": StageParams((0.12, 0.25), (3, 5), (0.08, 0.18), (0.02, 0.035), (25, 60),
-                         (0.005, 0.008), 0.17),
+                         (0.004, 0.006), 0.17),
     "middle": StageParams((0.5, 0.9), (6, 8), (0.25, 0.45), (0.04, 0.06), (10, 45),
-                          (0.011, 0.015), 0.18),
+                          (0.008, 0.011), 0.18),
     "late": StageParams((1.6, 2.3), (10, 13), (0.45, 0.8), (0.06, 0.09), (-10, 35),
-                        (0.017, 0.024), 0.18),
+                        (0.012, 0.016), 0.18),
 }  # fmt: skip
 
 
@@ -161,6 +162,7 @@ def make_world(
     clear_path: np.ndarray | None = None,
     clearance: float = 0.22,
     clear_height: float = 0.75,
+    headlands: tuple[tuple[float, float], ...] = (),
 ) -> World:
     """Builds a deterministic crop field.
 
@@ -175,6 +177,7 @@ def make_world(
         Default: the line y = 0.
       clearance: free half-width around the path [m].
       clear_height: height [m] above which leaves may reach over the path (late stage canopy).
+      headlands: (x_min, x_max) intervals without plants (bare soil across all rows).
 
     Returns:
       The World.
@@ -198,6 +201,8 @@ def make_world(
         ys.append(y_row + rng.normal(0, 0.012, n))
     px, py = np.concatenate(xs), np.concatenate(ys)
     keep = _segment_distance(np.stack([px, py], -1), clear_path) > clearance + 0.08
+    for h0, h1 in headlands:
+        keep &= (px < h0) | (px > h1)
     px, py = px[keep], py[keep]
     n_pl = len(px)
     h = rng.uniform(*sp.height, n_pl)
@@ -238,7 +243,7 @@ def make_world(
         if not np.any(bad):
             break
         length = np.where(bad, length * 0.8, length)
-    keep_leaf = ~bad
+    keep_leaf = ~bad & (length > width)  # drop leaves shortened to stubs
     att, axis, length, width, roll = att[keep_leaf], axis[keep_leaf], length[keep_leaf], \
         width[keep_leaf], roll[keep_leaf]  # fmt: skip
     n_leaf = len(att)
@@ -265,7 +270,7 @@ def make_world(
         [np.stack([px, py, (stalk_z[:, 0] + stalk_z[:, 1]) / 2], -1), center], 0
     )
     s_radius = np.concatenate(
-        [np.hypot((stalk_z[:, 1] - stalk_z[:, 0]) / 2, stalk_r.max(-1)), length / 2], 0
+        [np.hypot((stalk_z[:, 1] - stalk_z[:, 0]) / 2, stalk_r.max(-1)), axes.max(-1)], 0
     )
     # Per-primitive base colours: stalks yellow-green, leaves a range of greens.
     stalk_col = np.stack([rng.uniform(0.42, 0.55, n_pl), rng.uniform(0.55, 0.65, n_pl),
@@ -341,7 +346,7 @@ def soil_colour(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     col = base * (1 - t) + dark * t
     col = col * (0.88 + 0.24 * n3[..., None])
     # Occasional residue (straw) patches.
-    straw = np.clip((_value_noise(x / 0.35, y / 0.12, seed + 3) - 0.78) * 6, 0, 1)[..., None]
+    straw = np.clip((_value_noise(x / 0.16, y / 0.09, seed + 3) - 0.86) * 5, 0, 1)[..., None]
     col = col * (1 - straw) + np.array([0.62, 0.55, 0.38]) * straw
     return np.clip(col, 0, 1)
 
@@ -483,7 +488,7 @@ def _prim_shading(world: World, prim: np.ndarray, p: np.ndarray) -> np.ndarray:
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
         lam = 0.55 + 0.45 * np.abs(n @ _SUN)
         # Node rings along the stalk (a function of height only).
-        ring = 1.0 - 0.15 * (np.cos(q[:, 2] * 2 * np.pi / 0.11 + i) > 0.93)
+        ring = 1.0 - 0.1 * (np.cos(q[:, 2] * 2 * np.pi / 0.14 + i) > 0.95)
         col[is_stalk] *= (lam * ring)[:, None]
     if np.any(~is_stalk):
         i = prim[~is_stalk] - ns
@@ -511,7 +516,8 @@ def render_view(
     height: int,
     depth_range: tuple[float, float] = (0.2, 20.0),
     supersample: int = 1,
-    pair_chunk: int = 400_000,
+    pair_chunk: int = 100_000,
+    cull: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ray-casts one view of the world.
 
@@ -525,6 +531,8 @@ def render_view(
       supersample: odd factor s >= 1; colours are the mean of s x s samples per pixel (depth is
         the centre sample's, which is the pixel-centre ray). 1 = exact, no anti-aliasing.
       pair_chunk: work-size of one batch of (primitive, pixel) tests (memory bound).
+      cull: False tests every primitive against every pixel (a slow brute-force reference for
+        checking the culling; the image is identical).
 
     Returns:
       rgb: (H, W, 3) uint8.
@@ -542,18 +550,19 @@ def render_view(
         Ks[0, 1] *= s
         Ks[0, 2] = s * K[0, 2] + (s - 1) / 2
         Ks[1, 2] = s * K[1, 2] + (s - 1) / 2
-        col, z = _render(world, Ks, T_world_camera, width * s, height * s, pair_chunk)
+        col, z = _render(world, Ks, T_world_camera, width * s, height * s, pair_chunk, cull)
         col = col.reshape(height, s, width, s, 3).mean(axis=(1, 3))
         z = z[s // 2 :: s, s // 2 :: s]
     else:
-        col, z = _render(world, K, T_world_camera, width, height, pair_chunk)
+        col, z = _render(world, K, T_world_camera, width, height, pair_chunk, cull)
     lo, hi = depth_range
     depth = np.where(np.isfinite(z) & (z >= lo) & (z <= hi), z, 0.0).astype(np.float32)
     rgb = np.clip(np.round(col * 255.0), 0, 255).astype(np.uint8)
     return rgb, depth
 
 
-def _render(world: World, K: np.ndarray, T: np.ndarray, W: int, H: int, pair_chunk: int):
+def _render(world: World, K: np.ndarray, T: np.ndarray, W: int, H: int, pair_chunk: int,
+            cull: bool = True):  # fmt: skip
     """Returns colours (H, W, 3) float64 and z-depth (H, W) float64 (inf for sky)."""
     T = np.asarray(T, dtype=np.float64)
     Rwc, o = T[:3, :3], T[:3, 3]
@@ -591,6 +600,11 @@ def _render(world: World, K: np.ndarray, T: np.ndarray, W: int, H: int, pair_chu
     idx, u0, u1, v0, v1 = idx[sel], u0[sel], u1[sel], v0[sel], v1[sel]
     # Lower bound of the primitive's depth, for front-to-back order and occlusion pruning.
     z_near = np.maximum(z_min[sel], c_cam[idx, 2] - rad[idx])
+    if not cull:
+        idx = np.arange(len(rad))
+        u0, v0 = np.zeros_like(idx), np.zeros_like(idx)
+        u1, v1 = np.full_like(idx, W - 1), np.full_like(idx, H - 1)
+        z_near = np.full(len(idx), -np.inf)
     order = np.argsort(z_near, kind="stable")
     idx, u0, u1, v0, v1, z_near = (a[order] for a in (idx, u0, u1, v0, v1, z_near))
     bw, bh = u1 - u0 + 1, v1 - v0 + 1
@@ -711,7 +725,8 @@ class SynthConfig:
       eta: TRUE skid-steer angular factor (theta' = eta omega).
       seed: seed of the world, the commands and the terrain.
       depth_range: (min, max) metres of valid depth.
-      turning: rows end just ahead of the start and the robot turns (+-90 deg) into the headland.
+      turning: from 30% of the drive the robot turns (towards +-90 deg) into a headland: the
+        rows end there and a second block of rows starts HEADLAND_WIDTH further on.
       v_range: forward-speed command range [m/s].
       t0: timestamp of the first frame [s].
       camera_height: camera height above the base origin [m].
@@ -888,12 +903,13 @@ def simulate_trajectory(config: SynthConfig) -> Trajectory:
             th_des = turn_sign * min(0.45 * (tk - t_turn), np.pi / 2)
             w = 0.45 * turn_sign * (th_des < turn_sign * np.pi / 2) + 2.0 * (th_des - state[2])
         else:
-            w = -(1.5 * state[1] + 2.0 * state[2]) + 0.08 * w_sig(rel)
+            w = -(1.5 * state[1] + 2.0 * state[2]) + 0.15 * w_sig(rel)
         cmds[k] = [v, float(np.clip(w, -0.8, 0.8))]
         if k + 1 < n_cmd:
             state = _arc(state, v, cmds[k, 1], dt_c, config.mu, config.eta)
     planar = integrate_skid_steer(state0, cmd_times, cmds, frame_times, config.mu, config.eta)
-    k_idx = np.searchsorted(cmd_times, frame_times + 1e-12, side="right") - 1
+    # The command in effect at a frame: the last one sent at or before its timestamp.
+    k_idx = np.searchsorted(cmd_times, frame_times, side="right") - 1
     frame_cmds = cmds[k_idx]
     roll_s, pitch_s, bob_s = (_Smooth(rng, 0.3, 2.0) for _ in range(3))
     rel = frame_times - config.t0
@@ -915,14 +931,26 @@ def simulate_trajectory(config: SynthConfig) -> Trajectory:
                       x_end)  # fmt: skip
 
 
-def _world_for(config: SynthConfig, traj: Trajectory) -> World:
+HEADLAND_WIDTH = 3.0  # m of bare soil between the two field blocks of a turning drive
+
+
+def world_for(config: SynthConfig, traj: Trajectory) -> World:
+    """The world of a simulated drive: rows from 3 m behind the start to 30 m past the end.
+
+    The robot's path is kept clear (see make_world). For a turning drive the rows end where the
+    turn starts, and a second block of rows begins HEADLAND_WIDTH further on.
+    """
     x_lo = float(traj.path_xy[:, 0].min()) - 3.0
-    x_hi = traj.x_row_end if traj.x_row_end is not None else float(traj.path_xy[:, 0].max()) + 30.0
+    x_hi = float(traj.path_xy[:, 0].max()) + 30.0
     # The clearance path extends the drive backwards and (straight) forwards along the gap.
     ext = [[x_lo - 1.0, traj.path_xy[0, 1]], *traj.path_xy.tolist()]
+    headlands: tuple[tuple[float, float], ...] = ()
     if traj.x_row_end is None:
         ext.append([x_hi + 1.0, traj.path_xy[-1, 1]])
-    return make_world(config.stage, config.seed, x_range=(x_lo, x_hi), clear_path=np.array(ext))
+    else:
+        headlands = ((traj.x_row_end, traj.x_row_end + HEADLAND_WIDTH),)
+    return make_world(config.stage, config.seed, x_range=(x_lo, x_hi), clear_path=np.array(ext),
+                      headlands=headlands)  # fmt: skip
 
 
 def generate_sequence(
@@ -950,7 +978,7 @@ def generate_sequence(
     from tqdm import tqdm
 
     traj = simulate_trajectory(config)
-    world = _world_for(config, traj)
+    world = world_for(config, traj)
     K = synth_intrinsics(config.width, config.height)
     T_bc = synth_T_base_camera(config.camera_height, config.camera_forward,
                                config.camera_pitch_deg)  # fmt: skip
@@ -985,9 +1013,4 @@ def generate_sequence(
 
         write_bag(out_dir, bag, ros2=False, storage="sqlite3", overwrite=overwrite)
     return out_dir
-
-
-def trajectory_pose(T: np.ndarray) -> np.ndarray:
-    """(x, y, yaw) of base poses (..., 4, 4), yaw of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    return np.stack([T[..., 0, 3], T[..., 1, 3], np.arctan2(T[..., 1, 0], T[..., 0, 0])], -1)
 

@@ -187,8 +187,31 @@ def _dtype(name: str):
     return jnp.dtype(name)
 
 
+class FusedQKV(nn.Module):
+    """The fused qkv projection, emitting (3, B, heads, T, head_dim) directly.
+
+    Parameters ``kernel`` (D, 3D) and ``bias`` (3D,), columns [q | k | v], each head-major (the
+    official ``attn.qkv`` transposed). Projecting straight into the head-major layout keeps the
+    two attention matmuls in XLA CPU's batched-matmul layout (faster on this CPU than
+    ``jax.nn.dot_product_attention``'s (B, T, heads, head_dim) layout).
+    """
+
+    num_heads: int
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        nh, hd = self.num_heads, d // self.num_heads
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (d, 3 * d))
+        bias = self.param("bias", nn.initializers.zeros, (3 * d,))
+        dt = jnp.dtype(self.dtype)
+        qkv = jnp.einsum("btd,dkhe->kbhte", x.astype(dt), kernel.astype(dt).reshape(d, 3, nh, hd))
+        return qkv + bias.astype(dt).reshape(3, 1, nh, 1, hd)
+
+
 class Attention(nn.Module):
-    """Multi-head self-attention with the fused qkv projection."""
+    """Multi-head self-attention, softmax(q k^T / sqrt(head_dim)) v, with the fused qkv."""
 
     config: ViTConfig
 
@@ -196,13 +219,13 @@ class Attention(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         c = self.config
         b, t, d = x.shape
-        dt = _dtype(c.dtype)
-        qkv = nn.Dense(3 * d, dtype=dt, name="qkv")(x)
-        # Rows of the official qkv weight are [q; k; v], each head-major.
-        qkv = qkv.reshape(b, t, 3, c.num_heads, d // c.num_heads)
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        o = jax.nn.dot_product_attention(q, k, v)  # scale 1/sqrt(head_dim)
-        return nn.Dense(d, dtype=dt, name="proj")(o.reshape(b, t, d))
+        hd = d // c.num_heads
+        qkv = FusedQKV(c.num_heads, c.dtype, name="qkv")(x)
+        q, k, v = qkv[0] * (hd**-0.5), qkv[1], qkv[2]
+        scores = jnp.matmul(q, jnp.swapaxes(k, -1, -2))
+        att = jax.nn.softmax(scores.astype(jnp.float32), axis=-1).astype(scores.dtype)
+        o = jnp.swapaxes(jnp.matmul(att, v), 1, 2).reshape(b, t, d)  # (B, T, D), head-major
+        return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
 
 
 class Mlp(nn.Module):

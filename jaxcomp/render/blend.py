@@ -51,12 +51,11 @@ class Intr(NamedTuple):
         return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
 
 
-def reach_px(radius_px: Array, tiny_rule: bool) -> Array:
-    """Screen-space reach of a sphere: its projected radius, or 0.75 px under (B2)."""
+def reach_px(extent_px: Array, tiny_rule: bool) -> Array:
+    """Screen-space reach of a sphere: its footprint's extent, or at least 0.75 px under (B2)."""
     if not tiny_rule:
-        return radius_px
-    return jnp.where(radius_px < TINY_RADIUS_PX, jnp.maximum(radius_px, TINY_REACH_PX),
-                     radius_px)
+        return extent_px
+    return jnp.maximum(extent_px, TINY_REACH_PX)
 
 
 def pair_terms(pu: Array, pv: Array, center: Array, center_uv: Array, radius: Array,

@@ -95,7 +95,8 @@ class Spheres(NamedTuple):
     center: Array  # (N, 3) camera-frame centre
     uv: Array  # (N, 2) projected centre [px]
     radius: Array  # (N,) world radius [m]
-    radius_px: Array  # (N,) projected radius [px]
+    radius_px: Array  # (N,) projected radius f r / z [px], as the tiny-sphere rule reads it
+    reach: Array  # (N,) screen-space half extent of the footprint [px]
     color: Array  # (N, 3)
     valid: Array  # (N,) bool
 
@@ -115,14 +116,20 @@ def prepare(config: RenderConfig, centers_cam: Array, colors: Array, radii: Arra
     Returns:
       The spheres with projections; those behind ``near`` are marked invalid.
     """
+    tiny_rule = config.tiny_rule
     z = centers_cam[:, 2]
     in_front = z > config.near
     zs = jnp.where(in_front, z, 1.0)
     u = K[0, 0] * centers_cam[:, 0] / zs + K[0, 1] * centers_cam[:, 1] / zs + K[0, 2]
     v = K[1, 1] * centers_cam[:, 1] / zs + K[1, 2]
-    # Projected radius of a small sphere, f r / z; the larger focal length keeps it conservative.
-    radius_px = jnp.maximum(K[0, 0], K[1, 1]) * radii / zs
-    return Spheres(centers_cam, jnp.stack([u, v], -1), radii, radius_px, colors,
+    f = jnp.maximum(K[0, 0], K[1, 1])
+    radius_px = f * radii / zs
+    # Off the optical axis a sphere projects to an ellipse whose long (radial) semi-axis is
+    # f r t / z^2 = radius_px / cos(theta), theta its angle off-axis; the window must hold it
+    # (a 2% margin covers the second-order terms of small spheres).
+    t = jnp.linalg.norm(centers_cam, axis=-1)
+    reach = blend.reach_px(1.02 * radius_px * t / zs, tiny_rule)
+    return Spheres(centers_cam, jnp.stack([u, v], -1), radii, radius_px, reach, colors,
                    valid & in_front & (radii > 0))
 
 
@@ -155,7 +162,7 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     """Scatter lowering: every sphere writes a window x window block of pixels."""
     h, w, win = config.height, config.width, config.window
     n = s.center.shape[0]
-    reach = blend.reach_px(s.radius_px, config.tiny_rule)
+    reach = s.reach
     # The integer pixels strictly within `reach` of u run from floor(u - reach) + 1 to
     # ceil(u + reach) - 1; the block starts at the first of them.
     u0 = jnp.floor(s.uv[:, 0] - reach) + 1.0
@@ -210,7 +217,7 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.
     nty, ntx = math.ceil(h / ts), math.ceil(w / ts)
     nt = nty * ntx
     n = s.center.shape[0]
-    reach = jax.lax.stop_gradient(blend.reach_px(s.radius_px, config.tiny_rule))
+    reach = jax.lax.stop_gradient(s.reach)
     uv = jax.lax.stop_gradient(s.uv)
     # Tiles overlapped by the footprint's bounding box, clipped to the screen.
     tx0 = jnp.floor((jnp.clip(uv[:, 0] - reach, -0.5, w - 0.5) + 0.5) / ts)
@@ -294,7 +301,11 @@ def rasterize(config: RenderConfig, gamma: Array, centers_cam: Array, colors: Ar
     Returns:
       RenderOutput for the (config.height, config.width) image.
     """
-    gamma = jnp.asarray(gamma, centers_cam.dtype)
+    centers_cam = jnp.asarray(centers_cam)
+    dt = centers_cam.dtype
+    colors, radii = jnp.asarray(colors, dt), jnp.asarray(radii, dt)
+    valid, K = jnp.asarray(valid, bool), jnp.asarray(K, dt)
+    gamma = jnp.asarray(gamma, dt)
     spheres = prepare(config, centers_cam, colors, radii, valid, K)
     intr = blend.Intr.from_K(jnp.asarray(K, centers_cam.dtype))
     if config.resolved_lowering() == "scatter":

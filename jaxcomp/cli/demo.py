@@ -1,0 +1,78 @@
+"""``jaxcomp demo``: a delay-compensated clip of the built-in synthetic world (no downloads).
+
+Renders a 30 Hz synthetic crop-row drive, sends it through an emulated slow link (``--skip``
+frames dropped, ``--delay-ms`` latency) and predicts every display tick from the newest received
+frame with the compensation graph. Writes demo.mp4 ("received (delayed)" | "jaxcomp
+(compensated)" | "ground truth"), demo_grid.png and demo.json into ``--out``, and prints a
+summary. See :mod:`jaxcomp.demo`.
+
+Example::
+
+    jaxcomp demo --stage middle --seconds 4 --size 320x180 --delay-ms 250 --skip 5 --out demo_out
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH (e.g. 320x180), got {text!r}") from None
+    return w, h
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Adds the ``demo`` arguments."""
+    from jaxcomp.pipeline import DEFAULT_GAMMA
+
+    parser.add_argument("--stage", default="middle", choices=("early", "middle", "late"),
+                        help="crop stage of the synthetic world (default middle)")
+    parser.add_argument("--seconds", type=float, default=4.0,
+                        help="display time to show, in seconds (default 4)")
+    parser.add_argument("--size", type=_size, default=(320, 180),
+                        help="WxH (default 320x180; MS-SSIM needs a short side >= 161)")
+    parser.add_argument("--delay-ms", type=float, default=250.0,
+                        help="one-way network delay in ms (default 250)")
+    parser.add_argument("--skip", type=int, default=5,
+                        help="frames skipped between sent frames of the 30 Hz stream (default 5)")
+    parser.add_argument("--jitter-ms", type=float, default=0.0,
+                        help="Gaussian latency jitter, standard deviation in ms (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of world, drive and link")
+    parser.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
+                        help=f"renderer blending temperature (default {DEFAULT_GAMMA:g})")
+    parser.add_argument("--mu", type=float, default=1.0,
+                        help="slip gain mu of the predictor's kinematic model (default 1)")
+    parser.add_argument("--eta", type=float, default=1.0,
+                        help="slip gain eta of the predictor's kinematic model (default 1)")
+    parser.add_argument("--out", default="demo_out", help="output directory (default demo_out/)")
+    parser.add_argument("--keep-sequence", action="store_true",
+                        help="keep the synthetic sequence in OUT/sequence")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the demo; prints the summary table."""
+    from pathlib import Path
+
+    from jaxcomp.demo import DemoConfig, run_demo, summary_table
+    from jaxcomp.errors import JaxcompError
+
+    w, h = args.size
+    try:
+        config = DemoConfig(
+            stage=args.stage, width=w, height=h, seconds=args.seconds, delay_ms=args.delay_ms,
+            skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
+            mu=args.mu, eta=args.eta)  # fmt: skip
+    except ValueError as e:
+        raise JaxcompError(f"demo: {e}") from None
+    out = Path(args.out)
+    seq_dir = out / "sequence" if args.keep_sequence else None
+    result = run_demo(config, out, progress=not args.no_progress, sequence_dir=seq_dir,
+                      log=lambda m: print(m, file=sys.stderr))  # fmt: skip
+    print(summary_table(result))
+    print(f"wrote {out / 'demo.mp4'}, {out / 'demo_grid.png'}, {out / 'demo.json'}")
+    return 0

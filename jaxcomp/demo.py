@@ -1,0 +1,541 @@
+"""The end-to-end demo: a delayed synthetic drive, compensated tick by tick on a 30 Hz display.
+
+What :func:`run_demo` does, with nothing precomputed or faked:
+
+1. Renders a synthetic crop-row drive with :mod:`jaxcomp.data.synth` *at the display rate*
+   (30 Hz by default), so that every display tick ``tau_i = t_i`` has an exact ground-truth
+   frame: frame ``i`` of the sequence is what the camera sees at display tick ``i``.
+2. Emulates the slow link with :mod:`jaxcomp.data.network` (``skip`` frames dropped at the
+   sender, ``delay_ms`` latency): at tick ``i`` the operator holds the newest frame ``j`` that
+   has arrived, captured ``tau_i - t_j`` seconds ago. The demo starts at the first tick that has
+   a frame (before it the operator's screen is empty).
+3. Predicts the current view from frame ``j`` with :func:`jaxcomp.pipeline.compensate`: the
+   sequence's sensor depth, the camera pose of frame ``j``, and a :class:`KinematicPlan` rolled
+   out from the operator's commands (commands.csv). Commands are not delayed: at tick ``tau`` the
+   operator knows every command sent at or before ``tau``; later ones are replaced by the last
+   known command (the rollout never reaches them anyway, see :func:`known_commands`). The
+   base state at frame ``j`` is ``planar_from_pose(T_world_cam_j @ inv(T_base_camera))``. The
+   slip gains default to mu = eta = 1 (the paper's Dubins car) while the world's true ones are
+   0.9 and 0.8, so the prediction carries a realistic model error.
+4. The ticks that share a received frame are predicted by one compensate call (the graph is
+   vmapped over future poses), padded to a fixed F (the most ticks any frame is shown for) so
+   the graph compiles once; it is compiled ahead of time, which also gives the compile time.
+5. Scores "last received frame" and "compensated" against the ground truth of each tick with
+   :mod:`jaxcomp.metrics` (PSNR, SSIM, and MS-SSIM when the short side is >= 161 px; null
+   below, since 5-scale MS-SSIM is undefined there), on the uint8 frames that are displayed.
+
+Outputs (written atomically: temp file, then rename): ``demo.mp4`` (mp4v, display rate,
+panels "received (delayed)" | "jaxcomp (compensated)" | "ground truth"), ``demo_grid.png``
+(a few ticks stacked) and ``demo.json`` (settings, network statistics, mean metrics, timing
+and a per-tick table).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcomp import camera, metrics, pipeline
+from jaxcomp.data import network, synth
+from jaxcomp.data.sequence import Sequence, load_sequence
+from jaxcomp.errors import JaxcompError
+
+__all__ = [
+    "DemoConfig",
+    "DisplaySchedule",
+    "PANEL_LABELS",
+    "MS_SSIM_MIN_SIDE",
+    "plan_display",
+    "known_commands",
+    "kinematic_plan",
+    "compose_panels",
+    "run_demo",
+    "summary_table",
+]
+
+PANEL_LABELS = ("received (delayed)", "jaxcomp (compensated)", "ground truth")
+# 5-scale MS-SSIM needs the short side > (11 - 1) * 2**4 (see jaxcomp.metrics.ms_ssim).
+MS_SSIM_MIN_SIDE = (metrics.WIN_SIZE - 1) * 2 ** (len(metrics.MS_SSIM_WEIGHTS) - 1) + 1
+# A frame that arrives exactly at a display tick is shown at that tick; timestamps are sums of
+# float64 multiples of 1/rate, so exact ties can come out a few ulps late.
+_TIE_S = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """Settings of a demo run.
+
+    Attributes:
+      stage: crop stage of the synthetic world ("early", "middle", "late").
+      width, height: image size [px].
+      seconds: display time to show [s] (ticks at ``display_hz``).
+      display_hz: display (and camera) rate [Hz].
+      delay_ms: one-way network latency [ms].
+      skip: frames skipped between two sent frames (1 of every skip + 1 is sent).
+      jitter_ms: latency jitter standard deviation [ms] (Gaussian; 0 = none).
+      seed: seed of the world, the drive and the link.
+      gamma: blending temperature of the renderer.
+      mu, eta: slip gains of the kinematic plan (the predictor's model).
+      true_mu, true_eta: slip gains of the simulated robot (the world's truth).
+      grid_ticks: ticks shown in demo_grid.png.
+    """
+
+    stage: str = "middle"
+    width: int = 320
+    height: int = 180
+    seconds: float = 4.0
+    display_hz: float = 30.0
+    delay_ms: float = 250.0
+    skip: int = 5
+    jitter_ms: float = 0.0
+    seed: int = 0
+    gamma: float = pipeline.DEFAULT_GAMMA
+    mu: float = 1.0
+    eta: float = 1.0
+    true_mu: float = 0.9
+    true_eta: float = 0.8
+    grid_ticks: int = 4
+
+    def __post_init__(self) -> None:
+        if self.stage not in synth.STAGE_PARAMS:
+            raise ValueError(f"stage must be early, middle or late, got {self.stage!r}")
+        if self.width < 32 or self.height < 32:
+            raise ValueError(f"size must be at least 32x32, got {self.width}x{self.height}")
+        if not (self.seconds > 0 and self.display_hz > 0):
+            raise ValueError(f"seconds and display_hz must be > 0, got {self.seconds}, "
+                             f"{self.display_hz}")
+        if self.gamma <= 0:
+            raise ValueError(f"gamma must be > 0, got {self.gamma}")
+        if self.grid_ticks < 1:
+            raise ValueError(f"grid_ticks must be >= 1, got {self.grid_ticks}")
+        # delay, skip and jitter are checked by NetworkConfig.
+        self.network()
+
+    @property
+    def n_ticks(self) -> int:
+        """Display ticks requested."""
+        return max(1, int(round(self.seconds * self.display_hz)))
+
+    def network(self) -> network.NetworkConfig:
+        """The emulated link."""
+        return network.NetworkConfig(delay_ms=float(self.delay_ms), skip=int(self.skip),
+                                     jitter_ms=float(self.jitter_ms), seed=int(self.seed))
+
+
+@dataclasses.dataclass(frozen=True)
+class DisplaySchedule:
+    """Which frame the operator holds at each display tick.
+
+    Attributes:
+      ticks: (T,) int64 sequence index of each displayed tick (its ground-truth frame).
+      shown: (T,) int64 index of the newest received frame at that tick.
+      horizon: (T,) float64 seconds from the shown frame's capture to the tick.
+      groups: consecutive runs of ticks that show the same frame, as (frame, tick positions
+        into ``ticks``) pairs.
+      n_sent: frames that passed the skip filter.
+      n_arrived: frames that arrived before the last tick.
+    """
+
+    ticks: np.ndarray
+    shown: np.ndarray
+    horizon: np.ndarray
+    groups: tuple[tuple[int, np.ndarray], ...]
+    n_sent: int
+    n_arrived: int
+
+    @property
+    def max_group(self) -> int:
+        """F: the most ticks any received frame is shown for (the static batch size)."""
+        return max(len(g) for _, g in self.groups)
+
+
+def plan_display(timestamps: np.ndarray, net: network.NetworkConfig) -> DisplaySchedule:
+    """Emulates the link over a stream whose frames double as the display ticks.
+
+    Args:
+      timestamps: (N,) float64 capture times [s]; tick i is displayed at ``timestamps[i]``.
+      net: the link.
+
+    Returns:
+      The schedule of the ticks from the first one that has a frame.
+
+    Raises:
+      ValueError: if no frame arrives before the last tick.
+    """
+    t = np.asarray(timestamps, np.float64)
+    arrivals = network.emulate(t, net)
+    shown, horizon = network.replay_schedule(arrivals, t, t + _TIE_S)
+    ticks = np.flatnonzero(shown >= 0)
+    if ticks.size == 0:
+        raise ValueError(f"no frame arrives within the {t[-1] - t[0]:.3f} s stream "
+                         f"(delay {net.delay_ms} ms)")
+    shown, horizon = shown[ticks], np.maximum(horizon[ticks] - _TIE_S, 0.0)
+    starts = np.flatnonzero(np.r_[True, shown[1:] != shown[:-1]])
+    ends = np.r_[starts[1:], len(shown)]
+    groups = tuple((int(shown[s]), np.arange(s, e)) for s, e in zip(starts, ends, strict=True))
+    n_arrived = int(np.sum(arrivals.receive_time <= t[-1] + _TIE_S))
+    return DisplaySchedule(ticks.astype(np.int64), shown.astype(np.int64), horizon, groups,
+                           arrivals.n_sent, n_arrived)
+
+
+def known_commands(command_times: np.ndarray, commands: np.ndarray, t_known: float
+                   ) -> np.ndarray:
+    """The commands as the operator knows them at ``t_known`` (commands carry no delay).
+
+    Commands sent after ``t_known`` are replaced by the last known one, which keeps the array's
+    shape static (one compile) and is what a zero-order hold would assume; a rollout to times
+    <= ``t_known`` never reads them.
+
+    Args:
+      command_times: (M,) float64 sorted send times [s].
+      commands: (M, 2) float64 (v, omega).
+      t_known: the operator's time [s].
+
+    Returns:
+      (M, 2) float64 commands.
+    """
+    n = len(network.commands_known_at(command_times, t_known + _TIE_S))
+    out = np.array(commands, np.float64, copy=True)
+    if n == 0:
+        out[:] = 0.0  # nothing sent yet: the robot is assumed to stand still
+    elif n < len(out):
+        out[n:] = out[n - 1]
+    return out
+
+
+def kinematic_plan(seq: Sequence, frame: int, display_rel: np.ndarray, command_times: np.ndarray,
+                   commands: np.ndarray, mu: float, eta: float) -> pipeline.KinematicPlan:
+    """The plan that rolls the robot forward from ``frame`` to the display times.
+
+    Args:
+      seq: the sequence (poses, T_base_camera).
+      frame: index of the received frame.
+      display_rel: (F,) float display times relative to the frame's capture [s], non-decreasing.
+      command_times: (M,) float64 absolute command times [s].
+      commands: (M, 2) float64 commands known at the last display time.
+      mu, eta: slip gains.
+
+    Returns:
+      The KinematicPlan (float32 leaves).
+    """
+    T_bc = np.asarray(seq.meta.T_base_camera, np.float64)
+    T_wb = seq.poses[frame] @ np.linalg.inv(T_bc)
+    state0 = camera.planar_from_pose(jnp.asarray(T_wb, jnp.float32))
+    t_frame = float(seq.timestamps[frame])
+    f32 = jnp.float32
+    return pipeline.KinematicPlan(
+        state0=state0,
+        command_times=jnp.asarray(command_times - t_frame, f32),
+        commands=jnp.asarray(commands, f32),
+        display_times=jnp.asarray(display_rel, f32),
+        T_base_camera=jnp.asarray(T_bc, f32),
+        mu=jnp.asarray(mu, f32),
+        eta=jnp.asarray(eta, f32),
+    )
+
+
+def _fit_text(text: str, max_width: int, max_height: int) -> tuple[float, int]:
+    """Largest Hershey font scale (<= 0.5) whose rendering fits the box; and its thickness."""
+    scale = 0.5
+    while scale > 0.2:
+        (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        if w <= max_width and h + base <= max_height:
+            break
+        scale -= 0.05
+    return scale, 1
+
+
+def label_height(width: int) -> int:
+    """Height [px] of the label strip above each panel (even, so the video size stays even)."""
+    return 16 if width >= 200 else 12
+
+
+def compose_panels(images: tuple[np.ndarray, ...], labels: tuple[str, ...]) -> np.ndarray:
+    """Side-by-side panels with a text label strip above each.
+
+    Args:
+      images: equally sized (H, W, 3) uint8 RGB images.
+      labels: one label per image.
+
+    Returns:
+      (H + strip, n W, 3) uint8 RGB.
+    """
+    h, w = images[0].shape[:2]
+    strip = label_height(w)
+    out = np.zeros((h + strip, w * len(images), 3), np.uint8)
+    for k, (im, text) in enumerate(zip(images, labels, strict=True)):
+        out[strip:, k * w:(k + 1) * w] = im
+        scale, thick = _fit_text(text, w - 4, strip)
+        (_, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+        y = (strip + th) // 2
+        cv2.putText(out, text, (k * w + 2, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
+                    thick, cv2.LINE_AA)
+    return out
+
+
+def _tmp_path(path: Path) -> Path:
+    """A temp name next to ``path`` that keeps its extension (cv2 picks writers by it)."""
+    return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = _tmp_path(path)
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def _to_uint8(x: jax.Array) -> np.ndarray:
+    return np.asarray(jnp.round(jnp.clip(x, 0.0, 1.0) * 255.0).astype(jnp.uint8))
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _mean(values: list[float]) -> float | None:
+    return _finite_or_none(float(np.mean(values))) if values else None
+
+
+@jax.jit
+def _score(pred: jax.Array, truth: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(F,) PSNR and SSIM of uint8 batches (F, H, W, 3)."""
+    x = pred.astype(jnp.float32) / 255.0
+    y = truth.astype(jnp.float32) / 255.0
+    return metrics.psnr(x, y), metrics.ssim(x, y)
+
+
+@jax.jit
+def _score_ms(pred: jax.Array, truth: jax.Array) -> jax.Array:
+    """(F,) 5-scale MS-SSIM of uint8 batches (F, H, W, 3)."""
+    return metrics.ms_ssim(pred.astype(jnp.float32) / 255.0, truth.astype(jnp.float32) / 255.0)
+
+
+def _pad(x: np.ndarray, n: int) -> np.ndarray:
+    """Pads the leading axis to n by repeating the last entry."""
+    if len(x) == n:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)], 0)
+
+
+def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = True,
+             sequence_dir: str | os.PathLike | None = None,
+             log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Runs the demo and writes demo.mp4, demo_grid.png and demo.json into ``out_dir``.
+
+    Args:
+      config: the settings.
+      out_dir: output directory (created).
+      progress: show tqdm bars.
+      sequence_dir: keep the synthetic sequence there (default: a temporary directory).
+      log: where to send one-line progress notes (default: nowhere).
+
+    Returns:
+      The contents of demo.json.
+
+    Raises:
+      JaxcompError: if no frame arrives within the requested time, or an output cannot be
+        written.
+    """
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    say = log or (lambda _msg: None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    net = config.network()
+    rate = float(config.display_hz)
+    # Lead frames before the first arrival (delay, plus 4 sigma of jitter), then the ticks.
+    lead = int(math.ceil((config.delay_ms + 4.0 * config.jitter_ms) * 1e-3 * rate - 1e-6))
+    n_frames = lead + config.n_ticks
+    timestamps = np.arange(n_frames, dtype=np.float64) / rate
+    try:
+        schedule = plan_display(timestamps, net)
+    except ValueError as e:
+        raise JaxcompError(f"demo: {e}") from None
+
+    with tempfile.TemporaryDirectory(prefix="jaxcomp-demo-") as tmp:
+        seq_path = Path(sequence_dir) if sequence_dir is not None else Path(tmp) / "sequence"
+        scfg = synth.SynthConfig(
+            stage=config.stage, width=config.width, height=config.height, n_frames=n_frames,
+            rate_hz=rate, mu=config.true_mu, eta=config.true_eta, seed=config.seed,
+            name=f"demo-{config.stage}-s{config.seed}")  # fmt: skip
+        say(f"rendering the synthetic drive: {n_frames} frames at {rate:g} Hz, "
+            f"{config.width}x{config.height}, stage {config.stage}")
+        t0 = time.perf_counter()
+        synth.generate_sequence(scfg, seq_path, progress=progress, overwrite=True)
+        synth_s = time.perf_counter() - t0
+        seq = load_sequence(seq_path)
+        result = _replay(config, seq, schedule, out, progress, tqdm, say)
+    result["timing"]["synth_s"] = synth_s
+    result["timing"]["total_s"] = time.perf_counter() - t_start
+    _write_json(out / "demo.json", result)
+    return result
+
+
+def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: Path,
+            progress: bool, tqdm, say) -> dict[str, Any]:
+    """Compensates every tick, writes the video and the grid; returns the JSON contents."""
+    w, h = config.width, config.height
+    F = schedule.max_group
+    pcfg = pipeline.PipelineConfig(height=h, width=w)
+    params = pipeline.default_params(config.gamma)
+    K = jnp.asarray(seq.meta.K, jnp.float32)
+    cmd_times, cmd_values = seq.commands()
+    use_ms = min(w, h) >= MS_SSIM_MIN_SIDE
+    n_ticks = len(schedule.ticks)
+    grid_at = set(np.unique(np.linspace(0, n_ticks - 1, min(config.grid_ticks, n_ticks))
+                            .round().astype(int)).tolist())
+
+    def group_args(frame: int, pos: np.ndarray):
+        rel = _pad(schedule.horizon[pos], F)
+        tau_last = float(seq.timestamps[schedule.ticks[pos[-1]]])
+        cmds = known_commands(cmd_times, cmd_values, tau_last)
+        plan = kinematic_plan(seq, frame, rel, cmd_times, cmds, config.mu, config.eta)
+        rgb = seq.rgb(frame)
+        depth = seq.depth(frame)
+        if depth is None:
+            raise JaxcompError(f"{seq.path}: frame {frame} has no depth")
+        T = jnp.asarray(seq.poses[frame], jnp.float32)
+        return rgb, (params, jnp.asarray(rgb), jnp.asarray(depth), K, T, plan)
+
+    frame0, pos0 = schedule.groups[0]
+    _, args0 = group_args(frame0, pos0)
+    say(f"compiling the compensation graph ({F} future frames per call, {w}x{h})")
+    t0 = time.perf_counter()
+    compiled = pipeline.compensate.lower(args0[0], pcfg, *args0[1:]).compile()
+    compile_s = time.perf_counter() - t0
+
+    video_path = out / "demo.mp4"
+    video_tmp = _tmp_path(video_path)
+    strip = label_height(w)
+    size = (3 * w, h + strip)
+    writer = cv2.VideoWriter(str(video_tmp), cv2.VideoWriter_fourcc(*"mp4v"),
+                             float(config.display_hz), size)
+    if not writer.isOpened():
+        raise JaxcompError(f"{video_tmp}: cannot open an mp4v video writer")
+    call_ms: list[float] = []
+    per_tick: list[dict[str, Any]] = []
+    scores: dict[str, dict[str, list[float]]] = {
+        k: {"psnr": [], "ssim": [], "ms_ssim": []} for k in ("received", "compensated")}
+    grid_rows: list[np.ndarray] = []
+    try:
+        bar = tqdm(total=n_ticks, desc="demo", unit="tick", disable=not progress)
+        for frame, pos in schedule.groups:
+            rgb, args = group_args(frame, pos)
+            t0 = time.perf_counter()
+            res = compiled(*args)
+            images = jax.block_until_ready(res.images)
+            call_ms.append((time.perf_counter() - t0) * 1e3)
+            pred = _to_uint8(images)
+            truth = np.stack([seq.rgb(int(i)) for i in schedule.ticks[pos]])
+            truth_p = _pad(truth, F)
+            recv_p = np.broadcast_to(rgb, truth_p.shape)
+            named = {"received": recv_p, "compensated": pred}
+            got = {}
+            for name, x in named.items():
+                p, s = _score(jnp.asarray(x), jnp.asarray(truth_p))
+                m = _score_ms(jnp.asarray(x), jnp.asarray(truth_p)) if use_ms else None
+                got[name] = (np.asarray(p), np.asarray(s), None if m is None else np.asarray(m))
+            for k, p_ in enumerate(pos):
+                tick = int(schedule.ticks[p_])
+                row: dict[str, Any] = {"tick": int(p_), "frame_shown": frame,
+                                       "time_s": float(seq.timestamps[tick]),
+                                       "horizon_ms": float(schedule.horizon[p_] * 1e3)}
+                for name, (p, s, m) in got.items():
+                    vals = {"psnr": float(p[k]), "ssim": float(s[k]),
+                            "ms_ssim": None if m is None else float(m[k])}
+                    for key, v in vals.items():
+                        if v is not None:
+                            scores[name][key].append(v)
+                        row[f"{key}_{name}"] = None if v is None else _finite_or_none(v)
+                per_tick.append(row)
+                panel = compose_panels(
+                    (rgb, pred[k], truth[k]),
+                    (f"{PANEL_LABELS[0]} -{row['horizon_ms']:.0f}ms", PANEL_LABELS[1],
+                     PANEL_LABELS[2]))
+                writer.write(cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+                if int(p_) in grid_at:
+                    grid_rows.append(panel)
+            bar.update(len(pos))
+        bar.close()
+    finally:
+        writer.release()
+    os.replace(video_tmp, video_path)
+    grid_path = out / "demo_grid.png"
+    grid_tmp = _tmp_path(grid_path)
+    if not cv2.imwrite(str(grid_tmp), cv2.cvtColor(np.concatenate(grid_rows, 0),
+                                                   cv2.COLOR_RGB2BGR)):
+        raise JaxcompError(f"{grid_tmp}: cannot write the grid image")
+    os.replace(grid_tmp, grid_path)
+
+    # The first call is excluded from the steady-state time: it pays for buffer allocation.
+    steady = call_ms[1:] if len(call_ms) > 1 else call_ms
+    call_median = float(np.median(steady))
+    horizon_ms = schedule.horizon * 1e3
+    return {
+        "format": "jaxcomp-demo/1",
+        "settings": {
+            "stage": config.stage, "width": w, "height": h, "seconds": config.seconds,
+            "display_hz": config.display_hz, "delay_ms": config.delay_ms, "skip": config.skip,
+            "jitter_ms": config.jitter_ms, "seed": config.seed, "gamma": config.gamma,
+            "mu": config.mu, "eta": config.eta, "true_mu": config.true_mu,
+            "true_eta": config.true_eta, "depth": "sensor",
+        },
+        "stream": {
+            "frames_rendered": len(seq), "frames_sent": schedule.n_sent,
+            "frames_arrived": schedule.n_arrived, "ticks": n_ticks,
+            "first_tick_time_s": float(seq.timestamps[schedule.ticks[0]]),
+            "received_frames_shown": len(schedule.groups), "future_frames_per_call": F,
+            "horizon_ms": {"min": float(horizon_ms.min()), "mean": float(horizon_ms.mean()),
+                           "max": float(horizon_ms.max())},
+        },
+        "metrics": {name: {key: _mean(v) for key, v in d.items()} for name, d in scores.items()},
+        "metrics_note": (
+            "means over ticks of the displayed uint8 frames against the ground-truth frame of "
+            "each tick; " + ("MS-SSIM is 5-scale" if use_ms else
+                             f"MS-SSIM is null: it needs a short side >= {MS_SSIM_MIN_SIDE} px")),
+        "timing": {
+            "compile_s": compile_s, "calls": len(call_ms), "call_ms_median": call_median,
+            "frame_ms": call_median / F,
+            "frame_ms_note": f"median compensate call / {F} future frames (padded batch)",
+        },
+        "files": {"video": "demo.mp4", "grid": "demo_grid.png", "json": "demo.json"},
+        "per_tick": per_tick,
+    }
+
+
+def summary_table(result: dict[str, Any]) -> str:
+    """A short human-readable summary of :func:`run_demo`'s result."""
+    s, st, m, t = result["settings"], result["stream"], result["metrics"], result["timing"]
+
+    def fmt(v, spec):
+        return "n/a" if v is None else format(v, spec)
+
+    lines = [
+        f"jaxcomp demo: stage {s['stage']}, {s['width']}x{s['height']}, delay {s['delay_ms']:g} ms,"
+        f" skip {s['skip']}, seed {s['seed']}, {st['ticks']} ticks at {s['display_hz']:g} Hz",
+        f"  horizon {st['horizon_ms']['min']:.0f}-{st['horizon_ms']['max']:.0f} ms "
+        f"(mean {st['horizon_ms']['mean']:.0f}); {st['received_frames_shown']} received frames",
+        f"  {'':24s} {'PSNR dB':>8s} {'SSIM':>7s} {'MS-SSIM':>8s}",
+    ]
+    for name, label in (("received", "last received frame"), ("compensated", "jaxcomp compensated")):
+        r = m[name]
+        lines.append(f"  {label:24s} {fmt(r['psnr'], '8.2f')} {fmt(r['ssim'], '7.4f')} "
+                     f"{fmt(r['ms_ssim'], '8.4f'):>8s}")
+    lines.append(
+        f"  compile {t['compile_s']:.1f} s; compensate {t['call_ms_median']:.0f} ms per call "
+        f"of {st['future_frames_per_call']} frames ({t['frame_ms']:.1f} ms/frame); "
+        f"synth {t.get('synth_s', float('nan')):.1f} s; total {t.get('total_s', float('nan')):.1f} s")
+    return "\n".join(lines)

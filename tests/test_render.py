@@ -1,0 +1,228 @@
+"""Correctness of the sphere rasterizer: brute force, limits, homography, gradients."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+from render_reference import reference_render, zbuffer_render
+
+from jaxcomp import camera
+from jaxcomp.render import RenderConfig, rasterize, sphere_radii
+
+H, W = 12, 16
+K_SMALL = np.array([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]], np.float32)
+LOWERINGS = ["scatter", "tiled"]
+
+
+def random_scene(n=70, seed=0, rpx=(0.3, 2.5)):
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(1.0, 3.0, n)
+    u = rng.uniform(-1.5, W + 0.5, n)
+    v = rng.uniform(-1.5, H + 0.5, n)
+    x = (u - K_SMALL[0, 2]) / K_SMALL[0, 0] * z
+    y = (v - K_SMALL[1, 2]) / K_SMALL[1, 1] * z
+    centers = np.stack([x, y, z], -1).astype(np.float32)
+    radii = (rng.uniform(*rpx, n) * z / K_SMALL[0, 0]).astype(np.float32)
+    colors = rng.uniform(0, 1, (n, 3)).astype(np.float32)
+    valid = rng.uniform(size=n) > 0.05
+    return centers, colors, radii, valid
+
+
+def small_config(lowering, **kw):
+    base = dict(height=H, width=W, lowering=lowering, window=7, tile=4, capacity=96,
+                tiles_per_axis=3, tile_batch=8, with_depth=True, bg_color=(0.2, 0.4, 0.6))
+    base.update(kw)
+    return RenderConfig(**base)
+
+
+@pytest.mark.parametrize("lowering", LOWERINGS)
+@pytest.mark.parametrize("gamma,tol", [(1.0, 1e-4), (0.1, 1e-4), (1e-2, 1e-4), (1e-5, 5e-3)])
+def test_matches_brute_force(lowering, gamma, tol):
+    centers, colors, radii, valid = random_scene()
+    cfg = small_config(lowering)
+    out = jax.jit(rasterize, static_argnums=0)(cfg, gamma, centers, colors, radii, valid,
+                                               K_SMALL)
+    assert int(out.overflow) == 0
+    img, holes, depth = reference_render(centers, colors, radii, valid, K_SMALL, H, W, gamma,
+                                         bg=cfg.bg_color)
+    np.testing.assert_array_equal(np.asarray(out.holes), holes)
+    assert 0.05 < holes.mean() < 0.6, "the scene should have both holes and cover"
+    np.testing.assert_allclose(np.asarray(out.image), img, atol=tol, rtol=0)
+    np.testing.assert_allclose(np.asarray(out.depth), depth, atol=max(tol, 1e-4) * 30, rtol=0)
+
+
+def test_lowerings_agree():
+    centers, colors, radii, valid = random_scene(seed=3)
+    a = rasterize(small_config("scatter"), 0.05, centers, colors, radii, valid, K_SMALL)
+    b = rasterize(small_config("tiled"), 0.05, centers, colors, radii, valid, K_SMALL)
+    np.testing.assert_allclose(np.asarray(a.image), np.asarray(b.image), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(a.holes), np.asarray(b.holes))
+
+
+@pytest.mark.parametrize("lowering", LOWERINGS)
+def test_overflow_is_counted(lowering):
+    centers, colors, radii, valid = random_scene(rpx=(2.0, 3.0))
+    cfg = small_config(lowering, window=2, capacity=3, tiles_per_axis=1)
+    out = rasterize(cfg, 1e-2, centers, colors, radii, valid, K_SMALL)
+    assert int(out.overflow) > 0
+
+
+def textured_image(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    chans = []
+    for _ in range(3):
+        a, b, c, d = rng.uniform(0, 2 * np.pi, 4)
+        chans.append(0.5 + 0.2 * np.sin(2 * np.pi * uu / rng.uniform(18, 30) + a)
+                     + 0.2 * np.cos(2 * np.pi * vv / rng.uniform(18, 30) + b)
+                     + 0.05 * np.sin(2 * np.pi * (uu + vv) / 40 + c + d))
+    return np.clip(np.stack(chans, -1), 0, 1).astype(np.float32)
+
+
+def cloud(depth, K, rgb, footprint=0.7):
+    pts = camera.unproject(jnp.asarray(depth), jnp.asarray(K)).reshape(-1, 3)
+    radii = sphere_radii(pts, jnp.asarray(K), depth.shape[1], "pixel", footprint)
+    return pts, jnp.asarray(rgb).reshape(-1, 3), radii, jnp.ones(pts.shape[0], bool)
+
+
+def psnr(a, b):
+    return float(10 * np.log10(1.0 / np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+
+
+@pytest.mark.parametrize("lowering", LOWERINGS)
+def test_identity_reproduces_input(lowering):
+    h, w = 48, 64
+    K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]], np.float32)
+    vv, uu = np.mgrid[0:h, 0:w]
+    depth = (2.0 + 0.5 * np.sin(uu / 7.0) * np.cos(vv / 5.0)).astype(np.float32)
+    rgb = np.random.default_rng(1).uniform(0, 1, (h, w, 3)).astype(np.float32)
+    pts, cols, radii, valid = cloud(depth, K, rgb, footprint=0.5)
+    cfg = RenderConfig(h, w, lowering=lowering, window=2, tile=16, capacity=384)
+    out = rasterize(cfg, 1e-5, pts, cols, radii, valid, K)
+    cov = ~np.asarray(out.holes)
+    assert cov.mean() >= 0.99
+    assert psnr(np.asarray(out.image)[cov], rgb[cov]) > 40
+    assert int(out.overflow) == 0
+
+
+def test_plane_matches_homography():
+    h, w = 72, 96
+    K = np.array([[80.0, 0, 47.5], [0, 80.0, 35.5], [0, 0, 1]], np.float32)
+    rgb = textured_image(h, w)
+    depth = np.full((h, w), 2.0, np.float32)
+    pts, cols, radii, valid = cloud(depth, K, rgb)
+    # Target camera: forward 0.2 m, right 0.05 m, yawed 2 degrees.
+    T_world_dst = np.asarray(camera.from_rotation_translation(
+        camera.rot_y(jnp.float32(np.deg2rad(2.0))), jnp.asarray([0.05, -0.02, 0.2])))
+    T_dst_src = np.linalg.inv(T_world_dst)
+    out = rasterize(RenderConfig(h, w, window=3), 1e-5,
+                    camera.transform_points(jnp.asarray(T_dst_src), pts), cols, radii, valid, K)
+    assert int(out.overflow) == 0
+    # Plane n.X = d in the source frame: H = K (R + t n^T / d) K^-1 maps source to target pixels.
+    R, t = T_dst_src[:3, :3], T_dst_src[:3, 3]
+    n, d = np.array([0.0, 0.0, 1.0]), 2.0
+    Hmat = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
+    ref = cv2.warpPerspective(rgb, Hmat, (w, h), flags=cv2.INTER_LINEAR)
+    m = 8
+    got = np.asarray(out.image)[m:-m, m:-m]
+    cov = ~np.asarray(out.holes)[m:-m, m:-m]
+    assert cov.mean() > 0.99
+    assert psnr(got[cov], ref[m:-m, m:-m][cov]) > 30
+
+
+def test_small_gamma_is_a_zbuffer():
+    # 48x64 px and 1500 spheres at random depths: exact depth ties (which may blend) are rare.
+    h, w = 48, 64
+    K = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]], np.float32)
+    rng = np.random.default_rng(5)
+    n = 1500
+    z = rng.uniform(1.0, 3.0, n)
+    u, v = rng.uniform(-1, w, n), rng.uniform(-1, h, n)
+    centers = np.stack([(u - 31.5) / 80 * z, (v - 23.5) / 80 * z, z], -1).astype(np.float32)
+    radii = (rng.uniform(0.4, 2.0, n) * z / 80).astype(np.float32)
+    colors = rng.uniform(0, 1, (n, 3)).astype(np.float32)
+    valid = np.ones(n, bool)
+    cfg = RenderConfig(h, w, window=5)
+    out = rasterize(cfg, 1e-5, centers, colors, radii, valid, K)
+    assert int(out.overflow) == 0
+    zimg, zholes, gap = zbuffer_render(centers, colors, radii, valid, K, h, w)
+    np.testing.assert_array_equal(np.asarray(out.holes), zholes)
+    # A tie is two surfaces within 10 gamma (far - near) = 10 mm: there the blend may mix them.
+    tie = gap < 10 * 1e-5 * (cfg.far - cfg.near)
+    agree = np.all(np.abs(np.asarray(out.image) - zimg) < 1e-3, -1) | zholes | tie
+    assert tie.mean() < 0.05
+    assert agree.mean() >= 0.999
+
+
+def test_large_gamma_averages():
+    # Many spheres at nearly one depth cover every pixel: with gamma = 1 the depth factor is
+    # flat, so the blend approaches the closeness-weighted mean (the background's weight 1 is
+    # small against the sum of many spheres).
+    rng = np.random.default_rng(2)
+    n = 600
+    u, v = rng.uniform(-1, W, n), rng.uniform(-1, H, n)
+    z = 2.0 + rng.uniform(0, 1e-3, n)
+    centers = np.stack([(u - 7.5) / 20 * z, (v - 5.5) / 20 * z, z], -1).astype(np.float32)
+    radii = np.full(n, 3.0 * 2.0 / 20, np.float32)
+    colors = rng.uniform(0, 1, (n, 3)).astype(np.float32)
+    valid = np.ones(n, bool)
+    cfg = small_config("scatter", window=8, bg_color=(0.5, 0.5, 0.5))
+    soft = np.asarray(rasterize(cfg, 1.0, centers, colors, radii, valid, K_SMALL).image)
+    hard = np.asarray(rasterize(cfg, 1e-5, centers, colors, radii, valid, K_SMALL).image)
+    # Closeness-weighted mean, from the brute-force kappa at gamma=1 (depth factor ~constant).
+    img_ref, _, _ = reference_render(centers, colors, radii, valid, K_SMALL, H, W, 1e6)
+    err_soft = np.abs(soft - img_ref).max()
+    assert err_soft < 0.02
+    assert np.abs(hard - img_ref).mean() > 5 * np.abs(soft - img_ref).mean()
+
+
+def _grad_scene():
+    centers, colors, radii, valid = random_scene(n=25, seed=7, rpx=(1.3, 2.5))
+    return (jnp.asarray(centers, jnp.float64), jnp.asarray(colors, jnp.float64),
+            jnp.asarray(radii, jnp.float64), jnp.asarray(valid))
+
+
+@pytest.mark.parametrize("lowering", LOWERINGS)
+def test_gradients_check(lowering):
+    with jax.enable_x64(True):
+        centers, colors, radii, valid = _grad_scene()
+        cfg = small_config(lowering, tiny_rule=False)
+        wimg = jnp.asarray(np.random.default_rng(0).normal(size=(H, W, 3)))
+        K = jnp.asarray(K_SMALL, jnp.float64)
+
+        def loss(gamma, centers, colors, twist):
+            # Pose perturbation: small rotation about y and a translation.
+            T = camera.from_rotation_translation(camera.rot_y(twist[0]), twist[1:])
+            out = rasterize(cfg, gamma, camera.transform_points(T, centers), colors, radii,
+                            valid, K)
+            return jnp.sum(out.image * wimg) + jnp.sum(out.depth * wimg[..., 0])
+
+        args = (jnp.float64(0.2), centers, colors, jnp.asarray([0.01, 0.02, -0.01, 0.03]))
+        check_grads(loss, args, order=1, modes=("rev",), atol=2e-3, rtol=2e-3, eps=1e-6)
+        g = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in g)
+        assert float(jnp.abs(g[0])) > 0, "gamma must get a gradient"
+
+
+def test_gradients_finite_at_small_gamma():
+    centers, colors, radii, valid = random_scene(seed=9)
+    cfg = small_config("scatter")
+
+    def loss(gamma, c):
+        return rasterize(cfg, gamma, c, colors, radii, valid, K_SMALL).image.sum()
+
+    g = jax.grad(loss, argnums=(0, 1))(jnp.float32(1e-5), jnp.asarray(centers))
+    assert np.isfinite(np.asarray(g[0])) and np.all(np.isfinite(np.asarray(g[1])))
+
+
+def test_config_is_hashable_and_static():
+    cfg = small_config("scatter")
+    assert hash(cfg) == hash(dataclasses.replace(cfg))
+    with pytest.raises(ValueError, match="lowering"):
+        rasterize(dataclasses.replace(cfg, lowering="magic"), 0.1, *random_scene(), K_SMALL)
