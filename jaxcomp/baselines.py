@@ -58,10 +58,12 @@ __all__ = [
     "last_frame",
 ]
 
-# Z_ref [m] tuned by grid search (CS_ZREF_GRID) on three synthetic training sequences, one per
-# stage, disjoint from the evaluation sequences (seeds 101-103, 320x180, 16 Hz, 60 frames,
-# delays 1 5 10, stride 3, mean PSNR): see jaxcomp.evaluation.tune_cs and the README.
-CS_ZREF_DEFAULT = 2.0
+# Z_ref [m] tuned by grid search over CS_ZREF_GRID (jaxcomp.evaluation.tune_cs, mu = eta = 1)
+# on three synthetic training sequences disjoint from the evaluation ones: `jaxcomp synth
+# --stage {early,middle,late} --seed {101,102,103} --frames 60 --size 320x180`, delays 1 5 10,
+# stride 3. Mean PSNR [dB]: 0.5 m 18.125, 1 m 19.288, 1.5 m 19.439, 2 m 19.431, 3 m 19.421,
+# 6 m 19.293, 20 m 19.139 (a flat optimum between 1.5 and 3 m).
+CS_ZREF_DEFAULT = 1.5
 CS_ZREF_GRID = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 20.0)
 # The zoom's denominator Z_ref - dx is kept >= this fraction of Z_ref (s <= 10): a window cannot
 # magnify without bound when the robot is predicted to drive through the reference plane.

@@ -463,15 +463,18 @@ def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: P
                 per_tick.append(row)
                 panel = compose_panels(
                     (rgb, pred[k], truth[k]),
-                    (f"{PANEL_LABELS[0]} -{row['horizon_ms']:.0f}ms", PANEL_LABELS[1],
+                    (f"{PANEL_LABELS[0]} {row['horizon_ms']:.0f} ms", PANEL_LABELS[1],
                      PANEL_LABELS[2]))
                 writer.write(cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
                 if int(p_) in grid_at:
                     grid_rows.append(panel)
             bar.update(len(pos))
         bar.close()
-    finally:
+    except BaseException:
         writer.release()
+        video_tmp.unlink(missing_ok=True)  # no half-written video that looks complete
+        raise
+    writer.release()
     os.replace(video_tmp, video_path)
     grid_path = out / "demo_grid.png"
     grid_tmp = _tmp_path(grid_path)
@@ -530,12 +533,13 @@ def summary_table(result: dict[str, Any]) -> str:
         f"(mean {st['horizon_ms']['mean']:.0f}); {st['received_frames_shown']} received frames",
         f"  {'':24s} {'PSNR dB':>8s} {'SSIM':>7s} {'MS-SSIM':>8s}",
     ]
-    for name, label in (("received", "last received frame"), ("compensated", "jaxcomp compensated")):
+    rows = (("received", "last received frame"), ("compensated", "jaxcomp compensated"))
+    for name, label in rows:
         r = m[name]
         lines.append(f"  {label:24s} {fmt(r['psnr'], '8.2f')} {fmt(r['ssim'], '7.4f')} "
                      f"{fmt(r['ms_ssim'], '8.4f'):>8s}")
     lines.append(
         f"  compile {t['compile_s']:.1f} s; compensate {t['call_ms_median']:.0f} ms per call "
         f"of {st['future_frames_per_call']} frames ({t['frame_ms']:.1f} ms/frame); "
-        f"synth {t.get('synth_s', float('nan')):.1f} s; total {t.get('total_s', float('nan')):.1f} s")
+        f"synth {t.get('synth_s', math.nan):.1f} s; total {t.get('total_s', math.nan):.1f} s")
     return "\n".join(lines)

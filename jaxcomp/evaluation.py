@@ -40,6 +40,7 @@ with one row per sequence x method x delay (means over the n predictions), rows 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import sys
@@ -60,6 +61,7 @@ __all__ = [
     "EvalConfig",
     "EvalOutput",
     "GridFrame",
+    "LABEL_HEIGHT",
     "resolve_sequences",
     "evaluated_frames",
     "command_window",
@@ -69,6 +71,7 @@ __all__ = [
     "write_json",
     "write_report",
     "format_table",
+    "grid_image",
 ]
 
 METHODS = ("last", "cs", "homography", "ours", "ours-telea", "ours-holes")
@@ -274,6 +277,20 @@ def _telea(images: np.ndarray, holes: np.ndarray) -> np.ndarray:
     return out
 
 
+@functools.cache
+def _jitted_target_poses():
+    import jax
+
+    from jaxcomp import pipeline
+
+    return jax.jit(pipeline.target_poses, static_argnums=0)
+
+
+def _rollout_poses(config, plan):
+    """(F, 4, 4) camera poses of a KinematicPlan, the same rollout ``compensate`` runs."""
+    return _jitted_target_poses()(config, plan)
+
+
 class _Predictor:
     """Runs the methods on one frame of one sequence; holds the per-sequence static settings."""
 
@@ -343,7 +360,7 @@ class _Predictor:
     def _target_poses(self, inp: dict) -> np.ndarray:
         if self.config.poses == "gt":
             return inp["gt_poses"]
-        return np.asarray(self.pipeline.target_poses(self.cfg_raw, self._plan(inp)), np.float64)
+        return np.asarray(_rollout_poses(self.cfg_raw, self._plan(inp)), np.float64)
 
     # --------------------------------------------------------------------------- methods
     def last(self, inp: dict) -> np.ndarray:
@@ -642,11 +659,25 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def _finite(obj):
+    """obj with every NaN/inf float replaced by None (JSON has no such numbers)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
 def write_json(path: str | os.PathLike, obj: dict) -> None:
-    """Writes results.json atomically (temp file + rename), keys in the order given."""
+    """Writes results.json atomically (temp file + rename), keys in the order given.
+
+    A metric that came out NaN or infinite is written as null rather than as invalid JSON.
+    """
     import json
 
-    text = json.dumps(obj, indent=2, allow_nan=False) + "\n"
+    text = json.dumps(_finite(obj), indent=2, allow_nan=False) + "\n"
     _atomic_write_bytes(Path(path), text.encode())
 
 
@@ -722,17 +753,21 @@ def _png_bytes(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+LABEL_HEIGHT = 16  # px of the caption band above each grid tile
+
+
 def _label(tile: np.ndarray, text: str) -> np.ndarray:
+    """The tile under a black caption band with ``text`` in white."""
     import cv2
 
-    out = np.ascontiguousarray(tile)
-    scale = max(0.3, tile.shape[1] / 640)
-    th = max(1, int(round(scale * 2)))
-    cv2.putText(out, text, (4, int(16 * scale) + 4), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (0, 0, 0), th + 2, cv2.LINE_AA)
-    cv2.putText(out, text, (4, int(16 * scale) + 4), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (255, 255, 255), th, cv2.LINE_AA)
-    return out
+    band = np.zeros((LABEL_HEIGHT, tile.shape[1], 3), np.uint8)
+    scale = 0.4
+    while scale > 0.2 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > \
+            tile.shape[1] - 4:
+        scale -= 0.05
+    cv2.putText(band, text, (3, LABEL_HEIGHT - 4), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    return np.concatenate([band, tile], axis=0)
 
 
 def grid_image(frame: GridFrame, delays: SequenceT[int]) -> np.ndarray:
@@ -743,7 +778,7 @@ def grid_image(frame: GridFrame, delays: SequenceT[int]) -> np.ndarray:
       delays: the delays of its (F,) axis.
 
     Returns:
-      (F H, (2 + methods) W, 3) uint8 RGB.
+      (F (H + LABEL_HEIGHT), (2 + methods) W, 3) uint8 RGB.
     """
     to8 = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
     rows = []

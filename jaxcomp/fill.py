@@ -5,7 +5,9 @@ need opposite treatment:
 
 * the sky and everything beyond range. Those pixels belong on a far plane: under rotation a far
   point moves with the camera's rotation alone, which is what the sky does. In an image they
-  are the unknown regions connected to the top border;
+  are the unknown regions connected to the top border, and (for a ground robot, with the
+  camera pose known) every unknown pixel whose ray points above the horizon: sky seen through
+  gaps in the canopy is not connected to the border, yet nothing there is within range;
 * things closer than the minimum range (a leaf brushing the lens) and sensor dropouts. Sent to
   the far plane, a near leaf would barely move when it should sweep across the view; filled from
   its valid neighbours, it moves at least like the surface around it; set to the near limit, it
@@ -34,8 +36,10 @@ class DepthFill:
     """How unknown (0) sensor depth is filled before lifting pixels to points.
 
     Attributes:
-      sky: what happens to unknown regions connected to the top border: "far" puts them on
+      sky: what happens to sky pixels (unknown and connected to the top border, or, with
+        ``horizon``, unknown with a ray above the world's horizontal plane): "far" puts them on
         the far plane at ``far_depth``, "drop" leaves them out of the cloud.
+      horizon: also count unknown pixels whose ray points upwards in the world (z up) as sky.
       interior: the other unknown pixels: "neighbors" (push-pull average of valid depth
         around them), "near" (the sensor's minimum range ``min_depth``), "far", or "drop".
       far_depth: depth of the far plane [m]. It must lie inside the renderer's depth range.
@@ -43,6 +47,7 @@ class DepthFill:
     """
 
     sky: str = "far"
+    horizon: bool = True
     interior: str = "neighbors"
     far_depth: float = 50.0
     min_depth: float = 0.2
@@ -145,13 +150,24 @@ def push_pull(values: Array, valid: Array, levels: int | None = None) -> Array:
     return out[..., 0] if squeeze else out
 
 
-def fill_depth(depth: Array, policy: DepthFill) -> tuple[Array, Array]:
+def rays_up(K: Array, R_world_camera: Array, height: int, width: int) -> Array:
+    """(H, W) bool: pixels whose viewing ray points above the world's horizontal plane (z up)."""
+    from jaxcomp import camera
+
+    rays = camera.unproject(jnp.ones((height, width), R_world_camera.dtype), K)
+    return jnp.einsum("j,hwj->hw", R_world_camera[2, :3], rays) > 0
+
+
+def fill_depth(depth: Array, policy: DepthFill, K: Array | None = None,
+               R_world_camera: Array | None = None) -> tuple[Array, Array]:
     """Applies a :class:`DepthFill` policy to a sensor depth map.
 
     Args:
       depth: (H, W) float metric z-depth, 0 (or anything outside [min_depth, max_depth], or
         non-finite) meaning unknown.
       policy: the fill policy.
+      K: (3, 3) intrinsics and R_world_camera: (3, 3) camera-to-world rotation, needed for
+        ``policy.horizon`` (ignored when either is None).
 
     Returns:
       (depth, keep): (H, W) filled depth and (H, W) bool of the pixels to lift to points
@@ -161,6 +177,8 @@ def fill_depth(depth: Array, policy: DepthFill) -> tuple[Array, Array]:
     d = jnp.where(known, depth, 0.0)
     unknown = ~known
     sky = connected_to_top(unknown)
+    if policy.horizon and K is not None and R_world_camera is not None:
+        sky = sky | (unknown & rays_up(K, R_world_camera, *depth.shape))
     interior = unknown & ~sky
     keep = jnp.ones_like(known)
     if policy.sky == "far":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -110,15 +111,19 @@ class PipelineConfig:
 
 
 def default_window(radius: str, footprint: float, paper_R: float, width: int) -> int:
-    """Scatter window that holds a sphere grown 1.4x over its source-view size.
+    """Scatter window (px per axis) that holds a sphere grown 1.4x over its source-view size.
 
-    A sphere's reach at the source view is max(s, 0.75) px for the "pixel" rule (0.75 px from
-    Pulsar's tiny-sphere rule) and about R W / 2 px for the "paper" rule. Approaching a point
-    grows it; 1.4x covers a camera that moves 30% of the way to it. Larger growth is clipped
-    and counted in the renderer's overflow.
+    A sphere's reach at the source view is max(1.02 s, 0.75) px for the "pixel" rule (0.75 px
+    from Pulsar's tiny-sphere rule; 2% margin for off-axis ellipses) and up to about
+    R W / 2 / cos(theta) px for the "paper" rule. Approaching a point grows it; 1.4x covers a
+    camera that moves 30% of the way to it. A reach r touches at most ceil(2 r) pixels per
+    axis. Larger growth is clipped and counted in the renderer's overflow.
     """
-    reach = max(footprint, 0.75) if radius == "pixel" else max(paper_R * width / 2, 0.75)
-    return max(2, int(np.ceil(2 * 1.4 * reach)))
+    if radius == "pixel":
+        reach = max(1.02 * footprint * 1.4, 0.75)
+    else:  # the paper's rule, with the off-axis factor of a ~100 degree lens
+        reach = max(1.02 * paper_R * width / 2 * 1.4 * 1.7, 0.75)
+    return max(2, math.ceil(2 * reach - 1e-9))
 
 
 class Compensated(NamedTuple):
@@ -175,15 +180,16 @@ def target_poses(config: PipelineConfig, target) -> Array:
     raise TypeError(f"target must be a PoseTarget or KinematicPlan, got {type(target)}")
 
 
-def source_depth(params, config: PipelineConfig, rgb: Array, depth: Array | None
-                 ) -> tuple[Array, Array]:
+def source_depth(params, config: PipelineConfig, rgb: Array, depth: Array | None,
+                 K: Array, T_world_camera: Array) -> tuple[Array, Array]:
     """Depth to lift the frame with: the sensor's (filled by policy) or the network's.
 
     Returns:
       (depth, keep): (H, W) metric depth and (H, W) bool of pixels to lift.
     """
     if depth is not None:
-        return fill.fill_depth(jnp.asarray(depth, jnp.float32), config.depth_fill)
+        return fill.fill_depth(jnp.asarray(depth, jnp.float32), config.depth_fill, K,
+                               T_world_camera[:3, :3])
     if config.depth_model is None or params.get("depth") is None:
         raise ValueError("no depth given and no depth network configured "
                          "(PipelineConfig.depth_model and params['depth'])")
@@ -247,7 +253,7 @@ def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
     rgb = as_float_image(jnp.asarray(rgb_t))
     K = jnp.asarray(K, jnp.float32)
     T_src = jnp.asarray(T_world_cam_t, jnp.float32)
-    depth, keep = source_depth(params, config, rgb, depth_t)
+    depth, keep = source_depth(params, config, rgb, depth_t, K, T_src)
     poses = target_poses(config, target)
     out = render_frames(params, config, rgb, depth, keep, K, T_src, poses,
                         with_depth=return_info)

@@ -89,9 +89,11 @@ def test_cs_and_rotation_homography_agree_on_the_direction_of_a_turn():
 
 
 def _plane_colour(x, y):
-    return np.stack([0.5 + 0.25 * np.sin(2 * np.pi * x / 0.9) * np.cos(2 * np.pi * y / 0.7),
-                     0.5 + 0.3 * np.sin(2 * np.pi * (x + y) / 1.3),
-                     0.4 + 0.2 * np.cos(2 * np.pi * x / 0.6)], -1)
+    # Smooth at the images' sampling rate (grazing ground is foreshortened ~10x), so that
+    # bilinear resampling is accurate and the only error left would be the geometry's.
+    return np.stack([0.5 + 0.25 * np.sin(2 * np.pi * x / 6.0) * np.cos(2 * np.pi * y / 1.5),
+                     0.5 + 0.3 * np.sin(2 * np.pi * (x + y) / 4.0),
+                     0.4 + 0.2 * np.cos(2 * np.pi * y / 2.0)], -1)
 
 
 def _sky_colour(d):
@@ -141,15 +143,15 @@ def test_homography_warp_matches_an_exact_planar_scene(ground):
 
     out = baselines.homography_warp((src * 255).round().astype(np.uint8), K, T_src, T_dst[None],
                                     T_bc, ground)[0]
-    # Compare where the target sees ground within 6 m that the source also sees, and sky well
-    # above the horizon (far ground and the horizon alias in both renders).
+    # Compare where the target sees ground within 3 m that the source also sees, and sky well
+    # above the horizon (a pixel spans > 0.5 m of grazing ground beyond: both renders alias).
     mu, mv, on_ground = baselines.homography_maps(K, T_src, T_dst, n, d, H, W)
     inside = (mu > 1) & (mu < W - 2) & (mv > 1) & (mv < H - 2)
-    ok_ground = on_ground & (rng_dst < 6.0) & inside
+    ok_ground = on_ground & (rng_dst < 3.0) & inside
     ok_sky = ~on_ground & (elev > np.deg2rad(3.0)) & inside
     assert ok_ground.sum() > 0.3 * H * W and ok_sky.sum() > 0.05 * H * W
     err = np.abs(out - exact).max(-1)
-    assert err[ok_ground].mean() < 0.01 and err[ok_ground].max() < 0.06
+    assert err[ok_ground].mean() < 0.006 and err[ok_ground].max() < 0.06
     assert err[ok_sky].max() < 0.01
     # The test has teeth: the unwarped frame is far off on the same pixels.
     assert np.abs(src - exact).max(-1)[ok_ground].mean() > 0.05

@@ -175,11 +175,13 @@ def test_large_gamma_averages():
     cfg = small_config("scatter", window=8, bg_color=(0.5, 0.5, 0.5))
     soft = np.asarray(rasterize(cfg, 1.0, centers, colors, radii, valid, K_SMALL).image)
     hard = np.asarray(rasterize(cfg, 1e-5, centers, colors, radii, valid, K_SMALL).image)
-    # Closeness-weighted mean, from the brute-force kappa at gamma=1 (depth factor ~constant).
-    img_ref, _, _ = reference_render(centers, colors, radii, valid, K_SMALL, H, W, 1e6)
-    err_soft = np.abs(soft - img_ref).max()
-    assert err_soft < 0.02
-    assert np.abs(hard - img_ref).mean() > 5 * np.abs(soft - img_ref).mean()
+    # The closeness-weighted mean sum(kappa c) / sum(kappa): the brute force with a flat depth
+    # factor (huge gamma) and the background weighted out (bg logit eps/gamma = -10).
+    img_ref, _, _ = reference_render(centers, colors, radii, valid, K_SMALL, H, W, 1e6,
+                                     eps=-1e7)
+    err_soft = np.abs(soft - img_ref)
+    assert err_soft.mean() < 0.01 and err_soft.max() < 0.03
+    assert np.abs(hard - img_ref).mean() > 5 * err_soft.mean()
 
 
 def _grad_scene():

@@ -222,19 +222,45 @@ class DepthAnything(nn.Module):
         return DPTHead(c.dpt, name="head")(aux["intermediates"], grid)
 
 
-def init_depth_params(config: DepthConfig, rng: jax.Array):
-    """Random parameters (timm/DINOv2-style init), e.g. for tiny test variants.
+def init_depth_params(config: DepthConfig, rng: jax.Array | int = 0):
+    """Random parameters, e.g. for tiny test variants or training from scratch.
+
+    Shapes come from ``jax.eval_shape`` of the flax init; values are drawn on the host with
+    numpy (compiling flax's per-parameter RNG graph takes tens of seconds on a small CPU):
+    kernels LeCun-normal, biases and ``mask_token`` 0, LayerNorm scales and LayerScale 1,
+    ``pos_embed`` truncated normal (std 0.02), ``cls_token`` normal (std 1e-6), as DINOv2/DPT.
 
     Args:
         config: model config.
-        rng: a PRNG key.
+        rng: a PRNG key or an int seed.
 
     Returns:
-        The parameter tree {"encoder": ..., "head": ...} of float32 arrays.
+        The parameter tree {"encoder": ..., "head": ...} of float32 jax arrays.
     """
+    if not isinstance(rng, int):
+        rng = int(jax.random.randint(rng, (), 0, 2**31 - 1))
+    gen = np.random.default_rng(rng)
     p = config.patch_size
-    x = jnp.zeros((1, 2 * p, 2 * p, 3), jnp.float32)
-    return jax.jit(lambda r: DepthAnything(config).init(r, x)["params"])(rng)
+    x = jax.ShapeDtypeStruct((1, 2 * p, 2 * p, 3), jnp.float32)
+    shapes = jax.eval_shape(lambda x: DepthAnything(config).init(jax.random.key(0), x), x)
+
+    def draw(path, leaf):
+        name = path[-1].key
+        shape = leaf.shape
+        if name == "kernel":
+            fan_in = int(np.prod(shape[:-1]))
+            v = gen.standard_normal(shape) / np.sqrt(fan_in)
+        elif name in ("scale", "ls1", "ls2"):
+            v = np.ones(shape)
+        elif name == "pos_embed":
+            v = np.clip(gen.standard_normal(shape), -2, 2) * 0.02
+        elif name == "cls_token":
+            v = gen.standard_normal(shape) * 1e-6
+        else:  # bias, mask_token
+            v = np.zeros(shape)
+        return jnp.asarray(v, jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes["params"])
 
 
 def depth_forward(params, config: DepthConfig, x: jax.Array) -> jax.Array:

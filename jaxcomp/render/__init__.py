@@ -24,9 +24,12 @@ def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str 
     """World radius of each point's sphere, measured from the camera that saw it.
 
     Rules:
-      * ``"pixel"``: r = s z / f, s times the world size of one source pixel at the point's
-        depth. Re-rendered from the source view the sphere is s px in radius, and it grows as
-        a camera approaches the point, as the surface it samples does.
+      * ``"pixel"``: r = s z^2 / (f ||p||), s times the world size of one source pixel at the
+        point, measured across its ray (a pixel spans z / f on a fronto-parallel plane, and
+        cos(theta) = z / ||p|| of that across an off-axis ray). Re-rendered from the source
+        view the sphere is s px in radius everywhere in the image, also in the corners of a
+        wide lens, and it grows as a camera approaches the point, as the surface it samples
+        does.
       * ``"paper"``: r = R K_w ||P_src - p|| / (2 K_f) (paper, Sec. III-C), with Pulsar's sensor
         width K_w and focal length K_f; since f_px = K_f W / K_w this is R W ||p|| / (2 f_px):
         about R W / 2 px (2 px at 1280 px for R = 3e-3), scaling with the image width.
@@ -44,7 +47,9 @@ def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str 
     """
     f = 0.5 * (K[0, 0] + K[1, 1])
     if rule == "pixel":
-        return scale * points_cam[..., 2] / f
+        z = points_cam[..., 2]
+        t = jnp.linalg.norm(points_cam, axis=-1)
+        return scale * z * z / (f * jnp.where(t > 0, t, 1.0))
     if rule == "paper":
         return paper_R * width * jnp.linalg.norm(points_cam, axis=-1) / (2.0 * f)
     raise ValueError(f"unknown radius rule {rule!r} (expected 'pixel' or 'paper')")

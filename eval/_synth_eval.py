@@ -1,0 +1,319 @@
+"""Shared helpers of the synthetic-world measurements (eval/footprint.py, eval/depth_fill.py).
+
+Both scripts render short drives of the synthetic crop-row world (:mod:`jaxcomp.data.synth`),
+lift frame t with a given depth map, render it at the exact recorded poses of frames t + k
+(:class:`jaxcomp.pipeline.PoseTarget`, all k in one ``compensate`` call, so one compile per
+setting) and score the prediction against the true frame t + k:
+
+* ``psnr``: the whole image, the render's holes filled by push-pull (the pipeline's default);
+* ``psnr_covered``: only the pixels some sphere covered (holes excluded);
+* ``coverage``: the fraction of covered pixels.
+
+Aggregates are plain means of the per-frame dB values over clips and source frames, per stage
+and k; ``mean`` is the mean over stages of the k >= 1 columns (k = 0, the re-rendered source
+view, is reported but not averaged in).
+
+"Exact" depth is the world's true z-depth of all geometry nearer than ``EXACT_MAX_DEPTH``; the
+sky and anything further lie on the far plane (``EXACT_FILL``). The far plane has to stay
+inside the renderer's depth normalisation along the ray, not just along z: at the image corners
+the ray to a plane at z is ~1.2 z long, and a sphere whose ray depth exceeds the renderer's
+``far`` loses to the background. 50 m (the DepthFill default) is safe with far = 100 m.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxcomp import fill, metrics, pipeline
+from jaxcomp.data import synth
+
+STAGES = ("early", "middle", "late")
+EXACT_MAX_DEPTH = 45.0  # m; geometry beyond it joins the sky on the far plane
+EXACT_FILL = fill.DepthFill(sky="far", interior="neighbors", far_depth=50.0, min_depth=1e-3,
+                            max_depth=EXACT_MAX_DEPTH)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSpec:
+    """Which synthetic drives and frame pairs to score.
+
+    Attributes:
+      stages: crop stages.
+      seeds: world/drive seeds per stage.
+      width, height: image size [px].
+      rate_hz: frame rate [Hz].
+      t_starts: source frame indices t.
+      ks: frame offsets k; the prediction of frame t + k is scored (k = 0: the source view).
+    """
+
+    stages: tuple[str, ...] = STAGES
+    seeds: tuple[int, ...] = (0, 1)
+    width: int = 320
+    height: int = 180
+    rate_hz: float = 16.0
+    t_starts: tuple[int, ...] = (0, 8, 16)
+    ks: tuple[int, ...] = (1, 5, 10)
+
+    @property
+    def n_frames(self) -> int:
+        return max(self.t_starts) + max(self.ks) + 1
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Clip:
+    """The frames of one synthetic drive that an EvalSpec needs.
+
+    Attributes:
+      stage, seed: what was generated.
+      K: (3, 3) float32 intrinsics.
+      rgb: dict frame index -> (H, W, 3) uint8 image.
+      depth: dict frame index -> (H, W) float32 exact z-depth [m] (0: sky or beyond
+        EXACT_MAX_DEPTH).
+      poses: (N, 4, 4) float32 camera-to-world poses of every frame of the drive.
+    """
+
+    stage: str
+    seed: int
+    K: np.ndarray
+    rgb: dict
+    depth: dict
+    poses: np.ndarray
+
+
+def make_clips(spec: EvalSpec, progress: bool = True) -> list[Clip]:
+    """Simulates and ray-casts the drives of ``spec`` (only the frames it scores).
+
+    Args:
+      spec: the EvalSpec.
+      progress: show a tqdm bar.
+
+    Returns:
+      One Clip per (stage, seed), stages outermost.
+    """
+    from tqdm import tqdm
+
+    needed = sorted({t + k for t in spec.t_starts for k in (0, *spec.ks)})
+    K = synth.synth_intrinsics(spec.width, spec.height)
+    clips = []
+    todo = [(st, sd) for st in spec.stages for sd in spec.seeds]
+    bar = tqdm(total=len(todo) * len(needed), desc="synth frames", unit="frame",
+               disable=not progress)
+    for stage, seed in todo:
+        cfg = synth.SynthConfig(stage=stage, seed=seed, width=spec.width, height=spec.height,
+                                n_frames=spec.n_frames, rate_hz=spec.rate_hz)
+        traj = synth.simulate_trajectory(cfg)
+        world = synth.world_for(cfg, traj)
+        T_bc = synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
+                                         cfg.camera_pitch_deg)
+        poses = traj.T_world_base @ T_bc
+        rgb, depth = {}, {}
+        for i in needed:
+            rgb[i], d = synth.render_view(world, K, poses[i], spec.width, spec.height,
+                                          (1e-3, EXACT_MAX_DEPTH))
+            depth[i] = d.astype(np.float32)
+            bar.update(1)
+        clips.append(Clip(stage, seed, K.astype(np.float32), rgb, depth,
+                          poses.astype(np.float32)))
+    bar.close()
+    return clips
+
+
+def window_for(radius: str, footprint: float, paper_R: float, width: int, extra: int) -> int:
+    """Scatter window: the pipeline's default for the rule plus ``extra`` pixels.
+
+    Frames 5-10 ahead approach near points by more than the default's 1.4x growth margin;
+    ``extra`` buys exactness there (overflow is still counted and reported).
+    """
+    return pipeline.default_window(radius, footprint, paper_R, width) + extra
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One row of a table: a pipeline configuration, a gamma, and the depth it is given.
+
+    Attributes:
+      name: row label.
+      config: the static PipelineConfig.
+      gamma: blending temperature.
+      depth: name of the depth input (a key of the ``depth_fns`` given to :func:`evaluate`).
+      meta: extra JSON-able fields describing the row.
+    """
+
+    name: str
+    config: pipeline.PipelineConfig
+    gamma: float
+    depth: str = "exact"
+    meta: tuple = ()
+
+
+DepthFn = Callable[[Clip, int], np.ndarray]
+
+
+def evaluate(clips: Sequence[Clip], spec: EvalSpec, setting: Setting,
+             depth_fns: dict[str, DepthFn]) -> list[dict]:
+    """Scores one setting on every clip and source frame (one compensate call per frame).
+
+    Args:
+      clips: from :func:`make_clips`.
+      spec: the EvalSpec the clips were made for.
+      setting: what to run.
+      depth_fns: depth name -> function (clip, t) -> (H, W) float32 depth given to the pipeline.
+
+    Returns:
+      One record per (clip, t, k): stage, seed, t, k, psnr, psnr_covered, coverage, overflow
+      (clipped sphere footprints) and n_spheres (pixels with depth, an upper bound on them).
+    """
+    params = pipeline.default_params(setting.gamma)
+    ks = np.asarray(spec.ks)
+    depth_fn = depth_fns[setting.depth]
+    out = []
+    for clip in clips:
+        for t in spec.t_starts:
+            d = depth_fn(clip, t)
+            target = pipeline.PoseTarget(clip.poses[t + ks])
+            res, info = pipeline.compensate(params, setting.config, clip.rgb[t], d, clip.K,
+                                            clip.poses[t], target, return_info=True)
+            gt = np.stack([clip.rgb[t + k] for k in spec.ks]).astype(np.float32) / 255.0
+            images = jax.numpy.clip(res.images, 0.0, 1.0)
+            covered = ~res.holes
+            p = np.asarray(metrics.psnr(images, gt))
+            pc = np.asarray(metrics.psnr(images, gt, mask=covered))
+            cov = np.asarray(covered.mean(axis=(1, 2)))
+            ovf = np.asarray(info.overflow)
+            for j, k in enumerate(spec.ks):
+                out.append({"stage": clip.stage, "seed": clip.seed, "t": t, "k": int(k),
+                            "psnr": _num(p[j]), "psnr_covered": _num(pc[j]),
+                            "coverage": float(cov[j]), "overflow": int(ovf[j]),
+                            "n_spheres": int(d.size)})
+    return out
+
+
+def evaluate_last(clips: Sequence[Clip], spec: EvalSpec) -> list[dict]:
+    """The ``last`` baseline: frame t shown as is at t + k (k = 0 is skipped: identical)."""
+    out = []
+    for clip in clips:
+        for t in spec.t_starts:
+            for k in spec.ks:
+                if k == 0:
+                    continue
+                x = clip.rgb[t].astype(np.float32) / 255.0
+                y = clip.rgb[t + k].astype(np.float32) / 255.0
+                p = _num(metrics.psnr(x, y))
+                out.append({"stage": clip.stage, "seed": clip.seed, "t": t, "k": int(k),
+                            "psnr": p, "psnr_covered": p, "coverage": 1.0, "overflow": 0,
+                            "n_spheres": 0})
+    return out
+
+
+def _num(x) -> float | None:
+    """A float for JSON: None for inf (identical images) and NaN (nothing covered)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _finite_mean(values) -> float | None:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    return float(np.mean(v)) if v else None
+
+
+def summarize(records: Sequence[dict], spec: EvalSpec) -> dict:
+    """Per-stage/per-k means of a setting's records, and the means over stages.
+
+    Returns:
+      {"psnr": {stage: {k: dB}}, "psnr_covered": ..., "coverage": ..., "mean_k": {metric:
+      {k: mean over stages}}, "mean": {metric: mean over stages and k >= 1}, "overflow_max":
+      int, "overflow_frac_max": float}. Keys k are strings (JSON). Cells with no records are
+      None.
+    """
+    out: dict = {}
+    ks = list(spec.ks)
+    for key in ("psnr", "psnr_covered", "coverage"):
+        table = {}
+        for st in spec.stages:
+            table[st] = {str(k): _finite_mean(r[key] for r in records
+                                              if r["stage"] == st and r["k"] == k) for k in ks}
+        out[key] = table
+    out["mean_k"] = {}
+    out["mean"] = {}
+    for key in ("psnr", "psnr_covered", "coverage"):
+        per_k = {}
+        for k in ks:
+            cells = [out[key][st][str(k)] for st in spec.stages]
+            per_k[str(k)] = None if any(c is None for c in cells) else float(np.mean(cells))
+        out["mean_k"][key] = per_k
+        moving = [per_k[str(k)] for k in ks if k > 0]
+        out["mean"][key] = (None if not moving or any(c is None for c in moving)
+                            else float(np.mean(moving)))
+    out["overflow_max"] = int(max((r["overflow"] for r in records), default=0))
+    out["overflow_frac_max"] = float(max((r["overflow"] / r["n_spheres"] for r in records
+                                          if r["n_spheres"]), default=0.0))
+    return out
+
+
+def format_table(rows: Sequence[tuple[str, dict]], spec: EvalSpec, key: str = "psnr",
+                 title: str = "") -> str:
+    """Text table: one row per setting, columns stage x k, the per-k means and the mean.
+
+    Args:
+      rows: (name, summary from :func:`summarize`) pairs.
+      spec: the EvalSpec (stages and ks give the columns).
+      key: "psnr", "psnr_covered" or "coverage".
+      title: printed above the table.
+    """
+    fmt = "{:7.2f}" if key != "coverage" else "{:7.3f}"
+    cols = [(st[:3], st, str(k)) for st in spec.stages for k in spec.ks]
+    head = [f"{a}+{k}" for a, _, k in cols] + [f"all+{k}" for k in spec.ks] + ["mean"]
+    width = max(12, max(len(n) for n, _ in rows) + 1)
+    lines = [title] if title else []
+    lines.append(" " * width + "".join(f"{h:>8}" for h in head))
+
+    def cell(v):
+        return f"{'-':>7} " if v is None else fmt.format(v) + " "
+
+    for name, s in rows:
+        vals = [s[key][st][k] for _, st, k in cols]
+        vals += [s["mean_k"][key][str(k)] for k in spec.ks]
+        vals.append(s["mean"][key])
+        lines.append(f"{name:<{width}}" + "".join(cell(v) for v in vals))
+    return "\n".join(lines)
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> Path:
+    """Writes ``obj`` as indented JSON via a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, allow_nan=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return path
+
+
+def parse_ints(text: str) -> tuple[int, ...]:
+    """'0,8,16' -> (0, 8, 16)."""
+    return tuple(int(x) for x in text.split(",") if x.strip())
+
+
+def parse_floats(text: str) -> tuple[float, ...]:
+    """'0.5,0.7' -> (0.5, 0.7)."""
+    return tuple(float(x) for x in text.split(",") if x.strip())
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'320x180' -> (320, 180) (width, height)."""
+    w, h = text.lower().split("x")
+    return int(w), int(h)

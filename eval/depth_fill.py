@@ -1,0 +1,254 @@
+"""Measures the sensor-depth fill policies on the synthetic world (issue 2, compensation graph).
+
+The exact depth of each source frame is degraded like a ZED 2 depth map, then filled by each
+:class:`jaxcomp.fill.DepthFill` policy inside ``compensate``; the frame is rendered at the exact
+recorded poses of frames t + k and scored against the true frames (eval/_synth_eval.py). The
+degradation of a sensor variant with minimum range m:
+
+* depth beyond the maximum range (20 m) and the sky: 0 (unknown);
+* depth nearer than m: 0. m = 0.2 m is the ZED's range; the world keeps 0.22 m around the
+  robot's path, so nothing brushes the lens there, and m = 0.5 m (or 0.8 m) stands in for a leaf
+  near the lens: the near foreground (the soil in front of the robot, the nearest leaves and
+  stalks) becomes unknown, as a leaf inside the minimum range would;
+* dropout blobs: random discs (radii 2-7 px at 320 px, scaled with the width) covering
+  ``--dropout`` of the image (3% by default), as the ZED's stereo matching leaves on low
+  texture and edges.
+
+Rows: every sky policy ("far", "drop") x interior policy ("neighbors", "near", "far", "drop"),
+with the policy's min_depth set to the variant's minimum range; ``exact`` (the true depth, sky
+on the far plane) as the upper bound; ``last`` (frame t shown as is). The best policy is the one
+with the highest mean full-image PSNR over stages at t+1, t+5, t+10, averaged over the variants.
+
+    python eval/depth_fill.py                            # ~10 min on 2 CPU cores
+    python eval/depth_fill.py --min-ranges 0.2,0.5,0.8 --out eval/results/depth_fill_08.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+from _synth_eval import (
+    EXACT_FILL,
+    Clip,
+    EvalSpec,
+    Setting,
+    evaluate,
+    evaluate_last,
+    format_table,
+    make_clips,
+    parse_floats,
+    parse_ints,
+    parse_size,
+    summarize,
+    window_for,
+    write_json_atomic,
+)
+
+from jaxcomp import fill, pipeline, render
+
+SKY_POLICIES = ("far", "drop")
+MAX_RANGE = 20.0  # m, the ZED 2 depth range's far end (REFERENCE.md: 0.2-20 m)
+
+
+def dropout_mask(shape: tuple[int, int], fraction: float, seed: tuple[int, ...],
+                 radius_px: tuple[float, float] = (2.0, 7.0)) -> np.ndarray:
+    """Random disc-shaped dropout blobs covering ``fraction`` of the image.
+
+    Discs with centres uniform over the image and radii uniform in ``radius_px`` (given at
+    320 px wide, scaled with the width) are added until their union covers at least
+    ``fraction`` of the pixels (it overshoots by at most one disc).
+
+    Args:
+      shape: (H, W).
+      fraction: target area fraction in [0, 1).
+      seed: numpy seed sequence entropy.
+      radius_px: radius range [px] at 320 px width.
+
+    Returns:
+      (H, W) bool, True where depth drops out.
+    """
+    h, w = shape
+    rng = np.random.default_rng(list(seed))
+    scale = w / 320.0
+    lo, hi = radius_px[0] * scale, radius_px[1] * scale
+    mask = np.zeros((h, w), bool)
+    yy, xx = np.mgrid[0:h, 0:w]
+    target = fraction * h * w
+    count = 0
+    while count < target:
+        u, v, rr = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(lo, hi)
+        y0, y1 = max(0, int(v - rr)), min(h, int(v + rr) + 2)
+        x0, x1 = max(0, int(u - rr)), min(w, int(u + rr) + 2)
+        disc = (xx[y0:y1, x0:x1] - u) ** 2 + (yy[y0:y1, x0:x1] - v) ** 2 <= rr * rr
+        before = int(mask[y0:y1, x0:x1].sum())
+        mask[y0:y1, x0:x1] |= disc
+        count += int(mask[y0:y1, x0:x1].sum()) - before
+    return mask
+
+
+def sensor_depth(clip: Clip, t: int, min_range: float, dropout: float) -> np.ndarray:
+    """The exact depth of frame t degraded like a ZED (see the module docstring).
+
+    Returns:
+      (H, W) float32 depth [m], 0 = unknown.
+    """
+    d = clip.depth[t].copy()
+    d[(d > MAX_RANGE) | (d < min_range)] = 0.0
+    d[dropout_mask(d.shape, dropout, (clip.seed, t, 7, ("early", "middle", "late").index(
+        clip.stage)))] = 0.0
+    return d
+
+
+def unknown_stats(clips, spec: EvalSpec, min_range: float, dropout: float) -> dict:
+    """Mean fraction of unknown pixels of a variant, split into sky-connected and interior."""
+    sky, interior = [], []
+    for clip in clips:
+        for t in spec.t_starts:
+            unknown = sensor_depth(clip, t, min_range, dropout) == 0
+            top = np.asarray(fill.connected_to_top(jax.numpy.asarray(unknown)))
+            sky.append(float(top.mean()))
+            interior.append(float((unknown & ~top).mean()))
+    return {"unknown": float(np.mean(sky) + np.mean(interior)), "sky": float(np.mean(sky)),
+            "interior": float(np.mean(interior))}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--stages", default="early,middle,late")
+    p.add_argument("--seeds", default="0,1", help="drive seeds per stage")
+    p.add_argument("--size", default="320x180", help="WxH")
+    p.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
+    p.add_argument("--t-starts", default="0,8,16", help="source frames t")
+    p.add_argument("--ks", default="1,5,10", help="offsets k")
+    p.add_argument("--min-ranges", default="0.2,0.5",
+                   help="sensor minimum ranges [m], one variant each")
+    p.add_argument("--dropout", type=float, default=0.03, help="dropout blob area fraction")
+    p.add_argument("--sky", default=",".join(SKY_POLICIES))
+    p.add_argument("--interior", default=",".join(fill.INTERIOR_POLICIES))
+    p.add_argument("--gamma", type=float, default=1e-5)
+    p.add_argument("--footprint", type=float, default=render.DEFAULT_FOOTPRINT,
+                   help="s of the pixel rule")
+    p.add_argument("--window-extra", type=int, default=2,
+                   help="scatter window = the pipeline's default + this")
+    p.add_argument("--out", default="eval/results/depth_fill.json")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Runs the measurement, prints the tables and writes the JSON; returns the JSON object."""
+    from tqdm import tqdm
+
+    width, height = parse_size(args.size)
+    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=parse_ints(args.seeds),
+                    width=width, height=height, rate_hz=args.rate,
+                    t_starts=parse_ints(args.t_starts), ks=parse_ints(args.ks))
+    min_ranges = parse_floats(args.min_ranges)
+    progress = not args.no_progress
+    t0 = time.perf_counter()
+    clips = make_clips(spec, progress=progress)
+    t_synth = time.perf_counter() - t0
+    win = window_for("pixel", args.footprint, render.PAPER_R, width, args.window_extra)
+
+    def config(depth_fill: fill.DepthFill) -> pipeline.PipelineConfig:
+        return pipeline.PipelineConfig(height=height, width=width, radius="pixel",
+                                       footprint=args.footprint, depth_fill=depth_fill,
+                                       hole_fill="push_pull", window=win)
+
+    depth_fns = {"exact": lambda clip, t: clip.depth[t]}
+    settings = [Setting("exact", config(EXACT_FILL), args.gamma, "exact",
+                        (("variant", "exact"), ("sky", "far"), ("interior", None)))]
+    variants = {}
+    for m in min_ranges:
+        name = f"min{m:g}"
+        depth_fns[name] = (lambda mm: lambda clip, t: sensor_depth(clip, t, mm, args.dropout))(m)
+        variants[name] = {"min_range": m, "max_range": MAX_RANGE, "dropout": args.dropout,
+                          **unknown_stats(clips, spec, m, args.dropout)}
+        for sky in args.sky.split(","):
+            for interior in args.interior.split(","):
+                pol = fill.DepthFill(sky=sky, interior=interior, far_depth=50.0, min_depth=m,
+                                     max_depth=MAX_RANGE)
+                settings.append(Setting(f"{name} sky={sky} int={interior}", config(pol),
+                                        args.gamma, name, (("variant", name), ("sky", sky),
+                                                           ("interior", interior))))
+    results = []
+    for s in tqdm(settings, desc="policies", unit="policy", disable=not progress):
+        t1 = time.perf_counter()
+        recs = evaluate(clips, spec, s, depth_fns)
+        results.append((s, {"summary": summarize(recs, spec), "records": recs},
+                        time.perf_counter() - t1))
+    last = evaluate_last(clips, spec)
+
+    rows = [(s.name, r["summary"]) for s, r, _ in results]
+    rows.append(("last", summarize(last, spec)))
+    tables = [format_table(rows, spec, "psnr", "PSNR [dB], full image (holes push-pull filled)"),
+              format_table(rows, spec, "psnr_covered", "PSNR [dB], covered pixels only"),
+              format_table(rows, spec, "coverage", "coverage (fraction of pixels)")]
+    for t in tables:
+        print(t, end="\n\n")
+    for name, v in variants.items():
+        print(f"{name}: unknown depth {100 * v['unknown']:.1f}% of pixels (sky-connected "
+              f"{100 * v['sky']:.1f}%, interior {100 * v['interior']:.1f}%)")
+    for s, r, _ in results:
+        sm = r["summary"]
+        if sm["overflow_max"]:
+            print(f"overflow: {s.name}: up to {sm['overflow_max']} clipped footprints per frame "
+                  f"({100 * sm['overflow_frac_max']:.2f}% of spheres), window {win}")
+
+    # Best policy: mean over variants of each (sky, interior) pair's mean PSNR.
+    per_policy: dict[tuple[str, str], list[float]] = {}
+    best_per_variant = {}
+    for name in variants:
+        rows_v = [(s, r) for s, r, _ in results if dict(s.meta)["variant"] == name]
+        for s, r in rows_v:
+            m = dict(s.meta)
+            per_policy.setdefault((m["sky"], m["interior"]), []).append(
+                r["summary"]["mean"]["psnr"])
+        bs, br = max(rows_v, key=lambda sr: sr[1]["summary"]["mean"]["psnr"])
+        best_per_variant[name] = {"sky": dict(bs.meta)["sky"],
+                                  "interior": dict(bs.meta)["interior"],
+                                  "psnr": br["summary"]["mean"]["psnr"]}
+    policy_means = {f"sky={k[0]} int={k[1]}": float(np.mean(v)) for k, v in per_policy.items()}
+    best = max(policy_means, key=policy_means.get) if policy_means else None
+    for k, v in sorted(policy_means.items(), key=lambda kv: -kv[1]):
+        print(f"mean over variants: {k:<28} {v:6.2f} dB")
+    for name, b in best_per_variant.items():
+        print(f"best for {name}: sky={b['sky']} int={b['interior']} ({b['psnr']:.2f} dB)")
+    print(f"best policy (mean full-image PSNR over stages at t+k and variants): {best}")
+
+    out = {
+        "script": "eval/depth_fill.py",
+        "argv": sys.argv[1:],
+        "spec": {"stages": list(spec.stages), "seeds": list(spec.seeds), "width": width,
+                 "height": height, "rate_hz": spec.rate_hz, "t_starts": list(spec.t_starts),
+                 "ks": list(spec.ks), "gamma": args.gamma, "footprint": args.footprint,
+                 "window": win, "far_depth": 50.0, "poses": "exact recorded (PoseTarget)"},
+        "variants": variants,
+        "settings": [dict(name=s.name, **dict(s.meta), seconds=dt, **r)
+                     for s, r, dt in results],
+        "last": {"summary": summarize(last, spec), "records": last},
+        "policy_means": policy_means,
+        "best_per_variant": best_per_variant,
+        "best_policy": best,
+        "best_by": "mean over variants of the mean over stages of full-image PSNR at each k",
+        "tables": tables,
+        "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},
+        "host": {"backend": jax.default_backend(), "platform": platform.platform()},
+    }
+    write_json_atomic(args.out, out)
+    print(f"wrote {args.out}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    run(build_parser().parse_args(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

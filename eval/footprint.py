@@ -1,0 +1,187 @@
+"""Measures the sphere footprint rule on the synthetic world (issue 2, "Tiled sphere rasterizer").
+
+For each stage's drives (exact depth, exact recorded poses) it lifts frame t, renders it at the
+poses of frames t + k (k = 0 re-renders the source view) and scores it against the true frames
+(see eval/_synth_eval.py for the metrics). Rows:
+
+* ``pixel s=...``: r = s z / f, the footprint rule in source pixels, at gamma 1e-5;
+* ``paper R=3e-3``: the paper's r = R K_w ||p|| / (2 K_f), at gamma 1e-5 and 0.1. Its size in
+  source pixels is R W / 2, i.e. 1.9 px at the paper's 1280 px but only 0.48 px at 320 px, so
+  ``paper@1280 R=...`` also runs R scaled by 1280 / W: the paper's footprint relative to the
+  pixel grid it was set for;
+* the best s again at gamma 0.1, to show what the temperature does;
+* ``last``: frame t shown as is.
+
+The best s is the one with the highest mean full-image PSNR over stages at t+1, t+5 and t+10
+(holes filled by push-pull, the pipeline's default).
+
+    python eval/footprint.py                                # ~10 min on 2 CPU cores
+    python eval/footprint.py --stages middle --seeds 0 --footprints 0.7,1.0 --out /tmp/fp.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+
+import jax
+from _synth_eval import (
+    EXACT_FILL,
+    EvalSpec,
+    Setting,
+    evaluate,
+    evaluate_last,
+    format_table,
+    make_clips,
+    parse_floats,
+    parse_ints,
+    parse_size,
+    summarize,
+    window_for,
+    write_json_atomic,
+)
+
+from jaxcomp import pipeline, render
+
+FOOTPRINTS = (0.5, 0.6, 0.7, 0.85, 1.0, 1.25, 1.5)
+PAPER_WIDTH = 1280  # the width the paper's R = 3e-3 was set at
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--stages", default="early,middle,late")
+    p.add_argument("--seeds", default="0,1", help="drive seeds per stage")
+    p.add_argument("--size", default="320x180", help="WxH")
+    p.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
+    p.add_argument("--t-starts", default="0,8,16", help="source frames t")
+    p.add_argument("--ks", default="0,1,5,10", help="offsets k (0: the source view)")
+    p.add_argument("--footprints", default=",".join(str(s) for s in FOOTPRINTS),
+                   help="s values of the pixel rule")
+    p.add_argument("--gamma", type=float, default=1e-5)
+    p.add_argument("--gamma-soft", type=float, default=0.1,
+                   help="second gamma, run for the paper rule and the best s")
+    p.add_argument("--paper-R", type=float, default=render.PAPER_R)
+    p.add_argument("--no-paper-scaled", action="store_true",
+                   help="skip the paper rule with R scaled to the paper's 1280 px footprint")
+    p.add_argument("--window-extra", type=int, default=2,
+                   help="scatter window = the pipeline's default for the rule + this")
+    p.add_argument("--out", default="eval/results/footprint.json")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _setting(name, spec, radius, footprint, paper_R, gamma, extra, **meta) -> Setting:
+    win = window_for(radius, footprint, paper_R, spec.width, extra)
+    cfg = pipeline.PipelineConfig(height=spec.height, width=spec.width, radius=radius,
+                                  footprint=footprint, paper_R=paper_R,
+                                  depth_fill=EXACT_FILL, hole_fill="push_pull", window=win)
+    return Setting(name, cfg, gamma, "exact",
+                   tuple(dict(radius=radius, footprint=footprint if radius == "pixel" else None,
+                              paper_R=paper_R if radius == "paper" else None, gamma=gamma,
+                              window=win, **meta).items()))
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Runs the measurement, prints the tables and writes the JSON; returns the JSON object."""
+    width, height = parse_size(args.size)
+    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=parse_ints(args.seeds),
+                    width=width, height=height, rate_hz=args.rate,
+                    t_starts=parse_ints(args.t_starts), ks=parse_ints(args.ks))
+    progress = not args.no_progress
+    t0 = time.perf_counter()
+    clips = make_clips(spec, progress=progress)
+    t_synth = time.perf_counter() - t0
+    depth_fns = {"exact": lambda clip, t: clip.depth[t]}
+
+    from tqdm import tqdm
+
+    results: list[tuple[Setting, dict, float]] = []
+
+    def run_setting(s: Setting):
+        t1 = time.perf_counter()
+        recs = evaluate(clips, spec, s, depth_fns)
+        results.append((s, {"summary": summarize(recs, spec), "records": recs},
+                        time.perf_counter() - t1))
+
+    footprints = parse_floats(args.footprints)
+    first = [_setting(f"pixel s={s:g}", spec, "pixel", s, args.paper_R, args.gamma,
+                      args.window_extra) for s in footprints]
+    first.append(_setting(f"paper R={args.paper_R:g}", spec, "paper", render.DEFAULT_FOOTPRINT,
+                          args.paper_R, args.gamma, args.window_extra))
+    if not args.no_paper_scaled and width != PAPER_WIDTH:
+        r_scaled = args.paper_R * PAPER_WIDTH / width
+        first.append(_setting(f"paper@1280 R={r_scaled:.3g}", spec, "paper",
+                              render.DEFAULT_FOOTPRINT, r_scaled, args.gamma, args.window_extra,
+                              note="R scaled so the footprint is the paper's at 1280 px"))
+    for s in tqdm(first, desc="settings", unit="setting", disable=not progress):
+        run_setting(s)
+
+    pixel_rows = [(s, r) for s, r, _ in results if dict(s.meta)["radius"] == "pixel"]
+    best_s, _ = max(pixel_rows, key=lambda sr: sr[1]["summary"]["mean"]["psnr"])
+    best_cov, _ = max(pixel_rows, key=lambda sr: sr[1]["summary"]["mean"]["psnr_covered"])
+    best = best_s.config.footprint
+    soft = [
+        _setting(f"paper R={args.paper_R:g} g={args.gamma_soft:g}", spec, "paper",
+                 render.DEFAULT_FOOTPRINT, args.paper_R, args.gamma_soft, args.window_extra),
+        _setting(f"pixel s={best:g} g={args.gamma_soft:g}", spec, "pixel", best, args.paper_R,
+                 args.gamma_soft, args.window_extra),
+    ]
+    for s in tqdm(soft, desc="gamma settings", unit="setting", disable=not progress):
+        run_setting(s)
+    last = evaluate_last(clips, spec)
+
+    rows = [(s.name, r["summary"]) for s, r, _ in results]
+    rows.append(("last", summarize(last, spec)))
+    tables = [format_table(rows, spec, "psnr", "PSNR [dB], full image (holes push-pull filled)"),
+              format_table(rows, spec, "psnr_covered", "PSNR [dB], covered pixels only"),
+              format_table(rows, spec, "coverage", "coverage (fraction of pixels)")]
+    for t in tables:
+        print(t, end="\n\n")
+    for s, r, _ in results:
+        sm = r["summary"]
+        if sm["overflow_max"]:
+            print(f"overflow: {s.name}: up to {sm['overflow_max']} clipped footprints per frame "
+                  f"({100 * sm['overflow_frac_max']:.2f}% of spheres), window "
+                  f"{s.config.window}")
+    print(f"best s (mean full-image PSNR over stages at t+k, k >= 1): {best:g} "
+          f"({best_s.name}: {best_s_mean(results, best_s):.2f} dB); by covered-pixel PSNR: "
+          f"{best_cov.config.footprint:g}")
+
+    out = {
+        "script": "eval/footprint.py",
+        "argv": sys.argv[1:],
+        "spec": {"stages": list(spec.stages), "seeds": list(spec.seeds), "width": width,
+                 "height": height, "rate_hz": spec.rate_hz, "t_starts": list(spec.t_starts),
+                 "ks": list(spec.ks), "depth": "exact (sky and > 45 m on a 50 m far plane)",
+                 "poses": "exact recorded (PoseTarget)"},
+        "settings": [dict(name=s.name, **dict(s.meta), seconds=dt, **r)
+                     for s, r, dt in results],
+        "last": {"summary": summarize(last, spec), "records": last},
+        "best_footprint": best,
+        "best_footprint_by_covered_psnr": best_cov.config.footprint,
+        "best_by": "mean over stages of the full-image PSNR at every k >= 1",
+        "tables": tables,
+        "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},
+        "host": {"backend": jax.default_backend(), "platform": platform.platform()},
+    }
+    write_json_atomic(args.out, out)
+    print(f"wrote {args.out}")
+    return out
+
+
+def best_s_mean(results, setting: Setting) -> float:
+    for s, r, _ in results:
+        if s is setting:
+            return r["summary"]["mean"]["psnr"]
+    raise KeyError(setting.name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    run(build_parser().parse_args(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,313 @@
+"""The shared training loop: jitted step, data-parallel sharding, orbax checkpoints, resume, logs.
+
+Used by the depth finetuning (``jaxcomp train depth``) and meant for the inpainter and the
+mu/eta learning. A task supplies
+
+* ``loss_fn(params, batch, rng) -> (loss, metrics)``, pure and jit-able;
+* an optax ``GradientTransformation``;
+* ``get_batch(step) -> dict of numpy arrays`` (leading axis = global batch), a pure function of
+  the step so that a resumed run sees the same data as an uninterrupted one.
+
+``fit`` then runs ``train_step`` (one jit, state donated) from the workdir's latest checkpoint
+(or ``init_params``) to ``steps``:
+
+* ``WORKDIR/config.json``: the task's config (written atomically; a resume must match its
+  ``kind`` and ``model``);
+* ``WORKDIR/checkpoints/<step>/state``: orbax ``CheckpointManager`` saves of the TrainState
+  every ``ckpt_every`` steps, at the end and on KeyboardInterrupt;
+* ``WORKDIR/metrics.jsonl``: one JSON line per ``log_every`` steps; a tqdm bar shows the loss;
+* a non-finite loss stops the run (``NonFiniteLossError`` naming the step) without saving the
+  bad state, so the last good checkpoint stays the latest.
+
+Data parallelism: ``jax.make_mesh((n,), ("data",))`` over all devices, the batch sharded
+``NamedSharding(mesh, P("data"))``, parameters and optimizer state replicated (``P()``); XLA
+inserts the gradient all-reduce.
+
+Multi-host: start one process per host with the same command and
+``JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=<hosts> JAX_PROCESS_ID=<rank>`` in the
+environment (or under SLURM / Open MPI, where ``jax.distributed.initialize()`` detects them);
+``maybe_initialize_distributed`` calls ``jax.distributed.initialize()`` when they are set. Each
+process then loads its slice of the global batch (``get_batch`` returns the process-local rows
+when ``jax.process_count() > 1``: rows ``process_index::process_count`` of the step's batch is
+the usual choice) and only process 0 writes logs; orbax coordinates the checkpoint writes. The
+workdir must be on a filesystem all hosts share.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM, write_json_atomic
+from jaxcomp.errors import CheckpointError, JaxcompError
+
+METRICS_NAME = "metrics.jsonl"
+
+
+class NonFiniteLossError(JaxcompError):
+    """The loss became NaN/inf; the run stopped and kept its last good checkpoint."""
+
+
+class TrainState(NamedTuple):
+    """Plain-pytree training state.
+
+    Attributes:
+        step: int32 scalar, number of optimizer steps taken.
+        params: parameter pytree.
+        opt_state: optax state for ``params``.
+    """
+
+    step: jax.Array
+    params: Any
+    opt_state: Any
+
+
+def create_train_state(params, tx: optax.GradientTransformation) -> TrainState:
+    """A step-0 TrainState for ``params`` (float arrays) and optimizer ``tx``."""
+    params = jax.tree.map(jnp.asarray, params)
+    return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params))
+
+
+def make_train_step(
+    loss_fn: Callable[[Any, Any, jax.Array], tuple[jax.Array, dict]],
+    tx: optax.GradientTransformation,
+):
+    """Builds ``train_step(state, batch, rng) -> (state, metrics)`` (not yet jitted).
+
+    Args:
+        loss_fn: ``(params, batch, rng) -> (scalar loss, dict of scalar metrics)``.
+        tx: the optimizer.
+
+    Returns:
+        The step function; metrics gain "loss" and "grad_norm".
+    """
+
+    def train_step(state: TrainState, batch, rng):
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, batch, rng
+        )
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+        return TrainState(state.step + 1, params, opt_state), metrics
+
+    return train_step
+
+
+def maybe_initialize_distributed() -> bool:
+    """Calls ``jax.distributed.initialize()`` when multi-host environment variables are set.
+
+    Returns:
+        True if initialised (JAX_COORDINATOR_ADDRESS, or SLURM/Open MPI with several tasks).
+    """
+    multi = "JAX_COORDINATOR_ADDRESS" in os.environ
+    multi |= int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    multi |= int(os.environ.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
+    if multi:
+        jax.distributed.initialize()
+    return multi
+
+
+def data_mesh(devices=None) -> jax.sharding.Mesh:
+    """A 1-D ("data",) mesh over ``devices`` (default: all devices of all processes).
+
+    The axis is ``AxisType.Auto`` (GSPMD propagation): jax >= 0.7 makes ``make_mesh`` axes
+    Explicit by default, which would make every op of the model spell out its sharding.
+    """
+    devices = list(devices) if devices is not None else jax.devices()
+    return jax.make_mesh(
+        (len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices
+    )
+
+
+def shard_batch(batch, mesh: jax.sharding.Mesh):
+    """Places a (process-local) numpy batch on the mesh, split along axis 0 over "data".
+
+    Raises:
+        JaxcompError: the global batch does not divide by the number of devices.
+    """
+    sharding = NamedSharding(mesh, P("data"))
+    n = mesh.devices.size
+
+    def put(x):
+        x = np.asarray(x)
+        global_rows = x.shape[0] * jax.process_count()
+        if global_rows % n:
+            raise JaxcompError(f"batch size {global_rows} does not divide over {n} devices")
+        return jax.make_array_from_process_local_data(sharding, x)
+
+    return jax.tree.map(put, batch)
+
+
+def replicate(tree, mesh: jax.sharding.Mesh):
+    """Replicates a pytree on every device of ``mesh`` (fresh buffers: safe to donate)."""
+    return jax.device_put(tree, NamedSharding(mesh, P()), may_alias=False)
+
+
+def _state_dict(state: TrainState) -> dict:
+    return {"step": state.step, "params": state.params, "opt_state": state.opt_state}
+
+
+def _check_config(workdir: Path, config: dict) -> None:
+    path = workdir / CONFIG_NAME
+    if not path.exists():
+        return
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: invalid JSON ({e})") from None
+    for key in ("kind", "model"):
+        if key in config and old.get(key) != json.loads(json.dumps(config[key])):
+            raise CheckpointError(
+                f"{path}: the workdir holds a different {key} than this run; "
+                "use a new --out or the same model"
+            )
+
+
+def fit(
+    workdir: str | os.PathLike,
+    *,
+    init_params,
+    tx: optax.GradientTransformation,
+    loss_fn: Callable,
+    get_batch: Callable[[int], Any],
+    steps: int,
+    config: dict,
+    ckpt_every: int = 500,
+    log_every: int = 10,
+    max_to_keep: int = 3,
+    seed: int = 0,
+    mesh: jax.sharding.Mesh | None = None,
+    progress: bool = True,
+    desc: str = "train",
+) -> tuple[TrainState, list[dict]]:
+    """Trains to ``steps``, resuming from the workdir's latest checkpoint.
+
+    Args:
+        workdir: run directory (created).
+        init_params: starting parameters for a fresh run (also the restore template).
+        tx: optimizer.
+        loss_fn: ``(params, batch, rng) -> (loss, metrics)``.
+        get_batch: ``step -> batch`` (numpy pytree, leading axis = batch).
+        steps: total number of optimizer steps of the run.
+        config: JSON-able run config (``kind``, ``model``, ...) saved as ``config.json``.
+        ckpt_every: checkpoint period in steps.
+        log_every: metrics period in steps.
+        max_to_keep: checkpoints kept.
+        seed: base PRNG seed; step ``s`` uses ``fold_in(key(seed), s)``.
+        mesh: data mesh (default ``data_mesh()``).
+        progress: show a tqdm bar.
+        desc: bar label.
+
+    Returns:
+        (final state, list of the metrics rows logged by this call).
+
+    Raises:
+        NonFiniteLossError: naming the step whose loss was not finite.
+    """
+    import orbax.checkpoint as ocp
+    from tqdm import tqdm
+
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    _check_config(workdir, config)
+    lead = jax.process_index() == 0
+    if lead:
+        write_json_atomic(workdir / CONFIG_NAME, config)
+    mesh = mesh or data_mesh()
+    rep = NamedSharding(mesh, P())
+
+    state = replicate(create_train_state(init_params, tx), mesh)
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    mgr = ocp.CheckpointManager(workdir / CHECKPOINTS_NAME, options=options)
+    start = mgr.latest_step()
+    if start is not None:
+        abstract = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
+            _state_dict(state),
+        )
+        try:
+            restored = mgr.restore(
+                start, args=ocp.args.Composite(**{STATE_ITEM: ocp.args.StandardRestore(abstract)})
+            )[STATE_ITEM]
+        except Exception as e:
+            raise CheckpointError(
+                f"{workdir / CHECKPOINTS_NAME / str(start)}: cannot resume ({e})"
+            ) from e
+        state = TrainState(restored["step"], restored["params"], restored["opt_state"])
+    start = int(jax.device_get(state.step))
+
+    step_fn = jax.jit(
+        make_train_step(loss_fn, tx),
+        donate_argnums=(0,),
+        out_shardings=(jax.tree.map(lambda _: rep, state), rep),
+    )
+    key = jax.random.key(seed)
+    rows: list[dict] = []
+    last_saved = start if mgr.latest_step() is not None else None
+
+    def save(st: TrainState) -> None:
+        nonlocal last_saved
+        s = int(jax.device_get(st.step))
+        if s == last_saved:
+            return
+        mgr.save(
+            s, args=ocp.args.Composite(**{STATE_ITEM: ocp.args.StandardSave(_state_dict(st))}),
+            force=True,
+        )
+        last_saved = s
+
+    metrics_file = open(workdir / METRICS_NAME, "a") if lead else None  # noqa: SIM115
+    bar = tqdm(total=steps, initial=start, desc=desc, disable=not (progress and lead))
+    t_last, last_logged = time.perf_counter(), start
+    try:
+        for step in range(start, steps):
+            batch = shard_batch(get_batch(step), mesh)
+            new_state, metrics = step_fn(state, batch, jax.random.fold_in(key, step))
+            state = new_state
+            loss = float(jax.device_get(metrics["loss"]))
+            if not math.isfinite(loss):
+                raise NonFiniteLossError(
+                    f"{workdir}: loss is {loss} at step {step + 1}; stopped, the last good "
+                    f"checkpoint (step {last_saved}) is kept"
+                )
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4f}")
+            done = step + 1
+            if done % log_every == 0 or done == steps:
+                now = time.perf_counter()
+                row = {"step": done, "time": time.time()}
+                row.update({k: float(v) for k, v in jax.device_get(metrics).items()})
+                row["steps_per_s"] = (done - last_logged) / max(now - t_last, 1e-9)
+                t_last, last_logged = now, done
+                rows.append(row)
+                if metrics_file is not None:
+                    metrics_file.write(json.dumps(row) + "\n")
+                    metrics_file.flush()
+            if done % ckpt_every == 0 or done == steps:
+                save(state)
+    except KeyboardInterrupt:
+        # Keep what was trained: the state after the last finished step (unless donated away
+        # by a step that was interrupted mid-call).
+        if not any(x.is_deleted() for x in jax.tree.leaves(state) if hasattr(x, "is_deleted")):
+            save(state)
+        raise
+    finally:
+        bar.close()
+        mgr.wait_until_finished()
+        mgr.close()
+        if metrics_file is not None:
+            metrics_file.close()
+    return state, rows

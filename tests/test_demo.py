@@ -1,0 +1,142 @@
+"""``jaxcomp demo``: the display schedule, command knowledge, the plan, and a tiny end-to-end run.
+
+The end-to-end run is 1 s of display at 96x64 (30 ticks). 5-scale MS-SSIM needs a short side
+>= 161 px, so at this size demo.json reports it as null (with a note); PSNR and SSIM are
+compared instead.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxcomp import camera
+from jaxcomp.cli import main
+from jaxcomp.data import network
+from jaxcomp.data.sequence import load_sequence
+from jaxcomp.demo import DemoConfig, kinematic_plan, known_commands, plan_display
+
+W, H = 96, 64
+
+
+def test_schedule_skip_and_delay():
+    t = np.arange(40) / 30.0
+    s = plan_display(t, network.NetworkConfig(delay_ms=250.0, skip=5))
+    # Frame 0 arrives at 0.25 s, first shown at tick 8 (0.267 s); one frame in 6 is sent.
+    assert s.ticks[0] == 8 and np.array_equal(s.ticks, np.arange(8, 40))
+    assert np.all(s.shown % 6 == 0)
+    np.testing.assert_allclose(s.horizon, t[s.ticks] - t[s.shown])
+    assert s.horizon.min() == pytest.approx(8 / 30) and s.horizon.max() == pytest.approx(13 / 30)
+    assert [g[0] for g in s.groups] == [0, 6, 12, 18, 24, 30] and s.max_group == 6
+    assert np.array_equal(np.concatenate([g[1] for g in s.groups]), np.arange(len(s.ticks)))
+
+
+def test_schedule_arrival_at_a_tick_is_shown_then():
+    # 200 ms = 6 ticks exactly: frame 0 is shown at tick 6 with a 200 ms horizon.
+    t = np.arange(20) / 30.0
+    s = plan_display(t, network.NetworkConfig(delay_ms=200.0, skip=2))
+    assert s.ticks[0] == 6 and s.shown[0] == 0
+    assert s.horizon[0] == pytest.approx(0.2, abs=1e-12)
+    with pytest.raises(ValueError, match="no frame arrives"):
+        plan_display(t[:3], network.NetworkConfig(delay_ms=500.0))
+
+
+def test_known_commands_hold_the_last_known():
+    times = np.array([0.0, 0.05, 0.10, 0.15])
+    cmds = np.array([[0.1, 0.0], [0.2, 0.1], [0.3, 0.2], [0.4, 0.3]])
+    np.testing.assert_array_equal(known_commands(times, cmds, 0.07)[2:], [[0.2, 0.1]] * 2)
+    np.testing.assert_array_equal(known_commands(times, cmds, 0.10)[2], [0.3, 0.2])
+    np.testing.assert_array_equal(known_commands(times, cmds, 1.0), cmds)
+    np.testing.assert_array_equal(known_commands(times, cmds, -1.0), np.zeros((4, 2)))
+
+
+def test_bad_arguments_are_one_line_errors(capsys):
+    assert main(["demo", "--size", "20x20", "--out", "unused"]) == 1
+    assert "size must be at least 32x32" in capsys.readouterr().err
+    assert main(["demo", "--skip", "-1", "--out", "unused"]) == 1
+    assert "skip" in capsys.readouterr().err
+    with pytest.raises(ValueError):
+        DemoConfig(gamma=0.0)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    rc = main(["demo", "--seconds", "1", "--size", f"{W}x{H}", "--out", str(out),
+               "--no-progress", "--keep-sequence"])  # fmt: skip
+    assert rc == 0
+    return out
+
+
+def _finite_numbers(x):
+    if isinstance(x, dict):
+        for v in x.values():
+            yield from _finite_numbers(v)
+    elif isinstance(x, list):
+        for v in x:
+            yield from _finite_numbers(v)
+    elif isinstance(x, int | float) and not isinstance(x, bool):
+        yield x
+
+
+def test_tiny_run_outputs(tiny_run, capsys):
+    out = tiny_run
+    for name in ("demo.mp4", "demo_grid.png", "demo.json"):
+        assert (out / name).is_file(), name
+    assert not list(out.glob(".*partial*")), "temporary files left behind"
+    res = json.loads((out / "demo.json").read_text())
+    assert all(math.isfinite(v) for v in _finite_numbers(res))
+    s, st, m = res["settings"], res["stream"], res["metrics"]
+    assert (s["width"], s["height"], s["delay_ms"], s["skip"]) == (W, H, 250.0, 5)
+    assert st["ticks"] == 30 and len(res["per_tick"]) == 30
+    assert st["future_frames_per_call"] == 6
+    for name in ("received", "compensated"):
+        assert m[name]["ms_ssim"] is None  # below 161 px
+        assert m[name]["psnr"] > 5 and 0 < m[name]["ssim"] < 1
+    assert "MS-SSIM is null" in res["metrics_note"]
+    # The point of the project: the prediction beats showing the stale frame.
+    assert m["compensated"]["psnr"] > m["received"]["psnr"] + 0.5
+    assert m["compensated"]["ssim"] > m["received"]["ssim"]
+    assert res["timing"]["compile_s"] > 0 and res["timing"]["frame_ms"] > 0
+
+    cap = cv2.VideoCapture(str(out / "demo.mp4"))
+    assert cap.isOpened()
+    n = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        assert frame.shape == (H + 12, 3 * W, 3)
+        n += 1
+    cap.release()
+    assert n == st["ticks"]
+    grid = cv2.imread(str(out / "demo_grid.png"))
+    assert grid.shape == (4 * (H + 12), 3 * W, 3)
+
+
+def test_plan_with_true_gains_reaches_the_true_pose(tiny_run):
+    # Rolling out the sequence's commands with the world's own mu, eta from a received frame
+    # lands on the true base position and heading of later frames (terrain motion aside).
+    seq = load_sequence(tiny_run / "sequence")
+    src = seq.meta.source
+    times, cmds = seq.commands()
+    j, later = 6, np.array([8, 11, 14])
+    rel = seq.timestamps[later] - seq.timestamps[j]
+    plan = kinematic_plan(seq, j, rel, times, known_commands(times, cmds, seq.timestamps[14]),
+                          src["mu"], src["eta"])  # fmt: skip
+    from jaxcomp import pipeline
+
+    poses = np.asarray(pipeline.target_poses(pipeline.PipelineConfig(height=H, width=W), plan))
+    T_cb = np.linalg.inv(seq.meta.T_base_camera)
+    pred = np.asarray(camera.planar_from_pose(poses @ T_cb))
+    true = np.asarray(camera.planar_from_pose(seq.poses[later] @ T_cb))
+    np.testing.assert_allclose(pred[:, :3], true[:, :3], atol=2e-3)
+    # With the predictor's default mu = eta = 1 the same rollout overshoots (model error).
+    plan1 = plan._replace(mu=np.float32(1.0), eta=np.float32(1.0))
+    poses1 = np.asarray(pipeline.target_poses(pipeline.PipelineConfig(height=H, width=W), plan1))
+    err1 = np.abs(np.asarray(camera.planar_from_pose(poses1 @ T_cb))[-1, 0] - true[-1, 0])
+    assert err1 > 5e-3

@@ -1,0 +1,153 @@
+"""End-to-end offline evaluation on tiny synthetic sequences: schema, aggregation, report."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from jaxcomp import evaluation
+from jaxcomp.cli import main
+from jaxcomp.data.synth import SynthConfig, generate_sequence
+from jaxcomp.models import lpips as lpips_model
+
+ROW_KEYS = {"sequence", "stage", "method", "delay", "delay_ms", "psnr", "ms_ssim", "lpips", "fps",
+            "n"}
+ALL_METHODS = "last,cs,homography,ours,ours-telea,ours-holes"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    for stage, seed in (("early", 1), ("middle", 2)):
+        generate_sequence(SynthConfig(stage=stage, width=96, height=64, n_frames=12, seed=seed),
+                          root / "data" / f"{stage}", progress=False)
+    # Random AlexNet + linear weights in the converter's format, so LPIPS runs without torch.
+    rng = np.random.default_rng(0)
+    alex, lin = {}, {}
+    for idx, cout, cin, k, _, _ in lpips_model._CONVS:
+        alex[f"features.{idx}.weight"] = rng.normal(0, 0.05, (cout, cin, k, k))
+        alex[f"features.{idx}.bias"] = np.zeros(cout)
+    for i, c in enumerate(lpips_model.CHANNELS):
+        lin[f"lin{i}.model.1.weight"] = np.abs(rng.normal(0, 0.1, (1, c, 1, 1)))
+    lpips_model.save_arrays(root / "lpips.npz", lpips_model.arrays_from_state_dicts(alex, lin))
+    return root
+
+
+@pytest.fixture(scope="module")
+def gt_run(data):
+    out, report = data / "results.json", data / "report"
+    rc = main(["eval", "offline", "--data", str(data / "data"), "--delays", "3", "1",
+               "--methods", ALL_METHODS, "--stride", "3", "--out", str(out), "--report",
+               str(report), "--lpips-weights", str(data / "lpips.npz"), "--no-progress"])
+    assert rc == 0
+    return json.loads(out.read_text()), report
+
+
+def test_results_schema_and_aggregation(gt_run):
+    res, _ = gt_run
+    assert set(res) == {"config", "results"}
+    cfg = res["config"]
+    assert cfg["delays"] == [1, 3] and cfg["poses"] == "gt" and cfg["depth"] == "sensor"
+    assert cfg["ms_ssim_scales"] == 3  # 64 px short side: the documented fallback
+    rows = res["results"]
+    assert all(set(r) == ROW_KEYS for r in rows)
+    methods = ALL_METHODS.split(",")
+    per = [r for r in rows if r["sequence"] != "*"]
+    stage = [r for r in rows if r["sequence"] == "*" and r["stage"] != "all"]
+    avg = [r for r in rows if r["stage"] == "all"]
+    assert len(per) == 2 * len(methods) * 2 and len(stage) == 2 * len(methods) * 2
+    assert len(avg) == len(methods) * 2 and all(r["sequence"] == "*" for r in avg)
+    for r in rows:
+        for key in ("psnr", "ms_ssim", "lpips", "fps", "delay_ms"):
+            assert isinstance(r[key], float) and math.isfinite(r[key]), (key, r)
+        assert r["fps"] > 0 and 0 < r["ms_ssim"] <= 1 and r["lpips"] >= 0
+    assert {r["n"] for r in per} == {3}  # t = 0, 3, 6 of 12 frames with k <= 3
+    assert sorted({r["delay_ms"] for r in per}) == pytest.approx([62.5, 187.5])
+    # One sequence per stage: the stage mean is that sequence; "all" is the mean of the stages.
+    look = {(r["sequence"], r["stage"], r["method"], r["delay"]): r for r in rows}
+    for m in methods:
+        for k in (1, 3):
+            e = look[("synth-early-s1", "early", m, k)]
+            assert look[("*", "early", m, k)]["psnr"] == pytest.approx(e["psnr"])
+            a = look[("*", "all", m, k)]
+            for key in ("psnr", "ms_ssim", "lpips"):
+                assert a[key] == pytest.approx(np.mean(
+                    [look[("*", s, m, k)][key] for s in ("early", "middle")]))
+            assert a["n"] == 6
+    # Compensation must help on the synthetic drive; the unfilled renders must not win.
+    for k in (1, 3):
+        assert look[("*", "all", "ours", k)]["psnr"] > look[("*", "all", "last", k)]["psnr"]
+        assert look[("*", "all", "ours-holes", k)]["psnr"] < look[("*", "all", "ours", k)]["psnr"]
+
+
+def test_report_files(gt_run):
+    _, report = gt_run
+    table = (report / "table.md").read_text()
+    head = table.splitlines()[0]
+    assert "early t+1" in head and "middle t+3" in head and "Average t+3" in head
+    for metric in ("PSNR", "MS-SSIM", "LPIPS", "FPS"):
+        assert f"| {metric}" in table
+    assert "**" in table and "<u>" in table
+    assert (report / "psnr_vs_delay.png").stat().st_size > 1000
+    grids = sorted(report.glob("grid_*.png"))
+    assert len(grids) == 2  # one frame per sequence by default
+    import cv2
+
+    g = cv2.imread(str(grids[0]))
+    # A row per delay: input, GT and the 6 methods, each under its caption band.
+    assert g.shape == (2 * (64 + evaluation.LABEL_HEIGHT), (2 + 6) * 96, 3)
+
+
+def test_kinematics_is_deterministic_and_cs_ignores_the_pose_source(data, gt_run):
+    res_gt, _ = gt_run
+    cfg = evaluation.EvalConfig(delays=(1, 3), methods=("cs", "homography", "ours"),
+                                poses="kinematics", stride=3, mu=0.9, eta=0.8)
+    a = evaluation.evaluate([data / "data"], cfg, progress=False).results
+    b = evaluation.evaluate([data / "data"], cfg, progress=False).results
+    strip = lambda res: [{k: v for k, v in r.items() if k != "fps"} for r in res["results"]]
+    assert strip(a) == strip(b)
+    # cs predicts from the commands whatever the poses say; but its slip gains are mu, eta.
+    cs_k = {(r["sequence"], r["delay"]): r["psnr"] for r in a["results"] if r["method"] == "cs"}
+    cfg_gt = evaluation.EvalConfig(delays=(1, 3), methods=("cs",), stride=3, mu=0.9, eta=0.8)
+    c = evaluation.evaluate([data / "data"], cfg_gt, progress=False).results
+    cs_g = {(r["sequence"], r["delay"]): r["psnr"] for r in c["results"] if r["method"] == "cs"}
+    assert cs_k == cs_g
+    # The rolled-out poses differ from the recorded ones (terrain motion, slip): ours changes.
+    ours_k = [r["psnr"] for r in a["results"] if r["method"] == "ours" and r["stage"] == "all"]
+    ours_g = [r["psnr"] for r in res_gt["results"] if r["method"] == "ours"
+              and r["stage"] == "all"]
+    assert ours_k != ours_g and all(math.isfinite(v) for v in ours_k)
+
+
+def test_command_window_holds_the_command_in_effect():
+    times = np.array([0.0, 0.05, 0.10, 0.15, 0.20])
+    vals = np.arange(10.0).reshape(5, 2)
+    t, v = evaluation.command_window(times, vals, 0.07, 0.16, size=5)
+    np.testing.assert_allclose(t, [-0.02, 0.03, 0.08, 0.08, 0.08])
+    np.testing.assert_array_equal(v[:, 0], [2, 4, 6, 6, 6])
+    t, v = evaluation.command_window(times, vals, -1.0, -0.5)  # before every command
+    np.testing.assert_allclose(t, [1.0])
+    with pytest.raises(ValueError):
+        evaluation.command_window(times, vals, 0.0, 0.2, size=2)
+
+
+def test_user_errors_are_one_line(data, capsys, tmp_path):
+    rc = main(["eval", "offline", "--data", str(data / "data" / "early"), "--delays", "20",
+               "--out", str(tmp_path / "r.json"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "too short for a delay of 20 frames" in err and "early" in err
+    rc = main(["eval", "offline", "--data", str(data / "data"), "--methods", "last,magic",
+               "--out", str(tmp_path / "r.json")])
+    assert rc == 1 and "unknown method(s) magic" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_tune_cs_picks_the_best_grid_value(data):
+    best, table = evaluation.tune_cs([data / "data" / "middle"], delays=(3,), grid=(0.5, 3.0, 1e4),
+                                     stride=4, progress=False)
+    assert [z for z, _ in table] == [0.5, 3.0, 1e4]
+    assert best == max(table, key=lambda zp: zp[1])[0]
+    assert all(math.isfinite(p) for _, p in table)

@@ -1,0 +1,96 @@
+"""Smoke tests of eval/footprint.py and eval/depth_fill.py on a tiny synthetic config."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EVAL_DIR = Path(__file__).resolve().parents[1] / "eval"
+# One stage, one seed, one source frame, 48x28: the scripts' own defaults are the measurement.
+TINY = ["--stages", "early", "--seeds", "0", "--size", "48x28", "--t-starts", "0",
+        "--no-progress"]
+
+
+def _load(name: str):
+    if str(EVAL_DIR) not in sys.path:
+        sys.path.insert(0, str(EVAL_DIR))
+    return importlib.import_module(name)
+
+
+def _finite(x) -> bool:
+    return x is not None and math.isfinite(x)
+
+
+def test_footprint_main_writes_json(tmp_path):
+    fp = _load("footprint")
+    out = tmp_path / "fp.json"
+    rc = fp.main(TINY + ["--ks", "0,1,3", "--footprints", "0.5,1.5", "--no-paper-scaled",
+                         "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    names = [s["name"] for s in res["settings"]]
+    assert names[:3] == ["pixel s=0.5", "pixel s=1.5", "paper R=0.003"]
+    assert len(names) == 5  # + the paper rule and the best s at gamma 0.1
+    assert res["best_footprint"] in (0.5, 1.5)
+    best = max(res["settings"][:2], key=lambda s: s["summary"]["mean"]["psnr"])
+    assert best["footprint"] == res["best_footprint"]
+    for s in res["settings"]:
+        assert len(s["records"]) == 3  # 1 clip x 1 source frame x 3 offsets
+        sm = s["summary"]
+        assert all(_finite(sm["psnr"]["early"][k]) for k in ("1", "3"))
+        assert _finite(sm["mean"]["psnr"]) and _finite(sm["mean"]["psnr_covered"])
+        # k = 0 renders the source view itself: everything is covered.
+        assert sm["coverage"]["early"]["0"] == pytest.approx(1.0)
+    small = res["settings"][0]["summary"]
+    big = res["settings"][1]["summary"]
+    # A sub-pixel footprint at gamma 1e-5 reproduces the source view; 1.5 px fattens it.
+    assert small["psnr"]["early"]["0"] > 35.0
+    assert big["psnr"]["early"]["0"] < small["psnr"]["early"]["0"] - 5.0
+    # Moving the camera uncovers pixels; bigger spheres cover at least as much.
+    assert big["coverage"]["early"]["3"] >= small["coverage"]["early"]["3"]
+    last = res["last"]["summary"]
+    assert last["psnr"]["early"]["0"] is None and _finite(last["psnr"]["early"]["1"])
+    assert "pixel s=0.5" in res["tables"][0] and "last" in res["tables"][0]
+
+
+def test_depth_fill_main_writes_json(tmp_path):
+    df = _load("depth_fill")
+    out = tmp_path / "df.json"
+    rc = df.main(TINY + ["--ks", "1,3", "--min-ranges", "0.5", "--sky", "far",
+                         "--interior", "neighbors,drop", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    names = [s["name"] for s in res["settings"]]
+    assert names == ["exact", "min0.5 sky=far int=neighbors", "min0.5 sky=far int=drop"]
+    v = res["variants"]["min0.5"]
+    assert 0.0 < v["unknown"] <= 1.0
+    assert v["unknown"] == pytest.approx(v["sky"] + v["interior"])
+    for s in res["settings"]:
+        assert len(s["records"]) == 2
+        assert _finite(s["summary"]["mean"]["psnr"])
+    neigh, drop = (s["summary"]["coverage"]["early"] for s in res["settings"][1:])
+    # Dropping pixels removes spheres from the same cloud: coverage cannot grow.
+    assert all(drop[k] <= neigh[k] + 1e-9 for k in ("1", "3"))
+    assert res["best_policy"] in res["policy_means"]
+    assert res["best_policy"] == max(res["policy_means"], key=res["policy_means"].get)
+
+
+def test_sensor_degradation():
+    df = _load("depth_fill")
+    se = _load("_synth_eval")
+    m = df.dropout_mask((90, 160), 0.05, (0, 1))
+    assert 0.05 <= m.mean() < 0.05 + math.pi * 7.5**2 / m.size  # overshoot: one disc at most
+    assert np.array_equal(m, df.dropout_mask((90, 160), 0.05, (0, 1)))  # deterministic
+    depth = np.linspace(0.1, 30.0, 90 * 160, dtype=np.float32).reshape(90, 160)
+    clip = se.Clip("early", 0, np.eye(3, dtype=np.float32), {}, {0: depth}, np.zeros((1, 4, 4)))
+    d = df.sensor_depth(clip, 0, 0.5, 0.0)
+    assert np.all(d[(depth < 0.5) | (depth > df.MAX_RANGE)] == 0)
+    keep = (depth >= 0.5) & (depth <= df.MAX_RANGE)
+    assert np.array_equal(d[keep], depth[keep])
+    assert clip.depth[0] is depth and depth.min() < 0.5  # the clip is not modified

@@ -1,0 +1,226 @@
+"""jaxcomp.training (shared loop) and the depth finetuning pieces built on it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcomp.checkpoint import latest_step, load_checkpoint, load_depth_model, save_checkpoint
+from jaxcomp.cli.train_depth import make_depth_loss, make_depth_optimizer, silog_loss
+from jaxcomp.models.depth import DepthConfig, init_depth_params
+from jaxcomp.training import NonFiniteLossError, create_train_state, fit, make_train_step
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = DepthConfig(
+    embed_dim=32, depth=1, num_heads=2, mlp_dim=64, pos_grid=2, intermediate_layers=(0, 0, 0, 0),
+    features=8, out_channels=(4, 8, 8, 8), head_hidden=4, input_size=28, max_depth=20.0,
+)  # fmt: skip
+
+
+def _depth_batch(n=2, seed=0):
+    r = np.random.RandomState(seed)
+    rgb = r.rand(n, 28, 28, 3).astype(np.float32)
+    depth = (1.0 + 8.0 * rgb[..., 0]).astype(np.float32)
+    depth[:, :3] = 0.0  # unknown
+    return {"rgb": rgb, "depth": depth}
+
+
+def test_silog_loss():
+    r = np.random.RandomState(0)
+    pred = r.uniform(0.5, 10, (2, 5, 7)).astype(np.float32)
+    label = r.uniform(0.5, 10, (2, 5, 7)).astype(np.float32)
+    label[0, 0] = 0.0
+    label[1, 1] = 30.0
+    valid = (label >= 0.2) & (label <= 20)
+    d = np.log(label[valid]) - np.log(pred[valid])
+    want = np.sqrt(np.mean(d**2) - 0.5 * np.mean(d) ** 2)
+    loss, n = silog_loss(jnp.asarray(pred), jnp.asarray(label))
+    assert int(n) == valid.sum()
+    np.testing.assert_allclose(float(loss), want, rtol=1e-5)
+    # lambda = 1 is fully scale invariant.
+    a, _ = silog_loss(jnp.asarray(pred), jnp.asarray(label), lam=1.0)
+    b, _ = silog_loss(jnp.asarray(3 * pred), jnp.asarray(label), lam=1.0)
+    np.testing.assert_allclose(float(a), float(b), rtol=1e-4)
+
+
+def test_one_step_lowers_loss():
+    params = init_depth_params(TINY, jax.random.key(0))
+    tx = make_depth_optimizer(10, lr=1e-4)
+    loss_fn = make_depth_loss(TINY)
+    batch = jax.tree.map(jnp.asarray, _depth_batch())
+    step = jax.jit(make_train_step(loss_fn, tx))
+    state = create_train_state(params, tx)
+    loss_j = jax.jit(loss_fn)
+    before = float(loss_j(state.params, batch, None)[0])
+    state, metrics = step(state, batch, jax.random.key(1))
+    after = float(loss_j(state.params, batch, None)[0])
+    assert np.isclose(float(metrics["loss"]), before, rtol=1e-5)
+    assert int(state.step) == 1 and after < before
+
+
+# A small regression problem through the depth optimizer: fast to compile, same state shapes
+# (multi_transform + AdamW namedtuples) as the real run.
+def _toy():
+    params = {"encoder": {"w": jnp.ones((3,))}, "head": {"b": jnp.zeros(())}}
+
+    def loss_fn(p, batch, rng):
+        pred = batch["x"] @ p["encoder"]["w"] + p["head"]["b"]
+        loss = jnp.mean((pred - batch["y"]) ** 2) * batch["scale"][0]
+        return loss, {"noise": jax.random.uniform(rng)}
+
+    def get_batch(step):
+        r = np.random.default_rng(step)
+        x = r.normal(size=(4, 3)).astype(np.float32)
+        y = (x @ np.array([1.0, -2.0, 0.5]) + 0.3).astype(np.float32)
+        return {"x": x, "y": y, "scale": np.full((4,), 1.0, np.float32)}
+
+    return params, loss_fn, get_batch
+
+
+def _fit(workdir, steps, get_batch=None, loss_fn=None, **kw):
+    params, toy_loss, toy_batch = _toy()
+    cfg = {"kind": "toy", "model": {"n": 3}}
+    return fit(workdir, init_params=params, tx=make_depth_optimizer(6, lr=0.05),
+               loss_fn=loss_fn or toy_loss, get_batch=get_batch or toy_batch, steps=steps,
+               config=cfg, progress=False, **kw)  # fmt: skip
+
+
+def test_resume_matches_uninterrupted(tmp_path):
+    full, rows = _fit(tmp_path / "a", 6, ckpt_every=2, log_every=1)
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert all(np.isfinite(r["loss"]) and r["steps_per_s"] > 0 for r in rows)
+    part, _ = _fit(tmp_path / "b", 3, ckpt_every=2)
+    assert latest_step(tmp_path / "b") == 3
+    resumed, rows_b = _fit(tmp_path / "b", 6, ckpt_every=2, log_every=1)
+    assert [r["step"] for r in rows_b] == [4, 5, 6]
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6),
+                 resumed.params, full.params)  # fmt: skip
+    assert int(resumed.step) == 6
+    params, cfg = load_checkpoint(tmp_path / "b")
+    assert cfg["step"] == 6 and cfg["kind"] == "toy"
+    np.testing.assert_allclose(params["encoder"]["w"], full.params["encoder"]["w"], rtol=1e-6)
+    lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(s)["step"] for s in lines] == [3, 4, 5, 6]
+    with pytest.raises(Exception, match="different model"):
+        fit(tmp_path / "b", init_params=_toy()[0], tx=make_depth_optimizer(6), loss_fn=_toy()[1],
+            get_batch=_toy()[2], steps=7, config={"kind": "toy", "model": {"n": 4}},
+            progress=False)  # fmt: skip
+
+
+def test_freeze_encoder(tmp_path):
+    init = params = _toy()[0]
+    tx = make_depth_optimizer(6, lr=0.05, freeze_encoder=True)
+    state, _ = fit(tmp_path, init_params=params, tx=tx, loss_fn=_toy()[1], get_batch=_toy()[2],
+                   steps=2, config={"kind": "toy"}, progress=False)  # fmt: skip
+    np.testing.assert_array_equal(state.params["encoder"]["w"], init["encoder"]["w"])
+    assert float(state.params["head"]["b"]) != 0.0
+
+
+def test_nan_stops_and_keeps_last_good(tmp_path):
+    _, _, toy_batch = _toy()
+
+    def get_batch(step):
+        b = toy_batch(step)
+        if step == 3:
+            b["scale"][:] = np.nan
+        return b
+
+    with pytest.raises(NonFiniteLossError, match="step 4"):
+        _fit(tmp_path, 6, get_batch=get_batch, ckpt_every=2)
+    assert latest_step(tmp_path) == 2
+
+
+def test_keyboard_interrupt_saves(tmp_path):
+    _, _, toy_batch = _toy()
+
+    def get_batch(step):
+        if step == 3:
+            raise KeyboardInterrupt
+        return toy_batch(step)
+
+    with pytest.raises(KeyboardInterrupt):
+        _fit(tmp_path, 10, get_batch=get_batch, ckpt_every=100)
+    assert latest_step(tmp_path) == 3
+
+
+_TWO_DEVICES = r"""
+import jax, numpy as np
+assert jax.device_count() == 2, jax.devices()
+from jax.sharding import NamedSharding, PartitionSpec as P
+from jaxcomp.cli.train_depth import make_depth_loss, make_depth_optimizer
+from jaxcomp.training import create_train_state, make_train_step, data_mesh, shard_batch, replicate
+from tests.test_training import TINY, _depth_batch
+from jaxcomp.models.depth import init_depth_params
+params = init_depth_params(TINY, jax.random.key(0))
+tx = make_depth_optimizer(10, lr=1e-4)
+step = make_train_step(make_depth_loss(TINY), tx)
+out = []
+for devs in (jax.devices(), jax.devices()[:1]):
+    mesh = data_mesh(devs)
+    state = replicate(create_train_state(params, tx), mesh)
+    batch = shard_batch(_depth_batch(), mesh)
+    assert len(batch["rgb"].sharding.device_set) == len(devs)
+    s, m = jax.jit(step)(state, batch, jax.random.key(1))
+    out.append((jax.device_get(s.params), float(m["loss"]), float(m["grad_norm"])))
+(p2, l2, g2), (p1, l1, g1) = out
+assert abs(l2 - l1) <= 1e-5 * abs(l1), (l1, l2)
+assert abs(g2 - g1) <= 1e-4 * abs(g1), (g1, g2)
+# Adam's first step is ~lr * sign(grad): near-zero gradients may flip sign under a different
+# reduction order, so params agree to a small fraction of one step (head lr 1e-3).
+err = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p2), jax.tree.leaves(p1)))
+assert err < 5e-5, err
+print("ok", l1, l2, err)
+"""
+
+
+def test_two_devices_match_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, cwd=REPO,
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.startswith("ok")
+
+
+def _write_sequence(path, n=3, seed=0):
+    from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
+
+    K = np.array([[20.0, 0, 13.5], [0, 20.0, 13.5], [0, 0, 1]])
+    meta = SequenceMeta(name=path.name, stage="early", rate_hz=10.0, width=28, height=28, K=K,
+                        depth_scale=1000.0, depth_range=(0.2, 20.0),
+                        T_base_camera=np.eye(4))  # fmt: skip
+    b = _depth_batch(n, seed)
+    with SequenceWriter(path, meta) as w:
+        for i in range(n):
+            rgb = (b["rgb"][i] * 255).astype(np.uint8)
+            w.add_frame(0.1 * i, rgb, b["depth"][i], np.eye(4), 0.5, 0.0)
+
+
+def test_cli_train_depth_and_resume(tmp_path):
+    from jaxcomp.cli import main
+
+    _write_sequence(tmp_path / "seq")
+    params = init_depth_params(TINY, jax.random.key(0))
+    save_checkpoint(tmp_path / "init", params, {"kind": "depth", "model": TINY.to_dict(),
+                                                 "source": {}})  # fmt: skip
+    args = ["train", "depth", "--data", str(tmp_path / "seq"), "--init", str(tmp_path / "init"),
+            "--out", str(tmp_path / "wd"), "--batch", "2", "--lr", "1e-4", "--no-progress",
+            "--log-every", "1"]  # fmt: skip
+    assert main(args + ["--steps", "1"]) == 0
+    assert latest_step(tmp_path / "wd") == 1
+    assert main(args + ["--steps", "2"]) == 0
+    assert latest_step(tmp_path / "wd") == 2
+    p, config = load_depth_model(tmp_path / "wd")
+    assert config == TINY
+    cfg = json.loads((tmp_path / "wd" / "config.json").read_text())
+    assert cfg["train"]["image_size"] == [28, 28]
+    rows = [json.loads(s) for s in (tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
