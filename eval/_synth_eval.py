@@ -127,12 +127,19 @@ def make_clips(spec: EvalSpec, progress: bool = True) -> list[Clip]:
     return clips
 
 
-def window_for(radius: str, footprint: float, paper_R: float, width: int, extra: int) -> int:
-    """Scatter window: the pipeline's default for the rule plus ``extra`` pixels.
+def window_for(radius: str, footprint: float, paper_R: float, width: int, extra: int,
+               window: int = 0) -> int:
+    """Scatter window: ``window`` if given, else the pipeline's default for the rule + ``extra``.
 
-    Frames 5-10 ahead approach near points by more than the default's 1.4x growth margin;
-    ``extra`` buys exactness there (overflow is still counted and reported).
+    The default (``pipeline.default_window``) allows 1.4x growth of the on-axis footprint.
+    Off-axis a sphere's footprint is longer (its ellipse's radial semi-axis is t/z times the
+    on-axis radius for the pixel rule and (t/z)^2 times for the paper rule, with t/z up to 1.7
+    at this camera's corners), and frames 5-10 ahead approach near points by more than 1.4x;
+    ``extra`` buys exactness there. Whatever still does not fit is clipped and counted in the
+    renderer's overflow, which the scripts report.
     """
+    if window:
+        return int(window)
     return pipeline.default_window(radius, footprint, paper_R, width) + extra
 
 

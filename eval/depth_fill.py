@@ -135,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="s of the pixel rule")
     p.add_argument("--window-extra", type=int, default=2,
                    help="scatter window = the pipeline's default + this")
+    p.add_argument("--window", type=int, default=0,
+                   help="scatter window (0: default + --window-extra)")
     p.add_argument("--out", default="eval/results/depth_fill.json")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -153,7 +155,8 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     clips = make_clips(spec, progress=progress)
     t_synth = time.perf_counter() - t0
-    win = window_for("pixel", args.footprint, render.PAPER_R, width, args.window_extra)
+    win = window_for("pixel", args.footprint, render.PAPER_R, width, args.window_extra,
+                     args.window)
 
     def config(depth_fill: fill.DepthFill) -> pipeline.PipelineConfig:
         return pipeline.PipelineConfig(height=height, width=width, radius="pixel",

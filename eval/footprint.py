@@ -67,13 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the paper rule with R scaled to the paper's 1280 px footprint")
     p.add_argument("--window-extra", type=int, default=2,
                    help="scatter window = the pipeline's default for the rule + this")
+    p.add_argument("--window", type=int, default=0,
+                   help="scatter window for every setting (0: default + --window-extra)")
     p.add_argument("--out", default="eval/results/footprint.json")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
-def _setting(name, spec, radius, footprint, paper_R, gamma, extra, **meta) -> Setting:
-    win = window_for(radius, footprint, paper_R, spec.width, extra)
+def _setting(name, spec, radius, footprint, paper_R, gamma, args, **meta) -> Setting:
+    win = window_for(radius, footprint, paper_R, spec.width, args, args.window)
     cfg = pipeline.PipelineConfig(height=spec.height, width=spec.width, radius=radius,
                                   footprint=footprint, paper_R=paper_R,
                                   depth_fill=EXACT_FILL, hole_fill="push_pull", window=win)
@@ -107,13 +109,13 @@ def run(args: argparse.Namespace) -> dict:
 
     footprints = parse_floats(args.footprints)
     first = [_setting(f"pixel s={s:g}", spec, "pixel", s, args.paper_R, args.gamma,
-                      args.window_extra) for s in footprints]
+                      args) for s in footprints]
     first.append(_setting(f"paper R={args.paper_R:g}", spec, "paper", render.DEFAULT_FOOTPRINT,
-                          args.paper_R, args.gamma, args.window_extra))
+                          args.paper_R, args.gamma, args))
     if not args.no_paper_scaled and width != PAPER_WIDTH:
         r_scaled = args.paper_R * PAPER_WIDTH / width
         first.append(_setting(f"paper@1280 R={r_scaled:.3g}", spec, "paper",
-                              render.DEFAULT_FOOTPRINT, r_scaled, args.gamma, args.window_extra,
+                              render.DEFAULT_FOOTPRINT, r_scaled, args.gamma, args,
                               note="R scaled so the footprint is the paper's at 1280 px"))
     for s in tqdm(first, desc="settings", unit="setting", disable=not progress):
         run_setting(s)
@@ -124,9 +126,9 @@ def run(args: argparse.Namespace) -> dict:
     best = best_s.config.footprint
     soft = [
         _setting(f"paper R={args.paper_R:g} g={args.gamma_soft:g}", spec, "paper",
-                 render.DEFAULT_FOOTPRINT, args.paper_R, args.gamma_soft, args.window_extra),
+                 render.DEFAULT_FOOTPRINT, args.paper_R, args.gamma_soft, args),
         _setting(f"pixel s={best:g} g={args.gamma_soft:g}", spec, "pixel", best, args.paper_R,
-                 args.gamma_soft, args.window_extra),
+                 args.gamma_soft, args),
     ]
     for s in tqdm(soft, desc="gamma settings", unit="setting", disable=not progress):
         run_setting(s)

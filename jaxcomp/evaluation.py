@@ -295,8 +295,6 @@ class _Predictor:
     """Runs the methods on one frame of one sequence; holds the per-sequence static settings."""
 
     def __init__(self, config: EvalConfig, seq, depth_model, window: int):
-        import jax.numpy as jnp
-
         from jaxcomp import pipeline
 
         self.config = config
@@ -318,7 +316,6 @@ class _Predictor:
             common["depth_fill"] = config.depth_fill
         self.cfg_fill = pipeline.PipelineConfig(hole_fill="push_pull", **common)
         self.cfg_raw = pipeline.PipelineConfig(hole_fill="none", bg_color=HOLE_COLOR, **common)
-        self.jnp = jnp
         self.pipeline = pipeline
         self.uses_sensor = depth_model is None
 

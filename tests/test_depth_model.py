@@ -321,7 +321,8 @@ def test_cli_convert_and_depth(torch, tiny, tmp_path, capsys):
     depth = np.load(tmp_path / "out" / "frame.npy")
     assert depth.dtype == np.float32 and depth.shape == (30, 45)
     params, config = load_depth_model(tmp_path / "ck")
-    want = np.asarray(predict_depth(params, config, jnp.asarray(img / 255.0, jnp.float32)))
+    pred = jax.jit(predict_depth, static_argnums=1)
+    want = np.asarray(pred(params, config, jnp.asarray(img / 255.0, jnp.float32)))
     np.testing.assert_allclose(depth, want, atol=1e-5)
     mm = cv2.imread(str(tmp_path / "out" / "frame.png"), cv2.IMREAD_UNCHANGED)
     assert mm.dtype == np.uint16 and np.abs(mm / 1000.0 - depth).max() <= 5e-4
@@ -331,3 +332,51 @@ def test_cli_convert_and_depth(torch, tiny, tmp_path, capsys):
     assert main(["depth", "--ckpt", str(tmp_path / "nope"), str(tmp_path / "frame.png"),
                  "--out", str(tmp_path / "o2")]) == 1  # fmt: skip
     assert "nope" in capsys.readouterr().err
+
+
+def test_depth_metrics():
+    from jaxcomp.cli.eval_depth import depth_metrics
+
+    gt = np.array([[1.0, 2.0], [0.0, 30.0]])
+    m = depth_metrics(gt, gt, (0.2, 20.0))
+    assert m == {"absrel": 0.0, "delta1": 1.0, "valid_px": 2}
+    m = depth_metrics(np.array([[1.5, 2.0], [5.0, 5.0]]), gt, (0.2, 20.0))
+    assert np.isclose(m["absrel"], 0.25) and m["delta1"] == 0.5
+
+
+def test_cli_eval_depth(tmp_path):
+    """Table I end to end on two tiny synthetic sequences (two stages)."""
+    from jaxcomp.checkpoint import save_checkpoint
+    from jaxcomp.cli import main
+    from jaxcomp.cli.eval_depth import depth_metrics
+    from jaxcomp.data.sequence import load_sequence
+    from jaxcomp.data.synth import SynthConfig, generate_sequence
+    from jaxcomp.models.depth import init_depth_params
+
+    for stage, seed in (("early", 1), ("late", 2)):
+        generate_sequence(SynthConfig(stage=stage, width=42, height=28, n_frames=7, seed=seed),
+                          tmp_path / "seqs" / stage, progress=False)  # fmt: skip
+    config = DepthConfig(embed_dim=32, depth=1, num_heads=2, mlp_dim=64, pos_grid=2,
+                         intermediate_layers=(0, 0, 0, 0), features=8, out_channels=(4, 8, 8, 8),
+                         head_hidden=4, input_size=28)  # fmt: skip
+    params = init_depth_params(config, 0)
+    save_checkpoint(tmp_path / "ck", params, {"kind": "depth", "model": config.to_dict()})
+    out = tmp_path / "results.json"
+    assert main(["eval", "depth", "--data", str(tmp_path / "seqs"), "--ckpt",
+                 str(tmp_path / "ck"), "--out", str(out), "--no-progress"]) == 0  # fmt: skip
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["sequence"], r["stage"]) for r in rows] == [
+        ("synth-early-s1", "early"), ("synth-late-s2", "late"),
+        ("*", "early"), ("*", "late"), ("*", "all")]  # fmt: skip
+    for r in rows:
+        assert set(r) == {"sequence", "stage", "absrel", "delta1", "psnr_t5", "fps", "n"}
+        assert r["psnr_t5"] > 5 and r["fps"] > 0
+    assert rows[0]["n"] == 2 and rows[-1]["n"] == 4  # frames 0 and 1 have a t+5 frame
+    seq = load_sequence(tmp_path / "seqs" / "early")
+    pred = jax.jit(predict_depth, static_argnums=1)
+    want = [depth_metrics(np.asarray(pred(params, config, jnp.asarray(seq.rgb(t) / 255.0,
+                                                                      jnp.float32))),
+                          seq.depth(t), seq.meta.depth_range) for t in (0, 1)]  # fmt: skip
+    assert np.isclose(rows[0]["absrel"], np.mean([m["absrel"] for m in want]), rtol=1e-5)
+    assert np.isclose(rows[0]["delta1"], np.mean([m["delta1"] for m in want]), rtol=1e-5)
+    assert np.isclose(rows[-1]["absrel"], (rows[0]["absrel"] + rows[1]["absrel"]) / 2)

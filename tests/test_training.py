@@ -54,16 +54,16 @@ def test_silog_loss():
 def test_one_step_lowers_loss():
     params = init_depth_params(TINY, jax.random.key(0))
     tx = make_depth_optimizer(10, lr=1e-4)
-    loss_fn = make_depth_loss(TINY)
     batch = jax.tree.map(jnp.asarray, _depth_batch())
-    step = jax.jit(make_train_step(loss_fn, tx))
+    step = jax.jit(make_train_step(make_depth_loss(TINY), tx))
     state = create_train_state(params, tx)
-    loss_j = jax.jit(loss_fn)
-    before = float(loss_j(state.params, batch, None)[0])
-    state, metrics = step(state, batch, jax.random.key(1))
-    after = float(loss_j(state.params, batch, None)[0])
-    assert np.isclose(float(metrics["loss"]), before, rtol=1e-5)
-    assert int(state.step) == 1 and after < before
+    # metrics["loss"] is the loss at the step's input params: the second call's is the loss
+    # after the first update (one compile for both).
+    state, m1 = step(state, batch, jax.random.key(1))
+    assert int(state.step) == 1
+    state, m2 = step(state, batch, jax.random.key(2))
+    before, after = float(m1["loss"]), float(m2["loss"])
+    assert np.isfinite(before) and after < before, (before, after)
 
 
 # A small regression problem through the depth optimizer: fast to compile, same state shapes
@@ -182,8 +182,11 @@ print("ok", l1, l2, err)
 
 
 def test_two_devices_match_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))  # fmt: skip
+    # The flag must be set before jax is imported, hence the subprocess; the last two flags only
+    # shorten XLA compile time.
+    flags = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
+             "--xla_llvm_disable_expensive_passes=true")  # fmt: skip
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
@@ -214,13 +217,16 @@ def test_cli_train_depth_and_resume(tmp_path):
     args = ["train", "depth", "--data", str(tmp_path / "seq"), "--init", str(tmp_path / "init"),
             "--out", str(tmp_path / "wd"), "--batch", "2", "--lr", "1e-4", "--no-progress",
             "--log-every", "1"]  # fmt: skip
-    assert main(args + ["--steps", "1"]) == 0
-    assert latest_step(tmp_path / "wd") == 1
-    assert main(args + ["--steps", "2"]) == 0
+    assert main(args + ["--steps", "2", "--ckpt-every", "1"]) == 0
     assert latest_step(tmp_path / "wd") == 2
+    assert sorted(p.name for p in (tmp_path / "wd" / "checkpoints").iterdir()) == ["1", "2"]
     p, config = load_depth_model(tmp_path / "wd")
     assert config == TINY
     cfg = json.loads((tmp_path / "wd" / "config.json").read_text())
-    assert cfg["train"]["image_size"] == [28, 28]
+    assert cfg["train"]["image_size"] == [28, 28] and cfg["kind"] == "depth"
     rows = [json.loads(s) for s in (tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [1, 2]
+    assert [r["step"] for r in rows] == [1, 2] and all(r["valid_px"] > 0 for r in rows)
+    # Rerunning a finished run resumes at its last step and trains nothing more.
+    assert main(args + ["--steps", "2"]) == 0
+    assert latest_step(tmp_path / "wd") == 2
+    assert len((tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()) == 2

@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     "depth": ("jaxcomp.cli.depth", "predict metric depth for images or sequences"),
     "convert": {
         "depth": ("jaxcomp.cli.convert_depth", "convert Depth Anything V2 weights to a checkpoint"),
-        "lpips": ("jaxcomp.cli.convert_lpips", "convert LPIPS (AlexNet) weights to a torch-free file"),
+        "lpips": ("jaxcomp.cli.convert_lpips", "convert LPIPS AlexNet weights (torch-free file)"),
     },
     "eval": {
         "offline": ("jaxcomp.cli.eval_offline", "paper-style offline evaluation of methods"),

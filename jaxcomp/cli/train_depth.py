@@ -27,7 +27,8 @@ from jaxcomp.errors import JaxcompError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", nargs="+", required=True, metavar="SEQ", help="sequences")
+    parser.add_argument("--data", nargs="+", required=True, metavar="SEQ",
+                        help="sequence directories (or folders of them)")  # fmt: skip
     parser.add_argument("--init", required=True, help="checkpoint or workdir to start from")
     parser.add_argument("--out", required=True, help="training workdir (resumed if present)")
     parser.add_argument("--steps", type=int, default=2000)
@@ -134,8 +135,9 @@ class FrameSampler:
     def __init__(self, paths, batch: int, seed: int = 0, flip: bool = True,
                  cache_bytes: int = 2 << 30):  # fmt: skip
         from jaxcomp.data.sequence import load_sequence
+        from jaxcomp.evaluation import resolve_sequences
 
-        self.seqs = [load_sequence(p) for p in paths]
+        self.seqs = [load_sequence(p) for p in resolve_sequences(paths)]
         self.frames = []
         for s in self.seqs:
             if not s.has_depth:

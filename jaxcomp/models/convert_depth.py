@@ -486,8 +486,12 @@ def convert_depth_weights(
         interpolate_offset = 0.1 if official else 0.0
     hf_head = (meta["hf_config"] or {}).get("depth_estimation_type")
     name = src.name.lower()
-    # The official relative checkpoint is depth_anything_v2_<enc>.pth (no "metric" in the name).
-    trained_head = hf_head or ("metric" if ("metric" in name or meta["wrapped"]) else "relative")
+    if official:
+        # The tensors do not say which head was trained: the official relative checkpoint is
+        # depth_anything_v2_<enc>.pth, the metric ones (and DeCompTeleop's) have "metric".
+        trained_head = "metric" if ("metric" in name or meta["wrapped"]) else "relative"
+    else:
+        trained_head = hf_head or "unknown"  # no config.json beside the safetensors
     overrides: dict[str, Any] = dict(
         num_heads=num_heads,
         intermediate_layers=tuple(intermediate_layers) if intermediate_layers else None,

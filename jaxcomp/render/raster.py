@@ -43,8 +43,11 @@ class RenderConfig:
       bg_eps: Pulsar's background logit numerator, eps of (B4).
       tiny_rule: apply Pulsar's tiny-sphere rule (B2).
       lowering: "auto" (scatter on CPU, tiled elsewhere), "scatter" or "tiled".
-      window: scatter lowering: pixels per axis a sphere may touch. A projected reach of up to
-        window/2 px is exact; larger footprints are clipped and counted as overflow.
+      window: scatter lowering: pixels per axis of every sphere's block. A projected reach of
+        up to window/2 px is exact.
+      big_tiers: scatter lowering: wider blocks for the spheres that outgrow ``window``, as
+        (multiple of window, capacity divisor d): up to ceil(N / d) spheres get blocks of
+        that multiple. Spheres that fit no tier are clipped and counted as overflow.
       tile: tiled lowering: tile edge [px].
       capacity: tiled lowering: candidates kept per tile (nearest first).
       tiles_per_axis: tiled lowering: tiles per axis a sphere may be binned to.
@@ -61,6 +64,7 @@ class RenderConfig:
     tiny_rule: bool = True
     lowering: str = "auto"
     window: int = 2
+    big_tiers: tuple[tuple[int, int], ...] = ((2, 16), (4, 256))
     tile: int = 16
     capacity: int = 384
     tiles_per_axis: int = 2
@@ -157,24 +161,11 @@ def _materialize(gamma: Array, tree):
                         lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
 
 
-def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.Intr
-                      ) -> RenderOutput:
-    """Scatter lowering: every sphere writes a window x window block of pixels."""
-    h, w, win = config.height, config.width, config.window
-    n = s.center.shape[0]
-    reach = s.reach
-    # The integer pixels strictly within `reach` of u run from floor(u - reach) + 1 to
-    # ceil(u + reach) - 1; the block starts at the first of them.
-    u0 = jnp.floor(s.uv[:, 0] - reach) + 1.0
-    v0 = jnp.floor(s.uv[:, 1] - reach) + 1.0
-    need_u = jnp.ceil(s.uv[:, 0] + reach) - 1.0 - u0 + 1.0
-    need_v = jnp.ceil(s.uv[:, 1] + reach) - 1.0 - v0 + 1.0
-    on_screen = ((s.uv[:, 0] + reach > -0.5) & (s.uv[:, 0] - reach < w - 0.5)
-                 & (s.uv[:, 1] + reach > -0.5) & (s.uv[:, 1] - reach < h - 0.5))
-    valid = s.valid & on_screen
-    overflow = jnp.sum(valid & ((need_u > win) | (need_v > win))).astype(jnp.int32)
-
-    # Pairs as (N, win^2), one row per sphere: equal shapes let XLA compute every output of
+def _pair_block(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.Intr, u0: Array,
+                v0: Array, valid: Array, win: int):
+    """Pair terms of spheres against their win x win pixel blocks, as (M, win^2) arrays."""
+    h, w = config.height, config.width
+    # Pairs as (M, win^2), one row per sphere: equal shapes let XLA compute every output of
     # the pair terms in one multi-output loop instead of once per output.
     oy, ox = jnp.divmod(jnp.arange(win * win), win)
     pu = jax.lax.stop_gradient(u0)[:, None] + ox.astype(s.uv.dtype)[None, :]
@@ -185,25 +176,79 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
         s.radius_px[:, None], valid[:, None] & inside, intr, gamma, config.near,
         config.far, config.tiny_rule)
     pix = (jnp.clip(pv, 0, h - 1) * w + jnp.clip(pu, 0, w - 1)).astype(jnp.int32)
-    kappa, sl, zdepth, pix = _materialize(gamma, (kappa, sl, zdepth, pix))
-    kappa, sl, zdepth, pix = (a.reshape(-1) for a in (kappa, sl, zdepth, pix))
-    m_sph = jnp.full((h * w,), -jnp.inf, sl.dtype).at[pix].max(
-        jax.lax.stop_gradient(sl), mode="promise_in_bounds")
+    return _materialize(gamma, (kappa, sl, zdepth, pix))
+
+
+def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.Intr
+                      ) -> RenderOutput:
+    """Scatter lowering: every sphere writes a block of pixels around its projection.
+
+    Most spheres of a one-sphere-per-pixel cloud touch a couple of pixels, but those that the
+    camera approaches grow. Blocks therefore come in tiers: every sphere gets a ``window``-wide
+    block, and the largest ones are moved to a few static-capacity tiers of wider blocks
+    (``big_tiers``: window multiple, capacity as a fraction 1/d of the spheres). A sphere that
+    fits no tier with room left is clipped to its block and counted in ``overflow``.
+    """
+    h, w, win = config.height, config.width, config.window
+    n = s.center.shape[0]
+    reach = s.reach
+    # The integer pixels strictly within `reach` of u run from floor(u - reach) + 1 to
+    # ceil(u + reach) - 1; the block starts at the first of them.
+    u0 = jnp.floor(s.uv[:, 0] - reach) + 1.0
+    v0 = jnp.floor(s.uv[:, 1] - reach) + 1.0
+    need = jnp.maximum(jnp.ceil(s.uv[:, 0] + reach) - u0, jnp.ceil(s.uv[:, 1] + reach) - v0)
+    on_screen = ((s.uv[:, 0] + reach > -0.5) & (s.uv[:, 0] - reach < w - 0.5)
+                 & (s.uv[:, 1] + reach > -0.5) & (s.uv[:, 1] - reach < h - 0.5))
+    valid = s.valid & on_screen
+    need = jax.lax.stop_gradient(need)
+
+    blocks = []  # (kappa, s, zdepth, pix, colour) per tier
+    placed = jnp.zeros((n,), bool)
+    rendered_window = jnp.full((n,), win, jnp.float32)
+    lower = win
+    for i, (mult, divisor) in enumerate(config.big_tiers):
+        tw = win * mult
+        cap = max(1, -(-n // divisor))
+        # The last tier also takes the spheres too big for it: clipped, but drawn.
+        fits = need <= tw if i < len(config.big_tiers) - 1 else jnp.ones_like(valid)
+        members = valid & (need > lower) & fits
+        rank = jnp.cumsum(members) - 1
+        ok = members & (rank < cap)
+        slot = jnp.where(ok, rank, cap)
+        ids = jnp.zeros((cap + 1,), jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32))
+        filled = jnp.zeros((cap + 1,), bool).at[slot].set(ok)
+        ids, filled = ids[:cap], filled[:cap]
+        sub = Spheres(*(a[ids] for a in s))
+        blocks.append(_pair_block(config, gamma, sub, intr, u0[ids], v0[ids], filled & sub.valid,
+                                  tw) + (sub.color,))
+        placed = placed | ok
+        rendered_window = jnp.where(ok, tw, rendered_window)
+        lower = tw
+    blocks.insert(0, _pair_block(config, gamma, s, intr, u0, v0, valid & ~placed, win)
+                  + (s.color,))
+    overflow = jnp.sum(valid & (need > rendered_window)).astype(jnp.int32)
+
+    m_sph = jnp.full((h * w,), -jnp.inf, s.center.dtype)
+    for _, sl, _, pix, _ in blocks:
+        m_sph = m_sph.at[pix.reshape(-1)].max(jax.lax.stop_gradient(sl.reshape(-1)),
+                                              mode="promise_in_bounds")
     covered = m_sph > -jnp.inf
     # The shift m cancels in (B5); it only has to bound every logit, background included.
     m = jnp.maximum(m_sph, blend.background_logit(jax.lax.stop_gradient(gamma),
                                                   config.bg_eps))
-    e = kappa * jnp.exp(sl - m[pix])  # 0 for uncovered pairs (s = -inf)
-    rgb1 = jnp.concatenate([jnp.ones_like(s.color[:, :1]), s.color], -1)  # (N, 4)
-    upd = (e.reshape(n, win * win, 1) * rgb1[:, None, :]).reshape(-1, 4)
-    wz = e * zdepth if config.with_depth else None
-    upd, wz = _materialize(gamma, (upd, wz))
-    # Four-wide rows: XLA's CPU scatter-add runs them as one vector per update, while other
-    # widths fall back to a much slower loop (measured: 5 columns cost ~10x 4 columns).
-    acc = jnp.zeros((h * w, 4), sl.dtype).at[pix].add(upd, mode="promise_in_bounds")
-    sum_wz = None
-    if config.with_depth:
-        sum_wz = jnp.zeros((h * w,), sl.dtype).at[pix].add(wz, mode="promise_in_bounds")
+    acc = jnp.zeros((h * w, 4), s.center.dtype)
+    sum_wz = jnp.zeros((h * w,), s.center.dtype) if config.with_depth else None
+    for kappa, sl, zdepth, pix, color in blocks:
+        e = kappa * jnp.exp(sl - m[pix])  # 0 for uncovered pairs (s = -inf)
+        rgb1 = jnp.concatenate([jnp.ones_like(color[:, :1]), color], -1)  # (M, 4)
+        upd = (e[..., None] * rgb1[:, None, :]).reshape(-1, 4)
+        wz = e * zdepth if config.with_depth else None
+        upd, wz = _materialize(gamma, (upd, wz))
+        # Four-wide rows: XLA's CPU scatter-add runs them as one vector per update, while
+        # other widths fall back to a much slower loop (measured: 5 columns cost ~10x 4).
+        acc = acc.at[pix.reshape(-1)].add(upd, mode="promise_in_bounds")
+        if config.with_depth:
+            sum_wz = sum_wz.at[pix.reshape(-1)].add(wz.reshape(-1), mode="promise_in_bounds")
     rgb, depth = _combine_and_pack(config, gamma, covered, acc[:, 0], acc[:, 1:4], sum_wz, m)
     return RenderOutput(rgb.reshape(h, w, 3), ~covered.reshape(h, w), depth.reshape(h, w),
                         overflow)

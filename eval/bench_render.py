@@ -1,0 +1,221 @@
+"""Benchmark of the sphere rasterizer and of the full compensation graph.
+
+For each image size it renders a one-sphere-per-pixel cloud of a synthetic crop-row frame
+(exact depth) from a moved pose, at the default footprint and at the paper's (R = 3e-3), with
+gamma in {0.1, 1e-5}, forward and forward+backward, and reports compile time, the median time
+per frame and XLA's buffer memory. In the same run it times the fastest plain-numpy z-buffer
+splat of the same cloud (nearest point wins, one pixel per point) as the floor, and prints each
+setting's ratio to it. The issue's target (default footprint, gamma = 1e-5, 1280x720, CPU):
+forward <= 3x the floor, forward+backward <= 6x.
+
+    python eval/bench_render.py [--sizes 640x360 1280x720] [--repeats 7] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcomp import camera, pipeline, render
+from jaxcomp.data import synth
+from jaxcomp.pipeline import PipelineConfig, PoseTarget
+
+# The benchmark's moved pose, in the source camera's frame: 0.15 m forward, 2 cm to the left and
+# 3 degrees of yaw (about 0.3 s of driving at 0.5 m/s).
+MOVE_FORWARD, MOVE_LEFT, MOVE_YAW_DEG = 0.15, 0.02, 3.0
+
+
+def moved_pose(T_world_src: np.ndarray) -> np.ndarray:
+    """T_world_dst for the benchmark's motion (optical frame: z forward, x right, y down)."""
+    R = np.asarray(camera.rot_y(jnp.float32(np.deg2rad(-MOVE_YAW_DEG))))  # yaw left
+    T = np.eye(4, dtype=np.float64)
+    T[:3, :3] = R
+    T[:3, 3] = [-MOVE_LEFT, 0.0, MOVE_FORWARD]
+    return T_world_src @ T
+
+
+def synth_frame(width: int, height: int, seed: int = 0):
+    """A middle-stage synthetic frame: (rgb uint8, depth float32, K, T_world_camera)."""
+    cfg = synth.SynthConfig(stage="middle", width=width, height=height, n_frames=1, seed=seed)
+    traj = synth.simulate_trajectory(cfg)
+    world = synth.world_for(cfg, traj)
+    K = synth.synth_intrinsics(width, height)
+    T_bc = synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
+                                     cfg.camera_pitch_deg)
+    T = traj.T_world_base[0] @ T_bc
+    rgb, depth = synth.render_view(world, K, T, width, height)
+    return rgb, depth, K, T
+
+
+def numpy_splat(points: np.ndarray, colors: np.ndarray, K: np.ndarray, T_dst_src: np.ndarray,
+                height: int, width: int) -> np.ndarray:
+    """The floor: a plain numpy z-buffer forward splat, nearest point per pixel wins.
+
+    Column-wise float32 arithmetic (faster than a (N, 3) @ (3, 3) matmul in numpy),
+    ``np.minimum.at`` on the depth buffer, then one gather and one scatter of the winners.
+    """
+    R = T_dst_src[:3, :3].astype(np.float32)
+    t = T_dst_src[:3, 3].astype(np.float32)
+    X, Y, Z = points[:, 0], points[:, 1], points[:, 2]
+    z = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * Z + t[2]
+    iz = np.float32(1.0) / z
+    u = (K[0, 0] * iz) * (R[0, 0] * X + R[0, 1] * Y + R[0, 2] * Z + t[0]) + K[0, 2]
+    v = (K[1, 1] * iz) * (R[1, 0] * X + R[1, 1] * Y + R[1, 2] * Z + t[1]) + K[1, 2]
+    ui = np.rint(u).astype(np.int32)
+    vi = np.rint(v).astype(np.int32)
+    ok = (z > 0) & (ui >= 0) & (ui < width) & (vi >= 0) & (vi < height)
+    idx = np.where(ok, vi * width + ui, height * width)
+    zbuf = np.full(height * width + 1, np.inf, np.float32)
+    np.minimum.at(zbuf, idx, z)
+    win = np.flatnonzero(zbuf[idx] == z)
+    img = np.zeros((height * width + 1, 3), colors.dtype)
+    img[idx[win]] = colors[win]
+    return img[:-1].reshape(height, width, 3)
+
+
+def timeit(fn, repeats: int) -> tuple[float, float]:
+    """(first call seconds, median of the next ``repeats`` calls in seconds)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return first, float(np.median(ts))
+
+
+def xla_memory(jitted, *args) -> dict:
+    """XLA's buffer sizes for one call (arguments, outputs, temporaries), in MiB."""
+    ma = jitted.lower(*args).compile().memory_analysis()
+    if ma is None:
+        return {}
+    mib = 1 << 20
+    return {"argument_mib": ma.argument_size_in_bytes / mib,
+            "output_mib": ma.output_size_in_bytes / mib,
+            "temp_mib": ma.temp_size_in_bytes / mib,
+            "peak_mib": (ma.argument_size_in_bytes + ma.output_size_in_bytes
+                         + ma.temp_size_in_bytes) / mib}
+
+
+def bench_size(width: int, height: int, repeats: int) -> dict:
+    rgb, depth, K, T_src = synth_frame(width, height)
+    T_dst = moved_pose(T_src)
+    T_dst_src = np.linalg.inv(T_dst) @ T_src
+    Kj = jnp.asarray(K, jnp.float32)
+    pts = camera.unproject(jnp.asarray(depth), Kj).reshape(-1, 3)
+    valid = jnp.asarray(depth.reshape(-1) > 0)
+    cols = jnp.asarray(rgb.reshape(-1, 3), jnp.float32) / 255.0
+    T_rel = jnp.asarray(T_dst_src, jnp.float32)
+
+    # Floor: the same cloud (valid points only), uint8 colours.
+    pts_np = np.asarray(pts)[np.asarray(valid)]
+    cols_np = rgb.reshape(-1, 3)[np.asarray(valid)]
+    numpy_splat(pts_np, cols_np, K, T_dst_src, height, width)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        numpy_splat(pts_np, cols_np, K, T_dst_src, height, width)
+        ts.append(time.perf_counter() - t0)
+    floor_ms = 1e3 * float(np.median(ts))
+    out = {"width": width, "height": height, "points": int(valid.sum()),
+           "numpy_floor_ms": floor_ms, "settings": []}
+    print(f"\n{width}x{height}: {out['points']} spheres; numpy z-buffer floor "
+          f"{floor_ms:.1f} ms")
+    print(f"  {'radius':8s} {'gamma':>7s} {'pass':8s} {'window':>6s} {'compile s':>9s} "
+          f"{'ms':>8s} {'x floor':>7s} {'overflow':>8s} {'XLA MiB':>8s}")
+
+    for radius in ("pixel", "paper"):
+        pcfg = PipelineConfig(height, width, radius=radius)
+        rcfg = pcfg.render_config(with_depth=False)
+        radii = render.sphere_radii(pts, Kj, width, radius, pcfg.footprint, pcfg.paper_R)
+        wimg = jnp.asarray(np.random.default_rng(0).normal(size=(height, width, 3)),
+                           jnp.float32)
+
+        def fwd(gamma, p, c, rcfg=rcfg, radii=radii):
+            o = render.rasterize(rcfg, gamma, camera.transform_points(T_rel, p), c, radii,
+                                 valid, Kj)
+            return o.image, o.overflow
+
+        def loss(gamma, p, c, rcfg=rcfg, radii=radii, wimg=wimg):
+            o = render.rasterize(rcfg, gamma, camera.transform_points(T_rel, p), c, radii,
+                                 valid, Kj)
+            return jnp.sum(o.image * wimg)
+
+        f_fwd = jax.jit(fwd)
+        f_bwd = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+        for gamma in (0.1, 1e-5):
+            g = jnp.float32(gamma)
+            for name, fn in (("fwd", f_fwd), ("fwd+bwd", f_bwd)):
+                first, med = timeit(lambda fn=fn, g=g: fn(g, pts, cols), repeats)
+                mem = xla_memory(fn, g, pts, cols)
+                overflow = int(f_fwd(g, pts, cols)[1])
+                row = {"radius": radius, "gamma": gamma, "pass": name, "window": rcfg.window,
+                       "lowering": rcfg.resolved_lowering(), "compile_s": first - med,
+                       "ms": 1e3 * med, "ratio_to_floor": 1e3 * med / floor_ms,
+                       "overflow": overflow, **mem}
+                out["settings"].append(row)
+                print(f"  {radius:8s} {gamma:7.0e} {name:8s} {rcfg.window:6d} "
+                      f"{row['compile_s']:9.2f} {row['ms']:8.1f} {row['ratio_to_floor']:7.2f} "
+                      f"{overflow:8d} {mem.get('peak_mib', float('nan')):8.0f}")
+
+    # The full compensation graph: fill policy, unprojection, render, push-pull, F = 1 and 3.
+    for n_future in (1, 3):
+        cfg = PipelineConfig(height, width)
+        poses = jnp.asarray(np.stack([moved_pose(T_src)] * n_future), jnp.float32)
+        params = pipeline.default_params()
+
+        def comp(cfg=cfg, poses=poses, params=params):
+            return pipeline.compensate(params, cfg, rgb, depth, K, T_src, PoseTarget(poses))
+
+        first, med = timeit(comp, repeats)
+        row = {"n_future": n_future, "compile_s": first - med, "ms": 1e3 * med,
+               "ms_per_frame": 1e3 * med / n_future}
+        out.setdefault("compensate", []).append(row)
+        print(f"  compensate F={n_future}: compile {row['compile_s']:.2f} s, "
+              f"{row['ms']:.1f} ms per call ({row['ms_per_frame']:.1f} ms per frame)")
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", nargs="+", default=["640x360", "1280x720"])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--out", default="eval/results/bench_render.json")
+    args = ap.parse_args(argv)
+    result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
+              "machine": platform.processor() or platform.machine(),
+              "jax": jax.__version__, "sizes": []}
+    print(f"backend {result['backend']} ({result['device']}), jax {jax.__version__}")
+    for s in args.sizes:
+        w, h = (int(x) for x in s.lower().split("x"))
+        result["sizes"].append(bench_size(w, h, args.repeats))
+    result["max_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    target = [r for s in result["sizes"] if (s["width"], s["height"]) == (1280, 720)
+              for r in s["settings"] if r["radius"] == "pixel" and r["gamma"] == 1e-5]
+    if target:
+        fwd = next(r for r in target if r["pass"] == "fwd")["ratio_to_floor"]
+        bwd = next(r for r in target if r["pass"] == "fwd+bwd")["ratio_to_floor"]
+        result["target"] = {"fwd_ratio": fwd, "fwd_bwd_ratio": bwd,
+                            "fwd_ok": fwd <= 3.0, "fwd_bwd_ok": bwd <= 6.0}
+        print(f"\ntarget at 1280x720, gamma 1e-5, default footprint: forward {fwd:.2f}x "
+              f"(<= 3), forward+backward {bwd:.2f}x (<= 6) of the numpy floor")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(args.out).with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(args.out)
+    print(f"wrote {args.out}; peak RSS {result['max_rss_mib']:.0f} MiB")
+    return result
+
+
+if __name__ == "__main__":
+    main()
