@@ -127,20 +127,34 @@ def make_clips(spec: EvalSpec, progress: bool = True) -> list[Clip]:
     return clips
 
 
-def window_for(radius: str, footprint: float, paper_R: float, width: int, extra: int,
+def window_for(radius: str, footprint: float, paper_R: float, width: int, extra: int = 0,
                window: int = 0) -> int:
     """Scatter window: ``window`` if given, else the pipeline's default for the rule + ``extra``.
 
-    The default (``pipeline.default_window``) allows 1.4x growth of the on-axis footprint.
-    Off-axis a sphere's footprint is longer (its ellipse's radial semi-axis is t/z times the
-    on-axis radius for the pixel rule and (t/z)^2 times for the paper rule, with t/z up to 1.7
-    at this camera's corners), and frames 5-10 ahead approach near points by more than 1.4x;
-    ``extra`` buys exactness there. Whatever still does not fit is clipped and counted in the
-    renderer's overflow, which the scripts report.
+    The default (``pipeline.default_window``) holds a source-view footprint grown 1.4x; the
+    renderer's wider block tiers take the spheres that outgrow it (a camera approaching near
+    points), and whatever fits no tier is clipped and counted in the overflow, which the
+    scripts report. ``extra`` widens the base block for every sphere.
     """
     if window:
         return int(window)
     return pipeline.default_window(radius, footprint, paper_R, width) + extra
+
+
+def git_state() -> dict:
+    """The checkout's commit and whether it has local changes (for the results' provenance)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True,
+                               check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": head, "dirty": bool(dirty)}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,9 +15,12 @@ degradation of a sensor variant with minimum range m:
   texture and edges.
 
 Rows: every sky policy ("far", "drop") x interior policy ("neighbors", "near", "far", "drop"),
-with the policy's min_depth set to the variant's minimum range; ``exact`` (the true depth, sky
-on the far plane) as the upper bound; ``last`` (frame t shown as is). The best policy is the one
-with the highest mean full-image PSNR over stages at t+1, t+5, t+10, averaged over the variants.
+with the policy's min_depth set to the variant's minimum range and DepthFill's horizon rule on
+(unknown pixels whose ray points above the horizon count as sky, as do those connected to the
+top border); "sky=far(top only) int=neighbors" with the horizon rule off; ``exact`` (the true
+depth, sky on the far plane) as the upper bound; ``last`` (frame t shown as is). The best policy
+is the one with the highest mean full-image PSNR over stages at t+1, t+5, t+10, averaged over
+the variants.
 
     python eval/depth_fill.py                            # ~10 min on 2 CPU cores
     python eval/depth_fill.py --min-ranges 0.2,0.5,0.8 --out eval/results/depth_fill_08.json
@@ -40,6 +43,7 @@ from _synth_eval import (
     evaluate,
     evaluate_last,
     format_table,
+    git_state,
     make_clips,
     parse_floats,
     parse_ints,
@@ -105,16 +109,31 @@ def sensor_depth(clip: Clip, t: int, min_range: float, dropout: float) -> np.nda
 
 
 def unknown_stats(clips, spec: EvalSpec, min_range: float, dropout: float) -> dict:
-    """Mean fraction of unknown pixels of a variant, split into sky-connected and interior."""
-    sky, interior = [], []
+    """Where a variant's unknown depth goes under DepthFill's sky rule (mean pixel fractions).
+
+    Returns:
+      unknown: all unknown pixels; sky_top: unknown and connected to the top border; sky_horizon:
+      the further unknown pixels whose ray points above the horizon (``DepthFill.horizon``);
+      interior: the rest; near_as_sky: sky-classified pixels (either rule) whose true depth is
+      within the sensor's range, i.e. near things that the sky rule sends to the far plane.
+    """
+    acc = {k: [] for k in ("unknown", "sky_top", "sky_horizon", "interior", "near_as_sky")}
     for clip in clips:
         for t in spec.t_starts:
             unknown = sensor_depth(clip, t, min_range, dropout) == 0
             top = np.asarray(fill.connected_to_top(jax.numpy.asarray(unknown)))
-            sky.append(float(top.mean()))
-            interior.append(float((unknown & ~top).mean()))
-    return {"unknown": float(np.mean(sky) + np.mean(interior)), "sky": float(np.mean(sky)),
-            "interior": float(np.mean(interior))}
+            up = np.asarray(fill.rays_up(jax.numpy.asarray(clip.K),
+                                         jax.numpy.asarray(clip.poses[t][:3, :3]),
+                                         *unknown.shape))
+            hor = unknown & up & ~top
+            truth = clip.depth[t]
+            in_range = (truth > 0) & (truth <= MAX_RANGE)
+            acc["unknown"].append(unknown.mean())
+            acc["sky_top"].append(top.mean())
+            acc["sky_horizon"].append(hor.mean())
+            acc["interior"].append((unknown & ~top & ~hor).mean())
+            acc["near_as_sky"].append(((top | hor) & in_range).mean())
+    return {k: float(np.mean(v)) for k, v in acc.items()}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,10 +149,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dropout", type=float, default=0.03, help="dropout blob area fraction")
     p.add_argument("--sky", default=",".join(SKY_POLICIES))
     p.add_argument("--interior", default=",".join(fill.INTERIOR_POLICIES))
+    p.add_argument("--no-horizon-rows", action="store_true",
+                   help="skip the rows with DepthFill.horizon off (sky = top-connected only)")
     p.add_argument("--gamma", type=float, default=1e-5)
     p.add_argument("--footprint", type=float, default=render.DEFAULT_FOOTPRINT,
                    help="s of the pixel rule")
-    p.add_argument("--window-extra", type=int, default=2,
+    p.add_argument("--window-extra", type=int, default=0,
                    help="scatter window = the pipeline's default + this")
     p.add_argument("--window", type=int, default=0,
                    help="scatter window (0: default + --window-extra)")
@@ -165,20 +186,25 @@ def run(args: argparse.Namespace) -> dict:
 
     depth_fns = {"exact": lambda clip, t: clip.depth[t]}
     settings = [Setting("exact", config(EXACT_FILL), args.gamma, "exact",
-                        (("variant", "exact"), ("sky", "far"), ("interior", None)))]
+                        (("variant", "exact"), ("sky", "far"), ("horizon", EXACT_FILL.horizon),
+                         ("interior", None)))]
     variants = {}
     for m in min_ranges:
         name = f"min{m:g}"
         depth_fns[name] = (lambda mm: lambda clip, t: sensor_depth(clip, t, mm, args.dropout))(m)
         variants[name] = {"min_range": m, "max_range": MAX_RANGE, "dropout": args.dropout,
                           **unknown_stats(clips, spec, m, args.dropout)}
-        for sky in args.sky.split(","):
-            for interior in args.interior.split(","):
-                pol = fill.DepthFill(sky=sky, interior=interior, far_depth=50.0, min_depth=m,
-                                     max_depth=MAX_RANGE)
-                settings.append(Setting(f"{name} sky={sky} int={interior}", config(pol),
-                                        args.gamma, name, (("variant", name), ("sky", sky),
-                                                           ("interior", interior))))
+        grid = [(sky, interior, True) for sky in args.sky.split(",")
+                for interior in args.interior.split(",")]
+        if not args.no_horizon_rows:
+            grid.append(("far", "neighbors", False))
+        for sky, interior, horizon in grid:
+            pol = fill.DepthFill(sky=sky, horizon=horizon, interior=interior, far_depth=50.0,
+                                 min_depth=m, max_depth=MAX_RANGE)
+            label = f"{name} sky={sky}{'' if horizon else '(top only)'} int={interior}"
+            settings.append(Setting(label, config(pol), args.gamma, name,
+                                    (("variant", name), ("sky", sky), ("horizon", horizon),
+                                     ("interior", interior))))
     results = []
     for s in tqdm(settings, desc="policies", unit="policy", disable=not progress):
         t1 = time.perf_counter()
@@ -195,8 +221,10 @@ def run(args: argparse.Namespace) -> dict:
     for t in tables:
         print(t, end="\n\n")
     for name, v in variants.items():
-        print(f"{name}: unknown depth {100 * v['unknown']:.1f}% of pixels (sky-connected "
-              f"{100 * v['sky']:.1f}%, interior {100 * v['interior']:.1f}%)")
+        print(f"{name}: unknown depth {100 * v['unknown']:.1f}% of pixels: sky by the top rule "
+              f"{100 * v['sky_top']:.1f}%, by the horizon rule {100 * v['sky_horizon']:.1f}%, "
+              f"interior {100 * v['interior']:.1f}%; within range but sent to the far plane "
+              f"as sky: {100 * v['near_as_sky']:.1f}%")
     for s, r, _ in results:
         sm = r["summary"]
         if sm["overflow_max"]:
@@ -204,24 +232,22 @@ def run(args: argparse.Namespace) -> dict:
                   f"({100 * sm['overflow_frac_max']:.2f}% of spheres), window {win}")
 
     # Best policy: mean over variants of each (sky, interior) pair's mean PSNR.
-    per_policy: dict[tuple[str, str], list[float]] = {}
+    per_policy: dict[str, list[float]] = {}
     best_per_variant = {}
     for name in variants:
         rows_v = [(s, r) for s, r, _ in results if dict(s.meta)["variant"] == name]
         for s, r in rows_v:
-            m = dict(s.meta)
-            per_policy.setdefault((m["sky"], m["interior"]), []).append(
-                r["summary"]["mean"]["psnr"])
+            label = s.name[len(name) + 1:]
+            per_policy.setdefault(label, []).append(r["summary"]["mean"]["psnr"])
         bs, br = max(rows_v, key=lambda sr: sr[1]["summary"]["mean"]["psnr"])
-        best_per_variant[name] = {"sky": dict(bs.meta)["sky"],
-                                  "interior": dict(bs.meta)["interior"],
+        best_per_variant[name] = {"policy": bs.name[len(name) + 1:],
                                   "psnr": br["summary"]["mean"]["psnr"]}
-    policy_means = {f"sky={k[0]} int={k[1]}": float(np.mean(v)) for k, v in per_policy.items()}
+    policy_means = {k: float(np.mean(v)) for k, v in per_policy.items()}
     best = max(policy_means, key=policy_means.get) if policy_means else None
     for k, v in sorted(policy_means.items(), key=lambda kv: -kv[1]):
-        print(f"mean over variants: {k:<28} {v:6.2f} dB")
+        print(f"mean over variants: {k:<34} {v:6.2f} dB")
     for name, b in best_per_variant.items():
-        print(f"best for {name}: sky={b['sky']} int={b['interior']} ({b['psnr']:.2f} dB)")
+        print(f"best for {name}: {b['policy']} ({b['psnr']:.2f} dB)")
     print(f"best policy (mean full-image PSNR over stages at t+k and variants): {best}")
 
     out = {
@@ -242,6 +268,7 @@ def run(args: argparse.Namespace) -> dict:
         "tables": tables,
         "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},
         "host": {"backend": jax.default_backend(), "platform": platform.platform()},
+        "git": git_state(),
     }
     write_json_atomic(args.out, out)
     print(f"wrote {args.out}")

@@ -34,6 +34,7 @@ from _synth_eval import (
     evaluate,
     evaluate_last,
     format_table,
+    git_state,
     make_clips,
     parse_floats,
     parse_ints,
@@ -65,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-R", type=float, default=render.PAPER_R)
     p.add_argument("--no-paper-scaled", action="store_true",
                    help="skip the paper rule with R scaled to the paper's 1280 px footprint")
-    p.add_argument("--window-extra", type=int, default=2,
+    p.add_argument("--window-extra", type=int, default=0,
                    help="scatter window = the pipeline's default for the rule + this")
     p.add_argument("--window", type=int, default=0,
                    help="scatter window for every setting (0: default + --window-extra)")
@@ -75,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _setting(name, spec, radius, footprint, paper_R, gamma, args, **meta) -> Setting:
-    win = window_for(radius, footprint, paper_R, spec.width, args, args.window)
+    win = window_for(radius, footprint, paper_R, spec.width, args.window_extra, args.window)
     cfg = pipeline.PipelineConfig(height=spec.height, width=spec.width, radius=radius,
                                   footprint=footprint, paper_R=paper_R,
                                   depth_fill=EXACT_FILL, hole_fill="push_pull", window=win)
@@ -167,6 +168,7 @@ def run(args: argparse.Namespace) -> dict:
         "tables": tables,
         "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},
         "host": {"backend": jax.default_backend(), "platform": platform.platform()},
+        "git": git_state(),
     }
     write_json_atomic(args.out, out)
     print(f"wrote {args.out}")

@@ -173,7 +173,8 @@ def load_depth_model(path: str | os.PathLike):
         (params, DepthConfig).
 
     Raises:
-        CheckpointError: not a depth checkpoint, or its model config is invalid.
+        CheckpointError: not a depth checkpoint, its model config is invalid, or it holds
+        relative-depth weights under a metric head (not finetuned yet).
     """
     from jaxcomp.models.depth import DepthConfig
 
@@ -186,4 +187,12 @@ def load_depth_model(path: str | os.PathLike):
         raise CheckpointError(f"{path}/{CONFIG_NAME}: invalid depth model config ({e})") from e
     if not isinstance(params, dict) or set(params) != {"encoder", "head"}:
         raise CheckpointError(f"{path}: parameters lack the 'encoder'/'head' trees")
+    source = cfg.get("source") or {}
+    if config.head == "metric" and source.get("trained_head") == "relative" and "step" not in cfg:
+        # Converted from the relative depth_anything_v2_<enc>.pth without --relative: an
+        # initialisation for finetuning (load_checkpoint reads it), never a metric model.
+        raise CheckpointError(
+            f"{path}: relative-depth weights with an untrained metric head; finetune them with "
+            "`jaxcomp train depth --init` or convert with --relative"
+        )
     return params, config

@@ -104,25 +104,30 @@ class PipelineConfig:
         """The rasterizer settings this pipeline uses."""
         window = self.window or default_window(self.radius, self.footprint, self.paper_R,
                                                self.width)
+        # Wider tiers for the spheres the camera approaches (see rasterize_scatter).
+        tiers = ((window + 1, 16), (4 * window, 256)) if self.radius == "pixel" else \
+            ((2 * window, 16), (4 * window, 256))
         return render.RenderConfig(
             height=self.height, width=self.width, near=self.near, far=self.far,
-            bg_color=self.bg_color, lowering=self.lowering, window=window, tile=self.tile,
-            capacity=self.capacity, with_depth=with_depth)
+            bg_color=self.bg_color, lowering=self.lowering, window=window, big_tiers=tiers,
+            tile=self.tile, capacity=self.capacity, with_depth=with_depth)
 
 
 def default_window(radius: str, footprint: float, paper_R: float, width: int) -> int:
     """Scatter window (px per axis) that holds a sphere grown 1.4x over its source-view size.
 
     A sphere's reach at the source view is max(1.02 s, 0.75) px for the "pixel" rule (0.75 px
-    from Pulsar's tiny-sphere rule; 2% margin for off-axis ellipses) and up to about
-    R W / 2 / cos(theta) px for the "paper" rule. Approaching a point grows it; 1.4x covers a
-    camera that moves 30% of the way to it. A reach r touches at most ceil(2 r) pixels per
-    axis. Larger growth is clipped and counted in the renderer's overflow.
+    from Pulsar's tiny-sphere rule; 2% margin for off-axis ellipses), and about
+    R W / 2 / cos(theta) px for the "paper" rule. For the pixel rule the window also holds a
+    1.4x growth (a camera that moves 30% of the way to the point). A reach r touches at most
+    ceil(2 r) pixels per axis. Spheres that outgrow the window go to the rasterizer's wider
+    tiers; what fits no tier is clipped and counted in its overflow.
     """
     if radius == "pixel":
         reach = max(1.02 * footprint * 1.4, 0.75)
-    else:  # the paper's rule, with the off-axis factor of a ~100 degree lens
-        reach = max(1.02 * paper_R * width / 2 * 1.4 * 1.7, 0.75)
+    else:  # the paper's rule: ~R W / 2 px at the source view, x1.7 in the corners of a
+        # ~100 degree lens; the scatter lowering's wider tiers take the spheres that grow
+        reach = max(1.02 * paper_R * width / 2 * 1.7, 0.75)
     return max(2, math.ceil(2 * reach - 1e-9))
 
 

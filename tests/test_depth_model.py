@@ -223,6 +223,8 @@ def test_official_relative_file_is_not_metric(torch, tiny, tmp_path):
     assert cfg["model"]["interpolate_offset"] == 0.1  # DINOv2's own resize for .pth sources
     with pytest.raises(CheckpointError, match="relative-depth weights"):
         load_depth_for_inference(tmp_path / "ck")
+    with pytest.raises(CheckpointError, match="relative-depth weights"):
+        load_depth_model(tmp_path / "ck")  # also what `eval offline --depth` uses
 
 
 def test_converter_rejects_bad_files(torch, tiny, tmp_path):
@@ -380,3 +382,18 @@ def test_cli_eval_depth(tmp_path):
     assert np.isclose(rows[0]["absrel"], np.mean([m["absrel"] for m in want]), rtol=1e-5)
     assert np.isclose(rows[0]["delta1"], np.mean([m["delta1"] for m in want]), rtol=1e-5)
     assert np.isclose(rows[-1]["absrel"], (rows[0]["absrel"] + rows[1]["absrel"]) / 2)
+
+
+def test_bf16_close_to_float32():
+    from jaxcomp.models.depth import init_depth_params
+
+    config = DepthConfig(embed_dim=32, depth=1, num_heads=2, mlp_dim=64, pos_grid=2,
+                         intermediate_layers=(0, 0, 0, 0), features=8, out_channels=(4, 8, 8, 8),
+                         head_hidden=4, input_size=28)  # fmt: skip
+    params = init_depth_params(config, 0)
+    rgb = jnp.asarray(np.random.RandomState(5).rand(30, 40, 3).astype(np.float32))
+    pred = jax.jit(predict_depth, static_argnums=1)
+    f32 = np.asarray(pred(params, config, rgb))
+    bf16 = np.asarray(pred(params, config.replace(dtype="bfloat16"), rgb))
+    assert bf16.dtype == np.float32 and f32.max() - f32.min() > 0.5
+    assert np.abs(bf16 - f32).max() < 0.05 * (f32.max() - f32.min())

@@ -63,14 +63,16 @@ def test_depth_fill_main_writes_json(tmp_path):
     df = _load("depth_fill")
     out = tmp_path / "df.json"
     rc = df.main(TINY + ["--ks", "1,3", "--min-ranges", "0.5", "--sky", "far",
-                         "--interior", "neighbors,drop", "--out", str(out)])
+                         "--interior", "neighbors,drop", "--no-horizon-rows",
+                         "--out", str(out)])
     assert rc == 0
     res = json.loads(out.read_text())
     names = [s["name"] for s in res["settings"]]
     assert names == ["exact", "min0.5 sky=far int=neighbors", "min0.5 sky=far int=drop"]
     v = res["variants"]["min0.5"]
     assert 0.0 < v["unknown"] <= 1.0
-    assert v["unknown"] == pytest.approx(v["sky"] + v["interior"])
+    assert v["unknown"] == pytest.approx(v["sky_top"] + v["sky_horizon"] + v["interior"])
+    assert 0.0 <= v["near_as_sky"] <= v["sky_top"] + v["sky_horizon"] + 1e-9
     for s in res["settings"]:
         assert len(s["records"]) == 2
         assert _finite(s["summary"]["mean"]["psnr"])

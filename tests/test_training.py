@@ -51,18 +51,25 @@ def test_silog_loss():
     np.testing.assert_allclose(float(a), float(b), rtol=1e-4)
 
 
-def test_one_step_lowers_loss():
-    params = init_depth_params(TINY, jax.random.key(0))
+@pytest.fixture(scope="module")
+def one_step():
+    """Two depth-finetuning steps on one device (shared by the 1-vs-2-device comparison)."""
+    params = init_depth_params(TINY, 0)
     tx = make_depth_optimizer(10, lr=1e-4)
     batch = jax.tree.map(jnp.asarray, _depth_batch())
     step = jax.jit(make_train_step(make_depth_loss(TINY), tx))
-    state = create_train_state(params, tx)
-    # metrics["loss"] is the loss at the step's input params: the second call's is the loss
-    # after the first update (one compile for both).
-    state, m1 = step(state, batch, jax.random.key(1))
-    assert int(state.step) == 1
-    state, m2 = step(state, batch, jax.random.key(2))
+    s1, m1 = step(create_train_state(params, tx), batch, jax.random.key(1))
+    s1 = jax.device_get(s1)
+    s2, m2 = step(jax.tree.map(jnp.asarray, s1), batch, jax.random.key(1))
+    return s1, jax.device_get(m1), jax.device_get(m2)
+
+
+def test_one_step_lowers_loss(one_step):
+    # metrics["loss"] is the loss at the step's input params, so the second step's is the loss
+    # after the first update.
+    s1, m1, m2 = one_step
     before, after = float(m1["loss"]), float(m2["loss"])
+    assert int(s1.step) == 1
     assert np.isfinite(before) and after < before, (before, after)
 
 
@@ -152,45 +159,44 @@ def test_keyboard_interrupt_saves(tmp_path):
 
 
 _TWO_DEVICES = r"""
-import jax, numpy as np
+import sys, jax, numpy as np
 assert jax.device_count() == 2, jax.devices()
-from jax.sharding import NamedSharding, PartitionSpec as P
 from jaxcomp.cli.train_depth import make_depth_loss, make_depth_optimizer
-from jaxcomp.training import create_train_state, make_train_step, data_mesh, shard_batch, replicate
-from tests.test_training import TINY, _depth_batch
 from jaxcomp.models.depth import init_depth_params
-params = init_depth_params(TINY, jax.random.key(0))
+from jaxcomp.training import create_train_state, data_mesh, make_train_step, replicate, shard_batch
+from tests.test_training import TINY, _depth_batch
 tx = make_depth_optimizer(10, lr=1e-4)
-step = make_train_step(make_depth_loss(TINY), tx)
-out = []
-for devs in (jax.devices(), jax.devices()[:1]):
-    mesh = data_mesh(devs)
-    state = replicate(create_train_state(params, tx), mesh)
-    batch = shard_batch(_depth_batch(), mesh)
-    assert len(batch["rgb"].sharding.device_set) == len(devs)
-    s, m = jax.jit(step)(state, batch, jax.random.key(1))
-    out.append((jax.device_get(s.params), float(m["loss"]), float(m["grad_norm"])))
-(p2, l2, g2), (p1, l1, g1) = out
-assert abs(l2 - l1) <= 1e-5 * abs(l1), (l1, l2)
-assert abs(g2 - g1) <= 1e-4 * abs(g1), (g1, g2)
-# Adam's first step is ~lr * sign(grad): near-zero gradients may flip sign under a different
-# reduction order, so params agree to a small fraction of one step (head lr 1e-3).
-err = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p2), jax.tree.leaves(p1)))
-assert err < 5e-5, err
-print("ok", l1, l2, err)
+mesh = data_mesh()
+state = replicate(create_train_state(init_depth_params(TINY, 0), tx), mesh)
+batch = shard_batch(_depth_batch(), mesh)
+assert len(batch["rgb"].sharding.device_set) == 2
+assert batch["rgb"].addressable_shards[0].data.shape[0] == 1  # one row per device
+s, m = jax.jit(make_train_step(make_depth_loss(TINY), tx))(state, batch, jax.random.key(1))
+leaves = jax.tree.leaves(jax.device_get(s.params))
+np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
+         **{f"p{i}": x for i, x in enumerate(leaves)})
 """
 
 
-def test_two_devices_match_one():
+def test_two_devices_match_one(one_step, tmp_path):
     # The flag must be set before jax is imported, hence the subprocess; the last two flags only
     # shorten XLA compile time.
     flags = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
              "--xla_llvm_disable_expensive_passes=true")  # fmt: skip
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
-    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, cwd=REPO,
+    out = tmp_path / "two.npz"
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
-    assert r.stdout.startswith("ok")
+    two = np.load(out)
+    s1, m1, _ = one_step
+    np.testing.assert_allclose(float(two["loss"]), float(m1["loss"]), rtol=1e-5)
+    np.testing.assert_allclose(float(two["grad_norm"]), float(m1["grad_norm"]), rtol=1e-4)
+    # Adam's first step is ~lr * sign(grad): near-zero gradients may flip sign under another
+    # reduction order, so parameters agree to a small fraction of one step (head lr 1e-3).
+    leaves = jax.tree.leaves(s1.params)
+    err = max(float(np.abs(two[f"p{i}"] - x).max()) for i, x in enumerate(leaves))
+    assert err < 5e-5, err
 
 
 def _write_sequence(path, n=3, seed=0):

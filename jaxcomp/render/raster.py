@@ -30,6 +30,8 @@ from jaxcomp.render import blend
 
 Array = jnp.ndarray
 
+MIN_LOG_WEIGHT = -60.0  # see rasterize_scatter: flush shifted weights below e^-60 to zero
+
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
@@ -46,8 +48,9 @@ class RenderConfig:
       window: scatter lowering: pixels per axis of every sphere's block. A projected reach of
         up to window/2 px is exact.
       big_tiers: scatter lowering: wider blocks for the spheres that outgrow ``window``, as
-        (multiple of window, capacity divisor d): up to ceil(N / d) spheres get blocks of
-        that multiple. Spheres that fit no tier are clipped and counted as overflow.
+        (block width, capacity divisor d), widths increasing: up to ceil(N / d) on-screen
+        spheres get blocks of that width. Tiers not wider than ``window`` are not used.
+        Spheres that fit no tier are clipped and counted as overflow.
       tile: tiled lowering: tile edge [px].
       capacity: tiled lowering: candidates kept per tile (nearest first).
       tiles_per_axis: tiled lowering: tiles per axis a sphere may be binned to.
@@ -64,7 +67,7 @@ class RenderConfig:
     tiny_rule: bool = True
     lowering: str = "auto"
     window: int = 2
-    big_tiers: tuple[tuple[int, int], ...] = ((2, 16), (4, 256))
+    big_tiers: tuple[tuple[int, int], ...] = ((3, 16), (8, 256))
     tile: int = 16
     capacity: int = 384
     tiles_per_axis: int = 2
@@ -131,7 +134,8 @@ def prepare(config: RenderConfig, centers_cam: Array, colors: Array, radii: Arra
     # Off the optical axis a sphere projects to an ellipse whose long (radial) semi-axis is
     # f r t / z^2 = radius_px / cos(theta), theta its angle off-axis; the window must hold it
     # (a 2% margin covers the second-order terms of small spheres).
-    t = jnp.linalg.norm(centers_cam, axis=-1)
+    x, y = centers_cam[:, 0], centers_cam[:, 1]
+    t = jnp.sqrt(x * x + y * y + z * z)
     reach = blend.reach_px(1.02 * radius_px * t / zs, tiny_rule)
     return Spheres(centers_cam, jnp.stack([u, v], -1), radii, radius_px, reach, colors,
                    valid & in_front & (radii > 0))
@@ -186,7 +190,7 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     Most spheres of a one-sphere-per-pixel cloud touch a couple of pixels, but those that the
     camera approaches grow. Blocks therefore come in tiers: every sphere gets a ``window``-wide
     block, and the largest ones are moved to a few static-capacity tiers of wider blocks
-    (``big_tiers``: window multiple, capacity as a fraction 1/d of the spheres). A sphere that
+    (``big_tiers``: block width, capacity as a fraction 1/d of the spheres). A sphere that
     fits no tier with room left is clipped to its block and counted in ``overflow``.
     """
     h, w, win = config.height, config.width, config.window
@@ -206,18 +210,18 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     placed = jnp.zeros((n,), bool)
     rendered_window = jnp.full((n,), win, jnp.float32)
     lower = win
-    for i, (mult, divisor) in enumerate(config.big_tiers):
-        tw = win * mult
+    tiers = [t for t in config.big_tiers if t[0] > win]
+    for i, (tw, divisor) in enumerate(tiers):
         cap = max(1, -(-n // divisor))
         # The last tier also takes the spheres too big for it: clipped, but drawn.
-        fits = need <= tw if i < len(config.big_tiers) - 1 else jnp.ones_like(valid)
+        fits = need <= tw if i < len(tiers) - 1 else jnp.ones_like(valid)
         members = valid & (need > lower) & fits
         rank = jnp.cumsum(members) - 1
         ok = members & (rank < cap)
-        slot = jnp.where(ok, rank, cap)
-        ids = jnp.zeros((cap + 1,), jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32))
-        filled = jnp.zeros((cap + 1,), bool).at[slot].set(ok)
-        ids, filled = ids[:cap], filled[:cap]
+        # Members fill slots 0.. in order; the rest write to a dump slot that is cut off.
+        ids = jnp.zeros((cap + 1,), jnp.int32).at[jnp.where(ok, rank, cap)].set(
+            jnp.arange(n, dtype=jnp.int32), mode="promise_in_bounds")[:cap]
+        filled = jnp.arange(cap) < jnp.sum(ok)
         sub = Spheres(*(a[ids] for a in s))
         blocks.append(_pair_block(config, gamma, sub, intr, u0[ids], v0[ids], filled & sub.valid,
                                   tw) + (sub.color,))
@@ -239,7 +243,12 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     acc = jnp.zeros((h * w, 4), s.center.dtype)
     sum_wz = jnp.zeros((h * w,), s.center.dtype) if config.with_depth else None
     for kappa, sl, zdepth, pix, color in blocks:
-        e = kappa * jnp.exp(sl - m[pix])  # 0 for uncovered pairs (s = -inf)
+        # Shifted weights below e^MIN_LOG_WEIGHT are flushed to 0: they are far below float32
+        # resolution against the pixel's largest weight (>= KAPPA_FLOOR), and left alone they
+        # become denormals, which x86 CPUs process ~100x slower (measured: 2x slower renders
+        # at gamma = 1e-5, where most shifted logits are far below -87).
+        d = sl - m[pix]
+        e = jnp.where(d > MIN_LOG_WEIGHT, kappa * jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
         rgb1 = jnp.concatenate([jnp.ones_like(color[:, :1]), color], -1)  # (M, 4)
         upd = (e[..., None] * rgb1[:, None, :]).reshape(-1, 4)
         wz = e * zdepth if config.with_depth else None
@@ -311,7 +320,8 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.
             intr, gamma, config.near, config.far, config.tiny_rule)
         m_sph = jnp.max(sl, axis=-1)
         m = jax.lax.stop_gradient(jnp.maximum(m_sph, bg_logit))
-        e = kappa * jnp.exp(sl - m[:, None])
+        d = sl - m[:, None]
+        e = jnp.where(d > MIN_LOG_WEIGHT, kappa * jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
         sum_w = e.sum(-1)
         sum_wc = e @ s.color[j]
         sum_wz = (e * zdepth).sum(-1) if config.with_depth else None
