@@ -40,6 +40,9 @@ class DepthFill:
         ``horizon``, unknown with a ray above the world's horizontal plane): "far" puts them on
         the far plane at ``far_depth``, "drop" leaves them out of the cloud.
       horizon: also count unknown pixels whose ray points upwards in the world (z up) as sky.
+        Off by default: on the synthetic crop rows it cost 0.13 dB on average
+        (eval/depth_fill.py), since canopy gaps it sends to the far plane are better filled
+        from the leaves around them at these delays.
       interior: the other unknown pixels: "neighbors" (push-pull average of valid depth
         around them), "near" (the sensor's minimum range ``min_depth``), "far", or "drop".
       far_depth: depth of the far plane [m]. It must lie inside the renderer's depth range.
@@ -47,7 +50,7 @@ class DepthFill:
     """
 
     sky: str = "far"
-    horizon: bool = True
+    horizon: bool = False
     interior: str = "neighbors"
     far_depth: float = 50.0
     min_depth: float = 0.2

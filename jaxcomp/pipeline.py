@@ -74,7 +74,7 @@ class PipelineConfig:
       hole_fill: "push_pull" (pyramid fill of the render's holes) or "none".
       substeps: integration steps per display interval of the kinematic rollout.
       integrator: "arc" (exact per step) or "euler".
-      near, far: renderer depth normalisation [m] (far must exceed depth_fill.far_depth).
+      near, far: renderer depth normalisation [m] (far >= 1.8 depth_fill.far_depth).
       bg_color: colour of holes when ``hole_fill="none"``.
       lowering: rasterizer lowering ("auto", "scatter" or "tiled").
       window, tile, capacity: rasterizer capacities (see RenderConfig).
@@ -99,6 +99,17 @@ class PipelineConfig:
     tile: int = 16
     capacity: int = 384
     depth_model: Any = None
+
+    def __post_init__(self):
+        # The far plane's corner rays are up to ~1.7x longer than its depth; past `far` the
+        # normalised depth of (B3) leaves [0, 1] and the blend misorders the sky.
+        if self.far < 1.8 * self.depth_fill.far_depth:
+            raise ValueError(f"PipelineConfig.far ({self.far}) must be at least 1.8x "
+                             f"depth_fill.far_depth ({self.depth_fill.far_depth})")
+        if self.hole_fill not in ("push_pull", "none"):
+            raise ValueError(f"unknown hole_fill {self.hole_fill!r}")
+        if self.radius not in ("pixel", "paper"):
+            raise ValueError(f"unknown radius rule {self.radius!r}")
 
     def render_config(self, with_depth: bool = False) -> render.RenderConfig:
         """The rasterizer settings this pipeline uses."""

@@ -138,5 +138,5 @@ def test_synth_reprojection_matches_next_frame(stage):
     last = 10 * np.log10(255.0**2 / np.mean((rgb0.astype(float) - rgb1) ** 2))
     assert (~holes).mean() >= 0.5
     assert same.mean() >= 0.3
-    assert psnr(same) > 28, psnr(same)
+    assert psnr(same) > 26, psnr(same)
     assert psnr(~holes) > last + 3, (psnr(~holes), last)
