@@ -97,7 +97,7 @@ class PipelineConfig:
     lowering: str = "auto"
     window: int = 0  # 0: derived from the radius rule (see render_config)
     tile: int = 16
-    capacity: int = 384
+    capacity: int = 768
     depth_model: Any = None
 
     def __post_init__(self):

@@ -69,7 +69,7 @@ class RenderConfig:
     window: int = 2
     big_tiers: tuple[tuple[int, int], ...] = ((3, 16), (8, 256))
     tile: int = 16
-    capacity: int = 384
+    capacity: int = 768
     tiles_per_axis: int = 2
     tile_batch: int = 128
     with_depth: bool = True
@@ -169,35 +169,20 @@ def _pair_block(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.Intr
                 v0: Array, valid: Array, win: int):
     """Pair terms of spheres against their win x win pixel blocks, as (M, win^2) arrays."""
     h, w = config.height, config.width
-    # One (M,) evaluation per block offset, stacked into (M, win^2) rows: per-sphere inputs are
-    # then used as they are, not broadcast, so their gradients add up elementwise instead of
-    # through reductions over the block axis (which XLA's CPU backend hands to a slow library
-    # path: measured 1.4x on the backward pass).
-    # Wide blocks (few spheres) keep the broadcast form, so that the graph stays small.
+    # Pairs as (M, win^2), one row per sphere: equal shapes let XLA compute every output of
+    # the pair terms in one multi-output loop instead of once per output. (Evaluating each
+    # block offset separately and stacking was measured 1.4x slower forward, no faster back.)
     u0 = jax.lax.stop_gradient(u0)
     v0 = jax.lax.stop_gradient(v0)
-    if win * win > 16:
-        oy, ox = jnp.divmod(jnp.arange(win * win), win)
-        pu = u0[:, None] + ox.astype(u0.dtype)[None, :]
-        pv = v0[:, None] + oy.astype(u0.dtype)[None, :]
-        inside = (pu >= 0) & (pu <= w - 1) & (pv >= 0) & (pv <= h - 1)
-        kappa, sl, zdepth = blend.pair_terms(
-            pu, pv, s.center[:, None, :], s.uv[:, None, :], s.radius[:, None],
-            s.radius_px[:, None], valid[:, None] & inside, intr, gamma, config.near,
-            config.far, config.tiny_rule)
-        pix = (jnp.clip(pv, 0, h - 1) * w + jnp.clip(pu, 0, w - 1)).astype(jnp.int32)
-        return _materialize(gamma, (kappa, sl, zdepth if config.with_depth else None, pix))
-    cols = []
-    for oy in range(win):
-        for ox in range(win):
-            pu, pv = u0 + ox, v0 + oy
-            inside = (pu >= 0) & (pu <= w - 1) & (pv >= 0) & (pv <= h - 1)
-            cols.append(blend.pair_terms(pu, pv, s.center, s.uv, s.radius, s.radius_px,
-                                         valid & inside, intr, gamma, config.near, config.far,
-                                         config.tiny_rule)
-                        + ((jnp.clip(pv, 0, h - 1) * w + jnp.clip(pu, 0, w - 1)).astype(
-                            jnp.int32),))
-    kappa, sl, zdepth, pix = (jnp.stack([c[i] for c in cols], 1) for i in range(4))
+    oy, ox = jnp.divmod(jnp.arange(win * win), win)
+    pu = u0[:, None] + ox.astype(u0.dtype)[None, :]
+    pv = v0[:, None] + oy.astype(u0.dtype)[None, :]
+    inside = (pu >= 0) & (pu <= w - 1) & (pv >= 0) & (pv <= h - 1)
+    kappa, sl, zdepth = blend.pair_terms(
+        pu, pv, s.center[:, None, :], s.uv[:, None, :], s.radius[:, None],
+        s.radius_px[:, None], valid[:, None] & inside, intr, gamma, config.near,
+        config.far, config.tiny_rule)
+    pix = (jnp.clip(pv, 0, h - 1) * w + jnp.clip(pu, 0, w - 1)).astype(jnp.int32)
     # Without depth output the hit depths are not needed: leaving them out saves a write.
     return _materialize(gamma, (kappa, sl, zdepth if config.with_depth else None, pix))
 
