@@ -213,7 +213,9 @@ def test_relative_head(torch, tmp_path):
 
 def test_official_relative_file_is_not_metric(torch, tiny, tmp_path):
     """The relative official .pth converts to a metric-head init that inference refuses."""
-    from jaxcomp.cli.depth import load_depth_for_inference
+    import cv2
+
+    from jaxcomp.cli import main
 
     pth = tmp_path / "depth_anything_v2_vits.pth"
     _save_pth(torch, _official_state(torch, tiny), pth)
@@ -222,9 +224,11 @@ def test_official_relative_file_is_not_metric(torch, tiny, tmp_path):
     assert cfg["source"]["trained_head"] == "relative"
     assert cfg["model"]["interpolate_offset"] == 0.1  # DINOv2's own resize for .pth sources
     with pytest.raises(CheckpointError, match="relative-depth weights"):
-        load_depth_for_inference(tmp_path / "ck")
-    with pytest.raises(CheckpointError, match="relative-depth weights"):
-        load_depth_model(tmp_path / "ck")  # also what `eval offline --depth` uses
+        load_depth_model(tmp_path / "ck")  # what `depth`, `eval depth` and `eval offline` use
+    img = tmp_path / "im.png"
+    cv2.imwrite(str(img), np.zeros((28, 42, 3), np.uint8))
+    assert main(["depth", "--ckpt", str(tmp_path / "ck"), str(img),
+                 "--out", str(tmp_path / "out")]) == 1
 
 
 def test_converter_rejects_bad_files(torch, tiny, tmp_path):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcomp.errors import CheckpointError, JaxcompError
+from jaxcomp.errors import JaxcompError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 
@@ -30,42 +30,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", required=True, help="converted checkpoint or training workdir")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def load_depth_for_inference(path: str | os.PathLike):
-    """Loads a depth checkpoint, refusing relative weights dressed as metric.
-
-    A checkpoint converted from the relative ``depth_anything_v2_vits.pth`` without
-    ``--relative`` has a metric head on weights never trained for it: it is an initialisation
-    for ``jaxcomp train depth --init``, not a metric model. Training workdirs are accepted.
-
-    Returns:
-        (params, DepthConfig, config_dict).
-
-    Raises:
-        CheckpointError: not a depth checkpoint, or relative weights with a metric head.
-    """
-    from jaxcomp.checkpoint import load_checkpoint
-    from jaxcomp.models.depth import DepthConfig
-
-    params, cfg = load_checkpoint(path)
-    if cfg.get("kind") != "depth":
-        raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not a depth model")
-    try:
-        config = DepthConfig.from_dict(cfg["model"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}/config.json: invalid depth model config ({e})") from e
-    source = cfg.get("source") or {}
-    if (
-        config.head == "metric"
-        and source.get("trained_head") == "relative"
-        and "step" not in cfg
-    ):
-        raise CheckpointError(
-            f"{path}: relative-depth weights with an untrained metric head; finetune them with "
-            "`jaxcomp train depth --init` or convert with --relative"
-        )
-    return params, config, cfg
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -159,9 +123,10 @@ def run(args: argparse.Namespace) -> int:
     import jax
     from tqdm import tqdm
 
+    from jaxcomp.checkpoint import load_depth_model
     from jaxcomp.models.depth import predict_depth
 
-    params, config, _ = load_depth_for_inference(args.ckpt)
+    params, config = load_depth_model(args.ckpt)
     out = Path(args.out)
     jobs = _jobs(args.inputs, out)
     predict = jax.jit(predict_depth, static_argnums=1)

@@ -173,11 +173,11 @@ def evaluate_depth(paths, params, config, delay: int = 5, stride: int = 1, progr
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from jaxcomp.cli.depth import load_depth_for_inference
+    from jaxcomp.checkpoint import load_depth_model
     from jaxcomp.errors import CheckpointError
     from jaxcomp.evaluation import write_json
 
-    params, config, _ = load_depth_for_inference(args.ckpt)
+    params, config = load_depth_model(args.ckpt)
     if config.head != "metric":
         raise CheckpointError(f"{args.ckpt}: a relative-depth model; Table I needs metric depth")
     rows = aggregate(evaluate_depth(args.data, params, config, args.delay, args.stride,
