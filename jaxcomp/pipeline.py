@@ -338,7 +338,7 @@ def reproject(rgb, depth, K, T_src, T_dst, gamma=None, radius=None, return_info:
     h, w = rgb_j.shape[:2]
     kwargs: dict = {}
     if radius is None:
-        pass
+        kwargs = {}
     elif isinstance(radius, int | float):
         kwargs = {"radius": "pixel", "footprint": float(radius)}
     elif radius == "paper":
