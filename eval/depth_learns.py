@@ -27,7 +27,7 @@ The table shows the "all" row and per-stage AbsRel / delta1; the JSON
 (``--out``, written atomically) holds the three summary rows, every eval row, the median depth,
 the final training loss, timings, the settings and the git state.
 
-    python eval/depth_learns.py                     # ~13 min on 2 CPU cores
+    python eval/depth_learns.py                     # ~9 min on 2 CPU cores
     python eval/depth_learns.py --steps 100 --workdir /tmp/dl    # a quick look, data kept
 
 The workdir (default: a temporary directory, removed afterwards unless ``--keep``; a given
@@ -266,6 +266,7 @@ def run(args: argparse.Namespace) -> dict:
     from jaxcomp.models.depth import init_depth_params
 
     t_start = time.perf_counter()
+    git = git_state()  # at the start: the code that runs (imports are lazy)
     progress = not args.no_progress
     stages = tuple(s for s in args.stages.split(",") if s)
     size = parse_size(args.size)
@@ -362,10 +363,13 @@ def run(args: argparse.Namespace) -> dict:
         "timings_s": timings,
         "device": f"{jax.devices()[0].device_kind} x{jax.device_count()}",
         "host": platform.node(),
-        "git": git_state(),
+        "git": git,
         "table": table,
         "details": results,
     }
+    git_end = git_state()
+    if git_end != git:  # the checkout changed while this ran
+        out["git_end"] = git_end
     if args.out:
         write_json(args.out, out)
         log(f"wrote {args.out}")
