@@ -303,16 +303,23 @@ def _read_csv(path: Path, header: tuple[str, ...], errors: list[str]) -> list[li
     return rows[1:]
 
 
-def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
+def _frame_rows(seq: Path, errors: list[str]) -> tuple[Path, list[list[str]] | None]:
+    """frames.csv's path and its non-blank data rows (None after reporting a problem)."""
     path = seq / "frames.csv"
     if not path.is_file():
         errors.append(f"{path}: missing file")
-        return None
+        return path, None
     rows = _read_csv(path, FRAMES_HEADER, errors)
+    if rows is None:
+        return path, None
+    return path, [r for r in rows if r]  # tolerate blank lines (e.g. a trailing one)
+
+
+def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
+    path, rows = _frame_rows(seq, errors)
     if rows is None:
         return None
     n0 = len(errors)
-    rows = [r for r in rows if r]  # tolerate blank lines (e.g. a trailing one)
     if not rows:
         errors.append(f"{path}: no frames")
         return None
@@ -349,23 +356,23 @@ def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
         depth.append(r[3].strip())
     ts, tq, cmd = nums[:, 0], nums[:, 1:8], nums[:, 8:10]
     for i in range(n):
-        if unparsed[i, 0]:
-            pass
-        elif not np.isfinite(ts[i]):
-            errors.append(f"{path}: frame {i}: timestamp is not finite ({float(ts[i])!r})")
-        elif i > 0 and not unparsed[i - 1, 0] and np.isfinite(ts[i - 1]) and ts[i] <= ts[i - 1]:
-            errors.append(
-                f"{path}: frame {i}: non-monotonic timestamp {float(ts[i])!r} "
-                f"(not after frame {i - 1}'s {float(ts[i - 1])!r})"
-            )
-        if np.any(unparsed[i, 1:8]):
-            pass
-        elif not np.all(np.isfinite(tq[i])):
-            errors.append(f"{path}: frame {i}: NaN/inf in pose {tq[i].tolist()}")
-        else:
-            qn = float(np.linalg.norm(tq[i, 3:]))
-            if abs(qn - 1.0) > _QUAT_TOL:
-                errors.append(f"{path}: frame {i}: non-unit quaternion (|q| = {qn:.6g})")
+        # Values that failed to parse were reported already; check only the others.
+        if not unparsed[i, 0]:
+            if not np.isfinite(ts[i]):
+                errors.append(f"{path}: frame {i}: timestamp is not finite ({float(ts[i])!r})")
+            elif (i > 0 and not unparsed[i - 1, 0] and np.isfinite(ts[i - 1])
+                  and ts[i] <= ts[i - 1]):
+                errors.append(
+                    f"{path}: frame {i}: non-monotonic timestamp {float(ts[i])!r} "
+                    f"(not after frame {i - 1}'s {float(ts[i - 1])!r})"
+                )
+        if not np.any(unparsed[i, 1:8]):
+            if not np.all(np.isfinite(tq[i])):
+                errors.append(f"{path}: frame {i}: NaN/inf in pose {tq[i].tolist()}")
+            else:
+                qn = float(np.linalg.norm(tq[i, 3:]))
+                if abs(qn - 1.0) > _QUAT_TOL:
+                    errors.append(f"{path}: frame {i}: non-unit quaternion (|q| = {qn:.6g})")
         if not np.any(unparsed[i, 8:]) and not np.all(np.isfinite(cmd[i])):
             errors.append(f"{path}: frame {i}: NaN/inf in command (v, omega) {cmd[i].tolist()}")
         for kind, p in (("rgb", rgb[i]), ("depth", depth[i])):
@@ -664,14 +671,9 @@ def load_sequence(path: str | os.PathLike, validate: bool = True) -> Sequence:
 
 def _parse_frames_unchecked(seq: Path, errors: list[str]) -> _Table | None:
     """Reads frames.csv with only the checks needed to build arrays (validate=False)."""
-    path = seq / "frames.csv"
-    if not path.is_file():
-        errors.append(f"{path}: missing file")
-        return None
-    rows = _read_csv(path, FRAMES_HEADER, errors)
+    path, rows = _frame_rows(seq, errors)
     if rows is None:
         return None
-    rows = [r for r in rows if r]
     try:
         nums = np.array([[r[1], *r[4:]] for r in rows], dtype=np.float64).reshape(-1, 10)
         index = np.array([int(r[0]) for r in rows], dtype=np.int64)
