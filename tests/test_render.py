@@ -13,7 +13,7 @@ from jax.test_util import check_grads
 from render_reference import reference_render, zbuffer_render
 
 from jaxcomp import camera
-from jaxcomp.render import RenderConfig, rasterize, sphere_radii
+from jaxcomp.render import RenderConfig, blend, rasterize, sphere_radii
 
 H, W = 12, 16
 K_SMALL = np.array([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]], np.float32)
@@ -228,3 +228,67 @@ def test_config_is_hashable_and_static():
     assert hash(cfg) == hash(dataclasses.replace(cfg))
     with pytest.raises(ValueError, match="lowering"):
         rasterize(dataclasses.replace(cfg, lowering="magic"), 0.1, *random_scene(), K_SMALL)
+
+
+def test_hand_written_pair_vjp_matches_autodiff():
+    """blend.pair_terms_vjp is jax.vjp(pair_terms): centres, radii, intrinsics and gamma."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        n = 3000
+        K = jnp.asarray(K_SMALL, jnp.float64)
+        intr = blend.Intr.from_K(K)
+        z = rng.uniform(1, 3, n)
+        u, v = rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)
+        x, y = (u - K_SMALL[0, 2]) / K_SMALL[0, 0] * z, (v - K_SMALL[1, 2]) / K_SMALL[1, 1] * z
+        center = tuple(jnp.asarray(a) for a in (x, y, z))
+        uv = (jnp.asarray(u), jnp.asarray(v))
+        rpx = jnp.asarray(rng.uniform(0.3, 2.5, n))
+        radius = rpx * center[2] / K_SMALL[0, 0]
+        pu = jnp.asarray(np.round(u) + rng.integers(-1, 2, n))
+        pv = jnp.asarray(np.round(v) + rng.integers(-1, 2, n))
+        valid = jnp.asarray(rng.uniform(size=n) > 0.05)
+        gamma = jnp.float64(0.05)
+        g_k, g_s, g_z = (jnp.asarray(rng.normal(size=n)) for _ in range(3))
+        for tiny in (True, False):
+            def f(center, radius, intr, gamma, tiny=tiny):
+                return blend.pair_terms(pu, pv, center, uv, radius, rpx, valid, intr, gamma,
+                                        0.05, 100.0, tiny)
+
+            out, vjp = jax.vjp(f, center, radius, intr, gamma)
+            covered = out[1] > -jnp.inf
+            assert 0.3 < float(covered.mean()) < 0.9
+            cot = (jnp.where(covered, g_k, 0.0), jnp.where(covered, g_s, 0.0), g_z)
+            ref = vjp(cot)
+            mine = blend.pair_terms_vjp(pu, pv, center, uv, radius, rpx, valid, intr, gamma,
+                                        0.05, 100.0, tiny, *cot)
+            for a, b in zip(mine.center, ref[0], strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(mine.radius, ref[1], rtol=1e-9, atol=1e-9)
+            for a, b in zip(mine.intr, ref[2], strict=True):
+                np.testing.assert_allclose(jnp.sum(a), b, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(jnp.sum(mine.gamma), ref[3], rtol=1e-9)
+
+
+def test_scatter_vjp_matches_tiled_autodiff():
+    """The scatter lowering's hand-written backward against autodiff of the tiled lowering,
+    for every differentiable input: gamma, centres, colours, radii and the intrinsics."""
+    with jax.enable_x64(True):
+        centers, colors, radii, valid = _grad_scene()
+        wimg = jnp.asarray(np.random.default_rng(1).normal(size=(H, W, 3)))
+        K = jnp.asarray(K_SMALL, jnp.float64)
+
+        def grads(lowering):
+            cfg = small_config(lowering)
+
+            def loss(gamma, centers, colors, radii, K):
+                out = rasterize(cfg, gamma, centers, colors, radii, valid, K)
+                return jnp.sum(out.image * wimg) + jnp.sum(out.depth * wimg[..., 1])
+
+            return jax.grad(loss, argnums=(0, 1, 2, 3, 4))(jnp.float64(0.05), centers, colors,
+                                                           radii, K)
+
+        for name, a, b in zip(("gamma", "centers", "colors", "radii", "K"), grads("scatter"),
+                              grads("tiled"), strict=True):
+            assert float(jnp.max(jnp.abs(b))) > 0, name
+            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * float(jnp.max(jnp.abs(b))),
+                                       err_msg=name)

@@ -58,7 +58,37 @@ def reach_px(extent_px: Array, tiny_rule: bool) -> Array:
     return jnp.maximum(extent_px, TINY_REACH_PX)
 
 
-def pair_terms(pu: Array, pv: Array, center: Array, center_uv: Array, radius: Array,
+def _geometry(pu: Array, pv: Array, center: tuple[Array, Array, Array], intr: Intr):
+    """The ray of each pixel against each centre, shared by (B1)-(B3) and their derivatives.
+
+    Returns:
+      rx, ry (the ray before normalisation), inv_n = 1 / |(rx, ry, 1)|, the unit ray d as
+      (dx, dy, dz), |c|^2, t = |c|, d.c, E = c - d t as components, and |E|^2.
+    """
+    rx = (pu - intr.cx) / intr.fx
+    ry = (pv - intr.cy) / intr.fy
+    inv_n = jax.lax.rsqrt(rx * rx + ry * ry + 1.0)
+    dx, dy, dz = rx * inv_n, ry * inv_n, inv_n
+    cx, cy, cz = center
+    c2 = cx * cx + cy * cy + cz * cz
+    t = jnp.sqrt(c2)
+    dc = dx * cx + dy * cy + dz * cz
+    # (B1): distance from the centre to the ray point at the centre's range t. Differences
+    # of vectors, not 2 t (t - d.c), which cancels catastrophically in float32.
+    ex, ey, ez = cx - dx * t, cy - dy * t, cz - dz * t
+    dist2 = ex * ex + ey * ey + ez * ez
+    return rx, ry, inv_n, (dx, dy, dz), c2, t, dc, (ex, ey, ez), dist2
+
+
+def _tiny(pu: Array, pv: Array, center_uv: tuple[Array, Array], radius_px: Array) -> Array:
+    """(B2): the pair counts as covered by a sub-pixel sphere's 0.75 px disc."""
+    du = pu - center_uv[0]
+    dv = pv - center_uv[1]
+    return (radius_px < TINY_RADIUS_PX) & (du * du + dv * dv < TINY_REACH_PX**2)
+
+
+def pair_terms(pu: Array, pv: Array, center: tuple[Array, Array, Array],
+               center_uv: tuple[Array, Array], radius: Array,
                radius_px: Array, valid: Array, intr: Intr, gamma: Array, near: float,
                far: float, tiny_rule: bool) -> tuple[Array, Array, Array]:
     """Closeness, depth logit and hit depth of every (pixel, sphere) pair, Eqs. (B1)-(B4).
@@ -72,8 +102,10 @@ def pair_terms(pu: Array, pv: Array, center: Array, center_uv: Array, radius: Ar
 
     Args:
       pu, pv: pixel-centre coordinates (integers as floats).
-      center: (..., 3) sphere centre in the target camera frame (OpenCV axes).
-      center_uv: (..., 2) its projection.
+      center: (x, y, z) components of the sphere centre in the target camera frame (OpenCV
+        axes), each (...,): components rather than a (..., 3) array, so that no caller has to
+        interleave them (a measured cost on the CPU).
+      center_uv: (u, v) components of its projection.
       radius: (...,) sphere radius [m]; radius_px: (...,) its projected radius [px].
       valid: (...,) bool, False for padding and points behind the camera.
       intr: target intrinsics.
@@ -86,26 +118,13 @@ def pair_terms(pu: Array, pv: Array, center: Array, center_uv: Array, radius: Ar
       s = (1 - delta) / gamma on covered pairs and -inf elsewhere; zdepth = the hit point's z
       coordinate [m] (camera z-depth).
     """
-    rx = (pu - intr.cx) / intr.fx
-    ry = (pv - intr.cy) / intr.fy
-    inv_n = jax.lax.rsqrt(rx * rx + ry * ry + 1.0)
-    dx, dy, dz = rx * inv_n, ry * inv_n, inv_n
-    cx, cy, cz = center[..., 0], center[..., 1], center[..., 2]
-    c2 = cx * cx + cy * cy + cz * cz
-    t = jnp.sqrt(c2)
-    dc = dx * cx + dy * cy + dz * cz
-    # (B1): distance from the centre to the ray point at the centre's range t. Differences
-    # of vectors, not 2 t (t - d.c), which cancels catastrophically in float32.
-    ex, ey, ez = cx - dx * t, cy - dy * t, cz - dz * t
-    dist2 = ex * ex + ey * ey + ez * ez
+    rx, ry, inv_n, (dx, dy, dz), c2, t, dc, _, dist2 = _geometry(pu, pv, center, intr)
     r2 = radius * radius
     inside = dist2 < r2
     kappa = 1.0 - jnp.sqrt(jnp.where(inside, dist2, 0.0) / jnp.where(inside, r2, 1.0))
     kappa = jnp.where(inside, kappa, 0.0)
     if tiny_rule:
-        du = pu - center_uv[..., 0]
-        dv = pv - center_uv[..., 1]
-        tiny = (radius_px < TINY_RADIUS_PX) & (du * du + dv * dv < TINY_REACH_PX**2)
+        tiny = _tiny(pu, pv, center_uv, radius_px)
         kappa = jnp.where(tiny, 1.0, kappa)
     covered = valid & (kappa > 0)
     kappa = jnp.where(covered, jnp.maximum(kappa, KAPPA_FLOOR), 0.0)
@@ -117,6 +136,93 @@ def pair_terms(pu: Array, pv: Array, center: Array, center_uv: Array, radius: Ar
     s = (1.0 - (hit - near) / (far - near)) / gamma
     s = jnp.where(covered, s, -jnp.inf)
     return kappa, s, hit * dz
+
+
+class PairCotangents(NamedTuple):
+    """Per-pair cotangents of :func:`pair_terms`' inputs (all broadcast to the pair shape)."""
+
+    center: tuple[Array, Array, Array]  # x, y, z components
+    radius: Array
+    gamma: Array  # per pair; the scalar's cotangent is their sum
+    intr: Intr  # per pair; likewise
+
+
+def pair_terms_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
+                   center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
+                   valid: Array, intr: Intr, gamma: Array, near: float, far: float,
+                   tiny_rule: bool, g_kappa: Array, g_s: Array, g_zdepth: Array
+                   ) -> PairCotangents:
+    """Hand-written reverse mode of :func:`pair_terms` (same arguments, then cotangents).
+
+    It recomputes the geometry and applies the closed-form derivatives of (B1)-(B4), with
+    E = c - d t (t = |c|), dist = |E|, dc = d.c and the chord h = sqrt(r^2 - |c|^2 + dc^2):
+
+    * kappa = 1 - dist / r:  dkappa/dc = -(E - (E.d) c/t) / (r dist),  dkappa/dr = dist / r^2,
+      dkappa/dd = t E / (r dist); zero where the tiny rule or the floor sets kappa;
+    * hit = dc - h:  dhit/dc = d + (c - dc d) / h,  dhit/dr = -r / h,  dhit/dd = c (1 - dc / h)
+      (h = 0 outside the silhouette: only the d.c terms remain);
+    * s = (1 - (hit - near) / (far - near)) / gamma:  ds/dhit = -1 / ((far - near) gamma),
+      ds/dgamma = -s / gamma;  zdepth = hit d_z;
+    * d = (rx, ry, 1) / n with rx = (u - cx) / fx, ry = (v - cy) / fy, n = |(rx, ry, 1)|.
+
+    Cotangents are only read where the pair is covered; callers pass g_kappa = g_s = 0 on
+    uncovered pairs (their weight is 0), and g_zdepth anywhere. It is the same function as
+    ``jax.vjp(pair_terms)`` (tested), without the intermediate buffers and the broadcast
+    reductions that autodiff emits, which dominated the rasterizer's backward pass on the CPU.
+
+    Args:
+      pu, pv, center, center_uv, radius, radius_px, valid, intr, gamma, near, far,
+        tiny_rule: as :func:`pair_terms`.
+      g_kappa, g_s, g_zdepth: cotangents of the three outputs.
+
+    Returns:
+      PairCotangents, per pair (reduce them over the pairs of each sphere and of the scalars).
+    """
+    rx, ry, inv_n, (dx, dy, dz), c2, t, dc, (ex, ey, ez), dist2 = _geometry(pu, pv, center,
+                                                                           intr)
+    cx, cy, cz = center
+    r2 = radius * radius
+    inside = dist2 < r2
+    dist = jnp.sqrt(dist2)
+    kappa = jnp.where(inside, 1.0 - dist / radius, 0.0)
+    live = inside
+    if tiny_rule:
+        tiny = _tiny(pu, pv, center_uv, radius_px)
+        kappa = jnp.where(tiny, 1.0, kappa)
+        live = live & ~tiny
+    covered = valid & (kappa > 0)
+    # kappa follows the geometry only where neither the tiny rule nor the floor sets it.
+    live = covered & live & (kappa > KAPPA_FLOOR) & (dist > 0)
+    chord2 = r2 - (c2 - dc * dc)
+    pos = chord2 > 0
+    chord = jnp.where(pos, jnp.sqrt(jnp.where(pos, chord2, 1.0)), 0.0)
+    hit = dc - chord
+    inv_span = 1.0 / ((far - near) * gamma)
+    s = (1.0 - (hit - near) / (far - near)) / gamma
+    g_s = jnp.where(covered, g_s, 0.0)
+    g_hit = -g_s * inv_span + g_zdepth * dz
+    # dkappa terms, with a = g_kappa / (r dist) on live pairs.
+    a = jnp.where(live, g_kappa / (radius * jnp.where(live, dist, 1.0)), 0.0)
+    ed = ex * dx + ey * dy + ez * dz
+    inv_t = 1.0 / jnp.where(t > 0, t, 1.0)
+    # dhit terms, with b = g_hit / h where the ray meets the sphere.
+    b = jnp.where(pos, g_hit / jnp.where(pos, chord, 1.0), 0.0)
+    gcx = -a * (ex - ed * cx * inv_t) + g_hit * dx + b * (cx - dc * dx)
+    gcy = -a * (ey - ed * cy * inv_t) + g_hit * dy + b * (cy - dc * dy)
+    gcz = -a * (ez - ed * cz * inv_t) + g_hit * dz + b * (cz - dc * dz)
+    g_r = a * dist2 / radius - b * radius
+    g_gamma = jnp.where(covered, -g_s * s / gamma, 0.0)
+    # Through the ray direction d, then n, rx, ry, to the intrinsics.
+    f_hit = g_hit - b * dc  # dhit/dd = c (1 - dc / h)
+    gdx = a * t * ex + f_hit * cx
+    gdy = a * t * ey + f_hit * cy
+    gdz = a * t * ez + f_hit * cz + g_zdepth * hit
+    gdd = gdx * dx + gdy * dy + gdz * dz
+    g_rx = (gdx - gdd * dx) * inv_n
+    g_ry = (gdy - gdd * dy) * inv_n
+    g_intr = Intr(fx=-g_rx * rx / intr.fx, fy=-g_ry * ry / intr.fy, cx=-g_rx / intr.fx,
+                  cy=-g_ry / intr.fy)
+    return PairCotangents((gcx, gcy, gcz), g_r, g_gamma, g_intr)
 
 
 def background_logit(gamma: Array, eps: float) -> Array:
@@ -140,7 +246,10 @@ def normalise(sum_w: Array, sum_wc: Array, sum_wz: Array | None, bg_w: Array,
       (rgb, depth): (..., 3) the blended colour and (...,) the expected z-depth of the spheres
       (0 where no sphere covers the pixel), or None.
     """
-    rgb = (sum_wc + bg_w[..., None] * bg_color) / (sum_w + bg_w)[..., None]
+    # Channel by channel: a broadcast over the colour axis would transpose, in reverse mode,
+    # into a reduction over a 3-wide axis, which XLA's CPU backend runs ~10x slower than adds.
+    inv = 1.0 / (sum_w + bg_w)
+    rgb = jnp.stack([(sum_wc[..., k] + bg_w * bg_color[k]) * inv for k in range(3)], -1)
     depth = None
     if sum_wz is not None:
         # sum_w can underflow to 0 on a covered pixel when the background dominates (gamma

@@ -4,9 +4,10 @@ Two lowerings of the one blend of :mod:`jaxcomp.render.blend`, both at fixed sha
 jax.lax primitives, so each jit-compiles into one XLA graph:
 
 * ``scatter`` (the CPU default): each sphere writes a static ``window`` x ``window`` block of
-  pixels around its projection. A scatter-max finds each pixel's largest logit, a gather and a
-  scatter-add accumulate the shifted weights. XLA on the CPU runs scatters at near memory speed,
-  so this is within a small factor of a plain numpy z-buffer splat.
+  pixels around its projection. A scatter-max finds each pixel's largest logit, a gather and
+  scatter-adds accumulate the shifted weights in pixel planes, one index per block row. XLA on
+  the CPU runs such scatters at near memory speed, so this is within a small factor of a plain
+  numpy z-buffer splat. Its reverse mode is written by hand (``_accumulate``).
 * ``tiled`` (the GPU default): screen tiles of ``tile`` x ``tile`` px. Each sphere is binned to
   the tiles its footprint touches, the (tile, depth) keys are sorted, each tile keeps its
   ``capacity`` nearest candidates, and every pixel evaluates its tile's candidates densely. This
@@ -20,6 +21,7 @@ returned ``overflow``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -99,8 +101,8 @@ class RenderOutput(NamedTuple):
 class Spheres(NamedTuple):
     """Spheres in the target camera frame, ready for rasterization (all leading axis N)."""
 
-    center: Array  # (N, 3) camera-frame centre
-    uv: Array  # (N, 2) projected centre [px]
+    center: tuple[Array, Array, Array]  # (N,) x, y, z of the camera-frame centre
+    uv: tuple[Array, Array]  # (N,) u, v of the projected centre [px]
     radius: Array  # (N,) world radius [m]
     radius_px: Array  # (N,) projected radius f r / z [px], as the tiny-sphere rule reads it
     reach: Array  # (N,) screen-space half extent of the footprint [px]
@@ -124,20 +126,19 @@ def prepare(config: RenderConfig, centers_cam: Array, colors: Array, radii: Arra
       The spheres with projections; those behind ``near`` are marked invalid.
     """
     tiny_rule = config.tiny_rule
-    z = centers_cam[:, 2]
+    x, y, z = centers_cam[:, 0], centers_cam[:, 1], centers_cam[:, 2]
     in_front = z > config.near
     zs = jnp.where(in_front, z, 1.0)
-    u = K[0, 0] * centers_cam[:, 0] / zs + K[0, 1] * centers_cam[:, 1] / zs + K[0, 2]
-    v = K[1, 1] * centers_cam[:, 1] / zs + K[1, 2]
+    u = K[0, 0] * x / zs + K[0, 1] * y / zs + K[0, 2]
+    v = K[1, 1] * y / zs + K[1, 2]
     f = jnp.maximum(K[0, 0], K[1, 1])
     radius_px = f * radii / zs
     # Off the optical axis a sphere projects to an ellipse whose long (radial) semi-axis is
     # f r t / z^2 = radius_px / cos(theta), theta its angle off-axis; the window must hold it
     # (a 2% margin covers the second-order terms of small spheres).
-    x, y = centers_cam[:, 0], centers_cam[:, 1]
     t = jnp.sqrt(x * x + y * y + z * z)
     reach = blend.reach_px(1.02 * radius_px * t / zs, tiny_rule)
-    return Spheres(centers_cam, jnp.stack([u, v], -1), radii, radius_px, reach, colors,
+    return Spheres((x, y, z), (u, v), radii, radius_px, reach, colors,
                    valid & in_front & (radii > 0))
 
 
@@ -165,26 +166,266 @@ def _materialize(gamma: Array, tree):
                         lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
 
 
-def _pair_block(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.Intr, u0: Array,
-                v0: Array, valid: Array, win: int):
-    """Pair terms of spheres against their win x win pixel blocks, as (M, win^2) arrays."""
+def _row_starts(config: RenderConfig, u0: Array, v0: Array, win: int, pad: int) -> Array:
+    """Flat start index of each pixel row of every sphere's block, in the padded image.
+
+    A sphere's win x win block is written as ``win`` rows of ``win`` contiguous pixels of the
+    row-major image, padded by ``pad`` >= win - 1 pixels at both ends, so a row that starts
+    left of the image (u0 < 0) or ends right of it stays in bounds. The pixels of such a row
+    outside the image wrap onto neighbouring rows, and carry neutral updates there (their
+    pairs are not covered: logit -inf, weight 0). Rows above or below the image hold only
+    neutral updates and are parked at index 0.
+
+    Args:
+      u0, v0: (M,) float block corners [px].
+
+    Returns:
+      (M, win) int32 start indices into an array of H W + 2 pad pixels.
+    """
     h, w = config.height, config.width
-    # Pairs as (M, win^2), one row per sphere: equal shapes let XLA compute every output of
-    # the pair terms in one multi-output loop instead of once per output. (Evaluating each
-    # block offset separately and stacking was measured 1.4x slower forward, no faster back.)
-    u0 = jax.lax.stop_gradient(u0)
-    v0 = jax.lax.stop_gradient(v0)
+    v = v0[:, None] + jnp.arange(win, dtype=v0.dtype)[None, :]
+    start = pad + v * w + u0[:, None]
+    start = jnp.where((v >= 0) & (v <= h - 1), start, 0.0)
+    # Only rows with no pixel inside the image can reach past the padding; clamping moves them.
+    return jnp.clip(start, 0, h * w + 2 * pad - win).astype(jnp.int32)
+
+
+def _scatter_rows(kind: str, operand: Array, starts: Array, rows: Array, channels: int = 1
+                  ) -> Array:
+    """Scatters rows of contiguous pixels into a flat padded image (max or add).
+
+    One index per row of ``win`` pixels (times ``channels`` interleaved values) lets XLA's CPU
+    scatter move each row as one contiguous window: measured 3x faster than one index per pixel
+    for the 4-channel add and 2.8x for the max, at 1280x720.
+
+    Args:
+      kind: "max" or "add".
+      operand: (P * channels,) flat padded image.
+      starts: (R,) int32 pixel index of each row's first pixel.
+      rows: (R, win * channels) values.
+    """
+    dn = jax.lax.ScatterDimensionNumbers(update_window_dims=(1,), inserted_window_dims=(),
+                                         scatter_dims_to_operand_dims=(0,))
+    op = jax.lax.scatter_max if kind == "max" else jax.lax.scatter_add
+    return op(operand, (starts * channels)[:, None], rows, dn, mode="promise_in_bounds",
+              indices_are_sorted=False, unique_indices=False)
+
+
+def _gather_rows(flat: Array, starts: Array, win: int) -> Array:
+    """(R, win) rows of ``win`` contiguous pixels of a flat padded image (one channel)."""
+    dn = jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(),
+                                        start_index_map=(0,))
+    return jax.lax.gather(flat, starts[:, None], dn, (win,), mode="promise_in_bounds")
+
+
+class _Tier(NamedTuple):
+    """The spheres of one block width, as the scatter core reads them (leading axis M)."""
+
+    center: tuple[Array, Array, Array]  # (M,) each
+    uv: tuple[Array, Array]
+    radius: Array  # (M,)
+    radius_px: Array  # (M,)
+    color: Array  # (M, 3)
+    ok: Array  # (M,) bool: drawn in this tier
+    u0: Array  # (M,) block corner [px], no gradient
+    v0: Array  # (M,)
+
+
+def _tier_pixels(config: RenderConfig, win: int, t: _Tier):
+    """Pixel centres (pu, pv) of every sphere's win x win block as (M, win^2), and which of
+    them lie in the image.
+
+    One row per sphere, its block's pixels row-major, so that (M, win^2) reshapes for free to
+    the (M win, win) pixel rows that the scatters take. (A (M, win, win) layout was measured
+    2.7x slower: XLA's CPU loops vectorise along the minor axis, and win = 2 is short.)
+    """
+    h, w = config.height, config.width
     oy, ox = jnp.divmod(jnp.arange(win * win), win)
-    pu = u0[:, None] + ox.astype(u0.dtype)[None, :]
-    pv = v0[:, None] + oy.astype(u0.dtype)[None, :]
+    pu = t.u0[:, None] + ox.astype(t.u0.dtype)[None, :]
+    pv = t.v0[:, None] + oy.astype(t.u0.dtype)[None, :]
     inside = (pu >= 0) & (pu <= w - 1) & (pv >= 0) & (pv <= h - 1)
-    kappa, sl, zdepth = blend.pair_terms(
-        pu, pv, s.center[:, None, :], s.uv[:, None, :], s.radius[:, None],
-        s.radius_px[:, None], valid[:, None] & inside, intr, gamma, config.near,
+    return pu, pv, inside
+
+
+def _tier_pairs(config: RenderConfig, wins: tuple[int, ...], i: int, gamma: Array,
+                intr: blend.Intr, t: _Tier):
+    """Pair terms (kappa, s, zdepth) of tier ``i`` against its blocks, as (M, win^2) arrays."""
+    pu, pv, inside = _tier_pixels(config, wins[i], t)
+    return blend.pair_terms(
+        pu, pv, tuple(c[:, None] for c in t.center), tuple(c[:, None] for c in t.uv),
+        t.radius[:, None],
+        t.radius_px[:, None], t.ok[:, None] & inside, intr, gamma, config.near,
         config.far, config.tiny_rule)
-    pix = (jnp.clip(pv, 0, h - 1) * w + jnp.clip(pu, 0, w - 1)).astype(jnp.int32)
-    # Without depth output the hit depths are not needed: leaving them out saves a write.
-    return _materialize(gamma, (kappa, sl, zdepth if config.with_depth else None, pix))
+
+
+def _shifted_weight(kappa: Array, sl: Array, m_rows: Array) -> tuple[Array, Array]:
+    """(exp(s - m), kappa exp(s - m)), flushed to 0 below e^MIN_LOG_WEIGHT.
+
+    Shifted weights that small are far below float32 resolution against the pixel's largest
+    weight (>= KAPPA_FLOOR); left alone they become denormals, which x86 CPUs process ~100x
+    slower (measured: 2x slower renders at gamma = 1e-5, where most shifted logits are far
+    below -87).
+    """
+    d = sl - m_rows
+    ex = jnp.where(d > MIN_LOG_WEIGHT, jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
+    return ex, kappa * ex
+
+
+def _planes(config: RenderConfig, e: Array, color: Array, zd: Array | None) -> list[Array]:
+    """Per-pair values of the accumulated pixel planes: w, w r, w g, w b (and w z), (M, P)."""
+    planes = [e] + [e * color[:, k:k + 1] for k in range(3)]
+    if config.with_depth:
+        planes.append(e * zd)
+    return planes
+
+
+def _accumulate_fwd(config: RenderConfig, wins: tuple[int, ...], gamma: Array,
+                    intr: blend.Intr, tiers: tuple[_Tier, ...]):
+    """The scatter core: per-pixel sums of (B5) over every tier's blocks.
+
+    Returns:
+      ((sum_w, sum_wc, sum_wz, m, covered), m_pad): flat (H W,) sums of the shifted weights
+      w exp(-m), times colour (H W, 3) and times z-depth (None without depth), the shift m
+      (the pixel's largest logit, or the background's), coverage, and m padded as the rows
+      read it.
+    """
+    h, w = config.height, config.width
+    hw, pad = h * w, max(wins)
+    dt = tiers[0].radius.dtype
+    pairs, starts = [], []
+    for i, t in enumerate(tiers):
+        kappa, sl, zd = _tier_pairs(config, wins, i, gamma, intr, t)
+        st = _row_starts(config, t.u0, t.v0, wins[i], pad).reshape(-1)
+        pairs.append(_materialize(gamma, (kappa, sl, zd if config.with_depth else None)))
+        starts.append(_materialize(gamma, st))
+    m_pad = jnp.full((hw + 2 * pad,), -jnp.inf, dt)
+    for (_, sl, _), st, win in zip(pairs, starts, wins, strict=True):
+        m_pad = _scatter_rows("max", m_pad, st, sl.reshape(-1, win))
+    m_sph = m_pad[pad:pad + hw]
+    covered = m_sph > -jnp.inf
+    # The shift m cancels in (B5); it only has to bound every logit, background included.
+    m = jnp.maximum(m_sph, blend.background_logit(gamma, config.bg_eps))
+    m_pad = jnp.pad(m, (pad, pad))
+    n_planes = 5 if config.with_depth else 4
+    acc = [jnp.zeros((hw + 2 * pad,), dt) for _ in range(n_planes)]
+    for (kappa, sl, zd), st, t, win in zip(pairs, starts, tiers, wins, strict=True):
+        _, e = _shifted_weight(kappa, sl, _gather_rows(m_pad, st, win).reshape(sl.shape))
+        e = _materialize(gamma, e)
+        # One plane per scatter: its updates have the pairs' own shape, so producing them is
+        # one vectorised multiply (interleaved w, wr, wg, wb rows were measured 2.5x slower
+        # to produce than to scatter).
+        for k, plane in enumerate(_planes(config, e, t.color, zd)):
+            acc[k] = _scatter_rows("add", acc[k], st, plane.reshape(-1, win))
+    acc = [a[pad:pad + hw] for a in acc]
+    sum_wz = acc[4] if config.with_depth else None
+    return (acc[0], jnp.stack(acc[1:4], -1), sum_wz, m, covered), (m_pad, tuple(starts),
+                                                                  tuple(pairs))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _accumulate(config, wins, gamma, intr, tiers):
+    return _accumulate_fwd(config, wins, gamma, intr, tiers)[0]
+
+
+def _accumulate_vjp_fwd(config, wins, gamma, intr, tiers):
+    out, (m_pad, starts, pairs) = _accumulate_fwd(config, wins, gamma, intr, tiers)
+    return out, (gamma, intr, tiers, m_pad, starts, pairs)
+
+
+def _row_sum(a: Array) -> Array:
+    """Sum over the pair axis of (M, P): explicit adds for small P (a reduce was slower)."""
+    if a.shape[1] > 16:
+        return jnp.sum(a, axis=1)
+    out = a[:, 0]
+    for j in range(1, a.shape[1]):
+        out = out + a[:, j]
+    return out
+
+
+def _accumulate_vjp_bwd(config, wins, res, cot):
+    """Backward of the scatter core, by hand: the transpose of a row scatter is a row gather.
+
+    With e = kappa exp(s - m) per pair and g_W, g_C, g_Z the cotangents of the pixel sums,
+    dL/de = g_W + g_C . colour + g_Z z, dL/dkappa = dL/de exp(s - m), dL/ds = dL/de e,
+    dL/dcolour = sum over the block of e g_C, dL/dz = e g_Z; :func:`blend.pair_terms_vjp`
+    carries these to the sphere parameters. The shift m gets no cotangent: the (B5) ratio
+    does not depend on it (it is ``stop_gradient`` in every lowering).
+    """
+    gamma, intr, tiers, m_pad, starts, pairs = res
+    pad = max(wins)
+    dt = m_pad.dtype
+
+    def padded(a):
+        return jnp.pad(a.astype(dt), (pad, pad))
+
+    g_planes = [padded(cot[0])] + [padded(cot[1][:, k]) for k in range(3)]
+    if config.with_depth:
+        g_planes.append(padded(cot[2]))
+    # Padded once, not inside every gather that reads them.
+    g_planes = _materialize(gamma, g_planes)
+    g_gamma = jnp.zeros_like(gamma)
+    g_intr = jax.tree_util.tree_map(jnp.zeros_like, intr)
+    g_tiers = []
+    for i, t in enumerate(tiers):
+        win = wins[i]
+        st = starts[i]
+        # The forward's pair terms are kept (two (M, P) buffers), not recomputed.
+        kappa, sl, zd = pairs[i]
+        shape = sl.shape
+        ex, e = _shifted_weight(kappa, sl, _gather_rows(m_pad, st, win).reshape(shape))
+        g = [_gather_rows(p, st, win).reshape(shape) for p in g_planes]
+        col = t.color
+        g_e = g[0] + g[1] * col[:, 0:1] + g[2] * col[:, 1:2] + g[3] * col[:, 2:3]
+        g_zd = jnp.zeros_like(sl)
+        if config.with_depth:
+            g_e = g_e + g[4] * zd
+            g_zd = e * g[4]
+        g_col = _materialize(gamma, tuple(e * g[k] for k in (1, 2, 3)))
+        g_color = jnp.stack([_row_sum(x) for x in g_col], -1)
+        g_kappa, g_s, g_zd = _materialize(gamma, (g_e * ex, g_e * e, g_zd))
+        pu, pv, inside = _tier_pixels(config, win, t)
+        pc = blend.pair_terms_vjp(
+            pu, pv, tuple(c[:, None] for c in t.center), tuple(c[:, None] for c in t.uv),
+            t.radius[:, None], t.radius_px[:, None],
+            t.ok[:, None] & inside, intr, gamma, config.near, config.far, config.tiny_rule,
+            g_kappa, g_s, g_zd)
+        # Materialised, so that the reductions below do not each recompute the closed forms;
+        # the intrinsics' terms are left out of it, so XLA drops them when K is a constant.
+        pc = pc._replace(center=_materialize(gamma, pc.center),
+                         radius=_materialize(gamma, pc.radius))
+        g_gamma = g_gamma + jnp.sum(pc.gamma)
+        g_intr = blend.Intr(*(gi + jnp.sum(pi) for gi, pi in zip(g_intr, pc.intr, strict=True)))
+        g_center = tuple(_row_sum(x) for x in pc.center)
+        g_uv = tuple(jnp.zeros_like(c) for c in t.uv)
+        g_tiers.append(_Tier(g_center, g_uv, _row_sum(pc.radius),
+                             jnp.zeros_like(t.radius_px), g_color, None,
+                             jnp.zeros_like(t.u0), jnp.zeros_like(t.v0)))
+    return g_gamma, g_intr, tuple(g_tiers)
+
+
+_accumulate.defvjp(_accumulate_vjp_fwd, _accumulate_vjp_bwd)
+
+
+def _inclusive_count(mask: Array, block: int = 32) -> Array:
+    """cumsum of a (N,) bool mask as int32, by blocked triangular matmuls.
+
+    XLA's CPU cumsum (a reduce-window) was measured 4x slower at N = 921600. Each level sums
+    ``block`` entries with one small matmul and recurses on the block totals; float32 holds
+    the counts exactly (N < 2^24).
+    """
+    tri = jnp.triu(jnp.ones((block, block), jnp.float32))  # out[j] = sum_{i <= j} in[i]
+
+    def count(x):
+        n = x.shape[0]
+        if n <= 4 * block:
+            return jnp.cumsum(x)
+        rows = -(-n // block)
+        within = jnp.dot(jnp.pad(x, (0, rows * block - n)).reshape(rows, block), tri,
+                         precision=jax.lax.Precision.HIGHEST)
+        total = within[:, -1]
+        return (within + (count(total) - total)[:, None]).reshape(-1)[:n]
+
+    return count(mask.astype(jnp.float32)).astype(jnp.int32)
 
 
 def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.Intr
@@ -196,73 +437,56 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     block, and the largest ones are moved to a few static-capacity tiers of wider blocks
     (``big_tiers``: block width, capacity as a fraction 1/d of the spheres). A sphere that
     fits no tier with room left is clipped to its block and counted in ``overflow``.
+
+    A scatter-max of the logits finds each pixel's shift m, a second pass scatter-adds the
+    shifted weights (rows of contiguous pixels, see ``_scatter_rows``), and the backward pass
+    is written by hand (``_accumulate``): a gather per pixel plane and the pair terms' own VJP.
     """
     h, w, win = config.height, config.width, config.window
-    n = s.center.shape[0]
+    n = s.radius.shape[0]
     reach = s.reach
+    su, sv = s.uv
     # The integer pixels strictly within `reach` of u run from floor(u - reach) + 1 to
     # ceil(u + reach) - 1; the block starts at the first of them.
-    u0 = jnp.floor(s.uv[:, 0] - reach) + 1.0
-    v0 = jnp.floor(s.uv[:, 1] - reach) + 1.0
-    need = jnp.maximum(jnp.ceil(s.uv[:, 0] + reach) - u0, jnp.ceil(s.uv[:, 1] + reach) - v0)
-    on_screen = ((s.uv[:, 0] + reach > -0.5) & (s.uv[:, 0] - reach < w - 0.5)
-                 & (s.uv[:, 1] + reach > -0.5) & (s.uv[:, 1] - reach < h - 0.5))
+    u0 = jax.lax.stop_gradient(jnp.floor(su - reach) + 1.0)
+    v0 = jax.lax.stop_gradient(jnp.floor(sv - reach) + 1.0)
+    need = jnp.maximum(jnp.ceil(su + reach) - u0, jnp.ceil(sv + reach) - v0)
+    on_screen = ((su + reach > -0.5) & (su - reach < w - 0.5)
+                 & (sv + reach > -0.5) & (sv - reach < h - 0.5))
     valid = s.valid & on_screen
     need = jax.lax.stop_gradient(need)
 
-    blocks = []  # (kappa, s, zdepth, pix, colour) per tier
+    tiers, wins = [], [win]
     placed = jnp.zeros((n,), bool)
     rendered_window = jnp.full((n,), win, jnp.float32)
     lower = win
-    tiers = [t for t in config.big_tiers if t[0] > win]
-    for i, (tw, divisor) in enumerate(tiers):
+    big = [t for t in config.big_tiers if t[0] > win]
+    for i, (tw, divisor) in enumerate(big):
         cap = max(1, -(-n // divisor))
         # The last tier also takes the spheres too big for it: clipped, but drawn.
-        fits = need <= tw if i < len(tiers) - 1 else jnp.ones_like(valid)
+        fits = need <= tw if i < len(big) - 1 else jnp.ones_like(valid)
         members = valid & (need > lower) & fits
-        rank = jnp.cumsum(members) - 1
+        rank = _inclusive_count(members) - 1
         ok = members & (rank < cap)
         # Members fill slots 0.. in order; the rest write to a dump slot that is cut off.
         ids = jnp.zeros((cap + 1,), jnp.int32).at[jnp.where(ok, rank, cap)].set(
             jnp.arange(n, dtype=jnp.int32), mode="promise_in_bounds")[:cap]
         filled = jnp.arange(cap) < jnp.sum(ok)
-        sub = Spheres(*(a[ids] for a in s))
-        blocks.append(_pair_block(config, gamma, sub, intr, u0[ids], v0[ids], filled & sub.valid,
-                                  tw) + (sub.color,))
+        tiers.append(_Tier(tuple(c[ids] for c in s.center), tuple(c[ids] for c in s.uv),
+                           s.radius[ids], s.radius_px[ids],
+                           s.color[ids], filled & s.valid[ids], u0[ids], v0[ids]))
+        wins.append(tw)
         placed = placed | ok
         rendered_window = jnp.where(ok, tw, rendered_window)
         lower = tw
-    blocks.insert(0, _pair_block(config, gamma, s, intr, u0, v0, valid & ~placed, win)
-                  + (s.color,))
+    tiers.insert(0, _Tier(s.center, s.uv, s.radius, s.radius_px, s.color, valid & ~placed,
+                          u0, v0))
     overflow = jnp.sum(valid & (need > rendered_window)).astype(jnp.int32)
 
-    m_sph = jnp.full((h * w,), -jnp.inf, s.center.dtype)
-    for _, sl, _, pix, _ in blocks:
-        m_sph = m_sph.at[pix.reshape(-1)].max(jax.lax.stop_gradient(sl.reshape(-1)),
-                                              mode="promise_in_bounds")
-    covered = m_sph > -jnp.inf
-    # The shift m cancels in (B5); it only has to bound every logit, background included.
-    m = jnp.maximum(m_sph, blend.background_logit(jax.lax.stop_gradient(gamma),
-                                                  config.bg_eps))
-    acc = jnp.zeros((h * w, 4), s.center.dtype)
-    sum_wz = jnp.zeros((h * w,), s.center.dtype) if config.with_depth else None
-    for kappa, sl, zdepth, pix, color in blocks:
-        # Shifted weights below e^MIN_LOG_WEIGHT are flushed to 0: they are far below float32
-        # resolution against the pixel's largest weight (>= KAPPA_FLOOR), and left alone they
-        # become denormals, which x86 CPUs process ~100x slower (measured: 2x slower renders
-        # at gamma = 1e-5, where most shifted logits are far below -87).
-        d = sl - m[pix]
-        e = jnp.where(d > MIN_LOG_WEIGHT, kappa * jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
-        rgb1 = jnp.concatenate([jnp.ones_like(color[:, :1]), color], -1)  # (M, 4)
-        upd = (e[..., None] * rgb1[:, None, :]).reshape(-1, 4)
-        wz = e * zdepth if config.with_depth else None
-        upd, wz = _materialize(gamma, (upd, wz))
-        # Four-wide rows: XLA's CPU scatter-add runs them as one vector per update, while
-        # other widths fall back to a much slower loop (measured: 5 columns cost ~10x 4).
-        acc = acc.at[pix.reshape(-1)].add(upd, mode="promise_in_bounds")
-        if config.with_depth:
-            sum_wz = sum_wz.at[pix.reshape(-1)].add(wz.reshape(-1), mode="promise_in_bounds")
-    rgb, depth = _combine_and_pack(config, gamma, covered, acc[:, 0], acc[:, 1:4], sum_wz, m)
+    sum_w, sum_wc, sum_wz, m, covered = _accumulate(config, tuple(wins), gamma, intr,
+                                                    tuple(tiers))
+    m = jax.lax.stop_gradient(m)
+    rgb, depth = _combine_and_pack(config, gamma, covered, sum_w, sum_wc, sum_wz, m)
     return RenderOutput(rgb.reshape(h, w, 3), ~covered.reshape(h, w), depth.reshape(h, w),
                         overflow)
 
@@ -274,9 +498,9 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.
         config.tiles_per_axis
     nty, ntx = math.ceil(h / ts), math.ceil(w / ts)
     nt = nty * ntx
-    n = s.center.shape[0]
+    n = s.radius.shape[0]
     reach = jax.lax.stop_gradient(s.reach)
-    uv = jax.lax.stop_gradient(s.uv)
+    uv = jax.lax.stop_gradient(jnp.stack(s.uv, -1))
     # Tiles overlapped by the footprint's bounding box, clipped to the screen.
     tx0 = jnp.floor((jnp.clip(uv[:, 0] - reach, -0.5, w - 0.5) + 0.5) / ts)
     tx1 = jnp.floor((jnp.clip(uv[:, 0] + reach, -0.5, w - 0.5) + 0.5) / ts)
@@ -294,8 +518,8 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.
     clipped = jnp.sum(valid * ((tx1 - tx0 + 1) * (ty1 - ty0 + 1))) - jnp.sum(use)
     tile_id = jnp.where(use, ty * ntx + tx, nt).astype(jnp.int32).reshape(-1)
     # Sort key: the nearest possible hit, so a tile keeps its front-most candidates.
-    t_near = jnp.linalg.norm(jax.lax.stop_gradient(s.center), axis=-1) - \
-        jax.lax.stop_gradient(s.radius)
+    cx, cy, cz = jax.lax.stop_gradient(s.center)
+    t_near = jnp.sqrt(cx * cx + cy * cy + cz * cz) - jax.lax.stop_gradient(s.radius)
     key = jnp.broadcast_to(t_near[:, None, None], use.shape).reshape(-1)
     sid = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], use.shape).reshape(-1)
     tile_sorted, _, sid_sorted = jax.lax.sort((tile_id, key, sid), num_keys=2)
@@ -319,8 +543,9 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.
         ok = ids >= 0
         j = jnp.where(ok, ids, 0)
         kappa, sl, zdepth = blend.pair_terms(
-            px[:, None].astype(uv.dtype), py[:, None].astype(uv.dtype), s.center[j][None],
-            s.uv[j][None], s.radius[j][None], s.radius_px[j][None], (ok & valid[j])[None],
+            px[:, None].astype(uv.dtype), py[:, None].astype(uv.dtype),
+            tuple(c[j][None] for c in s.center), tuple(c[j][None] for c in s.uv),
+            s.radius[j][None], s.radius_px[j][None], (ok & valid[j])[None],
             intr, gamma, config.near, config.far, config.tiny_rule)
         m_sph = jnp.max(sl, axis=-1)
         m = jax.lax.stop_gradient(jnp.maximum(m_sph, bg_logit))
