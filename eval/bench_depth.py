@@ -39,7 +39,7 @@ def _import_torch():
         lib.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
         _import_torch.lib = lib
     except RuntimeError:
-        pass
+        pass  # already defined (by a real torchvision or an earlier call)
     return torch
 
 

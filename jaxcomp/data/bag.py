@@ -249,7 +249,7 @@ class _Bag:
         try:
             self.reader.close()
         except self.errors:
-            pass
+            pass  # a bag that failed mid-read may refuse to close; nothing is left to release
 
     def topic_types(self) -> dict[str, str]:
         return {c.topic: c.msgtype for c in self.reader.connections}
