@@ -231,7 +231,7 @@ def test_config_is_hashable_and_static():
 
 
 def test_hand_written_pair_vjp_matches_autodiff():
-    """blend.pair_terms_vjp is jax.vjp(pair_terms): centres, radii, intrinsics and gamma."""
+    """blend.pair_logits_vjp is jax.vjp(pair_logits): centres, radii, intrinsics and gamma."""
     with jax.enable_x64(True):
         rng = np.random.default_rng(3)
         n = 3000
@@ -248,19 +248,20 @@ def test_hand_written_pair_vjp_matches_autodiff():
         pv = jnp.asarray(np.round(v) + rng.integers(-1, 2, n))
         valid = jnp.asarray(rng.uniform(size=n) > 0.05)
         gamma = jnp.float64(0.05)
-        g_k, g_s, g_z = (jnp.asarray(rng.normal(size=n)) for _ in range(3))
-        for tiny in (True, False):
-            def f(center, radius, intr, gamma, tiny=tiny):
-                return blend.pair_terms(pu, pv, center, uv, radius, rpx, valid, intr, gamma,
-                                        0.05, 100.0, tiny)
+        g_l, g_z = (jnp.asarray(rng.normal(size=n)) for _ in range(2))
+        for tiny, depth in ((True, True), (False, True), (True, False)):
+            def f(center, radius, intr, gamma, tiny=tiny, depth=depth):
+                return blend.pair_logits(pu, pv, center, uv, radius, rpx, valid, intr, gamma,
+                                         0.05, 100.0, tiny, depth)
 
             out, vjp = jax.vjp(f, center, radius, intr, gamma)
-            covered = out[1] > -jnp.inf
+            covered = out[0] > -jnp.inf
             assert 0.3 < float(covered.mean()) < 0.9
-            cot = (jnp.where(covered, g_k, 0.0), jnp.where(covered, g_s, 0.0), g_z)
+            # The logit's cotangent is 0 where the pair is not covered (its weight is 0).
+            cot = (jnp.where(covered, g_l, 0.0), g_z if depth else None)
             ref = vjp(cot)
-            mine = blend.pair_terms_vjp(pu, pv, center, uv, radius, rpx, valid, intr, gamma,
-                                        0.05, 100.0, tiny, *cot)
+            mine = blend.pair_logits_vjp(pu, pv, center, uv, radius, rpx, valid, intr, gamma,
+                                         0.05, 100.0, tiny, *cot)
             for a, b in zip(mine.center, ref[0], strict=True):
                 np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(mine.radius, ref[1], rtol=1e-9, atol=1e-9)

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 Array = jnp.ndarray
@@ -65,9 +64,13 @@ def _geometry(pu: Array, pv: Array, center: tuple[Array, Array, Array], intr: In
       rx, ry (the ray before normalisation), inv_n = 1 / |(rx, ry, 1)|, the unit ray d as
       (dx, dy, dz), |c|^2, t = |c|, d.c, E = c - d t as components, and |E|^2.
     """
-    rx = (pu - intr.cx) / intr.fx
-    ry = (pv - intr.cy) / intr.fy
-    inv_n = jax.lax.rsqrt(rx * rx + ry * ry + 1.0)
+    # Multiplies by scalar reciprocals: XLA's CPU fusion will not duplicate a divide into
+    # several consumers, so every per-pair divide becomes a buffer of its own.
+    rx = (pu - intr.cx) * (1.0 / intr.fx)
+    ry = (pv - intr.cy) * (1.0 / intr.fy)
+    # 1 / max(n, 1) (n >= 1 anyway), not 1 / n: XLA rewrites x / sqrt(y) into x * rsqrt(y),
+    # and its CPU rsqrt was measured 2x slower than a sqrt and a divide.
+    inv_n = 1.0 / jnp.maximum(jnp.sqrt(rx * rx + ry * ry + 1.0), 1.0)
     dx, dy, dz = rx * inv_n, ry * inv_n, inv_n
     cx, cy, cz = center
     c2 = cx * cx + cy * cy + cz * cz
@@ -87,16 +90,43 @@ def _tiny(pu: Array, pv: Array, center_uv: tuple[Array, Array], radius_px: Array
     return (radius_px < TINY_RADIUS_PX) & (du * du + dv * dv < TINY_REACH_PX**2)
 
 
+def _pair_core(pu, pv, center, center_uv, radius, radius_px, valid, intr, gamma, near, far,
+               tiny_rule):
+    """(kappa, s, covered, hit, dz) of (B1)-(B4); kappa and s are only meaningful if covered."""
+    rx, ry, inv_n, (dx, dy, dz), c2, t, dc, _, dist2 = _geometry(pu, pv, center, intr)
+    r2 = radius * radius
+    inside = dist2 < r2
+    kappa = 1.0 - jnp.sqrt(jnp.where(inside, dist2, 0.0)) * (1.0 / radius)
+    kappa = jnp.where(inside, kappa, 0.0)
+    if tiny_rule:
+        tiny = _tiny(pu, pv, center_uv, radius_px)
+        kappa = jnp.where(tiny, 1.0, kappa)
+    covered = valid & (kappa > 0)
+    kappa = jnp.maximum(kappa, KAPPA_FLOOR)
+    # (B3): rho^2 = |c|^2 - (d.c)^2; outside the silhouette (tiny spheres) the chord is 0.
+    chord2 = r2 - (c2 - dc * dc)
+    pos = chord2 > 0
+    chord = jnp.where(pos, jnp.sqrt(jnp.where(pos, chord2, 1.0)), 0.0)
+    hit = dc - chord
+    # (B3)-(B4): 1 - delta = (far - hit) / (far - near), times 1 / gamma.
+    s = (far - hit) * _inv_span(gamma, near, far)
+    return kappa, s, covered, hit, dz
+
+
+def _inv_span(gamma: Array, near: float, far: float) -> Array:
+    """1 / ((far - near) gamma): ds/dhit = -this."""
+    return 1.0 / ((far - near) * gamma)
+
+
 def pair_terms(pu: Array, pv: Array, center: tuple[Array, Array, Array],
                center_uv: tuple[Array, Array], radius: Array,
                radius_px: Array, valid: Array, intr: Intr, gamma: Array, near: float,
                far: float, tiny_rule: bool) -> tuple[Array, Array, Array]:
     """Closeness, depth logit and hit depth of every (pixel, sphere) pair, Eqs. (B1)-(B4).
 
-    The weight of (B4) is w = kappa exp(s) with s = (1 - delta) / gamma. It is returned in
-    two factors so that callers can shift s by its per-pixel maximum before the exp; the
-    maximum of s bounds the maximum of log w, and kappa is floored at ``KAPPA_FLOOR`` on covered
-    pairs, so the shifted weight of a pixel's front-most sphere never underflows.
+    The weight of (B4) is w = kappa exp(s) with s = (1 - delta) / gamma; kappa is floored at
+    ``KAPPA_FLOOR`` on covered pairs, so log w >= s - 14 there. :func:`pair_logits` returns
+    log w itself, which is what the lowerings blend.
 
     All arguments broadcast against each other over the pair axes.
 
@@ -118,24 +148,33 @@ def pair_terms(pu: Array, pv: Array, center: tuple[Array, Array, Array],
       s = (1 - delta) / gamma on covered pairs and -inf elsewhere; zdepth = the hit point's z
       coordinate [m] (camera z-depth).
     """
-    rx, ry, inv_n, (dx, dy, dz), c2, t, dc, _, dist2 = _geometry(pu, pv, center, intr)
-    r2 = radius * radius
-    inside = dist2 < r2
-    kappa = 1.0 - jnp.sqrt(jnp.where(inside, dist2, 0.0) / jnp.where(inside, r2, 1.0))
-    kappa = jnp.where(inside, kappa, 0.0)
-    if tiny_rule:
-        tiny = _tiny(pu, pv, center_uv, radius_px)
-        kappa = jnp.where(tiny, 1.0, kappa)
-    covered = valid & (kappa > 0)
-    kappa = jnp.where(covered, jnp.maximum(kappa, KAPPA_FLOOR), 0.0)
-    # (B3): rho^2 = |c|^2 - (d.c)^2; outside the silhouette (tiny spheres) the chord is 0.
-    chord2 = r2 - (c2 - dc * dc)
-    pos = chord2 > 0
-    chord = jnp.where(pos, jnp.sqrt(jnp.where(pos, chord2, 1.0)), 0.0)
-    hit = dc - chord
-    s = (1.0 - (hit - near) / (far - near)) / gamma
-    s = jnp.where(covered, s, -jnp.inf)
-    return kappa, s, hit * dz
+    kappa, s, covered, hit, dz = _pair_core(pu, pv, center, center_uv, radius, radius_px,
+                                            valid, intr, gamma, near, far, tiny_rule)
+    return jnp.where(covered, kappa, 0.0), jnp.where(covered, s, -jnp.inf), hit * dz
+
+
+def pair_logits(pu: Array, pv: Array, center: tuple[Array, Array, Array],
+                center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
+                valid: Array, intr: Intr, gamma: Array, near: float, far: float,
+                tiny_rule: bool, with_depth: bool = True) -> tuple[Array, Array | None]:
+    """The log-weight log w = log kappa + s of (B4) per pair, and its z-depth.
+
+    The lowerings blend these: one value per pair (not kappa and s) keeps the pair terms a
+    single XLA fusion with a single buffer, and the per-pixel maximum of log w, by which they
+    shift, gives the front-most weight exactly 1.
+
+    Args:
+      as :func:`pair_terms`; with_depth: also return the hit point's z-depth.
+
+    Returns:
+      (logit, zdepth): logit = log kappa + s on covered pairs and -inf elsewhere (it is
+      log(kappa) + s in float32: at gamma = 1e-5, s ~ 1e5 carries an absolute rounding of
+      ~4e-3, the resolution the weights have anyway); zdepth [m], or None.
+    """
+    kappa, s, covered, hit, dz = _pair_core(pu, pv, center, center_uv, radius, radius_px,
+                                            valid, intr, gamma, near, far, tiny_rule)
+    logit = jnp.where(covered, jnp.log(kappa) + s, -jnp.inf)
+    return logit, (hit * dz if with_depth else None)
 
 
 class PairCotangents(NamedTuple):
@@ -147,33 +186,34 @@ class PairCotangents(NamedTuple):
     intr: Intr  # per pair; likewise
 
 
-def pair_terms_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
-                   center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
-                   valid: Array, intr: Intr, gamma: Array, near: float, far: float,
-                   tiny_rule: bool, g_kappa: Array, g_s: Array, g_zdepth: Array
-                   ) -> PairCotangents:
-    """Hand-written reverse mode of :func:`pair_terms` (same arguments, then cotangents).
+def pair_logits_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
+                    center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
+                    valid: Array, intr: Intr, gamma: Array, near: float, far: float,
+                    tiny_rule: bool, g_logit: Array, g_zdepth: Array | None
+                    ) -> PairCotangents:
+    """Hand-written reverse mode of :func:`pair_logits` (same arguments, then cotangents).
 
     It recomputes the geometry and applies the closed-form derivatives of (B1)-(B4), with
     E = c - d t (t = |c|), dist = |E|, dc = d.c and the chord h = sqrt(r^2 - |c|^2 + dc^2):
 
-    * kappa = 1 - dist / r:  dkappa/dc = -(E - (E.d) c/t) / (r dist),  dkappa/dr = dist / r^2,
+    * log kappa, kappa = 1 - dist / r:  dlog(kappa) = dkappa / kappa and kappa r = r - dist;
+      dkappa/dc = -(E - (E.d) c/t) / (r dist),  dkappa/dr = dist / r^2,
       dkappa/dd = t E / (r dist); zero where the tiny rule or the floor sets kappa;
     * hit = dc - h:  dhit/dc = d + (c - dc d) / h,  dhit/dr = -r / h,  dhit/dd = c (1 - dc / h)
       (h = 0 outside the silhouette: only the d.c terms remain);
-    * s = (1 - (hit - near) / (far - near)) / gamma:  ds/dhit = -1 / ((far - near) gamma),
+    * s = (far - hit) / ((far - near) gamma):  ds/dhit = -1 / ((far - near) gamma),
       ds/dgamma = -s / gamma;  zdepth = hit d_z;
     * d = (rx, ry, 1) / n with rx = (u - cx) / fx, ry = (v - cy) / fy, n = |(rx, ry, 1)|.
 
-    Cotangents are only read where the pair is covered; callers pass g_kappa = g_s = 0 on
-    uncovered pairs (their weight is 0), and g_zdepth anywhere. It is the same function as
-    ``jax.vjp(pair_terms)`` (tested), without the intermediate buffers and the broadcast
-    reductions that autodiff emits, which dominated the rasterizer's backward pass on the CPU.
+    The logit's cotangent is only read where the pair is covered (elsewhere its weight is 0),
+    g_zdepth anywhere. It is the same function as ``jax.vjp(pair_logits)`` (tested), without
+    the intermediate buffers and the broadcast reductions that autodiff emits, which
+    dominated the rasterizer's backward pass on the CPU.
 
     Args:
       pu, pv, center, center_uv, radius, radius_px, valid, intr, gamma, near, far,
-        tiny_rule: as :func:`pair_terms`.
-      g_kappa, g_s, g_zdepth: cotangents of the three outputs.
+        tiny_rule: as :func:`pair_logits`.
+      g_logit, g_zdepth: cotangents of the two outputs (g_zdepth None: no depth output).
 
     Returns:
       PairCotangents, per pair (reduce them over the pairs of each sphere and of the scalars).
@@ -184,7 +224,7 @@ def pair_terms_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
     r2 = radius * radius
     inside = dist2 < r2
     dist = jnp.sqrt(dist2)
-    kappa = jnp.where(inside, 1.0 - dist / radius, 0.0)
+    kappa = jnp.where(inside, 1.0 - dist * (1.0 / radius), 0.0)
     live = inside
     if tiny_rule:
         tiny = _tiny(pu, pv, center_uv, radius_px)
@@ -197,12 +237,13 @@ def pair_terms_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
     pos = chord2 > 0
     chord = jnp.where(pos, jnp.sqrt(jnp.where(pos, chord2, 1.0)), 0.0)
     hit = dc - chord
-    inv_span = 1.0 / ((far - near) * gamma)
-    s = (1.0 - (hit - near) / (far - near)) / gamma
-    g_s = jnp.where(covered, g_s, 0.0)
-    g_hit = -g_s * inv_span + g_zdepth * dz
-    # dkappa terms, with a = g_kappa / (r dist) on live pairs.
-    a = jnp.where(live, g_kappa / (radius * jnp.where(live, dist, 1.0)), 0.0)
+    inv_span = _inv_span(gamma, near, far)
+    g_s = jnp.where(covered, g_logit, 0.0)
+    g_hit = -g_s * inv_span
+    if g_zdepth is not None:
+        g_hit = g_hit + g_zdepth * dz
+    # dkappa terms, with a = g_kappa / (r dist) = g_logit / ((r - dist) dist) on live pairs.
+    a = jnp.where(live, g_logit / jnp.where(live, (radius - dist) * dist, 1.0), 0.0)
     ed = ex * dx + ey * dy + ez * dz
     inv_t = 1.0 / jnp.where(t > 0, t, 1.0)
     # dhit terms, with b = g_hit / h where the ray meets the sphere.
@@ -210,18 +251,22 @@ def pair_terms_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
     gcx = -a * (ex - ed * cx * inv_t) + g_hit * dx + b * (cx - dc * dx)
     gcy = -a * (ey - ed * cy * inv_t) + g_hit * dy + b * (cy - dc * dy)
     gcz = -a * (ez - ed * cz * inv_t) + g_hit * dz + b * (cz - dc * dz)
-    g_r = a * dist2 / radius - b * radius
-    g_gamma = jnp.where(covered, -g_s * s / gamma, 0.0)
+    g_r = a * dist2 * (1.0 / radius) - b * radius
+    s = (far - hit) * inv_span
+    g_gamma = -g_s * s * (1.0 / gamma)
     # Through the ray direction d, then n, rx, ry, to the intrinsics.
     f_hit = g_hit - b * dc  # dhit/dd = c (1 - dc / h)
     gdx = a * t * ex + f_hit * cx
     gdy = a * t * ey + f_hit * cy
-    gdz = a * t * ez + f_hit * cz + g_zdepth * hit
+    gdz = a * t * ez + f_hit * cz
+    if g_zdepth is not None:
+        gdz = gdz + g_zdepth * hit
     gdd = gdx * dx + gdy * dy + gdz * dz
     g_rx = (gdx - gdd * dx) * inv_n
     g_ry = (gdy - gdd * dy) * inv_n
-    g_intr = Intr(fx=-g_rx * rx / intr.fx, fy=-g_ry * ry / intr.fy, cx=-g_rx / intr.fx,
-                  cy=-g_ry / intr.fy)
+    inv_fx, inv_fy = 1.0 / intr.fx, 1.0 / intr.fy
+    g_intr = Intr(fx=-g_rx * rx * inv_fx, fy=-g_ry * ry * inv_fy, cx=-g_rx * inv_fx,
+                  cy=-g_ry * inv_fy)
     return PairCotangents((gcx, gcy, gcz), g_r, g_gamma, g_intr)
 
 

@@ -249,26 +249,23 @@ def _tier_pixels(config: RenderConfig, win: int, t: _Tier):
 
 def _tier_pairs(config: RenderConfig, wins: tuple[int, ...], i: int, gamma: Array,
                 intr: blend.Intr, t: _Tier):
-    """Pair terms (kappa, s, zdepth) of tier ``i`` against its blocks, as (M, win^2) arrays."""
+    """Pair log-weights (and z-depths) of tier ``i`` against its blocks, as (M, win^2)."""
     pu, pv, inside = _tier_pixels(config, wins[i], t)
-    return blend.pair_terms(
+    return blend.pair_logits(
         pu, pv, tuple(c[:, None] for c in t.center), tuple(c[:, None] for c in t.uv),
-        t.radius[:, None],
-        t.radius_px[:, None], t.ok[:, None] & inside, intr, gamma, config.near,
-        config.far, config.tiny_rule)
+        t.radius[:, None], t.radius_px[:, None], t.ok[:, None] & inside, intr, gamma,
+        config.near, config.far, config.tiny_rule, config.with_depth)
 
 
-def _shifted_weight(kappa: Array, sl: Array, m_rows: Array) -> tuple[Array, Array]:
-    """(exp(s - m), kappa exp(s - m)), flushed to 0 below e^MIN_LOG_WEIGHT.
+def _shifted_weight(logit: Array, m_rows: Array) -> Array:
+    """exp(logit - m), flushed to 0 below e^MIN_LOG_WEIGHT.
 
     Shifted weights that small are far below float32 resolution against the pixel's largest
-    weight (>= KAPPA_FLOOR); left alone they become denormals, which x86 CPUs process ~100x
-    slower (measured: 2x slower renders at gamma = 1e-5, where most shifted logits are far
-    below -87).
+    weight (1); left alone they become denormals, which x86 CPUs process ~100x slower
+    (measured: 2x slower renders at gamma = 1e-5, where most shifted logits are far below -87).
     """
-    d = sl - m_rows
-    ex = jnp.where(d > MIN_LOG_WEIGHT, jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
-    return ex, kappa * ex
+    d = logit - m_rows
+    return jnp.where(d > MIN_LOG_WEIGHT, jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
 
 
 def _planes(config: RenderConfig, e: Array, color: Array, zd: Array | None) -> list[Array]:
@@ -284,23 +281,22 @@ def _accumulate_fwd(config: RenderConfig, wins: tuple[int, ...], gamma: Array,
     """The scatter core: per-pixel sums of (B5) over every tier's blocks.
 
     Returns:
-      ((sum_w, sum_wc, sum_wz, m, covered), m_pad): flat (H W,) sums of the shifted weights
-      w exp(-m), times colour (H W, 3) and times z-depth (None without depth), the shift m
-      (the pixel's largest logit, or the background's), coverage, and m padded as the rows
-      read it.
+      ((sum_w, sum_wc, sum_wz, m, covered), residuals): flat (H W,) sums of the shifted
+      weights w exp(-m), times colour (H W, 3) and times z-depth (None without depth), the
+      shift m (the pixel's largest log-weight, or the background's), coverage; and, for the
+      backward pass, m padded as the rows read it, the row starts and the pair terms.
     """
     h, w = config.height, config.width
     hw, pad = h * w, max(wins)
     dt = tiers[0].radius.dtype
     pairs, starts = [], []
     for i, t in enumerate(tiers):
-        kappa, sl, zd = _tier_pairs(config, wins, i, gamma, intr, t)
         st = _row_starts(config, t.u0, t.v0, wins[i], pad).reshape(-1)
-        pairs.append(_materialize(gamma, (kappa, sl, zd if config.with_depth else None)))
+        pairs.append(_materialize(gamma, _tier_pairs(config, wins, i, gamma, intr, t)))
         starts.append(_materialize(gamma, st))
     m_pad = jnp.full((hw + 2 * pad,), -jnp.inf, dt)
-    for (_, sl, _), st, win in zip(pairs, starts, wins, strict=True):
-        m_pad = _scatter_rows("max", m_pad, st, sl.reshape(-1, win))
+    for (lg, _), st, win in zip(pairs, starts, wins, strict=True):
+        m_pad = _scatter_rows("max", m_pad, st, lg.reshape(-1, win))
     m_sph = m_pad[pad:pad + hw]
     covered = m_sph > -jnp.inf
     # The shift m cancels in (B5); it only has to bound every logit, background included.
@@ -308,9 +304,9 @@ def _accumulate_fwd(config: RenderConfig, wins: tuple[int, ...], gamma: Array,
     m_pad = jnp.pad(m, (pad, pad))
     n_planes = 5 if config.with_depth else 4
     acc = [jnp.zeros((hw + 2 * pad,), dt) for _ in range(n_planes)]
-    for (kappa, sl, zd), st, t, win in zip(pairs, starts, tiers, wins, strict=True):
-        _, e = _shifted_weight(kappa, sl, _gather_rows(m_pad, st, win).reshape(sl.shape))
-        e = _materialize(gamma, e)
+    for (lg, zd), st, t, win in zip(pairs, starts, tiers, wins, strict=True):
+        e = _materialize(gamma, _shifted_weight(lg, _gather_rows(m_pad, st, win).reshape(
+            lg.shape)))
         # One plane per scatter: its updates have the pairs' own shape, so producing them is
         # one vectorised multiply (interleaved w, wr, wg, wb rows were measured 2.5x slower
         # to produce than to scatter).
@@ -332,23 +328,28 @@ def _accumulate_vjp_fwd(config, wins, gamma, intr, tiers):
     return out, (gamma, intr, tiers, m_pad, starts, pairs)
 
 
-def _row_sum(a: Array) -> Array:
-    """Sum over the pair axis of (M, P): explicit adds for small P (a reduce was slower)."""
-    if a.shape[1] > 16:
-        return jnp.sum(a, axis=1)
-    out = a[:, 0]
-    for j in range(1, a.shape[1]):
-        out = out + a[:, j]
-    return out
+def _row_sums(arrays: tuple[Array, ...]) -> tuple[Array, ...]:
+    """Sums over the pair axis of several (M, P) arrays, as one variadic reduction.
+
+    One reduction with several operands is one XLA fusion that evaluates their shared
+    producers once per pair. Separate reductions each need their operand as a buffer, and XLA
+    writes every divide and square root that they share to memory as an (M, P) array of its
+    own, which dominated the backward pass.
+    """
+    zeros = tuple(jnp.zeros((), a.dtype) for a in arrays)
+    return jax.lax.reduce(arrays, zeros, lambda x, y: tuple(a + b for a, b in zip(x, y,
+                                                                               strict=True)),
+                          (1,))
 
 
 def _accumulate_vjp_bwd(config, wins, res, cot):
     """Backward of the scatter core, by hand: the transpose of a row scatter is a row gather.
 
     With e = kappa exp(s - m) per pair and g_W, g_C, g_Z the cotangents of the pixel sums,
-    dL/de = g_W + g_C . colour + g_Z z, dL/dkappa = dL/de exp(s - m), dL/ds = dL/de e,
-    dL/dcolour = sum over the block of e g_C, dL/dz = e g_Z; :func:`blend.pair_terms_vjp`
-    carries these to the sphere parameters. The shift m gets no cotangent: the (B5) ratio
+    With e = exp(logit - m) per pair and g_W, g_C, g_Z the cotangents of the pixel sums,
+    dL/de = g_W + g_C . colour + g_Z z, dL/dlogit = dL/de e, dL/dcolour = sum over the block
+    of e g_C, dL/dz = e g_Z; :func:`blend.pair_logits_vjp` carries these to the sphere
+    parameters. The shift m gets no cotangent: the (B5) ratio
     does not depend on it (it is ``stop_gradient`` in every lowering).
     """
     gamma, intr, tiers, m_pad, starts, pairs = res
@@ -369,37 +370,32 @@ def _accumulate_vjp_bwd(config, wins, res, cot):
     for i, t in enumerate(tiers):
         win = wins[i]
         st = starts[i]
-        # The forward's pair terms are kept (two (M, P) buffers), not recomputed.
-        kappa, sl, zd = pairs[i]
-        shape = sl.shape
-        ex, e = _shifted_weight(kappa, sl, _gather_rows(m_pad, st, win).reshape(shape))
+        # The forward's pair log-weights are kept (one (M, P) buffer), not recomputed.
+        lg, zd = pairs[i]
+        shape = lg.shape
+        e = _shifted_weight(lg, _gather_rows(m_pad, st, win).reshape(shape))
         g = [_gather_rows(p, st, win).reshape(shape) for p in g_planes]
         col = t.color
         g_e = g[0] + g[1] * col[:, 0:1] + g[2] * col[:, 1:2] + g[3] * col[:, 2:3]
-        g_zd = jnp.zeros_like(sl)
+        g_zd = None
         if config.with_depth:
             g_e = g_e + g[4] * zd
             g_zd = e * g[4]
-        g_col = _materialize(gamma, tuple(e * g[k] for k in (1, 2, 3)))
-        g_color = jnp.stack([_row_sum(x) for x in g_col], -1)
-        g_kappa, g_s, g_zd = _materialize(gamma, (g_e * ex, g_e * e, g_zd))
+        g_logit = g_e * e
         pu, pv, inside = _tier_pixels(config, win, t)
-        pc = blend.pair_terms_vjp(
+        pc = blend.pair_logits_vjp(
             pu, pv, tuple(c[:, None] for c in t.center), tuple(c[:, None] for c in t.uv),
             t.radius[:, None], t.radius_px[:, None],
             t.ok[:, None] & inside, intr, gamma, config.near, config.far, config.tiny_rule,
-            g_kappa, g_s, g_zd)
-        # Materialised, so that the reductions below do not each recompute the closed forms;
-        # the intrinsics' terms are left out of it, so XLA drops them when K is a constant.
-        pc = pc._replace(center=_materialize(gamma, pc.center),
-                         radius=_materialize(gamma, pc.radius))
-        g_gamma = g_gamma + jnp.sum(pc.gamma)
+            g_logit, g_zd)
+        sums = _row_sums((*pc.center, pc.radius, pc.gamma, e * g[1], e * g[2], e * g[3]))
+        g_gamma = g_gamma + jnp.sum(sums[4])
+        # Apart from the one reduction: XLA drops these when K is a constant.
         g_intr = blend.Intr(*(gi + jnp.sum(pi) for gi, pi in zip(g_intr, pc.intr, strict=True)))
-        g_center = tuple(_row_sum(x) for x in pc.center)
         g_uv = tuple(jnp.zeros_like(c) for c in t.uv)
-        g_tiers.append(_Tier(g_center, g_uv, _row_sum(pc.radius),
-                             jnp.zeros_like(t.radius_px), g_color, None,
-                             jnp.zeros_like(t.u0), jnp.zeros_like(t.v0)))
+        g_tiers.append(_Tier(tuple(sums[:3]), g_uv, sums[3], jnp.zeros_like(t.radius_px),
+                             jnp.stack(sums[5:], -1), None, jnp.zeros_like(t.u0),
+                             jnp.zeros_like(t.v0)))
     return g_gamma, g_intr, tuple(g_tiers)
 
 
@@ -542,15 +538,14 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, s: Spheres, intr: blend.
         py = (t // ntx) * ts + ly
         ok = ids >= 0
         j = jnp.where(ok, ids, 0)
-        kappa, sl, zdepth = blend.pair_terms(
+        lg, zdepth = blend.pair_logits(
             px[:, None].astype(uv.dtype), py[:, None].astype(uv.dtype),
             tuple(c[j][None] for c in s.center), tuple(c[j][None] for c in s.uv),
             s.radius[j][None], s.radius_px[j][None], (ok & valid[j])[None],
-            intr, gamma, config.near, config.far, config.tiny_rule)
-        m_sph = jnp.max(sl, axis=-1)
+            intr, gamma, config.near, config.far, config.tiny_rule, config.with_depth)
+        m_sph = jnp.max(lg, axis=-1)
         m = jax.lax.stop_gradient(jnp.maximum(m_sph, bg_logit))
-        d = sl - m[:, None]
-        e = jnp.where(d > MIN_LOG_WEIGHT, kappa * jnp.exp(jnp.maximum(d, MIN_LOG_WEIGHT)), 0.0)
+        e = _shifted_weight(lg, m[:, None])
         sum_w = e.sum(-1)
         sum_wc = e @ s.color[j]
         sum_wz = (e * zdepth).sum(-1) if config.with_depth else None
