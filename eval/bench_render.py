@@ -81,8 +81,8 @@ def numpy_splat(points: np.ndarray, colors: np.ndarray, K: np.ndarray, T_dst_src
     return img[:-1].reshape(height, width, 3)
 
 
-def timeit(fn, repeats: int) -> tuple[float, float]:
-    """(first call seconds, median of the next ``repeats`` calls in seconds)."""
+def timeit(fn, repeats: int) -> tuple[float, float, float]:
+    """(first call, median and minimum of the next ``repeats`` calls), in seconds."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
@@ -91,16 +91,20 @@ def timeit(fn, repeats: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-    return first, float(np.median(ts))
+    return first, float(np.median(ts)), float(np.min(ts))
 
 
-def xla_memory(jitted, *args) -> dict:
-    """XLA's buffer sizes for one call (arguments, outputs, temporaries), in MiB."""
-    ma = jitted.lower(*args).compile().memory_analysis()
+def compile_and_memory(jitted, *args) -> dict:
+    """Compile time [s] (lowering and XLA compilation, ahead of time) and XLA's buffer sizes
+    for one call (arguments, outputs, temporaries) [MiB]."""
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    out = {"compile_s": time.perf_counter() - t0}
+    ma = compiled.memory_analysis()
     if ma is None:
-        return {}
+        return out
     mib = 1 << 20
-    return {"argument_mib": ma.argument_size_in_bytes / mib,
+    return {**out, "argument_mib": ma.argument_size_in_bytes / mib,
             "output_mib": ma.output_size_in_bytes / mib,
             "temp_mib": ma.temp_size_in_bytes / mib,
             "peak_mib": (ma.argument_size_in_bytes + ma.output_size_in_bytes
@@ -156,12 +160,12 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
         for gamma in (0.1, 1e-5):
             g = jnp.float32(gamma)
             for name, fn in (("fwd", f_fwd), ("fwd+bwd", f_bwd)):
-                first, med = timeit(lambda fn=fn, g=g: fn(g, pts, cols), repeats)
-                mem = xla_memory(fn, g, pts, cols)
+                _, med, best = timeit(lambda fn=fn, g=g: fn(g, pts, cols), repeats)
+                mem = compile_and_memory(fn, g, pts, cols)
                 overflow = int(f_fwd(g, pts, cols)[1])
                 row = {"radius": radius, "gamma": gamma, "pass": name, "window": rcfg.window,
-                       "lowering": rcfg.resolved_lowering(), "compile_s": first - med,
-                       "ms": 1e3 * med, "ratio_to_floor": 1e3 * med / floor_ms,
+                       "lowering": rcfg.resolved_lowering(), "ms": 1e3 * med,
+                       "ms_min": 1e3 * best, "ratio_to_floor": 1e3 * med / floor_ms,
                        "overflow": overflow, **mem}
                 out["settings"].append(row)
                 print(f"  {radius:8s} {gamma:7.0e} {name:8s} {rcfg.window:6d} "
@@ -177,8 +181,10 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
         def comp(cfg=cfg, poses=poses, params=params):
             return pipeline.compensate(params, cfg, rgb, depth, K, T_src, PoseTarget(poses))
 
-        first, med = timeit(comp, repeats)
+        # compensate jit-compiles inside; its first call minus a steady one is the compile.
+        first, med, best = timeit(comp, repeats)
         row = {"n_future": n_future, "compile_s": first - med, "ms": 1e3 * med,
+               "ms_min": 1e3 * best,
                "ms_per_frame": 1e3 * med / n_future}
         out.setdefault("compensate", []).append(row)
         print(f"  compensate F={n_future}: compile {row['compile_s']:.2f} s, "

@@ -1,4 +1,5 @@
-"""Smoke tests of eval/footprint.py and eval/depth_fill.py on a tiny synthetic config."""
+"""Smoke tests of eval/footprint.py, eval/depth_fill.py and eval/bench_render.py on tiny
+synthetic configs."""
 
 from __future__ import annotations
 
@@ -96,3 +97,44 @@ def test_sensor_degradation():
     keep = (depth >= 0.5) & (depth <= df.MAX_RANGE)
     assert np.array_equal(d[keep], depth[keep])
     assert clip.depth[0] is depth and depth.min() < 0.5  # the clip is not modified
+
+
+def test_bench_render_main_writes_json(tmp_path):
+    br = _load("bench_render")
+    out = tmp_path / "bench.json"
+    res = br.main(["--sizes", "64x36", "--repeats", "1", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(res))
+    (size,) = res["sizes"]
+    assert size["numpy_floor_ms"] > 0 and size["points"] > 1000
+    rows = size["settings"]
+    assert {(r["radius"], r["gamma"], r["pass"]) for r in rows} == {
+        (r, g, p) for r in ("pixel", "paper") for g in (0.1, 1e-5) for p in ("fwd", "fwd+bwd")}
+    for r in rows:
+        assert r["compile_s"] > 0 and 0 < r["ms_min"] <= r["ms"]
+        assert r["ratio_to_floor"] == pytest.approx(r["ms"] / size["numpy_floor_ms"])
+        assert r["temp_mib"] > 0
+    assert [c["n_future"] for c in size["compensate"]] == [1, 3]
+    assert "target" not in res  # only reported at 1280x720
+
+
+def test_bench_floor_is_a_zbuffer():
+    """The benchmark's numpy floor against a per-point loop: nearest point per pixel wins."""
+    br = _load("bench_render")
+    rng = np.random.default_rng(0)
+    h, w, n = 12, 16, 600
+    K = np.array([[10.0, 0, 7.5], [0, 10.0, 5.5], [0, 0, 1]], np.float32)
+    pts = np.stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(0.5, 3, n)],
+                   -1).astype(np.float32)
+    cols = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.0, 0.2]
+    img = br.numpy_splat(pts, cols, K, T, h, w)
+    ref = np.zeros((h, w, 3), np.uint8)
+    best = np.full((h, w), np.inf)
+    for p, c in zip(pts.astype(np.float64), cols, strict=True):
+        q = p + T[:3, 3]
+        u, v = round(K[0, 0] * q[0] / q[2] + K[0, 2]), round(K[1, 1] * q[1] / q[2] + K[1, 2])
+        if 0 <= u < w and 0 <= v < h and q[2] < best[v, u]:
+            best[v, u], ref[v, u] = q[2], c
+    assert (best < np.inf).sum() > 50
+    np.testing.assert_array_equal(img, ref)

@@ -13,10 +13,10 @@ it. For a pixel with unit ray direction d and a sphere with camera-frame centre 
 * pixel = (sum_i w_i col_i + exp(eps/gamma) bg) / (sum_i w_i + exp(eps/gamma)).      (B5)
 
 As gamma -> 0 the weights of all but the nearest sphere vanish (a hard z-buffer); a large gamma
-averages the covering spheres weighted by kappa. The sum (B5) is a softmax over the logits
-log kappa + (1 - delta)/gamma, evaluated stably as kappa exp(s - m) with s = (1 - delta)/gamma
-and m the per-pixel maximum of s (and of the background logit); the shift cancels exactly in
-(B5), so it carries no gradient (``stop_gradient``).
+averages the covering spheres weighted by kappa. The sum (B5) is a softmax over the
+log-weights l = log kappa + (1 - delta)/gamma (:func:`pair_logits`), evaluated stably as
+exp(l - m) with m the per-pixel maximum of l and of the background logit; the shift cancels
+exactly in (B5), so it carries no gradient (``stop_gradient``).
 
 Pulsar itself uses fast approximate exp/log and stops early once the remaining spheres could
 change a pixel by less than 1%; jaxcomp evaluates (B1)-(B5) exactly and has no early stop.
@@ -32,8 +32,8 @@ Array = jnp.ndarray
 
 TINY_RADIUS_PX = 1.0  # (B2) applies below this projected radius
 TINY_REACH_PX = 0.75  # (B2) reach of a tiny sphere
-# Covered pairs keep kappa >= this, so that shifting by max s (not max log w) cannot underflow;
-# it changes a weight only where kappa < 1e-6, by less than 1e-6 of the pixel's total.
+# Covered pairs keep kappa >= this, so log kappa >= -13.8 stays finite (also in autodiff of the
+# tiled lowering); it changes a weight only where kappa < 1e-6, by < 1e-6 of the pixel's total.
 KAPPA_FLOOR = 1e-6
 
 

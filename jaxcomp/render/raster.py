@@ -4,7 +4,7 @@ Two lowerings of the one blend of :mod:`jaxcomp.render.blend`, both at fixed sha
 jax.lax primitives, so each jit-compiles into one XLA graph:
 
 * ``scatter`` (the CPU default): each sphere writes a static ``window`` x ``window`` block of
-  pixels around its projection. A scatter-max finds each pixel's largest logit, a gather and
+  pixels around its projection. A scatter-max finds each pixel's largest log-weight, a gather and
   scatter-adds accumulate the shifted weights in pixel planes, one index per block row. XLA on
   the CPU runs such scatters at near memory speed, so this is within a small factor of a plain
   numpy z-buffer splat. Its reverse mode is written by hand (``_accumulate``).
@@ -345,12 +345,12 @@ def _row_sums(arrays: tuple[Array, ...]) -> tuple[Array, ...]:
 def _accumulate_vjp_bwd(config, wins, res, cot):
     """Backward of the scatter core, by hand: the transpose of a row scatter is a row gather.
 
-    With e = kappa exp(s - m) per pair and g_W, g_C, g_Z the cotangents of the pixel sums,
     With e = exp(logit - m) per pair and g_W, g_C, g_Z the cotangents of the pixel sums,
     dL/de = g_W + g_C . colour + g_Z z, dL/dlogit = dL/de e, dL/dcolour = sum over the block
     of e g_C, dL/dz = e g_Z; :func:`blend.pair_logits_vjp` carries these to the sphere
-    parameters. The shift m gets no cotangent: the (B5) ratio
-    does not depend on it (it is ``stop_gradient`` in every lowering).
+    parameters. The shift m gets no cotangent: the (B5) ratio does not depend on it (it is
+    ``stop_gradient`` in every lowering). Everything per pair ends in one variadic reduction
+    (``_row_sums``), so this is one XLA fusion per tier.
     """
     gamma, intr, tiers, m_pad, starts, pairs = res
     pad = max(wins)
@@ -440,17 +440,21 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     """
     h, w, win = config.height, config.width, config.window
     n = s.radius.shape[0]
-    reach = s.reach
-    su, sv = s.uv
+    # The blend reads the projected centre and radius only through the tiny rule's comparisons
+    # (B2), so they carry no gradient (zero almost everywhere). Stopped here, autodiff does
+    # not transpose prepare() and the tier gathers for them with zero cotangents.
+    uv = jax.lax.stop_gradient(s.uv)
+    radius_px = jax.lax.stop_gradient(s.radius_px)
+    reach = jax.lax.stop_gradient(s.reach)
+    su, sv = uv
     # The integer pixels strictly within `reach` of u run from floor(u - reach) + 1 to
     # ceil(u + reach) - 1; the block starts at the first of them.
-    u0 = jax.lax.stop_gradient(jnp.floor(su - reach) + 1.0)
-    v0 = jax.lax.stop_gradient(jnp.floor(sv - reach) + 1.0)
+    u0 = jnp.floor(su - reach) + 1.0
+    v0 = jnp.floor(sv - reach) + 1.0
     need = jnp.maximum(jnp.ceil(su + reach) - u0, jnp.ceil(sv + reach) - v0)
     on_screen = ((su + reach > -0.5) & (su - reach < w - 0.5)
                  & (sv + reach > -0.5) & (sv - reach < h - 0.5))
     valid = s.valid & on_screen
-    need = jax.lax.stop_gradient(need)
 
     tiers, wins = [], [win]
     placed = jnp.zeros((n,), bool)
@@ -468,14 +472,14 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
         ids = jnp.zeros((cap + 1,), jnp.int32).at[jnp.where(ok, rank, cap)].set(
             jnp.arange(n, dtype=jnp.int32), mode="promise_in_bounds")[:cap]
         filled = jnp.arange(cap) < jnp.sum(ok)
-        tiers.append(_Tier(tuple(c[ids] for c in s.center), tuple(c[ids] for c in s.uv),
-                           s.radius[ids], s.radius_px[ids],
+        tiers.append(_Tier(tuple(c[ids] for c in s.center), tuple(c[ids] for c in uv),
+                           s.radius[ids], radius_px[ids],
                            s.color[ids], filled & s.valid[ids], u0[ids], v0[ids]))
         wins.append(tw)
         placed = placed | ok
         rendered_window = jnp.where(ok, tw, rendered_window)
         lower = tw
-    tiers.insert(0, _Tier(s.center, s.uv, s.radius, s.radius_px, s.color, valid & ~placed,
+    tiers.insert(0, _Tier(s.center, uv, s.radius, radius_px, s.color, valid & ~placed,
                           u0, v0))
     overflow = jnp.sum(valid & (need > rendered_window)).astype(jnp.int32)
 
