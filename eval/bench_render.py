@@ -5,10 +5,12 @@ For each image size it renders a one-sphere-per-pixel cloud of a synthetic crop-
 gamma in {0.1, 1e-5}, forward and forward+backward, and reports compile time, the median time
 per frame and XLA's buffer memory. In the same run it times the fastest plain-numpy z-buffer
 splat of the same cloud (nearest point wins, one pixel per point) as the floor, and prints each
-setting's ratio to it. The issue's target (default footprint, gamma = 1e-5, 1280x720, CPU):
-forward <= 3x the floor, forward+backward <= 6x.
+setting's ratio to it. The floor is timed again just before each setting, so that both see
+the load of the moment on a shared machine, and each ratio is of the two medians. The issue's
+target (default footprint, gamma = 1e-5, 1280x720, CPU): forward <= 3x the floor,
+forward+backward <= 6x.
 
-    python eval/bench_render.py [--sizes 640x360 1280x720] [--repeats 7] [--out FILE]
+    python eval/bench_render.py [--sizes 640x360 1280x720] [--repeats 9] [--out FILE]
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import camera, pipeline, render
+from jaxcomp import _malloc, camera, pipeline, render
 from jaxcomp.data import synth
 from jaxcomp.pipeline import PipelineConfig, PoseTarget
 
@@ -94,6 +96,29 @@ def timeit(fn, repeats: int) -> tuple[float, float, float]:
     return first, float(np.median(ts)), float(np.min(ts))
 
 
+def time_against_floor(fn, floor, repeats: int) -> tuple[float, float, float, float]:
+    """(median, minimum) of ``repeats`` calls of ``fn`` after a warm-up, then (median, minimum)
+    of as many calls of ``floor`` just before them; in seconds.
+
+    The floor is timed beside every setting, so that both see the load of the moment on a
+    shared machine, but in a block of its own: interleaved call by call, XLA's worker threads,
+    still spinning after each call, slowed numpy down (up to 2x), flattering the ratio.
+    """
+    floor()
+    fs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        floor()
+        fs.append(time.perf_counter() - t0)
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), float(np.min(ts)), float(np.median(fs)), float(np.min(fs))
+
+
 def compile_and_memory(jitted, *args) -> dict:
     """Compile time [s] (lowering and XLA compilation, ahead of time) and XLA's buffer sizes
     for one call (arguments, outputs, temporaries) [MiB]."""
@@ -124,19 +149,24 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
     # Floor: the same cloud (valid points only), uint8 colours.
     pts_np = np.asarray(pts)[np.asarray(valid)]
     cols_np = rgb.reshape(-1, 3)[np.asarray(valid)]
-    numpy_splat(pts_np, cols_np, K, T_dst_src, height, width)
+
+    def floor():
+        return numpy_splat(pts_np, cols_np, K, T_dst_src, height, width)
+
+    floor()
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        numpy_splat(pts_np, cols_np, K, T_dst_src, height, width)
+        floor()
         ts.append(time.perf_counter() - t0)
     floor_ms = 1e3 * float(np.median(ts))
     out = {"width": width, "height": height, "points": int(valid.sum()),
            "numpy_floor_ms": floor_ms, "settings": []}
     print(f"\n{width}x{height}: {out['points']} spheres; numpy z-buffer floor "
-          f"{floor_ms:.1f} ms")
+          f"{floor_ms:.1f} ms (and again before each setting, below)")
     print(f"  {'radius':8s} {'gamma':>7s} {'pass':8s} {'window':>6s} {'compile s':>9s} "
-          f"{'ms':>8s} {'x floor':>7s} {'overflow':>8s} {'XLA MiB':>8s}")
+          f"{'ms':>8s} {'floor':>6s} {'x floor':>7s} {'(min)':>6s} {'overflow':>8s} "
+          f"{'XLA MiB':>8s}")
 
     for radius in ("pixel", "paper"):
         pcfg = PipelineConfig(height, width, radius=radius)
@@ -157,20 +187,26 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
 
         f_fwd = jax.jit(fwd)
         f_bwd = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+        # gamma is an argument: one compile of each pass serves both temperatures.
+        mems = {name: compile_and_memory(fn, jnp.float32(0.1), pts, cols)
+                for name, fn in (("fwd", f_fwd), ("fwd+bwd", f_bwd))}
         for gamma in (0.1, 1e-5):
             g = jnp.float32(gamma)
             for name, fn in (("fwd", f_fwd), ("fwd+bwd", f_bwd)):
-                _, med, best = timeit(lambda fn=fn, g=g: fn(g, pts, cols), repeats)
-                mem = compile_and_memory(fn, g, pts, cols)
+                med, best, fl, fl_best = time_against_floor(
+                    lambda fn=fn, g=g: fn(g, pts, cols), floor, repeats)
+                mem = mems[name]
                 overflow = int(f_fwd(g, pts, cols)[1])
                 row = {"radius": radius, "gamma": gamma, "pass": name, "window": rcfg.window,
                        "lowering": rcfg.resolved_lowering(), "ms": 1e3 * med,
-                       "ms_min": 1e3 * best, "ratio_to_floor": 1e3 * med / floor_ms,
+                       "ms_min": 1e3 * best, "floor_ms": 1e3 * fl, "floor_ms_min": 1e3 * fl_best,
+                       "ratio_to_floor": med / fl, "ratio_of_min": best / fl_best,
                        "overflow": overflow, **mem}
                 out["settings"].append(row)
                 print(f"  {radius:8s} {gamma:7.0e} {name:8s} {rcfg.window:6d} "
-                      f"{row['compile_s']:9.2f} {row['ms']:8.1f} {row['ratio_to_floor']:7.2f} "
-                      f"{overflow:8d} {mem.get('peak_mib', float('nan')):8.0f}")
+                      f"{row['compile_s']:9.2f} {row['ms']:8.1f} {row['floor_ms']:6.1f} "
+                      f"{row['ratio_to_floor']:7.2f} {row['ratio_of_min']:6.2f} {overflow:8d} "
+                      f"{mem.get('peak_mib', float('nan')):8.0f}")
 
     # The full compensation graph: fill policy, unprojection, render, push-pull, F = 1 and 3.
     for n_future in (1, 3):
@@ -195,13 +231,14 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", nargs="+", default=["640x360", "1280x720"])
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--out", default="eval/results/bench_render.json")
     args = ap.parse_args(argv)
     result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
               "machine": platform.processor() or platform.machine(),
-              "jax": jax.__version__, "sizes": []}
-    print(f"backend {result['backend']} ({result['device']}), jax {jax.__version__}")
+              "jax": jax.__version__, "host_malloc": _malloc.state(), "sizes": []}
+    print(f"backend {result['backend']} ({result['device']}), jax {jax.__version__}, host "
+          f"allocator {result['host_malloc']} (JAXCOMP_MALLOC=system: glibc's defaults)")
     for s in args.sizes:
         w, h = (int(x) for x in s.lower().split("x"))
         result["sizes"].append(bench_size(w, h, args.repeats))
@@ -209,12 +246,16 @@ def main(argv=None) -> dict:
     target = [r for s in result["sizes"] if (s["width"], s["height"]) == (1280, 720)
               for r in s["settings"] if r["radius"] == "pixel" and r["gamma"] == 1e-5]
     if target:
-        fwd = next(r for r in target if r["pass"] == "fwd")["ratio_to_floor"]
-        bwd = next(r for r in target if r["pass"] == "fwd+bwd")["ratio_to_floor"]
-        result["target"] = {"fwd_ratio": fwd, "fwd_bwd_ratio": bwd,
-                            "fwd_ok": fwd <= 3.0, "fwd_bwd_ok": bwd <= 6.0}
-        print(f"\ntarget at 1280x720, gamma 1e-5, default footprint: forward {fwd:.2f}x "
-              f"(<= 3), forward+backward {bwd:.2f}x (<= 6) of the numpy floor")
+        rows = {r["pass"]: r for r in target}
+        result["target"] = {}
+        for stat in ("ratio_to_floor", "ratio_of_min"):
+            fwd, bwd = rows["fwd"][stat], rows["fwd+bwd"][stat]
+            result["target"][stat] = {"fwd": fwd, "fwd_bwd": bwd, "fwd_ok": fwd <= 3.0,
+                                      "fwd_bwd_ok": bwd <= 6.0}
+            print(f"\ntarget at 1280x720, gamma 1e-5, default footprint ({stat}): forward "
+                  f"{fwd:.2f}x (<= 3), forward+backward {bwd:.2f}x (<= 6) of the numpy floor",
+                  end="")
+        print()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(args.out).with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=2))

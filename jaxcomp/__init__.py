@@ -1,10 +1,15 @@
 """jaxcomp: delay-compensated video feeds for field-robot teleoperation, in JAX.
 
 The top-level names are imported lazily so that ``import jaxcomp`` (and ``jaxcomp --help``)
-does not pay for importing jax.
+does not pay for importing jax. Importing it sets glibc's allocator to keep XLA's CPU buffers
+resident between calls (:mod:`jaxcomp._malloc`; ``JAXCOMP_MALLOC=system`` opts out).
 """
 
+from jaxcomp import _malloc
+
 __version__ = "0.1.0"
+
+_malloc.tune()
 
 _LAZY = {
     "reproject": "jaxcomp.pipeline",

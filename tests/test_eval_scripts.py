@@ -111,7 +111,9 @@ def test_bench_render_main_writes_json(tmp_path):
         (r, g, p) for r in ("pixel", "paper") for g in (0.1, 1e-5) for p in ("fwd", "fwd+bwd")}
     for r in rows:
         assert r["compile_s"] > 0 and 0 < r["ms_min"] <= r["ms"]
-        assert r["ratio_to_floor"] == pytest.approx(r["ms"] / size["numpy_floor_ms"])
+        assert r["floor_ms"] > 0
+        assert r["ratio_to_floor"] == pytest.approx(r["ms"] / r["floor_ms"])
+        assert r["ratio_of_min"] == pytest.approx(r["ms_min"] / r["floor_ms_min"])
         assert r["temp_mib"] > 0
     assert [c["n_future"] for c in size["compensate"]] == [1, 3]
     assert "target" not in res  # only reported at 1280x720

@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxcomp.render import blend
 
@@ -128,16 +129,18 @@ def prepare(config: RenderConfig, centers_cam: Array, colors: Array, radii: Arra
     tiny_rule = config.tiny_rule
     x, y, z = centers_cam[:, 0], centers_cam[:, 1], centers_cam[:, 2]
     in_front = z > config.near
-    zs = jnp.where(in_front, z, 1.0)
-    u = K[0, 0] * x / zs + K[0, 1] * y / zs + K[0, 2]
-    v = K[1, 1] * y / zs + K[1, 2]
+    # One reciprocal, multiplied: XLA's CPU fusion will not duplicate a divide into several
+    # consumers, so each of four divides by z was a buffer of its own.
+    inv_z = 1.0 / jnp.where(in_front, z, 1.0)
+    u = (K[0, 0] * x + K[0, 1] * y) * inv_z + K[0, 2]
+    v = K[1, 1] * y * inv_z + K[1, 2]
     f = jnp.maximum(K[0, 0], K[1, 1])
-    radius_px = f * radii / zs
+    radius_px = f * radii * inv_z
     # Off the optical axis a sphere projects to an ellipse whose long (radial) semi-axis is
     # f r t / z^2 = radius_px / cos(theta), theta its angle off-axis; the window must hold it
     # (a 2% margin covers the second-order terms of small spheres).
     t = jnp.sqrt(x * x + y * y + z * z)
-    reach = blend.reach_px(1.02 * radius_px * t / zs, tiny_rule)
+    reach = blend.reach_px(1.02 * radius_px * t * inv_z, tiny_rule)
     return Spheres((x, y, z), (u, v), radii, radius_px, reach, colors,
                    valid & in_front & (radii > 0))
 
@@ -240,9 +243,10 @@ def _tier_pixels(config: RenderConfig, win: int, t: _Tier):
     2.7x slower: XLA's CPU loops vectorise along the minor axis, and win = 2 is short.)
     """
     h, w = config.height, config.width
-    oy, ox = jnp.divmod(jnp.arange(win * win), win)
-    pu = t.u0[:, None] + ox.astype(t.u0.dtype)[None, :]
-    pv = t.v0[:, None] + oy.astype(t.u0.dtype)[None, :]
+    # Host constants, not an iota and an integer divmod inside every fusion that reads them.
+    oy, ox = np.divmod(np.arange(win * win), win)
+    pu = t.u0[:, None] + jnp.asarray(ox, t.u0.dtype)[None, :]
+    pv = t.v0[:, None] + jnp.asarray(oy, t.u0.dtype)[None, :]
     inside = (pu >= 0) & (pu <= w - 1) & (pv >= 0) & (pv <= h - 1)
     return pu, pv, inside
 
