@@ -228,12 +228,37 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
     return out
 
 
+def markdown_table(result: dict) -> str:
+    """The rasterizer rows of a result as the README's markdown table."""
+    lines = ["| size | radius | γ | pass | ms (median) | floor ms | × floor | × floor (min/min) "
+             "| overflow | XLA MiB |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for size in result["sizes"]:
+        first = True
+        for r in size["settings"]:
+            label = (f"{size['width']}×{size['height']} ({size['points'] / 1e3:.0f}k spheres)"
+                     if first else "")
+            first = False
+            radius = "pixel s=0.7" if r["radius"] == "pixel" else "paper R=3e-3"
+            lines.append(f"| {label} | {radius} | {r['gamma']:g} | "
+                         f"{'forward' if r['pass'] == 'fwd' else 'forward+backward'} | "
+                         f"{r['ms']:.1f} | {r['floor_ms']:.1f} | {r['ratio_to_floor']:.2f} | "
+                         f"{r['ratio_of_min']:.2f} | {r['overflow']:,} | "
+                         f"{r.get('peak_mib', float('nan')):.0f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", nargs="+", default=["640x360", "1280x720"])
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--out", default="eval/results/bench_render.json")
+    ap.add_argument("--markdown", metavar="JSON",
+                    help="print the table of an earlier run's JSON as markdown, and exit")
     args = ap.parse_args(argv)
+    if args.markdown:
+        result = json.loads(Path(args.markdown).read_text())
+        print(markdown_table(result))
+        return result
     result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
               "machine": platform.processor() or platform.machine(),
               "jax": jax.__version__, "host_malloc": _malloc.state(), "sizes": []}

@@ -117,6 +117,9 @@ def test_bench_render_main_writes_json(tmp_path):
         assert r["temp_mib"] > 0
     assert [c["n_future"] for c in size["compensate"]] == [1, 3]
     assert "target" not in res  # only reported at 1280x720
+    table = br.markdown_table(res).splitlines()
+    assert len(table) == 2 + 8 and table[2].startswith("| 64×36")
+    assert br.main(["--markdown", str(out)]) == res
 
 
 def test_bench_floor_is_a_zbuffer():
