@@ -83,16 +83,20 @@ def numpy_splat(points: np.ndarray, colors: np.ndarray, K: np.ndarray, T_dst_src
     return img[:-1].reshape(height, width, 3)
 
 
-def timeit(fn, repeats: int) -> tuple[float, float, float]:
-    """(first call, median and minimum of the next ``repeats`` calls), in seconds."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
+def samples(fn, repeats: int) -> list[float]:
+    """Seconds of each of ``repeats`` calls of ``fn`` (waiting for jax outputs)."""
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
+    return ts
+
+
+def timeit(fn, repeats: int) -> tuple[float, float, float]:
+    """(first call, median and minimum of the next ``repeats`` calls), in seconds."""
+    (first,) = samples(fn, 1)
+    ts = samples(fn, repeats)
     return first, float(np.median(ts)), float(np.min(ts))
 
 
@@ -105,17 +109,9 @@ def time_against_floor(fn, floor, repeats: int) -> tuple[float, float, float, fl
     still spinning after each call, slowed numpy down (up to 2x), flattering the ratio.
     """
     floor()
-    fs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        floor()
-        fs.append(time.perf_counter() - t0)
+    fs = samples(floor, repeats)
     jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
+    ts = samples(fn, repeats)
     return float(np.median(ts)), float(np.min(ts)), float(np.median(fs)), float(np.min(fs))
 
 
@@ -154,12 +150,7 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
         return numpy_splat(pts_np, cols_np, K, T_dst_src, height, width)
 
     floor()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        floor()
-        ts.append(time.perf_counter() - t0)
-    floor_ms = 1e3 * float(np.median(ts))
+    floor_ms = 1e3 * float(np.median(samples(floor, repeats)))
     out = {"width": width, "height": height, "points": int(valid.sum()),
            "numpy_floor_ms": floor_ms, "settings": []}
     print(f"\n{width}x{height}: {out['points']} spheres; numpy z-buffer floor "
