@@ -26,7 +26,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import jax
 import numpy as np
 
 from jaxcomp import fill, metrics, pipeline
+from jaxcomp._io import atomic_write_bytes
 from jaxcomp.data import synth
 
 STAGES = ("early", "middle", "late")
@@ -139,22 +139,6 @@ def window_for(radius: str, footprint: float, paper_R: float, width: int, extra:
     if window:
         return int(window)
     return pipeline.default_window(radius, footprint, paper_R, width) + extra
-
-
-def git_state() -> dict:
-    """The checkout's commit and whether it has local changes (for the results' provenance)."""
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=root, capture_output=True, text=True,
-                               check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": head, "dirty": bool(dirty)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -310,18 +294,7 @@ def format_table(rows: Sequence[tuple[str, dict]], spec: EvalSpec, key: str = "p
 
 def write_json_atomic(path: str | os.PathLike, obj) -> Path:
     """Writes ``obj`` as indented JSON via a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
+    return atomic_write_bytes(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
 
 
 def parse_ints(text: str) -> tuple[int, ...]:

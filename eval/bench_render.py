@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import _malloc, camera, pipeline, render
+from jaxcomp._io import atomic_write_bytes
 from jaxcomp.data import synth
 from jaxcomp.pipeline import PipelineConfig, PoseTarget
 
@@ -272,10 +273,7 @@ def main(argv=None) -> dict:
                   f"{fwd:.2f}x (<= 3), forward+backward {bwd:.2f}x (<= 6) of the numpy floor",
                   end="")
         print()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(args.out).with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(args.out)
+    atomic_write_bytes(args.out, json.dumps(result, indent=2).encode())
     print(f"wrote {args.out}; peak RSS {result['max_rss_mib']:.0f} MiB")
     return result
 

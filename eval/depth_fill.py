@@ -43,7 +43,6 @@ from _synth_eval import (
     evaluate,
     evaluate_last,
     format_table,
-    git_state,
     make_clips,
     parse_floats,
     parse_ints,
@@ -54,6 +53,7 @@ from _synth_eval import (
 )
 
 from jaxcomp import fill, pipeline, render
+from jaxcomp._io import git_state
 
 SKY_POLICIES = ("far", "drop")
 MAX_RANGE = 20.0  # m, the ZED 2 depth range's far end (REFERENCE.md: 0.2-20 m)

@@ -50,6 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcomp._io import git_state
+
 STAGES = ("early", "middle", "late")
 MIN_DEPTH, MAX_DEPTH = 0.2, 20.0  # the loss range (jaxcomp train depth's defaults), passed on
 PREDICTORS = ("step0", "trained", "constant")
@@ -64,22 +66,6 @@ def parse_size(text: str) -> tuple[int, int]:
     """'160x96' -> (160, 96) (width, height)."""
     w, h = text.lower().split("x")
     return int(w), int(h)
-
-
-def git_state() -> dict:
-    """The checkout's commit and whether it has local changes (for the results' provenance)."""
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                              text=True, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=root, capture_output=True, text=True,
-                               check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": head, "dirty": bool(dirty)}
 
 
 def log(msg: str) -> None:

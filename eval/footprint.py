@@ -34,7 +34,6 @@ from _synth_eval import (
     evaluate,
     evaluate_last,
     format_table,
-    git_state,
     make_clips,
     parse_floats,
     parse_ints,
@@ -45,6 +44,7 @@ from _synth_eval import (
 )
 
 from jaxcomp import pipeline, render
+from jaxcomp._io import git_state
 
 FOOTPRINTS = (0.5, 0.6, 0.7, 0.85, 1.0, 1.25, 1.5)
 PAPER_WIDTH = 1280  # the width the paper's R = 3e-3 was set at

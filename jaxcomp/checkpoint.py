@@ -23,6 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxcomp._io import atomic_write_bytes
 from jaxcomp.errors import CheckpointError
 
 CONFIG_NAME = "config.json"
@@ -32,19 +33,9 @@ STATE_ITEM = "state"
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Writes JSON through a temp file + rename so a kill never leaves a partial file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Writes JSON (sorted keys) through a temp file + rename so a kill never leaves a partial
+    file."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def _read_config(path: Path) -> dict[str, Any]:

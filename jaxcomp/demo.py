@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import camera, metrics, pipeline
+from jaxcomp._io import atomic_write_bytes
 from jaxcomp.data import network, synth
 from jaxcomp.data.sequence import Sequence, load_sequence
 from jaxcomp.errors import JaxcompError
@@ -291,9 +292,7 @@ def _tmp_path(path: Path) -> Path:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = _tmp_path(path)
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    atomic_write_bytes(path, (json.dumps(data, indent=2, allow_nan=False) + "\n").encode())
 
 
 def _to_uint8(x: jax.Array) -> np.ndarray:

@@ -44,7 +44,6 @@ import functools
 import math
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence as SequenceT
 from pathlib import Path
@@ -53,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from jaxcomp import baselines
+from jaxcomp._io import atomic_write_bytes
 from jaxcomp.errors import JaxcompError, SequenceError
 
 __all__ = [
@@ -643,19 +643,6 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
 # ------------------------------------------------------------------------------------ output
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _finite(obj):
     """obj with every NaN/inf float replaced by None (JSON has no such numbers)."""
     if isinstance(obj, float):
@@ -675,7 +662,7 @@ def write_json(path: str | os.PathLike, obj: dict) -> None:
     import json
 
     text = json.dumps(_finite(obj), indent=2, allow_nan=False) + "\n"
-    _atomic_write_bytes(Path(path), text.encode())
+    atomic_write_bytes(Path(path), text.encode())
 
 
 _METRICS = (("psnr", "PSNR ↑", True, "{:.2f}"), ("ms_ssim", "MS-SSIM ↑", True, "{:.3f}"),
@@ -829,14 +816,14 @@ def write_report(report_dir: str | os.PathLike, output: EvalOutput) -> list[Path
     """
     d = Path(report_dir)
     written = []
-    _atomic_write_bytes(d / "table.md", format_table(output.results).encode())
+    atomic_write_bytes(d / "table.md", format_table(output.results).encode())
     written.append(d / "table.md")
-    _atomic_write_bytes(d / "psnr_vs_delay.png", _plot(output.results))
+    atomic_write_bytes(d / "psnr_vs_delay.png", _plot(output.results))
     written.append(d / "psnr_vs_delay.png")
     delays = output.results["config"]["delays"]
     for g in output.grids:
         safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in g.sequence)
         p = d / f"grid_{safe}_t{g.t:04d}.png"
-        _atomic_write_bytes(p, _png_bytes(grid_image(g, delays)))
+        atomic_write_bytes(p, _png_bytes(grid_image(g, delays)))
         written.append(p)
     return written

@@ -438,9 +438,10 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, s: Spheres, intr: blen
     (``big_tiers``: block width, capacity as a fraction 1/d of the spheres). A sphere that
     fits no tier with room left is clipped to its block and counted in ``overflow``.
 
-    A scatter-max of the logits finds each pixel's shift m, a second pass scatter-adds the
-    shifted weights (rows of contiguous pixels, see ``_scatter_rows``), and the backward pass
-    is written by hand (``_accumulate``): a gather per pixel plane and the pair terms' own VJP.
+    A scatter-max of the pair log-weights finds each pixel's shift m, a second pass
+    scatter-adds the shifted weights (rows of contiguous pixels, see ``_scatter_rows``). The
+    backward pass is written by hand (``_accumulate``): a gather per pixel plane, then
+    :func:`blend.pair_logits_vjp` summed over each sphere's block in one reduction.
     """
     h, w, win = config.height, config.width, config.window
     n = s.radius.shape[0]
