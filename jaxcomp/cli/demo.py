@@ -16,13 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH (e.g. 320x180), got {text!r}") from None
-    return w, h
+from jaxcomp.cli.options import parse_size
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="crop stage of the synthetic world (default middle)")
     parser.add_argument("--seconds", type=float, default=4.0,
                         help="display time to show, in seconds (default 4)")
-    parser.add_argument("--size", type=_size, default=(320, 180),
+    parser.add_argument("--size", type=parse_size, default=(320, 180),
                         help="WxH (default 320x180; MS-SSIM needs a short side >= 161)")
     parser.add_argument("--delay-ms", type=float, default=250.0,
                         help="one-way network delay in ms (default 250)")

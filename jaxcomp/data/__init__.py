@@ -3,6 +3,7 @@
 The sequence API is re-exported here: ``jaxcomp.data.load_sequence(path)`` and friends.
 """
 
+from jaxcomp.data.discover import resolve_sequences
 from jaxcomp.data.sequence import (
     FORMAT,
     Frame,
@@ -14,4 +15,4 @@ from jaxcomp.data.sequence import (
 )
 
 __all__ = ["FORMAT", "Frame", "Sequence", "SequenceMeta", "SequenceWriter", "load_sequence",
-           "validate_sequence"]
+           "validate_sequence", "resolve_sequences"]
