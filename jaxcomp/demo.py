@@ -11,12 +11,12 @@ What :func:`run_demo` does, with nothing precomputed or faked:
    a frame (before it the operator's screen is empty).
 3. Predicts the current view from frame ``j`` with :func:`jaxcomp.pipeline.compensate`: the
    sequence's sensor depth, the camera pose of frame ``j``, and a :class:`KinematicPlan` rolled
-   out from the operator's commands (commands.csv). Commands are not delayed: at tick ``tau`` the
-   operator knows every command sent at or before ``tau``; later ones are replaced by the last
-   known command (the rollout never reaches them anyway, see :func:`known_commands`). The
-   base state at frame ``j`` is ``planar_from_pose(T_world_cam_j @ inv(T_base_camera))``. The
-   slip gains default to mu = eta = 1 (the paper's Dubins car) while the world's true ones are
-   0.9 and 0.8, so the prediction carries a realistic model error.
+   out from the operator's commands (commands.csv), built by
+   :func:`jaxcomp.pipeline.plan_from_sequence`. Commands are not delayed: at tick ``tau`` the
+   operator knows every command sent at or before ``tau`` (the rollout never reads later ones).
+   The slip gains (``params["dynamics"]``) default to mu = eta = 1 (the paper's Dubins car)
+   while the world's true ones are 0.9 and 0.8, so the prediction carries a realistic model
+   error.
 4. The ticks that share a received frame are predicted by one compensate call (the graph is
    vmapped over future poses), padded to a fixed F (the most ticks any frame is shown for) so
    the graph compiles once; it is compiled ahead of time, which also gives the compile time.
@@ -33,7 +33,6 @@ and a per-tick table).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import tempfile
@@ -47,8 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import camera, metrics, pipeline
-from jaxcomp._io import atomic_write_bytes
+from jaxcomp import metrics, pipeline
+from jaxcomp._io import write_json
 from jaxcomp.data import network, synth
 from jaxcomp.data.sequence import Sequence, load_sequence
 from jaxcomp.errors import JaxcompError
@@ -59,8 +58,6 @@ __all__ = [
     "PANEL_LABELS",
     "MS_SSIM_MIN_SIDE",
     "plan_display",
-    "known_commands",
-    "kinematic_plan",
     "compose_panels",
     "run_demo",
     "summary_table",
@@ -191,62 +188,6 @@ def plan_display(timestamps: np.ndarray, net: network.NetworkConfig) -> DisplayS
                            arrivals.n_sent, n_arrived)
 
 
-def known_commands(command_times: np.ndarray, commands: np.ndarray, t_known: float
-                   ) -> np.ndarray:
-    """The commands as the operator knows them at ``t_known`` (commands carry no delay).
-
-    Commands sent after ``t_known`` are replaced by the last known one, which keeps the array's
-    shape static (one compile) and is what a zero-order hold would assume; a rollout to times
-    <= ``t_known`` never reads them.
-
-    Args:
-      command_times: (M,) float64 sorted send times [s].
-      commands: (M, 2) float64 (v, omega).
-      t_known: the operator's time [s].
-
-    Returns:
-      (M, 2) float64 commands.
-    """
-    n = len(network.commands_known_at(command_times, t_known + _TIE_S))
-    out = np.array(commands, np.float64, copy=True)
-    if n == 0:
-        out[:] = 0.0  # nothing sent yet: the robot is assumed to stand still
-    elif n < len(out):
-        out[n:] = out[n - 1]
-    return out
-
-
-def kinematic_plan(seq: Sequence, frame: int, display_rel: np.ndarray, command_times: np.ndarray,
-                   commands: np.ndarray, mu: float, eta: float) -> pipeline.KinematicPlan:
-    """The plan that rolls the robot forward from ``frame`` to the display times.
-
-    Args:
-      seq: the sequence (poses, T_base_camera).
-      frame: index of the received frame.
-      display_rel: (F,) float display times relative to the frame's capture [s], non-decreasing.
-      command_times: (M,) float64 absolute command times [s].
-      commands: (M, 2) float64 commands known at the last display time.
-      mu, eta: slip gains.
-
-    Returns:
-      The KinematicPlan (float32 leaves).
-    """
-    T_bc = np.asarray(seq.meta.T_base_camera, np.float64)
-    T_wb = seq.poses[frame] @ np.linalg.inv(T_bc)
-    state0 = camera.planar_from_pose(jnp.asarray(T_wb, jnp.float32))
-    t_frame = float(seq.timestamps[frame])
-    f32 = jnp.float32
-    return pipeline.KinematicPlan(
-        state0=state0,
-        command_times=jnp.asarray(command_times - t_frame, f32),
-        commands=jnp.asarray(commands, f32),
-        display_times=jnp.asarray(display_rel, f32),
-        T_base_camera=jnp.asarray(T_bc, f32),
-        mu=jnp.asarray(mu, f32),
-        eta=jnp.asarray(eta, f32),
-    )
-
-
 def _fit_text(text: str, max_width: int, max_height: int) -> tuple[float, int]:
     """Largest Hershey font scale (<= 0.5) whose rendering fits the box; and its thickness."""
     scale = 0.5
@@ -289,10 +230,6 @@ def compose_panels(images: tuple[np.ndarray, ...], labels: tuple[str, ...]) -> n
 def _tmp_path(path: Path) -> Path:
     """A temp name next to ``path`` that keeps its extension (cv2 picks writers by it)."""
     return path.with_name(f".{path.stem}.partial{path.suffix}")
-
-
-def _write_json(path: Path, data: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=2, allow_nan=False) + "\n").encode())
 
 
 def _to_uint8(x: jax.Array) -> np.ndarray:
@@ -379,7 +316,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         result = _replay(config, seq, schedule, out, progress, tqdm, say)
     result["timing"]["synth_s"] = synth_s
     result["timing"]["total_s"] = time.perf_counter() - t_start
-    _write_json(out / "demo.json", result)
+    write_json(out / "demo.json", result)
     return result
 
 
@@ -389,9 +326,12 @@ def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: P
     w, h = config.width, config.height
     F = schedule.max_group
     pcfg = pipeline.PipelineConfig(height=h, width=w)
-    params = pipeline.default_params(config.gamma)
+    params = pipeline.default_params(config.gamma, mu=config.mu, eta=config.eta)
     K = jnp.asarray(seq.meta.K, jnp.float32)
-    cmd_times, cmd_values = seq.commands()
+    commands = seq.commands()
+    ts = seq.timestamps
+    window = pipeline.command_window_size(commands[0], [
+        (ts[frame], ts[schedule.ticks[pos[-1]]]) for frame, pos in schedule.groups])
     use_ms = min(w, h) >= MS_SSIM_MIN_SIDE
     n_ticks = len(schedule.ticks)
     grid_at = set(np.unique(np.linspace(0, n_ticks - 1, min(config.grid_ticks, n_ticks))
@@ -399,9 +339,9 @@ def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: P
 
     def group_args(frame: int, pos: np.ndarray):
         rel = _pad(schedule.horizon[pos], F)
-        tau_last = float(seq.timestamps[schedule.ticks[pos[-1]]])
-        cmds = known_commands(cmd_times, cmd_values, tau_last)
-        plan = kinematic_plan(seq, frame, rel, cmd_times, cmds, config.mu, config.eta)
+        tau_last = float(ts[schedule.ticks[pos[-1]]])
+        plan = pipeline.plan_from_sequence(seq, frame, rel, t_known=tau_last, window=window,
+                                           commands=commands)
         rgb = seq.rgb(frame)
         depth = seq.depth(frame)
         if depth is None:

@@ -64,7 +64,6 @@ __all__ = [
     "LABEL_HEIGHT",
     "resolve_sequences",
     "evaluated_frames",
-    "command_window",
     "evaluate",
     "aggregate",
     "tune_cs",
@@ -218,47 +217,11 @@ def evaluated_frames(n_frames: int, delays: SequenceT[int], stride: int) -> list
     return list(range(0, n_frames - max(delays), stride))
 
 
-def command_window(cmd_times: np.ndarray, cmd_values: np.ndarray, t_now: float, t_end: float,
-                   size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The commands that matter between the last frame and the latest display time.
-
-    The command in effect at ``t_now`` (the last one sent at or before it, or the first) and
-    every later one up to ``t_end``, with times relative to ``t_now``. Padding repeats the last
-    command at its own time, which a zero-order hold reads the same, so that every frame's window
-    has one static shape (one compilation).
-
-    Args:
-      cmd_times: (M,) float64 absolute command times, sorted.
-      cmd_values: (M, 2) float64 (v, omega).
-      t_now: time of frame t [s]; t_end: time of the latest predicted frame [s].
-      size: pad to this many commands (None: no padding).
-
-    Returns:
-      (times, values): (S,) float64 relative times and (S, 2) float64 commands.
-    """
-    i0 = max(int(np.searchsorted(cmd_times, t_now, side="right")) - 1, 0)
-    i1 = max(int(np.searchsorted(cmd_times, t_end, side="right")), i0 + 1)
-    times = cmd_times[i0:i1] - t_now
-    values = cmd_values[i0:i1]
-    if size is not None:
-        if size < len(times):
-            raise ValueError(f"command window of {len(times)} does not fit size {size}")
-        pad = size - len(times)
-        times = np.concatenate([times, np.repeat(times[-1:], pad)])
-        values = np.concatenate([values, np.repeat(values[-1:], pad, axis=0)])
-    return times, values
-
-
 def _window_size(seq, frames: list[int], kmax: int) -> int:
-    times, _ = seq.commands()
+    from jaxcomp.pipeline import command_window_size
+
     ts = seq.timestamps
-    n = 1
-    for t in frames:
-        i0 = max(int(np.searchsorted(times, ts[t], side="right")) - 1, 0)
-        i1 = int(np.searchsorted(times, ts[t + kmax], side="right"))
-        n = max(n, i1 - i0)
-    # Rounded up so that sequences with similar command rates share one compilation.
-    return int(8 * math.ceil(n / 8))
+    return command_window_size(seq.commands()[0], [(ts[t], ts[t + kmax]) for t in frames])
 
 
 def _as_float(rgb: np.ndarray) -> np.ndarray:
@@ -283,12 +246,12 @@ def _jitted_target_poses():
 
     from jaxcomp import pipeline
 
-    return jax.jit(pipeline.target_poses, static_argnums=0)
+    return jax.jit(pipeline.target_poses, static_argnums=1)
 
 
-def _rollout_poses(config, plan):
+def _rollout_poses(params, config, plan):
     """(F, 4, 4) camera poses of a KinematicPlan, the same rollout ``compensate`` runs."""
-    return _jitted_target_poses()(config, plan)
+    return _jitted_target_poses()(params, config, plan)
 
 
 class _Predictor:
@@ -307,7 +270,7 @@ class _Predictor:
         h, w = seq.meta.height, seq.meta.width
         gamma = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
         depth_params, depth_cfg = depth_model if depth_model is not None else (None, None)
-        self.params = pipeline.default_params(gamma, depth_params)
+        self.params = pipeline.default_params(gamma, depth_params, config.mu, config.eta)
         common: dict[str, Any] = {"height": h, "width": w, "radius": config.radius,
                                   "depth_model": depth_cfg}
         if config.footprint is not None:
@@ -331,23 +294,16 @@ class _Predictor:
             if depth is None:
                 raise SequenceError(f"{self.seq.path}: frame {t} has no depth image "
                                     "(use --depth CKPT for a depth network)")
-        ctimes, cvals = command_window(self.cmd_times, self.cmd_values, ts[t], ts[idx[-1]],
-                                       self.window)
+        ctimes, cvals = self.pipeline.command_window(self.cmd_times, self.cmd_values, ts[t],
+                                                ts[idx[-1]], self.window)
         return {"t": t, "rgb": rgb, "depth": depth, "pose": self.seq.poses[t],
                 "gt_poses": self.seq.poses[idx], "cmd_times": ctimes, "cmd_values": cvals,
                 "display": ts[idx] - ts[t]}
 
     def _plan(self, inp: dict):
-        from jaxcomp import camera
-
-        T_wb = inp["pose"] @ np.linalg.inv(self.T_bc)
-        state0 = np.asarray(camera.planar_from_pose(np.asarray(T_wb, np.float32)))
-        f32 = np.float32
-        return self.pipeline.KinematicPlan(
-            state0=state0.astype(f32), command_times=inp["cmd_times"].astype(f32),
-            commands=inp["cmd_values"].astype(f32), display_times=inp["display"].astype(f32),
-            T_base_camera=self.T_bc.astype(f32), mu=f32(self.config.mu),
-            eta=f32(self.config.eta))
+        return self.pipeline.plan_from_sequence(
+            self.seq, inp["t"], inp["display"], window=self.window,
+            commands=(self.cmd_times, self.cmd_values))
 
     def _target(self, inp: dict):
         if self.config.poses == "gt":
@@ -357,7 +313,7 @@ class _Predictor:
     def _target_poses(self, inp: dict) -> np.ndarray:
         if self.config.poses == "gt":
             return inp["gt_poses"]
-        return np.asarray(_rollout_poses(self.cfg_raw, self._plan(inp)), np.float64)
+        return np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)), np.float64)
 
     # --------------------------------------------------------------------------- methods
     def last(self, inp: dict) -> np.ndarray:
@@ -607,7 +563,7 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
     """
     from tqdm import tqdm
 
-    from jaxcomp import metrics
+    from jaxcomp import metrics, pipeline
     from jaxcomp.data.sequence import load_sequence
 
     delays = tuple(sorted({int(k) for k in delays}))
@@ -625,7 +581,7 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
             ts = seq.timestamps
             for t in fr:
                 idx = [t + k for k in delays]
-                wt, wv = command_window(ctimes, cvals, ts[t], ts[idx[-1]], window)
+                wt, wv = pipeline.command_window(ctimes, cvals, ts[t], ts[idx[-1]], window)
                 motion = baselines.predicted_motion(wt, wv, ts[idx] - ts[t], mu, eta)
                 rgb = seq.rgb(t)
                 gt = np.stack([_as_float(seq.rgb(i)) for i in idx])

@@ -5,10 +5,18 @@ the unprojection y = K^-1 X D, the future camera poses (recorded, or rolled out 
 operator's commands with the skid-steer model), the sphere rasterizer vmapped over the future
 display times, and the hole filler run without a host round trip between them.
 
-Learnable quantities live in ``params`` (a plain dict pytree): the blending temperature
-``gamma``, the depth network's weights, and, inside a :class:`KinematicPlan`, the slip gains
-mu and eta. Everything static (image size, lowering, policies) is in the frozen
-:class:`PipelineConfig`, which is a jit static argument.
+Every learnable quantity of the graph lives in ``params``, one plain dict pytree
+(:func:`default_params`)::
+
+    {"log_gamma": (),                          # blending temperature, gamma = exp(log_gamma)
+     "dynamics": {"log_mu": (), "log_eta": ()},  # slip gains of Eq. (1) of kinematics
+     "depth": network weights or None}
+
+The log parametrisation keeps gamma, mu and eta positive under any optimiser step (a gamma
+<= 0 has no meaning in the Pulsar blend) and makes their steps scale-free. The inputs are data
+only: a :class:`KinematicPlan` holds times, commands and states, never a learnable. Everything
+static (image size, lowering, policies) is in the frozen :class:`PipelineConfig`, a jit static
+argument.
 """
 
 from __future__ import annotations
@@ -42,13 +50,14 @@ class PoseTarget(NamedTuple):
 class KinematicPlan(NamedTuple):
     """Future poses from the operator's commands, rolled out with Eq. (1) of kinematics.
 
+    Data only: the slip gains it is rolled out with are ``params["dynamics"]``.
+
     Attributes:
       state0: (6,) base state (x, y, theta, z, roll, pitch) at the last frame, in the world.
       command_times: (M,) command times [s] relative to the last frame (sorted).
       commands: (M, 2) (v [m/s], omega [rad/s]).
       display_times: (F,) display times [s] relative to the last frame (non-decreasing).
       T_base_camera: (4, 4) camera pose in the base frame.
-      mu, eta: () slip gains (differentiable).
     """
 
     state0: Array
@@ -56,8 +65,6 @@ class KinematicPlan(NamedTuple):
     commands: Array
     display_times: Array
     T_base_camera: Array
-    mu: Array
-    eta: Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,11 +149,97 @@ def default_window(radius: str, footprint: float, paper_R: float, width: int) ->
     return max(2, math.ceil(2 * reach - 1e-9))
 
 
+def command_window(cmd_times: np.ndarray, cmd_values: np.ndarray, t_now: float, t_end: float,
+                   size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The commands a rollout from ``t_now`` to ``t_end`` reads, with one static shape.
+
+    The command in effect at ``t_now`` (the last one sent at or before it, or the first) and
+    every later one sent up to ``t_end`` (what the operator knows at ``t_end``: commands carry
+    no delay), with times relative to ``t_now``. Padding repeats the last command at its own
+    time, which a zero-order hold reads the same, so that every window has one shape (one
+    compilation).
+
+    Args:
+      cmd_times: (M,) float64 absolute command times [s], sorted.
+      cmd_values: (M, 2) float64 (v, omega).
+      t_now: time of the frame the rollout starts from [s].
+      t_end: the latest display time [s].
+      size: pad to this many commands (None: no padding).
+
+    Returns:
+      (times, values): (S,) float64 relative times and (S, 2) float64 commands.
+
+    Raises:
+      ValueError: the window holds more than ``size`` commands, or there are no commands.
+    """
+    if len(cmd_times) == 0:
+        raise ValueError("no commands to roll the robot forward with")
+    i0 = max(int(np.searchsorted(cmd_times, t_now, side="right")) - 1, 0)
+    i1 = max(int(np.searchsorted(cmd_times, t_end, side="right")), i0 + 1)
+    times = np.asarray(cmd_times[i0:i1], np.float64) - t_now
+    values = np.asarray(cmd_values[i0:i1], np.float64)
+    if size is not None:
+        if size < len(times):
+            raise ValueError(f"command window of {len(times)} does not fit size {size}")
+        pad = size - len(times)
+        times = np.concatenate([times, np.repeat(times[-1:], pad)])
+        values = np.concatenate([values, np.repeat(values[-1:], pad, axis=0)])
+    return times, values
+
+
+def command_window_size(cmd_times: np.ndarray, spans) -> int:
+    """The static window size that holds the :func:`command_window` of every (t_now, t_end)
+    in ``spans``, rounded up to a multiple of 8 so that similar command rates share one
+    compilation."""
+    n = 1
+    for t_now, t_end in spans:
+        i0 = max(int(np.searchsorted(cmd_times, t_now, side="right")) - 1, 0)
+        i1 = max(int(np.searchsorted(cmd_times, t_end, side="right")), i0 + 1)
+        n = max(n, i1 - i0)
+    return int(8 * math.ceil(n / 8))
+
+
+def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
+                       t_known: float | None = None, window: int | None = None,
+                       commands: tuple[np.ndarray, np.ndarray] | None = None) -> KinematicPlan:
+    """The :class:`KinematicPlan` that rolls a recorded robot forward from one of its frames.
+
+    The base state at the frame is ``planar_from_pose(T_world_camera @ inv(T_base_camera))``
+    (x, y, theta integrated; z, roll, pitch held), and the commands are the
+    :func:`command_window` from the frame's time to ``t_known``.
+
+    Args:
+      seq: a :class:`jaxcomp.data.Sequence` (poses, timestamps, meta.T_base_camera, commands).
+      frame: index of the frame the rollout starts from.
+      display_times: (F,) display times [s] relative to the frame's time, non-decreasing.
+      t_known: absolute time [s] up to which commands are known (default: the last display
+        time).
+      window: static command window size (None: no padding).
+      commands: ``seq.commands()`` if already read, to avoid copying them per call.
+
+    Returns:
+      The plan, float32 numpy leaves.
+    """
+    cmd_times, cmd_values = seq.commands() if commands is None else commands
+    display_times = np.asarray(display_times, np.float64)
+    t_frame = float(seq.timestamps[frame])
+    t_known = t_frame + float(display_times[-1]) if t_known is None else float(t_known)
+    ctimes, cvals = command_window(cmd_times, cmd_values, t_frame, t_known, window)
+    T_bc = np.asarray(seq.meta.T_base_camera, np.float64)
+    T_wb = np.asarray(seq.poses[frame], np.float64) @ np.linalg.inv(T_bc)
+    f32 = np.float32
+    state0 = np.asarray(camera.planar_from_pose(np.asarray(T_wb, f32)), f32)
+    return KinematicPlan(state0=state0, command_times=ctimes.astype(f32),
+                         commands=cvals.astype(f32), display_times=display_times.astype(f32),
+                         T_base_camera=T_bc.astype(f32))
+
+
 class Compensated(NamedTuple):
     """Output of :func:`compensate` (F = number of future frames).
 
     Attributes:
-      images: (F, H, W, 3) float32 predicted frames, holes filled.
+      images: (F, H, W, 3) predicted frames, holes filled (float32; float64 with float64
+        params).
       holes: (F, H, W) bool, pixels that no point covered.
       poses: (F, 4, 4) camera-to-world poses the frames were rendered at.
     """
@@ -172,27 +265,60 @@ class CompensatedInfo(NamedTuple):
     overflow: Array
 
 
-def default_params(gamma: float = DEFAULT_GAMMA, depth_params=None) -> dict:
-    """The pipeline's learnable parameters, as a plain dict pytree."""
-    return {"gamma": jnp.asarray(gamma, jnp.float32), "depth": depth_params}
+def default_params(gamma: float = DEFAULT_GAMMA, depth_params=None, mu: float = 1.0,
+                   eta: float = 1.0) -> dict:
+    """The pipeline's learnable parameters, as a plain dict pytree (see the module docstring).
+
+    Args:
+      gamma: blending temperature (> 0).
+      depth_params: the depth network's weights, or None for sensor depth.
+      mu, eta: slip gains of Eq. (1) (> 0); 1, 1 is the paper's Dubins car.
+
+    Returns:
+      {"log_gamma": () float32, "dynamics": {"log_mu", "log_eta"}: () float32, "depth": ...}.
+
+    Raises:
+      ValueError: gamma, mu or eta is not a finite positive number.
+    """
+    for name, v in (("gamma", gamma), ("mu", mu), ("eta", eta)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {float(v)}")
+    f32 = jnp.float32
+    return {"log_gamma": jnp.log(jnp.asarray(gamma, f32)),
+            "dynamics": {"log_mu": jnp.log(jnp.asarray(mu, f32)),
+                         "log_eta": jnp.log(jnp.asarray(eta, f32))},
+            "depth": depth_params}
 
 
-def as_float_image(rgb: Array) -> Array:
-    """uint8 [0, 255] or float [0, 1] image -> float32 [0, 1]."""
+def gamma_of(params) -> Array:
+    """() the blending temperature gamma = exp(params["log_gamma"])."""
+    return jnp.exp(params["log_gamma"])
+
+
+def slip_gains(params) -> tuple[Array, Array]:
+    """() mu and () eta of Eq. (1), from params["dynamics"]."""
+    dyn = params["dynamics"]
+    return jnp.exp(dyn["log_mu"]), jnp.exp(dyn["log_eta"])
+
+
+def as_float_image(rgb: Array, dtype=jnp.float32) -> Array:
+    """uint8 [0, 255] or float [0, 1] image -> ``dtype`` in [0, 1]."""
     if jnp.issubdtype(rgb.dtype, jnp.integer):
-        return rgb.astype(jnp.float32) / 255.0
-    return rgb.astype(jnp.float32)
+        return rgb.astype(dtype) / 255.0
+    return rgb.astype(dtype)
 
 
-def target_poses(config: PipelineConfig, target) -> Array:
-    """(F, 4, 4) camera poses of a :class:`PoseTarget` or :class:`KinematicPlan`."""
+def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> Array:
+    """(F, 4, 4) camera poses of a :class:`PoseTarget` or of a :class:`KinematicPlan` rolled
+    out with the slip gains of ``params["dynamics"]``."""
     if isinstance(target, PoseTarget):
-        return jnp.asarray(target.T_world_camera, jnp.float32)
+        return jnp.asarray(target.T_world_camera, dtype)
     if isinstance(target, KinematicPlan):
+        mu, eta = slip_gains(params)
         return kinematics.rollout_cameras(
             target.state0, target.command_times, target.commands, target.display_times,
-            target.T_base_camera, target.mu, target.eta, config.substeps, config.integrator
-        ).astype(jnp.float32)
+            target.T_base_camera, mu, eta, config.substeps, config.integrator
+        ).astype(dtype)
     raise TypeError(f"target must be a PoseTarget or KinematicPlan, got {type(target)}")
 
 
@@ -204,7 +330,7 @@ def source_depth(params, config: PipelineConfig, rgb: Array, depth: Array | None
       (depth, keep): (H, W) metric depth and (H, W) bool of pixels to lift.
     """
     if depth is not None:
-        return fill.fill_depth(jnp.asarray(depth, jnp.float32), config.depth_fill, K,
+        return fill.fill_depth(jnp.asarray(depth, K.dtype), config.depth_fill, K,
                                T_world_camera[:3, :3])
     if config.depth_model is None or params.get("depth") is None:
         raise ValueError("no depth given and no depth network configured "
@@ -221,7 +347,7 @@ def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep
     """Lifts (rgb, depth) to spheres and renders them at each pose (vmapped).
 
     Args:
-      params: pipeline params (uses "gamma").
+      params: pipeline params (uses "log_gamma").
       config: static settings.
       rgb: (H, W, 3) float32 colours.
       depth: (H, W) metric depth; keep: (H, W) bool.
@@ -244,8 +370,8 @@ def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep
         # X~ = [K|0] T_dst^-1 T_src Y, with the relative transform formed first so that large
         # world coordinates do not cost float32 precision.
         T = camera.relative_transform(T_world_src, T_world_dst)
-        return render.rasterize(rcfg, params["gamma"], camera.transform_points(T, pts), cols,
-                                radii, valid, K)
+        return render.rasterize(rcfg, gamma_of(params), camera.transform_points(T, pts),
+                                cols, radii, valid, K)
 
     return jax.vmap(one)(poses)
 
@@ -264,13 +390,22 @@ def push_pull_rgb(image: Array, holes: Array) -> Array:
     return fill.push_pull(image, ~holes)
 
 
+def compute_dtype(params) -> jnp.dtype:
+    """The graph's float dtype: float64 when params hold float64 leaves (x64, for gradient
+    checks), else float32."""
+    # Dtypes, not values: a weakly typed float64 leaf would otherwise yield to float32.
+    dtypes = [jnp.asarray(x).dtype for x in jax.tree.leaves(params)]
+    return jnp.result_type(jnp.float32, *[d for d in dtypes if jnp.issubdtype(d, jnp.floating)])
+
+
 def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t, target,
                 return_info: bool = False):
-    rgb = as_float_image(jnp.asarray(rgb_t))
-    K = jnp.asarray(K, jnp.float32)
-    T_src = jnp.asarray(T_world_cam_t, jnp.float32)
+    dtype = compute_dtype(params)
+    rgb = as_float_image(jnp.asarray(rgb_t), dtype)
+    K = jnp.asarray(K, dtype)
+    T_src = jnp.asarray(T_world_cam_t, dtype)
     depth, keep = source_depth(params, config, rgb, depth_t, K, T_src)
-    poses = target_poses(config, target)
+    poses = target_poses(params, config, target, dtype)
     out = render_frames(params, config, rgb, depth, keep, K, T_src, poses,
                         with_depth=return_info)
     images = fill_holes(config, out.image, out.holes)
@@ -281,16 +416,16 @@ def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
 
 
 @functools.partial(jax.jit, static_argnames=("config", "return_info"))
-def compensate(params, config: PipelineConfig, rgb_t, depth_t_or_None, K, T_world_cam_t,
+def compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t,
                target, return_info: bool = False):
     """Predicts the frames at future poses from the last received frame, in one jit.
 
     Args:
-      params: dict with "gamma" () and "depth" (network weights, or None); see
-        :func:`default_params`.
+      params: the learnables, {"log_gamma", "dynamics": {"log_mu", "log_eta"}, "depth"}; see
+        :func:`default_params`. Float64 leaves (with x64 enabled) run the graph in float64.
       config: static :class:`PipelineConfig`.
       rgb_t: (H, W, 3) last frame, uint8 or float32 in [0, 1].
-      depth_t_or_None: (H, W) sensor depth [m] (0 = unknown), or None to run the network.
+      depth_t: (H, W) sensor depth [m] (0 = unknown), or None to run the depth network.
       K: (3, 3) intrinsics.
       T_world_cam_t: (4, 4) camera-to-world pose of the last frame.
       target: a :class:`PoseTarget` or a :class:`KinematicPlan`.
@@ -299,8 +434,7 @@ def compensate(params, config: PipelineConfig, rgb_t, depth_t_or_None, K, T_worl
     Returns:
       :class:`Compensated` (images, holes, poses), and the info when asked.
     """
-    return _compensate(params, config, rgb_t, depth_t_or_None, K, T_world_cam_t, target,
-                       return_info)
+    return _compensate(params, config, rgb_t, depth_t, K, T_world_cam_t, target, return_info)
 
 
 def _to_like(x, like, is_uint8: bool):

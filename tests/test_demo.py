@@ -14,11 +14,11 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxcomp import camera
+from jaxcomp import camera, pipeline
 from jaxcomp.cli import main
 from jaxcomp.data import network
 from jaxcomp.data.sequence import load_sequence
-from jaxcomp.demo import DemoConfig, kinematic_plan, known_commands, plan_display
+from jaxcomp.demo import DemoConfig, plan_display
 
 W, H = 96, 64
 
@@ -43,15 +43,6 @@ def test_schedule_arrival_at_a_tick_is_shown_then():
     assert s.horizon[0] == pytest.approx(0.2, abs=1e-12)
     with pytest.raises(ValueError, match="no frame arrives"):
         plan_display(t[:3], network.NetworkConfig(delay_ms=500.0))
-
-
-def test_known_commands_hold_the_last_known():
-    times = np.array([0.0, 0.05, 0.10, 0.15])
-    cmds = np.array([[0.1, 0.0], [0.2, 0.1], [0.3, 0.2], [0.4, 0.3]])
-    np.testing.assert_array_equal(known_commands(times, cmds, 0.07)[2:], [[0.2, 0.1]] * 2)
-    np.testing.assert_array_equal(known_commands(times, cmds, 0.10)[2], [0.3, 0.2])
-    np.testing.assert_array_equal(known_commands(times, cmds, 1.0), cmds)
-    np.testing.assert_array_equal(known_commands(times, cmds, -1.0), np.zeros((4, 2)))
 
 
 def test_bad_arguments_are_one_line_errors(capsys):
@@ -123,20 +114,17 @@ def test_plan_with_true_gains_reaches_the_true_pose(tiny_run):
     # lands on the true base position and heading of later frames (terrain motion aside).
     seq = load_sequence(tiny_run / "sequence")
     src = seq.meta.source
-    times, cmds = seq.commands()
     j, later = 6, np.array([8, 11, 14])
     rel = seq.timestamps[later] - seq.timestamps[j]
-    plan = kinematic_plan(seq, j, rel, times, known_commands(times, cmds, seq.timestamps[14]),
-                          src["mu"], src["eta"])  # fmt: skip
-    from jaxcomp import pipeline
-
-    poses = np.asarray(pipeline.target_poses(pipeline.PipelineConfig(height=H, width=W), plan))
+    plan = pipeline.plan_from_sequence(seq, j, rel)
+    cfg = pipeline.PipelineConfig(height=H, width=W)
+    truth = pipeline.default_params(mu=src["mu"], eta=src["eta"])
+    poses = np.asarray(pipeline.target_poses(truth, cfg, plan))
     T_cb = np.linalg.inv(seq.meta.T_base_camera)
     pred = np.asarray(camera.planar_from_pose(poses @ T_cb))
     true = np.asarray(camera.planar_from_pose(seq.poses[later] @ T_cb))
     np.testing.assert_allclose(pred[:, :3], true[:, :3], atol=2e-3)
     # With the predictor's default mu = eta = 1 the same rollout overshoots (model error).
-    plan1 = plan._replace(mu=np.float32(1.0), eta=np.float32(1.0))
-    poses1 = np.asarray(pipeline.target_poses(pipeline.PipelineConfig(height=H, width=W), plan1))
+    poses1 = np.asarray(pipeline.target_poses(pipeline.default_params(), cfg, plan))
     err1 = np.abs(np.asarray(camera.planar_from_pose(poses1 @ T_cb))[-1, 0] - true[-1, 0])
     assert err1 > 5e-3

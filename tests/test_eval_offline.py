@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxcomp import evaluation
+from jaxcomp import evaluation, pipeline
 from jaxcomp.cli import main
 from jaxcomp.data.synth import SynthConfig, generate_sequence
 from jaxcomp.models import lpips as lpips_model
@@ -125,13 +125,13 @@ def test_kinematics_is_deterministic_and_cs_ignores_the_pose_source(data, gt_run
 def test_command_window_holds_the_command_in_effect():
     times = np.array([0.0, 0.05, 0.10, 0.15, 0.20])
     vals = np.arange(10.0).reshape(5, 2)
-    t, v = evaluation.command_window(times, vals, 0.07, 0.16, size=5)
+    t, v = pipeline.command_window(times, vals, 0.07, 0.16, size=5)
     np.testing.assert_allclose(t, [-0.02, 0.03, 0.08, 0.08, 0.08])
     np.testing.assert_array_equal(v[:, 0], [2, 4, 6, 6, 6])
-    t, v = evaluation.command_window(times, vals, -1.0, -0.5)  # before every command
+    t, v = pipeline.command_window(times, vals, -1.0, -0.5)  # before every command
     np.testing.assert_allclose(t, [1.0])
     with pytest.raises(ValueError):
-        evaluation.command_window(times, vals, 0.0, 0.2, size=2)
+        pipeline.command_window(times, vals, 0.0, 0.2, size=2)
 
 
 def test_user_errors_are_one_line(data, capsys, tmp_path):

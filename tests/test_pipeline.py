@@ -29,13 +29,13 @@ def frame(seed=0):
 T_BC = np.asarray(camera.look_from_base(0.1, 0.0, 0.35, pitch_down=0.05))
 
 
-def plan(mu=1.0, eta=1.0):
+def plan(dtype=jnp.float32):
     return KinematicPlan(
-        state0=jnp.asarray([0.5, -0.2, 0.1, 0.0, 0.01, -0.02]),
-        command_times=jnp.asarray([-0.05, 0.1, 0.2]),
-        commands=jnp.asarray([[0.4, 0.2], [0.5, -0.3], [0.3, 0.1]]),
-        display_times=jnp.asarray([0.1, 0.25, 0.4]),
-        T_base_camera=jnp.asarray(T_BC), mu=jnp.asarray(mu), eta=jnp.asarray(eta))
+        state0=jnp.asarray([0.5, -0.2, 0.1, 0.0, 0.01, -0.02], dtype),
+        command_times=jnp.asarray([-0.05, 0.1, 0.2], dtype),
+        commands=jnp.asarray([[0.4, 0.2], [0.5, -0.3], [0.3, 0.1]], dtype),
+        display_times=jnp.asarray([0.1, 0.25, 0.4], dtype),
+        T_base_camera=jnp.asarray(T_BC, dtype))
 
 
 def source_pose():
@@ -47,7 +47,7 @@ def test_plan_equals_its_poses():
     cfg = PipelineConfig(H, W)
     params = pipeline.default_params()
     a = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan())
-    poses = kinematics.rollout_cameras(*[plan()[i] for i in (0, 1, 2, 3, 4)], 1.0, 1.0, 8)
+    poses = kinematics.rollout_cameras(*plan(), 1.0, 1.0, 8)
     np.testing.assert_allclose(a.poses, poses, atol=1e-5)
     b = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), PoseTarget(a.poses))
     np.testing.assert_allclose(a.images, b.images, atol=1e-6)
@@ -62,29 +62,84 @@ def test_no_retrace_at_same_shapes():
     fn = jax.jit(traced, static_argnames=("config", "return_info"))
     for seed in range(3):
         rgb, depth = frame(seed)
-        fn(pipeline.default_params(1e-4 * (seed + 1)), cfg, rgb, depth, K, source_pose(),
-           plan(1.0 + 0.1 * seed))
+        fn(pipeline.default_params(1e-4 * (seed + 1), mu=1.0 + 0.1 * seed), cfg, rgb, depth, K,
+           source_pose(), plan())
     before = pipeline.compensate._cache_size()
     for seed in range(3):
         rgb, depth = frame(seed)
-        pipeline.compensate(pipeline.default_params(), cfg, rgb, depth, K, source_pose(),
-                            plan(0.9 + 0.05 * seed))
+        pipeline.compensate(pipeline.default_params(eta=0.9 + 0.05 * seed), cfg, rgb, depth, K,
+                            source_pose(), plan())
     assert pipeline.compensate._cache_size() - before <= 1
 
 
-def test_end_to_end_gradients_in_mu_eta_gamma():
-    rgb, depth = frame()
-    target_img = jnp.asarray(frame(1)[0], jnp.float32) / 255
-    cfg = PipelineConfig(H, W)
+def test_learnables_live_in_params():
+    params = pipeline.default_params(0.02, mu=0.8, eta=1.3)
+    assert set(params) == {"log_gamma", "dynamics", "depth"}
+    np.testing.assert_allclose(pipeline.gamma_of(params), 0.02, rtol=1e-6)
+    np.testing.assert_allclose(pipeline.slip_gains(params), (0.8, 1.3), rtol=1e-6)
+    # The plan is data: no field of it is a learnable.
+    assert set(KinematicPlan._fields) == {"state0", "command_times", "commands",
+                                          "display_times", "T_base_camera"}
+    for bad in ({"gamma": 0.0}, {"mu": -1.0}, {"eta": float("nan")}):
+        with pytest.raises(ValueError, match="must be a finite number > 0"):
+            pipeline.default_params(**bad)
 
-    def loss(mu, eta, gamma):
-        params = pipeline.default_params(gamma)
-        out = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan(mu, eta))
-        return jnp.mean(jnp.abs(out.images - target_img[None]))
 
-    g = jax.grad(loss, argnums=(0, 1, 2))(1.0, 1.0, 0.05)
-    for x in g:
-        assert np.isfinite(float(x)) and float(x) != 0.0
+def _grad_scene(dtype):
+    # A small fronto-parallel scene with smooth texture and depth, so that the soft blend
+    # (gamma = 0.05) is smooth in the pose and a finite difference is meaningful.
+    h, w = 12, 16
+    yy, xx = np.mgrid[0:h, 0:w]
+    rgb = np.stack([0.5 + 0.4 * np.sin(xx / 2.5), 0.5 + 0.4 * np.cos(yy / 2.0),
+                    0.5 + 0.3 * np.sin((xx + yy) / 3.0)], -1).astype(dtype)
+    depth = (2.0 + 0.3 * np.sin(xx / 4.0) + yy / 30.0).astype(dtype)
+    k = np.array([[14.0, 0, 7.5], [0, 14.0, 5.5], [0, 0, 1]], dtype)
+    return rgb, depth, k, PipelineConfig(h, w, hole_fill="none", lowering="scatter")
+
+
+def test_check_grads_of_compensate_in_float64():
+    # Reverse mode against central differences in float64, through the whole graph: the
+    # rollout (mu, eta), the camera transform, the rasterizer and the blend (gamma).
+    from jax.test_util import check_grads
+
+    with jax.enable_x64(True):
+        rgb, depth, k, cfg = _grad_scene(np.float64)
+        target = plan(jnp.float64)
+        T0 = np.asarray(source_pose(), np.float64)
+
+        def f(log_gamma, log_mu, log_eta):
+            params = {"log_gamma": log_gamma, "depth": None,
+                      "dynamics": {"log_mu": log_mu, "log_eta": log_eta}}
+            out = pipeline.compensate(params, cfg, rgb, depth, k, T0, target)
+            assert out.images.dtype == jnp.float64
+            return out.images
+
+        x = (jnp.log(0.05), jnp.log(0.9), jnp.log(1.2))
+        check_grads(f, x, order=1, modes=["rev"], eps=1e-5, atol=1e-4, rtol=1e-3)
+
+
+def test_one_descent_step_moves_mu_toward_the_truth():
+    # The target is the graph's own prediction with the true mu = 0.8: a photometric loss
+    # from mu = 1 must give a gradient that lowers mu (and the loss).
+    rgb, depth, k, cfg = _grad_scene(np.float32)
+    T0 = source_pose()
+    truth = pipeline.compensate(pipeline.default_params(0.05, mu=0.8), cfg, rgb, depth, k, T0,
+                                plan()).images
+
+    def loss(params):
+        out = pipeline.compensate(params, cfg, rgb, depth, k, T0, plan())
+        return jnp.mean(jnp.abs(out.images - truth))
+
+    params = pipeline.default_params(0.05, mu=1.0)
+    g = jax.grad(loss)(params)
+    assert float(g["dynamics"]["log_mu"]) > 0  # descent lowers log mu, toward log 0.8
+    # A normalised step of 0.1 in log mu alone (eta and gamma are right already).
+    g_mu = g["dynamics"]["log_mu"]
+    step = {**params, "dynamics": {**params["dynamics"],
+                                   "log_mu": params["dynamics"]["log_mu"] - 0.1 * jnp.sign(g_mu)}}
+    mu1 = float(pipeline.slip_gains(step)[0])
+    assert 0.8 < mu1 < 1.0
+    assert float(loss(step)) < float(loss(params))
 
 
 def test_depth_none_needs_a_network():
