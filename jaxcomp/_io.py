@@ -2,18 +2,37 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from jaxcomp.errors import JaxcompError
+
 # The checkout this package runs from (an editable install: the repository).
 CHECKOUT = Path(__file__).resolve().parents[1]
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def usual_mode(path: str | os.PathLike, directory: bool = False) -> None:
+    """Gives a file (0666) or folder (0777) the usual permissions under the user's umask.
+
+    tempfile's helpers create files 0600 and folders 0700; an output renamed from one must not
+    keep those.
+    """
+    os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -25,6 +44,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        usual_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -104,3 +124,78 @@ def provenance(argv: Sequence[str] | None = None,
     if argv and os.path.exists(argv[0]):
         argv[0] = repo_relative(argv[0])
     return {**git_state(), "command": argv, "data": [repo_relative(p) for p in data]}
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output(path: str | os.PathLike, kind: str = "file", suffixes: Sequence[str] = (),
+                 replace: bool = True, what: str = "output") -> Path:
+    """Refuses an output path before any work is done, with one line.
+
+    Args:
+      path: the file or folder a command will write.
+      kind: "file" or "dir".
+      suffixes: allowed file name endings (e.g. (".json",)); empty: any.
+      replace: an existing output of the right kind may be replaced; False refuses it.
+      what: how the message names the path (e.g. "--out").
+
+    Returns:
+      The path.
+
+    Raises:
+      JaxcompError: the path is of the wrong kind, has the wrong ending, exists when it may
+        not, or lies under a file or a folder that cannot be written.
+    """
+    path = Path(path)
+    if suffixes and not any(path.name.endswith(s) for s in suffixes):
+        raise JaxcompError(f"{path}: {what} must end in {' or '.join(suffixes)}")
+    if path.exists():
+        if kind == "file" and path.is_dir():
+            raise JaxcompError(f"{path}: {what} is an existing folder (expected a file name)")
+        if kind == "dir" and not path.is_dir():
+            raise JaxcompError(f"{path}: {what} is an existing file (expected a folder)")
+        if not replace:
+            raise JaxcompError(f"{path}: {what} exists already (remove it or choose another)")
+    parent = _nearest_existing(path.parent)
+    if not parent.is_dir():
+        raise JaxcompError(f"{path}: {what} lies under {parent}, which is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise JaxcompError(f"{path}: {what} cannot be written ({parent} is not writable)")
+    return path
+
+
+@contextlib.contextmanager
+def staged_dir(path: str | os.PathLike, replace: bool = True) -> Iterator[Path]:
+    """A folder output written all-or-nothing: work in a hidden temporary folder beside
+    ``path``, renamed into place when the block ends without an error, removed when it fails.
+
+    Args:
+      path: the final folder.
+      replace: an existing folder at ``path`` is replaced (only once the new one is
+        complete); False refuses it (before the block runs).
+
+    Yields:
+      The temporary folder to write into.
+    """
+    path = Path(path).absolute()
+    check_output(path, "dir", replace=replace)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    usual_mode(tmp, directory=True)
+    try:
+        yield tmp
+        old = None
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.replace(path, old / path.name)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -1,0 +1,225 @@
+"""Value domains of settings, written once on the config dataclasses and used twice.
+
+A setting's domain (its type, bounds, finiteness or choices) is declared on the field of the
+frozen config dataclass that holds it::
+
+    @dataclasses.dataclass(frozen=True)
+    class EvalConfig:
+        stride: int = setting(1, ge=1)
+        gamma: float | None = setting(None, gt=0.0)
+
+        def __post_init__(self):
+            check_fields(self)
+
+The dataclass checks it in ``__post_init__`` (:func:`check_fields`), so a config built from
+Python is refused with the same words as one built from the command line, and ``argparse``
+derives the option's type from it (:func:`arg_type`), so that ``--stride 0`` is refused while
+parsing, before any work, with one line naming the option and the allowed range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["Domain", "setting", "domain_of", "check_value", "check_fields", "arg_type"]
+
+_META_KEY = "jaxcomp.domain"
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """The allowed values of one setting.
+
+    Attributes:
+      kind: "int", "float" or "str" (what the command line parses the text as).
+      gt, ge, lt, le: open and closed bounds (None: unbounded).
+      finite: floats must be finite (no NaN or inf); always true for bounds checks.
+      choices: the allowed values of a "str" setting (None: any).
+      optional: None is allowed (the setting's "use the default" value).
+      sequence: the setting is a tuple of such values (each checked), non-empty.
+    """
+
+    kind: str = "float"
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+    finite: bool = True
+    choices: tuple[str, ...] | None = None
+    optional: bool = False
+    sequence: bool = False
+
+    def describe(self) -> str:
+        """The domain in words, e.g. 'an integer >= 1' or 'a finite number in (0, 1]'."""
+        if self.choices is not None:
+            return "one of " + ", ".join(self.choices)
+        noun = {"int": "an integer", "float": "a finite number" if self.finite else "a number",
+                "str": "a string"}[self.kind]
+        lo = (f"> {_fmt(self.gt)}" if self.gt is not None else
+              f">= {_fmt(self.ge)}" if self.ge is not None else None)
+        hi = (f"< {_fmt(self.lt)}" if self.lt is not None else
+              f"<= {_fmt(self.le)}" if self.le is not None else None)
+        if lo and hi:
+            left = "(" if self.gt is not None else "["
+            right = ")" if self.lt is not None else "]"
+            a = self.gt if self.gt is not None else self.ge
+            b = self.lt if self.lt is not None else self.le
+            return f"{noun} in {left}{_fmt(a)}, {_fmt(b)}{right}"
+        bound = lo or hi
+        return f"{noun} {bound}" if bound else noun
+
+    def problem(self, value: Any) -> str | None:
+        """Why ``value`` is outside the domain, or None when it is inside."""
+        if value is None:
+            return None if self.optional else f"must be {self.describe()}, got nothing"
+        if self.sequence:
+            if isinstance(value, str) or not hasattr(value, "__iter__"):
+                return f"must be a list of {self.describe()}, got {_show(value)}"
+            items = list(value)
+            if not items:
+                return f"must list at least one value ({self.describe()})"
+            for v in items:
+                why = dataclasses.replace(self, sequence=False, optional=False).problem(v)
+                if why:
+                    return why
+            return None
+        if self.kind == "str":
+            if not isinstance(value, str):
+                return f"must be {self.describe()}, got {_show(value)}"
+            if self.choices is not None and value not in self.choices:
+                return f"must be {self.describe()}, got {value!r}"
+            return None
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            try:  # numpy scalars
+                value = value.item()
+            except AttributeError:
+                return f"must be {self.describe()}, got {_show(value)}"
+        if self.kind == "int" and (not isinstance(value, int) or isinstance(value, bool)):
+            if not (isinstance(value, float) and value.is_integer()):
+                return f"must be {self.describe()}, got {_show(value)}"
+        if (self.finite or any(b is not None for b in (self.gt, self.ge, self.lt, self.le))) \
+                and not math.isfinite(value):
+            return f"must be {self.describe()}, got {_show(value)}"
+        if ((self.gt is not None and not value > self.gt)
+                or (self.ge is not None and not value >= self.ge)
+                or (self.lt is not None and not value < self.lt)
+                or (self.le is not None and not value <= self.le)):
+            return f"must be {self.describe()}, got {_show(value)}"
+        return None
+
+    def parse(self, text: str) -> Any:
+        """The command-line text as a value of this domain (not yet range-checked)."""
+        if self.kind == "int":
+            return int(text)
+        if self.kind == "float":
+            return float(text)
+        return text
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _show(value: Any) -> str:
+    """A value as a user typed it (no numpy reprs such as np.float64(0.1))."""
+    if hasattr(value, "item") and not isinstance(value, list | tuple):
+        try:
+            value = value.item()
+        except (TypeError, ValueError):
+            pass
+    if isinstance(value, float):
+        return f"{value:g}"
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def setting(default: Any = dataclasses.MISSING, *, kind: str | None = None, **bounds) -> Any:
+    """A dataclass field with a :class:`Domain` (see the module docstring).
+
+    Args:
+      default: the field's default (omit for a required field). A tuple default of a sequence
+        setting is fine (tuples are immutable).
+      kind: "int", "float" or "str"; default: inferred from ``default``.
+      **bounds: the other :class:`Domain` fields (gt, ge, lt, le, finite, choices, optional,
+        sequence).
+
+    Returns:
+      A ``dataclasses.field``.
+    """
+    if kind is None:
+        probe = default[0] if bounds.get("sequence") and default else default
+        kind = ("str" if isinstance(probe, str) or "choices" in bounds else
+                "int" if isinstance(probe, int) and not isinstance(probe, bool) else "float")
+    if default is None:
+        bounds.setdefault("optional", True)
+    dom = Domain(kind=kind, **bounds)
+    return dataclasses.field(default=default, metadata={_META_KEY: dom})
+
+
+def domain_of(cls, name: str) -> Domain:
+    """The :class:`Domain` declared on field ``name`` of dataclass ``cls``.
+
+    Raises:
+      KeyError: the field has no domain.
+    """
+    for f in dataclasses.fields(cls):
+        if f.name == name and _META_KEY in f.metadata:
+            return f.metadata[_META_KEY]
+    raise KeyError(f"{cls.__name__}.{name} declares no domain")
+
+
+def check_value(label: str, dom: Domain, value: Any) -> None:
+    """Raises ValueError('LABEL must be ...') when ``value`` is outside ``dom``."""
+    why = dom.problem(value)
+    if why:
+        raise ValueError(f"{label} {why}")
+
+
+def check_fields(obj, error: type[Exception] = ValueError, prefix: str = "") -> None:
+    """Checks every field of dataclass instance ``obj`` that declares a domain.
+
+    Args:
+      obj: the instance (call from ``__post_init__``).
+      error: the exception type to raise.
+      prefix: put before the field name in the message (e.g. "eval: ").
+
+    Raises:
+      error: with one line, '<prefix><field> must be ..., got ...', for the first bad field.
+    """
+    for f in dataclasses.fields(obj):
+        dom = f.metadata.get(_META_KEY)
+        if dom is None:
+            continue
+        why = dom.problem(getattr(obj, f.name))
+        if why:
+            raise error(f"{prefix}{f.name} {why}")
+
+
+def arg_type(cls, name: str) -> Callable[[str], Any]:
+    """An argparse ``type=`` that parses and checks one value against ``cls.name``'s domain.
+
+    For a sequence setting use it with ``nargs="+"``: each item is checked.
+
+    Example::
+
+        parser.add_argument("--stride", type=arg_type(EvalConfig, "stride"), default=1)
+    """
+    dom = domain_of(cls, name)
+    item = dataclasses.replace(dom, sequence=False, optional=False)
+
+    def parse(text: str):
+        try:
+            value = item.parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be {item.describe()}, got {text!r}") from None
+        why = item.problem(value)
+        if why:
+            raise argparse.ArgumentTypeError(why)
+        return value
+
+    parse.__name__ = item.describe()  # what argparse names in "invalid <type> value"
+    return parse
