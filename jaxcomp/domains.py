@@ -25,6 +25,8 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from jaxcomp.errors import ConfigError
+
 __all__ = ["Domain", "setting", "domain_of", "check_value", "check_fields", "arg_type"]
 
 _META_KEY = "jaxcomp.domain"
@@ -172,18 +174,19 @@ def domain_of(cls, name: str) -> Domain:
 
 
 def check_value(label: str, dom: Domain, value: Any) -> None:
-    """Raises ValueError('LABEL must be ...') when ``value`` is outside ``dom``."""
+    """Raises ConfigError('LABEL must be ...') when ``value`` is outside ``dom``."""
     why = dom.problem(value)
     if why:
-        raise ValueError(f"{label} {why}")
+        raise ConfigError(f"{label} {why}")
 
 
-def check_fields(obj, error: type[Exception] = ValueError, prefix: str = "") -> None:
+def check_fields(obj, error: type[Exception] = ConfigError, prefix: str = "") -> None:
     """Checks every field of dataclass instance ``obj`` that declares a domain.
 
     Args:
       obj: the instance (call from ``__post_init__``).
-      error: the exception type to raise.
+      error: the exception type to raise (ConfigError: a ValueError that the command line
+        prints as one line).
       prefix: put before the field name in the message (e.g. "eval: ").
 
     Raises:

@@ -15,3 +15,8 @@ class BagError(JaxcompError):
 
 class CheckpointError(JaxcompError):
     """A checkpoint or weights file cannot be read or does not match the model."""
+
+
+class ConfigError(JaxcompError, ValueError):
+    """A setting is outside its domain (see :mod:`jaxcomp.domains`); a ValueError too, so that
+    library callers can catch it as one."""

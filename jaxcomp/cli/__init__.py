@@ -38,6 +38,17 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error: ``PROG: error: MESSAGE (see PROG --help)``, exit 2.
+
+    argparse's own error prints the whole usage block first; a usage error here is one line,
+    like every other error of the command line. Sub-parsers inherit the class.
+    """
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def _available(module: str) -> bool:
     return importlib.util.find_spec(module) is not None
 
@@ -54,7 +65,7 @@ def _add(subparsers, name: str, spec: tuple[str, str]) -> None:
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """Builds the parser; configures only the subcommand named in ``argv``."""
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxcomp",
         description="Delay-compensated video feeds for field-robot teleoperation.",
     )

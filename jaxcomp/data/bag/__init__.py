@@ -1,0 +1,43 @@
+"""Rosbag extraction to ``jaxcomp-sequence/1`` and writing sequences back out as bags.
+
+Extraction (:func:`extract_bag`) reads ROS 1 ``.bag`` files and ROS 2 bag directories (sqlite3 or
+mcap storage) through ``rosbags.highlevel.AnyReader`` in two streaming passes, so a 50 GB bag
+never has to fit in memory. Writing (:func:`write_bag`) turns a sequence into a bag with the
+TerraSentia preset's topics.
+
+* :mod:`~jaxcomp.data.bag.config`: topic names, robot presets (the TerraSentia camera mount) and
+  ``ExtractConfig``;
+* :mod:`~jaxcomp.data.bag.reader`: an open bag, its reader errors turned into ``BagError``;
+* :mod:`~jaxcomp.data.bag.scan`: pass 1, the stamps, poses, commands and calibration of a bag
+  (and its two clocks);
+* :mod:`~jaxcomp.data.bag.calib`: K and the camera mount, and their precedence;
+* :mod:`~jaxcomp.data.bag.sync`: which images become frames, with which pose, depth and command;
+* :mod:`~jaxcomp.data.bag.extract`: ``extract_bag``, topic selection and pass 2 (the writing);
+* :mod:`~jaxcomp.data.bag.write`: ``write_bag``.
+
+ROS message decoding and encoding live in :mod:`jaxcomp.data.rosbag_msgs`.
+"""
+
+from jaxcomp.data.bag.config import (
+    PRESETS,
+    TERRASENTIA_NODE_MATRIX,
+    ExtractConfig,
+    Preset,
+    Topics,
+    terrasentia_T_base_camera,
+)
+from jaxcomp.data.bag.extract import bag_stem, extract_bag
+from jaxcomp.data.bag.write import BAG_FRAMES, write_bag
+
+__all__ = [
+    "Topics",
+    "Preset",
+    "PRESETS",
+    "TERRASENTIA_NODE_MATRIX",
+    "terrasentia_T_base_camera",
+    "ExtractConfig",
+    "extract_bag",
+    "bag_stem",
+    "write_bag",
+    "BAG_FRAMES",
+]

@@ -1,0 +1,207 @@
+"""The ``jaxcomp-sequence/1`` schema: ``sequence.json`` (``SequenceMeta``) and the CSV headers.
+
+``_meta_from_json`` is the one check of a ``sequence.json`` object; the parser, the validator
+and the writer all use it, collecting one error line per problem.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from jaxcomp.errors import SequenceError
+
+FORMAT = "jaxcomp-sequence/1"
+STAGES = ("early", "middle", "late", "unknown")
+FRAMES_HEADER = (
+    "index", "timestamp", "rgb", "depth", "tx", "ty", "tz", "qx", "qy", "qz", "qw", "v", "omega",
+)  # fmt: skip
+COMMANDS_HEADER = ("timestamp", "v", "omega")
+_QUAT_TOL = 1e-3  # | |q| - 1 | allowed in frames.csv
+_ROT_TOL = 1e-4  # max |R^T R - I| allowed for T_base_camera and written poses
+
+
+@dataclass(frozen=True)
+class SequenceMeta:
+    """The contents of ``sequence.json``.
+
+    Attributes:
+      name: sequence name.
+      stage: crop stage, one of "early", "middle", "late", "unknown".
+      rate_hz: nominal frame rate [Hz] (the timestamps are authoritative).
+      width: image width [px].
+      height: image height [px].
+      K: (3, 3) float64 pinhole intrinsics.
+      depth_scale: depth PNG value per metre (1000 = millimetres).
+      depth_range: (min, max) metres of valid depth.
+      T_base_camera: (4, 4) float64 pose of the optical frame in the robot base frame
+        (p_base = T_base_camera @ p_cam).
+      source: optional free-form JSON object describing where the data came from.
+    """
+
+    name: str
+    stage: str
+    rate_hz: float
+    width: int
+    height: int
+    K: np.ndarray
+    depth_scale: float
+    depth_range: tuple[float, float]
+    T_base_camera: np.ndarray
+    source: dict | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        K = np.array(self.K, dtype=np.float64)
+        T = np.array(self.T_base_camera, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"SequenceMeta.K must be 3x3, got shape {K.shape}")
+        if T.shape != (4, 4):
+            raise ValueError(f"SequenceMeta.T_base_camera must be 4x4, got shape {T.shape}")
+        K.flags.writeable = False
+        T.flags.writeable = False
+        dr = tuple(float(x) for x in self.depth_range)
+        if len(dr) != 2:
+            raise ValueError(f"SequenceMeta.depth_range must be [min, max], got {dr}")
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "T_base_camera", T)
+        object.__setattr__(self, "depth_range", dr)
+        object.__setattr__(self, "rate_hz", float(self.rate_hz))
+        object.__setattr__(self, "depth_scale", float(self.depth_scale))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SequenceMeta):
+            return NotImplemented
+        return self.to_json() == other.to_json()
+
+    __hash__ = None  # holds numpy arrays
+
+    def to_json(self) -> dict:
+        """Returns the ``sequence.json`` object (JSON-serialisable)."""
+        d: dict[str, Any] = {
+            "format": FORMAT,
+            "name": self.name,
+            "stage": self.stage,
+            "rate_hz": self.rate_hz,
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "depth_scale": self.depth_scale,
+            "depth_range": list(self.depth_range),
+            "T_base_camera": self.T_base_camera.tolist(),
+        }
+        if self.source is not None:
+            d["source"] = self.source
+        return d
+
+    @classmethod
+    def from_json(
+        cls, d: Any, path_for_errors: str | os.PathLike = "sequence.json"
+    ) -> SequenceMeta:
+        """Parses and checks a ``sequence.json`` object.
+
+        Args:
+          d: the decoded JSON object.
+          path_for_errors: file named in error messages.
+
+        Raises:
+          SequenceError: naming the file and the first problem found.
+        """
+        errors: list[str] = []
+        meta = _meta_from_json(d, str(path_for_errors), errors)
+        if errors or meta is None:
+            raise SequenceError(_summarise(errors))
+        return meta
+
+
+def _summarise(errors: list[str]) -> str:
+    if not errors:
+        return "unknown sequence error"
+    more = len(errors) - 1
+    return errors[0] + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
+
+
+def _finite_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _matrix(x: Any, n: int) -> np.ndarray | None:
+    """Returns x as a finite (n, n) float64 array, or None."""
+    if not isinstance(x, list) or len(x) != n:
+        return None
+    if not all(isinstance(r, list) and len(r) == n and all(map(_finite_number, r)) for r in x):
+        return None
+    return np.array(x, dtype=np.float64)
+
+
+def _meta_from_json(d: Any, where: str, errors: list[str]) -> SequenceMeta | None:
+    """Checks every field of sequence.json, appending one line per problem to ``errors``."""
+    n0 = len(errors)
+    if not isinstance(d, dict):
+        errors.append(f"{where}: top level must be a JSON object")
+        return None
+    fmt = d.get("format")
+    if fmt is None:
+        errors.append(f"{where}: missing 'format' (expected {FORMAT!r})")
+    elif fmt != FORMAT:
+        errors.append(f"{where}: unknown format {fmt!r} (expected {FORMAT!r})")
+    required = ("name", "stage", "rate_hz", "width", "height", "K", "depth_scale",
+                "depth_range", "T_base_camera")  # fmt: skip
+    missing = [k for k in required if k not in d]
+    for k in missing:
+        errors.append(f"{where}: missing key {k!r}")
+    if "name" in d and not isinstance(d["name"], str):
+        errors.append(f"{where}: 'name' must be a string, got {d['name']!r}")
+    if "stage" in d and d["stage"] not in STAGES:
+        errors.append(f"{where}: bad stage {d['stage']!r} (expected one of {', '.join(STAGES)})")
+    if "rate_hz" in d and not (_finite_number(d["rate_hz"]) and d["rate_hz"] > 0):
+        errors.append(f"{where}: rate_hz must be a positive number, got {d['rate_hz']!r}")
+    for k in ("width", "height"):
+        v = d.get(k)
+        if k in d and not (isinstance(v, int) and not isinstance(v, bool) and v > 0):
+            errors.append(f"{where}: {k} must be a positive integer, got {v!r}")
+    K = None
+    if "K" in d:
+        K = _matrix(d["K"], 3)
+        if K is None:
+            errors.append(f"{where}: invalid K: must be a 3x3 list of finite numbers")
+        elif not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and K[2, 0] == 0
+                  and K[2, 1] == 0 and K[2, 2] == 1):  # fmt: skip
+            errors.append(
+                f"{where}: invalid K {K.tolist()}: need fx > 0, fy > 0, "
+                "K[1][0] = K[2][0] = K[2][1] = 0 and K[2][2] = 1"
+            )
+            K = None
+    if "depth_scale" in d and not (_finite_number(d["depth_scale"]) and d["depth_scale"] > 0):
+        errors.append(f"{where}: depth_scale must be > 0, got {d['depth_scale']!r}")
+    if "depth_range" in d:
+        dr = d["depth_range"]
+        if not (isinstance(dr, list) and len(dr) == 2 and all(map(_finite_number, dr))
+                and 0 <= dr[0] < dr[1]):  # fmt: skip
+            errors.append(f"{where}: depth_range must be [min, max], 0 <= min < max, got {dr!r}")
+    T = None
+    if "T_base_camera" in d:
+        T = _matrix(d["T_base_camera"], 4)
+        if T is None:
+            errors.append(f"{where}: invalid T_base_camera: must be a 4x4 list of finite numbers")
+        else:
+            R = T[:3, :3]
+            if not np.array_equal(T[3], [0, 0, 0, 1]):
+                errors.append(f"{where}: T_base_camera last row must be [0, 0, 0, 1]")
+            elif np.abs(R.T @ R - np.eye(3)).max() > _ROT_TOL or np.linalg.det(R) <= 0:
+                errors.append(f"{where}: T_base_camera rotation is not a proper rotation matrix")
+    src = d.get("source")
+    if src is not None and not isinstance(src, dict):
+        errors.append(f"{where}: 'source' must be a JSON object or null, got {type(src).__name__}")
+    if len(errors) > n0:
+        return None
+    return SequenceMeta(
+        name=d["name"], stage=d["stage"], rate_hz=d["rate_hz"], width=d["width"],
+        height=d["height"], K=K, depth_scale=d["depth_scale"],
+        depth_range=tuple(d["depth_range"]), T_base_camera=T, source=src,
+    )  # fmt: skip

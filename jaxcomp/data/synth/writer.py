@@ -1,0 +1,76 @@
+"""A synthetic drive rendered and written as a jaxcomp-sequence/1 (optionally also as a bag)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
+from jaxcomp.data.synth.camera import synth_intrinsics, synth_T_base_camera
+from jaxcomp.data.synth.config import SynthConfig
+from jaxcomp.data.synth.raycast import render_view
+from jaxcomp.data.synth.trajectory import simulate_trajectory
+from jaxcomp.data.synth.world import world_for
+
+
+def generate_sequence(
+    config: SynthConfig,
+    out_dir: str | os.PathLike,
+    bag: str | os.PathLike | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
+    """Renders a synthetic drive and writes it as a jaxcomp-sequence/1 (PNG, depth_scale 1000).
+
+    commands.csv holds the 20 Hz commands; frames.csv the command in effect at each frame.
+    ``sequence.json``'s ``source`` records the generator, the config and the true mu and eta.
+
+    Args:
+      config: the SynthConfig.
+      out_dir: the sequence directory to write (atomically).
+      bag: optionally also write a ROS 1 bag there (jaxcomp.data.bag.write_bag).
+      progress: show a tqdm bar.
+      overwrite: replace an existing out_dir (and bag).
+
+    Returns:
+      The sequence directory.
+    """
+    from tqdm import tqdm
+
+    traj = simulate_trajectory(config)
+    world = world_for(config, traj)
+    K = synth_intrinsics(config.width, config.height)
+    T_bc = synth_T_base_camera(config.camera_height, config.camera_forward,
+                               config.camera_pitch_deg)  # fmt: skip
+    cfg = asdict(config)
+    cfg["depth_range"] = list(config.depth_range)
+    cfg["v_range"] = list(config.v_range)
+    meta = SequenceMeta(
+        name=config.name or f"synth-{config.stage}-s{config.seed}",
+        stage=config.stage,
+        rate_hz=config.rate_hz,
+        width=config.width,
+        height=config.height,
+        K=K,
+        depth_scale=1000.0,
+        depth_range=config.depth_range,
+        T_base_camera=T_bc,
+        source={"generator": "jaxcomp.data.synth", "mu": config.mu, "eta": config.eta,
+                "config": cfg},
+    )  # fmt: skip
+    out_dir = Path(out_dir)
+    with SequenceWriter(out_dir, meta, rgb_format="png", overwrite=overwrite) as w:
+        for i in tqdm(range(config.n_frames), desc=f"synth {out_dir.name}", unit="frame",
+                      disable=not progress):  # fmt: skip
+            T_wc = traj.T_world_base[i] @ T_bc
+            rgb, depth = render_view(world, K, T_wc, config.width, config.height,
+                                     config.depth_range, config.supersample)  # fmt: skip
+            w.add_frame(traj.frame_times[i], rgb, depth, T_wc, *traj.frame_cmds[i])
+        for t, (v, om) in zip(traj.cmd_times, traj.cmds, strict=True):
+            w.add_command(t, v, om)
+    if bag is not None:
+        from jaxcomp.data.bag import write_bag
+
+        write_bag(out_dir, bag, ros2=False, storage="sqlite3", overwrite=overwrite)
+    return out_dir
