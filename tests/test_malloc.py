@@ -1,12 +1,139 @@
-"""jaxcomp._malloc: XLA's CPU buffers stay resident between calls (no page faults)."""
+"""jaxcomp._malloc: what tune() reports, and that glibc then keeps large blocks resident."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
 
 import pytest
+
+from jaxcomp import _malloc
+
+
+def _glibc() -> bool:
+    """Whether this process runs on glibc, asked independently of jaxcomp._malloc."""
+    try:
+        return bool(os.confstr("CS_GNU_LIBC_VERSION"))
+    except (ValueError, OSError, AttributeError):
+        return False
+
+
+GLIBC = sys.platform.startswith("linux") and _glibc()
+needs_glibc = pytest.mark.skipif(not GLIBC, reason="glibc mallopt only")
+
+
+def _run(snippet: str, mode: str | None, timeout: float = 300) -> list[str]:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop(_malloc.ENV, None)
+    if mode is not None:
+        env[_malloc.ENV] = mode
+    return subprocess.run(
+        [sys.executable, "-c", snippet],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=timeout,
+    ).stdout.split()
+
+
+# --------------------------------------------------------------------- reported state
+@pytest.mark.parametrize(
+    "mode,expected",
+    [
+        (None, "tuned" if GLIBC else "unsupported"),
+        ("tuned", "tuned" if GLIBC else "unsupported"),
+        ("system", "system"),
+        (" System\n", "system"),
+    ],
+)
+def test_import_reports_what_it_did(mode, expected):
+    assert _run("import jaxcomp._malloc as m; print(m.state())", mode) == [expected]
+
+
+def _fresh_module():
+    """A second copy of jaxcomp._malloc, in its state before tune() ran."""
+    spec = importlib.util.spec_from_file_location("_malloc_fresh", _malloc.__file__)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_state_is_none_until_tune_and_fixed_after(monkeypatch):
+    monkeypatch.setenv(_malloc.ENV, "system")
+    m = _fresh_module()
+    assert m.state() is None
+    assert m.tune() == "system" == m.state()
+    # tune() decides once per process: a later change of the environment changes nothing.
+    monkeypatch.setenv(_malloc.ENV, "tuned")
+    assert m.tune() == "system" == m.state()
+
+
+@needs_glibc
+def test_tune_on_glibc_applies_the_settings_once(monkeypatch):
+    if _malloc.state() != "tuned":
+        pytest.skip("would tune the allocator of a pytest run started with it left alone")
+    monkeypatch.delenv(_malloc.ENV, raising=False)
+    m = _fresh_module()
+    # The settings are the ones the pytest process already has from `import jaxcomp`.
+    assert m.tune() == "tuned"
+    monkeypatch.setenv(_malloc.ENV, "system")
+    assert m.tune() == "tuned"
+
+
+def test_not_linux_is_unsupported(monkeypatch):
+    monkeypatch.delenv(_malloc.ENV, raising=False)
+    m = _fresh_module()
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert m.tune() == "unsupported" == m.state()
+
+
+def test_settings_are_the_documented_values():
+    assert {name: value for name, _, value in _malloc.SETTINGS} == {
+        "M_ARENA_MAX": 1,
+        "M_MMAP_MAX": 0,
+        "M_TRIM_THRESHOLD": 1 << 30,
+        "M_TOP_PAD": 256 << 20,
+    }
+
+
+# ------------------------------------------------------- observable effect on glibc malloc
+# A 64 MiB block is above glibc's largest dynamic mmap threshold (32 MiB), so the system
+# allocator mmaps it and unmaps it on free; the tuned one serves it from the heap and keeps
+# it. Prints: state, fraction of the block returned to the OS by free, page faults of touching
+# a second such block (per page of it).
+MALLOC_SNIPPET = """
+import ctypes, os, resource
+import jaxcomp
+from jaxcomp import _malloc
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
+libc.free.argtypes = (ctypes.c_void_p,)
+N, PAGE = 64 << 20, os.sysconf("SC_PAGE_SIZE")
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * PAGE
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+p = libc.malloc(N); ctypes.memset(p, 1, N)
+r0 = rss(); libc.free(p); released = (r0 - rss()) / N
+f0 = faults(); p = libc.malloc(N); ctypes.memset(p, 1, N); refault = (faults() - f0) / (N // PAGE)
+libc.free(p)
+print(_malloc.state(), released, refault)
+"""
+
+
+@needs_glibc
+def test_tuned_malloc_keeps_large_blocks_system_returns_them():
+    state, released, refault = _run(MALLOC_SNIPPET, None, timeout=60)
+    assert state == "tuned"
+    assert float(released) < 0.1 and float(refault) < 0.1, (released, refault)
+    state, released, refault = _run(MALLOC_SNIPPET, "system", timeout=60)
+    assert state == "system"
+    assert float(released) > 0.9 and float(refault) > 0.9, (released, refault)
+
 
 # Page faults per call of a jitted op with a 64 MiB output, fewest of three rounds of 5 calls
 # after a warm-up. Minor faults count the pages that had to be mapped back in.
@@ -30,29 +157,13 @@ print(_malloc.state(), min(rounds))
 PAGES = (64 << 20) // 4096
 
 
-def _faults(mode: str) -> tuple[str, float]:
-    env = dict(os.environ, JAXCOMP_MALLOC=mode, JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", SNIPPET], env=env, capture_output=True,
-                         text=True, check=True, timeout=300).stdout.split()
-    return out[-2], float(out[-1])
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt only")
+@needs_glibc
 def test_tuned_allocator_keeps_xla_buffers_resident():
-    state, tuned = _faults("tuned")
-    if state == "unsupported":
-        pytest.skip("not glibc")
+    state, tuned = _run(SNIPPET, "tuned")
     assert state == "tuned"
-    system_state, system = _faults("system")
+    system_state, system = _run(SNIPPET, "system")
     assert system_state == "system"
+    tuned, system = float(tuned), float(system)
     if system < 0.5 * PAGES:
         pytest.skip(f"this allocator keeps the buffers anyway ({system:.0f} faults per call)")
     assert tuned <= 0.25 * system, (tuned, system)
-
-
-def test_tune_is_idempotent_and_reports_its_state():
-    from jaxcomp import _malloc
-
-    first = _malloc.state()
-    assert first in ("tuned", "system", "unsupported")
-    assert _malloc.tune() == first == _malloc.state()

@@ -10,6 +10,7 @@ import pytest
 from jaxcomp.cli import main
 from jaxcomp.data import synth as S
 from jaxcomp.data.sequence import load_sequence, validate_sequence
+from jaxcomp.data.synth.world import _segment_distance
 
 W, H = 160, 90
 
@@ -201,7 +202,7 @@ def test_turning_drive_turns():
     assert abs(traj.planar[-1, 2]) > np.deg2rad(20)
     assert traj.x_row_end is not None
     # No plant stands on the robot's path.
-    stalk_d = S._segment_distance(world.stalk_xy, traj.path_xy)
+    stalk_d = _segment_distance(world.stalk_xy, traj.path_xy)
     assert stalk_d.min() > 0.22
 
 
@@ -256,11 +257,75 @@ def test_bag_is_written(tmp_path):
     assert bag.is_file() and bag.stat().st_size > 0
 
 
-def test_render_timing_smoke(capsys):
-    _, _, world, K, T_wc = _drive("middle", n_frames=1, width=320, height=180)
+def _surface_residuals(world, p):
+    """Distance of each point to the nearest leaf and stalk surface.
+
+    Args:
+      world: the World.
+      p: (N, 3) float64 world points.
+
+    Returns:
+      (leaf, stalk): (N,) float64; leaf in units of the ellipsoid (| |M (p - c)| - 1 |), stalk
+      in metres (to the cone's side or its top cap); inf where no primitive is near.
+    """
+    leaf = np.full(len(p), np.inf)
+    stalk = np.full(len(p), np.inf)
+    n_st = world.n_stalks
+    for k, x in enumerate(p):
+        near = np.nonzero(np.linalg.norm(world.sphere_center - x, axis=1)
+                          <= world.sphere_radius + 1e-3)[0]  # fmt: skip
+        li = near[near >= n_st] - n_st
+        if len(li):
+            q = np.einsum("lij,lj->li", world.leaf_M[li], x - world.leaf_center[li])
+            leaf[k] = np.abs(np.linalg.norm(q, axis=1) - 1).min()
+        si = near[near < n_st]
+        if len(si):
+            z, r = world.stalk_z[si], world.stalk_r[si]
+            rho = np.linalg.norm(x[:2] - world.stalk_xy[si], axis=1)
+            t = (x[2] - z[:, 0]) / (z[:, 1] - z[:, 0])
+            side = np.where(
+                (t >= -1e-6) & (t <= 1 + 1e-6),
+                np.abs(rho - (r[:, 0] + t * (r[:, 1] - r[:, 0]))),
+                np.inf,
+            )
+            cap = np.where(rho <= r[:, 1] * (1 + 1e-6), np.abs(x[2] - z[:, 1]), np.inf)
+            stalk[k] = np.minimum(side, cap).min()
+    return leaf, stalk
+
+
+def test_render_320x180_is_exact_and_deterministic(capsys):
+    w, h = 320, 180
+    _, _, world, K, T_wc = _drive("middle", n_frames=1, width=w, height=h)
     t = time.perf_counter()
-    rgb, _ = S.render_view(world, K, T_wc[0], 320, 180)
+    rgb, depth = S.render_view(world, K, T_wc[0], w, h)
     dt = time.perf_counter() - t
-    assert rgb.shape == (180, 320, 3)
     with capsys.disabled():
-        print(f"\n[synth] one 320x180 middle-stage frame rendered in {dt:.3f} s")
+        print(f"\n[synth] one {w}x{h} middle-stage frame rendered in {dt:.3f} s")
+    # No hidden state: the same call gives the same bytes.
+    rgb2, depth2 = S.render_view(world, K, T_wc[0], w, h)
+    np.testing.assert_array_equal(rgb2, rgb)
+    np.testing.assert_array_equal(depth2, depth)
+    assert len(np.unique(rgb.reshape(-1, 3), axis=0)) > 1000  # textured, not flat shading
+    d, o = _rays(K, T_wc[0], w, h)
+    with np.errstate(divide="ignore"):
+        s_ground = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
+    # The robot drives between the rows and no plant stands on its path, so the bottom centre
+    # of the view is bare soil at the exact ray-plane depth (0.4 m at the bottom row), coloured
+    # by the soil texture at the hit point.
+    block = np.s_[h - 30 :, w // 2 - 40 : w // 2 + 40]
+    np.testing.assert_allclose(depth[block], s_ground[block], rtol=1e-6, atol=0)
+    assert 0.3 < depth[-1, w // 2] < 0.6
+    p = o + depth[block][..., None].astype(np.float64) * d[block]
+    soil = np.round(S.soil_colour(p[..., 0], p[..., 1], world.soil_seed) * 255)
+    assert np.abs(soil - rgb[block]).max() <= 1
+    # Every pixel nearer than the ground (or above the horizon) with a depth lies on the surface
+    # of a leaf ellipsoid or a stalk cone: sample 300 of them.
+    occluded = (depth > 0) & (depth < s_ground * (1 - 1e-5))
+    assert 0.1 < occluded.mean() < 0.9
+    v, u = np.nonzero(occluded)
+    pick = np.random.default_rng(0).choice(len(v), 300, replace=False)
+    p = o + depth[v[pick], u[pick], None].astype(np.float64) * d[v[pick], u[pick]]
+    leaf, stalk = _surface_residuals(world, p)
+    on_leaf, on_stalk = leaf < 1e-3, stalk < 1e-5
+    assert np.all(on_leaf | on_stalk), np.minimum(leaf, stalk).max()
+    assert on_leaf.mean() > 0.3 and on_stalk.mean() > 0.05  # both kinds are seen

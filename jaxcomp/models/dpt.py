@@ -180,18 +180,3 @@ class DPTHead(nn.Module):
         if c.head == "relative":
             return nn.relu(out)
         raise ValueError(f"unknown DPT head {c.head!r} (expected 'metric' or 'relative')")
-
-
-def dpt_forward(params, config: DPTConfig, intermediates, grid: tuple[int, int]) -> jax.Array:
-    """Pure head forward.
-
-    Args:
-        params: the head parameter tree.
-        config: head hyper-parameters.
-        intermediates: tuple of float (B, 1 + gh*gw, D) normed block outputs (ViT ``aux``).
-        grid: static (gh, gw) patch grid.
-
-    Returns:
-        float32 (B, patch*gh, patch*gw): metres (metric head) or relative inverse depth.
-    """
-    return DPTHead(config).apply({"params": params}, intermediates, grid)

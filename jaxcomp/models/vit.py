@@ -298,17 +298,3 @@ class ViT(nn.Module):
                 taken[i] = x
         aux = {"intermediates": tuple(norm(taken[i]) for i in c.intermediate_layers)}
         return norm(x), aux
-
-
-def vit_forward(params, config: ViTConfig, x: jax.Array):
-    """Pure encoder forward.
-
-    Args:
-        params: the encoder parameter tree (see module docstring).
-        config: encoder hyper-parameters.
-        x: float32 (B, H, W, 3) ImageNet-normalised image, H and W multiples of the patch.
-
-    Returns:
-        (output, aux): float (B, 1 + N, D) and {"intermediates": tuple of (B, 1 + N, D)}.
-    """
-    return ViT(config).apply({"params": params}, x)
