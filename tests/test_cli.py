@@ -122,11 +122,12 @@ def test_missing_required_option_is_a_usage_error(words, module, capsys, tmp_pat
     assert options[0] in err.splitlines()[-1]
 
 
-def test_unknown_command_exits_2_with_argparse_message(capsys):
+def test_unknown_command_exits_2_with_one_line(capsys):
     code, out, err = _exit(["no-such-command"], capsys)
     assert code == 2 and out == ""
-    assert err.startswith("usage: jaxcomp")
-    assert "jaxcomp: error: argument COMMAND: invalid choice: 'no-such-command'" in err
+    assert err.count("\n") == 1  # one line, no usage block
+    assert err.startswith("jaxcomp: error: argument COMMAND: invalid choice: 'no-such-command'")
+    assert err.rstrip().endswith("(see 'jaxcomp --help')")
 
 
 def test_version(capsys):
