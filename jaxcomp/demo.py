@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -47,9 +47,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import metrics, pipeline
-from jaxcomp._io import write_json
+from jaxcomp._io import atomic_write_bytes, check_output, provenance, usual_mode, write_json
 from jaxcomp.data import network, synth
 from jaxcomp.data.sequence import Sequence, load_sequence
+from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import JaxcompError
 
 __all__ = [
@@ -90,36 +91,25 @@ class DemoConfig:
       grid_ticks: ticks shown in demo_grid.png.
     """
 
-    stage: str = "middle"
-    width: int = 320
-    height: int = 180
-    seconds: float = 4.0
-    display_hz: float = 30.0
-    delay_ms: float = 250.0
-    skip: int = 5
-    jitter_ms: float = 0.0
-    seed: int = 0
-    gamma: float = pipeline.DEFAULT_GAMMA
-    mu: float = 1.0
-    eta: float = 1.0
-    true_mu: float = 0.9
-    true_eta: float = 0.8
-    grid_ticks: int = 4
+    stage: str = setting("middle", choices=tuple(synth.STAGE_PARAMS))
+    width: int = setting(320, ge=32, le=4096)
+    height: int = setting(180, ge=32, le=4096)
+    seconds: float = setting(4.0, gt=0.0, le=3600.0)
+    display_hz: float = setting(30.0, gt=0.0, le=1000.0)
+    delay_ms: float = setting(250.0, ge=0.0, le=60000.0)
+    skip: int = setting(5, ge=0)
+    jitter_ms: float = setting(0.0, ge=0.0, le=60000.0)
+    seed: int = setting(0, ge=0)
+    gamma: float = setting(pipeline.DEFAULT_GAMMA, gt=0.0)
+    mu: float = setting(1.0, gt=0.0)
+    eta: float = setting(1.0, gt=0.0)
+    true_mu: float = setting(0.9, gt=0.0)
+    true_eta: float = setting(0.8, gt=0.0)
+    grid_ticks: int = setting(4, ge=1)
 
     def __post_init__(self) -> None:
-        if self.stage not in synth.STAGE_PARAMS:
-            raise ValueError(f"stage must be early, middle or late, got {self.stage!r}")
-        if self.width < 32 or self.height < 32:
-            raise ValueError(f"size must be at least 32x32, got {self.width}x{self.height}")
-        if not (self.seconds > 0 and self.display_hz > 0):
-            raise ValueError(f"seconds and display_hz must be > 0, got {self.seconds}, "
-                             f"{self.display_hz}")
-        if self.gamma <= 0:
-            raise ValueError(f"gamma must be > 0, got {self.gamma}")
-        if self.grid_ticks < 1:
-            raise ValueError(f"grid_ticks must be >= 1, got {self.grid_ticks}")
-        # delay, skip and jitter are checked by NetworkConfig.
-        self.network()
+        check_fields(self, prefix="demo: ")
+        self.network()  # the link's own checks
 
     @property
     def n_ticks(self) -> int:
@@ -270,11 +260,17 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
              log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Runs the demo and writes demo.mp4, demo_grid.png and demo.json into ``out_dir``.
 
+    The outputs are a stream: demo.json is written first with ``"complete": false``, and again
+    at the end with ``"complete": true``. If the run is interrupted (Ctrl-C) or fails half way,
+    the video is finalised valid up to the last frame written and demo.json keeps
+    ``"complete": false`` with the ticks done so far; a killed run leaves it so as well.
+
     Args:
       config: the settings.
       out_dir: output directory (created).
       progress: show tqdm bars.
-      sequence_dir: keep the synthetic sequence there (default: a temporary directory).
+      sequence_dir: keep the synthetic sequence there (default: a hidden temporary folder in
+        ``out_dir``, removed at the end; a leftover of a killed run is removed by the next).
       log: where to send one-line progress notes (default: nowhere).
 
     Returns:
@@ -282,14 +278,15 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
 
     Raises:
       JaxcompError: if no frame arrives within the requested time, or an output cannot be
-        written.
+        written (checked before any work).
     """
     from tqdm import tqdm
 
     t_start = time.perf_counter()
     say = log or (lambda _msg: None)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output(Path(out_dir), "dir", what="--out")
+    if sequence_dir is not None:
+        check_output(sequence_dir, "dir", what="the sequence folder")
     net = config.network()
     rate = float(config.display_hz)
     # Lead frames before the first arrival (delay, plus 4 sigma of jitter), then the ticks.
@@ -301,8 +298,15 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
     except ValueError as e:
         raise JaxcompError(f"demo: {e}") from None
 
-    with tempfile.TemporaryDirectory(prefix="jaxcomp-demo-") as tmp:
-        seq_path = Path(sequence_dir) if sequence_dir is not None else Path(tmp) / "sequence"
+    out.mkdir(parents=True, exist_ok=True)
+    usual_mode(out, directory=True)
+    result: dict[str, Any] = {"format": "jaxcomp-demo/1", "complete": False,
+                              "settings": _settings(config), "provenance": provenance()}
+    write_json(out / "demo.json", result)
+    scratch = out / ".demo-sequence.tmp"
+    shutil.rmtree(scratch, ignore_errors=True)  # a killed run's leftover
+    try:
+        seq_path = Path(sequence_dir) if sequence_dir is not None else scratch
         scfg = synth.SynthConfig(
             stage=config.stage, width=config.width, height=config.height, n_frames=n_frames,
             rate_hz=rate, mu=config.true_mu, eta=config.true_eta, seed=config.seed,
@@ -313,16 +317,25 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         synth.generate_sequence(scfg, seq_path, progress=progress, overwrite=True)
         synth_s = time.perf_counter() - t0
         seq = load_sequence(seq_path)
-        result = _replay(config, seq, schedule, out, progress, tqdm, say)
-    result["timing"]["synth_s"] = synth_s
-    result["timing"]["total_s"] = time.perf_counter() - t_start
-    write_json(out / "demo.json", result)
+        _replay(config, seq, schedule, out, progress, tqdm, say, result)
+        result["complete"] = True
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+        if "timing" in result:
+            result["timing"]["synth_s"] = synth_s
+            result["timing"]["total_s"] = time.perf_counter() - t_start
+        write_json(out / "demo.json", result)
     return result
 
 
+def _settings(config: DemoConfig) -> dict[str, Any]:
+    return {**dataclasses.asdict(config), "depth": "sensor", "hole_fill": "push_pull"}
+
+
 def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: Path,
-            progress: bool, tqdm, say) -> dict[str, Any]:
-    """Compensates every tick, writes the video and the grid; returns the JSON contents."""
+            progress: bool, tqdm, say, result: dict[str, Any]) -> dict[str, Any]:
+    """Compensates every tick, writes the video and the grid; fills ``result`` (the JSON
+    contents), also when interrupted, and returns it."""
     w, h = config.width, config.height
     F = schedule.max_group
     pcfg = pipeline.PipelineConfig(height=h, width=w)
@@ -369,6 +382,39 @@ def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: P
     scores: dict[str, dict[str, list[float]]] = {
         k: {"psnr": [], "ssim": [], "ms_ssim": []} for k in ("received", "compensated")}
     grid_rows: list[np.ndarray] = []
+    horizon_ms = schedule.horizon * 1e3
+
+    def summary() -> dict[str, Any]:
+        # The first call is excluded from the steady-state time: it pays for buffer allocation.
+        steady = call_ms[1:] if len(call_ms) > 1 else call_ms
+        call_median = float(np.median(steady)) if steady else None
+        return {
+            "stream": {
+                "frames_rendered": len(seq), "frames_sent": schedule.n_sent,
+                "frames_arrived": schedule.n_arrived, "ticks": n_ticks,
+                "ticks_done": len(per_tick),
+                "first_tick_time_s": float(seq.timestamps[schedule.ticks[0]]),
+                "received_frames_shown": len(schedule.groups), "future_frames_per_call": F,
+                "horizon_ms": {"min": float(horizon_ms.min()),
+                               "mean": float(horizon_ms.mean()),
+                               "max": float(horizon_ms.max())},
+            },
+            "metrics": {name: {key: _mean(v) for key, v in d.items()}
+                        for name, d in scores.items()},
+            "metrics_note": (
+                "means over ticks of the displayed uint8 frames against the ground-truth frame "
+                "of each tick; " + ("MS-SSIM is 5-scale" if use_ms else
+                                    f"MS-SSIM is null: it needs a short side >= "
+                                    f"{MS_SSIM_MIN_SIDE} px")),
+            "timing": {
+                "compile_s": compile_s, "calls": len(call_ms), "call_ms_median": call_median,
+                "frame_ms": None if call_median is None else call_median / F,
+                "frame_ms_note": f"median compensate call / {F} future frames (padded batch)",
+            },
+            "files": {"video": "demo.mp4", "grid": "demo_grid.png", "json": "demo.json"},
+            "per_tick": per_tick,
+        }  # fmt: skip
+
     try:
         bar = tqdm(total=n_ticks, desc="demo", unit="tick", disable=not progress)
         for frame, pos in schedule.groups:
@@ -392,6 +438,15 @@ def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: P
                 row: dict[str, Any] = {"tick": int(p_), "frame_shown": frame,
                                        "time_s": float(seq.timestamps[tick]),
                                        "horizon_ms": float(schedule.horizon[p_] * 1e3)}
+                panel = compose_panels(
+                    (rgb, pred[k], truth[k]),
+                    (f"{PANEL_LABELS[0]} {row['horizon_ms']:.0f} ms", PANEL_LABELS[1],
+                     PANEL_LABELS[2]))
+                writer.write(cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+                if int(p_) in grid_at:
+                    grid_rows.append(panel)
+                # Recorded once the tick is in the video, so that an interrupted run's
+                # demo.json describes exactly the frames the video holds.
                 for name, (p, s, m) in got.items():
                     vals = {"psnr": float(p[k]), "ssim": float(s[k]),
                             "ms_ssim": None if m is None else float(m[k])}
@@ -400,62 +455,33 @@ def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: P
                             scores[name][key].append(v)
                         row[f"{key}_{name}"] = None if v is None else _finite_or_none(v)
                 per_tick.append(row)
-                panel = compose_panels(
-                    (rgb, pred[k], truth[k]),
-                    (f"{PANEL_LABELS[0]} {row['horizon_ms']:.0f} ms", PANEL_LABELS[1],
-                     PANEL_LABELS[2]))
-                writer.write(cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
-                if int(p_) in grid_at:
-                    grid_rows.append(panel)
             bar.update(len(pos))
         bar.close()
     except BaseException:
-        writer.release()
-        video_tmp.unlink(missing_ok=True)  # no half-written video that looks complete
+        # A stream: the video stays valid up to the last frame, demo.json says incomplete.
+        _finish_files(writer, video_tmp, video_path, grid_rows, out)
+        result.update(summary())
         raise
-    writer.release()
-    os.replace(video_tmp, video_path)
-    grid_path = out / "demo_grid.png"
-    grid_tmp = _tmp_path(grid_path)
-    if not cv2.imwrite(str(grid_tmp), cv2.cvtColor(np.concatenate(grid_rows, 0),
-                                                   cv2.COLOR_RGB2BGR)):
-        raise JaxcompError(f"{grid_tmp}: cannot write the grid image")
-    os.replace(grid_tmp, grid_path)
+    _finish_files(writer, video_tmp, video_path, grid_rows, out)
+    result.update(summary())
+    return result
 
-    # The first call is excluded from the steady-state time: it pays for buffer allocation.
-    steady = call_ms[1:] if len(call_ms) > 1 else call_ms
-    call_median = float(np.median(steady))
-    horizon_ms = schedule.horizon * 1e3
-    return {
-        "format": "jaxcomp-demo/1",
-        "settings": {
-            "stage": config.stage, "width": w, "height": h, "seconds": config.seconds,
-            "display_hz": config.display_hz, "delay_ms": config.delay_ms, "skip": config.skip,
-            "jitter_ms": config.jitter_ms, "seed": config.seed, "gamma": config.gamma,
-            "mu": config.mu, "eta": config.eta, "true_mu": config.true_mu,
-            "true_eta": config.true_eta, "depth": "sensor",
-        },
-        "stream": {
-            "frames_rendered": len(seq), "frames_sent": schedule.n_sent,
-            "frames_arrived": schedule.n_arrived, "ticks": n_ticks,
-            "first_tick_time_s": float(seq.timestamps[schedule.ticks[0]]),
-            "received_frames_shown": len(schedule.groups), "future_frames_per_call": F,
-            "horizon_ms": {"min": float(horizon_ms.min()), "mean": float(horizon_ms.mean()),
-                           "max": float(horizon_ms.max())},
-        },
-        "metrics": {name: {key: _mean(v) for key, v in d.items()} for name, d in scores.items()},
-        "metrics_note": (
-            "means over ticks of the displayed uint8 frames against the ground-truth frame of "
-            "each tick; " + ("MS-SSIM is 5-scale" if use_ms else
-                             f"MS-SSIM is null: it needs a short side >= {MS_SSIM_MIN_SIDE} px")),
-        "timing": {
-            "compile_s": compile_s, "calls": len(call_ms), "call_ms_median": call_median,
-            "frame_ms": call_median / F,
-            "frame_ms_note": f"median compensate call / {F} future frames (padded batch)",
-        },
-        "files": {"video": "demo.mp4", "grid": "demo_grid.png", "json": "demo.json"},
-        "per_tick": per_tick,
-    }
+
+def _finish_files(writer, video_tmp: Path, video_path: Path, grid_rows: list[np.ndarray],
+                  out: Path) -> None:
+    """Closes the video (renamed into place if it holds a frame) and writes the grid."""
+    writer.release()
+    if video_tmp.exists() and video_tmp.stat().st_size > 0:
+        usual_mode(video_tmp)
+        os.replace(video_tmp, video_path)
+    else:
+        video_tmp.unlink(missing_ok=True)
+    if grid_rows:
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(np.concatenate(grid_rows, 0),
+                                                    cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise JaxcompError(f"{out / 'demo_grid.png'}: cannot encode the grid image")
+        atomic_write_bytes(out / "demo_grid.png", buf.tobytes())
 
 
 def summary_table(result: dict[str, Any]) -> str:

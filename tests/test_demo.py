@@ -45,13 +45,60 @@ def test_schedule_arrival_at_a_tick_is_shown_then():
         plan_display(t[:3], network.NetworkConfig(delay_ms=500.0))
 
 
-def test_bad_arguments_are_one_line_errors(capsys):
-    assert main(["demo", "--size", "20x20", "--out", "unused"]) == 1
-    assert "size must be at least 32x32" in capsys.readouterr().err
-    assert main(["demo", "--skip", "-1", "--out", "unused"]) == 1
-    assert "skip" in capsys.readouterr().err
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("argv, word", [
+    (["--size", "20x20"], "--size: width must be an integer in [32, 4096], got 20"),
+    (["--skip", "-1"], "--skip: must be an integer >= 0, got -1"),
+    (["--seconds", "nan"], "--seconds: must be a finite number in (0, 3600], got nan"),
+    (["--gamma", "0"], "--gamma: must be a finite number > 0, got 0"),
+    (["--mu", "x"], "--mu: must be a finite number > 0, got 'x'"),
+])
+def test_bad_arguments_are_one_line_usage_errors(argv, word, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        main(["demo", *argv, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and word in err, err
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(ValueError, match="gamma must be a finite number > 0"):
         DemoConfig(gamma=0.0)
+
+
+def test_bad_output_is_refused_before_work(tmp_path, capsys, monkeypatch):
+    from jaxcomp.data import synth
+
+    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
+    (tmp_path / "file").write_text("x")
+    assert main(["demo", "--out", str(tmp_path / "file"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "existing file (expected a folder)" in err
+    assert (tmp_path / "file").read_text() == "x"
+
+
+def test_interrupt_leaves_a_valid_incomplete_stream(tmp_path, capsys, monkeypatch):
+    # Ctrl-C half way: exit 130, the video valid up to the last frame, demo.json incomplete.
+    import jaxcomp.demo as demo_mod
+
+    real, calls = demo_mod.compose_panels, []
+
+    def compose(*a):
+        calls.append(1)
+        if len(calls) == 9:
+            raise KeyboardInterrupt
+        return real(*a)
+
+    monkeypatch.setattr(demo_mod, "compose_panels", compose)
+    out = tmp_path / "o"
+    rc = main(["demo", "--seconds", "1", "--size", f"{W}x{H}", "--out", str(out),
+               "--no-progress"])
+    assert rc == 130
+    res = json.loads((out / "demo.json").read_text())
+    assert res["complete"] is False and res["stream"]["ticks_done"] == 8
+    assert len(res["per_tick"]) == 8 and res["provenance"]["command"]
+    cap = cv2.VideoCapture(str(out / "demo.mp4"))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 8
+    assert sorted(p.name for p in out.iterdir()) == ["demo.json", "demo.mp4", "demo_grid.png"]
 
 
 @pytest.fixture(scope="module")
@@ -80,6 +127,7 @@ def test_tiny_run_outputs(tiny_run, capsys):
         assert (out / name).is_file(), name
     assert not list(out.glob(".*partial*")), "temporary files left behind"
     res = json.loads((out / "demo.json").read_text())
+    assert res["complete"] is True and res["stream"]["ticks_done"] == res["stream"]["ticks"]
     assert all(math.isfinite(v) for v in _finite_numbers(res))
     s, st, m = res["settings"], res["stream"], res["metrics"]
     assert (s["width"], s["height"], s["delay_ms"], s["skip"]) == (W, H, 250.0, 5)

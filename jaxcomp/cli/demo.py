@@ -16,31 +16,35 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxcomp.cli.options import parse_size
+from jaxcomp.cli.options import size_type
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Adds the ``demo`` arguments."""
+    """Adds the ``demo`` arguments (types and ranges from :class:`jaxcomp.demo.DemoConfig`)."""
+    from jaxcomp.demo import DemoConfig
+    from jaxcomp.domains import arg_type
     from jaxcomp.pipeline import DEFAULT_GAMMA
 
+    t = lambda name: arg_type(DemoConfig, name)  # noqa: E731
     parser.add_argument("--stage", default="middle", choices=("early", "middle", "late"),
                         help="crop stage of the synthetic world (default middle)")
-    parser.add_argument("--seconds", type=float, default=4.0,
+    parser.add_argument("--seconds", type=t("seconds"), default=4.0,
                         help="display time to show, in seconds (default 4)")
-    parser.add_argument("--size", type=parse_size, default=(320, 180),
+    parser.add_argument("--size", type=size_type(DemoConfig), default=(320, 180),
                         help="WxH (default 320x180; MS-SSIM needs a short side >= 161)")
-    parser.add_argument("--delay-ms", type=float, default=250.0,
+    parser.add_argument("--delay-ms", type=t("delay_ms"), default=250.0,
                         help="one-way network delay in ms (default 250)")
-    parser.add_argument("--skip", type=int, default=5,
+    parser.add_argument("--skip", type=t("skip"), default=5,
                         help="frames skipped between sent frames of the 30 Hz stream (default 5)")
-    parser.add_argument("--jitter-ms", type=float, default=0.0,
+    parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0,
                         help="Gaussian latency jitter, standard deviation in ms (default 0)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of world, drive and link")
-    parser.add_argument("--gamma", type=float, default=DEFAULT_GAMMA,
+    parser.add_argument("--seed", type=t("seed"), default=0,
+                        help="seed of world, drive and link")
+    parser.add_argument("--gamma", type=t("gamma"), default=DEFAULT_GAMMA,
                         help=f"renderer blending temperature (default {DEFAULT_GAMMA:g})")
-    parser.add_argument("--mu", type=float, default=1.0,
+    parser.add_argument("--mu", type=t("mu"), default=1.0,
                         help="slip gain mu of the predictor's kinematic model (default 1)")
-    parser.add_argument("--eta", type=float, default=1.0,
+    parser.add_argument("--eta", type=t("eta"), default=1.0,
                         help="slip gain eta of the predictor's kinematic model (default 1)")
     parser.add_argument("--out", default="demo_out", help="output directory (default demo_out/)")
     parser.add_argument("--keep-sequence", action="store_true",
@@ -53,16 +57,12 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from jaxcomp.demo import DemoConfig, run_demo, summary_table
-    from jaxcomp.errors import JaxcompError
 
     w, h = args.size
-    try:
-        config = DemoConfig(
-            stage=args.stage, width=w, height=h, seconds=args.seconds, delay_ms=args.delay_ms,
-            skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
-            mu=args.mu, eta=args.eta)  # fmt: skip
-    except ValueError as e:
-        raise JaxcompError(f"demo: {e}") from None
+    config = DemoConfig(
+        stage=args.stage, width=w, height=h, seconds=args.seconds, delay_ms=args.delay_ms,
+        skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
+        mu=args.mu, eta=args.eta)  # fmt: skip
     out = Path(args.out)
     seq_dir = out / "sequence" if args.keep_sequence else None
     result = run_demo(config, out, progress=not args.no_progress, sequence_dir=seq_dir,
