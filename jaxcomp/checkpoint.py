@@ -23,19 +23,13 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxcomp._io import atomic_write_bytes
+from jaxcomp._io import write_json
 from jaxcomp.errors import CheckpointError
 
 CONFIG_NAME = "config.json"
 PARAMS_NAME = "params"
 CHECKPOINTS_NAME = "checkpoints"
 STATE_ITEM = "state"
-
-
-def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Writes JSON (sorted keys) through a temp file + rename so a kill never leaves a partial
-    file."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def _read_config(path: Path) -> dict[str, Any]:
@@ -77,7 +71,7 @@ def save_checkpoint(path: str | os.PathLike, params, config: dict[str, Any]) -> 
         ckptr = ocp.StandardCheckpointer()
         ckptr.save(tmp / PARAMS_NAME, params)
         ckptr.wait_until_finished()
-        write_json_atomic(tmp / CONFIG_NAME, config)
+        write_json(tmp / CONFIG_NAME, config)
         if path.exists():
             old = path.parent / f".{path.name}.old"
             shutil.rmtree(old, ignore_errors=True)

@@ -50,7 +50,8 @@ import optax
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM, write_json_atomic
+from jaxcomp._io import write_json
+from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM
 from jaxcomp.errors import CheckpointError, JaxcompError
 
 METRICS_NAME = "metrics.jsonl"
@@ -225,7 +226,7 @@ def fit(
     _check_config(workdir, config)
     lead = jax.process_index() == 0
     if lead:
-        write_json_atomic(workdir / CONFIG_NAME, config)
+        write_json(workdir / CONFIG_NAME, config)
     mesh = mesh or data_mesh()
     rep = NamedSharding(mesh, P())
 

@@ -17,9 +17,9 @@ from torch_helpers import import_torch
 
 from jaxcomp import metrics as M
 from jaxcomp.cli import main as cli_main
-from jaxcomp.cli.convert_lpips import convert_lpips, default_lin_path, load_torch_state_dict
 from jaxcomp.errors import CheckpointError
 from jaxcomp.models import lpips as lp
+from jaxcomp.models.convert_lpips import convert_lpips, default_lin_path, load_torch_state_dict
 
 # One MS-SSIM size: > 160 px for 5 scales, odd sides so the padded avg-pool path runs
 # (177 -> 89 -> 45 -> 23 -> 12, 191 -> 96 -> 48 -> 24 -> 12).
@@ -266,6 +266,15 @@ def test_convert_errors_are_one_line(lpips_ref, tmp_path, capsys):
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"jaxcomp: error: {missing}: file not found"]
+    # A file torch cannot read gets one line, without torch's advice to unpickle it unsafely.
+    for name, data in (("text.pth", b"not a torch file\n"), ("pickle.pth", b"\x80\x04N.")):
+        (tmp_path / name).write_bytes(data)
+        rc = cli_main(["convert", "lpips", "--alexnet", str(tmp_path / name), "--out",
+                       str(tmp_path / "o")])  # fmt: skip
+        assert rc == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"jaxcomp: error: {tmp_path / name}: not a torch state dict (expected a "
+                       ".pth saved with torch.save)"]  # fmt: skip
     partial = {k: v for k, v in torch.load(lpips_ref["alexnet"]).items() if "features.8" not in k}
     torch.save(partial, tmp_path / "partial.pth")
     with pytest.raises(CheckpointError, match=r"partial.pth: no AlexNet conv4"):

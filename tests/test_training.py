@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from jaxcomp.checkpoint import latest_step, load_checkpoint, load_depth_model, save_checkpoint
-from jaxcomp.cli.train_depth import make_depth_loss, make_depth_optimizer, silog_loss
 from jaxcomp.models.depth import DepthConfig, init_depth_params
+from jaxcomp.tasks.depth import make_depth_loss, make_depth_optimizer, silog_loss
 from jaxcomp.training import NonFiniteLossError, create_train_state, fit, make_train_step
 
 REPO = Path(__file__).resolve().parents[1]
@@ -161,7 +161,7 @@ def test_keyboard_interrupt_saves(tmp_path):
 _TWO_DEVICES = r"""
 import sys, jax, numpy as np
 assert jax.device_count() == 2, jax.devices()
-from jaxcomp.cli.train_depth import make_depth_loss, make_depth_optimizer
+from jaxcomp.tasks.depth import make_depth_loss, make_depth_optimizer
 from jaxcomp.models.depth import init_depth_params
 from jaxcomp.training import create_train_state, data_mesh, make_train_step, replicate, shard_batch
 from tests.test_training import TINY, _depth_batch
@@ -236,3 +236,136 @@ def test_cli_train_depth_and_resume(tmp_path):
     assert main(args + ["--steps", "2"]) == 0
     assert latest_step(tmp_path / "wd") == 2
     assert len((tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+# ------------------------------------------------------------ settings, configs, train/run.py
+
+
+def test_depth_train_config_validates_with_one_line_naming_the_option():
+    from jaxcomp.errors import JaxcompError
+    from jaxcomp.tasks.depth import DepthTrainConfig
+
+    c = DepthTrainConfig(data="seqs", init=Path("ck"))
+    assert c.data == ("seqs",) and c.init == "ck" and c.steps == 2000 and c.lr == 5e-6
+    assert c.replace(lr=1).lr == 1.0 and isinstance(c.replace(lr=1).lr, float)
+    assert DepthTrainConfig(**c.to_dict()) == c
+    bad = {
+        "steps": (0, r"^steps \(--steps\) must be a positive integer, got 0$"),
+        "batch": (2.0, r"^batch \(--batch\) must be a positive integer"),
+        "ckpt_every": (-1, r"^ckpt_every \(--ckpt-every\)"),
+        "log_every": (True, r"^log_every \(--log-every\)"),
+        "lr": (0.0, r"^lr \(--lr\) must be > 0"),
+        "weight_decay": (float("nan"), r"^weight_decay \(--weight-decay\) must be a finite"),
+        "head_lr_mult": (-1.0, r"^head_lr_mult \(--head-lr-mult\) must be >= 0"),
+        "min_depth": (0.0, r"^min_depth \(--min-depth\) must be > 0"),
+        "max_depth": (0.1, r"^min_depth \(--min-depth\) 0.2 must be below max_depth"),
+        "seed": (-1, r"^seed \(--seed\) must be an integer >= 0"),
+        "input_size": (0, r"^input_size \(--input-size\)"),
+        "bf16": ("yes", r"^bf16 \(--bf16\) must be true or false"),
+        "data": ([], r"^data \(--data\) must name at least one sequence"),
+        "init": ("", r"^init \(--init\)"),
+    }
+    for field, (value, match) in bad.items():
+        with pytest.raises(JaxcompError, match=match) as e:
+            c.replace(**{field: value})
+        assert "\n" not in str(e.value)
+
+
+def test_shipped_configs_parse():
+    from jaxcomp.tasks import load_config
+    from jaxcomp.tasks.depth import DepthTrainConfig
+
+    paths = sorted((REPO / "train" / "configs").glob("*.json"))
+    assert {p.name for p in paths} >= {"depth_terra.json", "depth_synth_tiny.json"}
+    for p in paths:
+        task, config = load_config(p)
+        assert task == "depth" and isinstance(config, DepthTrainConfig), p
+        # Every field is spelled out, so a renamed or removed field cannot go unnoticed.
+        assert set(json.loads(p.read_text())) == {"task", *config.to_dict()}, p
+    _, terra = load_config(REPO / "train" / "configs" / "depth_terra.json")
+    assert (terra.lr, terra.head_lr_mult, terra.weight_decay, terra.batch) == (5e-6, 10, 0.01, 32)
+
+
+def test_load_config_refuses_unknown_missing_and_bad_fields(tmp_path):
+    from jaxcomp.errors import JaxcompError
+    from jaxcomp.tasks import load_config, parse_override
+
+    assert parse_override("steps=2") == ("steps", 2)
+    assert parse_override("init=ck/x") == ("init", "ck/x")
+    assert parse_override('data=["a","b"]') == ("data", ["a", "b"])
+    p = tmp_path / "c.json"
+    cases = [
+        ({"task": "depth", "data": "d", "init": "i", "stpes": 3}, r"unknown DepthTrainConfig "
+         r"field\(s\) stpes"),
+        ({"task": "depth", "data": "d"}, r"missing DepthTrainConfig field\(s\) init"),
+        ({"data": "d", "init": "i"}, r'no "task" field'),
+        ({"task": "paint", "data": "d", "init": "i"}, "unknown task 'paint'"),
+        ({"task": "depth", "data": "d", "init": "i", "batch": 0}, r"c.json: batch \(--batch\)"),
+    ]
+    for obj, match in cases:
+        p.write_text(json.dumps(obj))
+        with pytest.raises(JaxcompError, match=match):
+            load_config(p)
+    p.write_text(json.dumps({"task": "depth", "data": "d", "init": "i"}))
+    _, c = load_config(p, ["steps=7", "data=x"])
+    assert c.steps == 7 and c.data == ("x",)
+    with pytest.raises(JaxcompError, match="expected KEY=VALUE"):
+        load_config(p, ["steps"])
+
+
+@pytest.fixture
+def tiny_run(tmp_path):
+    """A 3-frame 28x28 sequence and a TINY random-init depth checkpoint."""
+    _write_sequence(tmp_path / "seq")
+    params = init_depth_params(TINY, jax.random.key(0))
+    save_checkpoint(tmp_path / "init", params, {"kind": "depth", "model": TINY.to_dict(),
+                                                 "source": {}})  # fmt: skip
+    return tmp_path
+
+
+def test_train_run_py_trains_the_tiny_config(tiny_run, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_run", REPO / "train" / "run.py")
+    run_py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_py)
+    wd = tiny_run / "wd"
+    argv = [str(REPO / "train" / "configs" / "depth_synth_tiny.json"), "--out", str(wd),
+            "--set", "steps=2", "--set", "batch=2", "--set", "log_every=1",
+            "--set", f"data={tiny_run / 'seq'}", "--set", f"init={tiny_run / 'init'}",
+            "--no-progress"]  # fmt: skip
+    assert run_py.main(argv) == 0
+    assert capsys.readouterr().out.startswith(f"{wd}: at step 2, last loss ")
+    assert latest_step(wd) == 2
+    cfg = json.loads((wd / "config.json").read_text())
+    # The rest of the run's settings are the shipped config's.
+    assert cfg["train"]["lr"] == 3e-4 and cfg["train"]["head_lr_mult"] == 1.0
+    assert cfg["train"]["steps"] == 2 and cfg["train"]["data"] == [str(tiny_run / "seq")]
+    assert run_py.main(argv[:1] + ["--set", "steps=0"]) == 1
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "train/run.py: error: " + str(REPO / "train" / "configs" / "depth_synth_tiny.json")
+        + ": steps (--steps) must be a positive integer, got 0"
+    ]
+
+
+def test_cli_train_depth_config_and_flag_override(tiny_run, capsys):
+    from jaxcomp.cli import main
+
+    conf = tiny_run / "c.json"
+    conf.write_text(json.dumps({"task": "depth", "data": [str(tiny_run / "seq")],
+                                "init": str(tiny_run / "init"), "steps": 5, "batch": 2,
+                                "lr": 1e-4, "log_every": 1}))  # fmt: skip
+    wd = tiny_run / "wd"
+    assert main(["train", "depth", "--config", str(conf), "--out", str(wd), "--steps", "1",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert latest_step(wd) == 1
+    train = json.loads((wd / "config.json").read_text())["train"]
+    assert train["steps"] == 1 and train["lr"] == 1e-4 and train["batch"] == 2
+    capsys.readouterr()
+    assert main(["train", "depth", "--out", str(wd), "--init", "x"]) == 1
+    assert capsys.readouterr().err.strip() == (
+        "jaxcomp: error: --data required (or --config FILE.json)"
+    )
+    assert main(["train", "depth", "--out", str(wd), "--data", "d", "--init", "x",
+                 "--min-depth", "30"]) == 1  # fmt: skip
+    assert "min_depth (--min-depth) 30 must be below max_depth" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def _layers(text: str) -> tuple[int, ...]:
@@ -46,9 +47,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jaxcomp.models.convert_depth import convert_depth_weights
+    from jaxcomp.models.convert_depth import conversion_summary, convert_depth_weights
 
-    config = convert_depth_weights(
+    convert_depth_weights(
         args.src,
         args.out,
         max_depth=args.max_depth,
@@ -58,20 +59,8 @@ def run(args: argparse.Namespace) -> int:
         interpolate_offset=args.interpolate_offset,
         input_size=args.input_size,
     )
-    kind = (
-        f"metric, max depth {config.max_depth:g} m"
-        if config.head == "metric"
-        else "relative inverse depth"
-    )
-    import json
-    import sys
-    from pathlib import Path
-
-    note = json.loads((Path(args.out) / "config.json").read_text())["source"].get("note")
+    line, note = conversion_summary(args.out)
     if note:
         print(f"jaxcomp: warning: {note}", file=sys.stderr)
-    print(
-        f"wrote {args.out}: ViT width {config.embed_dim}, {config.depth} blocks, "
-        f"{config.num_heads} heads, head {kind}"
-    )
+    print(f"wrote {args.out}: {line}")
     return 0

@@ -518,3 +518,36 @@ def convert_depth_weights(
     }
     save_checkpoint(out, params, {"kind": "depth", "model": config.to_dict(), "source": source})
     return config
+
+
+def conversion_summary(ckpt: str | Path) -> tuple[str, str]:
+    """What ``jaxcomp convert depth`` reports about a checkpoint it wrote.
+
+    Args:
+        ckpt: a converted checkpoint directory.
+
+    Returns:
+        (one line "ViT width W, B blocks, H heads, head metric, max depth D m" (or "relative
+        inverse depth"), the conversion's warning note or "").
+
+    Raises:
+        CheckpointError: no readable depth ``config.json``.
+    """
+    from jaxcomp.checkpoint import CONFIG_NAME
+
+    path = Path(ckpt) / CONFIG_NAME
+    try:
+        cfg = json.loads(path.read_text())
+        config = DepthConfig.from_dict(cfg["model"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: not a converted depth checkpoint config ({e})") from None
+    kind = (
+        f"metric, max depth {config.max_depth:g} m"
+        if config.head == "metric"
+        else "relative inverse depth"
+    )
+    line = (
+        f"ViT width {config.embed_dim}, {config.depth} blocks, {config.num_heads} heads, "
+        f"head {kind}"
+    )
+    return line, str((cfg.get("source") or {}).get("note") or "")
