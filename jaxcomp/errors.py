@@ -20,3 +20,9 @@ class CheckpointError(JaxcompError):
 class ConfigError(JaxcompError, ValueError):
     """A setting is outside its domain (see :mod:`jaxcomp.domains`); a ValueError too, so that
     library callers can catch it as one."""
+
+
+class UsageError(JaxcompError):
+    """The command line itself is incomplete or contradictory (exit status 2, like argparse's
+    own usage errors), where argparse cannot see it: e.g. an option that a --config file may
+    supply instead."""

@@ -102,15 +102,21 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jaxcomp`` console script."""
     parser = build_parser(argv)
     args = parser.parse_args(argv)
+    args._argv = ["jaxcomp", *(sys.argv[1:] if argv is None else argv)]  # for provenance
     module = getattr(args, "_module", None)
     if module is None:
         group = getattr(args, "_group_parser", None)
         (group or parser).print_help()
         return 2
-    from jaxcomp.errors import JaxcompError
+    from jaxcomp.errors import JaxcompError, UsageError
 
     try:
         return int(importlib.import_module(module).run(args) or 0)
+    except UsageError as e:
+        prog = " ".join(["jaxcomp", *[w for w in (getattr(args, "command", None),
+                                                  getattr(args, "subcommand", None)) if w]])
+        print(f"{prog}: error: {e} (see '{prog} --help')", file=sys.stderr)
+        return 2
     except JaxcompError as e:
         print(f"jaxcomp: error: {e}", file=sys.stderr)
         return 1
