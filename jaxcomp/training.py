@@ -17,7 +17,10 @@ mu/eta learning. A task supplies
   every ``ckpt_every`` steps, at the end and on KeyboardInterrupt;
 * ``WORKDIR/metrics.jsonl``: one JSON line per ``log_every`` steps; a tqdm bar shows the loss;
 * a non-finite loss stops the run (``NonFiniteLossError`` naming the step) without saving the
-  bad state, so the last good checkpoint stays the latest.
+  bad state, so the last good checkpoint stays the latest;
+* on resume, metrics rows logged after the restored step (a run killed between a log and the
+  next checkpoint) are dropped, so each step is logged once; an unreadable latest checkpoint
+  is moved to ``WORKDIR/corrupt/<step>`` with a warning and the previous one is used.
 
 Data parallelism: ``jax.make_mesh((n,), ("data",))`` over all devices, the batch sharded
 ``NamedSharding(mesh, P("data"))``, parameters and optimizer state replicated (``P()``); XLA
@@ -38,6 +41,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -50,9 +55,9 @@ import optax
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxcomp._io import write_json
+from jaxcomp._io import atomic_write_bytes, write_json
 from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM
-from jaxcomp.errors import CheckpointError, JaxcompError
+from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError
 
 METRICS_NAME = "metrics.jsonl"
 
@@ -177,6 +182,78 @@ def _check_config(workdir: Path, config: dict) -> None:
             )
 
 
+def _manager(workdir: Path, max_to_keep: int):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    return ocp.CheckpointManager(workdir / CHECKPOINTS_NAME, options=options)
+
+
+def _restore_latest(workdir: Path, state: TrainState, max_to_keep: int):
+    """The newest readable checkpoint's state (else ``state``) and the checkpoint manager.
+
+    A checkpoint that cannot be read (a disk filled up, a copy cut short) is moved to
+    ``WORKDIR/corrupt/<step>`` with a warning, and the previous one is tried, so that a run
+    resumes from its last good state instead of stopping; the moved folder is kept for
+    inspection.
+
+    Raises:
+      CheckpointError: no checkpoint is readable although some exist.
+    """
+    import orbax.checkpoint as ocp
+
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), _state_dict(state))
+    mgr = _manager(workdir, max_to_keep)
+    tried = []
+    while (step := mgr.latest_step()) is not None:
+        try:
+            restored = mgr.restore(step, args=ocp.args.Composite(
+                **{STATE_ITEM: ocp.args.StandardRestore(abstract)}))[STATE_ITEM]
+        except Exception as e:  # orbax raises many types for a damaged tree; each is reported
+            if jax.process_index() != 0:
+                raise CheckpointError(f"{workdir / CHECKPOINTS_NAME / str(step)}: cannot "
+                                      f"resume ({type(e).__name__})") from e
+            mgr.close()
+            bad = workdir / CHECKPOINTS_NAME / str(step)
+            dest = workdir / "corrupt" / str(step)
+            dest.parent.mkdir(exist_ok=True)
+            shutil.rmtree(dest, ignore_errors=True)
+            os.replace(bad, dest)
+            tried.append(step)
+            print(f"warning: {bad}: unreadable checkpoint ({type(e).__name__}: "
+                  f"{str(e).splitlines()[0][:120] if str(e) else ''}); moved to {dest}, "
+                  "trying the previous one", file=sys.stderr)
+            mgr = _manager(workdir, max_to_keep)
+            continue
+        return TrainState(restored["step"], restored["params"], restored["opt_state"]), mgr
+    if tried:
+        raise CheckpointError(f"{workdir / CHECKPOINTS_NAME}: no readable checkpoint (steps "
+                              f"{', '.join(map(str, tried))} were damaged; moved to "
+                              f"{workdir / 'corrupt'}); remove the workdir to start afresh")
+    return state, mgr
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drops the metrics rows logged after ``step`` (the restored step), so that a run killed
+    after its last checkpoint does not log those steps twice when it resumes."""
+    if not path.exists():
+        return
+    keep, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by the kill
+            dropped += 1
+            continue
+        if isinstance(row, dict) and row.get("step", 0) <= step:
+            keep.append(line)
+        else:
+            dropped += 1
+    if dropped:
+        atomic_write_bytes(path, "".join(f"{x}\n" for x in keep).encode())
+
+
 def fit(
     workdir: str | os.PathLike,
     *,
@@ -221,6 +298,10 @@ def fit(
     import orbax.checkpoint as ocp
     from tqdm import tqdm
 
+    for name, v in (("steps", steps), ("ckpt_every", ckpt_every), ("log_every", log_every),
+                    ("max_to_keep", max_to_keep)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+            raise ConfigError(f"fit: {name} must be an integer >= 1, got {v}")
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     _check_config(workdir, config)
@@ -231,24 +312,10 @@ def fit(
     rep = NamedSharding(mesh, P())
 
     state = replicate(create_train_state(init_params, tx), mesh)
-    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
-    mgr = ocp.CheckpointManager(workdir / CHECKPOINTS_NAME, options=options)
-    start = mgr.latest_step()
-    if start is not None:
-        abstract = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
-            _state_dict(state),
-        )
-        try:
-            restored = mgr.restore(
-                start, args=ocp.args.Composite(**{STATE_ITEM: ocp.args.StandardRestore(abstract)})
-            )[STATE_ITEM]
-        except Exception as e:
-            raise CheckpointError(
-                f"{workdir / CHECKPOINTS_NAME / str(start)}: cannot resume ({e})"
-            ) from e
-        state = TrainState(restored["step"], restored["params"], restored["opt_state"])
+    state, mgr = _restore_latest(workdir, state, max_to_keep)
     start = int(jax.device_get(state.step))
+    if lead:
+        _truncate_metrics(workdir / METRICS_NAME, start)
 
     step_fn = jax.jit(
         make_train_step(loss_fn, tx),

@@ -369,3 +369,46 @@ def test_cli_train_depth_config_and_flag_override(tiny_run, capsys):
     assert main(["train", "depth", "--out", str(wd), "--data", "d", "--init", "x",
                  "--min-depth", "30"]) == 1  # fmt: skip
     assert "min_depth (--min-depth) 30 must be below max_depth" in capsys.readouterr().err
+
+
+def test_resume_drops_metrics_logged_after_the_checkpoint(tmp_path):
+    # A run killed after its last checkpoint logged steps it will train again: on resume
+    # those rows go, so every step is logged once (the SIGKILL case, simulated by the log).
+    _fit(tmp_path, 4, ckpt_every=2, log_every=1)
+    ckpt = tmp_path / "checkpoints"
+    import shutil
+
+    shutil.rmtree(ckpt / "4")  # as if killed after logging step 4, before saving it
+    with open(tmp_path / "metrics.jsonl", "a") as f:
+        f.write('{"step": 5, "loss": 1.0}\n{"step": 6, "lo')  # and a line cut short
+    _, rows = _fit(tmp_path, 6, ckpt_every=2, log_every=1)
+    assert [r["step"] for r in rows] == [3, 4, 5, 6]
+    steps = [json.loads(s)["step"] for s in (tmp_path / "metrics.jsonl").read_text().split("\n")
+             if s]
+    assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def test_unreadable_latest_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
+    full, _ = _fit(tmp_path / "a", 6, ckpt_every=2)
+    _fit(tmp_path / "b", 4, ckpt_every=2)
+    bad = tmp_path / "b" / "checkpoints" / "4"
+    for f in bad.rglob("*"):  # damage every data file of step 4
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(b"\0" * 7)
+    resumed, rows = _fit(tmp_path / "b", 6, ckpt_every=2, log_every=1)
+    err = capsys.readouterr().err
+    assert "warning:" in err and "unreadable checkpoint" in err and "trying the previous" in err
+    assert [r["step"] for r in rows] == [3, 4, 5, 6]  # resumed from step 2
+    assert (tmp_path / "b" / "corrupt" / "4").is_dir()
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6),
+                 resumed.params, full.params)  # fmt: skip
+
+
+@pytest.mark.parametrize("kw", [{"steps": 0}, {"ckpt_every": 0}, {"log_every": -1}])
+def test_fit_refuses_non_positive_periods(tmp_path, kw):
+    from jaxcomp.errors import ConfigError
+
+    steps = kw.pop("steps", 2)
+    with pytest.raises(ConfigError, match="must be an integer >= 1"):
+        _fit(tmp_path, steps, **kw)
+    assert not (tmp_path / "checkpoints").exists()
