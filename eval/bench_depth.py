@@ -9,8 +9,10 @@ The two are interleaved call by call so that both see the same background load.
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
     python eval/bench_depth.py --dtype bfloat16      # flax in bf16 (GPU)
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
+    python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
 
-Writes a JSON with one row per (framework, size).
+Writes a JSON with one row per (framework, size) and the provenance (commit, command line); with
+no arguments, eval/results/bench_depth.json, the file the README's table is from.
 """
 
 from __future__ import annotations
@@ -21,11 +23,12 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from jaxcomp._io import provenance, write_json
 
 
 def _import_torch():
@@ -62,14 +65,38 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+def markdown_table(result: dict) -> str:
+    """The rows of a result as the README's markdown table: each framework (as the JSON names
+    it, with torch's attention implementation), dtype, median ms and the ratio of its median to
+    the flax row's of the same size."""
+    flax = {r["size"]: r["median_s"] for r in result["rows"] if r["framework"] == "flax-jit"}
+    lines = ["| size | framework | dtype | ms (median) | ratio to flax-jit |",
+             "|---|---|---|---:|---:|"]
+    for r in result["rows"]:
+        name = r["framework"]
+        if r.get("attn_implementation"):
+            name += f" (attention: {r['attn_implementation']})"
+        ratio = f"{r['median_s'] / flax[r['size']]:.2f}" if r["size"] in flax else "–"
+        size = r["size"].replace("x", "×")
+        lines.append(f"| {size} | {name} | {r['dtype']} | {r['median_s'] * 1000:.0f} | {ratio} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="518x924,518x518", help="HxW list, multiples of 14")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
     p.add_argument("--out", default="eval/results/bench_depth.json")
+    p.add_argument("--markdown", metavar="JSON",
+                   help="print the table of an earlier run's JSON as markdown, and exit")
     args = p.parse_args(argv)
+    if args.markdown:
+        print(markdown_table(json.loads(Path(args.markdown).read_text())))
+        return 0
+    prov = provenance([__file__, *argv])  # at the start: the code that runs
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
 
     import jax
@@ -131,16 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         cpu_count=os.cpu_count(),
         jax=jax.__version__,
         torch=torch.__version__,
-        argv=sys.argv[1:],
         rows=rows,
+        provenance=prov,
     )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    write_json(args.out, result)
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -11,6 +11,10 @@ target (default footprint, gamma = 1e-5, 1280x720, CPU): forward <= 3x the floor
 forward+backward <= 6x.
 
     python eval/bench_render.py [--sizes 640x360 1280x720] [--repeats 9] [--out FILE]
+    python eval/bench_render.py --markdown eval/results/bench_render.json   # the README's table
+
+With no arguments it writes eval/results/bench_render.json, the file the README's table is
+from; the JSON records the provenance (commit, command line).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import argparse
 import json
 import platform
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -27,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import _malloc, camera, pipeline, render
-from jaxcomp._io import atomic_write_bytes
+from jaxcomp._io import provenance, write_json
+from jaxcomp.cli.options import parse_size
 from jaxcomp.data import synth
 from jaxcomp.pipeline import PipelineConfig, PoseTarget
 
@@ -240,8 +246,10 @@ def markdown_table(result: dict) -> str:
 
 
 def main(argv=None) -> dict:
+    argv = sys.argv[1:] if argv is None else list(argv)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", nargs="+", default=["640x360", "1280x720"])
+    ap.add_argument("--sizes", nargs="+", type=parse_size, default=["640x360", "1280x720"],
+                    metavar="WxH")
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--out", default="eval/results/bench_render.json")
     ap.add_argument("--markdown", metavar="JSON",
@@ -251,13 +259,13 @@ def main(argv=None) -> dict:
         result = json.loads(Path(args.markdown).read_text())
         print(markdown_table(result))
         return result
+    prov = provenance([__file__, *argv])  # at the start: the code that runs
     result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
               "machine": platform.processor() or platform.machine(),
               "jax": jax.__version__, "host_malloc": _malloc.state(), "sizes": []}
     print(f"backend {result['backend']} ({result['device']}), jax {jax.__version__}, host "
           f"allocator {result['host_malloc']} (JAXCOMP_MALLOC=system: glibc's defaults)")
-    for s in args.sizes:
-        w, h = (int(x) for x in s.lower().split("x"))
+    for w, h in args.sizes:
         result["sizes"].append(bench_size(w, h, args.repeats))
     result["max_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     target = [r for s in result["sizes"] if (s["width"], s["height"]) == (1280, 720)
@@ -273,7 +281,8 @@ def main(argv=None) -> dict:
                   f"{fwd:.2f}x (<= 3), forward+backward {bwd:.2f}x (<= 6) of the numpy floor",
                   end="")
         print()
-    atomic_write_bytes(args.out, json.dumps(result, indent=2).encode())
+    result["provenance"] = prov
+    write_json(args.out, result)
     print(f"wrote {args.out}; peak RSS {result['max_rss_mib']:.0f} MiB")
     return result
 

@@ -2,7 +2,8 @@
 
 The exact depth of each source frame is degraded like a ZED 2 depth map, then filled by each
 :class:`jaxcomp.fill.DepthFill` policy inside ``compensate``; the frame is rendered at the exact
-recorded poses of frames t + k and scored against the true frames (eval/_synth_eval.py). The
+recorded poses of frames t + k and scored against the true frames
+(:mod:`jaxcomp.evaluation.synthetic`). The
 degradation of a sensor variant with minimum range m:
 
 * depth beyond the maximum range (20 m) and the sky: 0 (unknown);
@@ -24,36 +25,39 @@ the variants.
 
     python eval/depth_fill.py                            # ~10 min on 2 CPU cores
     python eval/depth_fill.py --min-ranges 0.2,0.5,0.8 --out eval/results/depth_fill_08.json
+    python eval/depth_fill.py --markdown eval/results/depth_fill.json   # the README's table
+
+With no arguments it writes eval/results/depth_fill.json, the file the README's table is from.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
-from _synth_eval import (
+
+from jaxcomp import fill, pipeline, render
+from jaxcomp._io import provenance, write_json
+from jaxcomp.cli.options import parse_floats, parse_ints, parse_size
+from jaxcomp.evaluation.synthetic import (
     EXACT_FILL,
     Clip,
     EvalSpec,
     Setting,
-    evaluate,
     evaluate_last,
-    format_table,
+    evaluate_setting,
+    exact_depth,
     make_clips,
-    parse_floats,
-    parse_ints,
-    parse_size,
     summarize,
+    summary_tables,
     window_for,
-    write_json_atomic,
 )
-
-from jaxcomp import fill, pipeline, render
-from jaxcomp._io import git_state
 
 SKY_POLICIES = ("far", "drop")
 MAX_RANGE = 20.0  # m, the ZED 2 depth range's far end (REFERENCE.md: 0.2-20 m)
@@ -139,12 +143,12 @@ def unknown_stats(clips, spec: EvalSpec, min_range: float, dropout: float) -> di
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--stages", default="early,middle,late")
-    p.add_argument("--seeds", default="0,1", help="drive seeds per stage")
-    p.add_argument("--size", default="320x180", help="WxH")
+    p.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")
+    p.add_argument("--size", type=parse_size, default="320x180", help="WxH")
     p.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
-    p.add_argument("--t-starts", default="0,8,16", help="source frames t")
-    p.add_argument("--ks", default="1,5,10", help="offsets k")
-    p.add_argument("--min-ranges", default="0.2,0.5",
+    p.add_argument("--t-starts", type=parse_ints, default="0,8,16", help="source frames t")
+    p.add_argument("--ks", type=parse_ints, default="1,5,10", help="offsets k")
+    p.add_argument("--min-ranges", type=parse_floats, default="0.2,0.5",
                    help="sensor minimum ranges [m], one variant each")
     p.add_argument("--dropout", type=float, default=0.03, help="dropout blob area fraction")
     p.add_argument("--sky", default=",".join(SKY_POLICIES))
@@ -159,20 +163,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, default=0,
                    help="scatter window (0: default + --window-extra)")
     p.add_argument("--out", default="eval/results/depth_fill.json")
+    p.add_argument("--markdown", metavar="JSON",
+                   help="print the README's table of an earlier run's JSON, and exit")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Runs the measurement, prints the tables and writes the JSON; returns the JSON object."""
+def run(args: argparse.Namespace, argv: list[str]) -> dict:
+    """Runs the measurement, prints the tables and writes the JSON; returns the JSON object.
+
+    Args:
+      args: the parsed arguments.
+      argv: the command line (recorded in the JSON's provenance).
+    """
     from tqdm import tqdm
 
-    width, height = parse_size(args.size)
-    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=parse_ints(args.seeds),
-                    width=width, height=height, rate_hz=args.rate,
-                    t_starts=parse_ints(args.t_starts), ks=parse_ints(args.ks))
-    min_ranges = parse_floats(args.min_ranges)
+    width, height = args.size
+    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=args.seeds, width=width,
+                    height=height, rate_hz=args.rate, t_starts=args.t_starts, ks=args.ks)
+    min_ranges = args.min_ranges
     progress = not args.no_progress
+    prov = provenance(argv)  # at the start: the code that runs
     t0 = time.perf_counter()
     clips = make_clips(spec, progress=progress)
     t_synth = time.perf_counter() - t0
@@ -184,7 +195,7 @@ def run(args: argparse.Namespace) -> dict:
                                        footprint=args.footprint, depth_fill=depth_fill,
                                        hole_fill="push_pull", window=win)
 
-    depth_fns = {"exact": lambda clip, t: clip.depth[t]}
+    depth_fns = {"exact": exact_depth}
     settings = [Setting("exact", config(EXACT_FILL), args.gamma, "exact",
                         (("variant", "exact"), ("sky", "far"), ("horizon", EXACT_FILL.horizon),
                          ("interior", None)))]
@@ -208,16 +219,14 @@ def run(args: argparse.Namespace) -> dict:
     results = []
     for s in tqdm(settings, desc="policies", unit="policy", disable=not progress):
         t1 = time.perf_counter()
-        recs = evaluate(clips, spec, s, depth_fns)
+        recs = evaluate_setting(clips, spec, s, depth_fns)
         results.append((s, {"summary": summarize(recs, spec), "records": recs},
                         time.perf_counter() - t1))
     last = evaluate_last(clips, spec)
 
     rows = [(s.name, r["summary"]) for s, r, _ in results]
     rows.append(("last", summarize(last, spec)))
-    tables = [format_table(rows, spec, "psnr", "PSNR [dB], full image (holes push-pull filled)"),
-              format_table(rows, spec, "psnr_covered", "PSNR [dB], covered pixels only"),
-              format_table(rows, spec, "coverage", "coverage (fraction of pixels)")]
+    tables = summary_tables(rows, spec)
     for t in tables:
         print(t, end="\n\n")
     for name, v in variants.items():
@@ -252,10 +261,7 @@ def run(args: argparse.Namespace) -> dict:
 
     out = {
         "script": "eval/depth_fill.py",
-        "argv": sys.argv[1:],
-        "spec": {"stages": list(spec.stages), "seeds": list(spec.seeds), "width": width,
-                 "height": height, "rate_hz": spec.rate_hz, "t_starts": list(spec.t_starts),
-                 "ks": list(spec.ks), "gamma": args.gamma, "footprint": args.footprint,
+        "spec": {**spec.to_json(), "gamma": args.gamma, "footprint": args.footprint,
                  "window": win, "far_depth": 50.0, "poses": "exact recorded (PoseTarget)"},
         "variants": variants,
         "settings": [dict(name=s.name, **dict(s.meta), seconds=dt, **r)
@@ -268,15 +274,71 @@ def run(args: argparse.Namespace) -> dict:
         "tables": tables,
         "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},
         "host": {"backend": jax.default_backend(), "platform": platform.platform()},
-        "git": git_state(),
+        "provenance": prov,
     }
-    write_json_atomic(args.out, out)
+    write_json(args.out, out)
     print(f"wrote {args.out}")
     return out
 
 
+def _policy_label(setting: dict) -> str:
+    sky, horizon, interior = setting["sky"], setting["horizon"], setting["interior"]
+    if sky == "drop":
+        text = f"sky drop, interior {interior}"
+    elif horizon:
+        text = f"sky far + horizon rule, interior {interior}"
+    else:
+        text = f"sky far (top-connected), interior {interior}"
+    default = fill.DepthFill()
+    if (sky, horizon, interior) == (default.sky, default.horizon, default.interior):
+        return f"**{text}** (default)"
+    return text
+
+
+def markdown_table(result: dict) -> str:
+    """The README's table of a result: per policy, the mean over stages of the full-image PSNR
+    at each k for the first sensor variant, and the mean over k for every variant (the best
+    policy of each variant in bold); the exact depth above, the last frame below."""
+    ks = [str(k) for k in result["spec"]["ks"]]
+    variants = list(result["variants"])
+    fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+    head = (["policy"] + [f"t+{k}" for k in ks]
+            + [f"mean (min range {result['variants'][v]['min_range']:g} m)" for v in variants])
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    exact = next(s for s in result["settings"] if s["variant"] == "exact")["summary"]
+    lines.append("| exact depth (upper bound) | "
+                 + " | ".join([fmt(exact["mean_k"]["psnr"][k]) for k in ks]
+                              + [fmt(exact["mean"]["psnr"])] + ["–"] * (len(variants) - 1))
+                 + " |")
+    policies: dict[tuple, dict[str, dict]] = {}
+    for s in result["settings"]:
+        if s["variant"] != "exact":
+            key = (s["sky"], s["horizon"], s["interior"])
+            policies.setdefault(key, {"label": _policy_label(s)})[s["variant"]] = s["summary"]
+    best = {v: max((p[v]["mean"]["psnr"] for p in policies.values()
+                    if v in p and p[v]["mean"]["psnr"] is not None), default=None)
+            for v in variants}
+    for p in policies.values():
+        first = p.get(variants[0]) if variants else None
+        cells = [p["label"]] + [fmt(first and first["mean_k"]["psnr"][k]) for k in ks]
+        for v in variants:
+            m = p[v]["mean"]["psnr"] if v in p else None
+            cells.append(f"**{fmt(m)}**" if m is not None and m == best[v] else fmt(m))
+        lines.append("| " + " | ".join(cells) + " |")
+    last = result["last"]["summary"]
+    lines.append("| last frame | " + " | ".join(
+        [fmt(last["mean_k"]["psnr"][k]) for k in ks] + [fmt(last["mean"]["psnr"])] * len(variants))
+        + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    run(build_parser().parse_args(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.markdown:
+        print(markdown_table(json.loads(Path(args.markdown).read_text())))
+        return 0
+    run(args, [__file__, *argv])
     return 0
 
 

@@ -15,9 +15,10 @@ Measures that ``jaxcomp train depth`` actually fits depth, end to end through th
    ``--lr``, ``--head-lr-mult``), into a fresh workdir;
 4. evaluation of the held-out sequences with ``jaxcomp.cli.main(["eval", "depth", ...])`` for
    the model at step 0 (the init checkpoint) and after training (the workdir's latest step),
-   and, with the same frames, the same per-pixel metrics (``jaxcomp.cli.eval_depth.depth_metrics``:
-   AbsRel and delta1 over each frame's valid ground truth) and the same aggregation
-   (per-sequence frame means, stage means, "all" = mean of the stages), for a constant predictor:
+   and, with the same frames, the same per-pixel metrics and the same aggregation
+   (``jaxcomp.evaluation.constant_depth_rows``: AbsRel and delta1 over each frame's valid
+   ground truth, per-sequence frame means, stage means, "all" = mean of the stages), for a
+   constant predictor:
    the median training depth over all valid training pixels (finite, > 0, inside the
    sequence's depth_range and the loss range).
 
@@ -25,10 +26,14 @@ Learning shows as the trained row beating both baselines: the untrained network 
 head's metric output is far off) and a depth-blind guess of the right scale (the constant).
 The table shows the "all" row and per-stage AbsRel / delta1; the JSON
 (``--out``, written atomically) holds the three summary rows, every eval row, the median depth,
-the final training loss, timings, the settings and the git state.
+the final training loss, timings, the settings and the provenance (commit, dirty flag, command
+line).
 
     python eval/depth_learns.py                     # ~9 min on 2 CPU cores
     python eval/depth_learns.py --steps 100 --workdir /tmp/dl    # a quick look, data kept
+    python eval/depth_learns.py --markdown eval/results/depth_learns.json   # the README's table
+
+With no arguments it writes eval/results/depth_learns.json, the file the README's table is from.
 
 The workdir (default: a temporary directory, removed afterwards unless ``--keep``; a given
 ``--workdir`` is kept) holds
@@ -50,22 +55,12 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcomp._io import git_state
+from jaxcomp._io import git_state, provenance, write_json
+from jaxcomp.cli.options import parse_ints, parse_size
 
 STAGES = ("early", "middle", "late")
 MIN_DEPTH, MAX_DEPTH = 0.2, 20.0  # the loss range (jaxcomp train depth's defaults), passed on
 PREDICTORS = ("step0", "trained", "constant")
-
-
-def parse_ints(text: str) -> tuple[int, ...]:
-    """'10,11' -> (10, 11)."""
-    return tuple(int(x) for x in text.split(",") if x.strip())
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'160x96' -> (160, 96) (width, height)."""
-    w, h = text.lower().split("x")
-    return int(w), int(h)
 
 
 def log(msg: str) -> None:
@@ -146,27 +141,9 @@ def median_train_depth(paths) -> tuple[float, int]:
 
 def constant_rows(paths, value: float, delay: int, stride: int) -> list[dict]:
     """``jaxcomp eval depth``'s rows (frames, metrics, aggregation) for a constant prediction."""
-    from jaxcomp.cli.eval_depth import aggregate, depth_metrics
-    from jaxcomp.data.sequence import load_sequence
-    from jaxcomp.evaluation import resolve_sequences
+    from jaxcomp.evaluation import aggregate_depth, constant_depth_rows
 
-    rows = []
-    for p in resolve_sequences(paths):
-        s = load_sequence(p)
-        frames = list(range(0, len(s) - delay, stride))  # as evaluate_depth
-        if not frames:
-            raise SystemExit(f"{p}: {len(s)} frames, too short for delay {delay}")
-        ms = []
-        for t in frames:
-            gt = s.depth(t)
-            ms.append(depth_metrics(np.full(gt.shape, value, np.float64), gt, s.meta.depth_range))
-        row = {"sequence": s.meta.name, "stage": s.meta.stage}
-        for k in ("absrel", "delta1"):
-            v = [m[k] for m in ms if np.isfinite(m[k])]
-            row[k] = float(np.mean(v)) if v else None
-        row.update(psnr_t5=None, fps=None, n=len(frames))
-        rows.append(row)
-    return aggregate(rows)
+    return aggregate_depth(constant_depth_rows(paths, value, delay, stride))
 
 
 def run_cli(argv: list[str]) -> None:
@@ -239,20 +216,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reuse-data", action="store_true",
                    help="keep workdir sequences whose synth config matches")  # fmt: skip
     p.add_argument("--out", default="eval/results/depth_learns.json")
+    p.add_argument("--markdown", metavar="JSON",
+                   help="print the README's table of an earlier run's JSON, and exit")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Runs the measurement, prints the table and writes the JSON; returns the JSON object."""
+def run(args: argparse.Namespace, argv: list[str]) -> dict:
+    """Runs the measurement, prints the table and writes the JSON; returns the JSON object.
+
+    Args:
+      args: the parsed arguments.
+      argv: the command line (recorded in the JSON's provenance).
+    """
     import jax
 
     from jaxcomp.checkpoint import latest_step, save_checkpoint
-    from jaxcomp.evaluation import write_json
     from jaxcomp.models.depth import init_depth_params
 
     t_start = time.perf_counter()
-    git = git_state()  # at the start: the code that runs (imports are lazy)
+    prov = provenance(argv)  # at the start: the code that runs (imports are lazy)
     progress = not args.no_progress
     stages = tuple(s for s in args.stages.split(",") if s)
     size = parse_size(args.size)
@@ -345,16 +328,16 @@ def run(args: argparse.Namespace) -> dict:
         "model": config.to_dict(),
         "train_sequences": [p.name for p in train_paths],
         "test_sequences": [p.name for p in test_paths],
-        "settings": {k: v for k, v in vars(args).items() if k not in ("out",)},
+        "settings": {k: v for k, v in vars(args).items() if k not in ("out", "markdown")},
         "timings_s": timings,
         "device": f"{jax.devices()[0].device_kind} x{jax.device_count()}",
         "host": platform.node(),
-        "git": git,
+        "provenance": prov,
         "table": table,
         "details": results,
     }
     git_end = git_state()
-    if git_end != git:  # the checkout changed while this ran
+    if git_end != {k: prov[k] for k in git_end}:  # the checkout changed while this ran
         out["git_end"] = git_end
     if args.out:
         write_json(args.out, out)
@@ -362,8 +345,40 @@ def run(args: argparse.Namespace) -> dict:
     return out
 
 
+def markdown_table(result: dict) -> str:
+    """The README's table of a result: the "all" row of each predictor, the best AbsRel and
+    delta1 in bold."""
+    labels = {"trained": f"trained ({result['trained_step']} steps)",
+              "step0": "the same model at step 0",
+              "constant": f"constant: median training depth ({result['median_train_depth']:.3f} m)"}
+    rows = {r["predictor"]: r for r in result["rows"]}
+    order = [p for p in ("trained", "step0", "constant") if p in rows]
+    absrel = min((rows[p]["absrel"] for p in order if rows[p]["absrel"] is not None),
+                 default=None)
+    delta1 = max((rows[p]["delta1"] for p in order if rows[p]["delta1"] is not None),
+                 default=None)
+
+    def cell(v, fmt: str, best=None) -> str:
+        if v is None:
+            return "–"
+        return f"**{fmt.format(v)}**" if v == best else fmt.format(v)
+
+    delay = result["settings"]["delay"]
+    lines = [f"| predictor | AbsRel ↓ | δ1 ↑ | PSNR t+{delay} |", "|---|---:|---:|---:|"]
+    for p in order:
+        r = rows[p]
+        lines.append(f"| {labels[p]} | {cell(r['absrel'], '{:.3g}', absrel)} | "
+                     f"{cell(r['delta1'], '{:.3f}', delta1)} | {cell(r['psnr_t5'], '{:.2f}')} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    run(build_parser().parse_args(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.markdown:
+        print(markdown_table(json.loads(Path(args.markdown).read_text())))
+        return 0
+    run(args, [__file__, *argv])
     return 0
 
 

@@ -8,7 +8,8 @@ of the README into ``DIR``:
   60 frames, used as ``--data`` when no ``--data`` is given;
 * ``DIR/train``: one sequence per stage (seeds 101, 102, 103) for ``--tune-cs DIR/train``.
 
-The README's table::
+The README's table (``results.json`` records this command line and the data in
+``config.provenance``); with no arguments at all, the script runs exactly this::
 
     python eval/eval_offline.py --synth data/synth --delays 1 5 10 \\
         --methods last,cs,homography,ours,ours-telea --depth sensor --poses gt --stride 3 \\
@@ -24,6 +25,10 @@ from pathlib import Path
 EVAL_SEEDS = (1, 2)
 TRAIN_SEEDS = {"early": 101, "middle": 102, "late": 103}
 STAGES = ("early", "middle", "late")
+README_ARGS = ("--synth", "data/synth", "--delays", "1", "5", "10", "--methods",
+               "last,cs,homography,ours,ours-telea", "--depth", "sensor", "--poses", "gt",
+               "--stride", "3", "--out", "eval/results/offline_synth.json", "--report",
+               "eval/results/offline_synth")
 
 
 def make_synth(root: Path, progress: bool = True) -> list[Path]:
@@ -45,9 +50,11 @@ def make_synth(root: Path, progress: bool = True) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parses ``--synth``, forwards the rest to ``jaxcomp eval offline``."""
+    """Parses ``--synth``, forwards the rest to ``jaxcomp eval offline`` (no arguments: the
+    README's run, :data:`README_ARGS`)."""
     from jaxcomp.cli import main as cli_main
 
+    argv = list(sys.argv[1:] if argv is None else argv) or list(README_ARGS)
     ap = argparse.ArgumentParser(add_help=False)
     ap.add_argument("--synth", type=Path, default=None)
     known, rest = ap.parse_known_args(argv)

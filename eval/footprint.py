@@ -2,7 +2,7 @@
 
 For each stage's drives (exact depth, exact recorded poses) it lifts frame t, renders it at the
 poses of frames t + k (k = 0 re-renders the source view) and scores it against the true frames
-(see eval/_synth_eval.py for the metrics). Rows:
+(see :mod:`jaxcomp.evaluation.synthetic` for the metrics). Rows:
 
 * ``pixel s=...``: r = s z / f, the footprint rule in source pixels, at gamma 1e-5;
 * ``paper R=3e-3``: the paper's r = R K_w ||p|| / (2 K_f), at gamma 1e-5 and 0.1. Its size in
@@ -17,34 +17,37 @@ The best s is the one with the highest mean full-image PSNR over stages at t+1, 
 
     python eval/footprint.py                                # ~10 min on 2 CPU cores
     python eval/footprint.py --stages middle --seeds 0 --footprints 0.7,1.0 --out /tmp/fp.json
+    python eval/footprint.py --markdown eval/results/footprint.json   # the README's table
+
+With no arguments it writes eval/results/footprint.json, the file the README's table is from.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import sys
 import time
+from pathlib import Path
 
 import jax
-from _synth_eval import (
+
+from jaxcomp import pipeline, render
+from jaxcomp._io import provenance, write_json
+from jaxcomp.cli.options import parse_floats, parse_ints, parse_size
+from jaxcomp.evaluation.synthetic import (
     EXACT_FILL,
     EvalSpec,
     Setting,
-    evaluate,
     evaluate_last,
-    format_table,
+    evaluate_setting,
+    exact_depth,
     make_clips,
-    parse_floats,
-    parse_ints,
-    parse_size,
     summarize,
+    summary_tables,
     window_for,
-    write_json_atomic,
 )
-
-from jaxcomp import pipeline, render
-from jaxcomp._io import git_state
 
 FOOTPRINTS = (0.5, 0.6, 0.7, 0.85, 1.0, 1.25, 1.5)
 PAPER_WIDTH = 1280  # the width the paper's R = 3e-3 was set at
@@ -53,12 +56,13 @@ PAPER_WIDTH = 1280  # the width the paper's R = 3e-3 was set at
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--stages", default="early,middle,late")
-    p.add_argument("--seeds", default="0,1", help="drive seeds per stage")
-    p.add_argument("--size", default="320x180", help="WxH")
+    p.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")
+    p.add_argument("--size", type=parse_size, default="320x180", help="WxH")
     p.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
-    p.add_argument("--t-starts", default="0,8,16", help="source frames t")
-    p.add_argument("--ks", default="0,1,5,10", help="offsets k (0: the source view)")
-    p.add_argument("--footprints", default=",".join(str(s) for s in FOOTPRINTS),
+    p.add_argument("--t-starts", type=parse_ints, default="0,8,16", help="source frames t")
+    p.add_argument("--ks", type=parse_ints, default="0,1,5,10",
+                   help="offsets k (0: the source view)")
+    p.add_argument("--footprints", type=parse_floats, default=",".join(map(str, FOOTPRINTS)),
                    help="s values of the pixel rule")
     p.add_argument("--gamma", type=float, default=1e-5)
     p.add_argument("--gamma-soft", type=float, default=0.1,
@@ -71,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, default=0,
                    help="scatter window for every setting (0: default + --window-extra)")
     p.add_argument("--out", default="eval/results/footprint.json")
+    p.add_argument("--markdown", metavar="JSON",
+                   help="print the README's table of an earlier run's JSON, and exit")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -86,17 +92,22 @@ def _setting(name, spec, radius, footprint, paper_R, gamma, args, **meta) -> Set
                               window=win, **meta).items()))
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Runs the measurement, prints the tables and writes the JSON; returns the JSON object."""
-    width, height = parse_size(args.size)
-    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=parse_ints(args.seeds),
-                    width=width, height=height, rate_hz=args.rate,
-                    t_starts=parse_ints(args.t_starts), ks=parse_ints(args.ks))
+def run(args: argparse.Namespace, argv: list[str]) -> dict:
+    """Runs the measurement, prints the tables and writes the JSON; returns the JSON object.
+
+    Args:
+      args: the parsed arguments.
+      argv: the command line (recorded in the JSON's provenance).
+    """
+    width, height = args.size
+    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=args.seeds, width=width,
+                    height=height, rate_hz=args.rate, t_starts=args.t_starts, ks=args.ks)
     progress = not args.no_progress
+    prov = provenance(argv)  # at the start: the code that runs
     t0 = time.perf_counter()
     clips = make_clips(spec, progress=progress)
     t_synth = time.perf_counter() - t0
-    depth_fns = {"exact": lambda clip, t: clip.depth[t]}
+    depth_fns = {"exact": exact_depth}
 
     from tqdm import tqdm
 
@@ -104,13 +115,12 @@ def run(args: argparse.Namespace) -> dict:
 
     def run_setting(s: Setting):
         t1 = time.perf_counter()
-        recs = evaluate(clips, spec, s, depth_fns)
+        recs = evaluate_setting(clips, spec, s, depth_fns)
         results.append((s, {"summary": summarize(recs, spec), "records": recs},
                         time.perf_counter() - t1))
 
-    footprints = parse_floats(args.footprints)
     first = [_setting(f"pixel s={s:g}", spec, "pixel", s, args.paper_R, args.gamma,
-                      args) for s in footprints]
+                      args) for s in args.footprints]
     first.append(_setting(f"paper R={args.paper_R:g}", spec, "paper", render.DEFAULT_FOOTPRINT,
                           args.paper_R, args.gamma, args))
     if not args.no_paper_scaled and width != PAPER_WIDTH:
@@ -137,9 +147,7 @@ def run(args: argparse.Namespace) -> dict:
 
     rows = [(s.name, r["summary"]) for s, r, _ in results]
     rows.append(("last", summarize(last, spec)))
-    tables = [format_table(rows, spec, "psnr", "PSNR [dB], full image (holes push-pull filled)"),
-              format_table(rows, spec, "psnr_covered", "PSNR [dB], covered pixels only"),
-              format_table(rows, spec, "coverage", "coverage (fraction of pixels)")]
+    tables = summary_tables(rows, spec)
     for t in tables:
         print(t, end="\n\n")
     for s, r, _ in results:
@@ -154,10 +162,7 @@ def run(args: argparse.Namespace) -> dict:
 
     out = {
         "script": "eval/footprint.py",
-        "argv": sys.argv[1:],
-        "spec": {"stages": list(spec.stages), "seeds": list(spec.seeds), "width": width,
-                 "height": height, "rate_hz": spec.rate_hz, "t_starts": list(spec.t_starts),
-                 "ks": list(spec.ks), "depth": "exact (sky and > 45 m on a 50 m far plane)",
+        "spec": {**spec.to_json(), "depth": "exact (sky and > 45 m on a 50 m far plane)",
                  "poses": "exact recorded (PoseTarget)"},
         "settings": [dict(name=s.name, **dict(s.meta), seconds=dt, **r)
                      for s, r, dt in results],
@@ -168,9 +173,9 @@ def run(args: argparse.Namespace) -> dict:
         "tables": tables,
         "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},
         "host": {"backend": jax.default_backend(), "platform": platform.platform()},
-        "git": git_state(),
+        "provenance": prov,
     }
-    write_json_atomic(args.out, out)
+    write_json(args.out, out)
     print(f"wrote {args.out}")
     return out
 
@@ -182,8 +187,55 @@ def best_s_mean(results, setting: Setting) -> float:
     raise KeyError(setting.name)
 
 
+def _label(setting: dict) -> str:
+    name = setting["name"].replace(" g=", ", γ=")
+    if (setting["radius"] == "pixel" and setting["footprint"] == render.DEFAULT_FOOTPRINT
+            and setting["gamma"] == pipeline.DEFAULT_GAMMA):
+        return f"**{name}** (default)"
+    return name
+
+
+def markdown_table(result: dict) -> str:
+    """The README's table of a result: per setting, the mean over stages of the full-image
+    PSNR at each k and over k >= 1; the last frame below. In each column of a moved view the
+    best value among the settings at the first setting's gamma is bold."""
+    ks = [str(k) for k in result["spec"]["ks"]]
+    moving = [k for k in ks if k != "0"]
+    head = ["setting"] + ["re-render" if k == "0" else f"t+{k}" for k in ks]
+    head.append(f"mean t+{moving[0]}..{moving[-1]}" if moving else "mean")
+
+    def values(summary: dict) -> list:
+        return [summary["mean_k"]["psnr"][k] for k in ks] + [summary["mean"]["psnr"]]
+
+    def cell(v, col: int) -> str:
+        return "–" if v is None else f"{v:.1f}" if ks[col:col + 1] == ["0"] else f"{v:.2f}"
+
+    settings = result["settings"]
+    gamma = settings[0]["gamma"] if settings else None
+    main_rows = [values(s["summary"]) for s in settings if s["gamma"] == gamma]
+    best = [max((r[c] for r in main_rows if r[c] is not None), default=None)
+            for c in range(len(ks) + 1)]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for s in settings:
+        cells = [_label(s)]
+        for c, v in enumerate(values(s["summary"])):
+            bold = (s["gamma"] == gamma and v is not None and v == best[c]
+                    and ks[c:c + 1] != ["0"])
+            cells.append(f"**{cell(v, c)}**" if bold else cell(v, c))
+        lines.append("| " + " | ".join(cells) + " |")
+    last = values(result["last"]["summary"])
+    lines.append("| last frame (no compensation) | "
+                 + " | ".join(cell(v, c) for c, v in enumerate(last)) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    run(build_parser().parse_args(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.markdown:
+        print(markdown_table(json.loads(Path(args.markdown).read_text())))
+        return 0
+    run(args, [__file__, *argv])
     return 0
 
 

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 EVAL_DIR = Path(__file__).resolve().parents[1] / "eval"
@@ -18,9 +17,11 @@ TINY = ["--stages", "early", "--train-seeds", "0,1", "--test-seeds", "2", "--siz
 
 
 def _load(name: str):
-    if str(EVAL_DIR) not in sys.path:
-        sys.path.insert(0, str(EVAL_DIR))
-    return importlib.import_module(name)
+    """The script eval/<name>.py as a module (it is not on the import path)."""
+    spec = importlib.util.spec_from_file_location(f"eval_{name}", EVAL_DIR / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _finite(x) -> bool:
@@ -45,6 +46,11 @@ def test_depth_learns_main_writes_json(tmp_path, capsys):
     assert _finite(res["loss_final"])
     assert 0.2 <= res["median_train_depth"] <= 20.0
     assert res["train_sequences"] == ["early-0", "early-1"]
+    assert res["provenance"]["command"][0] == "eval/depth_learns.py"
+    assert res["provenance"]["command"][1:] == TINY + ["--workdir", str(work), "--out", str(out)]
+    table = dl.markdown_table(res).splitlines()
+    assert table[0] == "| predictor | AbsRel ↓ | δ1 ↑ | PSNR t+5 |"
+    assert table[2].startswith("| trained (30 steps) |") and len(table) == 5
     # The workdir is kept when given, with the training run and its checkpoint in it.
     assert (work / "train" / "checkpoints" / "30").is_dir()
     printed = capsys.readouterr().out

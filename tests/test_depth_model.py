@@ -341,7 +341,7 @@ def test_cli_convert_and_depth(torch, tiny, tmp_path, capsys):
 
 
 def test_depth_metrics():
-    from jaxcomp.cli.eval_depth import depth_metrics
+    from jaxcomp.evaluation.depth import depth_metrics
 
     gt = np.array([[1.0, 2.0], [0.0, 30.0]])
     m = depth_metrics(gt, gt, (0.2, 20.0))
@@ -354,9 +354,9 @@ def test_cli_eval_depth(tmp_path):
     """Table I end to end on two tiny synthetic sequences (two stages)."""
     from jaxcomp.checkpoint import save_checkpoint
     from jaxcomp.cli import main
-    from jaxcomp.cli.eval_depth import depth_metrics
     from jaxcomp.data.sequence import load_sequence
     from jaxcomp.data.synth import SynthConfig, generate_sequence
+    from jaxcomp.evaluation.depth import depth_metrics
     from jaxcomp.models.depth import init_depth_params
 
     for stage, seed in (("early", 1), ("late", 2)):

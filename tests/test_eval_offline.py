@@ -13,8 +13,8 @@ from jaxcomp.cli import main
 from jaxcomp.data.synth import SynthConfig, generate_sequence
 from jaxcomp.models import lpips as lpips_model
 
-ROW_KEYS = {"sequence", "stage", "method", "delay", "delay_ms", "psnr", "ms_ssim", "lpips", "fps",
-            "n"}
+ROW_KEYS = ["sequence", "stage", "method", "delay", "delay_ms", "psnr", "ms_ssim", "lpips",
+            "psnr_covered", "coverage", "fps", "n"]
 ALL_METHODS = "last,cs,homography,ours,ours-telea,ours-holes"
 
 
@@ -46,14 +46,19 @@ def gt_run(data):
     return json.loads(out.read_text()), report
 
 
-def test_results_schema_and_aggregation(gt_run):
+def test_results_schema_and_aggregation(data, gt_run):
     res, _ = gt_run
     assert set(res) == {"config", "results"}
     cfg = res["config"]
     assert cfg["delays"] == [1, 3] and cfg["poses"] == "gt" and cfg["depth"] == "sensor"
     assert cfg["ms_ssim_scales"] == 3  # 64 px short side: the documented fallback
+    prov = cfg["provenance"]
+    assert prov["command"][:3] == ["jaxcomp", "eval", "offline"] and "--stride" in prov["command"]
+    assert set(prov) == {"commit", "dirty", "command", "data"}
+    assert prov["data"] == cfg["data"] + [str(data / "lpips.npz")]  # outside the repo: absolute
+    assert len(cfg["data"]) == 2 and all(p.startswith(str(data)) for p in cfg["data"])
     rows = res["results"]
-    assert all(set(r) == ROW_KEYS for r in rows)
+    assert all(list(r) == ROW_KEYS for r in rows)
     methods = ALL_METHODS.split(",")
     per = [r for r in rows if r["sequence"] != "*"]
     stage = [r for r in rows if r["sequence"] == "*" and r["stage"] != "all"]
@@ -64,6 +69,12 @@ def test_results_schema_and_aggregation(gt_run):
         for key in ("psnr", "ms_ssim", "lpips", "fps", "delay_ms"):
             assert isinstance(r[key], float) and math.isfinite(r[key]), (key, r)
         assert r["fps"] > 0 and 0 < r["ms_ssim"] <= 1 and r["lpips"] >= 0
+        if r["method"] in ("cs", "homography"):  # no holes mask
+            assert r["psnr_covered"] is None and r["coverage"] is None
+        elif r["method"] == "last":  # a whole recorded frame
+            assert r["coverage"] == 1.0 and r["psnr_covered"] == pytest.approx(r["psnr"])
+        else:
+            assert 0.5 < r["coverage"] < 1.0 and math.isfinite(r["psnr_covered"])
     assert {r["n"] for r in per} == {3}  # t = 0, 3, 6 of 12 frames with k <= 3
     assert sorted({r["delay_ms"] for r in per}) == pytest.approx([62.5, 187.5])
     # One sequence per stage: the stage mean is that sequence; "all" is the mean of the stages.
@@ -77,6 +88,15 @@ def test_results_schema_and_aggregation(gt_run):
                 assert a[key] == pytest.approx(np.mean(
                     [look[("*", s, m, k)][key] for s in ("early", "middle")]))
             assert a["n"] == 6
+            if m.startswith("ours"):
+                assert a["coverage"] == pytest.approx(np.mean(
+                    [look[("*", s, m, k)]["coverage"] for s in ("early", "middle")]))
+        # The three ours variants share one render, so one holes mask.
+        cov = {look[("*", "all", m, k)]["coverage"] for m in ("ours", "ours-telea", "ours-holes")}
+        assert len(cov) == 1
+        # Green holes drag the full-image PSNR down; the covered-pixel PSNR leaves them out.
+        holes = look[("*", "all", "ours-holes", k)]
+        assert holes["psnr_covered"] > holes["psnr"]
     # Compensation must help on the synthetic drive; the unfilled renders must not win.
     for k in (1, 3):
         assert look[("*", "all", "ours", k)]["psnr"] > look[("*", "all", "last", k)]["psnr"]

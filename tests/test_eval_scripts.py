@@ -3,14 +3,15 @@ synthetic configs."""
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from jaxcomp.evaluation.synthetic import Clip, EvalSpec, summarize
 
 EVAL_DIR = Path(__file__).resolve().parents[1] / "eval"
 # One stage, one seed, one source frame, 48x28: the scripts' own defaults are the measurement.
@@ -19,9 +20,11 @@ TINY = ["--stages", "early", "--seeds", "0", "--size", "48x28", "--t-starts", "0
 
 
 def _load(name: str):
-    if str(EVAL_DIR) not in sys.path:
-        sys.path.insert(0, str(EVAL_DIR))
-    return importlib.import_module(name)
+    """The script eval/<name>.py as a module (it is not on the import path)."""
+    spec = importlib.util.spec_from_file_location(f"eval_{name}", EVAL_DIR / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _finite(x) -> bool:
@@ -58,6 +61,13 @@ def test_footprint_main_writes_json(tmp_path):
     last = res["last"]["summary"]
     assert last["psnr"]["early"]["0"] is None and _finite(last["psnr"]["early"]["1"])
     assert "pixel s=0.5" in res["tables"][0] and "last" in res["tables"][0]
+    assert res["provenance"]["command"][0] == "eval/footprint.py"
+    assert "--footprints" in res["provenance"]["command"]
+    table = fp.markdown_table(res).splitlines()
+    assert table[0] == "| setting | re-render | t+1 | t+3 | mean t+1..3 |"
+    assert len(table) == 2 + 5 + 1 and table[-1].startswith("| last frame")
+    # The re-render column reads the per-k means over stages (one stage here).
+    assert f"| {small['mean_k']['psnr']['0']:.1f} |" in table[2]
 
 
 def test_depth_fill_main_writes_json(tmp_path):
@@ -82,16 +92,22 @@ def test_depth_fill_main_writes_json(tmp_path):
     assert all(drop[k] <= neigh[k] + 1e-9 for k in ("1", "3"))
     assert res["best_policy"] in res["policy_means"]
     assert res["best_policy"] == max(res["policy_means"], key=res["policy_means"].get)
+    assert res["provenance"]["command"][0] == "eval/depth_fill.py"
+    table = df.markdown_table(res).splitlines()
+    assert table[0] == "| policy | t+1 | t+3 | mean (min range 0.5 m) |"
+    assert table[2].startswith("| exact depth") and table[-1].startswith("| last frame")
+    # exact, the 2 policies (horizon rule on: not the default), last; the best mean in bold.
+    assert len(table) == 2 + 4 and not any("(default)" in line for line in table)
+    assert [line.endswith("** |") for line in table[3:5]].count(True) == 1
 
 
 def test_sensor_degradation():
     df = _load("depth_fill")
-    se = _load("_synth_eval")
     m = df.dropout_mask((90, 160), 0.05, (0, 1))
     assert 0.05 <= m.mean() < 0.05 + math.pi * 7.5**2 / m.size  # overshoot: one disc at most
     assert np.array_equal(m, df.dropout_mask((90, 160), 0.05, (0, 1)))  # deterministic
     depth = np.linspace(0.1, 30.0, 90 * 160, dtype=np.float32).reshape(90, 160)
-    clip = se.Clip("early", 0, np.eye(3, dtype=np.float32), {}, {0: depth}, np.zeros((1, 4, 4)))
+    clip = Clip("early", 0, np.eye(3, dtype=np.float32), {}, {0: depth}, np.zeros((1, 4, 4)))
     d = df.sensor_depth(clip, 0, 0.5, 0.0)
     assert np.all(d[(depth < 0.5) | (depth > df.MAX_RANGE)] == 0)
     keep = (depth >= 0.5) & (depth <= df.MAX_RANGE)
@@ -120,6 +136,8 @@ def test_bench_render_main_writes_json(tmp_path):
     table = br.markdown_table(res).splitlines()
     assert len(table) == 2 + 8 and table[2].startswith("| 64×36")
     assert br.main(["--markdown", str(out)]) == res
+    assert res["provenance"]["command"] == ["eval/bench_render.py", "--sizes", "64x36",
+                                            "--repeats", "1", "--out", str(out)]
 
 
 def test_bench_floor_is_a_zbuffer():
@@ -143,3 +161,29 @@ def test_bench_floor_is_a_zbuffer():
             best[v, u], ref[v, u] = q[2], c
     assert (best < np.inf).sum() > 50
     np.testing.assert_array_equal(img, ref)
+
+
+def test_summaries_average_clips_then_stages():
+    """summarize: per (stage, k) the mean over clips of their frame means, then the mean over
+    stages where every stage has a value, then over k >= 1."""
+    spec = EvalSpec(stages=("early", "late"), seeds=(0, 1), t_starts=(0, 8), ks=(0, 1, 5))
+    recs = []
+    for stage, base in (("early", 20.0), ("late", 10.0)):
+        for seed in (0, 1):
+            for t in (0, 8):
+                for k in (1, 5):
+                    psnr = base + seed + t / 8 + k
+                    recs.append({"stage": stage, "seed": seed, "t": t, "k": k, "psnr": psnr,
+                                 "psnr_covered": None if stage == "late" else psnr + 1,
+                                 "coverage": 0.5, "overflow": seed, "n_spheres": 4})
+    s = summarize(recs, spec)
+    assert s["psnr"]["early"]["1"] == pytest.approx(22.0)  # 20 + mean seed 0.5 + mean t/8 0.5 + 1
+    assert s["psnr"]["late"]["5"] == pytest.approx(16.0)
+    assert s["psnr"]["early"]["0"] is None and s["mean_k"]["psnr"]["0"] is None  # no records
+    assert s["mean_k"]["psnr"]["1"] == pytest.approx((22.0 + 12.0) / 2)
+    assert s["mean"]["psnr"] == pytest.approx(np.mean([(22 + 12) / 2, (26 + 16) / 2]))
+    # A stage without a covered-pixel value voids the means over stages, not its neighbours.
+    assert s["psnr_covered"]["early"]["1"] == pytest.approx(23.0)
+    assert s["psnr_covered"]["late"]["1"] is None
+    assert s["mean_k"]["psnr_covered"]["1"] is None and s["mean"]["psnr_covered"] is None
+    assert s["overflow_max"] == 1 and s["overflow_frac_max"] == pytest.approx(0.25)

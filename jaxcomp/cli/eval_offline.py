@@ -92,6 +92,7 @@ def _print_table(results: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     """Runs the evaluation; writes --out (and --report)."""
     from jaxcomp import evaluation, fill
+    from jaxcomp._io import repo_relative, write_json
     from jaxcomp.errors import JaxcompError
 
     if not args.data and not args.tune_cs:
@@ -120,10 +121,12 @@ def run(args: argparse.Namespace) -> int:
         footprint=args.footprint, depth_fill=depth_fill, ms_ssim_scales=args.ms_ssim_scales,
         lpips_weights=args.lpips_weights, grid_frames=max(0, args.grid_frames),
     )  # fmt: skip
-    out = evaluation.evaluate(args.data, config, progress=not args.no_progress)
+    out = evaluation.evaluate(args.data, config, progress=not args.no_progress,
+                              argv=getattr(args, "_argv", None))
     if tuned is not None:
         out.results["config"]["cs_zref_tuning"] = tuned
-    evaluation.write_json(args.out, out.results)
+        out.results["config"]["provenance"]["data"] += [repo_relative(p) for p in args.tune_cs]
+    write_json(args.out, out.results)
     print(f"wrote {args.out}", file=sys.stderr)
     if args.report:
         files = evaluation.write_report(args.report, out)

@@ -1,17 +1,24 @@
-"""Shared helpers of the synthetic-world measurements (eval/footprint.py, eval/depth_fill.py).
+"""Measurements on the synthetic world: exact depth and poses, one pipeline setting per row.
 
-Both scripts render short drives of the synthetic crop-row world (:mod:`jaxcomp.data.synth`),
-lift frame t with a given depth map, render it at the exact recorded poses of frames t + k
-(:class:`jaxcomp.pipeline.PoseTarget`, all k in one ``compensate`` call, so one compile per
-setting) and score the prediction against the true frame t + k:
+The renderer measurements of ``eval/`` (``footprint.py``, ``depth_fill.py``) render short drives
+of the synthetic crop-row world (:mod:`jaxcomp.data.synth`), lift frame t with a given depth
+map, render it at the exact recorded poses of frames t + k (:class:`jaxcomp.pipeline.PoseTarget`,
+all k in one ``compensate`` call, so one compile per setting) and score the prediction against
+the true frame t + k with the offline evaluation's per-frame scores
+(:func:`jaxcomp.evaluation.scoring.score_predictions`):
 
 * ``psnr``: the whole image, the render's holes filled by push-pull (the pipeline's default);
 * ``psnr_covered``: only the pixels some sphere covered (holes excluded);
 * ``coverage``: the fraction of covered pixels.
 
-Aggregates are plain means of the per-frame dB values over clips and source frames, per stage
-and k; ``mean`` is the mean over stages of the k >= 1 columns (k = 0, the re-rendered source
-view, is reported but not averaged in).
+Both are capped at :data:`~jaxcomp.evaluation.config.PSNR_CAP` like every PSNR of the offline
+evaluation. The ``last`` baseline (:func:`jaxcomp.baselines.last_frame`) shows frame t whole:
+coverage 1, psnr_covered = psnr.
+
+:func:`summarize` averages through :func:`jaxcomp.evaluation.aggregate`: each drive (clip) is a
+"sequence", its frame mean per k a row; a stage's cell is the mean over its clips, and the
+per-k mean over stages and the mean over k >= 1 are None unless every stage has a value (k = 0,
+the re-rendered source view, is reported but not averaged in).
 
 "Exact" depth is the world's true z-depth of all geometry nearer than ``EXACT_MAX_DEPTH``; the
 sky and anything further lie on the far plane (``EXACT_FILL``). The far plane has to stay
@@ -23,23 +30,21 @@ the ray to a plane at z is ~1.2 z long, and a sphere whose ray depth exceeds the
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
-import jax
 import numpy as np
 
-from jaxcomp import fill, metrics, pipeline
-from jaxcomp._io import atomic_write_bytes
+from jaxcomp import baselines, fill, pipeline
 from jaxcomp.data import synth
+from jaxcomp.evaluation.rows import FINITE, aggregate
+from jaxcomp.evaluation.scoring import as_float, score_predictions
 
 STAGES = ("early", "middle", "late")
 EXACT_MAX_DEPTH = 45.0  # m; geometry beyond it joins the sky on the far plane
 EXACT_FILL = fill.DepthFill(sky="far", interior="neighbors", far_depth=50.0, min_depth=1e-3,
                             max_depth=EXACT_MAX_DEPTH)
+SCORES = ("psnr", "psnr_covered", "coverage")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +71,12 @@ class EvalSpec:
     @property
     def n_frames(self) -> int:
         return max(self.t_starts) + max(self.ks) + 1
+
+    def to_json(self) -> dict:
+        """The spec as a JSON object (recorded in the measurements' results files)."""
+        return {"stages": list(self.stages), "seeds": list(self.seeds), "width": self.width,
+                "height": self.height, "rate_hz": self.rate_hz,
+                "t_starts": list(self.t_starts), "ks": list(self.ks)}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -149,8 +160,10 @@ class Setting:
       name: row label.
       config: the static PipelineConfig.
       gamma: blending temperature.
-      depth: name of the depth input (a key of the ``depth_fns`` given to :func:`evaluate`).
-      meta: extra JSON-able fields describing the row.
+      depth: name of the depth input (a key of the ``depth_fns`` given to
+        :func:`evaluate_setting`): the hook through which a measurement feeds degraded or
+        predicted depth instead of the exact one.
+      meta: extra JSON-able (key, value) pairs describing the row.
     """
 
     name: str
@@ -163,8 +176,19 @@ class Setting:
 DepthFn = Callable[[Clip, int], np.ndarray]
 
 
-def evaluate(clips: Sequence[Clip], spec: EvalSpec, setting: Setting,
-             depth_fns: dict[str, DepthFn]) -> list[dict]:
+def exact_depth(clip: Clip, t: int) -> np.ndarray:
+    """The clip's exact depth of frame t (the ``"exact"`` depth input)."""
+    return clip.depth[t]
+
+
+def _num(x) -> float | None:
+    """A float for JSON: None for NaN (nothing covered)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def evaluate_setting(clips: Sequence[Clip], spec: EvalSpec, setting: Setting,
+                     depth_fns: dict[str, DepthFn]) -> list[dict]:
     """Scores one setting on every clip and source frame (one compensate call per frame).
 
     Args:
@@ -187,12 +211,8 @@ def evaluate(clips: Sequence[Clip], spec: EvalSpec, setting: Setting,
             target = pipeline.PoseTarget(clip.poses[t + ks])
             res, info = pipeline.compensate(params, setting.config, clip.rgb[t], d, clip.K,
                                             clip.poses[t], target, return_info=True)
-            gt = np.stack([clip.rgb[t + k] for k in spec.ks]).astype(np.float32) / 255.0
-            images = jax.numpy.clip(res.images, 0.0, 1.0)
-            covered = ~res.holes
-            p = np.asarray(metrics.psnr(images, gt))
-            pc = np.asarray(metrics.psnr(images, gt, mask=covered))
-            cov = np.asarray(covered.mean(axis=(1, 2)))
+            gt = as_float(np.stack([clip.rgb[t + k] for k in spec.ks]))
+            p, pc, cov = score_predictions(np.asarray(res.images), gt, np.asarray(res.holes))
             ovf = np.asarray(info.overflow)
             for j, k in enumerate(spec.ks):
                 out.append({"stage": clip.stage, "seed": clip.seed, "t": t, "k": int(k),
@@ -204,30 +224,36 @@ def evaluate(clips: Sequence[Clip], spec: EvalSpec, setting: Setting,
 
 def evaluate_last(clips: Sequence[Clip], spec: EvalSpec) -> list[dict]:
     """The ``last`` baseline: frame t shown as is at t + k (k = 0 is skipped: identical)."""
+    ks = [int(k) for k in spec.ks if k != 0]
     out = []
+    if not ks:
+        return out
     for clip in clips:
         for t in spec.t_starts:
-            for k in spec.ks:
-                if k == 0:
-                    continue
-                x = clip.rgb[t].astype(np.float32) / 255.0
-                y = clip.rgb[t + k].astype(np.float32) / 255.0
-                p = _num(metrics.psnr(x, y))
-                out.append({"stage": clip.stage, "seed": clip.seed, "t": t, "k": int(k),
-                            "psnr": p, "psnr_covered": p, "coverage": 1.0, "overflow": 0,
-                            "n_spheres": 0})
+            pred = baselines.last_frame(clip.rgb[t], len(ks))
+            gt = as_float(np.stack([clip.rgb[t + k] for k in ks]))
+            p, pc, cov = score_predictions(pred, gt, np.zeros(pred.shape[:3], bool))
+            for j, k in enumerate(ks):
+                out.append({"stage": clip.stage, "seed": clip.seed, "t": t, "k": k,
+                            "psnr": _num(p[j]), "psnr_covered": _num(pc[j]),
+                            "coverage": float(cov[j]), "overflow": 0, "n_spheres": 0})
     return out
 
 
-def _num(x) -> float | None:
-    """A float for JSON: None for inf (identical images) and NaN (nothing covered)."""
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _finite_mean(values) -> float | None:
-    v = [x for x in values if x is not None and math.isfinite(x)]
-    return float(np.mean(v)) if v else None
+def _clip_rows(records: Sequence[dict]) -> list[dict]:
+    """Records -> one row per (clip, k): the finite mean over source frames of each score."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["stage"], r["seed"], r["k"]), []).append(r)
+    rows = []
+    for (stage, seed, k), group in groups.items():
+        row = {"sequence": f"{stage}-s{seed}", "stage": stage, "k": k}
+        for key in SCORES:
+            v = [r[key] for r in group if r[key] is not None and math.isfinite(r[key])]
+            row[key] = float(np.mean(v)) if v else None
+        row["n"] = len(group)
+        rows.append(row)
+    return rows
 
 
 def summarize(records: Sequence[dict], spec: EvalSpec) -> dict:
@@ -237,23 +263,22 @@ def summarize(records: Sequence[dict], spec: EvalSpec) -> dict:
       {"psnr": {stage: {k: dB}}, "psnr_covered": ..., "coverage": ..., "mean_k": {metric:
       {k: mean over stages}}, "mean": {metric: mean over stages and k >= 1}, "overflow_max":
       int, "overflow_frac_max": float}. Keys k are strings (JSON). Cells with no records are
-      None.
+      None; so are means over stages where a stage has no value.
     """
-    out: dict = {}
+    rows = aggregate(_clip_rows(records), dict.fromkeys(SCORES, FINITE), keys=("k",))
+    cell = {(r["stage"], r["k"]): r for r in rows if r["sequence"] == "*"}
     ks = list(spec.ks)
-    for key in ("psnr", "psnr_covered", "coverage"):
-        table = {}
-        for st in spec.stages:
-            table[st] = {str(k): _finite_mean(r[key] for r in records
-                                              if r["stage"] == st and r["k"] == k) for k in ks}
-        out[key] = table
+    out: dict = {}
+    for key in SCORES:
+        out[key] = {st: {str(k): cell[(st, k)][key] if (st, k) in cell else None for k in ks}
+                    for st in spec.stages}
     out["mean_k"] = {}
     out["mean"] = {}
-    for key in ("psnr", "psnr_covered", "coverage"):
+    for key in SCORES:
         per_k = {}
         for k in ks:
-            cells = [out[key][st][str(k)] for st in spec.stages]
-            per_k[str(k)] = None if any(c is None for c in cells) else float(np.mean(cells))
+            complete = all(out[key][st][str(k)] is not None for st in spec.stages)
+            per_k[str(k)] = cell[("all", k)][key] if complete else None
         out["mean_k"][key] = per_k
         moving = [per_k[str(k)] for k in ks if k > 0]
         out["mean"][key] = (None if not moving or any(c is None for c in moving)
@@ -264,8 +289,8 @@ def summarize(records: Sequence[dict], spec: EvalSpec) -> dict:
     return out
 
 
-def format_table(rows: Sequence[tuple[str, dict]], spec: EvalSpec, key: str = "psnr",
-                 title: str = "") -> str:
+def format_summary(rows: Sequence[tuple[str, dict]], spec: EvalSpec, key: str = "psnr",
+                   title: str = "") -> str:
     """Text table: one row per setting, columns stage x k, the per-k means and the mean.
 
     Args:
@@ -292,22 +317,9 @@ def format_table(rows: Sequence[tuple[str, dict]], spec: EvalSpec, key: str = "p
     return "\n".join(lines)
 
 
-def write_json_atomic(path: str | os.PathLike, obj) -> Path:
-    """Writes ``obj`` as indented JSON via a temporary file and a rename."""
-    return atomic_write_bytes(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
-
-
-def parse_ints(text: str) -> tuple[int, ...]:
-    """'0,8,16' -> (0, 8, 16)."""
-    return tuple(int(x) for x in text.split(",") if x.strip())
-
-
-def parse_floats(text: str) -> tuple[float, ...]:
-    """'0.5,0.7' -> (0.5, 0.7)."""
-    return tuple(float(x) for x in text.split(",") if x.strip())
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'320x180' -> (320, 180) (width, height)."""
-    w, h = text.lower().split("x")
-    return int(w), int(h)
+def summary_tables(rows: Sequence[tuple[str, dict]], spec: EvalSpec) -> list[str]:
+    """The three text tables every measurement prints: full-image PSNR, covered-pixel PSNR and
+    coverage."""
+    return [format_summary(rows, spec, "psnr", "PSNR [dB], full image (holes push-pull filled)"),
+            format_summary(rows, spec, "psnr_covered", "PSNR [dB], covered pixels only"),
+            format_summary(rows, spec, "coverage", "coverage (fraction of pixels)")]

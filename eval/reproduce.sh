@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Regenerates every results file under eval/results/ from the current code, then the README's
+# tables from those files. Run it from a clean checkout (the results record the commit):
+#
+#     bash eval/reproduce.sh            # everything, about an hour on 2 CPU cores
+#     bash eval/reproduce.sh footprint  # one entry (names below)
+#     bash eval/reproduce.sh tables     # only the README tables, from the JSON files
+#
+# Every script writes its JSON atomically with the commit, the command line and the data
+# paths relative to the repository. The synthetic sequences are rendered under data/ (not
+# tracked) and reused when present.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+JAXCOMP=${JAXCOMP:-.venv/bin/jaxcomp}
+only=${1:-all}
+R=eval/results
+
+if [ "$only" != tables ] && [ -n "$(git status --porcelain --untracked-files=no)" ]; then
+  echo "reproduce: the checkout has uncommitted changes; commit them first, so that the" \
+       "results record the code that made them" >&2
+  exit 1
+fi
+
+run() {  # run NAME COMMAND...: one results entry
+  local name=$1; shift
+  if [ "$only" = all ] || [ "$only" = "$name" ]; then
+    echo "== $name: $*" >&2
+    local t0; t0=$(date +%s)
+    "$@"
+    echo "== $name: $(( $(date +%s) - t0 )) s" >&2
+  fi
+}
+
+# Benchmarks first, while nothing else loads the machine.
+run bench_render $PY eval/bench_render.py --out $R/bench_render.json
+run bench_render_system env JAXCOMP_MALLOC=system $PY eval/bench_render.py --sizes 1280x720 \
+    --out $R/bench_render_system_malloc.json
+run bench_depth $PY eval/bench_depth.py --repeats 3 --out $R/bench_depth.json
+run footprint $PY eval/footprint.py --out $R/footprint.json
+run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json
+run depth_learns $PY eval/depth_learns.py --out $R/depth_learns.json
+lpips=()
+if [ -f "${JAXCOMP_LPIPS:-$HOME/.cache/jaxcomp/lpips_alex.npz}" ]; then
+  lpips=(--lpips-weights "${JAXCOMP_LPIPS:-$HOME/.cache/jaxcomp/lpips_alex.npz}")
+fi
+run offline $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
+    --methods last,cs,homography,ours,ours-telea --depth sensor --poses gt --stride 3 \
+    "${lpips[@]}" --no-progress --out $R/offline_synth.json --report $R/offline_synth
+run offline_kinematics $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
+    --methods last,cs,homography,ours,ours-telea --depth sensor --poses kinematics --stride 3 \
+    "${lpips[@]}" --no-progress --out $R/offline_synth_kinematics.json
+run demo $JAXCOMP demo --out $R/demo --no-progress
+if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/demo.mp4; fi  # 1 MB; the grid and JSON stay
+
+$PY eval/readme_tables.py README.md

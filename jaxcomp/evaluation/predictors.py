@@ -1,0 +1,191 @@
+"""The methods of the offline evaluation, run on one frame of one sequence.
+
+* ``last``, ``cs``, ``homography``: the baselines of :mod:`jaxcomp.baselines`. ``cs`` always
+  predicts its window from the commands (that is the method), whatever ``poses`` says;
+* ``ours``: :func:`jaxcomp.pipeline.compensate` with its push-pull hole filler;
+* ``ours-telea``: the same renders with holes left open, filled on the host by OpenCV's
+  ``INPAINT_TELEA`` (radius 3) on the holes mask;
+* ``ours-holes``: the raw renders, holes left in the background colour (green, as in the paper's
+  renders), for inspection.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any
+
+import numpy as np
+
+from jaxcomp import baselines
+from jaxcomp.errors import SequenceError
+from jaxcomp.evaluation.config import HOLE_COLOR, TELEA_RADIUS, EvalConfig
+
+
+def telea(images: np.ndarray, holes: np.ndarray) -> np.ndarray:
+    """OpenCV INPAINT_TELEA (radius 3) of each image's holes.
+
+    Args:
+      images: (F, H, W, 3) float32 in [0, 1].
+      holes: (F, H, W) bool.
+
+    Returns:
+      (F, H, W, 3) float32 in [0, 1], the holes inpainted, every other pixel unchanged.
+    """
+    import cv2
+
+    out = np.empty_like(images)
+    for i, (im, ho) in enumerate(zip(images, holes, strict=True)):
+        im8 = np.round(np.clip(im, 0.0, 1.0) * 255.0).astype(np.uint8)
+        filled = cv2.inpaint(im8, ho.astype(np.uint8) * 255, TELEA_RADIUS, cv2.INPAINT_TELEA)
+        out[i] = np.where(ho[..., None], filled.astype(np.float32) / 255.0, im)
+    return out
+
+
+@functools.cache
+def _jitted_target_poses():
+    import jax
+
+    from jaxcomp import pipeline
+
+    return jax.jit(pipeline.target_poses, static_argnums=1)
+
+
+def _rollout_poses(params, config, plan):
+    """(F, 4, 4) camera poses of a KinematicPlan, the same rollout ``compensate`` runs."""
+    return _jitted_target_poses()(params, config, plan)
+
+
+class Predictor:
+    """Runs the methods on one frame of one sequence; holds the per-sequence static settings.
+
+    Args:
+      config: the evaluation settings.
+      seq: the :class:`jaxcomp.data.Sequence`.
+      depth_model: (params, DepthConfig) of a depth network, or None for the sensor depth.
+      window: static command-window size (one compilation for every frame).
+    """
+
+    def __init__(self, config: EvalConfig, seq, depth_model, window: int):
+        from jaxcomp import pipeline
+
+        self.config = config
+        self.seq = seq
+        self.meta = seq.meta
+        self.K = np.asarray(seq.meta.K, np.float32)
+        self.T_bc = np.asarray(seq.meta.T_base_camera, np.float64)
+        self.cmd_times, self.cmd_values = seq.commands()
+        self.window = window
+        h, w = seq.meta.height, seq.meta.width
+        gamma = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
+        depth_params, depth_cfg = depth_model if depth_model is not None else (None, None)
+        self.params = pipeline.default_params(gamma, depth_params, config.mu, config.eta)
+        common: dict[str, Any] = {"height": h, "width": w, "radius": config.radius,
+                                  "depth_model": depth_cfg}
+        if config.footprint is not None:
+            common["footprint"] = float(config.footprint)
+        if config.depth_fill is not None:
+            common["depth_fill"] = config.depth_fill
+        self.cfg_fill = pipeline.PipelineConfig(hole_fill="push_pull", **common)
+        self.cfg_raw = pipeline.PipelineConfig(hole_fill="none", bg_color=HOLE_COLOR, **common)
+        self.pipeline = pipeline
+        self.uses_sensor = depth_model is None
+
+    # ---------------------------------------------------------------------------- inputs
+    def inputs(self, t: int) -> dict:
+        """What every method may use at frame t: its image, depth and pose, the command window
+        and the display times of the delays (relative to t)."""
+        cfg = self.config
+        ts = self.seq.timestamps
+        idx = [t + k for k in cfg.delays]
+        rgb = self.seq.rgb(t)
+        depth = None
+        if self.uses_sensor and any(m.startswith("ours") for m in cfg.methods):
+            depth = self.seq.depth(t)
+            if depth is None:
+                raise SequenceError(f"{self.seq.path}: frame {t} has no depth image "
+                                    "(use --depth CKPT for a depth network)")
+        ctimes, cvals = self.pipeline.command_window(self.cmd_times, self.cmd_values, ts[t],
+                                                     ts[idx[-1]], self.window)
+        return {"t": t, "rgb": rgb, "depth": depth, "pose": self.seq.poses[t],
+                "gt_poses": self.seq.poses[idx], "cmd_times": ctimes, "cmd_values": cvals,
+                "display": ts[idx] - ts[t]}
+
+    def _plan(self, inp: dict):
+        return self.pipeline.plan_from_sequence(
+            self.seq, inp["t"], inp["display"], window=self.window,
+            commands=(self.cmd_times, self.cmd_values))
+
+    def _target(self, inp: dict):
+        if self.config.poses == "gt":
+            return self.pipeline.PoseTarget(np.asarray(inp["gt_poses"], np.float32))
+        return self._plan(inp)
+
+    def _target_poses(self, inp: dict) -> np.ndarray:
+        if self.config.poses == "gt":
+            return inp["gt_poses"]
+        return np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)), np.float64)
+
+    # --------------------------------------------------------------------------- methods
+    def last(self, inp: dict) -> np.ndarray:
+        return baselines.last_frame(inp["rgb"], len(self.config.delays))
+
+    def cs(self, inp: dict) -> np.ndarray:
+        # Crop-and-scale works from the commands whatever the pose source: that is the method.
+        motion = baselines.predicted_motion(inp["cmd_times"], inp["cmd_values"], inp["display"],
+                                            self.config.mu, self.config.eta)
+        return baselines.crop_and_scale(inp["rgb"], self.meta.K, motion, self.config.cs_zref)
+
+    def homography(self, inp: dict) -> np.ndarray:
+        return baselines.homography_warp(inp["rgb"], self.meta.K, inp["pose"],
+                                         self._target_poses(inp), self.T_bc, self.config.ground)
+
+    def _compensate(self, inp: dict, cfg) -> tuple[np.ndarray, np.ndarray]:
+        out = self.pipeline.compensate(self.params, cfg, inp["rgb"], inp["depth"], self.K,
+                                       np.asarray(inp["pose"], np.float32), self._target(inp))
+        return np.asarray(out.images), np.asarray(out.holes)
+
+    def ours(self, inp: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The filled renders and the render's holes (before the fill)."""
+        return self._compensate(inp, self.cfg_fill)
+
+    def raw(self, inp: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The unfilled renders (holes in HOLE_COLOR) and their holes."""
+        return self._compensate(inp, self.cfg_raw)
+
+
+def run_methods(pred: Predictor, inp: dict, methods: tuple[str, ...]
+                ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray | None], dict[str, float]]:
+    """Every method's predictions for one frame (all delays at once).
+
+    Returns:
+      (images, holes, seconds), each keyed by method in ``methods`` order: (F, H, W, 3) float32
+      predictions; (F, H, W) bool pixels not predicted from the source (the render's holes for
+      ``ours*``, none for ``last``, which shows a whole recorded frame; None for ``cs`` and
+      ``homography``, whose replicated borders are not tracked); seconds spent.
+    """
+    images: dict[str, np.ndarray] = {}
+    holes: dict[str, np.ndarray | None] = {}
+    seconds: dict[str, float] = {}
+    for m in ("last", "cs", "homography", "ours"):
+        if m in methods:
+            t0 = time.perf_counter()
+            out = getattr(pred, m)(inp)
+            seconds[m] = time.perf_counter() - t0
+            images[m], holes[m] = out if m == "ours" else (out, None)
+    if "last" in methods:
+        holes["last"] = np.zeros(images["last"].shape[:3], bool)
+    if "ours-telea" in methods or "ours-holes" in methods:
+        # One raw render serves both variants; each is charged the render plus its own fill.
+        t0 = time.perf_counter()
+        raw, raw_holes = pred.raw(inp)
+        t_raw = time.perf_counter() - t0
+        if "ours-holes" in methods:
+            images["ours-holes"], holes["ours-holes"] = raw, raw_holes
+            seconds["ours-holes"] = t_raw
+        if "ours-telea" in methods:
+            t0 = time.perf_counter()
+            images["ours-telea"], holes["ours-telea"] = telea(raw, raw_holes), raw_holes
+            seconds["ours-telea"] = t_raw + time.perf_counter() - t0
+    return ({m: images[m] for m in methods}, {m: holes[m] for m in methods},
+            {m: seconds[m] for m in methods})

@@ -1,0 +1,176 @@
+"""The report of an offline evaluation: the Table III markdown, the PSNR plot, the grids."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence as SequenceT
+from pathlib import Path
+
+import numpy as np
+
+from jaxcomp._io import atomic_write_bytes
+from jaxcomp.errors import JaxcompError
+from jaxcomp.evaluation.protocol import EvalOutput, GridFrame
+
+_METRICS = (("psnr", "PSNR ↑", True, "{:.2f}"), ("ms_ssim", "MS-SSIM ↑", True, "{:.3f}"),
+            ("lpips", "LPIPS ↓", False, "{:.3f}"), ("fps", "FPS ↑", True, "{:.1f}"))
+
+
+def format_table(results: dict) -> str:
+    """The results as a Markdown table laid out like the paper's Table III.
+
+    Rows are metric x method, columns stage x delay plus the average over stages; per column and
+    metric the best value is bold and the second underlined.
+
+    Args:
+      results: the results.json object.
+
+    Returns:
+      Markdown text.
+    """
+    rows = [r for r in results["results"] if r["sequence"] == "*"]
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    delays = sorted({r["delay"] for r in rows})
+    stages = list(dict.fromkeys(r["stage"] for r in rows if r["stage"] != "all"))
+    cols = [(s, k) for s in stages for k in delays] + [("all", k) for k in delays]
+    look = {(r["stage"], r["method"], r["delay"]): r for r in rows}
+    head = ["metric", "method"] + [
+        f"{'Average' if s == 'all' else s} t+{k}" for s, k in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * 2 + "---:|" * len(cols)]
+    for key, label, higher, fmt in _METRICS:
+        rank: dict[tuple, list] = {}
+        for c in cols:
+            vals = [look[(c[0], m, c[1])][key] for m in methods if (c[0], m, c[1]) in look]
+            vals = sorted({v for v in vals if v is not None}, reverse=higher)
+            rank[c] = vals
+        for m in methods:
+            cells = [label, m]
+            for c in cols:
+                r = look.get((c[0], m, c[1]))
+                v = None if r is None else r[key]
+                if v is None:
+                    cells.append("–")
+                    continue
+                text = fmt.format(v)
+                order = rank[c]
+                if len(order) > 1 and v == order[0]:
+                    text = f"**{text}**"
+                elif len(order) > 2 and v == order[1]:
+                    text = f"<u>{text}</u>"
+                cells.append(text)
+            lines.append("| " + " | ".join(cells) + " |")
+    cfg = results.get("config", {})
+    ms = {k: np.mean([r["delay_ms"] for r in rows if r["stage"] == "all" and r["delay"] == k])
+          for k in delays}
+    notes = [
+        "",
+        "Delays t+k are k frames at each sequence's rate (median delay: "
+        + ", ".join(f"t+{k} = {ms[k]:.0f} ms" for k in delays) + ").",
+        f"Poses: {cfg.get('poses', '?')}; depth: {cfg.get('depth', '?')}; stride "
+        f"{cfg.get('stride', '?')}; MS-SSIM with {cfg.get('ms_ssim_scales', '?')} scales; "
+        f"FPS measured on {cfg.get('device', '?')} (predictions per second, compile excluded).",
+    ]
+    if all(r["lpips"] is None for r in rows):
+        notes.append("LPIPS: null (no AlexNet weights given; see `jaxcomp convert lpips`).")
+    return "\n".join(lines + notes) + "\n"
+
+
+def _png_bytes(image: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise JaxcompError("eval: cannot encode a report image")
+    return buf.tobytes()
+
+
+LABEL_HEIGHT = 16  # px of the caption band above each grid tile
+
+
+def _label(tile: np.ndarray, text: str) -> np.ndarray:
+    """The tile under a black caption band with ``text`` in white."""
+    import cv2
+
+    band = np.zeros((LABEL_HEIGHT, tile.shape[1], 3), np.uint8)
+    scale = 0.4
+    while scale > 0.2 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > \
+            tile.shape[1] - 4:
+        scale -= 0.05
+    cv2.putText(band, text, (3, LABEL_HEIGHT - 4), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    return np.concatenate([band, tile], axis=0)
+
+
+def grid_image(frame: GridFrame, delays: SequenceT[int]) -> np.ndarray:
+    """One qualitative grid: a row per delay with input, ground truth and each method.
+
+    Args:
+      frame: the kept frame.
+      delays: the delays of its (F,) axis.
+
+    Returns:
+      (F (H + LABEL_HEIGHT), (2 + methods) W, 3) uint8 RGB.
+    """
+    to8 = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+    rows = []
+    for j, k in enumerate(delays):
+        tiles = [_label(to8(frame.source), f"input t={frame.t}"),
+                 _label(to8(frame.targets[j]), f"GT t+{k}")]
+        tiles += [_label(to8(p[j]), f"{m} t+{k}") for m, p in frame.predictions.items()]
+        rows.append(np.concatenate(tiles, axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def _plot(results: dict) -> bytes:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in results["results"] if r["sequence"] == "*"]
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    stages = list(dict.fromkeys(r["stage"] for r in rows if r["stage"] != "all")) + ["all"]
+    fig, axes = plt.subplots(1, len(stages), figsize=(3.6 * len(stages), 3.2), sharey=True,
+                             squeeze=False)
+    for ax, s in zip(axes[0], stages, strict=True):
+        for m in methods:
+            pts = sorted((r["delay"], r["psnr"]) for r in rows if r["stage"] == s
+                         and r["method"] == m)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=m)
+        ax.set_title("Average" if s == "all" else s)
+        ax.set_xlabel("delay k [frames]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("PSNR [dB]")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def write_report(report_dir: str | os.PathLike, output: EvalOutput) -> list[Path]:
+    """Writes table.md, psnr_vs_delay.png and grid_*.png (each atomically).
+
+    Args:
+      report_dir: the report directory (created).
+      output: what :func:`evaluate` returned.
+
+    Returns:
+      The files written.
+    """
+    d = Path(report_dir)
+    written = []
+    atomic_write_bytes(d / "table.md", format_table(output.results).encode())
+    written.append(d / "table.md")
+    atomic_write_bytes(d / "psnr_vs_delay.png", _plot(output.results))
+    written.append(d / "psnr_vs_delay.png")
+    delays = output.results["config"]["delays"]
+    for g in output.grids:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in g.sequence)
+        p = d / f"grid_{safe}_t{g.t:04d}.png"
+        atomic_write_bytes(p, _png_bytes(grid_image(g, delays)))
+        written.append(p)
+    return written

@@ -1,0 +1,66 @@
+"""Grid search of crop-and-scale's one free parameter, its reference depth Z_ref."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence as SequenceT
+
+import numpy as np
+
+from jaxcomp import baselines
+from jaxcomp.errors import SequenceError
+from jaxcomp.evaluation.protocol import evaluated_frames, window_size
+from jaxcomp.evaluation.scoring import as_float, score_predictions
+
+
+def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5, 10),
+            grid: SequenceT[float] = baselines.CS_ZREF_GRID, stride: int = 3, mu: float = 1.0,
+            eta: float = 1.0, progress: bool = True) -> tuple[float, list[tuple[float, float]]]:
+    """Grid search of crop-and-scale's reference depth on training sequences.
+
+    Each candidate Z_ref is scored by the mean PSNR of its predictions over every evaluated
+    frame and delay of every sequence (sequences weigh by their frame counts).
+
+    Args:
+      paths: training sequence directories (keep them disjoint from the evaluation data).
+      delays: delays k [frames].
+      grid: candidate Z_ref values [m].
+      stride: evaluate every stride-th frame.
+      mu, eta: slip gains of the command rollout.
+      progress: show a tqdm bar.
+
+    Returns:
+      (best Z_ref, [(Z_ref, mean PSNR), ...] in grid order).
+    """
+    from tqdm import tqdm
+
+    from jaxcomp import pipeline
+    from jaxcomp.data import load_sequence, resolve_sequences
+
+    delays = tuple(sorted({int(k) for k in delays}))
+    seqs = [load_sequence(p) for p in resolve_sequences(paths)]
+    frames = [evaluated_frames(len(s), delays, stride) for s in seqs]
+    if not any(frames):
+        raise SequenceError(f"tune cs: every sequence is too short for a delay of {delays[-1]}")
+    window = max(window_size(s, f, delays[-1]) for s, f in zip(seqs, frames, strict=True) if f)
+    sums = np.zeros(len(grid))
+    count = 0
+    with tqdm(total=sum(map(len, frames)), desc="tune cs", unit="frame",
+              disable=not progress) as bar:  # fmt: skip
+        for seq, fr in zip(seqs, frames, strict=True):
+            ctimes, cvals = seq.commands()
+            ts = seq.timestamps
+            for t in fr:
+                idx = [t + k for k in delays]
+                wt, wv = pipeline.command_window(ctimes, cvals, ts[t], ts[idx[-1]], window)
+                motion = baselines.predicted_motion(wt, wv, ts[idx] - ts[t], mu, eta)
+                rgb = seq.rgb(t)
+                gt = np.stack([as_float(seq.rgb(i)) for i in idx])
+                for j, z in enumerate(grid):
+                    pred = baselines.crop_and_scale(rgb, seq.meta.K, motion, float(z))
+                    sums[j] += score_predictions(pred, gt)[0].sum()
+                count += len(delays)
+                bar.update(1)
+    means = sums / count
+    table = [(float(z), float(v)) for z, v in zip(grid, means, strict=True)]
+    return float(grid[int(np.argmax(means))]), table
