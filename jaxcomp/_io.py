@@ -109,21 +109,61 @@ def repo_relative(path: str | os.PathLike, root: str | os.PathLike = CHECKOUT) -
         return str(p)
 
 
+_VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_vnni",
+                 "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8", "asimd", "sve")
+
+
+def machine() -> dict:
+    """The CPU this process runs on: model, cores, memory and the vector extensions that
+    decide how fast XLA and torch run (results differ between CPUs of the same kind)."""
+    import platform
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "Model") and model in ("", platform.machine(), "x86_64"):
+                model = value.strip()
+            elif key in ("flags", "Features") and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    try:
+        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        mem_gib = None
+    from importlib import metadata
+
+    versions = {}
+    for pkg in ("jax", "jaxlib", "torch"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"cpu": model, "arch": platform.machine(), "cores": os.cpu_count(),
+            "memory_gib": None if mem_gib is None else round(mem_gib, 1),
+            "vector_extensions": [f for f in _VECTOR_FLAGS if f in flags],
+            "versions": versions}
+
+
 def provenance(argv: Sequence[str] | None = None,
                data: Sequence[str | os.PathLike] = ()) -> dict:
-    """What made a results file: commit, dirty flag, the command line and the data it read.
+    """What made a results file: commit, dirty flag, the command line, the data it read and
+    the machine.
 
     Args:
       argv: the command line (default: ``sys.argv``, with the script path made relative).
       data: input paths (sequence folders, checkpoints), recorded relative to the checkout.
 
     Returns:
-      {"commit", "dirty", "command", "data"}.
+      {"commit", "dirty", "command", "data", "machine"}.
     """
     argv = list(sys.argv if argv is None else argv)
     if argv and os.path.exists(argv[0]):
         argv[0] = repo_relative(argv[0])
-    return {**git_state(), "command": argv, "data": [repo_relative(p) for p in data]}
+    return {**git_state(), "command": argv, "data": [repo_relative(p) for p in data],
+            "machine": machine()}
 
 
 def _nearest_existing(path: Path) -> Path:
