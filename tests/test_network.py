@@ -15,6 +15,8 @@ from jaxcomp.data.network import (
     latest_available,
     replay_schedule,
 )
+from jaxcomp.domains import domain_of
+from jaxcomp.errors import ConfigError
 
 RATE = 30.0
 
@@ -139,5 +141,14 @@ def test_config_validation():
         NetworkConfig(delay_ms=float("nan"))
     with pytest.raises(ValueError, match="jitter"):
         NetworkConfig(jitter="laplace")
+    # The domains live on the fields (jaxcomp.domains): one message per field, no numpy reprs.
+    with pytest.raises(ConfigError, match=r"NetworkConfig.skip must be an integer >= 0, got 2.5"):
+        NetworkConfig(skip=2.5)
+    with pytest.raises(ConfigError, match=r"burst_mean_s must be a finite number >= 0, got -0.1$"):
+        NetworkConfig(burst_mean_s=np.float64(-0.1))
+    with pytest.raises(ConfigError, match="seed must be an integer >= 0"):
+        NetworkConfig(seed=-1)
+    assert domain_of(NetworkConfig, "delay_ms").describe() == "a finite number >= 0"
+    assert NetworkConfig(skip=np.int64(5)).skip == 5
     with pytest.raises(ValueError, match="increasing"):
         emulate(np.array([0.0, 0.2, 0.1]), NetworkConfig())

@@ -5,12 +5,14 @@ from __future__ import annotations
 import csv
 import json
 import os
+import stat
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from jaxcomp._io import json_text
 from jaxcomp.cli import main
 from jaxcomp.data import sequence as seqmod
 from jaxcomp.data.poses import (
@@ -194,18 +196,18 @@ def test_depth_unknowns_stored_as_zero(tmp_path, make_meta):
 
 def test_lazy_reader_decodes_nothing_until_asked(tiny_sequence, monkeypatch):
     calls = []
-    real = cv2.imread
+    real = cv2.imdecode
 
-    def counting_imread(*a, **k):
-        calls.append(a[0])
-        return real(*a, **k)
+    def counting_imdecode(buf, flags):
+        calls.append(bytes(buf[:8]))
+        return real(buf, flags)
 
-    monkeypatch.setattr(cv2, "imread", counting_imread)
+    monkeypatch.setattr(cv2, "imdecode", counting_imdecode)
     seq = load_sequence(tiny_sequence)
     len(seq), seq.poses, seq.timestamps, seq.commands()
     assert calls == []
     seq.rgb(2)
-    assert len(calls) == 1 and calls[0].endswith("000002.png")
+    assert calls == [(tiny_sequence / "rgb" / "000002.png").read_bytes()[:8]]
     seq.depth(1)
     assert len(calls) == 2
 
@@ -217,9 +219,23 @@ def test_writer_exception_leaves_nothing(tmp_path, make_meta):
     with pytest.raises(RuntimeError, match="boom"):
         with SequenceWriter(tmp_path / "s", make_meta()) as w:
             w.add_frame(0.0, np.zeros((24, 32, 3), np.uint8), None, np.eye(4), 0, 0)
-            assert any(p.name.startswith("s.partial-") for p in tmp_path.iterdir())
+            assert any(p.name.startswith(".s.partial-") for p in tmp_path.iterdir())
             raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_written_sequence_has_the_usual_permissions(tmp_path, make_sequence, make_meta):
+    old = os.umask(0o022)
+    try:
+        p, _ = make_sequence(tmp_path / "s", n=1)
+    finally:
+        os.umask(old)
+    modes = {q.relative_to(p).as_posix(): stat.S_IMODE(q.stat().st_mode)
+             for q in [p, *p.rglob("*")]}  # fmt: skip
+    assert modes["."] == 0o755 and modes["rgb"] == 0o755
+    assert modes["sequence.json"] == modes["frames.csv"] == modes["rgb/000000.png"] == 0o644
+    # sequence.json in the one JSON layout of jaxcomp (jaxcomp._io.write_json)
+    assert (p / "sequence.json").read_text() == json_text(make_meta(32, 24).to_json())
 
 
 def test_writer_refuses_bad_input(tmp_path, make_meta, make_sequence):

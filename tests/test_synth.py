@@ -249,6 +249,24 @@ def test_cli_synth_and_check(tmp_path, capsys):
         main(["synth", "--stage", "early", "--size", "48", "--out", str(out)])
 
 
+@pytest.mark.parametrize("kw, msg", [
+    ({"n_frames": 0}, "n_frames must be an integer >= 1, got 0"),
+    ({"rate_hz": float("nan")}, "rate_hz must be a finite number > 0, got nan"),
+    ({"mu": np.float64(-0.1)}, "mu must be a finite number > 0, got -0.1$"),
+    ({"seed": -1}, "seed must be an integer >= 0"),
+    ({"supersample": 4}, "supersample must be odd, got 4"),
+    ({"depth_range": (5.0, 1.0)}, "depth_range must have min < max, got 5, 1"),
+    ({"depth_range": (0.2, 100.0)}, r"depth_range must be a finite number in \[0, 65.535\]"),
+    ({"v_range": (0.6, 0.3)}, "v_range must have min <= max"),
+    ({"camera_pitch_deg": 90.0}, r"camera_pitch_deg must be a finite number in \(-90, 90\)"),
+    ({"stage": "ripe"}, "stage must be one of early, middle, late, got 'ripe'"),
+    ({"n_frames": 100, "rate_hz": 0.01}, "make a drive of 9900 s, longer than 3600 s"),
+])  # fmt: skip
+def test_config_refuses_values_outside_their_domain(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        S.SynthConfig(**kw)
+
+
 def test_bag_is_written(tmp_path):
     pytest.importorskip("jaxcomp.data.bag")
     cfg = S.SynthConfig(stage="early", n_frames=2, width=32, height=18)

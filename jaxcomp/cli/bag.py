@@ -1,11 +1,16 @@
-"""``jaxcomp bag SEQ --out BAG``: a jaxcomp-sequence/1 directory back out as a ROS 1/2 bag."""
+"""``jaxcomp bag SEQ --out BAG``: a jaxcomp-sequence/1 directory back out as a ROS 1/2 bag.
+
+The sequence and the output path are checked before anything is written; the bag is written
+under a temporary name and renamed at the end, and every image is decoded and checked against
+sequence.json as it is packed, so a corrupt sequence gives an error and no bag.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from jaxcomp.errors import JaxcompError
+from jaxcomp.errors import JaxcompError, SequenceError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -21,10 +26,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Writes the bag and prints its path."""
-    from jaxcomp.data.bag import write_bag
+    from jaxcomp.data.bag import check_bag_output, write_bag
 
     if args.storage is not None and not args.ros2:
         raise JaxcompError("--storage applies to ROS 2 bags only (add --ros2)")
+    if not args.sequence.is_dir():
+        what = "not a folder" if args.sequence.exists() else "no such sequence folder"
+        raise SequenceError(f"{args.sequence}: {what}")
+    check_bag_output(args.out, args.ros2, args.overwrite, what="--out")
     out = write_bag(args.sequence, args.out, ros2=args.ros2, storage=args.storage or "sqlite3",
                     overwrite=args.overwrite)  # fmt: skip
     print(out)

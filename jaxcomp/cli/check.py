@@ -2,7 +2,9 @@
 
 Prints ``OK <path>: N frames, WxH, depth yes/no, commands M`` for each valid sequence (M is the
 number of rows of commands.csv, 0 when it is absent) or one line per problem, and exits 1 if any
-sequence has a problem.
+sequence has a problem. A valid but unlikely value (a principal point outside the image, a
+depth_scale that cannot store part of depth_range) prints one ``jaxcomp: warning:`` line on
+stderr and does not change the exit status.
 """
 
 from __future__ import annotations
@@ -30,9 +32,13 @@ def run(args: argparse.Namespace) -> int:
 
     status = 0
     for path in args.sequences:
+        warnings: list[str] = []
         errors = validate_sequence(
-            path, check_images=not args.no_images, progress=None if not args.no_progress else False
-        )
+            path, check_images=not args.no_images,
+            progress=None if not args.no_progress else False, warnings=warnings,
+        )  # fmt: skip
+        for line in warnings:
+            print(f"jaxcomp: warning: {line}", file=sys.stderr)
         if errors:
             status = 1
             for line in errors:

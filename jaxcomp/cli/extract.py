@@ -3,120 +3,221 @@
 Each bag becomes ``DIR/<bag stem>``. Several bags are extracted in parallel (``--jobs``, one
 process per bag) under a progress bar; with one job the bar counts frames instead. See
 :mod:`jaxcomp.data.bag` for the sync rules, tolerances and the camera-mount precedence.
+
+The options' allowed values come from :class:`jaxcomp.data.bag.ExtractConfig`'s fields (and
+its checks of K, the camera mount and the depth range), so that a bad value is refused while
+parsing (exit 2); every bag and output path is checked before the first bag is read.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
 import sys
 from pathlib import Path
 
+from jaxcomp.domains import arg_type, domain_of, setting
 from jaxcomp.errors import JaxcompError
 
 _ROLES = ("image", "depth", "camera_info", "odom", "cmd", "tf_static")
 
 
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """The options of ``jaxcomp extract`` that are not extraction settings.
+
+    Attributes:
+      jobs: bags extracted in parallel (None: min(bags, CPUs)).
+    """
+
+    jobs: int | None = setting(None, kind="int", ge=1)
+
+
+class _Checked(argparse.Action):
+    """Stores ``parse(values)``; a ConfigError from it is a usage error naming the option."""
+
+    def __init__(self, *args, parse, **kwargs):
+        self.parse = parse
+        super().__init__(*args, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from jaxcomp.errors import ConfigError
+
+        try:
+            setattr(namespace, self.dest, self.parse(values))
+        except ConfigError as e:
+            raise argparse.ArgumentError(self, str(e)) from None
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the extract arguments."""
+    from jaxcomp.data.bag import ExtractConfig
+
+    def t(name):
+        return arg_type(ExtractConfig, name)
+
+    def choices(name):
+        return domain_of(ExtractConfig, name).choices
+
     parser.add_argument("bags", nargs="+", type=Path, metavar="BAG",
                         help="ROS 1 .bag files and/or ROS 2 bag directories (sqlite3 or mcap)")
     parser.add_argument("--out", required=True, type=Path, help="parent directory of the output")
-    parser.add_argument("--preset", choices=["terrasentia"], default=None,
+    parser.add_argument("--preset", choices=choices("preset"), default=None,
                         help="robot preset: topic names and camera mount")
-    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+    parser.add_argument("--rate", type=t("rate_hz"), default=None, metavar="HZ",
                         help="keep the frame nearest each tick of an HZ clock (default: all)")
-    parser.add_argument("--topics", nargs="+", default=[], metavar="ROLE=TOPIC",
+    parser.add_argument("--topics", nargs="+", default=None, metavar="ROLE=TOPIC",
+                        action=_Checked, parse=parse_topics,
                         help=f"override topics; roles: {', '.join(_ROLES)}")
     parser.add_argument("--no-depth", action="store_true", help="ignore the depth topic")
-    parser.add_argument("--K", nargs="+", default=None, metavar="N",
+    parser.add_argument("--K", nargs="+", default=None, metavar="N", action=_Checked,
+                        parse=parse_K,
                         help="intrinsics instead of camera_info: fx,fy,cx,cy or 9 numbers")
     parser.add_argument("--T-base-camera", dest="T_base_camera", nargs="+", default=None,
-                        metavar="X", help="camera mount T_base_camera (p_base = T p_cam): a JSON "
+                        metavar="X", action=_Checked, parse=_T_words,
+                        help="camera mount T_base_camera (p_base = T p_cam): a JSON "
                         "file holding a 4x4 list, or 16 numbers row-major; overrides /tf_static")
     parser.add_argument("--ignore-distortion", action="store_true",
                         help="accept a camera_info with non-zero distortion")
-    parser.add_argument("--sync-tolerance", type=float, default=0.01, metavar="S",
+    parser.add_argument("--sync-tolerance", type=t("sync_tolerance_s"), default=0.01,
+                        metavar="S",
                         help="max image/depth stamp difference in seconds (default 0.01)")
-    parser.add_argument("--odom-max-gap", type=float, default=0.2, metavar="S",
+    parser.add_argument("--odom-max-gap", type=t("odom_max_gap_s"), default=0.2, metavar="S",
                         help="max gap between odometry samples to interpolate across (0.2 s)")
-    parser.add_argument("--stage", default="unknown",
-                        choices=["early", "middle", "late", "unknown"])
-    parser.add_argument("--depth-range", type=float, nargs=2, default=(0.2, 20.0),
-                        metavar=("MIN", "MAX"), help="valid depth range in metres (0.2 20)")
-    parser.add_argument("--rgb-format", choices=["auto", "png", "jpg"], default="auto",
+    parser.add_argument("--stage", default="unknown", choices=choices("stage"))
+    parser.add_argument("--depth-range", type=t("depth_range"), nargs=2, default=(0.2, 20.0),
+                        metavar=("MIN", "MAX"), action=_Checked, parse=_depth_range,
+                        help="valid depth range in metres (0.2 20)")
+    parser.add_argument("--rgb-format", choices=choices("rgb_format"), default="auto",
                         help="auto: jpg for JPEG-compressed images, else png")
-    parser.add_argument("--jpeg-quality", type=int, default=95)
+    parser.add_argument("--jpeg-quality", type=t("jpeg_quality"), default=95,
+                        help="JPEG quality 0..100 (default 95)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing sequences")
-    parser.add_argument("--jobs", type=int, default=None,
-                        help="bags extracted in parallel (default: min(bags, CPUs))")  # fmt: skip
+    parser.add_argument("--jobs", type=arg_type(RunOptions, "jobs"), default=None,
+                        help="bags extracted in parallel (default: min(bags, CPUs))")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def _numbers(words: list[str], what: str) -> list[float]:
+def _numbers(words: list[str]) -> list[float]:
+    from jaxcomp.errors import ConfigError
+
     parts = [p for w in words for p in re.split(r"[,\s]+", w.strip("[] ")) if p]
     try:
         return [float(p) for p in parts]
     except ValueError:
-        raise JaxcompError(f"{what}: expected numbers, got {' '.join(words)!r}") from None
+        raise ConfigError(f"expected numbers, got {' '.join(words)[:60]!r}") from None
 
 
 def parse_K(words: list[str]) -> tuple[tuple[float, ...], ...]:
-    """``fx,fy,cx,cy`` or 9 row-major numbers -> 3x3 nested tuple."""
-    v = _numbers(words, "--K")
+    """``fx,fy,cx,cy`` or 9 row-major numbers -> 3x3 nested tuple, checked as intrinsics.
+
+    Raises:
+      ConfigError: not 4 or 9 finite numbers, or not pinhole intrinsics.
+    """
+    from jaxcomp.data.bag import intrinsics_matrix
+    from jaxcomp.errors import ConfigError
+
+    v = _numbers(words)
     if len(v) == 4:
         fx, fy, cx, cy = v
         v = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
     if len(v) != 9:
-        raise JaxcompError(f"--K: expected fx,fy,cx,cy or 9 numbers, got {len(v)}")
-    return tuple(tuple(v[3 * r: 3 * r + 3]) for r in range(3))
+        raise ConfigError(f"expected fx,fy,cx,cy or 9 numbers, got {len(v)}")
+    return tuple(tuple(r) for r in intrinsics_matrix(v, what="").tolist())
 
 
-def parse_T(words: list[str]) -> tuple[tuple[float, ...], ...]:
-    """A JSON file holding a 4x4 list, or 16 row-major numbers -> 4x4 nested tuple."""
-    if len(words) == 1 and Path(words[0]).is_file():
-        path = Path(words[0])
+def _T_words(words: list[str]):
+    """16 numbers -> the checked 4x4; one word that is a file or not numbers -> kept as a JSON
+    file's path (read by :func:`parse_T` when the command runs: what a file holds is data)."""
+    from jaxcomp.errors import ConfigError
+
+    if len(words) == 1:
+        if Path(words[0]).is_file():
+            return Path(words[0])
+        try:
+            _numbers(words)
+        except ConfigError:
+            return Path(words[0])
+    return parse_T(words)
+
+
+def parse_T(words: list[str] | Path) -> tuple[tuple[float, ...], ...]:
+    """A JSON file holding a 4x4 list, or 16 row-major numbers -> 4x4 nested tuple, checked as
+    a rigid transform.
+
+    Raises:
+      ConfigError: not 16 finite numbers forming a rigid transform.
+      JaxcompError: the JSON file is missing or unreadable.
+    """
+    from jaxcomp.data.bag import rigid_matrix
+    from jaxcomp.errors import ConfigError
+
+    if isinstance(words, Path):
+        path = words
         try:
             data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise JaxcompError(f"{path}: --T-base-camera: no such file") from None
         except (OSError, ValueError) as e:
-            raise JaxcompError(f"--T-base-camera: {path}: cannot read JSON: {e}") from None
+            raise JaxcompError(f"{path}: --T-base-camera: cannot read JSON: "
+                               f"{str(e)[:80]}") from None  # fmt: skip
         if isinstance(data, dict) and "T_base_camera" in data:
             data = data["T_base_camera"]
         try:
             v = [float(x) for row in data for x in row]
         except (TypeError, ValueError):
-            raise JaxcompError(f"--T-base-camera: {path}: expected a 4x4 list") from None
-    else:
-        v = _numbers(words, "--T-base-camera")
+            raise JaxcompError(f"{path}: --T-base-camera: expected a 4x4 list") from None
+        try:
+            return tuple(tuple(r) for r in rigid_matrix(v, what="").tolist())
+        except ConfigError as e:
+            raise JaxcompError(f"{path}: --T-base-camera: {e}") from None
+    v = _numbers(words)
     if len(v) != 16:
-        raise JaxcompError(f"--T-base-camera: expected 16 numbers, got {len(v)}")
-    return tuple(tuple(v[4 * r: 4 * r + 4]) for r in range(4))
+        raise ConfigError(f"expected 16 numbers or a JSON file, got {len(v)} numbers")
+    return tuple(tuple(r) for r in rigid_matrix(v, what="").tolist())
 
 
-def _topics(words: list[str]):
+def parse_topics(words: list[str]):
+    """``ROLE=TOPIC`` words -> Topics.
+
+    Raises:
+      ConfigError: a word is not ROLE=TOPIC with a known role.
+    """
     from jaxcomp.data.bag import Topics
+    from jaxcomp.errors import ConfigError
 
     kw = {}
     for w in words:
         role, sep, topic = w.partition("=")
         if not sep or role not in _ROLES or not topic:
-            raise JaxcompError(f"--topics: expected ROLE=TOPIC with ROLE in {_ROLES}, got {w!r}")
+            raise ConfigError(f"expected ROLE=TOPIC with ROLE one of {', '.join(_ROLES)}, "
+                              f"got {w[:60]!r}")  # fmt: skip
         kw[role] = topic
     return Topics(**kw)
 
 
+def _depth_range(values: list[float]) -> tuple[float, float]:
+    from jaxcomp.data.bag import ExtractConfig, check_depth_range
+
+    check_depth_range(values, ExtractConfig.depth_scale, what="")
+    return tuple(values)
+
+
 def config_from_args(args: argparse.Namespace):
     """The ExtractConfig the command line describes."""
-    from jaxcomp.data.bag import ExtractConfig
+    from jaxcomp.data.bag import ExtractConfig, Topics
 
+    T = args.T_base_camera
     return ExtractConfig(
         preset=args.preset,
-        topics=_topics(args.topics),
+        topics=args.topics or Topics(),
         use_depth=not args.no_depth,
         rate_hz=args.rate,
-        K=parse_K(args.K) if args.K else None,
-        T_base_camera=parse_T(args.T_base_camera) if args.T_base_camera else None,
+        K=args.K,
+        T_base_camera=parse_T(T) if isinstance(T, Path) else T,
         ignore_distortion=args.ignore_distortion,
         sync_tolerance_s=args.sync_tolerance,
         odom_max_gap_s=args.odom_max_gap,
@@ -141,29 +242,42 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from jaxcomp.data.bag import bag_stem, extract_bag
+    from jaxcomp._io import check_output
+    from jaxcomp.data.bag import bag_stem, check_extract_paths, extract_bag
 
     config = config_from_args(args)
+    # Every input and output is checked before the first bag is read.
+    check_output(args.out, "dir", what="--out")
     stems = [bag_stem(b) for b in args.bags]
     dup = sorted({s for s in stems if stems.count(s) > 1})
     if dup:
         raise JaxcompError(f"several bags would write the same sequence: {', '.join(dup)}")
-    jobs = args.jobs or min(len(args.bags), os.cpu_count() or 1)
-    if jobs < 1:
-        raise JaxcompError(f"--jobs must be >= 1, got {jobs}")
-    if len(args.bags) == 1 or jobs == 1:
-        for b in tqdm(args.bags, desc="bags", unit="bag", disable=len(args.bags) == 1):
-            print(extract_bag(b, args.out, config, progress=True))
+    for b in args.bags:
+        check_extract_paths(b, args.out, config)
+    progress = not args.no_progress
+    if len(args.bags) == 1:
+        print(extract_bag(args.bags[0], args.out, config, progress=progress))
         return 0
+    jobs = min(args.jobs or os.cpu_count() or 1, len(args.bags))
     failures: list[str] = []
-    # spawn, not fork: the parent may hold threads (JAX, tqdm) that fork would copy mid-state.
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(_extract_one, str(b), str(args.out), config): b for b in args.bags}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="bags", unit="bag"):
+    if jobs == 1:
+        for b in tqdm(args.bags, desc="bags", unit="bag", disable=not progress):
             try:
-                print(fut.result())
+                print(extract_bag(b, args.out, config, progress=False))
             except JaxcompError as e:
                 failures.append(str(e))
+    else:
+        # spawn, not fork: the parent may hold threads (JAX, tqdm) that fork would copy
+        # mid-state.
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(_extract_one, str(b), str(args.out), config): b
+                       for b in args.bags}  # fmt: skip
+            for fut in tqdm(as_completed(futures), total=len(futures), desc="bags", unit="bag",
+                            disable=not progress):  # fmt: skip
+                try:
+                    print(fut.result())
+                except JaxcompError as e:
+                    failures.append(str(e))
     for msg in failures:
         print(f"jaxcomp: error: {msg}", file=sys.stderr)
     return 1 if failures else 0

@@ -42,6 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxcomp.domains import check_fields, setting
+
 __all__ = [
     "NetworkConfig",
     "Arrivals",
@@ -68,29 +70,23 @@ class NetworkConfig:
       burst_rate_hz: rate of drop-out burst starts per second (Poisson, >= 0; 0 disables).
       burst_mean_s: mean burst duration in seconds (exponential, >= 0).
       keep_order: if True, frames arrive in send order (receive time = running max).
-      seed: seed of the random generator; equal configs give equal arrivals.
+      seed: seed of the random generator (>= 0); equal configs give equal arrivals.
+
+    The allowed values are declared on the fields (:mod:`jaxcomp.domains`); a value outside
+    them raises :class:`jaxcomp.errors.ConfigError` (a ValueError) naming the field.
     """
 
-    delay_ms: float = 0.0
-    skip: int = 0
-    jitter_ms: float = 0.0
-    jitter: str = "gaussian"
-    burst_rate_hz: float = 0.0
-    burst_mean_s: float = 0.0
+    delay_ms: float = setting(0.0, ge=0.0)
+    skip: int = setting(0, ge=0)
+    jitter_ms: float = setting(0.0, ge=0.0)
+    jitter: str = setting("gaussian", choices=_JITTER_KINDS)
+    burst_rate_hz: float = setting(0.0, ge=0.0)
+    burst_mean_s: float = setting(0.0, ge=0.0)
     keep_order: bool = True
-    seed: int = 0
+    seed: int = setting(0, ge=0)
 
     def __post_init__(self) -> None:
-        for name in ("delay_ms", "jitter_ms", "burst_rate_hz", "burst_mean_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"NetworkConfig.{name} must be finite and >= 0, got {value!r}")
-        if int(self.skip) != self.skip or self.skip < 0:
-            raise ValueError(f"NetworkConfig.skip must be an integer >= 0, got {self.skip!r}")
-        if self.jitter not in _JITTER_KINDS:
-            raise ValueError(
-                f"NetworkConfig.jitter must be one of {_JITTER_KINDS}, got {self.jitter!r}"
-            )
+        check_fields(self, prefix="NetworkConfig.")
 
 
 @dataclass(frozen=True)

@@ -174,10 +174,9 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
         raise ValueError("interpolate_poses: times must be strictly increasing")
     bad = (query < times[0]) | (query > times[-1]) | ~np.isfinite(query)
     if np.any(bad):
-        first = query[np.argmax(bad)]
-        raise ValueError(
-            f"interpolate_poses: query time {first!r} outside [{times[0]!r}, {times[-1]!r}]"
-        )
+        first = float(query[np.argmax(bad)])
+        raise ValueError(f"interpolate_poses: query time {first!r} outside "
+                         f"[{float(times[0])!r}, {float(times[-1])!r}]")  # fmt: skip
     if times.size == 1:
         return np.repeat(poses, query.size, axis=0)
     # Segment i covers [times[i], times[i+1]].

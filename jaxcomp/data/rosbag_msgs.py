@@ -179,8 +179,11 @@ def decode_color(msg: Any, msgtype: str, where: str) -> np.ndarray:
     """
     check_color_format(msg, msgtype, where)
     if msgtype == COMPRESSED_IMAGE:
+        from jaxcomp.data.sequence.reader import quiet_cv2
+
         buf = np.asarray(msg.data, dtype=np.uint8)
-        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        with quiet_cv2():
+            bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         if bgr is None:
             raise BagError(f"{where}: cannot decode the {_compressed_kind(msg, where)} payload")
         return np.ascontiguousarray(bgr[:, :, ::-1])

@@ -6,14 +6,15 @@ never has to fit in memory. Writing (:func:`write_bag`) turns a sequence into a 
 TerraSentia preset's topics.
 
 * :mod:`~jaxcomp.data.bag.config`: topic names, robot presets (the TerraSentia camera mount) and
-  ``ExtractConfig``;
-* :mod:`~jaxcomp.data.bag.reader`: an open bag, its reader errors turned into ``BagError``;
+  ``ExtractConfig`` (the options' domains, and the checks of K, the mount and the depth range);
+* :mod:`~jaxcomp.data.bag.reader`: an open bag, its reader errors turned into one-line
+  ``BagError`` messages, and ``check_bag_input`` (is it a bag at all);
 * :mod:`~jaxcomp.data.bag.scan`: pass 1, the stamps, poses, commands and calibration of a bag
   (and its two clocks);
 * :mod:`~jaxcomp.data.bag.calib`: K and the camera mount, and their precedence;
 * :mod:`~jaxcomp.data.bag.sync`: which images become frames, with which pose, depth and command;
 * :mod:`~jaxcomp.data.bag.extract`: ``extract_bag``, topic selection and pass 2 (the writing);
-* :mod:`~jaxcomp.data.bag.write`: ``write_bag``.
+* :mod:`~jaxcomp.data.bag.write`: ``write_bag`` (and ``check_bag_output``).
 
 ROS message decoding and encoding live in :mod:`jaxcomp.data.rosbag_msgs`.
 """
@@ -24,10 +25,14 @@ from jaxcomp.data.bag.config import (
     ExtractConfig,
     Preset,
     Topics,
+    check_depth_range,
+    intrinsics_matrix,
+    rigid_matrix,
     terrasentia_T_base_camera,
 )
-from jaxcomp.data.bag.extract import bag_stem, extract_bag
-from jaxcomp.data.bag.write import BAG_FRAMES, write_bag
+from jaxcomp.data.bag.extract import bag_stem, check_extract_paths, extract_bag
+from jaxcomp.data.bag.reader import check_bag_input
+from jaxcomp.data.bag.write import BAG_FRAMES, check_bag_output, write_bag
 
 __all__ = [
     "Topics",
@@ -36,8 +41,14 @@ __all__ = [
     "TERRASENTIA_NODE_MATRIX",
     "terrasentia_T_base_camera",
     "ExtractConfig",
+    "intrinsics_matrix",
+    "rigid_matrix",
+    "check_depth_range",
     "extract_bag",
+    "check_extract_paths",
+    "check_bag_input",
     "bag_stem",
     "write_bag",
+    "check_bag_output",
     "BAG_FRAMES",
 ]

@@ -15,14 +15,19 @@ frame. ``T_base_camera`` is taken, in this order of precedence, from
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics
+from jaxcomp.data.bag.config import (
+    PRESETS,
+    ExtractConfig,
+    Topics,
+    intrinsics_matrix,
+    rigid_matrix,
+)
 from jaxcomp.data.bag.reader import _Bag
 from jaxcomp.data.bag.scan import _Pass1
-from jaxcomp.errors import BagError, JaxcompError
+from jaxcomp.data.sequence.schema import K_problem
+from jaxcomp.errors import BagError
 
 
 def _tf_chain(edges: list[tuple[str, str, np.ndarray]], src: str, dst: str) -> np.ndarray | None:
@@ -48,21 +53,11 @@ def _tf_chain(edges: list[tuple[str, str, np.ndarray]], src: str, dst: str) -> n
     return None
 
 
-def _matrix(x: Any, n: int, what: str) -> np.ndarray:
-    m = np.asarray(x, dtype=np.float64)
-    if m.size != n * n:
-        raise JaxcompError(f"{what} must have {n * n} numbers, got {m.size}")
-    m = m.reshape(n, n)
-    if not np.all(np.isfinite(m)):
-        raise JaxcompError(f"{what} has non-finite entries: {m.tolist()}")
-    return m
-
-
 def _resolve_T_base_camera(
     p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics
 ) -> tuple[np.ndarray, str]:
     if config.T_base_camera is not None:
-        return _matrix(config.T_base_camera, 4, "--T-base-camera"), "flag"
+        return rigid_matrix(config.T_base_camera, "--T-base-camera"), "flag"
     base, cam = p.odom_child or "", p.image_frame_id or ""
     if p.tf:
         T = _tf_chain(p.tf, base, cam)
@@ -83,7 +78,7 @@ def _resolve_T_base_camera(
 
 def _resolve_K(p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics) -> np.ndarray:
     if config.K is not None:
-        return _matrix(config.K, 3, "--K")
+        return intrinsics_matrix(config.K, "--K")
     ci = p.camera_info
     if ci is None:
         raise BagError(
@@ -91,8 +86,9 @@ def _resolve_K(p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics) -> n
             f"given; topics in the bag: {bag.topic_list()}"
         )
     K = ci["K"]
-    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
-        raise BagError(f"{bag.path}: topic {topics.camera_info}: invalid K {K.tolist()}")
+    why = K_problem(K) if np.all(np.isfinite(K)) else "not finite"
+    if why is not None:
+        raise BagError(f"{bag.path}: topic {topics.camera_info}: invalid K {K.tolist()}: {why}")
     rect = "rect" in (topics.camera_info or "") or "rect" in (topics.image or "")
     if np.any(ci["D"] != 0) and not (rect or config.ignore_distortion):
         raise BagError(

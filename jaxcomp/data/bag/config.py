@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jaxcomp.data.poses import orthonormalize
-from jaxcomp.errors import JaxcompError
+from jaxcomp.data.sequence.schema import STAGES, K_problem, rigid_problem
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -88,9 +90,64 @@ PRESETS: dict[str, Preset] = {
 }
 
 
+def intrinsics_matrix(K, what: str = "K") -> np.ndarray:
+    """``K`` (9 numbers) as (3, 3) float64 pinhole intrinsics, checked.
+
+    Raises:
+      ConfigError: ``what`` is not 9 finite numbers with fx > 0, fy > 0 and last row [0, 0, 1]
+        (the message starts with ``what: ``, or without it when ``what`` is empty).
+    """
+    m = _finite_matrix(K, 3, what)
+    why = K_problem(m)
+    if why is not None:
+        raise ConfigError(f"{_lead(what)}{why}, got {_numbers(m)}")
+    return m
+
+
+def rigid_matrix(T, what: str = "T_base_camera") -> np.ndarray:
+    """``T`` (16 numbers, row-major) as a (4, 4) float64 rigid transform, checked.
+
+    Raises:
+      ConfigError: ``what`` is not 16 finite numbers forming a proper rotation (within 1e-4)
+        and a translation, with last row [0, 0, 0, 1] (the message starts as
+        :func:`intrinsics_matrix`'s).
+    """
+    m = _finite_matrix(T, 4, what)
+    why = rigid_problem(m)
+    if why is not None:
+        raise ConfigError(f"{_lead(what)}{why}")
+    return m
+
+
+def _finite_matrix(x, n: int, what: str) -> np.ndarray:
+    try:
+        m = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{_lead(what)}expected {n * n} numbers") from None
+    if m.size != n * n:
+        raise ConfigError(f"{_lead(what)}expected {n * n} numbers, got {m.size}")
+    m = m.reshape(n, n)
+    if not np.all(np.isfinite(m)):
+        raise ConfigError(f"{_lead(what)}every number must be finite, got {_numbers(m)}")
+    return m
+
+
+def _lead(what: str) -> str:
+    return f"{what}: " if what else ""
+
+
+def _numbers(m: np.ndarray) -> str:
+    return " ".join(f"{x:g}" for x in m.ravel().tolist())
+
+
 @dataclass(frozen=True)
 class ExtractConfig:
     """Options of :func:`extract_bag`.
+
+    The allowed values are declared on the fields (:mod:`jaxcomp.domains`; ``jaxcomp extract``
+    derives its option checks from them); K, T_base_camera and depth_range are checked as a
+    whole (:func:`intrinsics_matrix`, :func:`rigid_matrix`, :func:`check_depth_range`). A value
+    outside raises :class:`jaxcomp.errors.ConfigError`.
 
     Attributes:
       preset: a key of :data:`PRESETS`, or None.
@@ -103,7 +160,8 @@ class ExtractConfig:
       sync_tolerance_s: max |image stamp - depth stamp| for a frame to get that depth.
       odom_max_gap_s: max gap between the two odometry samples a pose is interpolated between.
       stage: growth stage written to sequence.json.
-      depth_range: (min, max) metres written to sequence.json.
+      depth_range: (min, max) metres written to sequence.json, 0 <= min < max <= 65535 /
+        depth_scale.
       depth_scale: depth PNG units per metre.
       rgb_format: "png", "jpg" or "auto" (jpg for a JPEG CompressedImage topic, else png).
       jpeg_quality: JPEG quality when rgb_format resolves to jpg.
@@ -111,27 +169,47 @@ class ExtractConfig:
       name: sequence name (default: the bag's stem).
     """
 
-    preset: str | None = None
+    preset: str | None = setting(None, choices=tuple(PRESETS))
     topics: Topics = field(default_factory=Topics)
     use_depth: bool = True
-    rate_hz: float | None = None
+    rate_hz: float | None = setting(None, gt=0.0)
     K: tuple[tuple[float, ...], ...] | None = None
     T_base_camera: tuple[tuple[float, ...], ...] | None = None
     ignore_distortion: bool = False
-    sync_tolerance_s: float = 0.01
-    odom_max_gap_s: float = 0.2
-    stage: str = "unknown"
-    depth_range: tuple[float, float] = (0.2, 20.0)
-    depth_scale: float = 1000.0
-    rgb_format: str = "auto"
-    jpeg_quality: int = 95
+    sync_tolerance_s: float = setting(0.01, ge=0.0)
+    odom_max_gap_s: float = setting(0.2, gt=0.0)
+    stage: str = setting("unknown", choices=STAGES)
+    depth_range: tuple[float, float] = setting((0.2, 20.0), ge=0.0, sequence=True)
+    depth_scale: float = setting(1000.0, gt=0.0)
+    rgb_format: str = setting("auto", choices=("auto", "png", "jpg"))
+    jpeg_quality: int = setting(95, ge=0, le=100)
     overwrite: bool = False
-    name: str | None = None
+    name: str | None = setting(None, kind="str")
 
     def __post_init__(self) -> None:
-        if self.preset is not None and self.preset not in PRESETS:
-            raise JaxcompError(f"unknown preset {self.preset!r} (known: {', '.join(PRESETS)})")
-        if self.rate_hz is not None and not (self.rate_hz > 0 and np.isfinite(self.rate_hz)):
-            raise JaxcompError(f"--rate must be a positive number, got {self.rate_hz}")
-        if self.rgb_format not in ("auto", "png", "jpg"):
-            raise JaxcompError(f"rgb_format must be auto, png or jpg, got {self.rgb_format!r}")
+        check_fields(self)
+        if self.K is not None:
+            intrinsics_matrix(self.K)
+        if self.T_base_camera is not None:
+            rigid_matrix(self.T_base_camera)
+        check_depth_range(self.depth_range, self.depth_scale)
+
+
+def check_depth_range(depth_range, depth_scale: float, what: str = "depth_range") -> None:
+    """Refuses a depth range that is not (min, max) with min < max, or whose max a 16-bit depth
+    PNG at ``depth_scale`` units per metre cannot hold (65535 / depth_scale m).
+
+    Raises:
+      ConfigError: starting with ``what`` (or with "must" when it is empty).
+    """
+    dr = tuple(depth_range)
+    lead = f"{what} " if what else ""
+    if len(dr) != 2:
+        raise ConfigError(f"{lead}must be MIN MAX, got {len(dr)} values")
+    lo, hi = (float(x) for x in dr)
+    if not lo < hi:
+        raise ConfigError(f"{lead}must have MIN < MAX, got {lo:g} {hi:g}")
+    top = 65535 / float(depth_scale)
+    if hi > top:
+        raise ConfigError(f"{lead}must have MAX <= {top:g} m (what a 16-bit depth PNG holds at "
+                          f"depth_scale {float(depth_scale):g}), got {hi:g}")  # fmt: skip

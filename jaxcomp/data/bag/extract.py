@@ -24,10 +24,11 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp._io import check_output
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.calib import _resolve_K, _resolve_T_base_camera
 from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics
-from jaxcomp.data.bag.reader import _Bag
+from jaxcomp.data.bag.reader import _Bag, check_bag_input
 from jaxcomp.data.bag.scan import _pass1
 from jaxcomp.data.bag.sync import _sync
 from jaxcomp.errors import BagError
@@ -37,6 +38,29 @@ def bag_stem(path: str | os.PathLike) -> str:
     """Output name of a bag: the file stem of a ROS 1 bag, the directory name of a ROS 2 bag."""
     p = Path(path)
     return p.stem if p.suffix == ".bag" else p.name
+
+
+def check_extract_paths(bag_path: str | os.PathLike, out_dir: str | os.PathLike,
+                        config: ExtractConfig) -> Path:
+    """Refuses, before any work, a bag that is not one or an output :func:`extract_bag` cannot
+    write.
+
+    Returns:
+      The output sequence folder, ``out_dir/<name or bag stem>``.
+
+    Raises:
+      BagError: the bag is missing or not a bag (:func:`~jaxcomp.data.bag.reader.check_bag_input`),
+        or the output sequence exists and ``config.overwrite`` is not set.
+      JaxcompError: ``out_dir`` or the output sequence is a file or lies under one.
+    """
+    path = Path(bag_path)
+    check_bag_input(path)
+    out = Path(out_dir) / (config.name or bag_stem(path))
+    check_output(out_dir, "dir", what="output folder")
+    check_output(out, "dir", what="output sequence")
+    if out.exists() and not config.overwrite:
+        raise BagError(f"{out}: output sequence exists already (use --overwrite)")
+    return out
 
 
 _ROLE_TYPES = {
@@ -119,16 +143,15 @@ def extract_bag(
 
     Raises:
       BagError: unreadable bag, missing topic, unsupported encoding, non-finite pose, stamps out
-        of order, missing camera_info, or nothing to sync.
+        of order, missing camera_info, nothing to sync, or an existing output sequence (without
+        ``config.overwrite``); nothing is left in ``out_dir`` then.
     """
     from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 
     config = config or ExtractConfig()
     path = Path(bag_path)
-    name = config.name or bag_stem(path)
-    out = Path(out_dir) / name
-    if out.exists() and not config.overwrite:
-        raise BagError(f"{out}: output sequence exists already (use --overwrite)")
+    out = check_extract_paths(path, out_dir, config)
+    name = out.name
     bag = _Bag(path)
     try:
         topics = _resolve_topics(bag, config)

@@ -1,4 +1,5 @@
-"""An open bag: ``rosbags``' AnyReader, with its errors turned into BagError naming the bag."""
+"""An open bag: ``rosbags``' AnyReader, with its errors turned into one-line BagErrors naming the
+bag."""
 
 from __future__ import annotations
 
@@ -21,6 +22,54 @@ def _reader_errors() -> tuple[type[BaseException], ...]:
             ValueError, KeyError, IndexError, AssertionError, OSError)  # fmt: skip
 
 
+_ROS1_MAGIC = b"#ROSBAG V2.0\n"
+
+
+def check_bag_input(path: Path) -> None:
+    """Refuses, with one line and before any work, a path that is not a bag.
+
+    A ROS 1 bag is a file that starts with the rosbag 2.0 header; a ROS 2 bag is a folder
+    whose ``metadata.yaml`` is a YAML mapping with ``rosbag2_bagfile_information``. (Whether
+    the rest is intact shows only when it is read.)
+
+    Raises:
+      BagError: the path is missing, or is neither of the two.
+    """
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    if not path.is_dir():
+        try:
+            with open(path, "rb") as f:
+                head = f.read(len(_ROS1_MAGIC))
+        except OSError as e:
+            raise BagError(f"{path}: cannot read bag: {e.strerror or e}") from None
+        if head != _ROS1_MAGIC:
+            raise BagError(f"{path}: not a ROS 1 bag or ROS 2 bag folder (cannot read its "
+                           "header)")  # fmt: skip
+        return
+    meta = path / "metadata.yaml"
+    if not meta.is_file():
+        raise BagError(f"{path}: not a ROS 2 bag folder (no metadata.yaml) nor a ROS 1 bag file")
+    from ruamel.yaml import YAML
+    from ruamel.yaml.error import MarkedYAMLError, YAMLError
+
+    try:
+        doc = YAML(typ="safe", pure=True).load(meta.read_text())
+    except OSError as e:
+        raise BagError(f"{meta}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise BagError(f"{meta}: not ROS 2 bag metadata (not UTF-8 text)") from None
+    except MarkedYAMLError as e:
+        line = f" at line {e.problem_mark.line + 1}" if e.problem_mark is not None else ""
+        raise BagError(f"{meta}: not ROS 2 bag metadata (invalid YAML{line}: "
+                       f"{_short(e.problem or e.context or 'parse error')})") from None
+    except YAMLError as e:
+        raise BagError(f"{meta}: not ROS 2 bag metadata (invalid YAML: {_msg(e)})") from None
+    if not (isinstance(doc, dict) and isinstance(doc.get("rosbag2_bagfile_information"), dict)):
+        raise BagError(f"{meta}: not ROS 2 bag metadata (expected a rosbag2_bagfile_information "
+                       "mapping)")  # fmt: skip
+
+
 class _Bag:
     """An open AnyReader with errors turned into BagError naming the bag."""
 
@@ -29,10 +78,9 @@ class _Bag:
 
         self.path = path
         self.errors = _reader_errors()
-        if not path.exists():
-            raise BagError(f"{path}: no such bag")
+        check_bag_input(path)
         try:
-            self.reader = AnyReader([path], default_typestore=rm.typestore(path.suffix != ".bag"))
+            self.reader = AnyReader([path], default_typestore=rm.typestore(path.is_dir()))
             self.reader.open()
         except self.errors as e:
             raise BagError(f"{path}: cannot open bag (corrupt or truncated?): {_msg(e)}") from None
@@ -74,5 +122,15 @@ class _Bag:
             yield conn.topic, conn.msgtype, int(t), msg
 
 
+def _short(text: str, limit: int = 100) -> str:
+    """One line of at most ``limit`` characters: the first line, whitespace collapsed."""
+    line = " ".join(str(text).strip().splitlines()[0].split()) if str(text).strip() else ""
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
 def _msg(e: BaseException) -> str:
-    return " ".join(str(a) for a in e.args) or type(e).__name__
+    """A reader error as one short line. Decoding errors carry the undecodable bytes in their
+    arguments, and YAML errors a multi-line excerpt of the file: neither belongs in it."""
+    if isinstance(e, UnicodeDecodeError):
+        return f"undecodable bytes ({e.reason} at byte {e.start})"
+    return _short(str(e)) or type(e).__name__

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import os
 import shutil
 import tempfile
@@ -10,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcomp._io import check_output, usual_mode
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.config import PRESETS
 from jaxcomp.errors import BagError
@@ -38,9 +38,38 @@ def _latched_qos() -> list:
                 forever, forever, QosLiveliness.AUTOMATIC, forever, False)]  # fmt: skip
 
 
-def _rgb_files(seq_dir: Path) -> list[str]:
-    with open(seq_dir / "frames.csv", newline="") as f:
-        return [row["rgb"] for row in csv.DictReader(f)]
+# builtin_interfaces/Time.sec is an int32 in ROS 2 (a uint32 in ROS 1): both hold [0, 2^31) s.
+_ROS_TIME_END_S = 2**31
+
+
+def check_bag_output(path: str | os.PathLike, ros2: bool = False, overwrite: bool = False,
+                     what: str = "bag") -> Path:
+    """Refuses, before any work, a bag output path that :func:`write_bag` would refuse.
+
+    A ROS 1 bag is a file whose name ends in ``.bag``, a ROS 2 bag a folder; an existing one
+    is replaced only with ``overwrite``; its parent must be a folder that can be written.
+
+    Raises:
+      JaxcompError: naming ``what`` (e.g. "--bag") and the path.
+    """
+    path = Path(path)
+    check_output(path, "dir" if ros2 else "file", suffixes=() if ros2 else (".bag",),
+                 what=what)  # fmt: skip
+    if path.exists() and not overwrite:
+        raise BagError(f"{path}: {what} exists already (use --overwrite)")
+    return path
+
+
+def _usual_modes(path: Path) -> None:
+    """The usual permissions for a bag file, or a bag folder and its files (they are written
+    under a 0700 temporary folder, and rosbags makes a ROS 2 bag folder 0755 whatever the
+    umask)."""
+    if path.is_dir():
+        usual_mode(path, directory=True)
+        for f in path.iterdir():
+            usual_mode(f)
+    else:
+        usual_mode(path)
 
 
 def write_bag(
@@ -57,7 +86,13 @@ def write_bag(
     CameraInfo (K, zero distortion), Odometry (T_odom_base = T_world_camera @ inv(T_base_camera),
     frame odom -> base_link), Twist at every commands.csv time (receive time, no header), and
     one latched ``/tf_static`` base_link -> optical frame. Every message's receive time is its
-    stamp. The bag is written next to ``bag_path`` under a temporary name and renamed at the end.
+    stamp. The bag is written next to ``bag_path`` under a temporary name and renamed at the end,
+    with the usual permissions under the umask: a failure leaves no bag (and an existing one, with
+    ``overwrite``, in place).
+
+    What it packs is checked as it goes: every colour image must decode as a complete PNG or
+    JPEG of the size sequence.json gives (and depth images likewise), so that a bag that
+    ``jaxcomp extract`` would refuse is never written.
 
     Args:
       sequence_dir: a jaxcomp-sequence/1 directory.
@@ -68,23 +103,26 @@ def write_bag(
 
     Returns:
       ``bag_path``.
+
+    Raises:
+      BagError: the output exists (without ``overwrite``), or a timestamp is outside ROS time.
+      SequenceError: the sequence is invalid, or an image is missing, undecodable, truncated or
+        of the wrong size (naming the file and frame).
+      JaxcompError: the output path is of the wrong kind or lies under a file.
     """
     from rosbags.rosbag1 import Writer as Writer1
     from rosbags.rosbag2 import StoragePlugin
     from rosbags.rosbag2 import Writer as Writer2
 
     from jaxcomp.data.sequence import load_sequence
+    from jaxcomp.data.sequence.reader import image_kind, read_image
 
     seq_dir = Path(sequence_dir)
     out = Path(bag_path)
     if storage not in ("sqlite3", "mcap"):
         raise BagError(f"{out}: unknown ROS 2 storage {storage!r} (sqlite3 or mcap)")
-    if not ros2 and out.suffix != ".bag":
-        raise BagError(f"{out}: a ROS 1 bag's name must end in .bag")
-    if out.exists() and not overwrite:
-        raise BagError(f"{out}: exists already (use --overwrite)")
+    check_bag_output(out, ros2, overwrite)
     seq = load_sequence(seq_dir)
-    rgb_files = _rgb_files(seq_dir)
     meta = seq.meta
     preset = PRESETS["terrasentia"].topics
     fac = rm.MessageFactory(ros2)
@@ -93,10 +131,10 @@ def write_bag(
     f_odom, f_base, f_cam = BAG_FRAMES["odom"], BAG_FRAMES["base"], BAG_FRAMES["camera"]
 
     def to_ns(t: float, what: str) -> int:
-        ns = round(float(t) * 1e9)
-        if ns < 0:
-            raise BagError(f"{seq_dir}: {what} has a negative timestamp {t}; ROS time cannot")
-        return ns
+        if not 0 <= float(t) < _ROS_TIME_END_S:
+            raise BagError(f"{seq_dir}: {what} has timestamp {float(t)!r} s, outside ROS time "
+                           f"[0, 2^31) s")  # fmt: skip
+        return round(float(t) * 1e9)
 
     frame_ns = [to_ns(t, f"frame {i}") for i, t in enumerate(seq.timestamps)]
     cmd_t, cmd_v = seq.commands()
@@ -140,9 +178,9 @@ def write_bag(
                     put(c_cmd, cmd_ns[ci], fac.twist(*cmd_v[ci]))
                     ci += 1
                 put(c_info, ns, fac.camera_info(ns, f_cam, meta.K, meta.width, meta.height))
-                rgb_path = seq_dir / rgb_files[i]
-                kind = "png" if rgb_path.suffix.lower() == ".png" else "jpeg"
-                put(c_rgb, ns, fac.compressed_image(ns, f_cam, rgb_path.read_bytes(), kind))
+                # The file's own bytes go into the bag, once decoded here: extract decodes them.
+                data, _ = read_image(seq.rgb_path(i), "rgb", i, meta)
+                put(c_rgb, ns, fac.compressed_image(ns, f_cam, data, image_kind(data)))
                 if c_depth is not None:
                     d = seq.depth(i).astype(np.float32)
                     d = np.where(d > 0, d, np.float32(np.nan)).astype(np.float32)
@@ -154,11 +192,10 @@ def write_bag(
                 ci += 1
         finally:
             writer.close()
+        _usual_modes(tmp)
         if out.exists():
-            if out.is_dir():
-                shutil.rmtree(out)
-            else:
-                out.unlink()
+            # Moved aside, not deleted, until the new bag is in place.
+            os.replace(out, tmp_parent / f"{out.name}.old")
         os.replace(tmp, out)
     finally:
         shutil.rmtree(tmp_parent, ignore_errors=True)

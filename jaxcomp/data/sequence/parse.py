@@ -35,6 +35,12 @@ class _Table:
     commands: np.ndarray  # (N, 2)
 
 
+def _q(text: str, limit: int = 40) -> str:
+    """``text`` quoted for an error line, shortened so that a binary or run-on cell cannot
+    turn the line into a dump."""
+    return repr(text if len(text) <= limit else text[: limit - 3] + "...")
+
+
 def _read_csv(path: Path, header: tuple[str, ...], errors: list[str]) -> list[list[str]] | None:
     try:
         with open(path, newline="") as f:
@@ -49,7 +55,7 @@ def _read_csv(path: Path, header: tuple[str, ...], errors: list[str]) -> list[li
         errors.append(f"{path}: empty file (expected header {','.join(header)})")
         return None
     if tuple(c.strip() for c in rows[0]) != header:
-        errors.append(f"{path}: bad header {','.join(rows[0])!r} (expected {','.join(header)!r})")
+        errors.append(f"{path}: bad header {_q(','.join(rows[0]))} (expected {','.join(header)!r})")
         return None
     return rows[1:]
 
@@ -96,12 +102,12 @@ def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
             if index[row_no] != row_no:
                 errors.append(f"{path}: line {line}: index {r[0]} should be {row_no} (row number)")
         except ValueError:
-            errors.append(f"{path}: line {line}: index {r[0]!r} is not an integer")
+            errors.append(f"{path}: line {line}: index {_q(r[0])} is not an integer")
         for j, (name, s) in enumerate(zip(cols, [r[1], *r[4:]], strict=True)):
             try:
                 nums[row_no, j] = float(s)
             except ValueError:
-                errors.append(f"{path}: frame {row_no}: {name} {s!r} is not a number")
+                errors.append(f"{path}: frame {row_no}: {name} {_q(s)} is not a number")
                 unparsed[row_no, j] = True
         rgb.append(r[2].strip())
         depth.append(r[3].strip())
@@ -132,7 +138,7 @@ def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
                     errors.append(f"{path}: frame {i}: empty rgb path")
                 continue
             if os.path.isabs(p) or ".." in Path(p).parts:
-                errors.append(f"{path}: frame {i}: {kind} path {p!r} must be relative and inside")
+                errors.append(f"{path}: frame {i}: {kind} path {_q(p)} must be relative and inside")
             elif not (seq / p).is_file():
                 errors.append(f"{seq / p}: missing {kind} image (frame {i})")
     if len(errors) > n0:
@@ -170,6 +176,12 @@ def _parse_commands(seq: Path, errors: list[str]) -> np.ndarray | None:
     if rows is None:
         return None
     rows = [r for r in rows if r]
+    if not rows:
+        # Readers fall back to the per-frame commands only when the file is absent; an empty
+        # one would give a rollout no command at all.
+        errors.append(f"{path}: no commands (a header only); remove the file to use the "
+                      "frames' commands")  # fmt: skip
+        return None
     out = np.zeros((len(rows), 3), dtype=np.float64)
     n0 = len(errors)
     for i, r in enumerate(rows):
@@ -180,19 +192,20 @@ def _parse_commands(seq: Path, errors: list[str]) -> np.ndarray | None:
         try:
             out[i] = [float(x) for x in r]
         except ValueError:
-            errors.append(f"{path}: line {line}: not numbers: {','.join(r)!r}")
+            errors.append(f"{path}: line {line}: not numbers: {_q(','.join(r))}")
             continue
         if not np.all(np.isfinite(out[i])):
             errors.append(f"{path}: line {line}: NaN/inf in command {','.join(r)}")
         elif i > 0 and out[i, 0] < out[i - 1, 0]:
             errors.append(
-                f"{path}: line {line}: non-monotonic timestamp {out[i, 0]!r} "
-                f"(before the previous {out[i - 1, 0]!r})"
+                f"{path}: line {line}: non-monotonic timestamp {float(out[i, 0])!r} "
+                f"(before the previous {float(out[i - 1, 0])!r})"
             )
     return None if len(errors) > n0 else out
 
 
-def _load_meta(seq: Path, errors: list[str]) -> SequenceMeta | None:
+def _load_meta(seq: Path, errors: list[str],
+               warnings: list[str] | None = None) -> SequenceMeta | None:
     path = seq / "sequence.json"
     if not path.is_file():
         errors.append(f"{path}: missing file")
@@ -205,4 +218,4 @@ def _load_meta(seq: Path, errors: list[str]) -> SequenceMeta | None:
     except json.JSONDecodeError as e:
         errors.append(f"{path}: invalid JSON: {e}")
         return None
-    return _meta_from_json(d, str(path), errors)
+    return _meta_from_json(d, str(path), errors, warnings)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -20,6 +21,88 @@ from jaxcomp.data.sequence.parse import (
 )
 from jaxcomp.data.sequence.schema import SequenceMeta, _summarise
 from jaxcomp.errors import SequenceError
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+def image_kind(data: bytes) -> str | None:
+    """"png" or "jpeg" from an image file's first bytes (not its name), else None."""
+    if data.startswith(_PNG_MAGIC):
+        return "png"
+    if data.startswith(_JPEG_MAGIC):
+        return "jpeg"
+    return None
+
+
+@contextlib.contextmanager
+def quiet_cv2():
+    """OpenCV's own logging silenced for the block: it prints a broken PNG header to stderr
+    itself, beside the one error line jaxcomp prints for it."""
+    old = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(old)
+
+
+def decode_image(data: bytes) -> np.ndarray | None:
+    """Decodes PNG or JPEG bytes as stored (cv2.IMREAD_UNCHANGED: BGR order, 8 or 16 bits).
+
+    Returns:
+      The (H, W) or (H, W, C) image, or None when the bytes are not a PNG or JPEG image or are
+      truncated or corrupt.
+    """
+    if image_kind(data) is None:
+        return None
+    with quiet_cv2():
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def image_problem(img: np.ndarray, kind: str, meta: SequenceMeta) -> str | None:
+    """Why a decoded image cannot be a frame's ``kind`` ("rgb" or "depth") image, or None.
+
+    An rgb image is 8-bit with 3 channels, a depth image 16-bit with one; both are
+    meta.width x meta.height.
+    """
+    ch = 1 if img.ndim == 2 else img.shape[2]
+    if kind == "rgb" and (img.dtype != np.uint8 or ch != 3):
+        return f"rgb image must be 8-bit 3-channel, got {img.dtype} with {ch} channel(s)"
+    if kind == "depth" and (img.dtype != np.uint16 or img.ndim != 2):
+        return f"depth image must be 16-bit single channel, got {img.dtype} with {ch} channel(s)"
+    h, w = img.shape[:2]
+    if (w, h) != (meta.width, meta.height):
+        return f"wrong image size {w}x{h} (sequence.json says {meta.width}x{meta.height})"
+    return None
+
+
+def read_image(path: Path, kind: str, frame: int, meta: SequenceMeta) -> tuple[bytes, np.ndarray]:
+    """Reads and decodes one frame image and checks it (:func:`image_problem`).
+
+    Returns:
+      (the file's bytes, the decoded image as stored: BGR (H, W, 3) uint8 or (H, W) uint16).
+
+    Raises:
+      SequenceError: naming the file and the frame, if it is missing, unreadable, undecodable,
+        or of the wrong type or size.
+    """
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SequenceError(f"{path}: missing {kind} image (frame {frame})") from None
+    except OSError as e:
+        raise SequenceError(f"{path}: cannot read {kind} image (frame {frame}): "
+                            f"{e.strerror or e}") from None  # fmt: skip
+    img = decode_image(data)
+    if img is None:
+        formats = "PNG or JPEG" if kind == "rgb" else "PNG"
+        raise SequenceError(f"{path}: cannot decode {kind} image (frame {frame}): not a "
+                            f"complete {formats} file")  # fmt: skip
+    why = image_problem(img, kind, meta)
+    if why is not None:
+        raise SequenceError(f"{path}: {why} (frame {frame})")
+    return data, img
 
 
 @dataclass(frozen=True)
@@ -102,14 +185,6 @@ class Sequence:
         p = self._depth[self._index(i)]
         return self.path / p if p else None
 
-    def _check_size(self, img: np.ndarray, path: Path) -> None:
-        h, w = img.shape[:2]
-        if (w, h) != (self.meta.width, self.meta.height):
-            raise SequenceError(
-                f"{path}: wrong image size {w}x{h} "
-                f"(sequence.json says {self.meta.width}x{self.meta.height})"
-            )
-
     def rgb(self, i: int) -> np.ndarray:
         """Decodes frame i's colour image.
 
@@ -117,17 +192,9 @@ class Sequence:
           (H, W, 3) uint8 RGB.
 
         Raises:
-          SequenceError: if the file cannot be decoded or has the wrong size/type.
+          SequenceError: if the file is missing or cannot be decoded or has the wrong size/type.
         """
-        path = self.rgb_path(i)
-        if not path.is_file():
-            raise SequenceError(f"{path}: missing rgb image (frame {self._index(i)})")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise SequenceError(f"{path}: cannot decode rgb image (frame {self._index(i)})")
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise SequenceError(f"{path}: rgb image must be 8-bit 3-channel")
-        self._check_size(img, path)
+        _, img = read_image(self.rgb_path(i), "rgb", self._index(i), self.meta)
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     def depth(self, i: int) -> np.ndarray | None:
@@ -137,19 +204,13 @@ class Sequence:
           (H, W) float32 metres (0 = unknown), or None if the frame has no depth.
 
         Raises:
-          SequenceError: if the file cannot be decoded or is not 16-bit single channel.
+          SequenceError: if the file is missing or cannot be decoded, is not 16-bit single
+            channel or has the wrong size.
         """
         path = self.depth_path(i)
         if path is None:
             return None
-        if not path.is_file():
-            raise SequenceError(f"{path}: missing depth image (frame {self._index(i)})")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise SequenceError(f"{path}: cannot decode depth image (frame {self._index(i)})")
-        if img.dtype != np.uint16 or img.ndim != 2:
-            raise SequenceError(f"{path}: depth image must be 16-bit single channel")
-        self._check_size(img, path)
+        _, img = read_image(path, "depth", self._index(i), self.meta)
         return img.astype(np.float32) / np.float32(self.meta.depth_scale)
 
     def commands(self) -> tuple[np.ndarray, np.ndarray]:

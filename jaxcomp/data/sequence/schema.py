@@ -139,8 +139,67 @@ def _matrix(x: Any, n: int) -> np.ndarray | None:
     return np.array(x, dtype=np.float64)
 
 
-def _meta_from_json(d: Any, where: str, errors: list[str]) -> SequenceMeta | None:
-    """Checks every field of sequence.json, appending one line per problem to ``errors``."""
+def K_problem(K: np.ndarray) -> str | None:
+    """Why a finite (3, 3) K is not pinhole intrinsics, or None when it is."""
+    if K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 \
+            and K[2, 2] == 1:
+        return None
+    return "need fx > 0, fy > 0, K[1][0] = K[2][0] = K[2][1] = 0 and K[2][2] = 1"
+
+
+def rigid_problem(T: np.ndarray) -> str | None:
+    """Why a finite (4, 4) T is not a rigid transform (a proper rotation within 1e-4 and a last
+    row [0, 0, 0, 1]), or None when it is."""
+    if not np.array_equal(T[3], [0, 0, 0, 1]):
+        return "last row must be [0, 0, 0, 1]"
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > _ROT_TOL or np.linalg.det(R) <= 0:
+        return "rotation is not a proper rotation matrix"
+    return None
+
+
+# Largest value of a 16-bit depth PNG.
+_DEPTH_MAX_UNITS = 65535
+
+
+def _plausibility(d: dict, K: np.ndarray, where: str, errors: list[str],
+                  warnings: list[str]) -> None:
+    """The checks across fields of a sequence.json whose fields are each valid.
+
+    The depth PNGs hold whole units of 1 / depth_scale metres, from 1 to 65535: a depth_scale
+    for which no depth inside depth_range can be stored is an error (a depth_scale of 1e-9
+    makes every stored depth at least 1e9 m), one that cannot store part of it a warning.
+    """
+    scale = float(d["depth_scale"])
+    lo, hi = (float(x) for x in d["depth_range"])
+    unit, top = 1.0 / scale, _DEPTH_MAX_UNITS / scale
+    if unit > hi or top < lo:
+        errors.append(
+            f"{where}: depth_scale {scale:g} stores depths from {unit:g} to {top:g} m, none "
+            f"inside depth_range [{lo:g}, {hi:g}] m (1000 = millimetres)"
+        )
+        return
+    if top < hi:
+        warnings.append(f"{where}: depth_scale {scale:g} stores depths up to {top:g} m only, "
+                        f"less than depth_range max {hi:g} m")  # fmt: skip
+    if lo > 0 and unit > lo:
+        warnings.append(f"{where}: depth_scale {scale:g} stores depth in steps of {unit:g} m, "
+                        f"coarser than depth_range min {lo:g} m")  # fmt: skip
+    w, h = int(d["width"]), int(d["height"])
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    # Pixel centres sit at integer coordinates: the image spans [-0.5, w - 0.5].
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        warnings.append(f"{where}: principal point ({cx:g}, {cy:g}) lies outside the "
+                        f"{w}x{h} image (is K for another image size?)")  # fmt: skip
+
+
+def _meta_from_json(d: Any, where: str, errors: list[str],
+                    warnings: list[str] | None = None) -> SequenceMeta | None:
+    """Checks every field of sequence.json, appending one line per problem to ``errors``.
+
+    Values that are valid but unlikely (a principal point outside the image, a depth_scale too
+    coarse or too fine for part of depth_range) append a line to ``warnings`` when it is given.
+    """
     n0 = len(errors)
     if not isinstance(d, dict):
         errors.append(f"{where}: top level must be a JSON object")
@@ -170,12 +229,9 @@ def _meta_from_json(d: Any, where: str, errors: list[str]) -> SequenceMeta | Non
         K = _matrix(d["K"], 3)
         if K is None:
             errors.append(f"{where}: invalid K: must be a 3x3 list of finite numbers")
-        elif not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and K[2, 0] == 0
-                  and K[2, 1] == 0 and K[2, 2] == 1):  # fmt: skip
-            errors.append(
-                f"{where}: invalid K {K.tolist()}: need fx > 0, fy > 0, "
-                "K[1][0] = K[2][0] = K[2][1] = 0 and K[2][2] = 1"
-            )
+        elif (why := K_problem(K)) is not None:
+            rows = "; ".join(" ".join(f"{x:g}" for x in r) for r in K.tolist())
+            errors.append(f"{where}: invalid K [{rows}]: {why}")
             K = None
     if "depth_scale" in d and not (_finite_number(d["depth_scale"]) and d["depth_scale"] > 0):
         errors.append(f"{where}: depth_scale must be > 0, got {d['depth_scale']!r}")
@@ -189,15 +245,14 @@ def _meta_from_json(d: Any, where: str, errors: list[str]) -> SequenceMeta | Non
         T = _matrix(d["T_base_camera"], 4)
         if T is None:
             errors.append(f"{where}: invalid T_base_camera: must be a 4x4 list of finite numbers")
-        else:
-            R = T[:3, :3]
-            if not np.array_equal(T[3], [0, 0, 0, 1]):
-                errors.append(f"{where}: T_base_camera last row must be [0, 0, 0, 1]")
-            elif np.abs(R.T @ R - np.eye(3)).max() > _ROT_TOL or np.linalg.det(R) <= 0:
-                errors.append(f"{where}: T_base_camera rotation is not a proper rotation matrix")
+        elif (why := rigid_problem(T)) is not None:
+            errors.append(f"{where}: T_base_camera {why}")
     src = d.get("source")
     if src is not None and not isinstance(src, dict):
         errors.append(f"{where}: 'source' must be a JSON object or null, got {type(src).__name__}")
+    if len(errors) > n0:
+        return None
+    _plausibility(d, K, where, errors, warnings if warnings is not None else [])
     if len(errors) > n0:
         return None
     return SequenceMeta(

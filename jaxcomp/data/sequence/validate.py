@@ -6,40 +6,22 @@ import os
 import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from jaxcomp.data.sequence.parse import _load_meta, _parse_commands, _parse_frames
+from jaxcomp.data.sequence.reader import read_image
 from jaxcomp.data.sequence.schema import SequenceMeta
+from jaxcomp.errors import SequenceError
 
 _PROGRESS_MIN_FRAMES = 200
 
 
 def _check_image(path: Path, kind: str, frame: int, meta: SequenceMeta, errors: list[str]) -> None:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        errors.append(f"{path}: cannot decode {kind} image (frame {frame})")
+    try:
+        _, img = read_image(path, kind, frame, meta)
+    except SequenceError as e:
+        errors.append(str(e))
         return
-    if kind == "rgb":
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            ch = 1 if img.ndim == 2 else img.shape[2]
-            errors.append(
-                f"{path}: rgb image must be 8-bit 3-channel, got {img.dtype} with {ch} channel(s)"
-            )
-    else:
-        if img.dtype != np.uint16 or img.ndim != 2:
-            ch = 1 if img.ndim == 2 else img.shape[2]
-            errors.append(
-                f"{path}: depth image must be 16-bit single channel, got {img.dtype} "
-                f"with {ch} channel(s)"
-            )
-        if path.suffix.lower() != ".png":
-            errors.append(f"{path}: depth image must be PNG")
-    h, w = img.shape[:2]
-    if (w, h) != (meta.width, meta.height):
-        errors.append(
-            f"{path}: wrong image size {w}x{h} (sequence.json says {meta.width}x{meta.height})"
-        )
+    if kind == "depth" and path.suffix.lower() != ".png":
+        errors.append(f"{path}: depth image must be PNG (frame {frame})")
 
 
 def _progress(total: int, desc: str, enabled: bool | None):
@@ -51,15 +33,24 @@ def _progress(total: int, desc: str, enabled: bool | None):
 
 
 def validate_sequence(
-    path: str | os.PathLike, check_images: bool = True, progress: bool | None = False
+    path: str | os.PathLike, check_images: bool = True, progress: bool | None = False,
+    warnings: list[str] | None = None,
 ) -> list[str]:
     """Checks a sequence directory and lists every problem found.
+
+    It checks everything the readers and the later stages rely on: the metadata, frames.csv
+    (finite, strictly increasing timestamps, finite poses with unit quaternions, finite
+    commands, images inside the directory), commands.csv when present (at least one row,
+    finite values, sorted times) and, with ``check_images``, that every image decodes as a
+    complete PNG (or JPEG, for colour) of the right type and size.
 
     Args:
       path: the sequence directory.
       check_images: also decode every image and check its type and size (slow for long
         sequences; file existence is always checked).
       progress: show a tqdm bar while checking images (None: only for many frames on a TTY).
+      warnings: if given, lines about valid but unlikely values (a principal point outside the
+        image, a depth_scale that cannot store part of depth_range) are appended to it.
 
     Returns:
       One line per problem, each naming the file (and frame); empty when the sequence is valid.
@@ -68,7 +59,7 @@ def validate_sequence(
     errors: list[str] = []
     if not seq.is_dir():
         return [f"{seq}: not a directory" if seq.exists() else f"{seq}: missing sequence directory"]
-    meta = _load_meta(seq, errors)
+    meta = _load_meta(seq, errors, warnings)
     table = _parse_frames(seq, errors)
     _parse_commands(seq, errors)
     if check_images and meta is not None and table is not None:

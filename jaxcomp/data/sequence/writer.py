@@ -3,24 +3,23 @@
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
-import shutil
-import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from jaxcomp._io import staged_dir, write_json
 from jaxcomp.data.poses import pose_to_tq
 from jaxcomp.data.sequence.schema import (
-    _ROT_TOL,
     COMMANDS_HEADER,
     FRAMES_HEADER,
     SequenceMeta,
     _meta_from_json,
     _summarise,
+    rigid_problem,
 )
 from jaxcomp.errors import SequenceError
 
@@ -33,10 +32,11 @@ def _fmt(x: float) -> str:
 class SequenceWriter:
     """Writes a ``jaxcomp-sequence/1`` directory atomically.
 
-    Frames go into ``<path>.partial-XXXX`` next to the target; ``close()`` writes the CSV and
-    JSON files and renames the directory to ``<path>``, so a killed writer never leaves something
-    that looks like a complete sequence. Used as a context manager, an exception inside the
-    ``with`` block removes the partial directory.
+    Frames go into a hidden ``.<name>.partial-XXXX`` folder next to the target
+    (:func:`jaxcomp._io.staged_dir`); ``close()`` writes the CSV and JSON files and renames the
+    folder to ``<path>`` (with the usual permissions under the umask), so a killed writer never
+    leaves something that looks like a complete sequence. Used as a context manager, an
+    exception inside the ``with`` block removes the partial folder.
 
     Depth is stored as round(depth * depth_scale) in a 16-bit PNG; non-finite, non-positive and
     unrepresentable (> 65535 / depth_scale) depths are stored as 0 (unknown).
@@ -61,6 +61,8 @@ class SequenceWriter:
 
         Raises:
           SequenceError: if ``path`` exists and overwrite is False, or arguments are invalid.
+          JaxcompError: if ``path`` is a file or lies under one or in a folder that cannot be
+            written.
         """
         self.path = Path(path)
         self.meta = meta
@@ -76,21 +78,23 @@ class SequenceWriter:
             raise SequenceError(f"{self.path}: already exists (use overwrite)")
         self.rgb_format = rgb_format
         self.jpeg_quality = int(jpeg_quality)
-        self.overwrite = overwrite
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = Path(
-            tempfile.mkdtemp(prefix=self.path.name + ".partial-", dir=self.path.parent)
-        )
-        (self._tmp / "rgb").mkdir()
-        (self._tmp / "depth").mkdir()
-        self._frames = open(self._tmp / "frames.csv", "w", newline="")  # noqa: SIM115
-        self._frames_csv = csv.writer(self._frames, lineterminator="\n")
-        self._frames_csv.writerow(FRAMES_HEADER)
+        self._frames = None
+        self._closed = False
+        self._stage = staged_dir(self.path, replace=overwrite)
+        self._tmp = self._stage.__enter__()
+        try:
+            (self._tmp / "rgb").mkdir()
+            (self._tmp / "depth").mkdir()
+            self._frames = open(self._tmp / "frames.csv", "w", newline="")  # noqa: SIM115
+            self._frames_csv = csv.writer(self._frames, lineterminator="\n")
+            self._frames_csv.writerow(FRAMES_HEADER)
+        except BaseException:
+            self.abort()
+            raise
         self._commands: list[tuple[float, float, float]] = []
         self._n = 0
         self._last_t = -math.inf
         self._any_depth = False
-        self._closed = False
 
     def __enter__(self) -> SequenceWriter:
         return self
@@ -123,7 +127,8 @@ class SequenceWriter:
           timestamp: seconds; must be after the previous frame's.
           rgb: (H, W, 3) uint8 RGB.
           depth: (H, W) float metres (0/NaN = unknown), or None.
-          T_world_camera: (4, 4) float camera-to-world pose (rotation within 1e-4 of orthonormal).
+          T_world_camera: (4, 4) float camera-to-world pose (rotation within 1e-4 of orthonormal,
+            last row [0, 0, 0, 1]).
           v: forward-velocity command in effect [m/s].
           omega: yaw-rate command in effect [rad/s].
 
@@ -152,9 +157,9 @@ class SequenceWriter:
         T = np.asarray(T_world_camera, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise SequenceError(f"{where}: pose must be a finite 4x4 matrix")
-        R = T[:3, :3]
-        if np.abs(R.T @ R - np.eye(3)).max() > _ROT_TOL or np.linalg.det(R) <= 0:
-            raise SequenceError(f"{where}: pose rotation is not a proper rotation matrix")
+        why = rigid_problem(T)
+        if why is not None:
+            raise SequenceError(f"{where}: pose {why}")
         v, omega = float(v), float(omega)
         if not (math.isfinite(v) and math.isfinite(omega)):
             raise SequenceError(f"{where}: command (v, omega) = ({v}, {omega}) is not finite")
@@ -203,8 +208,13 @@ class SequenceWriter:
             )
         self._commands.append(row)
 
-    def close(self) -> Path:
+    def close(self, finish: Callable[[Path], object] | None = None) -> Path:
         """Finishes the sequence and renames it into place.
+
+        Args:
+          finish: called with the complete sequence's partial folder just before it is
+            renamed into place (e.g. to write a bag from it); if it raises, nothing is renamed
+            and the partial folder is removed.
 
         Returns:
           The final sequence directory.
@@ -227,28 +237,23 @@ class SequenceWriter:
                     for row in self._commands:
                         w.writerow([_fmt(x) for x in row])
             # sequence.json last: its presence marks the directory's files as complete.
-            with open(self._tmp / "sequence.json", "w") as f:
-                json.dump(self.meta.to_json(), f, indent=2)
-                f.write("\n")
-            old = None
-            if self.path.exists():
-                if not self.overwrite:
-                    raise SequenceError(f"{self.path}: already exists (use overwrite)")
-                old = Path(tempfile.mkdtemp(prefix=self.path.name + ".old-", dir=self.path.parent))
-                os.rmdir(old)
-                os.rename(self.path, old)
-            os.rename(self._tmp, self.path)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
+            write_json(self._tmp / "sequence.json", self.meta.to_json())
+            if finish is not None:
+                finish(self._tmp)
         except BaseException:
             self.abort()
             raise
         self._closed = True
+        self._stage.__exit__(None, None, None)  # the rename into place
         return self.path
 
     def abort(self) -> None:
         """Discards everything written so far (removes the partial directory)."""
-        if not self._frames.closed:
-            self._frames.close()
-        shutil.rmtree(self._tmp, ignore_errors=True)
+        if self._closed:
+            return
         self._closed = True
+        if self._frames is not None and not self._frames.closed:
+            self._frames.close()
+        # staged_dir removes its folder when the block ends with an exception.
+        why = SequenceError(f"{self.path}: writing aborted")
+        self._stage.__exit__(type(why), why, None)

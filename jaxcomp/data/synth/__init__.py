@@ -9,7 +9,8 @@
 * :mod:`~jaxcomp.data.synth.config`: ``SynthConfig``, everything a synthetic sequence depends on;
 * :mod:`~jaxcomp.data.synth.trajectory`: the skid-steer drive (commands, exact arcs, terrain);
 * :mod:`~jaxcomp.data.synth.writer`: ``generate_sequence``, a drive written as a
-  jaxcomp-sequence/1 (and optionally a bag).
+  jaxcomp-sequence/1 (and optionally a bag), all-or-nothing, its outputs checked first
+  (``check_synth_outputs``).
 
 T_world_camera = T_world_base @ T_base_camera.
 """
@@ -33,7 +34,7 @@ from jaxcomp.data.synth.world import (
     make_world,
     world_for,
 )
-from jaxcomp.data.synth.writer import generate_sequence
+from jaxcomp.data.synth.writer import check_synth_outputs, generate_sequence
 
 __all__ = [
     "ROW_SPACING",
@@ -50,6 +51,7 @@ __all__ = [
     "world_for",
     "integrate_skid_steer",
     "generate_sequence",
+    "check_synth_outputs",
     "CMD_RATE_HZ",
     "HEADLAND_WIDTH",
     "ZED_SIZE",

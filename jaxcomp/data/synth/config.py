@@ -2,63 +2,92 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from jaxcomp.data.synth.world import STAGE_PARAMS
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import ConfigError
+
+# Longest drive (n_frames - 1) / rate_hz [s]: the 20 Hz commands and the dense path are
+# simulated in memory, so a rate of 1e-6 Hz must be refused before it allocates 1e9 commands.
+MAX_DURATION_S = 3600.0
+# The 16-bit depth PNGs hold millimetres (depth_scale 1000): at most 65.535 m.
+MAX_DEPTH_M = 65.535
 
 
 @dataclass(frozen=True)
 class SynthConfig:
     """Configuration of a synthetic sequence.
 
+    Every field's allowed values are declared on it (:mod:`jaxcomp.domains`); ``jaxcomp synth``
+    derives its option checks from them.
+
     Attributes:
       stage: "early", "middle" or "late".
-      width: image width [px].
-      height: image height [px].
-      n_frames: number of frames.
-      rate_hz: frame rate [Hz] (timestamps t0 + i / rate_hz).
-      mu: TRUE skid-steer linear slip factor (x' = mu v cos theta).
-      eta: TRUE skid-steer angular factor (theta' = eta omega).
-      seed: seed of the world, the commands and the terrain.
-      depth_range: (min, max) metres of valid depth.
+      width: image width [px], >= 2.
+      height: image height [px], >= 2.
+      n_frames: number of frames, >= 1.
+      rate_hz: frame rate [Hz] (timestamps t0 + i / rate_hz), > 0; the drive,
+        (n_frames - 1) / rate_hz, lasts at most MAX_DURATION_S.
+      mu: TRUE skid-steer linear slip factor (x' = mu v cos theta), > 0.
+      eta: TRUE skid-steer angular factor (theta' = eta omega), > 0.
+      seed: seed of the world, the commands and the terrain, >= 0.
+      depth_range: (min, max) metres of valid depth, 0 <= min < max <= MAX_DEPTH_M.
       turning: from 30% of the drive the robot turns (towards +-90 deg) into a headland: the
         rows end there and a second block of rows starts HEADLAND_WIDTH further on.
-      v_range: forward-speed command range [m/s].
-      t0: timestamp of the first frame [s].
-      camera_height: camera height above the base origin [m].
+      v_range: forward-speed command range [m/s], 0 <= min <= max.
+      t0: timestamp of the first frame [s], >= 0 (ROS time, for a bag, cannot be negative).
+      camera_height: camera height above the base origin [m], > 0.
       camera_forward: camera offset ahead of the base origin [m].
-      camera_pitch_deg: camera pitch below horizontal [deg].
+      camera_pitch_deg: camera pitch below horizontal [deg], in (-90, 90).
       roll_deg: terrain roll amplitude [deg]; pitch_deg: terrain pitch amplitude [deg];
-        bob_m: vertical bob amplitude [m]: smooth random motion no kinematic model predicts.
-      supersample: odd anti-aliasing factor (1 = exact, the default).
+        bob_m: vertical bob amplitude [m]: smooth random motion no kinematic model predicts
+        (each >= 0).
+      supersample: odd anti-aliasing factor >= 1 (1 = exact, the default).
       name: sequence name (default synth-<stage>-s<seed>).
     """
 
-    stage: str = "middle"
-    width: int = 320
-    height: int = 180
-    n_frames: int = 48
-    rate_hz: float = 16.0
-    mu: float = 0.9
-    eta: float = 0.8
-    seed: int = 0
-    depth_range: tuple[float, float] = (0.2, 20.0)
+    stage: str = setting("middle", choices=tuple(STAGE_PARAMS))
+    width: int = setting(320, ge=2)
+    height: int = setting(180, ge=2)
+    n_frames: int = setting(48, ge=1)
+    rate_hz: float = setting(16.0, gt=0.0)
+    mu: float = setting(0.9, gt=0.0)
+    eta: float = setting(0.8, gt=0.0)
+    seed: int = setting(0, ge=0)
+    depth_range: tuple[float, float] = setting((0.2, 20.0), ge=0.0, le=MAX_DEPTH_M,
+                                               sequence=True)  # fmt: skip
     turning: bool = False
-    v_range: tuple[float, float] = (0.3, 0.6)
-    t0: float = 0.0
-    camera_height: float = 0.35
-    camera_forward: float = 0.10
-    camera_pitch_deg: float = 6.0
-    roll_deg: float = 2.0
-    pitch_deg: float = 1.5
-    bob_m: float = 0.01
-    supersample: int = 1
-    name: str | None = field(default=None)
+    v_range: tuple[float, float] = setting((0.3, 0.6), ge=0.0, sequence=True)
+    t0: float = setting(0.0, ge=0.0)
+    camera_height: float = setting(0.35, gt=0.0)
+    camera_forward: float = setting(0.10)
+    camera_pitch_deg: float = setting(6.0, gt=-90.0, lt=90.0)
+    roll_deg: float = setting(2.0, ge=0.0)
+    pitch_deg: float = setting(1.5, ge=0.0)
+    bob_m: float = setting(0.01, ge=0.0)
+    supersample: int = setting(1, ge=1)
+    name: str | None = setting(None, kind="str")
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGE_PARAMS:
-            raise ValueError(f"stage must be early, middle or late, got {self.stage!r}")
-        if self.n_frames < 1 or self.width < 2 or self.height < 2 or self.rate_hz <= 0:
-            raise ValueError("n_frames >= 1, width/height >= 2 and rate_hz > 0 are required")
-        if not (self.mu > 0 and self.eta > 0):
-            raise ValueError(f"mu and eta must be > 0, got {self.mu}, {self.eta}")
+        check_fields(self)
+        for key in ("depth_range", "v_range"):
+            lo_hi = tuple(getattr(self, key))
+            if len(lo_hi) != 2:
+                raise ConfigError(f"{key} must be (min, max), got {len(lo_hi)} values")
+        if not self.depth_range[0] < self.depth_range[1]:
+            raise ConfigError(f"depth_range must have min < max, got {_pair(self.depth_range)}")
+        if not self.v_range[0] <= self.v_range[1]:
+            raise ConfigError(f"v_range must have min <= max, got {_pair(self.v_range)}")
+        if self.supersample % 2 == 0:
+            raise ConfigError(f"supersample must be odd, got {self.supersample}")
+        duration = (self.n_frames - 1) / self.rate_hz
+        if duration > MAX_DURATION_S:
+            raise ConfigError(
+                f"n_frames {self.n_frames} at rate_hz {self.rate_hz:g} make a drive of "
+                f"{duration:g} s, longer than {MAX_DURATION_S:g} s"
+            )
+
+
+def _pair(v) -> str:
+    return ", ".join(f"{float(x):g}" for x in v)

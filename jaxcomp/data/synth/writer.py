@@ -6,12 +6,14 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+from jaxcomp._io import check_output
 from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 from jaxcomp.data.synth.camera import synth_intrinsics, synth_T_base_camera
 from jaxcomp.data.synth.config import SynthConfig
 from jaxcomp.data.synth.raycast import render_view
 from jaxcomp.data.synth.trajectory import simulate_trajectory
 from jaxcomp.data.synth.world import world_for
+from jaxcomp.errors import JaxcompError, SequenceError
 
 
 def generate_sequence(
@@ -26,18 +28,31 @@ def generate_sequence(
     commands.csv holds the 20 Hz commands; frames.csv the command in effect at each frame.
     ``sequence.json``'s ``source`` records the generator, the config and the true mu and eta.
 
+    Both outputs are checked before anything is rendered, and written all-or-nothing: the bag
+    is written from the complete sequence before the sequence is renamed into place, so a
+    failure (or Ctrl-C) leaves neither.
+
     Args:
       config: the SynthConfig.
       out_dir: the sequence directory to write (atomically).
-      bag: optionally also write a ROS 1 bag there (jaxcomp.data.bag.write_bag).
+      bag: optionally also write a ROS 1 bag there (jaxcomp.data.bag.write_bag); a file name
+        ending in ``.bag`` outside ``out_dir``.
       progress: show a tqdm bar.
       overwrite: replace an existing out_dir (and bag).
 
     Returns:
       The sequence directory.
+
+    Raises:
+      SequenceError: ``out_dir`` exists and ``overwrite`` is not set.
+      BagError: ``bag`` exists and ``overwrite`` is not set.
+      JaxcompError: an output path is of the wrong kind or name, lies under a file, or the bag
+        lies inside ``out_dir``.
     """
     from tqdm import tqdm
 
+    out_dir = Path(out_dir)
+    check_synth_outputs(out_dir, bag, overwrite)
     traj = simulate_trajectory(config)
     world = world_for(config, traj)
     K = synth_intrinsics(config.width, config.height)
@@ -59,7 +74,6 @@ def generate_sequence(
         source={"generator": "jaxcomp.data.synth", "mu": config.mu, "eta": config.eta,
                 "config": cfg},
     )  # fmt: skip
-    out_dir = Path(out_dir)
     with SequenceWriter(out_dir, meta, rgb_format="png", overwrite=overwrite) as w:
         for i in tqdm(range(config.n_frames), desc=f"synth {out_dir.name}", unit="frame",
                       disable=not progress):  # fmt: skip
@@ -69,8 +83,42 @@ def generate_sequence(
             w.add_frame(traj.frame_times[i], rgb, depth, T_wc, *traj.frame_cmds[i])
         for t, (v, om) in zip(traj.cmd_times, traj.cmds, strict=True):
             w.add_command(t, v, om)
-    if bag is not None:
-        from jaxcomp.data.bag import write_bag
+        finish = None
+        if bag is not None:
+            from jaxcomp.data.bag import write_bag
 
-        write_bag(out_dir, bag, ros2=False, storage="sqlite3", overwrite=overwrite)
+            def finish(staged: Path) -> None:
+                write_bag(staged, bag, ros2=False, storage="sqlite3", overwrite=overwrite)
+
+        w.close(finish)
     return out_dir
+
+
+def check_synth_outputs(out_dir: str | os.PathLike, bag: str | os.PathLike | None = None,
+                        overwrite: bool = False, what: tuple[str, str] = ("sequence", "bag")
+                        ) -> None:  # fmt: skip
+    """Refuses, before any rendering, outputs that :func:`generate_sequence` cannot write.
+
+    Args:
+      out_dir: the sequence folder.
+      bag: the ROS 1 bag file, or None.
+      overwrite: existing outputs may be replaced.
+      what: how messages name the two paths (e.g. ("--out", "--bag")).
+
+    Raises:
+      SequenceError: ``out_dir`` exists and ``overwrite`` is not set.
+      BagError: ``bag`` exists and ``overwrite`` is not set.
+      JaxcompError: a path is of the wrong kind or name, lies under a file, or the bag lies
+        inside the sequence folder.
+    """
+    out_dir = Path(out_dir)
+    check_output(out_dir, "dir", what=what[0])
+    if out_dir.exists() and not overwrite:
+        raise SequenceError(f"{out_dir}: {what[0]} exists already (use --overwrite)")
+    if bag is not None:
+        from jaxcomp.data.bag import check_bag_output
+
+        bag = Path(bag)
+        if bag.absolute().is_relative_to(out_dir.absolute()):
+            raise JaxcompError(f"{bag}: {what[1]} lies inside the {what[0]} folder {out_dir}")
+        check_bag_output(bag, ros2=False, overwrite=overwrite, what=what[1])
