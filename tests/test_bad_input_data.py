@@ -295,7 +295,7 @@ def test_check_refuses_a_missing_sequence(work, capfd):
     (["bag", "seq", "--out", "afile/x.bag"], 1, "afile/x.bag"),
     (["bag", "seq", "--out", "afile", "--ros2", "--overwrite"], 1, "afile"),  # a file, not a folder
     (["bag", "seq", "--out", "r2", "--ros2"], 1, "r2"),  # exists, no --overwrite
-    (["bag", "seq", "--out", "x.bag", "--storage", "mcap"], 1, "--storage"),
+    (["bag", "seq", "--out", "x.bag", "--storage", "mcap"], 2, "--storage"),
     (["bag", "nope", "--out", "x.bag"], 1, "nope"),
     (["bag", "afile", "--out", "x.bag"], 1, "afile"),
     (["bag", "seq", "--out", "x.bag", "--ros2", "--storage", "zip"], 2, "--storage"),

@@ -204,8 +204,9 @@ def test_real_command_error_names_the_missing_path(tmp_path, capsys):
     assert err.count("\n") == 1 and err.startswith("jaxcomp: error: ")
     assert str(missing) in err
     assert not out_bag.exists()
-    # A contradictory flag combination fails the same way, before anything is read.
-    assert main(["bag", str(missing), "--out", str(out_bag), "--storage", "mcap"]) == 1
+    # A contradictory flag combination is a usage error (exit 2), before anything is read.
+    assert main(["bag", str(missing), "--out", str(out_bag), "--storage", "mcap"]) == 2
     assert capsys.readouterr().err == (
-        "jaxcomp: error: --storage applies to ROS 2 bags only (add --ros2)\n"
+        "jaxcomp bag: error: --storage applies to ROS 2 bags only (add --ros2) "
+        "(see 'jaxcomp bag --help')\n"
     )

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from jaxcomp.errors import JaxcompError, SequenceError
+from jaxcomp.errors import SequenceError, UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from jaxcomp.data.bag import check_bag_output, write_bag
 
     if args.storage is not None and not args.ros2:
-        raise JaxcompError("--storage applies to ROS 2 bags only (add --ros2)")
+        raise UsageError("--storage applies to ROS 2 bags only (add --ros2)")
     if not args.sequence.is_dir():
         what = "not a folder" if args.sequence.exists() else "no such sequence folder"
         raise SequenceError(f"{args.sequence}: {what}")
