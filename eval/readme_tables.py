@@ -1,0 +1,187 @@
+"""Writes the README's measured tables from the results files under eval/results/.
+
+Every table in the README sits between two markers::
+
+    <!-- results:NAME -->
+    ... generated ...
+    <!-- /results:NAME -->
+
+and is generated here from its JSON file (never typed by hand), under a line that names the
+command, the commit and the machine recorded in that file. ``eval/reproduce.sh`` runs this last.
+
+    python eval/readme_tables.py README.md            # rewrite the blocks in place
+    python eval/readme_tables.py README.md --check    # exit 1 if a block is out of date
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "eval" / "results"
+
+
+def _load(name: str) -> dict:
+    path = RESULTS / name
+    if not path.is_file():
+        raise SystemExit(f"readme_tables: {path.relative_to(ROOT)} is missing; run "
+                         "bash eval/reproduce.sh first")
+    return json.loads(path.read_text())
+
+
+def _provenance(d: dict) -> dict:
+    return d.get("provenance") or d.get("config", {}).get("provenance") or {}
+
+
+def _machine_text(m: dict) -> str:
+    if not m:
+        return "machine not recorded"
+    ext = m.get("vector_extensions") or []
+    shown = [e for e in ext if e.startswith(("avx512f", "amx_tile", "avx2"))]
+    names = {"avx2": "AVX2", "avx512f": "AVX-512", "amx_tile": "AMX"}
+    vec = ", ".join(names[e] for e in shown) or "no AVX2"
+    ver = m.get("versions", {})
+    jax_v = f", jax {ver['jax']}" if "jax" in ver else ""
+    return f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {vec}{jax_v}"
+
+
+def _source(d: dict, file: str) -> str:
+    p = _provenance(d)
+    cmd = " ".join(shlex.quote(a) for a in p.get("command", [])) or "?"
+    commit = (p.get("commit") or "?")[:10] + (" (dirty)" if p.get("dirty") else "")
+    return (f"_Generated from `eval/results/{file}`, made by `{cmd}` at commit `{commit}` on "
+            f"{_machine_text(p.get('machine', {}))}._")
+
+
+def _script_markdown(script: str, file: str) -> str:
+    out = subprocess.run([sys.executable, str(ROOT / "eval" / script), "--markdown",
+                          str(RESULTS / file)], check=True, capture_output=True, text=True,
+                         cwd=ROOT)
+    return out.stdout.rstrip("\n")
+
+
+def _script_block(script: str, file: str) -> Callable[[], str]:
+    return lambda: _source(_load(file), file) + "\n\n" + _script_markdown(script, file)
+
+
+def _offline(file: str) -> Callable[[], str]:
+    def make() -> str:
+        from jaxcomp.evaluation import format_table
+
+        d = _load(file)
+        return _source(d, file) + "\n\n" + format_table(d).rstrip("\n")
+
+    return make
+
+
+def _host_memory() -> str:
+    files = ("bench_render.json", "bench_render_system_malloc.json")
+    lines = [f"_Generated from `eval/results/{files[0]}` and `eval/results/{files[1]}`._", "",
+             "| host allocator | forward ms | forward+backward ms | compile s (fwd / fwd+bwd) "
+             "| peak RSS of the benchmark |", "|---|---:|---:|---:|---:|"]
+    for file, label in zip(files, ("`import jaxcomp` default", "`JAXCOMP_MALLOC=system`"),
+                           strict=True):
+        d = _load(file)
+        size = next(s for s in d["sizes"] if (s["width"], s["height"]) == (1280, 720))
+        rows = {r["pass"]: r for r in size["settings"]
+                if r["radius"] == "pixel" and r["gamma"] == 1e-5}
+        lines.append(f"| {label} (`{file}`) | {rows['fwd']['ms']:.1f} | "
+                     f"{rows['fwd_bwd']['ms']:.1f} | {rows['fwd']['compile_s']:.1f} / "
+                     f"{rows['fwd_bwd']['compile_s']:.1f} | {d['max_rss_mib'] / 1024:.1f} GiB |")
+    return "\n".join(lines)
+
+
+def _compensate() -> str:
+    file = "bench_render.json"
+    d = _load(file)
+    lines = [_source(d, file), "", "| size | future frames | ms per call (median) | "
+             "ms per frame | compile s |", "|---|---:|---:|---:|---:|"]
+    for s in d["sizes"]:
+        for c in s.get("compensate", []):
+            lines.append(f"| {s['width']}×{s['height']} | {c['n_future']} | {c['ms']:.1f} | "
+                         f"{c['ms_per_frame']:.1f} | {c['compile_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def _demo() -> str:
+    file = "demo/demo.json"
+    d = _load(file)
+    s, m, t, st = d["settings"], d["metrics"], d["timing"], d["stream"]
+    fmt = lambda v, spec: "–" if v is None else format(v, spec)  # noqa: E731
+    lines = [_source(d, file), "",
+             f"Stage {s['stage']}, {s['width']}×{s['height']}, {s['delay_ms']:g} ms delay, skip "
+             f"{s['skip']}, {st['ticks']} ticks at {s['display_hz']:g} Hz, μ = {s['mu']:g}, "
+             f"η = {s['eta']:g} (the world drives with {s['true_mu']:g}, {s['true_eta']:g}); "
+             f"compile {t['compile_s']:.1f} s, {t['call_ms_median']:.0f} ms per compensate "
+             f"call of {st['future_frames_per_call']} frames ({t['frame_ms']:.1f} ms per frame), "
+             f"{t['total_s']:.0f} s in all.", "",
+             "| shown at each tick | PSNR dB | SSIM | MS-SSIM |", "|---|---:|---:|---:|"]
+    for key, label in (("received", "last received frame"),
+                       ("compensated", "jaxcomp compensated")):
+        r = m[key]
+        lines.append(f"| {label} | {fmt(r['psnr'], '.2f')} | {fmt(r['ssim'], '.3f')} | "
+                     f"{fmt(r['ms_ssim'], '.3f')} |")
+    return "\n".join(lines)
+
+
+BLOCKS: dict[str, Callable[[], str]] = {
+    "footprint": _script_block("footprint.py", "footprint.json"),
+    "depth_fill": _script_block("depth_fill.py", "depth_fill.json"),
+    "bench_depth": _script_block("bench_depth.py", "bench_depth.json"),
+    "depth_learns": _script_block("depth_learns.py", "depth_learns.json"),
+    "offline_synth": _offline("offline_synth.json"),
+    "offline_synth_kinematics": _offline("offline_synth_kinematics.json"),
+    "bench_render": _script_block("bench_render.py", "bench_render.json"),
+    "host_memory": _host_memory,
+    "compensate": _compensate,
+    "demo": _demo,
+}
+
+_BLOCK = re.compile(
+    r"(<!-- results:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
+
+
+def render(text: str) -> tuple[str, list[str]]:
+    """``text`` with every results block regenerated, and the names of the blocks."""
+    names: list[str] = []
+
+    def sub(m: re.Match) -> str:
+        name = m.group("name")
+        if name not in BLOCKS:
+            raise SystemExit(f"readme_tables: unknown block {name!r} (known: {', '.join(BLOCKS)})")
+        names.append(name)
+        return f"{m.group(1)}{BLOCKS[name]()}\n{m.group(4)}"
+
+    return _BLOCK.sub(sub, text), names
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("readme", type=Path)
+    ap.add_argument("--check", action="store_true", help="only report blocks out of date")
+    args = ap.parse_args(argv)
+    old = args.readme.read_text()
+    new, names = render(old)
+    if args.check:
+        if new != old:
+            print(f"{args.readme}: results tables out of date; run python eval/readme_tables.py "
+                  f"{args.readme}", file=sys.stderr)
+            return 1
+        return 0
+    if new != old:
+        from jaxcomp._io import atomic_write_bytes
+
+        atomic_write_bytes(args.readme, new.encode())
+    print(f"{args.readme}: {len(names)} results blocks ({', '.join(names)})", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
