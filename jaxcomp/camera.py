@@ -113,17 +113,21 @@ def compose(*Ts: Array) -> Array:
 
 
 def transform_points(T: Array, points: Array) -> Array:
-    """Applies T (..., 4, 4) to points (..., N, 3) or (..., 3): p' = R p + t.
+    """Applies rigid transforms to points: p' = R p + t.
 
-    Written as per-coordinate multiply-adds: XLA's CPU backend runs a (N, 3) x (3, 3) dot as a
-    general matrix product, 15-20x slower than these fused elementwise ops (measured at 1M
-    points).
+    Args:
+      T: (..., 4, 4) float transforms.
+      points: (..., N, 3) or (..., 3) float points, batch axes broadcast against T's.
+
+    Returns:
+      The transformed points, shaped as ``points``.
     """
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     if points.ndim != T.ndim - 1:  # (..., N, 3) against (..., 4, 4)
         R = R[..., None, :, :]
         t = t[..., None, :]
+    # Multiply-adds, not a dot: XLA CPU runs (N, 3) x (3, 3) as a GEMM, 15-20x slower at 1M.
     x, y, z = points[..., 0], points[..., 1], points[..., 2]
     return jnp.stack([R[..., i, 0] * x + R[..., i, 1] * y + R[..., i, 2] * z + t[..., i]
                       for i in range(3)], -1)

@@ -88,5 +88,6 @@ def zbuffer_render(centers, colors, radii, valid, K, height, width, near=0.05, t
     holes = ~cov.any(-1)
     img[holes] = 0.0
     two = np.sort(hit, -1)[:, :2]
-    gap = np.where(np.isfinite(two[:, 1]), two[:, 1] - two[:, 0], np.inf)
+    with np.errstate(invalid="ignore"):  # inf - inf where fewer than two spheres cover
+        gap = np.where(np.isfinite(two[:, 1]), two[:, 1] - two[:, 0], np.inf)
     return img.reshape(height, width, 3), holes.reshape(height, width), gap.reshape(height, width)

@@ -92,7 +92,8 @@ def cloud(depth, K, rgb, footprint=0.7):
 
 
 def psnr(a, b):
-    return float(10 * np.log10(1.0 / np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+    with np.errstate(divide="ignore"):  # an exact match is inf dB
+        return float(10 * np.log10(1.0 / np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
 
 
 @pytest.mark.parametrize("lowering", LOWERINGS)
@@ -230,13 +231,51 @@ def test_config_is_hashable_and_static():
         rasterize(dataclasses.replace(cfg, lowering="magic"), 0.1, *random_scene(), K_SMALL)
 
 
+@pytest.mark.parametrize("lowering", LOWERINGS)
+def test_invalid_gamma_under_jit_gives_nan(lowering):
+    """Outside gamma > 0 the blend is undefined: a traced gamma there gives NaN, not an image
+    that looks plausible (gamma < 0 used to give a blank background in the scatter lowering
+    and a depth-inverted one in the tiled lowering)."""
+    centers, colors, radii, valid = random_scene()
+    render = jax.jit(rasterize, static_argnums=0)
+    cfg = small_config(lowering)
+    for gamma in (0.0, -0.1, np.inf, np.nan):
+        out = render(cfg, jnp.float32(gamma), centers, colors, radii, valid, K_SMALL)
+        assert np.all(np.isnan(np.asarray(out.image))), gamma
+        assert np.all(np.isnan(np.asarray(out.depth))), gamma
+    out = render(cfg, jnp.float32(0.1), centers, colors, radii, valid, K_SMALL)
+    assert np.all(np.isfinite(np.asarray(out.image)))
+
+
+@pytest.mark.parametrize("gamma", [0.0, -1e-5, float("nan"), float("inf"), np.float32(0.0),
+                                   jnp.float32(-1.0), np.array([0.1, 0.2])])
+def test_concrete_invalid_gamma_raises(gamma):
+    with pytest.raises(ValueError, match="gamma must be a finite scalar > 0"):
+        rasterize(small_config("scatter"), gamma, *random_scene(), K_SMALL)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the barrier exists on the CPU only")
+def test_cpu_fusion_barrier_survives_compilation():
+    """The scatter lowering's fusion barriers (conditionals) are still in the compiled graph:
+    JAX or XLA removing them would not change a value, only make the renders slower."""
+    centers, colors, radii, valid = random_scene()
+    cfg = small_config("scatter", big_tiers=())
+
+    def loss(gamma, centers):
+        return rasterize(cfg, gamma, centers, colors, radii, valid, K_SMALL).image.sum()
+
+    for fn in (loss, jax.grad(loss, argnums=(0, 1))):
+        hlo = jax.jit(fn).lower(jnp.float32(0.1), jnp.asarray(centers)).compile().as_text()
+        assert " conditional(" in hlo
+
+
 def test_hand_written_pair_vjp_matches_autodiff():
     """blend.pair_logits_vjp is jax.vjp(pair_logits): centres, radii, intrinsics and gamma."""
     with jax.enable_x64(True):
         rng = np.random.default_rng(3)
         n = 3000
         K = jnp.asarray(K_SMALL, jnp.float64)
-        intr = blend.Intr.from_K(K)
+        intr = blend.Intrinsics.from_K(K)
         z = rng.uniform(1, 3, n)
         u, v = rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)
         x, y = (u - K_SMALL[0, 2]) / K_SMALL[0, 0] * z, (v - K_SMALL[1, 2]) / K_SMALL[1, 1] * z

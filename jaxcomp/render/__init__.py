@@ -2,18 +2,17 @@
 
 * :mod:`jaxcomp.render.blend`: the one definition of the blend, Eqs. (B1)-(B5);
 * :mod:`jaxcomp.render.raster`: its scatter (CPU) and tiled (GPU) lowerings;
-* this module: sphere radii (footprint rules) and rendering world-frame clouds from a pose.
+* this module: the sphere radii of a point cloud (footprint rules).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxcomp import camera
 from jaxcomp.render.raster import RenderConfig, RenderOutput, rasterize
 
-__all__ = ["RenderConfig", "RenderOutput", "rasterize", "sphere_radii", "render_points",
-           "PAPER_R", "DEFAULT_FOOTPRINT"]
+__all__ = ["RenderConfig", "RenderOutput", "rasterize", "sphere_radii", "PAPER_R",
+           "DEFAULT_FOOTPRINT"]
 
 PAPER_R = 3e-3  # the paper's radius factor R at 1280 px
 DEFAULT_FOOTPRINT = 0.7  # s of the "pixel" rule; measured in eval/footprint.py (README)
@@ -22,6 +21,10 @@ DEFAULT_FOOTPRINT = 0.7  # s of the "pixel" rule; measured in eval/footprint.py 
 def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str = "pixel",
                  scale: float = DEFAULT_FOOTPRINT, paper_R: float = PAPER_R) -> jnp.ndarray:
     """World radius of each point's sphere, measured from the camera that saw it.
+
+    ``rule`` names how the radius is chosen (``PipelineConfig.radius``); each rule has one
+    parameter: ``scale`` for "pixel" (``PipelineConfig.footprint``), ``paper_R`` for "paper"
+    (``PipelineConfig.paper_R``). The other one is ignored.
 
     Rules:
       * ``"pixel"``: r = s z^2 / (f ||p||), s times the world size of one source pixel at the
@@ -35,15 +38,19 @@ def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str 
         about R W / 2 px (2 px at 1280 px for R = 3e-3), scaling with the image width.
 
     Args:
-      points_cam: (..., 3) points in the source camera frame.
-      K: (3, 3) source intrinsics.
-      width: source image width [px].
+      points_cam: (..., 3) float points p in the source camera frame [m].
+      K: (3, 3) source intrinsics; f is the mean of fx and fy [px].
+      width: source image width W [px] (read by the "paper" rule only).
       rule: "pixel" or "paper".
-      scale: s of the "pixel" rule.
-      paper_R: R of the "paper" rule.
+      scale: s of the "pixel" rule: the sphere's radius in source pixels, as seen from the
+        source camera.
+      paper_R: R of the "paper" rule (a fraction of the image width).
 
     Returns:
-      (...,) radii [m].
+      (...,) float radii [m].
+
+    Raises:
+      ValueError: an unknown rule.
     """
     f = 0.5 * (K[0, 0] + K[1, 1])
     if rule == "pixel":
@@ -53,25 +60,3 @@ def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str 
     if rule == "paper":
         return paper_R * width * jnp.linalg.norm(points_cam, axis=-1) / (2.0 * f)
     raise ValueError(f"unknown radius rule {rule!r} (expected 'pixel' or 'paper')")
-
-
-def render_points(config: RenderConfig, gamma, points_world: jnp.ndarray, colors: jnp.ndarray,
-                  radii: jnp.ndarray, valid: jnp.ndarray, K: jnp.ndarray,
-                  T_world_camera: jnp.ndarray) -> RenderOutput:
-    """Renders world-frame spheres from a camera pose.
-
-    Args:
-      config: static render settings.
-      gamma: scalar blending temperature.
-      points_world: (N, 3) sphere centres in the world.
-      colors: (N, 3) colours in [0, 1].
-      radii: (N,) radii [m].
-      valid: (N,) bool.
-      K: (3, 3) intrinsics of the rendered view.
-      T_world_camera: (4, 4) camera-to-world pose of the rendered view.
-
-    Returns:
-      The RenderOutput of that view.
-    """
-    centers = camera.transform_points(camera.inverse(T_world_camera), points_world)
-    return rasterize(config, gamma, centers, colors, radii, valid, K)

@@ -12,11 +12,12 @@ it. For a pixel with unit ray direction d and a sphere with camera-frame centre 
   weighs exp(eps / gamma) with colour bg;                                              (B4)
 * pixel = (sum_i w_i col_i + exp(eps/gamma) bg) / (sum_i w_i + exp(eps/gamma)).      (B5)
 
-As gamma -> 0 the weights of all but the nearest sphere vanish (a hard z-buffer); a large gamma
-averages the covering spheres weighted by kappa. The sum (B5) is a softmax over the
-log-weights l = log kappa + (1 - delta)/gamma (:func:`pair_logits`), evaluated stably as
-exp(l - m) with m the per-pixel maximum of l and of the background logit; the shift cancels
-exactly in (B5), so it carries no gradient (``stop_gradient``).
+The blend is defined for gamma > 0. As gamma -> 0 the weights of all but the nearest sphere
+vanish (a hard z-buffer); a large gamma averages the covering spheres weighted by kappa. The
+sum (B5) is a softmax over the log-weights l = log kappa + (1 - delta)/gamma
+(:func:`pair_logits`), evaluated stably as exp(l - m) with m the per-pixel maximum of l and of
+the background logit; the shift cancels exactly in (B5), so it carries no gradient
+(``stop_gradient``).
 
 Pulsar itself uses fast approximate exp/log and stops early once the remaining spheres could
 change a pixel by less than 1%; jaxcomp evaluates (B1)-(B5) exactly and has no early stop.
@@ -37,16 +38,16 @@ TINY_REACH_PX = 0.75  # (B2) reach of a tiny sphere
 KAPPA_FLOOR = 1e-6
 
 
-class Intr(NamedTuple):
-    """Intrinsics as scalars: the pixel -> ray map of the target camera."""
+class Intrinsics(NamedTuple):
+    """Intrinsics as scalars: the pixel -> ray map of the target camera (skew ignored)."""
 
-    fx: Array
+    fx: Array  # () focal lengths [px]
     fy: Array
-    cx: Array
+    cx: Array  # () principal point [px]
     cy: Array
 
     @classmethod
-    def from_K(cls, K: Array) -> Intr:
+    def from_K(cls, K: Array) -> Intrinsics:
         return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
 
 
@@ -57,19 +58,17 @@ def reach_px(extent_px: Array, tiny_rule: bool) -> Array:
     return jnp.maximum(extent_px, TINY_REACH_PX)
 
 
-def _geometry(pu: Array, pv: Array, center: tuple[Array, Array, Array], intr: Intr):
+def _geometry(pu: Array, pv: Array, center: tuple[Array, Array, Array], intr: Intrinsics):
     """The ray of each pixel against each centre, shared by (B1)-(B3) and their derivatives.
 
     Returns:
       rx, ry (the ray before normalisation), inv_n = 1 / |(rx, ry, 1)|, the unit ray d as
       (dx, dy, dz), |c|^2, t = |c|, d.c, E = c - d t as components, and |E|^2.
     """
-    # Multiplies by scalar reciprocals: XLA's CPU fusion will not duplicate a divide into
-    # several consumers, so every per-pair divide becomes a buffer of its own.
+    # Scalar reciprocals: XLA CPU gives every per-pair divide a buffer of its own.
     rx = (pu - intr.cx) * (1.0 / intr.fx)
     ry = (pv - intr.cy) * (1.0 / intr.fy)
-    # 1 / max(n, 1) (n >= 1 anyway), not 1 / n: XLA rewrites x / sqrt(y) into x * rsqrt(y),
-    # and its CPU rsqrt was measured 2x slower than a sqrt and a divide.
+    # 1 / max(n, 1), not 1 / n (n >= 1): XLA rewrites 1 / sqrt into rsqrt, 2x slower on CPU.
     inv_n = 1.0 / jnp.maximum(jnp.sqrt(rx * rx + ry * ry + 1.0), 1.0)
     dx, dy, dz = rx * inv_n, ry * inv_n, inv_n
     cx, cy, cz = center
@@ -118,15 +117,15 @@ def _inv_span(gamma: Array, near: float, far: float) -> Array:
     return 1.0 / ((far - near) * gamma)
 
 
-def pair_terms(pu: Array, pv: Array, center: tuple[Array, Array, Array],
-               center_uv: tuple[Array, Array], radius: Array,
-               radius_px: Array, valid: Array, intr: Intr, gamma: Array, near: float,
-               far: float, tiny_rule: bool) -> tuple[Array, Array, Array]:
-    """Closeness, depth logit and hit depth of every (pixel, sphere) pair, Eqs. (B1)-(B4).
+def pair_logits(pu: Array, pv: Array, center: tuple[Array, Array, Array],
+                center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
+                valid: Array, intr: Intrinsics, gamma: Array, near: float, far: float,
+                tiny_rule: bool, with_depth: bool = True) -> tuple[Array, Array | None]:
+    """Log-weight log w = log kappa + s of (B4) and hit z-depth of every (pixel, sphere) pair.
 
-    The weight of (B4) is w = kappa exp(s) with s = (1 - delta) / gamma; kappa is floored at
-    ``KAPPA_FLOOR`` on covered pairs, so log w >= s - 14 there. :func:`pair_logits` returns
-    log w itself, which is what the lowerings blend.
+    The weight of (B4) is w = kappa exp(s) with s = (1 - delta) / gamma, Eqs. (B1)-(B4); kappa
+    is floored at ``KAPPA_FLOOR`` on covered pairs, so log w >= s - 14 there. The lowerings
+    blend log w, shifted by its per-pixel maximum (so the front-most weight is exactly 1).
 
     All arguments broadcast against each other over the pair axes.
 
@@ -134,61 +133,41 @@ def pair_terms(pu: Array, pv: Array, center: tuple[Array, Array, Array],
       pu, pv: pixel-centre coordinates (integers as floats).
       center: (x, y, z) components of the sphere centre in the target camera frame (OpenCV
         axes), each (...,): components rather than a (..., 3) array, so that no caller has to
-        interleave them (a measured cost on the CPU).
-      center_uv: (u, v) components of its projection.
-      radius: (...,) sphere radius [m]; radius_px: (...,) its projected radius [px].
+        interleave them.
+      center_uv: (u, v) components of its projection [px].
+      radius: (...,) sphere radius [m].
+      radius_px: (...,) its projected radius [px].
       valid: (...,) bool, False for padding and points behind the camera.
       intr: target intrinsics.
-      gamma: scalar blending temperature (Pulsar's gamma, in [1e-5, 1]).
+      gamma: scalar blending temperature (Pulsar's gamma, in [1e-5, 1]; must be > 0).
       near, far: the depth normalisation of (B3) [m].
       tiny_rule: whether (B2) applies.
+      with_depth: also return the hit point's z-depth.
 
     Returns:
-      (kappa, s, zdepth): kappa in [KAPPA_FLOOR, 1] on covered pairs and 0 elsewhere;
-      s = (1 - delta) / gamma on covered pairs and -inf elsewhere; zdepth = the hit point's z
-      coordinate [m] (camera z-depth).
+      (logit, zdepth): logit = log kappa + s on covered pairs and -inf elsewhere (in float32,
+      at gamma = 1e-5, s ~ 1e5 carries an absolute rounding of ~4e-3, the resolution the
+      weights have anyway); zdepth = the hit point's z coordinate [m] (camera z-depth), or None.
     """
     kappa, s, covered, hit, dz = _pair_core(pu, pv, center, center_uv, radius, radius_px,
                                             valid, intr, gamma, near, far, tiny_rule)
-    return jnp.where(covered, kappa, 0.0), jnp.where(covered, s, -jnp.inf), hit * dz
-
-
-def pair_logits(pu: Array, pv: Array, center: tuple[Array, Array, Array],
-                center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
-                valid: Array, intr: Intr, gamma: Array, near: float, far: float,
-                tiny_rule: bool, with_depth: bool = True) -> tuple[Array, Array | None]:
-    """The log-weight log w = log kappa + s of (B4) per pair, and its z-depth.
-
-    The lowerings blend these: one value per pair (not kappa and s) keeps the pair terms a
-    single XLA fusion with a single buffer, and the per-pixel maximum of log w, by which they
-    shift, gives the front-most weight exactly 1.
-
-    Args:
-      as :func:`pair_terms`; with_depth: also return the hit point's z-depth.
-
-    Returns:
-      (logit, zdepth): logit = log kappa + s on covered pairs and -inf elsewhere (it is
-      log(kappa) + s in float32: at gamma = 1e-5, s ~ 1e5 carries an absolute rounding of
-      ~4e-3, the resolution the weights have anyway); zdepth [m], or None.
-    """
-    kappa, s, covered, hit, dz = _pair_core(pu, pv, center, center_uv, radius, radius_px,
-                                            valid, intr, gamma, near, far, tiny_rule)
+    # One value per pair, not (kappa, s): one XLA fusion and one buffer for the pair terms.
     logit = jnp.where(covered, jnp.log(kappa) + s, -jnp.inf)
     return logit, (hit * dz if with_depth else None)
 
 
 class PairCotangents(NamedTuple):
-    """Per-pair cotangents of :func:`pair_terms`' inputs (all broadcast to the pair shape)."""
+    """Per-pair cotangents of :func:`pair_logits`' inputs (all broadcast to the pair shape)."""
 
     center: tuple[Array, Array, Array]  # x, y, z components
     radius: Array
     gamma: Array  # per pair; the scalar's cotangent is their sum
-    intr: Intr  # per pair; likewise
+    intr: Intrinsics  # per pair; likewise
 
 
 def pair_logits_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
                     center_uv: tuple[Array, Array], radius: Array, radius_px: Array,
-                    valid: Array, intr: Intr, gamma: Array, near: float, far: float,
+                    valid: Array, intr: Intrinsics, gamma: Array, near: float, far: float,
                     tiny_rule: bool, g_logit: Array, g_zdepth: Array | None
                     ) -> PairCotangents:
     """Hand-written reverse mode of :func:`pair_logits` (same arguments, then cotangents).
@@ -206,9 +185,7 @@ def pair_logits_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
     * d = (rx, ry, 1) / n with rx = (u - cx) / fx, ry = (v - cy) / fy, n = |(rx, ry, 1)|.
 
     The logit's cotangent is only read where the pair is covered (elsewhere its weight is 0),
-    g_zdepth anywhere. It is the same function as ``jax.vjp(pair_logits)`` (tested), without
-    the intermediate buffers and the broadcast reductions that autodiff emits, which
-    dominated the rasterizer's backward pass on the CPU.
+    g_zdepth anywhere. It is the same function as ``jax.vjp(pair_logits)`` (tested).
 
     Args:
       pu, pv, center, center_uv, radius, radius_px, valid, intr, gamma, near, far,
@@ -218,6 +195,7 @@ def pair_logits_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
     Returns:
       PairCotangents, per pair (reduce them over the pairs of each sphere and of the scalars).
     """
+    # By hand: autodiff's per-pair buffers and broadcast reductions dominated the CPU backward.
     rx, ry, inv_n, (dx, dy, dz), c2, t, dc, (ex, ey, ez), dist2 = _geometry(pu, pv, center,
                                                                            intr)
     cx, cy, cz = center
@@ -265,8 +243,8 @@ def pair_logits_vjp(pu: Array, pv: Array, center: tuple[Array, Array, Array],
     g_rx = (gdx - gdd * dx) * inv_n
     g_ry = (gdy - gdd * dy) * inv_n
     inv_fx, inv_fy = 1.0 / intr.fx, 1.0 / intr.fy
-    g_intr = Intr(fx=-g_rx * rx * inv_fx, fy=-g_ry * ry * inv_fy, cx=-g_rx * inv_fx,
-                  cy=-g_ry * inv_fy)
+    g_intr = Intrinsics(fx=-g_rx * rx * inv_fx, fy=-g_ry * ry * inv_fy, cx=-g_rx * inv_fx,
+                        cy=-g_ry * inv_fy)
     return PairCotangents((gcx, gcy, gcz), g_r, g_gamma, g_intr)
 
 
@@ -291,8 +269,7 @@ def normalise(sum_w: Array, sum_wc: Array, sum_wz: Array | None, bg_w: Array,
       (rgb, depth): (..., 3) the blended colour and (...,) the expected z-depth of the spheres
       (0 where no sphere covers the pixel), or None.
     """
-    # Channel by channel: a broadcast over the colour axis would transpose, in reverse mode,
-    # into a reduction over a 3-wide axis, which XLA's CPU backend runs ~10x slower than adds.
+    # Per channel: a colour-axis broadcast's transpose (a 3-wide reduction) is ~10x slower.
     inv = 1.0 / (sum_w + bg_w)
     rgb = jnp.stack([(sum_wc[..., k] + bg_w * bg_color[k]) * inv for k in range(3)], -1)
     depth = None
