@@ -141,23 +141,6 @@ def relative_transform(T_world_src: Array, T_world_dst: Array) -> Array:
     return inverse(T_world_dst) @ T_world_src
 
 
-def reproject_points(points_src: Array, K: Array, T_world_src: Array,
-                     T_world_dst: Array) -> tuple[Array, Array]:
-    """Projects source-camera points into a target camera, X~ = [K|0] T_dst^-1 T_src Y.
-
-    Args:
-      points_src: (..., N, 3) points in the source camera frame.
-      K: (3, 3) intrinsics of the target camera.
-      T_world_src: (..., 4, 4) source camera-to-world pose.
-      T_world_dst: (..., 4, 4) target camera-to-world pose.
-
-    Returns:
-      (uv, z): (..., N, 2) target pixel coordinates and (..., N) target depths.
-    """
-    T = relative_transform(T_world_src, T_world_dst)
-    return project(transform_points(T, points_src), K[..., None, :, :] if K.ndim > 2 else K)
-
-
 def rot_x(a: Array) -> Array:
     """(..., 3, 3) rotation by angle a about x."""
     c, s = jnp.cos(a), jnp.sin(a)
