@@ -43,6 +43,7 @@ import jax
 import numpy as np
 
 from jaxcomp import kinematics
+from jaxcomp.domains import check_fields, check_value, domain_of, setting
 
 __all__ = [
     "CS_ZREF_DEFAULT",
@@ -75,19 +76,18 @@ class CropScaleConfig:
     """Settings of the crop-and-scale baseline.
 
     Attributes:
-      z_ref: reference depth Z_ref [m] of the zoom, s = Z_ref / (Z_ref - dx).
-      mu, eta: slip gains of the kinematic model that turns commands into motion (Eq. 1).
-      substeps: integration steps per delay interval.
+      z_ref: reference depth Z_ref [m] of the zoom, s = Z_ref / (Z_ref - dx); > 0.
+      mu, eta: slip gains (> 0) of the kinematic model that turns commands into motion (Eq. 1).
+      substeps: integration steps per delay interval (>= 1).
     """
 
-    z_ref: float = CS_ZREF_DEFAULT
-    mu: float = 1.0
-    eta: float = 1.0
-    substeps: int = 8
+    z_ref: float = setting(CS_ZREF_DEFAULT, gt=0.0)
+    mu: float = setting(1.0, gt=0.0)
+    eta: float = setting(1.0, gt=0.0)
+    substeps: int = setting(8, ge=1)
 
     def __post_init__(self):
-        if not self.z_ref > 0:
-            raise ValueError(f"CropScaleConfig.z_ref must be > 0, got {self.z_ref}")
+        check_fields(self, prefix="CropScaleConfig.")
 
 
 def _float_image(rgb: np.ndarray) -> np.ndarray:
@@ -168,11 +168,16 @@ def crop_and_scale(rgb: np.ndarray, K: np.ndarray, motion: np.ndarray,
       rgb: (H, W, 3) uint8 or float image I_t.
       K: (3, 3) intrinsics.
       motion: (F, 3) (dx, dy, dpsi) from :func:`predicted_motion`.
-      z_ref: reference depth Z_ref [m].
+      z_ref: reference depth Z_ref [m], > 0.
 
     Returns:
       (F, H, W, 3) float32 predictions in [0, 1].
+
+    Raises:
+      ConfigError: (a ValueError) ``z_ref`` is not a finite number > 0.
     """
+    # Z_ref <= 0 or NaN would divide by zero or flip the zoom: refused, not warped.
+    check_value("crop_and_scale: z_ref", domain_of(CropScaleConfig, "z_ref"), z_ref)
     im = _float_image(rgb)
     h, w = im.shape[:2]
     out = np.empty((len(motion), h, w, 3), np.float32)

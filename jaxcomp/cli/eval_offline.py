@@ -16,6 +16,11 @@ the commands, whatever ``--poses`` says, since that is the method. See
 ``--tune-cs TRAIN...`` first grid-searches crop-and-scale's reference depth Z_ref on training
 sequences (keep them disjoint from ``--data``) and evaluates with the best value; without
 ``--data`` it only prints the search.
+
+Every option's domain is the one declared on :class:`jaxcomp.evaluation.EvalConfig`, so a bad
+value is a usage error (exit 2) while parsing. Outputs and inputs are checked next, then every
+sequence (:func:`jaxcomp.evaluation.prepare`), all before the first frame is scored; results.json
+and the report are written together at the end, or not at all.
 """
 
 from __future__ import annotations
@@ -25,57 +30,84 @@ import sys
 
 
 def _methods(text: str) -> tuple[str, ...]:
-    return tuple(m.strip() for m in text.split(",") if m.strip())
+    """``--methods a,b,c``, each checked against EvalConfig.methods' choices."""
+    from jaxcomp.domains import domain_of
+    from jaxcomp.evaluation import EvalConfig
+
+    methods = tuple(m.strip() for m in text.split(",") if m.strip())
+    why = domain_of(EvalConfig, "methods").problem(methods)
+    if why:
+        raise argparse.ArgumentTypeError(why)
+    twice = sorted({m for m in methods if methods.count(m) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"lists {', '.join(twice)} more than once")
+    return methods
+
+
+_methods.__name__ = "methods"  # what argparse names in "invalid methods value"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``eval offline`` arguments."""
     from jaxcomp.baselines import CS_ZREF_DEFAULT
-    from jaxcomp.evaluation import METHODS
+    from jaxcomp.domains import arg_type, domain_of
+    from jaxcomp.evaluation import METHODS, EvalConfig
 
+    t = lambda name: arg_type(EvalConfig, name)  # noqa: E731
+    choices = lambda name: domain_of(EvalConfig, name).choices  # noqa: E731
     parser.add_argument("--data", nargs="+", metavar="SEQ",
                         help="sequence directories (or folders of them)")
-    parser.add_argument("--delays", nargs="+", type=int, default=[1, 5, 10], metavar="K",
-                        help="delays in frames at the sequence rate (default 1 5 10)")
+    parser.add_argument("--delays", nargs="+", type=t("delays"), default=[1, 5, 10],
+                        metavar="K",
+                        help="delays in frames at the sequence rate, integers >= 1 "
+                        "(default 1 5 10)")
     parser.add_argument("--methods", type=_methods, default=("last", "cs", "homography", "ours"),
                         help=f"comma-separated, from {','.join(METHODS)} "
                         "(default last,cs,homography,ours)")
     parser.add_argument("--depth", default="sensor", metavar="sensor|CKPT",
                         help="'sensor' or a depth checkpoint / training workdir (default sensor)")
-    parser.add_argument("--poses", choices=("gt", "kinematics"), default="gt",
+    parser.add_argument("--poses", choices=choices("poses"), default="gt",
                         help="target poses: recorded (gt, default) or rolled out from commands")
-    parser.add_argument("--mu", type=float, default=1.0, help="kinematic slip gain mu (default 1)")
-    parser.add_argument("--eta", type=float, default=1.0,
-                        help="kinematic slip gain eta (default 1)")
-    parser.add_argument("--stride", type=int, default=1, help="evaluate every S-th frame")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="picks the grid frames (every method is deterministic)")
-    parser.add_argument("--out", help="results.json to write")
+    parser.add_argument("--mu", type=t("mu"), default=1.0,
+                        help="kinematic slip gain mu, > 0 (default 1)")
+    parser.add_argument("--eta", type=t("eta"), default=1.0,
+                        help="kinematic slip gain eta, > 0 (default 1)")
+    parser.add_argument("--stride", type=t("stride"), default=1,
+                        help="evaluate every S-th frame (S >= 1, default 1)")
+    parser.add_argument("--seed", type=t("seed"), default=0,
+                        help="picks the grid frames, >= 0 (every method is deterministic)")
+    parser.add_argument("--out", metavar="FILE.json", help="results.json to write")
     parser.add_argument("--report", metavar="DIR",
-                        help="write table.md, psnr_vs_delay.png and grid_*.png here")
-    parser.add_argument("--lpips-weights", metavar="FILE",
-                        help="LPIPS weights from `jaxcomp convert lpips` (else LPIPS is null)")
-    parser.add_argument("--cs-zref", type=float, default=CS_ZREF_DEFAULT, metavar="M",
-                        help=f"crop-and-scale reference depth [m] (default {CS_ZREF_DEFAULT}, "
-                        "tuned on synthetic training sequences)")
+                        help="write table.md, psnr_vs_delay.png and grid_*.png here (a new "
+                        "folder, or an earlier report's, which is replaced)")
+    lp = parser.add_mutually_exclusive_group()
+    lp.add_argument("--lpips-weights", metavar="FILE",
+                    help="LPIPS weights from `jaxcomp convert lpips` (default: "
+                    "$JAXCOMP_LPIPS, else ~/.cache/jaxcomp/lpips_alex.npz, if present; "
+                    "else LPIPS is null)")
+    lp.add_argument("--no-lpips", action="store_true", help="LPIPS null, even with weights")
+    parser.add_argument("--cs-zref", type=t("cs_zref"), default=CS_ZREF_DEFAULT, metavar="M",
+                        help=f"crop-and-scale reference depth [m], > 0 (default "
+                        f"{CS_ZREF_DEFAULT}, tuned on synthetic training sequences)")
     parser.add_argument("--tune-cs", nargs="+", metavar="TRAIN",
                         help="grid-search the cs reference depth on these training sequences")
-    parser.add_argument("--ground", choices=("base", "world"), default="base",
+    parser.add_argument("--ground", choices=choices("ground"), default="base",
                         help="homography plane: the robot base's z=0 (default) or the world's")
-    parser.add_argument("--gamma", type=float, default=None,
-                        help="blending temperature of ours (default: the pipeline's)")
-    parser.add_argument("--radius", choices=("pixel", "paper"), default="pixel",
+    parser.add_argument("--gamma", type=t("gamma"), default=None,
+                        help="blending temperature of ours, > 0 (default: the pipeline's)")
+    parser.add_argument("--radius", choices=choices("radius"), default="pixel",
                         help="sphere radius rule of ours (default pixel)")
-    parser.add_argument("--footprint", type=float, default=None,
-                        help="s of the pixel radius rule (default: the pipeline's)")
+    parser.add_argument("--footprint", type=t("footprint"), default=None,
+                        help="s of the pixel radius rule, > 0 (default: the pipeline's)")
     parser.add_argument("--sky", choices=("far", "drop"), default=None,
                         help="depth fill of unknown sky regions (default: the pipeline's)")
     parser.add_argument("--interior", choices=("neighbors", "near", "far", "drop"),
                         default=None, help="depth fill of other unknown depth")
-    parser.add_argument("--ms-ssim-scales", type=int, default=None,
-                        help="MS-SSIM scales (default 5, or the fallback small images allow)")
-    parser.add_argument("--grid-frames", type=int, default=1,
-                        help="frames per sequence in the qualitative grids (default 1)")
+    parser.add_argument("--ms-ssim-scales", type=t("ms_ssim_scales"), default=None,
+                        help="MS-SSIM scales, 1..5 (default 5, or the fallback small images "
+                        "allow)")
+    parser.add_argument("--grid-frames", type=t("grid_frames"), default=1,
+                        help="frames per sequence in the qualitative grids, >= 0 (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -89,26 +121,58 @@ def _print_table(results: dict) -> None:
               f"{r['ms_ssim']:>8.3f} {lp:>7} {r['fps']:>8.1f}")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Runs the evaluation; writes --out (and --report)."""
-    from jaxcomp import evaluation, fill
-    from jaxcomp._io import repo_relative, write_json
-    from jaxcomp.errors import JaxcompError
+def _check_paths(args: argparse.Namespace) -> str | None:
+    """Refuses the outputs and missing inputs before anything is loaded.
+
+    Returns:
+      The LPIPS weights file to use: --lpips-weights, else the default file where it exists
+      (None: LPIPS is null).
+    """
+    from pathlib import Path
+
+    from jaxcomp._io import check_output
+    from jaxcomp.data import resolve_sequences
+    from jaxcomp.errors import CheckpointError, UsageError
+    from jaxcomp.evaluation import check_report_dir
+    from jaxcomp.models.lpips import default_weights_path
 
     if not args.data and not args.tune_cs:
-        raise JaxcompError("eval offline: give --data SEQ... (and/or --tune-cs TRAIN...)")
+        raise UsageError("give --data SEQ... (and/or --tune-cs TRAIN...)")
     if args.data and not args.out:
-        raise JaxcompError("eval offline: --out results.json is required with --data")
-    zref, tuned = args.cs_zref, None
+        raise UsageError("--out results.json is required with --data")
+    if not args.data and (args.out or args.report):
+        raise UsageError("--out and --report need --data (--tune-cs alone prints its search)")
+    if args.data:
+        out = check_output(args.out, kind="file", suffixes=(".json",), what="--out")
+        if args.report:
+            report = Path(args.report)
+            if report.absolute() == out.absolute():
+                raise UsageError("--out and --report name the same path")
+            inside = out.absolute().parent == report.absolute()
+            check_report_dir(report, keep=(out.name,) if inside else ())
+        resolve_sequences(args.data)
     if args.tune_cs:
-        zref, table = evaluation.tune_cs(args.tune_cs, args.delays, stride=args.stride,
-                                         mu=args.mu, eta=args.eta,
-                                         progress=not args.no_progress)
-        tuned = {"sequences": list(args.tune_cs), "grid": table, "best": zref}
-        print("cs Z_ref grid (mean PSNR): "
-              + ", ".join(f"{z:g} m: {p:.3f} dB" for z, p in table) + f"; best {zref:g} m")
-        if not args.data:
-            return 0
+        resolve_sequences(args.tune_cs)
+    if args.depth != "sensor" and not Path(args.depth).exists():
+        raise CheckpointError(f"{args.depth}: --depth checkpoint not found (or give 'sensor')")
+    if args.no_lpips:
+        return None
+    if args.lpips_weights is not None:
+        if not Path(args.lpips_weights).is_file():
+            raise CheckpointError(f"{args.lpips_weights}: --lpips-weights file not found")
+        return args.lpips_weights
+    default = default_weights_path()
+    return str(default) if default.is_file() else None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the evaluation; writes --out (and --report) together at the end."""
+    import dataclasses
+
+    from jaxcomp import evaluation, fill
+    from jaxcomp._io import repo_relative, write_json
+
+    lpips_weights = _check_paths(args)
     depth_fill = None
     if args.sky or args.interior:
         base = fill.DepthFill()
@@ -117,19 +181,35 @@ def run(args: argparse.Namespace) -> int:
     config = evaluation.EvalConfig(
         delays=tuple(args.delays), methods=tuple(args.methods), depth=args.depth,
         poses=args.poses, mu=args.mu, eta=args.eta, stride=args.stride, seed=args.seed,
-        cs_zref=zref, ground=args.ground, gamma=args.gamma, radius=args.radius,
+        cs_zref=args.cs_zref, ground=args.ground, gamma=args.gamma, radius=args.radius,
         footprint=args.footprint, depth_fill=depth_fill, ms_ssim_scales=args.ms_ssim_scales,
-        lpips_weights=args.lpips_weights, grid_frames=max(0, args.grid_frames),
+        lpips_weights=lpips_weights, no_lpips=args.no_lpips, grid_frames=args.grid_frames,
     )  # fmt: skip
-    out = evaluation.evaluate(args.data, config, progress=not args.no_progress,
-                              argv=getattr(args, "_argv", None))
+    # Every evaluation sequence, the LPIPS weights and the depth network before any work
+    # (the cs search included).
+    plan = evaluation.prepare(args.data, config) if args.data else None
+    tuned = None
+    if args.tune_cs:
+        zref, table = evaluation.tune_cs(args.tune_cs, args.delays, stride=args.stride,
+                                         mu=args.mu, eta=args.eta,
+                                         progress=not args.no_progress)
+        tuned = {"sequences": list(args.tune_cs), "grid": table, "best": zref}
+        print("cs Z_ref grid (mean PSNR): "
+              + ", ".join(f"{z:g} m: {p:.3f} dB" for z, p in table) + f"; best {zref:g} m")
+        if plan is None:
+            return 0
+        plan = dataclasses.replace(plan, config=dataclasses.replace(config, cs_zref=zref))
+    out = evaluation.run(plan, progress=not args.no_progress, argv=getattr(args, "_argv", None))
     if tuned is not None:
         out.results["config"]["cs_zref_tuning"] = tuned
         out.results["config"]["provenance"]["data"] += [repo_relative(p) for p in args.tune_cs]
+    # All or nothing: the report is staged and moved into place first; results.json follows
+    # only once it is there, so a failure leaves neither new file.
+    if args.report:
+        files = evaluation.write_report(args.report, out)
     write_json(args.out, out.results)
     print(f"wrote {args.out}", file=sys.stderr)
     if args.report:
-        files = evaluation.write_report(args.report, out)
         print(f"wrote {len(files)} report files to {args.report}", file=sys.stderr)
     _print_table(out.results)
     return 0

@@ -38,7 +38,8 @@ for ``cs`` and ``homography``, whose replicated borders are not tracked. Every P
 :data:`PSNR_CAP` per frame.
 
 Layout: :mod:`~.config` (settings, constants), :mod:`~.scoring` (per-frame scores),
-:mod:`~.predictors` (the methods), :mod:`~.protocol` (frames, windows, :func:`evaluate`),
+:mod:`~.predictors` (the methods), :mod:`~.protocol` (frames, windows, :func:`prepare`, which
+loads and checks everything before any frame is scored, :func:`run` and :func:`evaluate`),
 :mod:`~.rows` (the one row aggregator), :mod:`~.tune` (:func:`tune_cs`), :mod:`~.report`
 (table, plot, grids), :mod:`~.depth` (Table I, ``jaxcomp eval depth``) and :mod:`~.synthetic`
 (the synthetic-world measurements of ``eval/``).
@@ -47,6 +48,7 @@ Layout: :mod:`~.config` (settings, constants), :mod:`~.scoring` (per-frame score
 from jaxcomp.evaluation.config import HOLE_COLOR, METHODS, PSNR_CAP, TELEA_RADIUS, EvalConfig
 from jaxcomp.evaluation.depth import (
     DEPTH_METRICS,
+    DepthEvalConfig,
     aggregate_depth,
     constant_depth_rows,
     depth_metrics,
@@ -54,8 +56,22 @@ from jaxcomp.evaluation.depth import (
     evaluate_depth,
     format_depth_table,
 )
-from jaxcomp.evaluation.protocol import EvalOutput, GridFrame, evaluate, evaluated_frames
-from jaxcomp.evaluation.report import LABEL_HEIGHT, format_table, grid_image, write_report
+from jaxcomp.evaluation.protocol import (
+    EvalOutput,
+    EvalPlan,
+    GridFrame,
+    evaluate,
+    evaluated_frames,
+    prepare,
+    run,
+)
+from jaxcomp.evaluation.report import (
+    LABEL_HEIGHT,
+    check_report_dir,
+    format_table,
+    grid_image,
+    write_report,
+)
 from jaxcomp.evaluation.rows import (
     FINITE,
     OFFLINE_KEYS,
@@ -79,15 +95,20 @@ __all__ = [
     "OFFLINE_METRICS",
     "DEPTH_METRICS",
     "EvalConfig",
+    "DepthEvalConfig",
+    "EvalPlan",
     "EvalOutput",
     "GridFrame",
     "LABEL_HEIGHT",
     "evaluated_frames",
+    "prepare",
+    "run",
     "evaluate",
     "score_predictions",
     "aggregate",
     "tune_cs",
     "write_report",
+    "check_report_dir",
     "format_table",
     "grid_image",
     "depth_metrics",

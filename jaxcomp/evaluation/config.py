@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any
 
 from jaxcomp import baselines
-from jaxcomp.errors import JaxcompError
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import ConfigError
 
 METHODS = ("last", "cs", "homography", "ours", "ours-telea", "ours-holes")
 # PSNR of identical images is +inf; per-frame values are capped at 100 dB so that one static
@@ -14,71 +16,86 @@ METHODS = ("last", "cs", "homography", "ours", "ours-telea", "ours-holes")
 PSNR_CAP = 100.0
 HOLE_COLOR = (0.0, 1.0, 0.0)  # the paper's hole colour, for ours-holes
 TELEA_RADIUS = 3
+POSES = ("gt", "kinematics")
+GROUNDS = ("base", "world")
+RADII = ("pixel", "paper")
+MAX_MS_SSIM_SCALES = 5  # len(jaxcomp.metrics.MS_SSIM_WEIGHTS), without importing the metrics
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Settings of an offline evaluation.
 
+    Every setting's domain is declared on its field (:func:`jaxcomp.domains.setting`): the
+    dataclass refuses a value outside it, and ``jaxcomp eval offline`` derives its options'
+    checks from the same declarations.
+
     Attributes:
-      delays: delays k [frames], evaluated in increasing order.
-      methods: names from :data:`METHODS`.
+      delays: delays k [frames], integers >= 1; sorted and deduplicated.
+      methods: names from :data:`METHODS`, each at most once.
       depth: "sensor" (the recorded depth, filled by ``depth_fill``) or the path of a depth
         checkpoint (converted, or a training workdir: its latest step) for ``ours``.
       poses: "gt" or "kinematics".
-      mu, eta: slip gains of the kinematic model (``poses="kinematics"`` and ``cs``).
-      stride: evaluate every ``stride``-th frame t.
-      seed: picks the frames of the qualitative grids (every method is deterministic).
-      cs_zref: Z_ref [m] of crop-and-scale.
+      mu, eta: slip gains (> 0) of the kinematic model (``poses="kinematics"`` and ``cs``).
+      stride: evaluate every ``stride``-th frame t (>= 1).
+      seed: picks the frames of the qualitative grids (>= 0; every method is deterministic).
+      cs_zref: Z_ref [m] of crop-and-scale (> 0).
       ground: the homography's plane, "base" or "world" (:func:`jaxcomp.baselines.ground_plane`).
-      gamma: blending temperature of ``ours``.
-      radius, footprint: the renderer's sphere-radius rule and its s (see PipelineConfig).
+      gamma: blending temperature of ``ours`` (> 0), None for the pipeline's.
+      radius, footprint: the renderer's sphere-radius rule and its s (> 0; None: the
+        pipeline's), see PipelineConfig.
       depth_fill: a :class:`jaxcomp.fill.DepthFill`, None for the pipeline default.
-      ms_ssim_scales: MS-SSIM scales; None picks 5, or the largest that the smallest sequence
-        allows (the documented fallback of :func:`jaxcomp.metrics.ms_ssim`, with a warning).
+      ms_ssim_scales: MS-SSIM scales (1..5); None picks 5, or the largest that the smallest
+        sequence allows (the documented fallback of :func:`jaxcomp.metrics.ms_ssim`, with a
+        warning).
       lpips_weights: LPIPS weights file (``jaxcomp convert lpips``), or None for null LPIPS.
-      grid_frames: frames per sequence kept for the qualitative grids.
+      no_lpips: LPIPS is null on purpose (no warning); excludes ``lpips_weights``.
+      grid_frames: frames per sequence kept for the qualitative grids (>= 0).
     """
 
-    delays: tuple[int, ...] = (1, 5, 10)
-    methods: tuple[str, ...] = ("last", "cs", "homography", "ours")
+    delays: tuple[int, ...] = setting((1, 5, 10), ge=1, sequence=True)
+    methods: tuple[str, ...] = setting(("last", "cs", "homography", "ours"), choices=METHODS,
+                                       sequence=True)
     depth: str = "sensor"
-    poses: str = "gt"
-    mu: float = 1.0
-    eta: float = 1.0
-    stride: int = 1
-    seed: int = 0
-    cs_zref: float = baselines.CS_ZREF_DEFAULT
-    ground: str = "base"
-    gamma: float | None = None
-    radius: str = "pixel"
-    footprint: float | None = None
+    poses: str = setting("gt", choices=POSES)
+    mu: float = setting(1.0, gt=0.0)
+    eta: float = setting(1.0, gt=0.0)
+    stride: int = setting(1, ge=1)
+    seed: int = setting(0, ge=0)
+    cs_zref: float = setting(baselines.CS_ZREF_DEFAULT, gt=0.0)
+    ground: str = setting("base", choices=GROUNDS)
+    gamma: float | None = setting(None, gt=0.0)
+    radius: str = setting("pixel", choices=RADII)
+    footprint: float | None = setting(None, gt=0.0)
     depth_fill: Any = None
-    ms_ssim_scales: int | None = None
+    ms_ssim_scales: int | None = setting(None, kind="int", ge=1, le=MAX_MS_SSIM_SCALES)
     lpips_weights: str | None = None
-    grid_frames: int = 1
+    no_lpips: bool = False
+    grid_frames: int = setting(1, ge=0)
 
     def __post_init__(self):
-        delays = tuple(sorted({int(k) for k in self.delays}))
-        if not delays or delays[0] < 1:
-            raise JaxcompError(f"eval: delays must be positive frame counts, got {self.delays}")
-        object.__setattr__(self, "delays", delays)
-        bad = [m for m in self.methods if m not in METHODS]
-        if bad or not self.methods:
-            raise JaxcompError(f"eval: unknown method(s) {', '.join(bad) or '(none given)'} "
-                               f"(choose from {', '.join(METHODS)})")
-        if len(set(self.methods)) != len(self.methods):
-            raise JaxcompError(f"eval: a method is listed twice in {','.join(self.methods)}")
-        if self.poses not in ("gt", "kinematics"):
-            raise JaxcompError(f"eval: poses must be gt or kinematics, got {self.poses!r}")
-        if self.stride < 1:
-            raise JaxcompError(f"eval: stride must be >= 1, got {self.stride}")
-        if not self.cs_zref > 0:
-            raise JaxcompError(f"eval: the cs reference depth must be > 0, got {self.cs_zref}")
-        if self.ground not in ("base", "world"):
-            raise JaxcompError(f"eval: ground must be base or world, got {self.ground!r}")
-        if self.radius not in ("pixel", "paper"):
-            raise JaxcompError(f"eval: radius must be pixel or paper, got {self.radius!r}")
+        check_fields(self, prefix="eval: ")
+        object.__setattr__(self, "delays", tuple(sorted({int(k) for k in self.delays})))
+        object.__setattr__(self, "methods", tuple(self.methods))
+        twice = sorted({m for m in self.methods if self.methods.count(m) > 1})
+        if twice:
+            raise ConfigError(f"eval: methods lists {', '.join(twice)} more than once")
+        if self.no_lpips and self.lpips_weights is not None:
+            raise ConfigError("eval: no_lpips excludes lpips_weights")
+        if self.lpips_weights is not None:
+            object.__setattr__(self, "lpips_weights", os.fspath(self.lpips_weights))
+
+    @property
+    def uses_network(self) -> bool:
+        """Whether a depth network runs (``depth`` is a checkpoint and some ``ours*`` runs)."""
+        return self.depth != "sensor" and any(m.startswith("ours") for m in self.methods)
+
+    @property
+    def uses_commands(self) -> bool:
+        """Whether some method reads the commands: ``cs`` always, ``homography`` and ``ours*``
+        with ``poses="kinematics"``."""
+        return "cs" in self.methods or (self.poses == "kinematics" and any(
+            m == "homography" or m.startswith("ours") for m in self.methods))
 
     def to_json(self) -> dict:
         """The settings as a JSON object (recorded in results.json)."""

@@ -25,16 +25,35 @@ sequence without a value does not void its stage).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Sequence as SequenceT
 
 import numpy as np
 
-from jaxcomp.errors import JaxcompError
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import SequenceError
 from jaxcomp.evaluation.rows import FINITE, aggregate
 
 DEPTH_METRICS = {"absrel": FINITE, "delta1": FINITE, "psnr_t5": FINITE, "fps": FINITE}
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthEvalConfig:
+    """Settings of a Table I run (``jaxcomp eval depth`` derives its options' checks from
+    these domains).
+
+    Attributes:
+      delay: frames ahead of t for psnr_t5 (>= 1).
+      stride: evaluate every ``stride``-th frame t (>= 1).
+    """
+
+    delay: int = setting(5, ge=1)
+    stride: int = setting(1, ge=1)
+
+    def __post_init__(self):
+        check_fields(self, prefix="eval depth: ")
 
 
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, depth_range=(0.0, np.inf)) -> dict:
@@ -63,26 +82,30 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, depth_range=(0.0, np.inf)) -
 
 
 def depth_jobs(paths: SequenceT[str | os.PathLike], delay: int, stride: int) -> list[tuple]:
-    """The sequences of a Table I run and their evaluated frames.
+    """The sequences of a Table I run and their evaluated frames, every one checked first.
 
     Returns:
       [(Sequence, [t, ...]), ...] in :func:`jaxcomp.data.resolve_sequences` order.
 
     Raises:
-      JaxcompError: bad delay or stride, a sequence without depth or too short for the delay.
+      ConfigError: delay or stride outside :class:`DepthEvalConfig`'s domains.
+      SequenceError: a path holds no sequence, or a sequence is invalid, lacks depth or is too
+        short for the delay.
     """
     from jaxcomp.data import load_sequence, resolve_sequences
 
-    if delay < 1 or stride < 1:
-        raise JaxcompError(f"--delay ({delay}) and --stride ({stride}) must be >= 1")
+    DepthEvalConfig(delay, stride)
     jobs = []
     for p in resolve_sequences(paths):
         s = load_sequence(p)
-        if not s.has_depth:
-            raise JaxcompError(f"{s.path}: Table I needs ground-truth depth for every frame")
         frames = list(range(0, len(s) - delay, stride))
         if not frames:
-            raise JaxcompError(f"{s.path}: {len(s)} frames, too short for delay {delay}")
+            raise SequenceError(f"{s.path}: {len(s)} frames, too short for a delay of {delay} "
+                                f"frames (needs at least {delay + 1})")
+        if not s.has_depth:
+            missing = next(i for i in range(len(s)) if s.depth_path(i) is None)
+            raise SequenceError(f"{s.path}: frame {missing} has no depth image; Table I needs "
+                                "ground-truth depth for every frame")
         jobs.append((s, frames))
     return jobs
 
@@ -97,7 +120,7 @@ def _sequence_row(seq, per: dict[str, list[float]], n: int) -> dict:
 
 
 def evaluate_depth(paths, params, config, delay: int = 5, stride: int = 1,
-                   progress: bool = True) -> list[dict]:
+                   progress: bool = True, jobs: list[tuple] | None = None) -> list[dict]:
     """Table I rows of a depth network for the given sequences.
 
     Args:
@@ -107,13 +130,13 @@ def evaluate_depth(paths, params, config, delay: int = 5, stride: int = 1,
         delay: frames ahead for psnr_t5.
         stride: frame stride.
         progress: tqdm bar.
+        jobs: :func:`depth_jobs` of ``paths`` if already checked (None: checked here).
 
     Returns:
         The per-sequence rows (see the module docstring), before :func:`aggregate_depth`.
 
     Raises:
-        SequenceError / JaxcompError: unreadable sequences, or a sequence without depth or too
-        short for the delay.
+        SequenceError / ConfigError: see :func:`depth_jobs`.
     """
     import jax
     import jax.numpy as jnp
@@ -123,7 +146,7 @@ def evaluate_depth(paths, params, config, delay: int = 5, stride: int = 1,
     from jaxcomp.models.depth import predict_depth
     from jaxcomp.pipeline import reproject
 
-    jobs = depth_jobs(paths, delay, stride)
+    jobs = depth_jobs(paths, delay, stride) if jobs is None else jobs
     predict = jax.jit(predict_depth, static_argnums=1)
     params = jax.device_put(params)
     rows = []
@@ -192,7 +215,8 @@ def aggregate_depth(rows: list[dict]) -> list[dict]:
 def depth_table(ckpt: str | os.PathLike, paths: SequenceT[str | os.PathLike], delay: int = 5,
                 stride: int = 1, progress: bool = True,
                 argv: SequenceT[str] | None = None) -> dict:
-    """Table I of a checkpoint: loads it, evaluates it and returns the results object.
+    """Table I of a checkpoint: checks the sequences, loads it, evaluates it and returns the
+    results object.
 
     Args:
         ckpt: a converted checkpoint or a training workdir (its latest step).
@@ -206,20 +230,22 @@ def depth_table(ckpt: str | os.PathLike, paths: SequenceT[str | os.PathLike], de
 
     Raises:
         CheckpointError: the checkpoint cannot be loaded or predicts relative depth.
-        SequenceError / JaxcompError: see :func:`evaluate_depth`.
+        SequenceError / ConfigError: see :func:`depth_jobs`.
     """
     from pathlib import Path
 
     from jaxcomp._io import provenance
     from jaxcomp.checkpoint import load_depth_model
-    from jaxcomp.data import resolve_sequences
     from jaxcomp.errors import CheckpointError
 
+    # The sequences first (cheap), then the checkpoint: every refusal before the first frame.
+    jobs = depth_jobs(paths, delay, stride)
     params, config = load_depth_model(ckpt)
     if config.head != "metric":
         raise CheckpointError(f"{ckpt}: a relative-depth model; Table I needs metric depth")
-    rows = aggregate_depth(evaluate_depth(paths, params, config, delay, stride, progress))
-    data = [*resolve_sequences(paths), ckpt]
+    rows = aggregate_depth(evaluate_depth(paths, params, config, delay, stride, progress,
+                                          jobs=jobs))
+    data = [*(s.path for s, _ in jobs), ckpt]
     return {"kind": "depth_eval", "ckpt": str(Path(ckpt).resolve()), "delay": delay,
             "stride": stride, "results": rows, "provenance": provenance(argv, data)}
 

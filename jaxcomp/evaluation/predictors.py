@@ -42,6 +42,24 @@ def telea(images: np.ndarray, holes: np.ndarray) -> np.ndarray:
     return out
 
 
+def require_commands(seq, commands: tuple[np.ndarray, np.ndarray]) -> None:
+    """Refuses a sequence without any command for a method that rolls the robot forward.
+
+    :func:`jaxcomp.pipeline.command_window` raises ValueError("no commands ...") on one, deep in
+    the first frame's work; the fault is the sequence's, so it is named up front.
+
+    Args:
+      seq: the :class:`jaxcomp.data.Sequence` (named in the error).
+      commands: its ``seq.commands()``: (M,) times and (M, 2) (v, omega).
+
+    Raises:
+      SequenceError: M == 0.
+    """
+    if len(commands[0]) == 0:
+        raise SequenceError(f"{seq.path}: no commands to roll the robot forward with (cs and "
+                            "--poses kinematics need commands.csv or per-frame commands)")
+
+
 @functools.cache
 def _jitted_target_poses():
     import jax
@@ -75,6 +93,8 @@ class Predictor:
         self.K = np.asarray(seq.meta.K, np.float32)
         self.T_bc = np.asarray(seq.meta.T_base_camera, np.float64)
         self.cmd_times, self.cmd_values = seq.commands()
+        if config.uses_commands:
+            require_commands(seq, (self.cmd_times, self.cmd_values))
         self.window = window
         h, w = seq.meta.height, seq.meta.width
         gamma = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
@@ -105,8 +125,10 @@ class Predictor:
             if depth is None:
                 raise SequenceError(f"{self.seq.path}: frame {t} has no depth image "
                                     "(use --depth CKPT for a depth network)")
-        ctimes, cvals = self.pipeline.command_window(self.cmd_times, self.cmd_values, ts[t],
-                                                     ts[idx[-1]], self.window)
+        ctimes = cvals = None
+        if cfg.uses_commands:
+            ctimes, cvals = self.pipeline.command_window(self.cmd_times, self.cmd_values, ts[t],
+                                                         ts[idx[-1]], self.window)
         return {"t": t, "rgb": rgb, "depth": depth, "pose": self.seq.poses[t],
                 "gt_poses": self.seq.poses[idx], "cmd_times": ctimes, "cmd_values": cvals,
                 "display": ts[idx] - ts[t]}

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence as SequenceT
 
 import numpy as np
 
 from jaxcomp import baselines
+from jaxcomp.domains import check_value, domain_of
 from jaxcomp.errors import SequenceError
+from jaxcomp.evaluation.config import EvalConfig
+from jaxcomp.evaluation.predictors import require_commands
 from jaxcomp.evaluation.protocol import evaluated_frames, window_size
 from jaxcomp.evaluation.scoring import as_float, score_predictions
 
@@ -31,18 +35,33 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
 
     Returns:
       (best Z_ref, [(Z_ref, mean PSNR), ...] in grid order).
+
+    Raises:
+      ConfigError: a setting outside its domain (those of :class:`EvalConfig`, grid values > 0).
+      SequenceError: a sequence is invalid, too short for the delays or has no commands
+        (every sequence is checked before the search starts).
     """
     from tqdm import tqdm
 
     from jaxcomp import pipeline
     from jaxcomp.data import load_sequence, resolve_sequences
 
+    for name, value in (("delays", delays), ("stride", stride), ("mu", mu), ("eta", eta)):
+        check_value(f"tune cs: {name}", domain_of(EvalConfig, name), value)
+    grid = tuple(grid)
+    check_value("tune cs: grid", dataclasses.replace(domain_of(EvalConfig, "cs_zref"),
+                                                     sequence=True), grid)
     delays = tuple(sorted({int(k) for k in delays}))
     seqs = [load_sequence(p) for p in resolve_sequences(paths)]
-    frames = [evaluated_frames(len(s), delays, stride) for s in seqs]
-    if not any(frames):
-        raise SequenceError(f"tune cs: every sequence is too short for a delay of {delays[-1]}")
-    window = max(window_size(s, f, delays[-1]) for s, f in zip(seqs, frames, strict=True) if f)
+    frames = []
+    for seq in seqs:
+        f = evaluated_frames(len(seq), delays, stride)
+        if not f:
+            raise SequenceError(f"{seq.path}: {len(seq)} frames, too short for a delay of "
+                                f"{delays[-1]} frames (needs at least {delays[-1] + 1})")
+        require_commands(seq, seq.commands())
+        frames.append(f)
+    window = max(window_size(s, f, delays[-1]) for s, f in zip(seqs, frames, strict=True))
     sums = np.zeros(len(grid))
     count = 0
     with tqdm(total=sum(map(len, frames)), desc="tune cs", unit="frame",
