@@ -33,27 +33,28 @@ With no arguments it writes eval/results/depth_fill.json, the file the README's 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
 
 from jaxcomp import fill, pipeline, render
 from jaxcomp._io import provenance, write_json
-from jaxcomp.cli.options import parse_floats, parse_ints, parse_size
+from jaxcomp.cli.options import parse_floats
+from jaxcomp.evaluation.report import add_output_arguments, script_main
 from jaxcomp.evaluation.synthetic import (
     EXACT_FILL,
     Clip,
     EvalSpec,
     Setting,
+    add_spec_arguments,
     evaluate_last,
     evaluate_setting,
     exact_depth,
     make_clips,
+    spec_from_args,
     summarize,
     summary_tables,
     window_for,
@@ -142,12 +143,7 @@ def unknown_stats(clips, spec: EvalSpec, min_range: float, dropout: float) -> di
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--stages", default="early,middle,late")
-    p.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")
-    p.add_argument("--size", type=parse_size, default="320x180", help="WxH")
-    p.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
-    p.add_argument("--t-starts", type=parse_ints, default="0,8,16", help="source frames t")
-    p.add_argument("--ks", type=parse_ints, default="1,5,10", help="offsets k")
+    add_spec_arguments(p, ks="1,5,10")
     p.add_argument("--min-ranges", type=parse_floats, default="0.2,0.5",
                    help="sensor minimum ranges [m], one variant each")
     p.add_argument("--dropout", type=float, default=0.03, help="dropout blob area fraction")
@@ -162,10 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scatter window = the pipeline's default + this")
     p.add_argument("--window", type=int, default=0,
                    help="scatter window (0: default + --window-extra)")
-    p.add_argument("--out", default="eval/results/depth_fill.json")
-    p.add_argument("--markdown", metavar="JSON",
-                   help="print the README's table of an earlier run's JSON, and exit")
-    p.add_argument("--no-progress", action="store_true")
+    add_output_arguments(p, "eval/results/depth_fill.json")
     return p
 
 
@@ -178,9 +171,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     """
     from tqdm import tqdm
 
-    width, height = args.size
-    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=args.seeds, width=width,
-                    height=height, rate_hz=args.rate, t_starts=args.t_starts, ks=args.ks)
+    spec = spec_from_args(args)
+    width, height = spec.width, spec.height
     min_ranges = args.min_ranges
     progress = not args.no_progress
     prov = provenance(argv)  # at the start: the code that runs
@@ -333,13 +325,7 @@ def markdown_table(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    if args.markdown:
-        print(markdown_table(json.loads(Path(args.markdown).read_text())))
-        return 0
-    run(args, [__file__, *argv])
-    return 0
+    return script_main(argv, __file__, build_parser, run, markdown_table)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,7 @@ import numpy as np
 
 from jaxcomp._io import git_state, provenance, write_json
 from jaxcomp.cli.options import parse_ints, parse_size
+from jaxcomp.evaluation.report import add_output_arguments, script_main
 
 STAGES = ("early", "middle", "late")
 MIN_DEPTH, MAX_DEPTH = 0.2, 20.0  # the loss range (jaxcomp train depth's defaults), passed on
@@ -160,7 +161,7 @@ def eval_rows(paths, ckpt: Path, out_json: Path, delay: int, stride: int,
               progress: bool) -> list[dict]:  # fmt: skip
     """``jaxcomp eval depth`` of ``ckpt`` on the sequences; its result rows."""
     argv = ["eval", "depth", "--data", *map(str, paths), "--ckpt", str(ckpt),
-            "--out", str(out_json), "--delay", str(delay), "--stride", str(stride)]  # fmt: skip
+            "--out", str(out_json), "--delays", str(delay), "--stride", str(stride)]  # fmt: skip
     run_cli(argv + ([] if progress else ["--no-progress"]))
     return json.loads(out_json.read_text())["results"]
 
@@ -209,16 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4, help="encoder learning rate")
     p.add_argument("--head-lr-mult", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0, help="training batch seed")
-    p.add_argument("--delay", type=int, default=5, help="eval depth --delay (PSNR t+k)")
+    p.add_argument("--delay", type=int, default=5, help="eval depth --delays K (PSNR t+k)")
     p.add_argument("--stride", type=int, default=1, help="eval depth --stride")
     p.add_argument("--workdir", help="working directory (default: a temporary one)")
     p.add_argument("--keep", action="store_true", help="keep the default temporary workdir")
     p.add_argument("--reuse-data", action="store_true",
                    help="keep workdir sequences whose synth config matches")  # fmt: skip
-    p.add_argument("--out", default="eval/results/depth_learns.json")
-    p.add_argument("--markdown", metavar="JSON",
-                   help="print the README's table of an earlier run's JSON, and exit")
-    p.add_argument("--no-progress", action="store_true")
+    add_output_arguments(p, "eval/results/depth_learns.json")
     return p
 
 
@@ -373,13 +371,7 @@ def markdown_table(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    if args.markdown:
-        print(markdown_table(json.loads(Path(args.markdown).read_text())))
-        return 0
-    run(args, [__file__, *argv])
-    return 0
+    return script_main(argv, __file__, build_parser, run, markdown_table)
 
 
 if __name__ == "__main__":

@@ -25,25 +25,25 @@ With no arguments it writes eval/results/footprint.json, the file the README's t
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
-from pathlib import Path
 
 import jax
 
 from jaxcomp import pipeline, render
 from jaxcomp._io import provenance, write_json
-from jaxcomp.cli.options import parse_floats, parse_ints, parse_size
+from jaxcomp.cli.options import parse_floats
+from jaxcomp.evaluation.report import add_output_arguments, script_main
 from jaxcomp.evaluation.synthetic import (
     EXACT_FILL,
-    EvalSpec,
     Setting,
+    add_spec_arguments,
     evaluate_last,
     evaluate_setting,
     exact_depth,
     make_clips,
+    spec_from_args,
     summarize,
     summary_tables,
     window_for,
@@ -55,13 +55,7 @@ PAPER_WIDTH = 1280  # the width the paper's R = 3e-3 was set at
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--stages", default="early,middle,late")
-    p.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")
-    p.add_argument("--size", type=parse_size, default="320x180", help="WxH")
-    p.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
-    p.add_argument("--t-starts", type=parse_ints, default="0,8,16", help="source frames t")
-    p.add_argument("--ks", type=parse_ints, default="0,1,5,10",
-                   help="offsets k (0: the source view)")
+    add_spec_arguments(p, ks="0,1,5,10")
     p.add_argument("--footprints", type=parse_floats, default=",".join(map(str, FOOTPRINTS)),
                    help="s values of the pixel rule")
     p.add_argument("--gamma", type=float, default=1e-5)
@@ -74,10 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scatter window = the pipeline's default for the rule + this")
     p.add_argument("--window", type=int, default=0,
                    help="scatter window for every setting (0: default + --window-extra)")
-    p.add_argument("--out", default="eval/results/footprint.json")
-    p.add_argument("--markdown", metavar="JSON",
-                   help="print the README's table of an earlier run's JSON, and exit")
-    p.add_argument("--no-progress", action="store_true")
+    add_output_arguments(p, "eval/results/footprint.json")
     return p
 
 
@@ -99,9 +90,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
       args: the parsed arguments.
       argv: the command line (recorded in the JSON's provenance).
     """
-    width, height = args.size
-    spec = EvalSpec(stages=tuple(args.stages.split(",")), seeds=args.seeds, width=width,
-                    height=height, rate_hz=args.rate, t_starts=args.t_starts, ks=args.ks)
+    spec = spec_from_args(args)
+    width = spec.width
     progress = not args.no_progress
     prov = provenance(argv)  # at the start: the code that runs
     t0 = time.perf_counter()
@@ -230,13 +220,7 @@ def markdown_table(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    if args.markdown:
-        print(markdown_table(json.loads(Path(args.markdown).read_text())))
-        return 0
-    run(args, [__file__, *argv])
-    return 0
+    return script_main(argv, __file__, build_parser, run, markdown_table)
 
 
 if __name__ == "__main__":

@@ -224,3 +224,38 @@ def write_report(report_dir: str | os.PathLike, output: EvalOutput) -> list[Path
         for g, name in zip(output.grids, names[2:], strict=True):
             atomic_write_bytes(tmp / name, _png_bytes(grid_image(g, delays)))
     return [d / n for n in names]
+
+
+def script_main(argv, script: str, build_parser, run, markdown_table) -> int:
+    """The ``main`` of a measurement script under ``eval/``: ``--markdown JSON`` prints the
+    README table of an earlier results file; otherwise ``run(args, command_line)``.
+
+    Args:
+      argv: the arguments (None: ``sys.argv[1:]``).
+      script: the script's ``__file__`` (recorded in the results' provenance).
+      build_parser: () -> argparse.ArgumentParser with a ``--markdown`` option.
+      run: (args, command line) -> None, the measurement.
+      markdown_table: (results dict) -> markdown text.
+
+    Returns:
+      The exit status (0).
+    """
+    import json
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.markdown:
+        print(markdown_table(json.loads(Path(args.markdown).read_text())))
+        return 0
+    run(args, [script, *argv])
+    return 0
+
+
+def add_output_arguments(parser, default_out: str) -> None:
+    """Adds ``--out`` (default ``default_out``), ``--markdown JSON`` and ``--no-progress`` to
+    a measurement script's parser (see :func:`script_main`)."""
+    parser.add_argument("--out", default=default_out)
+    parser.add_argument("--markdown", metavar="JSON",
+                        help="print the README's table of an earlier run's JSON, and exit")
+    parser.add_argument("--no-progress", action="store_true")

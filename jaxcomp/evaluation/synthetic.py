@@ -323,3 +323,25 @@ def summary_tables(rows: Sequence[tuple[str, dict]], spec: EvalSpec) -> list[str
     return [format_summary(rows, spec, "psnr", "PSNR [dB], full image (holes push-pull filled)"),
             format_summary(rows, spec, "psnr_covered", "PSNR [dB], covered pixels only"),
             format_summary(rows, spec, "coverage", "coverage (fraction of pixels)")]
+
+
+def add_spec_arguments(parser, ks: str) -> None:
+    """Adds the options that pick an :class:`EvalSpec` (stages, seeds, size, rate, source
+    frames and offsets) to a measurement script's parser; ``ks`` is the offsets' default."""
+    from jaxcomp.cli.options import parse_ints, parse_size
+
+    parser.add_argument("--stages", default="early,middle,late")
+    parser.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")
+    parser.add_argument("--size", type=parse_size, default="320x180", help="WxH")
+    parser.add_argument("--rate", type=float, default=16.0, help="frame rate [Hz]")
+    parser.add_argument("--t-starts", type=parse_ints, default="0,8,16",
+                        help="source frames t")
+    parser.add_argument("--ks", type=parse_ints, default=ks,
+                        help="offsets k (0: the source view)")
+
+
+def spec_from_args(args) -> EvalSpec:
+    """The :class:`EvalSpec` of the options :func:`add_spec_arguments` added."""
+    width, height = args.size
+    return EvalSpec(stages=tuple(args.stages.split(",")), seeds=args.seeds, width=width,
+                    height=height, rate_hz=args.rate, t_starts=args.t_starts, ks=args.ks)
