@@ -9,27 +9,42 @@ Two layouts are accepted everywhere a ``CKPT`` is asked for (``--ckpt``, ``--dep
 
 ``config.json`` is ``{"kind": "depth", "model": {...DepthConfig fields...}, "source": {...}}``
 (a workdir adds ``"train": {...}``).
+
+Every failure to read one is a ``CheckpointError`` of one line naming the path; a depth
+checkpoint's parameters are checked against its model config when loaded. The converters read
+torch ``.pth`` files through :func:`read_torch_file` (tensors only, one-line errors).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
+import pickle
+import re
+import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from jaxcomp._io import write_json
+from jaxcomp._io import check_output, staged_dir, write_json
 from jaxcomp.errors import CheckpointError
 
 CONFIG_NAME = "config.json"
 PARAMS_NAME = "params"
 CHECKPOINTS_NAME = "checkpoints"
 STATE_ITEM = "state"
+
+
+def _reason(e: BaseException) -> str:
+    """An exception as one short line: its type and the first line of its message (orbax and
+    tensorstore messages run over many lines)."""
+    first = (str(e).strip().splitlines() or [""])[0]
+    if len(first) > 160:
+        first = first[:157] + "..."
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
 
 
 def _read_config(path: Path) -> dict[str, Any]:
@@ -39,19 +54,48 @@ def _read_config(path: Path) -> dict[str, Any]:
             cfg = json.load(f)
     except FileNotFoundError:
         raise CheckpointError(f"{cfg_path}: missing (not a jaxcomp checkpoint)") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{cfg_path}: invalid JSON ({e})") from None
+    except OSError as e:
+        raise CheckpointError(f"{cfg_path}: cannot read ({e.strerror or e})") from None
     if not isinstance(cfg, dict) or "kind" not in cfg:
         raise CheckpointError(f"{cfg_path}: no 'kind' field (not a jaxcomp checkpoint config)")
     return cfg
 
 
+def check_checkpoint_output(path: str | os.PathLike, what: str = "output") -> Path:
+    """Refuses, before any work, a checkpoint destination that cannot be written or replaced.
+
+    An existing folder is replaced only if it is empty or a checkpoint itself (it holds a
+    ``config.json``): a folder of other files is never swept away by a mistyped ``--out``.
+
+    Args:
+        path: the checkpoint directory a command will write.
+        what: how the message names the path (e.g. "--out").
+
+    Returns:
+        The path.
+
+    Raises:
+        JaxcompError: see :func:`jaxcomp._io.check_output`; also a non-empty folder that holds
+        no ``config.json``.
+    """
+    path = check_output(path, "dir", what=what)
+    if path.is_dir() and not (path / CONFIG_NAME).is_file() and any(path.iterdir()):
+        raise CheckpointError(
+            f"{path}: {what} is a folder of other files, not a checkpoint (not replaced; "
+            "choose a new or empty folder)"
+        )
+    return path
+
+
 def save_checkpoint(path: str | os.PathLike, params, config: dict[str, Any]) -> Path:
     """Writes a converted-style checkpoint ``path/`` (config.json + orbax ``params``).
 
-    The directory is assembled under a temporary name beside ``path`` and renamed into place,
-    so an interrupted write never leaves something that looks complete. An existing ``path``
-    is replaced.
+    The directory is assembled under a temporary name beside ``path`` and renamed into place
+    (:func:`jaxcomp._io.staged_dir`, with the usual permissions), so an interrupted or failed
+    write never leaves something that looks complete. An existing ``path`` is replaced once the
+    new one is complete.
 
     Args:
         path: destination directory.
@@ -60,29 +104,19 @@ def save_checkpoint(path: str | os.PathLike, params, config: dict[str, Any]) -> 
 
     Returns:
         The checkpoint path.
+
+    Raises:
+        JaxcompError: see :func:`check_checkpoint_output`.
     """
     import orbax.checkpoint as ocp
 
-    path = Path(path).absolute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp.", dir=path.parent))
-    try:
+    path = check_checkpoint_output(Path(path).absolute())
+    with staged_dir(path) as tmp:
         params = jax.tree.map(np.asarray, params)
-        ckptr = ocp.StandardCheckpointer()
-        ckptr.save(tmp / PARAMS_NAME, params)
-        ckptr.wait_until_finished()
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(tmp / PARAMS_NAME, params)
+            ckptr.wait_until_finished()
         write_json(tmp / CONFIG_NAME, config)
-        if path.exists():
-            old = path.parent / f".{path.name}.old"
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return path
 
 
@@ -98,8 +132,10 @@ def latest_step(workdir: str | os.PathLike) -> int | None:
 def _restore_tree(path: Path):
     import orbax.checkpoint as ocp
 
-    ckptr = ocp.StandardCheckpointer()
-    return ckptr.restore(path)
+    # Closed on the way out, also when the restore fails: an unclosed checkpointer's threads
+    # print asyncio tracebacks at interpreter exit.
+    with ocp.StandardCheckpointer() as ckptr:
+        return ckptr.restore(path)
 
 
 def load_checkpoint(path: str | os.PathLike):
@@ -128,7 +164,7 @@ def load_checkpoint(path: str | os.PathLike):
         try:
             params = _restore_tree((path / PARAMS_NAME).absolute())
         except Exception as e:  # orbax raises a variety of types on corrupt data
-            raise CheckpointError(f"{path / PARAMS_NAME}: cannot restore ({e})") from e
+            raise CheckpointError(f"{path / PARAMS_NAME}: cannot restore ({_reason(e)})") from e
         return params, cfg
     step = latest_step(path)
     if step is None:
@@ -139,8 +175,8 @@ def load_checkpoint(path: str | os.PathLike):
     step_dir = (path / CHECKPOINTS_NAME / str(step) / STATE_ITEM).absolute()
     try:
         state = _restore_tree(step_dir)
-    except Exception as e:
-        raise CheckpointError(f"{step_dir}: cannot restore ({e})") from e
+    except Exception as e:  # as above
+        raise CheckpointError(f"{step_dir}: cannot restore ({_reason(e)})") from e
     if not isinstance(state, dict) or "params" not in state:
         raise CheckpointError(f"{step_dir}: no 'params' in the saved training state")
     cfg = dict(cfg)
@@ -148,18 +184,51 @@ def load_checkpoint(path: str | os.PathLike):
     return state["params"], cfg
 
 
-def load_depth_model(path: str | os.PathLike):
-    """Loads a depth checkpoint (converted or workdir).
+def depth_param_problems(params, config) -> list[str]:
+    """Where a parameter tree lacks an array ``config``'s network needs, or has another shape.
+
+    Args:
+        params: a parameter tree {"encoder": ..., "head": ...} (arrays or shape structs).
+        config: the DepthConfig it should fit.
+
+    Returns:
+        One line per difference ("head/x missing", "head/y has shape (a,), expected (b,)"),
+        empty when the tree fits.
+    """
+    from jaxcomp.models.depth import DepthAnything
+
+    p = config.patch_size
+    x = jax.ShapeDtypeStruct((1, 2 * p, 2 * p, 3), np.float32)
+    want = jax.eval_shape(lambda x: DepthAnything(config).init(jax.random.key(0), x), x)["params"]
+    def name(path) -> str:
+        return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+
+    want = {name(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(want)}
+    got = {name(k): tuple(getattr(v, "shape", ()))
+           for k, v in jax.tree_util.tree_leaves_with_path(params)}  # fmt: skip
+    # Extra arrays are not a problem: the official tree carries refinenet4's first residual
+    # unit, which the network never uses (the deepest fusion block has no skip input).
+    problems = [f"{k} missing" for k in want if k not in got]
+    problems += [f"{k} has shape {got[k]}, expected {want[k]}"
+                 for k in want if k in got and got[k] != want[k]]  # fmt: skip
+    return problems
+
+
+def load_depth_checkpoint(path: str | os.PathLike):
+    """Loads a depth checkpoint (converted or workdir) and checks it against its model config.
+
+    Unlike :func:`load_depth_model` it accepts relative-depth weights under a metric head (an
+    initialisation for ``jaxcomp train depth --init``).
 
     Args:
         path: checkpoint directory or training workdir.
 
     Returns:
-        (params, DepthConfig).
+        (params, DepthConfig, the config.json dict).
 
     Raises:
-        CheckpointError: not a depth checkpoint, its model config is invalid, or it holds
-        relative-depth weights under a metric head (not finetuned yet).
+        CheckpointError: not a depth checkpoint, its model config is invalid, or its parameters
+        are not those of that model (names or shapes).
     """
     from jaxcomp.models.depth import DepthConfig
 
@@ -168,12 +237,38 @@ def load_depth_model(path: str | os.PathLike):
         raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not a depth model")
     try:
         config = DepthConfig.from_dict(cfg["model"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}/{CONFIG_NAME}: invalid depth model config ({e})") from e
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(
+            f"{path}/{CONFIG_NAME}: invalid depth model config ({_reason(e)})"
+        ) from None
     if not isinstance(params, dict) or set(params) != {"encoder", "head"}:
         raise CheckpointError(f"{path}: parameters lack the 'encoder'/'head' trees")
+    problems = depth_param_problems(params, config)
+    if problems:
+        raise CheckpointError(
+            f"{path}: parameters do not match its model config ({len(problems)} "
+            f"difference(s), e.g. {problems[0]})"
+        )
+    return params, config, cfg
+
+
+def load_depth_model(path: str | os.PathLike):
+    """Loads a depth checkpoint (converted or workdir) for inference.
+
+    Args:
+        path: checkpoint directory or training workdir.
+
+    Returns:
+        (params, DepthConfig).
+
+    Raises:
+        CheckpointError: see :func:`load_depth_checkpoint`; also relative-depth weights under a
+        metric head (not finetuned yet).
+    """
+    params, config, cfg = load_depth_checkpoint(path)
     source = cfg.get("source") or {}
-    if config.head == "metric" and source.get("trained_head") == "relative" and "step" not in cfg:
+    if config.head == "metric" and isinstance(source, dict) \
+            and source.get("trained_head") == "relative" and "step" not in cfg:
         # Converted from the relative depth_anything_v2_<enc>.pth without --relative: an
         # initialisation for finetuning (load_checkpoint reads it), never a metric model.
         raise CheckpointError(
@@ -181,3 +276,54 @@ def load_depth_model(path: str | os.PathLike):
             "`jaxcomp train depth --init` or convert with --relative"
         )
     return params, config
+
+
+def read_torch_file(path: str | os.PathLike) -> Any:
+    """Reads a ``torch.save`` file of tensors (torch imported here only), with one-line errors.
+
+    The file is read with ``torch.load(weights_only=True)``: tensors and plain containers only,
+    never pickled code. torch's own error for a file it refuses advises ``weights_only=False``,
+    which would run the file's code: the message here says what the file is instead.
+
+    Args:
+        path: a ``.pth`` / ``.pt`` file.
+
+    Returns:
+        The loaded object (tensors on the CPU).
+
+    Raises:
+        CheckpointError: the file is missing, torch is not installed, or it is not a torch
+        file of tensors (one line naming the file).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: file not found")
+    try:
+        import torch
+    except ImportError:
+        raise CheckpointError(
+            f"{path}: reading .pth files needs torch (pip install 'jaxcomp[convert]')"
+        ) from None
+    try:
+        # torch warns about pickle protocols it does not expect before failing on such files;
+        # the failure below is the one line the user needs.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(str(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        # torch words a refused reference "Unsupported global: GLOBAL module.name was not ...".
+        m = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if m:
+            why = (f"it references {m[1]}, not only tensors; such a file is not loaded: a "
+                   "pickle can run code")
+        else:
+            why = "not a file written by torch.save"
+        raise CheckpointError(f"{path}: not a torch checkpoint ({why})") from None
+    except Exception as e:  # torch raises KeyError, RuntimeError, EOFError, ... on other files
+        if zipfile.is_zipfile(path) or "zip archive" in str(e):
+            why = "a zip archive torch cannot read: damaged, cut short or not torch's"
+        elif path.stat().st_size == 0 or isinstance(e, EOFError):
+            why = "empty or cut short"
+        else:
+            why = "not a file written by torch.save"
+        raise CheckpointError(f"{path}: not a torch checkpoint ({why})") from None

@@ -243,6 +243,30 @@ def test_converter_rejects_bad_files(torch, tiny, tmp_path):
     assert not (tmp_path / "ck").exists()
 
 
+@pytest.mark.parametrize("variant", ["vits", "vitb", "vitl"])
+def test_options_left_unset_fall_back_to_the_official_variant(variant):
+    """Heads and tapped blocks are not in the tensor shapes: without --num-heads and
+    --intermediate-layers (None) they come from width / 64 and the official variant table."""
+    want = variant_config(variant)
+
+    def z(*shape):
+        return np.zeros(shape, np.float32)
+
+    d = want.embed_dim
+    state = {"pretrained.cls_token": z(1, 1, d), "pretrained.pos_embed": z(1, 1 + 37 * 37, d),
+             "pretrained.blocks.0.mlp.fc1.weight": z(want.mlp_dim, d),
+             "pretrained.patch_embed.proj.weight": z(d, 3, 14, 14),
+             "depth_head.scratch.layer1_rn.weight": z(want.features, 1, 3, 3),
+             "depth_head.scratch.output_conv2.0.weight": z(32, 1, 3, 3),
+             **{f"pretrained.blocks.{i}.ls1.gamma": z(d) for i in range(want.depth)},
+             **{f"depth_head.projects.{i}.weight": z(c, 1, 1, 1)
+                for i, c in enumerate(want.out_channels)}}  # fmt: skip
+    got = cd.infer_depth_config(state, None, num_heads=None, intermediate_layers=None)
+    assert (got.num_heads, got.intermediate_layers) == (want.num_heads, want.intermediate_layers)
+    with pytest.raises(CheckpointError, match=f"num_heads 5 does not divide the width {d}"):
+        cd.infer_depth_config(state, None, num_heads=5)
+
+
 def test_pos_embed_interpolation_matches_dinov2(torch):
     """Offset 0.1 = DINOv2's scale_factor resize; offset 0 = transformers' size resize."""
     import torch.nn.functional as F

@@ -262,19 +262,21 @@ def test_convert_sources_agree(lpips_ref, tmp_path):
 def test_convert_errors_are_one_line(lpips_ref, tmp_path, capsys):
     torch = lpips_ref["torch"]
     missing = tmp_path / "nope.pth"
-    rc = cli_main(["convert", "lpips", "--alexnet", str(missing), "--out", str(tmp_path / "o")])
+    out = tmp_path / "o.npz"
+    rc = cli_main(["convert", "lpips", "--alexnet", str(missing), "--out", str(out)])
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"jaxcomp: error: {missing}: file not found"]
+    assert err == [f"jaxcomp: error: {missing}: AlexNet weights file not found"]
     # A file torch cannot read gets one line, without torch's advice to unpickle it unsafely.
-    for name, data in (("text.pth", b"not a torch file\n"), ("pickle.pth", b"\x80\x04N.")):
+    for name, data, why in (
+        ("text.pth", b"not a torch file\n", "not a file written by torch.save"),
+        ("pickle.pth", b"\x80\x04N.", "not a file written by torch.save"),
+    ):  # fmt: skip
         (tmp_path / name).write_bytes(data)
-        rc = cli_main(["convert", "lpips", "--alexnet", str(tmp_path / name), "--out",
-                       str(tmp_path / "o")])  # fmt: skip
+        rc = cli_main(["convert", "lpips", "--alexnet", str(tmp_path / name), "--out", str(out)])
         assert rc == 1
         err = capsys.readouterr().err.strip().splitlines()
-        assert err == [f"jaxcomp: error: {tmp_path / name}: not a torch state dict (expected a "
-                       ".pth saved with torch.save)"]  # fmt: skip
+        assert err == [f"jaxcomp: error: {tmp_path / name}: not a torch checkpoint ({why})"]
     partial = {k: v for k, v in torch.load(lpips_ref["alexnet"]).items() if "features.8" not in k}
     torch.save(partial, tmp_path / "partial.pth")
     with pytest.raises(CheckpointError, match=r"partial.pth: no AlexNet conv4"):

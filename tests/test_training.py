@@ -242,31 +242,32 @@ def test_cli_train_depth_and_resume(tmp_path):
 
 
 def test_depth_train_config_validates_with_one_line_naming_the_option():
-    from jaxcomp.errors import JaxcompError
+    from jaxcomp.errors import ConfigError
     from jaxcomp.tasks.depth import DepthTrainConfig
 
     c = DepthTrainConfig(data="seqs", init=Path("ck"))
     assert c.data == ("seqs",) and c.init == "ck" and c.steps == 2000 and c.lr == 5e-6
     assert c.replace(lr=1).lr == 1.0 and isinstance(c.replace(lr=1).lr, float)
+    assert c.replace(batch=2.0).batch == 2 and isinstance(c.replace(batch=2.0).batch, int)
     assert DepthTrainConfig(**c.to_dict()) == c
     bad = {
-        "steps": (0, r"^steps \(--steps\) must be a positive integer, got 0$"),
-        "batch": (2.0, r"^batch \(--batch\) must be a positive integer"),
-        "ckpt_every": (-1, r"^ckpt_every \(--ckpt-every\)"),
-        "log_every": (True, r"^log_every \(--log-every\)"),
-        "lr": (0.0, r"^lr \(--lr\) must be > 0"),
-        "weight_decay": (float("nan"), r"^weight_decay \(--weight-decay\) must be a finite"),
-        "head_lr_mult": (-1.0, r"^head_lr_mult \(--head-lr-mult\) must be >= 0"),
-        "min_depth": (0.0, r"^min_depth \(--min-depth\) must be > 0"),
-        "max_depth": (0.1, r"^min_depth \(--min-depth\) 0.2 must be below max_depth"),
-        "seed": (-1, r"^seed \(--seed\) must be an integer >= 0"),
-        "input_size": (0, r"^input_size \(--input-size\)"),
-        "bf16": ("yes", r"^bf16 \(--bf16\) must be true or false"),
-        "data": ([], r"^data \(--data\) must name at least one sequence"),
-        "init": ("", r"^init \(--init\)"),
+        "steps": (0, r"^steps must be an integer >= 1, got 0$"),
+        "batch": (2.5, r"^batch must be an integer >= 1, got 2.5$"),
+        "ckpt_every": (-1, r"^ckpt_every must be an integer >= 1"),
+        "log_every": (True, r"^log_every must be an integer >= 1, got True"),
+        "lr": (0.0, r"^lr must be a finite number > 0, got 0$"),
+        "weight_decay": (float("nan"), r"^weight_decay must be a finite number >= 0, got nan"),
+        "head_lr_mult": (np.float64(-1.0), r"^head_lr_mult must be a finite number >= 0, got -1$"),
+        "min_depth": (0.0, r"^min_depth must be a finite number > 0"),
+        "max_depth": (0.1, r"^min_depth 0.2 must be below max_depth 0.1$"),
+        "seed": (-1, r"^seed must be an integer in \[0, 4294967295\], got -1"),
+        "input_size": (0, r"^input_size must be an integer in \[14, 4096\], got 0"),
+        "bf16": ("yes", r"^bf16 must be true or false"),
+        "data": ([], r"^data must list at least one value"),
+        "init": ("", r"^init must be a checkpoint path"),
     }
     for field, (value, match) in bad.items():
-        with pytest.raises(JaxcompError, match=match) as e:
+        with pytest.raises(ConfigError, match=match) as e:
             c.replace(**{field: value})
         assert "\n" not in str(e.value)
 
@@ -287,7 +288,7 @@ def test_shipped_configs_parse():
 
 
 def test_load_config_refuses_unknown_missing_and_bad_fields(tmp_path):
-    from jaxcomp.errors import JaxcompError
+    from jaxcomp.errors import JaxcompError, UsageError
     from jaxcomp.tasks import load_config, parse_override
 
     assert parse_override("steps=2") == ("steps", 2)
@@ -300,7 +301,8 @@ def test_load_config_refuses_unknown_missing_and_bad_fields(tmp_path):
         ({"task": "depth", "data": "d"}, r"missing DepthTrainConfig field\(s\) init"),
         ({"data": "d", "init": "i"}, r'no "task" field'),
         ({"task": "paint", "data": "d", "init": "i"}, "unknown task 'paint'"),
-        ({"task": "depth", "data": "d", "init": "i", "batch": 0}, r"c.json: batch \(--batch\)"),
+        ({"task": "depth", "data": "d", "init": "i", "batch": 0}, r"c.json: batch must be an "
+         r"integer >= 1, got 0$"),
     ]
     for obj, match in cases:
         p.write_text(json.dumps(obj))
@@ -309,7 +311,7 @@ def test_load_config_refuses_unknown_missing_and_bad_fields(tmp_path):
     p.write_text(json.dumps({"task": "depth", "data": "d", "init": "i"}))
     _, c = load_config(p, ["steps=7", "data=x"])
     assert c.steps == 7 and c.data == ("x",)
-    with pytest.raises(JaxcompError, match="expected KEY=VALUE"):
+    with pytest.raises(UsageError, match="expected KEY=VALUE"):
         load_config(p, ["steps"])
 
 
@@ -344,7 +346,7 @@ def test_train_run_py_trains_the_tiny_config(tiny_run, capsys):
     assert run_py.main(argv[:1] + ["--set", "steps=0"]) == 1
     assert capsys.readouterr().err.strip().splitlines() == [
         "train/run.py: error: " + str(REPO / "train" / "configs" / "depth_synth_tiny.json")
-        + ": steps (--steps) must be a positive integer, got 0"
+        + ": steps must be an integer >= 1, got 0"
     ]
 
 
@@ -362,13 +364,14 @@ def test_cli_train_depth_config_and_flag_override(tiny_run, capsys):
     train = json.loads((wd / "config.json").read_text())["train"]
     assert train["steps"] == 1 and train["lr"] == 1e-4 and train["batch"] == 2
     capsys.readouterr()
-    assert main(["train", "depth", "--out", str(wd), "--init", "x"]) == 1
+    assert main(["train", "depth", "--out", str(wd), "--init", "x"]) == 2  # a usage error
     assert capsys.readouterr().err.strip() == (
-        "jaxcomp: error: --data required (or --config FILE.json)"
+        "jaxcomp train depth: error: the following arguments are required: --data (or --config "
+        "FILE.json) (see 'jaxcomp train depth --help')"
     )
     assert main(["train", "depth", "--out", str(wd), "--data", "d", "--init", "x",
                  "--min-depth", "30"]) == 1  # fmt: skip
-    assert "min_depth (--min-depth) 30 must be below max_depth" in capsys.readouterr().err
+    assert "min_depth 30 must be below max_depth 20" in capsys.readouterr().err
 
 
 def test_resume_drops_metrics_logged_after_the_checkpoint(tmp_path):

@@ -18,17 +18,19 @@ JAX_NUM_PROCESSES=<n> and JAX_PROCESS_ID=<rank> set (or under SLURM / Open MPI);
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-from jaxcomp.errors import JaxcompError
+from jaxcomp.cli import _Parser
+from jaxcomp.errors import JaxcompError, UsageError
 from jaxcomp.tasks import load_config, task_entry
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parses ``argv``, trains, prints the workdir's final step; returns the exit status."""
-    p = argparse.ArgumentParser(prog="train/run.py", description=__doc__.split("\n\n")[0])
+    """Parses ``argv``, trains, prints the workdir's final step; returns the exit status (0
+    done, 1 a bad config, data or workdir, 2 a usage error, 130 interrupted)."""
+    # _Parser: a usage error is one line, as with the jaxcomp command.
+    p = _Parser(prog="train/run.py", description=__doc__.split("\n\n")[0])
     p.add_argument("config", metavar="CONFIG.json", help="experiment config")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="replace a config field for this run (repeatable)")  # fmt: skip
@@ -40,9 +42,16 @@ def main(argv: list[str] | None = None) -> int:
         task, config = load_config(args.config, args.set)
         _, train = task_entry(task)
         state, rows = train(config, out, progress=not args.no_progress)
+    except UsageError as e:
+        print(f"train/run.py: error: {e} (see 'train/run.py --help')", file=sys.stderr)
+        return 2
     except JaxcompError as e:
         print(f"train/run.py: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"train/run.py: interrupted; {out} resumes from its last checkpoint",
+              file=sys.stderr)  # fmt: skip
+        return 130
     last = f", last loss {rows[-1]['loss']:.4f}" if rows else ""
     print(f"{out}: at step {int(state.step)}{last}")
     return 0

@@ -2,7 +2,8 @@
 
 Writes ``<name>.npy`` (float32 metres), ``<name>.png`` (16-bit millimetres) and
 ``<name>_preview.png`` per image or sequence frame; see
-:func:`jaxcomp.tasks.depth.predict_depth_files`.
+:func:`jaxcomp.tasks.depth.predict_depth_files`. Every input and ``--out`` are checked before
+the model is loaded, and ``--out`` is written whole or not at all.
 """
 
 from __future__ import annotations
@@ -12,16 +13,22 @@ from pathlib import Path
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("inputs", nargs="+", metavar="IMAGE_OR_SEQ", help="images or sequences")
+    parser.add_argument("inputs", nargs="+", metavar="IMAGE_OR_SEQ",
+                        help="images or sequence directories; outputs mirror their layout "
+                             "(OUT/<image stem>.*, OUT/<sequence>/<frame>.*)")  # fmt: skip
     parser.add_argument("--ckpt", required=True, help="converted checkpoint or training workdir")
-    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--out", required=True,
+                        help="output directory, written whole or not at all; it must be new or "
+                             "empty unless --overwrite")  # fmt: skip
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a non-empty --out (only once the new one is complete)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from jaxcomp.tasks.depth import predict_depth_files
 
-    n, relative = predict_depth_files(args.ckpt, args.inputs, args.out,
+    n, relative = predict_depth_files(args.ckpt, args.inputs, args.out, overwrite=args.overwrite,
                                       progress=not args.no_progress)  # fmt: skip
     what = "relative inverse depth" if relative else "metric depth"
     print(f"wrote {what} for {n} image(s) to {Path(args.out)}")

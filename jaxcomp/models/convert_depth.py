@@ -14,20 +14,69 @@ Everything is first brought to the official names (HF's separate q/k/v are fused
 official (3D, D) ``qkv``; HF fusion layer j is ``refinenet{4 - j}``), then mapped onto the flax
 tree by one table (``official_table``). ``.pth`` reading needs torch (the ``convert`` extra),
 imported only inside ``read_weights``.
+
+The conversion's settings are :class:`ConvertDepthConfig`, whose field domains also type the
+options of ``jaxcomp convert depth``; importing this module does not import jax (the model
+and checkpoint code is imported where it is used), so a bad option is refused at once.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from jaxcomp.errors import CheckpointError
-from jaxcomp.models.depth import VARIANTS, DepthConfig
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import CheckpointError, ConfigError
+
+if TYPE_CHECKING:
+    from jaxcomp.models.depth import DepthConfig
+
+# Domain of a network's short side (DepthConfig.input_size, set by `convert depth --input-size`
+# and `train depth --input-size`): at least one 14-pixel patch; beyond 4096 px the attention
+# over ~85k tokens needs more memory than any accelerator has.
+INPUT_SIZE = {"ge": 14, "le": 4096}
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertDepthConfig:
+    """Settings of a weights conversion (``jaxcomp convert depth``), checked on construction.
+
+    Attributes:
+        max_depth: metric range in metres (> 0); None: the HF config's, else 80 for a
+            ``vkitti`` file name and 20 otherwise.
+        relative: build the relative (ReLU, inverse depth) head instead of the metric head.
+        num_heads: attention heads (>= 1); None: from the HF config or width / 64.
+        intermediate_layers: the four 0-based blocks fed to the head; None: per variant.
+        interpolate_offset: position-embedding resize offset in [0, 1); None: 0.1 for official
+            .pth files (DINOv2 code), 0.0 for transformers files.
+        input_size: preprocessing short side (:data:`INPUT_SIZE`).
+    """
+
+    max_depth: float | None = setting(None, gt=0.0)
+    relative: bool = False
+    num_heads: int | None = setting(None, kind="int", ge=1)
+    intermediate_layers: tuple[int, ...] | None = setting(None, kind="int", ge=0, sequence=True)
+    interpolate_offset: float | None = setting(None, ge=0.0, lt=1.0)
+    input_size: int = setting(518, **INPUT_SIZE)
+
+    def __post_init__(self) -> None:
+        if self.intermediate_layers is not None and not isinstance(self.intermediate_layers,
+                                                                   str):  # fmt: skip
+            object.__setattr__(self, "intermediate_layers", tuple(self.intermediate_layers))
+        check_fields(self)
+        if self.intermediate_layers is not None and len(self.intermediate_layers) != 4:
+            raise ConfigError(
+                "intermediate_layers must list 4 blocks (one per DPT stage), got "
+                f"{len(self.intermediate_layers)}"
+            )
+        if not isinstance(self.relative, bool):
+            raise ConfigError(f"relative must be true or false, got {self.relative!r}")
 
 # Transforms between torch and flax layouts.
 _SAME, _LINEAR, _CONV, _CONVT = "same", "linear", "conv", "convT"
@@ -309,6 +358,30 @@ def _strip_wrappers(obj: Any, path: Path) -> dict[str, Any]:
     return obj
 
 
+def _tensors(obj: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The tensors of a state dict as float32 numpy arrays (other entries are skipped)."""
+    out = {}
+    for k, v in obj.items():
+        if hasattr(v, "detach"):
+            out[str(k)] = v.detach().float().numpy()
+        elif isinstance(v, np.ndarray) and v.dtype.kind in "fiu":
+            out[str(k)] = v
+    return out
+
+
+def _read_hf_config(path: Path) -> dict[str, Any] | None:
+    """The transformers ``config.json`` beside a safetensors file, if there is one."""
+    if not path.exists():
+        return None
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: cannot read the transformers config ({e})") from None
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{path}: expected a JSON object, got {type(cfg).__name__}")
+    return cfg
+
+
 def read_weights(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Reads any supported weights file into official names.
 
@@ -322,52 +395,46 @@ def read_weights(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any
         "wrapped": bool (DeCompTeleop {'model': ...} / module. form)}.
 
     Raises:
-        CheckpointError: unreadable file or unknown layout.
+        CheckpointError: unreadable file or unknown layout (one line naming the file).
     """
+    from jaxcomp.checkpoint import read_torch_file
+
     path = Path(path)
     if path.is_dir():
         path = path / "model.safetensors"
-    if not path.exists():
+    if not path.is_file():
         raise CheckpointError(f"{path}: weights file not found")
     hf_config = None
     wrapped = False
     if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
         try:
             raw = load_file(str(path))
-        except Exception as e:
-            raise CheckpointError(f"{path}: cannot read safetensors ({e})") from e
-        cfg_path = path.parent / "config.json"
-        if cfg_path.exists():
-            with open(cfg_path) as f:
-                hf_config = json.load(f)
+        except (SafetensorError, OSError, ValueError, TypeError) as e:
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+            raise CheckpointError(f"{path}: not a safetensors file ({why})") from None
+        hf_config = _read_hf_config(path.parent / "config.json")
     else:
-        try:
-            import torch
-        except ImportError:
-            raise CheckpointError(
-                f"{path}: reading .pth files needs torch (pip install 'jaxcomp[convert]')"
-            ) from None
-        try:
-            obj = torch.load(str(path), map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise CheckpointError(f"{path}: cannot read torch checkpoint ({e})") from e
+        obj = read_torch_file(path)
         top_keys = set(obj) if isinstance(obj, dict) else set()
         obj = _strip_wrappers(obj, path)
         wrapped = "model" in top_keys or any(str(k).startswith("module.") for k in top_keys)
-        raw = {
-            k: v.detach().to(torch.float32).numpy() if hasattr(v, "detach") else np.asarray(v)
-            for k, v in obj.items()
-        }
+        raw = _tensors(obj)
     raw = {k: np.asarray(v, np.float32) for k, v in raw.items()}
     keys = list(raw)
+    if not keys:
+        raise CheckpointError(f"{path}: holds no tensors")
     if any(k.startswith("pretrained.") for k in keys):
         return raw, {"format": "official", "hf_config": hf_config, "wrapped": wrapped}
     if any(k.startswith("backbone.") for k in keys):
         # A full HF checkpoint may prefix nothing else; drop non-model buffers if any.
-        return hf_to_official(raw), {"format": "transformers", "hf_config": hf_config,
-                                     "wrapped": wrapped}
+        try:
+            state = hf_to_official(raw)
+        except CheckpointError as e:
+            raise CheckpointError(f"{path}: {e}") from None
+        return state, {"format": "transformers", "hf_config": hf_config, "wrapped": wrapped}
     raise CheckpointError(
         f"{path}: neither official (pretrained.*/depth_head.*) nor transformers (backbone.*) "
         f"Depth Anything V2 names (first key {keys[0]!r})"
@@ -394,8 +461,12 @@ def infer_depth_config(
         The config.
 
     Raises:
-        CheckpointError: a field cannot be determined.
+        CheckpointError: a field cannot be determined, or the HF config holds invalid values.
     """
+    from jaxcomp.models.depth import VARIANTS, DepthConfig
+
+    # None means "not given" (the converter passes every option through).
+    overrides = {k: v for k, v in overrides.items() if v is not None}
     try:
         d = int(state["pretrained.cls_token"].shape[-1])
         depth = 1 + max(
@@ -407,7 +478,7 @@ def infer_depth_config(
             depth=depth,
             mlp_dim=int(state["pretrained.blocks.0.mlp.fc1.weight"].shape[0]),
             patch_size=int(state["pretrained.patch_embed.proj.weight"].shape[-1]),
-            pos_grid=int(round(math.sqrt(n_pos))),
+            pos_grid=int(round(math.sqrt(max(n_pos, 0)))),
             features=int(state["depth_head.scratch.layer1_rn.weight"].shape[0]),
             out_channels=tuple(
                 int(state[f"depth_head.projects.{i}.weight"].shape[0]) for i in range(4)
@@ -416,23 +487,29 @@ def infer_depth_config(
         )
     except KeyError as e:
         raise CheckpointError(f"weights lack tensor {e}") from None
-    if fields["pos_grid"] ** 2 != n_pos:
+    except (IndexError, ValueError):  # a tensor of too few dimensions; no blocks at all
+        raise CheckpointError("weights do not have Depth Anything V2's tensor shapes") from None
+    if n_pos < 1 or fields["pos_grid"] ** 2 != n_pos:
         raise CheckpointError(f"pos_embed has {n_pos} patch positions, not a square grid")
     variant = next(
         (v for v in VARIANTS.values() if v["embed_dim"] == d and v["depth"] == depth), None
     )
     if hf_config:
-        bb = hf_config.get("backbone_config") or {}
-        if "num_attention_heads" in bb:
-            fields["num_heads"] = int(bb["num_attention_heads"])
-        if "out_indices" in bb:
-            fields["intermediate_layers"] = tuple(int(i) - 1 for i in bb["out_indices"])
-        if "layer_norm_eps" in bb:
-            fields["layer_norm_eps"] = float(bb["layer_norm_eps"])
-        if hf_config.get("depth_estimation_type") in ("metric", "relative"):
-            fields["head"] = hf_config["depth_estimation_type"]
-        if hf_config.get("max_depth") is not None and fields.get("head") == "metric":
-            fields["max_depth"] = float(hf_config["max_depth"])
+        try:
+            bb = hf_config.get("backbone_config") or {}
+            if "num_attention_heads" in bb:
+                fields["num_heads"] = int(bb["num_attention_heads"])
+            if "out_indices" in bb:
+                fields["intermediate_layers"] = tuple(int(i) - 1 for i in bb["out_indices"])
+            if "layer_norm_eps" in bb:
+                fields["layer_norm_eps"] = float(bb["layer_norm_eps"])
+            if hf_config.get("depth_estimation_type") in ("metric", "relative"):
+                fields["head"] = hf_config["depth_estimation_type"]
+            if hf_config.get("max_depth") is not None and fields.get("head") == "metric":
+                fields["max_depth"] = float(hf_config["max_depth"])
+        except (AttributeError, TypeError, ValueError) as e:
+            raise CheckpointError(f"transformers config.json: invalid backbone values ({e})") \
+                from None
     if "num_heads" not in fields and "num_heads" not in overrides:
         if d % 64:
             raise CheckpointError(f"cannot infer the head count for width {d}; pass num_heads")
@@ -443,10 +520,13 @@ def infer_depth_config(
                 f"no official variant has width {d} and {depth} blocks; pass intermediate_layers"
             )
         fields["intermediate_layers"] = variant["intermediate_layers"]
-    fields.update({k: v for k, v in overrides.items() if v is not None})
+    fields.update(overrides)
+    heads = fields["num_heads"]
+    if heads < 1 or d % heads:
+        raise CheckpointError(f"num_heads {heads} does not divide the width {d}")
     try:
         return DepthConfig(**fields)
-    except ValueError as e:
+    except (TypeError, ValueError) as e:
         raise CheckpointError(f"invalid model config: {e}") from None
 
 
@@ -463,27 +543,37 @@ def convert_depth_weights(
 ) -> DepthConfig:
     """Converts a weights file into a jaxcomp depth checkpoint directory.
 
+    Every setting and both paths are checked before the weights are read; the checkpoint is
+    written all-or-nothing (:func:`jaxcomp.checkpoint.save_checkpoint`).
+
     Args:
         src: weights file (see ``read_weights``).
-        out: checkpoint directory to write (replaced if present).
-        max_depth: metric range; default: the HF config's, else 80 for a ``vkitti`` file
-            name (the official outdoor model) and 20 otherwise.
-        relative: build the relative (ReLU, inverse depth) head instead of the metric head.
-        num_heads, intermediate_layers: needed only for non-official widths.
-        interpolate_offset: position-embedding resize offset; default 0.1 for official .pth
-            files (DINOv2 code), 0.0 for transformers files.
-        input_size: preprocessing short side.
+        out: checkpoint directory to write; an existing checkpoint (or empty folder) there is
+            replaced once the new one is complete, a folder of other files is refused.
+        max_depth, relative, num_heads, intermediate_layers, interpolate_offset, input_size:
+            see :class:`ConvertDepthConfig`.
 
     Returns:
         The DepthConfig written.
-    """
-    from jaxcomp.checkpoint import save_checkpoint
 
+    Raises:
+        ConfigError: a setting is outside its domain.
+        JaxcompError: ``out`` cannot be written or replaced.
+        CheckpointError: ``src`` is missing, unreadable, or does not fit the model.
+    """
+    from jaxcomp.checkpoint import check_checkpoint_output, depth_param_problems, save_checkpoint
+
+    settings = ConvertDepthConfig(
+        max_depth=max_depth, relative=relative, num_heads=num_heads,
+        intermediate_layers=intermediate_layers, interpolate_offset=interpolate_offset,
+        input_size=input_size)  # fmt: skip
     src = Path(src)
+    check_checkpoint_output(out, what="--out")
     state, meta = read_weights(src)
     official = meta["format"] == "official"
-    if interpolate_offset is None:
-        interpolate_offset = 0.1 if official else 0.0
+    offset = settings.interpolate_offset
+    if offset is None:
+        offset = 0.1 if official else 0.0
     hf_head = (meta["hf_config"] or {}).get("depth_estimation_type")
     name = src.name.lower()
     if official:
@@ -493,18 +583,27 @@ def convert_depth_weights(
     else:
         trained_head = hf_head or "unknown"  # no config.json beside the safetensors
     overrides: dict[str, Any] = dict(
-        num_heads=num_heads,
-        intermediate_layers=tuple(intermediate_layers) if intermediate_layers else None,
-        interpolate_offset=float(interpolate_offset),
-        input_size=int(input_size),
-        head="relative" if relative else "metric",
+        num_heads=settings.num_heads,
+        intermediate_layers=settings.intermediate_layers,
+        interpolate_offset=float(offset),
+        input_size=int(settings.input_size),
+        head="relative" if settings.relative else "metric",
     )
-    if max_depth is not None:
-        overrides["max_depth"] = float(max_depth)
+    if settings.max_depth is not None:
+        overrides["max_depth"] = float(settings.max_depth)
     elif not (meta["hf_config"] or {}).get("max_depth") or hf_head != "metric":
         overrides["max_depth"] = 80.0 if "vkitti" in name else 20.0
-    config = infer_depth_config(state, meta["hf_config"], **overrides)
+    try:
+        config = infer_depth_config(state, meta["hf_config"], **overrides)
+    except CheckpointError as e:
+        raise CheckpointError(f"{src}: {e}") from None
     params = official_to_params(state, config, source=str(src))
+    problems = depth_param_problems(params, config)
+    if problems:
+        raise CheckpointError(
+            f"{src}: tensors do not fit the model ({len(problems)} difference(s), e.g. "
+            f"{problems[0]})"
+        )
     source = {
         "file": str(src.resolve()),
         "format": meta["format"] + (" (wrapped: {'model': ...}, module.)" * meta["wrapped"]),
@@ -534,6 +633,7 @@ def conversion_summary(ckpt: str | Path) -> tuple[str, str]:
         CheckpointError: no readable depth ``config.json``.
     """
     from jaxcomp.checkpoint import CONFIG_NAME
+    from jaxcomp.models.depth import DepthConfig
 
     path = Path(ckpt) / CONFIG_NAME
     try:

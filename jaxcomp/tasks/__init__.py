@@ -24,7 +24,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from jaxcomp.errors import JaxcompError
+from jaxcomp.errors import ConfigError, JaxcompError, UsageError
 
 __all__ = ["TASKS", "task_entry", "config_from_dict", "parse_override", "load_config"]
 
@@ -59,12 +59,12 @@ def config_from_dict(cls: type, d: Mapping[str, Any], source: str = "config"):
       The ``cls`` instance (validated by its ``__post_init__``).
 
     Raises:
-      JaxcompError: one line naming ``source`` and the field.
+      ConfigError: one line naming ``source`` and the field.
     """
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise JaxcompError(
+        raise ConfigError(
             f"{source}: unknown {cls.__name__} field(s) {', '.join(unknown)}; "
             f"known: {', '.join(fields)}"
         )
@@ -74,11 +74,11 @@ def config_from_dict(cls: type, d: Mapping[str, Any], source: str = "config"):
         and f.default_factory is dataclasses.MISSING
     ]  # fmt: skip
     if missing:
-        raise JaxcompError(f"{source}: missing {cls.__name__} field(s) {', '.join(missing)}")
+        raise ConfigError(f"{source}: missing {cls.__name__} field(s) {', '.join(missing)}")
     try:
         return cls(**d)
     except JaxcompError as e:
-        raise JaxcompError(f"{source}: {e}") from None
+        raise ConfigError(f"{source}: {e}") from None
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -88,12 +88,12 @@ def parse_override(text: str) -> tuple[str, Any]:
     ``data=["a","b"]`` a list and ``init=ckpt/x`` the string.
 
     Raises:
-      JaxcompError: no ``=`` or an empty key.
+      UsageError: no ``=`` or an empty key.
     """
     key, sep, value = text.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise JaxcompError(f"--set {text!r}: expected KEY=VALUE")
+        raise UsageError(f"argument --set: expected KEY=VALUE, got {text!r}")
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:

@@ -22,26 +22,29 @@ jaxcomp-sequence/1 directory) it writes
 * ``<name>.png``: 16-bit depth in millimetres (0 = unknown, clipped at 65.535 m);
 * ``<name>_preview.png``: turbo colour map, near = warm (red), far = cool (blue).
 
-Frames of a sequence go to ``OUT/<sequence dir name>/<rgb file stem>.*``. A relative-head
-checkpoint writes ``<name>.npy`` as relative inverse depth and no millimetre PNG: it is not
-metric.
+An image ``x.png`` gives ``OUT/x.*`` and the frames of a sequence ``S`` go to
+``OUT/S/<rgb file stem>.*``; inputs from several folders keep their paths below the folder that
+holds them all, so outputs never collide (:func:`plan_depth_jobs`). ``OUT`` is written whole or
+not at all. A relative-head checkpoint writes ``<name>.npy`` as relative inverse depth and no
+millimetre PNG: it is not metric.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
-import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any
 
 import numpy as np
 
-from jaxcomp._io import atomic_write_bytes
-from jaxcomp.errors import JaxcompError
+from jaxcomp._io import atomic_write_bytes, check_output, staged_dir
+from jaxcomp.domains import check_fields, domain_of, setting
+from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError
+from jaxcomp.models.convert_depth import INPUT_SIZE
 
 __all__ = [
     "silog_loss",
@@ -52,6 +55,8 @@ __all__ = [
     "IMAGE_SUFFIXES",
     "colourise",
     "write_depth_outputs",
+    "DepthJob",
+    "plan_depth_jobs",
     "predict_depth_files",
 ]
 
@@ -147,97 +152,78 @@ def make_depth_loss(config, min_depth=0.2, max_depth=20.0, freeze_encoder=False)
     return loss_fn
 
 
-def _flag(name: str) -> str:
-    return f"{name} (--{name.replace('_', '-')})"
-
-
-def _check_int(name: str, v: Any, lo: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        what = "a positive integer" if lo == 1 else f"an integer >= {lo}"
-        raise JaxcompError(f"{_flag(name)} must be {what}, got {v!r}")
-
-
-def _check_float(name: str, v: Any, positive: bool) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise JaxcompError(f"{_flag(name)} must be a finite number, got {v!r}")
-    if (v <= 0) if positive else (v < 0):
-        raise JaxcompError(f"{_flag(name)} must be {'> 0' if positive else '>= 0'}, got {v!r}")
-    return float(v)
-
-
 @dataclass(frozen=True)
 class DepthTrainConfig:
     """Settings of a metric depth finetuning run (``jaxcomp train depth``, ``train/run.py``).
 
-    Validated on construction: a bad value raises ``JaxcompError`` with one line naming the
-    field and its command-line flag.
+    Each numeric field declares its domain (:func:`jaxcomp.domains.setting`), which the
+    dataclass checks on construction and ``jaxcomp train depth`` uses to type its options; a
+    bad value raises ``ConfigError`` with one line naming the field.
 
     Attributes:
         data: sequence directories, or folders of them (a single string is one path).
         init: checkpoint or training workdir to start from (a depth model; its head is
             trained as metric).
-        steps: total optimizer steps (also the poly-decay length).
-        batch: global batch size (must divide over the devices).
-        lr: encoder peak learning rate.
-        head_lr_mult: head lr = lr x head_lr_mult.
-        weight_decay: AdamW decoupled weight decay.
+        steps: total optimizer steps (also the poly-decay length), >= 1.
+        batch: global batch size (must divide over the devices), >= 1.
+        lr: encoder peak learning rate, > 0.
+        head_lr_mult: head lr = lr x head_lr_mult, >= 0.
+        weight_decay: AdamW decoupled weight decay, >= 0.
         bf16: bfloat16 compute (parameters stay float32).
         freeze_encoder: train the head only.
-        input_size: network short side (multiple of 14 after rounding); None keeps the init's.
+        input_size: network short side (a multiple of 14 after rounding up; the domain is
+            :data:`jaxcomp.models.convert_depth.INPUT_SIZE`); None keeps the init's.
         min_depth: loss range start [m], > 0 (labels below are ignored).
-        max_depth: loss range end [m] (labels above are ignored).
-        ckpt_every: checkpoint period in steps.
-        log_every: metrics period in steps.
-        seed: batch-sampling and PRNG seed, >= 0.
+        max_depth: loss range end [m], above ``min_depth`` (labels above are ignored).
+        ckpt_every: checkpoint period in steps, >= 1.
+        log_every: metrics period in steps, >= 1.
+        seed: batch-sampling and PRNG seed, in [0, 2^32).
     """
 
-    data: tuple[str, ...]
-    init: str
-    steps: int = 2000
-    batch: int = 4
-    lr: float = 5e-6
-    head_lr_mult: float = 10.0
-    weight_decay: float = 0.01
+    data: tuple[str, ...] = setting(kind="str", sequence=True)
+    init: str = setting(kind="str")
+    steps: int = setting(2000, ge=1)
+    batch: int = setting(4, ge=1)
+    lr: float = setting(5e-6, gt=0.0)
+    head_lr_mult: float = setting(10.0, ge=0.0)
+    weight_decay: float = setting(0.01, ge=0.0)
     bf16: bool = False
     freeze_encoder: bool = False
-    input_size: int | None = None
-    min_depth: float = 0.2
-    max_depth: float = 20.0
-    ckpt_every: int = 500
-    log_every: int = 10
-    seed: int = 0
+    input_size: int | None = setting(None, kind="int", **INPUT_SIZE)
+    min_depth: float = setting(0.2, gt=0.0)
+    max_depth: float = setting(20.0, gt=0.0)
+    ckpt_every: int = setting(500, ge=1)
+    log_every: int = setting(10, ge=1)
+    seed: int = setting(0, ge=0, le=2**32 - 1)
 
     def __post_init__(self) -> None:
         data = self.data
         if isinstance(data, str | os.PathLike):
             data = (data,)
-        if not isinstance(data, list | tuple) or not data:
-            raise JaxcompError(f"{_flag('data')} must name at least one sequence, got {data!r}")
+        if not isinstance(data, list | tuple):
+            raise ConfigError(f"data must be a path or a list of paths, got {data!r}")
         data = tuple(os.fspath(p) if isinstance(p, os.PathLike) else p for p in data)
-        if not all(isinstance(p, str) and p for p in data):
-            raise JaxcompError(f"{_flag('data')} must be non-empty path strings, got {data!r}")
         object.__setattr__(self, "data", data)
-        init = os.fspath(self.init) if isinstance(self.init, os.PathLike) else self.init
-        if not isinstance(init, str) or not init:
-            raise JaxcompError(f"{_flag('init')} must be a checkpoint path, got {init!r}")
-        object.__setattr__(self, "init", init)
-        for name in ("steps", "batch", "ckpt_every", "log_every"):
-            _check_int(name, getattr(self, name), 1)
-        _check_int("seed", self.seed, 0)
-        if self.input_size is not None:
-            _check_int("input_size", self.input_size, 1)
-        for name, positive in (("lr", True), ("head_lr_mult", False), ("weight_decay", False),
-                               ("min_depth", True), ("max_depth", True)):  # fmt: skip
-            object.__setattr__(self, name, _check_float(name, getattr(self, name), positive))
+        if isinstance(self.init, os.PathLike):
+            object.__setattr__(self, "init", os.fspath(self.init))
+        check_fields(self)
+        if not all(self.data):
+            raise ConfigError(f"data must be non-empty paths, got {list(self.data)}")
+        if not self.init:
+            raise ConfigError("init must be a checkpoint path, got ''")
+        # A domain admits 2.0 for an integer and 1 for a number (JSON has one number type):
+        # store each as its own type.
+        for name, kind in _NUMBER_KINDS.items():
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, int(v) if kind == "int" else float(v))
         if self.min_depth >= self.max_depth:
-            raise JaxcompError(
-                f"{_flag('min_depth')} {self.min_depth:g} must be below "
-                f"{_flag('max_depth')} {self.max_depth:g}"
+            raise ConfigError(
+                f"min_depth {self.min_depth:g} must be below max_depth {self.max_depth:g}"
             )
         for name in ("bf16", "freeze_encoder"):
             if not isinstance(getattr(self, name), bool):
-                raise JaxcompError(f"{_flag(name)} must be true or false, "
-                                   f"got {getattr(self, name)!r}")  # fmt: skip
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
     def replace(self, **changes) -> DepthTrainConfig:
         """A copy with ``changes`` applied (validated again)."""
@@ -248,6 +234,22 @@ class DepthTrainConfig:
         d = dataclasses.asdict(self)
         d["data"] = list(self.data)
         return d
+
+
+def _number_kinds(cls) -> dict[str, str]:
+    """Field name -> "int" or "float" for the numeric fields of ``cls``, from their domains."""
+    kinds = {}
+    for f in dataclasses.fields(cls):
+        try:
+            kind = domain_of(cls, f.name).kind
+        except KeyError:  # no domain: a flag (bf16, freeze_encoder)
+            continue
+        if kind in ("int", "float"):
+            kinds[f.name] = kind
+    return kinds
+
+
+_NUMBER_KINDS = _number_kinds(DepthTrainConfig)
 
 
 def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: bool = True):
@@ -268,14 +270,24 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
         (final TrainState, the metrics rows this call logged).
 
     Raises:
-        JaxcompError: the batch does not divide over the devices, ``init`` is not a depth
-            checkpoint, a sequence is unusable, or the loss went non-finite.
+        JaxcompError: ``out`` is a file or cannot be written, ``init`` is missing, a sequence
+            is missing or invalid (all before the checkpoint is loaded), the batch does not
+            divide over the devices, ``init`` is not a depth checkpoint, a frame cannot be
+            decoded, or the loss went non-finite.
     """
+    from jaxcomp.data.sampler import FrameSampler
+
+    out = Path(out)
+    check_output(out, "dir", what="--out")
+    if not Path(config.init).exists():
+        raise CheckpointError(f"{config.init}: --init checkpoint not found")
+    # Opening the sequences validates them all (metadata, frame tables, files) before anything
+    # heavy is loaded; frames are decoded only when drawn.
+    sampler = FrameSampler(config.data, config.batch, seed=config.seed)
+
     import jax
 
-    from jaxcomp.checkpoint import load_checkpoint
-    from jaxcomp.data.sampler import FrameSampler
-    from jaxcomp.models.depth import DepthConfig
+    from jaxcomp.checkpoint import load_depth_checkpoint
     from jaxcomp.training import fit, maybe_initialize_distributed
 
     maybe_initialize_distributed()
@@ -283,14 +295,11 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
         raise JaxcompError(
             f"--batch {config.batch} does not divide over {jax.device_count()} devices"
         )
-    params, init_cfg = load_checkpoint(config.init)
-    if init_cfg.get("kind") != "depth":
-        raise JaxcompError(f"{config.init}: a {init_cfg.get('kind')!r} checkpoint, not depth")
-    model = DepthConfig.from_dict(init_cfg["model"]).replace(head="metric", dtype="float32")
+    params, model, init_cfg = load_depth_checkpoint(config.init)
+    model = model.replace(head="metric", dtype="float32")
     if config.input_size:
         model = model.replace(input_size=config.input_size)
     compute = model.replace(dtype="bfloat16") if config.bf16 else model
-    sampler = FrameSampler(config.data, config.batch, seed=config.seed)
     tx = make_depth_optimizer(config.steps, config.lr, config.head_lr_mult, config.weight_decay,
                               config.freeze_encoder)  # fmt: skip
     loss_fn = make_depth_loss(compute, config.min_depth, config.max_depth, config.freeze_encoder)
@@ -396,43 +405,145 @@ def _read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _jobs(inputs, out: Path) -> list[tuple[Callable[[], np.ndarray], Path, str]]:
-    """(loader, out_dir, name) for every frame, validating all inputs before any work."""
-    jobs = []
-    for item in inputs:
-        p = Path(item)
-        if p.is_dir():
-            from jaxcomp.data.sequence import load_sequence
+# What write_depth_outputs may write per image (the millimetre PNG only for a metric model).
+_OUTPUT_SUFFIXES = (".npy", ".png", "_preview.png")
 
-            seq = load_sequence(p)
-            sub = out / p.resolve().name
-            for i in range(len(seq)):
-                jobs.append((lambda s=seq, i=i: s.rgb(i), sub, seq.rgb_path(i).stem))
-        elif p.is_file():
-            if p.suffix.lower() not in IMAGE_SUFFIXES:
-                raise JaxcompError(f"{p}: not an image ({', '.join(sorted(IMAGE_SUFFIXES))})")
-            jobs.append((lambda p=p: _read_image(p), out, p.stem))
-        else:
+
+@dataclass(frozen=True)
+class DepthJob:
+    """One image to predict: how to read it and where its outputs go.
+
+    Attributes:
+        load: reads the image, uint8 (H, W, 3) RGB.
+        rel_dir: its output folder, relative to OUT.
+        name: its output file stem.
+        source: the image file (for messages).
+    """
+
+    load: Callable[[], np.ndarray]
+    rel_dir: PurePath
+    name: str
+    source: Path
+
+
+def _image_problem(p: Path) -> str | None:
+    import cv2
+
+    if p.suffix.lower() not in IMAGE_SUFFIXES:
+        return f"not an image ({', '.join(sorted(IMAGE_SUFFIXES))})"
+    if not cv2.haveImageReader(str(p)):  # reads the file's signature only
+        return "not a readable image (unknown or damaged format)"
+    return None
+
+
+def plan_depth_jobs(inputs, out: str | os.PathLike = "OUT") -> list[DepthJob]:
+    """Every frame to predict, with its output place, validating all inputs before any work.
+
+    Outputs mirror the inputs' layout below the folder that holds them all: with every input in
+    one folder (the usual case), an image ``x.png`` gives ``OUT/x.*`` and a sequence ``S`` gives
+    ``OUT/S/<rgb file stem>.*``; inputs from several folders keep the path from their common
+    folder (``a/S`` and ``b/S`` give ``OUT/a/S/`` and ``OUT/b/S/``), so outputs cannot collide
+    by name.
+
+    Args:
+        inputs: image files and/or jaxcomp-sequence/1 directories.
+        out: the output folder, for messages.
+
+    Returns:
+        The jobs, in input order.
+
+    Raises:
+        JaxcompError: an input is missing, not an image, undecodable by type, an invalid
+            sequence, or two inputs would write the same output file (one line naming both).
+    """
+    from jaxcomp.data.sequence import load_sequence
+
+    paths = [Path(p) for p in inputs]
+    if not paths:
+        raise JaxcompError("no input images or sequences")
+    for p in paths:
+        if p.is_file():
+            why = _image_problem(p)
+            if why:
+                raise JaxcompError(f"{p}: {why}")
+        elif not p.is_dir():
             raise JaxcompError(f"{p}: no such image or sequence directory")
+    base = Path(os.path.commonpath([str(p.resolve().parent) for p in paths]))
+    jobs: list[DepthJob] = []
+    for p in paths:
+        rel = PurePath(p.resolve().relative_to(base))
+        if p.is_dir():
+            seq = load_sequence(p)
+            for i in range(len(seq)):
+                src = seq.rgb_path(i)
+                jobs.append(DepthJob(lambda s=seq, i=i: s.rgb(i), rel, src.stem, src))
+        else:
+            jobs.append(DepthJob(lambda p=p: _read_image(p), rel.parent, p.stem, p))
+    _refuse_collisions(jobs, Path(out))
     return jobs
 
 
-def predict_depth_files(ckpt, inputs, out, *, progress: bool = True) -> tuple[int, bool]:
+def _refuse_collisions(jobs: list[DepthJob], out: Path) -> None:
+    writes: dict[PurePath, Path] = {}
+    for job in jobs:
+        for suffix in _OUTPUT_SUFFIXES:
+            key = job.rel_dir / f"{job.name}{suffix}"
+            if key in writes:
+                raise JaxcompError(
+                    f"{writes[key]} and {job.source} would both write {out / key} "
+                    "(rename one or predict them in separate runs)"
+                )
+            writes[key] = job.source
+    folders = {d for key in writes for d in key.parents}
+    for key, source in writes.items():
+        if key in folders:
+            raise JaxcompError(f"{source}: its output {out / key} is also a folder "
+                               "of other outputs")  # fmt: skip
+
+
+def _check_depth_output(out: Path, overwrite: bool, inputs, ckpt) -> None:
+    check_output(out, "dir", what="--out")
+    if not (out.is_dir() and any(out.iterdir())):
+        return
+    if not overwrite:
+        raise JaxcompError(f"{out}: --out exists and is not empty (pass --overwrite to replace "
+                           "it, or choose another folder)")  # fmt: skip
+    target = out.resolve()
+    for p in (*inputs, ckpt):
+        if Path(p).resolve().is_relative_to(target):
+            raise JaxcompError(f"{p}: lies inside --out {out}, which --overwrite replaces")
+
+
+def predict_depth_files(ckpt, inputs, out, *, overwrite: bool = False,
+                        progress: bool = True) -> tuple[int, bool]:  # fmt: skip
     """Predicts depth for images and sequence frames and writes the files of the module doc.
+
+    All inputs and the output folder are checked before the model is loaded; the output folder
+    is written all-or-nothing (:func:`jaxcomp._io.staged_dir`): a failure part way leaves
+    ``out`` as it was.
 
     Args:
         ckpt: converted depth checkpoint or training workdir.
-        inputs: image files and/or jaxcomp-sequence/1 directories.
-        out: output folder.
+        inputs: image files and/or jaxcomp-sequence/1 directories (layout under ``out``: see
+            :func:`plan_depth_jobs`).
+        out: output folder; it must not exist, be empty, or (with ``overwrite``) it is replaced
+            once the new one is complete.
+        overwrite: replace a non-empty ``out``.
         progress: show a tqdm bar.
 
     Returns:
         (number of images written, whether the checkpoint is relative-depth).
 
     Raises:
-        JaxcompError: the checkpoint is not a usable depth model, or an input is missing, not
-            an image, or undecodable.
+        JaxcompError: ``out`` is unusable, an input is missing, not an image, undecodable or
+            collides with another, or the checkpoint is not a usable depth model.
     """
+    out = Path(out)
+    _check_depth_output(out, overwrite, inputs, ckpt)
+    jobs = plan_depth_jobs(inputs, out)
+    if not Path(ckpt).exists():
+        raise CheckpointError(f"{ckpt}: checkpoint not found")
+
     import jax
     from tqdm import tqdm
 
@@ -440,13 +551,12 @@ def predict_depth_files(ckpt, inputs, out, *, progress: bool = True) -> tuple[in
     from jaxcomp.models.depth import predict_depth
 
     params, config = load_depth_model(ckpt)
-    out = Path(out)
-    jobs = _jobs(inputs, out)
     predict = jax.jit(predict_depth, static_argnums=1)
     params = jax.device_put(params)
     relative = config.head == "relative"
-    for load, out_dir, name in tqdm(jobs, desc="depth", unit="img", disable=not progress):
-        rgb = load().astype(np.float32) / 255.0
-        depth = np.asarray(predict(params, config, rgb))
-        write_depth_outputs(out_dir, name, depth, relative)
+    with staged_dir(out) as tmp:
+        for job in tqdm(jobs, desc="depth", unit="img", disable=not progress):
+            rgb = job.load().astype(np.float32) / 255.0
+            depth = np.asarray(predict(params, config, rgb))
+            write_depth_outputs(tmp / job.rel_dir, job.name, depth, relative)
     return len(jobs), relative
