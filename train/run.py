@@ -21,8 +21,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jaxcomp.cli import _Parser
-from jaxcomp.errors import JaxcompError, UsageError
+from jaxcomp.cli import _Parser, run_command
 from jaxcomp.tasks import load_config, task_entry
 
 
@@ -38,24 +37,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
-    try:
+
+    def train_one() -> int:
         task, config = load_config(args.config, args.set)
         _, train = task_entry(task)
         state, rows = train(config, out, progress=not args.no_progress)
-    except UsageError as e:
-        print(f"train/run.py: error: {e} (see 'train/run.py --help')", file=sys.stderr)
-        return 2
-    except JaxcompError as e:
-        print(f"train/run.py: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"train/run.py: interrupted; {out} resumes from its last checkpoint",
-              file=sys.stderr)  # fmt: skip
-        return 130
-    last = f", last loss {rows[-1]['loss']:.4f}" if rows else ""
-    print(f"{out}: at step {int(state.step)}{last}")
-    return 0
+        last = f", last loss {rows[-1]['loss']:.4f}" if rows else ""
+        print(f"{out}: at step {int(state.step)}{last}")
+        return 0
 
+    return run_command("train/run.py", train_one, name="train/run.py",
+                       interrupted=f"interrupted; {out} resumes from its last checkpoint")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -108,22 +108,32 @@ def main(argv: list[str] | None = None) -> int:
         group = getattr(args, "_group_parser", None)
         (group or parser).print_help()
         return 2
+    prog = " ".join(["jaxcomp", *[w for w in (getattr(args, "command", None),
+                                              getattr(args, "subcommand", None)) if w]])
+    return run_command(prog, lambda: importlib.import_module(module).run(args))
+
+
+def run_command(prog: str, fn, interrupted: str = "interrupted", name: str = "jaxcomp") -> int:
+    """Runs ``fn()`` and turns the outcome into the documented exit status and one line.
+
+    0 (or ``fn``'s own status) when it returns; 2 and ``PROG: error: ... (see 'PROG --help')``
+    for a :class:`~jaxcomp.errors.UsageError`; 1 and ``NAME: error: ...`` for any other
+    :class:`~jaxcomp.errors.JaxcompError`; 130 and ``NAME: <interrupted>`` on Ctrl-C. Any
+    other exception is a bug and propagates with its traceback.
+    """
     from jaxcomp.errors import JaxcompError, UsageError
 
     try:
-        return int(importlib.import_module(module).run(args) or 0)
+        return int(fn() or 0)
     except UsageError as e:
-        prog = " ".join(["jaxcomp", *[w for w in (getattr(args, "command", None),
-                                                  getattr(args, "subcommand", None)) if w]])
         print(f"{prog}: error: {e} (see '{prog} --help')", file=sys.stderr)
         return 2
     except JaxcompError as e:
-        print(f"jaxcomp: error: {e}", file=sys.stderr)
+        print(f"{name}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("jaxcomp: interrupted", file=sys.stderr)
+        print(f"{name}: {interrupted}", file=sys.stderr)
         return 130
-
 
 if __name__ == "__main__":
     sys.exit(main())
