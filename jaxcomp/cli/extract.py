@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import re
 import sys
 from pathlib import Path
@@ -229,21 +228,10 @@ def config_from_args(args: argparse.Namespace):
     )
 
 
-def _extract_one(bag: str, out: str, config) -> str:
-    from jaxcomp.data.bag import extract_bag
-
-    return str(extract_bag(bag, out, config, progress=False))
-
-
 def run(args: argparse.Namespace) -> int:
     """Extracts every bag; prints one line per output; exit 1 if any bag failed."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
-
-    from tqdm import tqdm
-
     from jaxcomp._io import check_output
-    from jaxcomp.data.bag import bag_stem, check_extract_paths, extract_bag
+    from jaxcomp.data.bag import bag_stem, check_extract_paths, extract_bags
 
     config = config_from_args(args)
     # Every input and output is checked before the first bag is read.
@@ -254,30 +242,8 @@ def run(args: argparse.Namespace) -> int:
         raise JaxcompError(f"several bags would write the same sequence: {', '.join(dup)}")
     for b in args.bags:
         check_extract_paths(b, args.out, config)
-    progress = not args.no_progress
-    if len(args.bags) == 1:
-        print(extract_bag(args.bags[0], args.out, config, progress=progress))
-        return 0
-    jobs = min(args.jobs or os.cpu_count() or 1, len(args.bags))
-    failures: list[str] = []
-    if jobs == 1:
-        for b in tqdm(args.bags, desc="bags", unit="bag", disable=not progress):
-            try:
-                print(extract_bag(b, args.out, config, progress=False))
-            except JaxcompError as e:
-                failures.append(str(e))
-    else:
-        # spawn, not fork: the parent may hold threads (JAX, tqdm) that fork would copy
-        # mid-state.
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_extract_one, str(b), str(args.out), config): b
-                       for b in args.bags}  # fmt: skip
-            for fut in tqdm(as_completed(futures), total=len(futures), desc="bags", unit="bag",
-                            disable=not progress):  # fmt: skip
-                try:
-                    print(fut.result())
-                except JaxcompError as e:
-                    failures.append(str(e))
+    failures = extract_bags(args.bags, args.out, config, jobs=args.jobs,
+                            progress=not args.no_progress, report=print)
     for msg in failures:
         print(f"jaxcomp: error: {msg}", file=sys.stderr)
     return 1 if failures else 0

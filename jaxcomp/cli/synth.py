@@ -22,20 +22,6 @@ _OPTION_OF = {"stage": "--stage", "width": "--size", "height": "--size", "n_fram
               "supersample": "--supersample"}  # fmt: skip
 
 
-def _size(text: str) -> tuple[int, int]:
-    """``WxH`` (:func:`jaxcomp.cli.options.parse_size`) within SynthConfig's width and height."""
-    from jaxcomp.cli.options import parse_size
-    from jaxcomp.data.synth import SynthConfig
-    from jaxcomp.domains import domain_of
-
-    w, h = parse_size(text)
-    for key, value in (("width", w), ("height", h)):
-        why = domain_of(SynthConfig, key).problem(value)
-        if why:
-            raise argparse.ArgumentTypeError(f"{key} {why} (in {text!r})")
-    return w, h
-
-
 def _supersample(text: str) -> int:
     """SynthConfig.supersample's domain, and odd."""
     from jaxcomp.data.synth import SynthConfig
@@ -49,6 +35,7 @@ def _supersample(text: str) -> int:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``synth`` arguments."""
+    from jaxcomp.cli.options import size_type
     from jaxcomp.data.synth import SynthConfig
     from jaxcomp.domains import arg_type, domain_of
 
@@ -58,7 +45,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", required=True, choices=domain_of(SynthConfig, "stage").choices)
     parser.add_argument("--frames", type=t("n_frames"), default=48,
                         help="number of frames (default 48)")  # fmt: skip
-    parser.add_argument("--size", type=_size, default=(320, 180), help="WxH (default 320x180)")
+    parser.add_argument("--size", type=size_type(SynthConfig), default=(320, 180),
+                        help="WxH (default 320x180)")
     parser.add_argument("--rate", type=t("rate_hz"), default=16.0,
                         help="frame rate in Hz (default 16)")  # fmt: skip
     parser.add_argument("--mu", type=t("mu"), default=0.9, help="true skid-steer mu (default 0.9)")

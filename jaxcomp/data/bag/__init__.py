@@ -13,7 +13,8 @@ TerraSentia preset's topics.
   (and its two clocks);
 * :mod:`~jaxcomp.data.bag.calib`: K and the camera mount, and their precedence;
 * :mod:`~jaxcomp.data.bag.sync`: which images become frames, with which pose, depth and command;
-* :mod:`~jaxcomp.data.bag.extract`: ``extract_bag``, topic selection and pass 2 (the writing);
+* :mod:`~jaxcomp.data.bag.extract`: ``extract_bag``, ``extract_bags`` (several, in
+  parallel), topic selection and pass 2 (the writing);
 * :mod:`~jaxcomp.data.bag.write`: ``write_bag`` (and ``check_bag_output``).
 
 ROS message decoding and encoding live in :mod:`jaxcomp.data.rosbag_msgs`.
@@ -30,7 +31,7 @@ from jaxcomp.data.bag.config import (
     rigid_matrix,
     terrasentia_T_base_camera,
 )
-from jaxcomp.data.bag.extract import bag_stem, check_extract_paths, extract_bag
+from jaxcomp.data.bag.extract import bag_stem, check_extract_paths, extract_bag, extract_bags
 from jaxcomp.data.bag.reader import check_bag_input
 from jaxcomp.data.bag.write import BAG_FRAMES, check_bag_output, write_bag
 
@@ -45,6 +46,7 @@ __all__ = [
     "rigid_matrix",
     "check_depth_range",
     "extract_bag",
+    "extract_bags",
     "check_extract_paths",
     "check_bag_input",
     "bag_stem",

@@ -31,7 +31,7 @@ from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics
 from jaxcomp.data.bag.reader import _Bag, check_bag_input
 from jaxcomp.data.bag.scan import _pass1
 from jaxcomp.data.bag.sync import _sync
-from jaxcomp.errors import BagError
+from jaxcomp.errors import BagError, JaxcompError
 
 
 def bag_stem(path: str | os.PathLike) -> str:
@@ -295,3 +295,54 @@ def _write_frame(bag, topics, plan, T_wc, i, rgb_item, pending_depth, depth_user
             del pending_depth[dns]
     v, w = plan.commands[i]
     writer.add_frame(plan.times[i], rgb, depth, T_wc[i], float(v), float(w))
+
+
+def _extract_one(bag: str, out: str, config: ExtractConfig) -> str:
+    return str(extract_bag(bag, out, config, progress=False))
+
+
+def extract_bags(bags, out_dir, config: ExtractConfig, jobs: int | None = None,
+                 progress: bool = True, report=print) -> list[str]:
+    """Extracts several bags into ``out_dir``, one process per bag (``jobs`` at a time).
+
+    A bag that fails does not stop the others: its one-line error is collected.
+
+    Args:
+      bags: bag paths (ROS 1 files or ROS 2 folders).
+      out_dir: the folder the sequences go into (``out_dir/<bag stem>``).
+      config: the extraction settings.
+      jobs: processes (default: min(bags, CPUs)).
+      progress: show a bar (per frame for one bag, per bag for several).
+      report: called with each written sequence's path.
+
+    Returns:
+      The error messages of the bags that failed (empty: all written).
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    bags = list(bags)
+    failures: list[str] = []
+    if len(bags) == 1:
+        report(extract_bag(bags[0], out_dir, config, progress=progress))
+        return failures
+    jobs = min(jobs or os.cpu_count() or 1, len(bags))
+    if jobs == 1:
+        for b in tqdm(bags, desc="bags", unit="bag", disable=not progress):
+            try:
+                report(extract_bag(b, out_dir, config, progress=False))
+            except JaxcompError as e:
+                failures.append(str(e))
+        return failures
+    # spawn, not fork: the parent may hold threads (JAX, tqdm) that fork would copy mid-state.
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(_extract_one, str(b), str(out_dir), config): b for b in bags}
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="bags", unit="bag",
+                        disable=not progress):  # fmt: skip
+            try:
+                report(fut.result())
+            except JaxcompError as e:
+                failures.append(str(e))
+    return failures
