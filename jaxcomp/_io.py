@@ -86,13 +86,17 @@ def git_state(root: str | os.PathLike = CHECKOUT) -> dict:
     """The checkout's commit and whether it has local changes (for results' provenance).
 
     Returns:
-      {"commit": sha or None, "dirty": bool or None}; None where ``root`` is not a git
-      checkout or git is missing.
+      {"commit": sha or None, "dirty": bool or None}: dirty when tracked files other than
+      the results under ``eval/results/`` differ from the commit; None where ``root`` is not a
+      git checkout or git is missing.
     """
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
                               text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+        # Results files are outputs, not code: a run that rewrote one (eval/reproduce.sh runs
+        # several in a row) still ran clean code.
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                ".", ":(exclude)eval/results"],
                                cwd=root, capture_output=True, text=True,
                                check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
