@@ -248,7 +248,7 @@ def markdown_table(result: dict) -> str:
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", nargs="+", type=parse_size, default=["640x360", "1280x720"],
+    ap.add_argument("--sizes", nargs="+", type=parse_size, default=[(640, 360), (1280, 720)],
                     metavar="WxH")
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--out", default="eval/results/bench_render.json")
