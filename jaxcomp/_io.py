@@ -131,7 +131,7 @@ def machine() -> dict:
                 model = value.strip()
             elif key in ("flags", "Features") and not flags:
                 flags = set(value.split())
-    except OSError:
+    except OSError:  # no /proc (not Linux): the platform module's names stand
         pass
     try:
         mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
@@ -143,7 +143,7 @@ def machine() -> dict:
     for pkg in ("jax", "jaxlib", "torch"):
         try:
             versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
+        except metadata.PackageNotFoundError:  # not installed: nothing to record
             pass
     return {"cpu": model, "arch": platform.machine(), "cores": os.cpu_count(),
             "memory_gib": None if mem_gib is None else round(mem_gib, 1),

@@ -131,7 +131,7 @@ def _show(value: Any) -> str:
     if hasattr(value, "item") and not isinstance(value, list | tuple):
         try:
             value = value.item()
-        except (TypeError, ValueError):
+        except (TypeError, ValueError):  # not a scalar: shown as it is
             pass
     if isinstance(value, float):
         return f"{value:g}"

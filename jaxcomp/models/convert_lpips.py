@@ -165,7 +165,7 @@ def _numpy_names() -> dict[tuple[str, str], Any]:
 
 
 class _Refused(pickle.UnpicklingError):
-    pass
+    """A pickle that references something the restricted unpickler does not admit."""
 
 
 class _NumpyUnpickler(pickle.Unpickler):
