@@ -93,8 +93,8 @@ def _host_memory() -> str:
         rows = {r["pass"]: r for r in size["settings"]
                 if r["radius"] == "pixel" and r["gamma"] == 1e-5}
         lines.append(f"| {label} (`{file}`) | {rows['fwd']['ms']:.1f} | "
-                     f"{rows['fwd_bwd']['ms']:.1f} | {rows['fwd']['compile_s']:.1f} / "
-                     f"{rows['fwd_bwd']['compile_s']:.1f} | {d['max_rss_mib'] / 1024:.1f} GiB |")
+                     f"{rows['fwd+bwd']['ms']:.1f} | {rows['fwd']['compile_s']:.1f} / "
+                     f"{rows['fwd+bwd']['compile_s']:.1f} | {d['max_rss_mib'] / 1024:.1f} GiB |")
     return "\n".join(lines)
 
 

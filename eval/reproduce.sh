@@ -57,6 +57,9 @@ fi
 run offline $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
     --methods last,cs,homography,ours,ours-telea --depth sensor --poses gt --stride 3 \
     --no-progress --out $R/offline_synth.json --report $R/offline_synth
+if [ "$only" = all ] || [ "$only" = offline ]; then  # one qualitative grid is kept (1-2 MB each)
+  find $R/offline_synth -name 'grid_*.png' ! -name 'grid_synth-middle-s1_*' -delete
+fi
 run offline_kinematics $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
     --methods last,cs,homography,ours,ours-telea --depth sensor --poses kinematics --stride 3 \
     --no-progress --out $R/offline_synth_kinematics.json
