@@ -167,9 +167,9 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
           f"{'XLA MiB':>8s}")
 
     for radius in ("pixel", "paper"):
-        pcfg = PipelineConfig(height, width, radius=radius)
+        pcfg = PipelineConfig(height, width, radius_rule=radius)
         rcfg = pcfg.render_config(with_depth=False)
-        radii = render.sphere_radii(pts, Kj, width, radius, pcfg.footprint, pcfg.paper_R)
+        radii = render.sphere_radii(pts, Kj, width, radius, pcfg.footprint_px, pcfg.paper_R)
         wimg = jnp.asarray(np.random.default_rng(0).normal(size=(height, width, 3)),
                            jnp.float32)
 

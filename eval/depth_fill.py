@@ -183,8 +183,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
                      args.window)
 
     def config(depth_fill: fill.DepthFill) -> pipeline.PipelineConfig:
-        return pipeline.PipelineConfig(height=height, width=width, radius="pixel",
-                                       footprint=args.footprint, depth_fill=depth_fill,
+        return pipeline.PipelineConfig(height=height, width=width, radius_rule="pixel",
+                                       footprint_px=args.footprint, depth_fill=depth_fill,
                                        hole_fill="push_pull", window=win)
 
     depth_fns = {"exact": exact_depth}

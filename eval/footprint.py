@@ -74,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _setting(name, spec, radius, footprint, paper_R, gamma, args, **meta) -> Setting:
     win = window_for(radius, footprint, paper_R, spec.width, args.window_extra, args.window)
-    cfg = pipeline.PipelineConfig(height=spec.height, width=spec.width, radius=radius,
-                                  footprint=footprint, paper_R=paper_R,
+    cfg = pipeline.PipelineConfig(height=spec.height, width=spec.width, radius_rule=radius,
+                                  footprint_px=footprint, paper_R=paper_R,
                                   depth_fill=EXACT_FILL, hole_fill="push_pull", window=win)
     return Setting(name, cfg, gamma, "exact",
                    tuple(dict(radius=radius, footprint=footprint if radius == "pixel" else None,
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     pixel_rows = [(s, r) for s, r, _ in results if dict(s.meta)["radius"] == "pixel"]
     best_s, _ = max(pixel_rows, key=lambda sr: sr[1]["summary"]["mean"]["psnr"])
     best_cov, _ = max(pixel_rows, key=lambda sr: sr[1]["summary"]["mean"]["psnr_covered"])
-    best = best_s.config.footprint
+    best = best_s.config.footprint_px
     soft = [
         _setting(f"paper R={args.paper_R:g} g={args.gamma_soft:g}", spec, "paper",
                  render.DEFAULT_FOOTPRINT, args.paper_R, args.gamma_soft, args),
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
                   f"{s.config.window}")
     print(f"best s (mean full-image PSNR over stages at t+k, k >= 1): {best:g} "
           f"({best_s.name}: {best_s_mean(results, best_s):.2f} dB); by covered-pixel PSNR: "
-          f"{best_cov.config.footprint:g}")
+          f"{best_cov.config.footprint_px:g}")
 
     out = {
         "script": "eval/footprint.py",
@@ -158,7 +158,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
                      for s, r, dt in results],
         "last": {"summary": summarize(last, spec), "records": last},
         "best_footprint": best,
-        "best_footprint_by_covered_psnr": best_cov.config.footprint,
+        "best_footprint_by_covered_psnr": best_cov.config.footprint_px,
         "best_by": "mean over stages of the full-image PSNR at every k >= 1",
         "tables": tables,
         "seconds": {"synth": t_synth, "total": time.perf_counter() - t0},

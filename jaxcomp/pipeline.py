@@ -73,9 +73,10 @@ class PipelineConfig:
 
     Attributes:
       height, width: image size [px].
-      radius: sphere radius rule, "pixel" (s px footprint, the default) or "paper"
-        (R = 3e-3 of the paper; see :func:`jaxcomp.render.sphere_radii`).
-      footprint: s of the "pixel" rule.
+      radius_rule: how sphere radii are chosen, "pixel" (each sphere s source pixels in radius,
+        the default) or "paper" (R = 3e-3 of the paper); see
+        :func:`jaxcomp.render.sphere_radii`.
+      footprint_px: s, the "pixel" rule's radius in source pixels.
       paper_R: R of the "paper" rule.
       depth_fill: policy for unknown sensor depth.
       hole_fill: "push_pull" (pyramid fill of the render's holes) or "none".
@@ -91,8 +92,8 @@ class PipelineConfig:
 
     height: int
     width: int
-    radius: str = "pixel"
-    footprint: float = render.DEFAULT_FOOTPRINT
+    radius_rule: str = "pixel"
+    footprint_px: float = render.DEFAULT_FOOTPRINT
     paper_R: float = render.PAPER_R
     depth_fill: fill.DepthFill = fill.DepthFill()
     hole_fill: str = "push_pull"
@@ -115,15 +116,15 @@ class PipelineConfig:
                              f"depth_fill.far_depth ({self.depth_fill.far_depth})")
         if self.hole_fill not in ("push_pull", "none"):
             raise ValueError(f"unknown hole_fill {self.hole_fill!r}")
-        if self.radius not in ("pixel", "paper"):
-            raise ValueError(f"unknown radius rule {self.radius!r}")
+        if self.radius_rule not in ("pixel", "paper"):
+            raise ValueError(f"unknown radius rule {self.radius_rule!r}")
 
     def render_config(self, with_depth: bool = False) -> render.RenderConfig:
         """The rasterizer settings this pipeline uses."""
-        window = self.window or default_window(self.radius, self.footprint, self.paper_R,
+        window = self.window or default_window(self.radius_rule, self.footprint_px, self.paper_R,
                                                self.width)
         # Wider tiers for the spheres the camera approaches (see rasterize_scatter).
-        tiers = ((window + 1, 16), (4 * window, 256)) if self.radius == "pixel" else \
+        tiers = ((window + 1, 16), (4 * window, 256)) if self.radius_rule == "pixel" else \
             ((2 * window, 16), (4 * window, 256))
         return render.RenderConfig(
             height=self.height, width=self.width, near=self.near, far=self.far,
@@ -361,7 +362,8 @@ def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep
     """
     h, w = depth.shape
     pts = camera.unproject(depth, K).reshape(-1, 3)  # y = K^-1 X D
-    radii = render.sphere_radii(pts, K, w, config.radius, config.footprint, config.paper_R)
+    radii = render.sphere_radii(pts, K, w, config.radius_rule, config.footprint_px,
+                                config.paper_R)
     cols = rgb.reshape(-1, 3)
     valid = keep.reshape(-1) & (depth.reshape(-1) > 0)
     rcfg = config.render_config(with_depth)
@@ -474,11 +476,11 @@ def reproject(rgb, depth, K, T_src, T_dst, gamma=None, radius=None, return_info:
     if radius is None:
         kwargs = {}
     elif isinstance(radius, int | float):
-        kwargs = {"radius": "pixel", "footprint": float(radius)}
+        kwargs = {"radius_rule": "pixel", "footprint_px": float(radius)}
     elif radius == "paper":
-        kwargs = {"radius": "paper"}
+        kwargs = {"radius_rule": "paper"}
     elif isinstance(radius, tuple) and len(radius) == 2 and radius[0] == "paper":
-        kwargs = {"radius": "paper", "paper_R": float(radius[1])}
+        kwargs = {"radius_rule": "paper", "paper_R": float(radius[1])}
     else:
         raise ValueError(f"radius must be None, a float, 'paper' or ('paper', R); got {radius!r}")
     config = PipelineConfig(height=h, width=w, hole_fill="none", **kwargs)

@@ -100,10 +100,10 @@ class Predictor:
         gamma = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
         depth_params, depth_cfg = depth_model if depth_model is not None else (None, None)
         self.params = pipeline.default_params(gamma, depth_params, config.mu, config.eta)
-        common: dict[str, Any] = {"height": h, "width": w, "radius": config.radius,
+        common: dict[str, Any] = {"height": h, "width": w, "radius_rule": config.radius,
                                   "depth_model": depth_cfg}
         if config.footprint is not None:
-            common["footprint"] = float(config.footprint)
+            common["footprint_px"] = float(config.footprint)
         if config.depth_fill is not None:
             common["depth_fill"] = config.depth_fill
         self.cfg_fill = pipeline.PipelineConfig(hole_fill="push_pull", **common)

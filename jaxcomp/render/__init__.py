@@ -22,8 +22,8 @@ def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str 
                  scale: float = DEFAULT_FOOTPRINT, paper_R: float = PAPER_R) -> jnp.ndarray:
     """World radius of each point's sphere, measured from the camera that saw it.
 
-    ``rule`` names how the radius is chosen (``PipelineConfig.radius``); each rule has one
-    parameter: ``scale`` for "pixel" (``PipelineConfig.footprint``), ``paper_R`` for "paper"
+    ``rule`` names how the radius is chosen (``PipelineConfig.radius_rule``); each rule has one
+    parameter: ``scale`` for "pixel" (``PipelineConfig.footprint_px``), ``paper_R`` for "paper"
     (``PipelineConfig.paper_R``). The other one is ignored.
 
     Rules:
