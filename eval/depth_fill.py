@@ -23,7 +23,7 @@ depth, sky on the far plane) as the upper bound; ``last`` (frame t shown as is).
 is the one with the highest mean full-image PSNR over stages at t+1, t+5, t+10, averaged over
 the variants.
 
-    python eval/depth_fill.py                            # ~10 min on 2 CPU cores
+    python eval/depth_fill.py                            # ~5 min on 2 CPU cores
     python eval/depth_fill.py --min-ranges 0.2,0.5,0.8 --out eval/results/depth_fill_08.json
     python eval/depth_fill.py --markdown eval/results/depth_fill.json   # the README's table
 

@@ -15,7 +15,7 @@ poses of frames t + k (k = 0 re-renders the source view) and scores it against t
 The best s is the one with the highest mean full-image PSNR over stages at t+1, t+5 and t+10
 (holes filled by push-pull, the pipeline's default).
 
-    python eval/footprint.py                                # ~10 min on 2 CPU cores
+    python eval/footprint.py                                # ~2 min on 2 CPU cores
     python eval/footprint.py --stages middle --seeds 0 --footprints 0.7,1.0 --out /tmp/fp.json
     python eval/footprint.py --markdown eval/results/footprint.json   # the README's table
 

@@ -2,7 +2,7 @@
 # Regenerates every results file under eval/results/ from the current code, then the README's
 # tables from those files. Run it from a clean checkout (the results record the commit):
 #
-#     bash eval/reproduce.sh            # everything, about an hour on 2 CPU cores
+#     bash eval/reproduce.sh            # everything, about 25 minutes on 2 CPU cores
 #     bash eval/reproduce.sh footprint  # one entry (names below)
 #     bash eval/reproduce.sh tables     # only the README tables, from the JSON files
 #
