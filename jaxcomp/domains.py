@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +42,7 @@ class Domain:
       gt, ge, lt, le: open and closed bounds (None: unbounded).
       finite: floats must be finite (no NaN or inf); always true for bounds checks.
       choices: the allowed values of a "str" setting (None: any).
+      pattern: a regular expression a "str" setting must match whole (None: any).
       optional: None is allowed (the setting's "use the default" value).
       sequence: the setting is a tuple of such values (each checked), non-empty.
     """
@@ -52,6 +54,7 @@ class Domain:
     le: float | None = None
     finite: bool = True
     choices: tuple[str, ...] | None = None
+    pattern: str | None = None
     optional: bool = False
     sequence: bool = False
 
@@ -59,6 +62,8 @@ class Domain:
         """The domain in words, e.g. 'an integer >= 1' or 'a finite number in (0, 1]'."""
         if self.choices is not None:
             return "one of " + ", ".join(self.choices)
+        if self.pattern is not None:
+            return f"a string matching {self.pattern}"
         noun = {"int": "an integer", "float": "a finite number" if self.finite else "a number",
                 "str": "a string"}[self.kind]
         lo = (f"> {_fmt(self.gt)}" if self.gt is not None else
@@ -93,6 +98,8 @@ class Domain:
             if not isinstance(value, str):
                 return f"must be {self.describe()}, got {_show(value)}"
             if self.choices is not None and value not in self.choices:
+                return f"must be {self.describe()}, got {value!r}"
+            if self.pattern is not None and re.fullmatch(self.pattern, value) is None:
                 return f"must be {self.describe()}, got {value!r}"
             return None
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -153,7 +160,7 @@ def setting(default: Any = dataclasses.MISSING, *, kind: str | None = None, **bo
     """
     if kind is None:
         probe = default[0] if bounds.get("sequence") and default else default
-        kind = ("str" if isinstance(probe, str) or "choices" in bounds else
+        kind = ("str" if isinstance(probe, str) or "choices" in bounds or "pattern" in bounds else
                 "int" if isinstance(probe, int) and not isinstance(probe, bool) else "float")
     if default is None:
         bounds.setdefault("optional", True)

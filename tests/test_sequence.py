@@ -494,3 +494,32 @@ def test_unvalidated_load_reports_missing_image_on_access(tiny_sequence):
     with pytest.raises(SequenceError, match="000001.png: missing rgb image"):
         seq.rgb(1)
     np.testing.assert_array_equal(seq.rgb(0).shape, (24, 32, 3))
+
+
+def test_terrain_is_optional_validated_and_round_trips(tiny_sequence, tmp_path):
+    # Absent: None, and not written. Present: read back as written.
+    assert load_sequence(tiny_sequence).meta.terrain is None
+    assert "terrain" not in json.loads((tiny_sequence / "sequence.json").read_text())
+    meta = SequenceMeta(**_meta_kwargs(), terrain="soy_2026-field.3")
+    assert meta.to_json()["terrain"] == "soy_2026-field.3"
+    assert SequenceMeta.from_json(meta.to_json()).terrain == "soy_2026-field.3"
+    for bad in ("two words", "a/b", "", "x" * 65):
+        with pytest.raises(ValueError, match="terrain must match"):
+            SequenceMeta(**_meta_kwargs(), terrain=bad)
+    _edit_json(tiny_sequence, terrain="not/a name")
+    _one_error(tiny_sequence, "'terrain' must be a name matching")
+
+
+def test_synth_and_extract_write_the_terrain(tmp_path):
+    from jaxcomp.data.bag import ExtractConfig, extract_bag, write_bag
+
+    out = tmp_path / "s"
+    assert main(["synth", "--stage", "early", "--frames", "3", "--size", "48x28",
+                 "--terrain", "clay", "--out", str(out), "--no-progress"]) == 0
+    assert load_sequence(out).meta.terrain == "clay"
+    bag = write_bag(out, tmp_path / "s.bag")
+    seq = extract_bag(bag, tmp_path / "ex", ExtractConfig(preset="terrasentia", terrain="loam"),
+                      progress=False)
+    assert load_sequence(seq).meta.terrain == "loam"
+    with pytest.raises(ValueError, match="terrain must be a string matching"):
+        ExtractConfig(terrain="two words")

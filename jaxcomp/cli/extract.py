@@ -87,6 +87,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--odom-max-gap", type=t("odom_max_gap_s"), default=0.2, metavar="S",
                         help="max gap between odometry samples to interpolate across (0.2 s)")
     parser.add_argument("--stage", default="unknown", choices=choices("stage"))
+    parser.add_argument("--terrain", type=t("terrain"), default=None, metavar="NAME",
+                        help="terrain name written to sequence.json (letters, digits, _ - .)")
     parser.add_argument("--depth-range", type=t("depth_range"), nargs=2, default=(0.2, 20.0),
                         metavar=("MIN", "MAX"), action=_Checked, parse=_depth_range,
                         help="valid depth range in metres (0.2 20)")
@@ -221,6 +223,7 @@ def config_from_args(args: argparse.Namespace):
         sync_tolerance_s=args.sync_tolerance,
         odom_max_gap_s=args.odom_max_gap,
         stage=args.stage,
+        terrain=args.terrain,
         depth_range=tuple(args.depth_range),
         rgb_format=args.rgb_format,
         jpeg_quality=args.jpeg_quality,

@@ -58,6 +58,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--supersample", type=_supersample, default=1,
                         help="odd anti-aliasing factor (default 1: exact, no AA)")  # fmt: skip
     parser.add_argument("--name", default=None, help="sequence name (default synth-STAGE-sSEED)")
+    parser.add_argument("--terrain", type=t("terrain"), default=None, metavar="NAME",
+                        help="terrain name written to sequence.json (letters, digits, _ - .), "
+                        "the group per-terrain parameters are fitted and looked up by")
     parser.add_argument("--out", required=True, help="sequence directory to write")
     parser.add_argument("--bag", default=None, help="also write a ROS 1 bag to this file")
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -74,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         config = SynthConfig(
             stage=args.stage, width=w, height=h, n_frames=args.frames, rate_hz=args.rate,
             mu=args.mu, eta=args.eta, seed=args.seed, turning=args.turning,
-            supersample=args.supersample, name=args.name,
+            supersample=args.supersample, name=args.name, terrain=args.terrain,
         )  # fmt: skip
     except ConfigError as e:
         # A check across fields names them; the user typed the options.

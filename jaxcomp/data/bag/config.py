@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jaxcomp.data.poses import orthonormalize
-from jaxcomp.data.sequence.schema import STAGES, K_problem, rigid_problem
+from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN, K_problem, rigid_problem
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
 
@@ -167,6 +167,7 @@ class ExtractConfig:
       jpeg_quality: JPEG quality when rgb_format resolves to jpg.
       overwrite: replace an existing output sequence.
       name: sequence name (default: the bag's stem).
+      terrain: terrain name written to sequence.json (None: none written).
     """
 
     preset: str | None = setting(None, choices=tuple(PRESETS))
@@ -185,6 +186,7 @@ class ExtractConfig:
     jpeg_quality: int = setting(95, ge=0, le=100)
     overwrite: bool = False
     name: str | None = setting(None, kind="str")
+    terrain: str | None = setting(None, pattern=TERRAIN_PATTERN)
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -204,6 +204,7 @@ def extract_bag(
                 name=name, stage=config.stage, rate_hz=float(rate), width=int(w), height=int(h),
                 K=K, depth_scale=float(config.depth_scale),
                 depth_range=tuple(config.depth_range), T_base_camera=T_bc, source=source,
+                terrain=config.terrain,
             )  # fmt: skip
             state["meta"] = meta
             state["writer"] = SequenceWriter(out, meta, rgb_format=rgb_format,

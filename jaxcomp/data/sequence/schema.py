@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +23,9 @@ FRAMES_HEADER = (
 )  # fmt: skip
 COMMANDS_HEADER = ("timestamp", "v", "omega")
 _QUAT_TOL = 1e-3  # | |q| - 1 | allowed in frames.csv
+# An optional terrain name: a group key in files and on command lines, so no spaces or slashes.
+TERRAIN_PATTERN = r"[A-Za-z0-9_.-]{1,64}"
+TERRAIN_RE = re.compile(TERRAIN_PATTERN)
 _ROT_TOL = 1e-4  # max |R^T R - I| allowed for T_base_camera and written poses
 
 
@@ -41,6 +45,9 @@ class SequenceMeta:
       T_base_camera: (4, 4) float64 pose of the optical frame in the robot base frame
         (p_base = T_base_camera @ p_cam).
       source: optional free-form JSON object describing where the data came from.
+      terrain: optional terrain name (letters, digits, ``_``, ``-``, ``.``; at most 64), the
+        group that per-terrain parameters (e.g. learned slip gains) are fitted and looked up
+        by; None when unknown.
     """
 
     name: str
@@ -53,8 +60,12 @@ class SequenceMeta:
     depth_range: tuple[float, float]
     T_base_camera: np.ndarray
     source: dict | None = field(default=None)
+    terrain: str | None = field(default=None)
 
     def __post_init__(self) -> None:
+        if self.terrain is not None and TERRAIN_RE.fullmatch(str(self.terrain)) is None:
+            raise ValueError(f"SequenceMeta.terrain must match {TERRAIN_PATTERN}, "
+                             f"got {self.terrain!r}")
         K = np.array(self.K, dtype=np.float64)
         T = np.array(self.T_base_camera, dtype=np.float64)
         if K.shape != (3, 3):
@@ -97,6 +108,8 @@ class SequenceMeta:
         }
         if self.source is not None:
             d["source"] = self.source
+        if self.terrain is not None:
+            d["terrain"] = self.terrain
         return d
 
     @classmethod
@@ -250,6 +263,10 @@ def _meta_from_json(d: Any, where: str, errors: list[str],
     src = d.get("source")
     if src is not None and not isinstance(src, dict):
         errors.append(f"{where}: 'source' must be a JSON object or null, got {type(src).__name__}")
+    terrain = d.get("terrain")
+    if terrain is not None and not (isinstance(terrain, str) and TERRAIN_RE.fullmatch(terrain)):
+        errors.append(f"{where}: 'terrain' must be a name matching {TERRAIN_PATTERN} or null, "
+                      f"got {terrain!r}")
     if len(errors) > n0:
         return None
     _plausibility(d, K, where, errors, warnings if warnings is not None else [])
@@ -258,5 +275,5 @@ def _meta_from_json(d: Any, where: str, errors: list[str],
     return SequenceMeta(
         name=d["name"], stage=d["stage"], rate_hz=d["rate_hz"], width=d["width"],
         height=d["height"], K=K, depth_scale=d["depth_scale"],
-        depth_range=tuple(d["depth_range"]), T_base_camera=T, source=src,
+        depth_range=tuple(d["depth_range"]), T_base_camera=T, source=src, terrain=terrain,
     )  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from jaxcomp.data.sequence.schema import TERRAIN_PATTERN
 from jaxcomp.data.synth.world import STAGE_PARAMS
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
@@ -45,6 +46,7 @@ class SynthConfig:
         (each >= 0).
       supersample: odd anti-aliasing factor >= 1 (1 = exact, the default).
       name: sequence name (default synth-<stage>-s<seed>).
+      terrain: terrain name written to sequence.json (None: none written).
     """
 
     stage: str = setting("middle", choices=tuple(STAGE_PARAMS))
@@ -68,6 +70,7 @@ class SynthConfig:
     bob_m: float = setting(0.01, ge=0.0)
     supersample: int = setting(1, ge=1)
     name: str | None = setting(None, kind="str")
+    terrain: str | None = setting(None, pattern=TERRAIN_PATTERN)
 
     def __post_init__(self) -> None:
         check_fields(self)

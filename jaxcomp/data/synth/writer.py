@@ -73,6 +73,7 @@ def generate_sequence(
         T_base_camera=T_bc,
         source={"generator": "jaxcomp.data.synth", "mu": config.mu, "eta": config.eta,
                 "config": cfg},
+        terrain=config.terrain,
     )  # fmt: skip
     with SequenceWriter(out_dir, meta, rgb_format="png", overwrite=overwrite) as w:
         for i in tqdm(range(config.n_frames), desc=f"synth {out_dir.name}", unit="frame",
