@@ -129,14 +129,16 @@ class Predictor:
         if cfg.uses_commands:
             ctimes, cvals = self.pipeline.command_window(self.cmd_times, self.cmd_values, ts[t],
                                                          ts[idx[-1]], self.window)
+        display = ts[idx] - ts[t]
+        # Built once per frame: homography, ours and the raw render all roll out the same plan.
+        plan = None if cfg.poses == "gt" else self.pipeline.plan_from_sequence(
+            self.seq, t, display, window=self.window, commands=(self.cmd_times, self.cmd_values))
         return {"t": t, "rgb": rgb, "depth": depth, "pose": self.seq.poses[t],
                 "gt_poses": self.seq.poses[idx], "cmd_times": ctimes, "cmd_values": cvals,
-                "display": ts[idx] - ts[t]}
+                "display": display, "plan": plan}
 
     def _plan(self, inp: dict):
-        return self.pipeline.plan_from_sequence(
-            self.seq, inp["t"], inp["display"], window=self.window,
-            commands=(self.cmd_times, self.cmd_values))
+        return inp["plan"]
 
     def _target(self, inp: dict):
         if self.config.poses == "gt":
