@@ -34,6 +34,8 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     },
     "train": {
         "depth": ("jaxcomp.cli.train_depth", "finetune the metric depth network"),
+        "dynamics": ("jaxcomp.cli.train_dynamics",
+                     "learn the slip gains mu, eta (and gamma) per terrain from future frames"),
     },
 }
 

@@ -31,6 +31,7 @@ __all__ = ["TASKS", "task_entry", "config_from_dict", "parse_override", "load_co
 # task name -> (module, config dataclass, training function ``fn(config, out, progress=...)``).
 TASKS: dict[str, tuple[str, str, str]] = {
     "depth": ("jaxcomp.tasks.depth", "DepthTrainConfig", "train_depth"),
+    "dynamics": ("jaxcomp.tasks.dynamics", "DynamicsTrainConfig", "train_dynamics"),
 }
 
 

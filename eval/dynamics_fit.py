@@ -1,0 +1,209 @@
+"""Measures the photometric fit of mu, eta (``jaxcomp train dynamics``) on synthetic drives.
+
+Two measurements, each a results file:
+
+* ``grid``: the convergence table. For every truth (mu, eta) on {0.6, 0.8, 1.0, 1.2, 1.4}^2 it
+  renders two middle-stage drives with those gains (seed 0 row-keeping, seed 1 turning, 48
+  frames, 320x180, 16 Hz), fits from mu = eta = 1 with pose weight 0, and records the final
+  values, their relative errors, whether both are within 5% ("converged"), and steps/s::
+
+      python eval/dynamics_fit.py grid --out eval/results/dynamics_grid.json
+
+* ``terrains``: two terrains, ``soft`` (mu, eta) = (0.8, 0.6) and ``firm`` (1.2, 0.9), trained
+  on seeds 0-5 of each stage (odd seeds ``--turning``) with ``--group-by terrain``: the
+  photometric fit (pose weight 0, started at mu = eta = 1, never from the pose fit), the same
+  with gamma learned, and the ``--fit poses`` reference (least squares on the odometry).
+  Then ``eval offline --poses kinematics`` on the held-out seeds 100-105 of each stage (odd
+  ones turning), never trained on, with ``ours`` at k = 1, 5, 10 for: the true gains, each
+  fit's dynamics.json, and mu = eta = 1::
+
+      python eval/dynamics_fit.py terrains --out eval/results/dynamics_terrains.json
+
+Sequences go under ``--data-root`` (default ``data/dynamics``, reused when present), training
+workdirs under ``DATA_ROOT/runs`` (a rerun resumes or reuses them: delete them to refit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from jaxcomp._io import provenance, write_json
+
+GRID = (0.6, 0.8, 1.0, 1.2, 1.4)
+TERRAINS = {"soft": (0.8, 0.6), "firm": (1.2, 0.9)}
+STAGES = ("early", "middle", "late")
+TRAIN_SEEDS = tuple(range(0, 6))
+TEST_SEEDS = tuple(range(100, 106))
+TOL = 0.05
+
+
+def _synth(path: Path, stage: str, seed: int, mu: float, eta: float, terrain: str | None,
+           frames: int) -> Path:
+    from jaxcomp.data.synth import SynthConfig, generate_sequence
+
+    if not (path / "sequence.json").is_file():
+        generate_sequence(SynthConfig(stage=stage, n_frames=frames, mu=mu, eta=eta, seed=seed,
+                                      turning=bool(seed % 2), terrain=terrain), path,
+                          progress=False, overwrite=True)
+    return path
+
+
+def _rate(workdir: Path) -> float | None:
+    rows = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    rates = [r["steps_per_s"] for r in rows[1:]]  # the first row pays for the compile
+    return float(sorted(rates)[len(rates) // 2]) if rates else None
+
+
+def _fit(data, workdir: Path, fresh: bool, **kw) -> tuple[dict, float, float | None]:
+    from jaxcomp.dynamics import load_dynamics
+    from jaxcomp.tasks.dynamics import DynamicsTrainConfig, train_dynamics
+
+    if fresh:
+        shutil.rmtree(workdir, ignore_errors=True)
+    t0 = time.perf_counter()
+    train_dynamics(DynamicsTrainConfig(data=tuple(map(str, data)), **kw), workdir,
+                   progress=False)
+    seconds = time.perf_counter() - t0
+    d = load_dynamics(workdir / "dynamics.json")
+    return {k: g.to_json() for k, g in d.groups.items()}, seconds, _rate(workdir)
+
+
+def run_grid(args) -> dict:
+    rows = []
+    root = Path(args.data_root)
+    truths = list(itertools.product(GRID, GRID)) if not args.truths else [
+        tuple(float(x) for x in t.split(":")) for t in args.truths.split(",")]
+    for mu, eta in truths:
+        d = root / "grid" / f"mu{mu}_eta{eta}"
+        for seed in (0, 1):
+            _synth(d / f"s{seed}", "middle", seed, mu, eta, None, 48)
+        groups, secs, rate = _fit([d], root / "runs" / f"grid-l{args.levels}" / f"mu{mu}_eta{eta}",
+                                  args.fresh, steps=args.steps, batch=args.batch,
+                                  levels=args.levels, lr=args.lr)
+        g = groups["default"]
+        err_mu, err_eta = g["mu"] / mu - 1, g["eta"] / eta - 1
+        row = {"mu_true": mu, "eta_true": eta, "mu": g["mu"], "eta": g["eta"],
+               "mu_rel_err": err_mu, "eta_rel_err": err_eta,
+               "converged": abs(err_mu) <= TOL and abs(err_eta) <= TOL,
+               "seconds": secs, "steps_per_s": rate}
+        rows.append(row)
+        print(f"truth ({mu}, {eta}) -> ({g['mu']:.3f}, {g['eta']:.3f}) "
+              f"{'ok' if row['converged'] else 'NOT converged'} in {secs:.0f} s",
+              file=sys.stderr)
+    data = [str(root / "grid")]
+    return {"what": "convergence of the photometric fit from mu = eta = 1",
+            "settings": {"steps": args.steps, "batch": args.batch, "levels": args.levels,
+                         "lr": args.lr, "delays": [1, 3, 5], "size": "320x180",
+                         "drives": "middle stage, seed 0 row-keeping + seed 1 turning, 48 "
+                                   "frames at 16 Hz", "pose_weight": 0.0, "tolerance": TOL},
+            "rows": rows, "converged": sum(r["converged"] for r in rows), "total": len(rows),
+            "provenance": provenance(None, data)}
+
+
+def _eval(paths, dynamics_path, stride: int) -> dict:
+    """Mean PSNR of ``ours`` over the sequences at each delay, --poses kinematics."""
+    from jaxcomp import evaluation
+
+    cfg = evaluation.EvalConfig(delays=(1, 5, 10), methods=("ours",), poses="kinematics",
+                                stride=stride, no_lpips=True, grid_frames=0,
+                                dynamics=None if dynamics_path is None else str(dynamics_path))
+    out = evaluation.evaluate(paths, cfg, progress=False)
+    return {int(r["delay"]): r["psnr"] for r in out.results["results"]
+            if r["method"] == "ours" and r["stage"] == "all"}
+
+
+def run_terrains(args) -> dict:
+    from jaxcomp.dynamics import Dynamics, GroupDynamics, write_dynamics
+
+    root = Path(args.data_root) / "terrains"
+    train, test = [], []
+    for name, (mu, eta) in TERRAINS.items():
+        for st in STAGES:
+            for s in TRAIN_SEEDS:
+                train.append(_synth(root / "train" / f"{name}-{st}-s{s}", st, s, mu, eta, name,
+                                    48))
+            for s in TEST_SEEDS:
+                test.append(_synth(root / "test" / f"{name}-{st}-s{s}", st, s, mu, eta, name,
+                                   48))
+    runs = Path(args.data_root) / "runs" / "terrains"
+    common = dict(group_by="terrain", steps=args.steps, batch=args.batch, lr=args.lr,
+                  levels=args.levels)
+    fits = {}
+    for key, kw in (("photometric", {}), ("photometric+gamma", {"learn": ("mu", "eta",
+                                                                          "gamma")}),
+                    ("poses", {"fit": "poses", "steps": 300})):
+        groups, secs, rate = _fit(train, runs / key.replace("+", "_"), args.fresh,
+                                  **{**common, **kw})
+        fits[key] = {"groups": groups, "seconds": secs, "steps_per_s": rate,
+                     "dynamics": str(runs / key.replace("+", "_") / "dynamics.json")}
+        print(f"{key}: " + ", ".join(f"{g}: ({v['mu']:.3f}, {v['eta']:.3f})"
+                                     for g, v in groups.items()), file=sys.stderr)
+    truth_path = runs / "truth" / "dynamics.json"
+    groups = {n: GroupDynamics(mu, eta) for n, (mu, eta) in TERRAINS.items()}
+    groups["default"] = GroupDynamics(1.0, 1.0)
+    write_dynamics(truth_path, Dynamics(groups, "terrain", {"note": "the drives' true gains"}))
+    evals = {}
+    for name in TERRAINS:
+        paths = [p for p in test if p.name.startswith(name + "-")]
+        evals[name] = {
+            "true": _eval(paths, truth_path, args.stride),
+            "learned": _eval(paths, fits["photometric"]["dynamics"], args.stride),
+            "learned+gamma": _eval(paths, fits["photometric+gamma"]["dynamics"], args.stride),
+            "poses_fit": _eval(paths, fits["poses"]["dynamics"], args.stride),
+            "mu=eta=1": _eval(paths, None, args.stride),
+        }
+        print(f"{name}: {evals[name]}", file=sys.stderr)
+    recovery = {}
+    for key, f in fits.items():
+        recovery[key] = {
+            n: {"mu": f["groups"][n]["mu"], "eta": f["groups"][n]["eta"],
+                "gamma": f["groups"][n]["gamma"],
+                "mu_rel_err": f["groups"][n]["mu"] / mu - 1,
+                "eta_rel_err": f["groups"][n]["eta"] / eta - 1,
+                "within_5pct": abs(f["groups"][n]["mu"] / mu - 1) <= TOL
+                and abs(f["groups"][n]["eta"] / eta - 1) <= TOL}
+            for n, (mu, eta) in TERRAINS.items()}
+    return {"what": "per-terrain fit on seeds 0-5 and kinematic evaluation on seeds 100-105",
+            "terrains": {n: {"mu": m, "eta": e} for n, (m, e) in TERRAINS.items()},
+            "settings": {**common, "delays": [1, 3, 5], "size": "320x180", "pose_weight": 0.0,
+                         "train_seeds": list(TRAIN_SEEDS), "test_seeds": list(TEST_SEEDS),
+                         "stages": list(STAGES), "turning": "odd seeds",
+                         "eval": {"delays": [1, 5, 10], "stride": args.stride,
+                                  "method": "ours", "poses": "kinematics", "odom_lead": 0}},
+            "fits": fits, "recovery": recovery, "eval_psnr": evals,
+            "provenance": provenance(None, [str(root)])}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("what", choices=("grid", "terrains"))
+    p.add_argument("--out", required=True)
+    p.add_argument("--data-root", default="data/dynamics")
+    p.add_argument("--steps", type=int, default=None,
+                   help="fit steps (default 100 for grid, 240 for terrains)")
+    p.add_argument("--batch", type=int, default=None, help="default 4 (grid), 6 (terrains)")
+    p.add_argument("--levels", type=int, default=1)
+    p.add_argument("--truths", default=None,
+                   help="grid: only these truths, 'mu:eta,mu:eta' (an ablation's subset)")
+    p.add_argument("--lr", type=float, default=0.05)
+    p.add_argument("--stride", type=int, default=3, help="eval stride (terrains)")
+    p.add_argument("--fresh", action="store_true", help="refit even if a workdir exists")
+    args = p.parse_args(argv)
+    if args.steps is None:
+        args.steps = 100 if args.what == "grid" else 240
+    if args.batch is None:
+        args.batch = 4 if args.what == "grid" else 6
+    res = run_grid(args) if args.what == "grid" else run_terrains(args)
+    write_json(args.out, res)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
