@@ -8,8 +8,11 @@ where (v, omega) is the commanded linear and angular velocity. mu = eta = 1 is t
 paper evaluates with; learning (mu, eta) per terrain is what the end-to-end graph is for.
 
 Commands follow a zero-order hold: the command in effect at time t is the last one sent at or
-before t (the first one for t before every command). The out-of-plane terms (z, roll, pitch) are
-held from the last odometry, since no planar model predicts them.
+before t (the first one for t before every command). No planar model predicts the out-of-plane
+terms (z, roll, pitch): by default they are held from the last odometry; ``attitude="rate"``
+extrapolates them with their rates at that odometry (:func:`attitude_rates`, a backward
+difference), ``attitude="damped"`` with a rate that decays with time constant tau
+(:func:`extrapolate_attitude`).
 
 Every function is pure jnp and differentiable in mu, eta and the command values.
 """
@@ -22,6 +25,14 @@ import jax.numpy as jnp
 from jaxcomp import camera
 
 Array = jnp.ndarray
+
+ATTITUDES = ("hold", "rate", "damped")
+# Measured on synthetic drives (seeds 0-39, 16 Hz, backward-difference rates): tau = 0.04 s
+# gives the lowest (z, roll, pitch) RMS error against the recorded poses at t+1, 5 and 10
+# (0.915 of holding's, mean over the terms and delays; 0.03 s: 0.920, 0.06 s: 0.924, constant
+# rate: 2.1). The terrain's motion (0.3-2 Hz) turns within a few frames, so a rate is worth
+# extrapolating for about one frame only. ``eval/dynamics_split.py`` reports the tau grid.
+DEFAULT_ATTITUDE_TAU = 0.04
 
 
 def zoh(command_times: Array, commands: Array, t: Array) -> Array:
@@ -107,36 +118,97 @@ def rollout_planar(xy_theta0: Array, command_times: Array, commands: Array, quer
     return states
 
 
+def attitude_rates(state_prev: Array, state: Array, dt: Array) -> Array:
+    """Rates of (z, roll, pitch) from two odometry states: the backward difference.
+
+    Causal: it reads the state at a frame and the one before it, never a later one.
+
+    Args:
+      state_prev: (..., 6) (x, y, theta, z, roll, pitch) at the previous odometry.
+      state: (..., 6) the same at the current one.
+      dt: (...,) time between them [s], > 0.
+
+    Returns:
+      (..., 3) (z' [m/s], roll' [rad/s], pitch' [rad/s]); angle differences are wrapped to
+      (-pi, pi].
+    """
+    state_prev, state = jnp.asarray(state_prev), jnp.asarray(state)
+    d = state[..., 3:] - state_prev[..., 3:]
+    ang = jnp.arctan2(jnp.sin(d[..., 1:]), jnp.cos(d[..., 1:]))
+    d = jnp.concatenate([d[..., :1], ang], -1)
+    return d / jnp.asarray(dt, d.dtype)[..., None]
+
+
+def extrapolate_attitude(zrp0: Array, rates0: Array, t: Array, attitude: str = "hold",
+                         tau: float = DEFAULT_ATTITUDE_TAU) -> Array:
+    """(z, roll, pitch) at times t after the odometry they were read at.
+
+    ``"hold"``: zrp0; ``"rate"``: zrp0 + rates0 t; ``"damped"``: the rate decays as
+    exp(-t / tau), so zrp0 + rates0 tau (1 - exp(-t / tau)), which is the constant rate for
+    t << tau and settles rates0 tau away.
+
+    Args:
+      zrp0: (3,) (z, roll, pitch) at time 0.
+      rates0: (3,) their rates at time 0 (:func:`attitude_rates`).
+      t: (Q,) times [s] >= 0.
+      attitude: one of :data:`ATTITUDES` (static).
+      tau: time constant [s] of ``"damped"`` (> 0).
+
+    Returns:
+      (Q, 3) in the dtype of ``zrp0``.
+    """
+    zrp0 = jnp.asarray(zrp0)
+    t = jnp.asarray(t, zrp0.dtype)
+    if attitude == "hold":
+        return jnp.broadcast_to(zrp0, t.shape + (3,))
+    if attitude == "rate":
+        f = t
+    elif attitude == "damped":
+        f = -tau * jnp.expm1(-t / tau)
+    else:
+        raise ValueError(f"unknown attitude model {attitude!r}; one of {', '.join(ATTITUDES)}")
+    return zrp0 + jnp.asarray(rates0, zrp0.dtype) * f[:, None]
+
+
 def rollout(state0: Array, command_times: Array, commands: Array, query_times: Array,
-            mu: Array = 1.0, eta: Array = 1.0, substeps: int = 8, method: str = "arc") -> Array:
+            mu: Array = 1.0, eta: Array = 1.0, substeps: int = 8, method: str = "arc",
+            rates0: Array | None = None, attitude: str = "hold",
+            tau: float = DEFAULT_ATTITUDE_TAU) -> Array:
     """Base poses at the display times, from the base state at the last frame.
 
     Args:
       state0: (6,) (x, y, theta, z, roll, pitch) of the base at the last frame, in the world
-        (odometry) frame; (x, y, theta) are integrated, (z, roll, pitch) are held.
+        (odometry) frame; (x, y, theta) are integrated, (z, roll, pitch) held or extrapolated.
       command_times: (M,) command times [s] relative to the last frame.
       commands: (M, 2) (v, omega) commands.
       query_times: (Q,) display times [s] relative to the last frame (non-decreasing, >= 0).
       mu, eta: slip gains of Eq. (1).
       substeps: integration steps per query interval (static).
       method: "arc" or "euler".
+      rates0: (3,) rates of (z, roll, pitch) at the last frame (None: zeros); read by the
+        "rate" and "damped" models only.
+      attitude: how (z, roll, pitch) evolve, one of :data:`ATTITUDES` (static).
+      tau: time constant [s] of the "damped" model.
 
     Returns:
       (Q, 4, 4) T_world_base at each query time (Euler convention of
       :func:`jaxcomp.camera.pose_from_planar`).
     """
-    state0 = jnp.asarray(state0, jnp.result_type(float))
+    dtype = jnp.result_type(float)
+    state0 = jnp.asarray(state0, dtype)
     planar = rollout_planar(state0[:3], command_times, commands, query_times, mu, eta,
                             substeps, method)
-    q = planar.shape[0]
-    held = jnp.broadcast_to(state0[3:], (q, 3))
-    return camera.pose_from_planar(planar[:, 0], planar[:, 1], planar[:, 2], held[:, 0],
-                                   held[:, 1], held[:, 2])
+    rates0 = jnp.zeros((3,), dtype) if rates0 is None else jnp.asarray(rates0, dtype)
+    zrp = extrapolate_attitude(state0[3:], rates0, jnp.asarray(query_times, dtype), attitude,
+                               tau)
+    return camera.pose_from_planar(planar[:, 0], planar[:, 1], planar[:, 2], zrp[:, 0],
+                                   zrp[:, 1], zrp[:, 2])
 
 
 def rollout_cameras(state0: Array, command_times: Array, commands: Array, query_times: Array,
                     T_base_camera: Array, mu: Array = 1.0, eta: Array = 1.0,
-                    substeps: int = 8, method: str = "arc") -> Array:
+                    substeps: int = 8, method: str = "arc", rates0: Array | None = None,
+                    attitude: str = "hold", tau: float = DEFAULT_ATTITUDE_TAU) -> Array:
     """Camera poses T_world_camera = T_world_base(t) T_base_camera at the display times.
 
     Args are those of :func:`rollout`, plus T_base_camera (4, 4).
@@ -144,5 +216,6 @@ def rollout_cameras(state0: Array, command_times: Array, commands: Array, query_
     Returns:
       (Q, 4, 4) camera-to-world poses.
     """
-    T_wb = rollout(state0, command_times, commands, query_times, mu, eta, substeps, method)
+    T_wb = rollout(state0, command_times, commands, query_times, mu, eta, substeps, method,
+                   rates0, attitude, tau)
     return camera.camera_pose(T_wb, jnp.asarray(T_base_camera, T_wb.dtype))

@@ -58,6 +58,12 @@ class KinematicPlan(NamedTuple):
       commands: (M, 2) (v [m/s], omega [rad/s]).
       display_times: (F,) display times [s] relative to the last frame (non-decreasing).
       T_base_camera: (4, 4) camera pose in the base frame.
+      rates0: (3,) rates of (z, roll, pitch) at the last frame [m/s, rad/s], from the
+        odometry (:func:`jaxcomp.kinematics.attitude_rates`; zeros where unknown); read by
+        ``PipelineConfig.attitude`` "rate" and "damped".
+
+    "The last frame" is the odometry the rollout starts from: the image's frame, or a later
+    one where odometry arrives ahead of the video (``plan_from_sequence(odom_frame=...)``).
     """
 
     state0: Array
@@ -65,6 +71,7 @@ class KinematicPlan(NamedTuple):
     commands: Array
     display_times: Array
     T_base_camera: Array
+    rates0: Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +89,10 @@ class PipelineConfig:
       hole_fill: "push_pull" (pyramid fill of the render's holes) or "none".
       substeps: integration steps per display interval of the kinematic rollout.
       integrator: "arc" (exact per step) or "euler".
+      attitude: how the rollout predicts (z, roll, pitch): "hold" the last odometry's (the
+        default), "rate" extrapolate its rates, "damped" a rate decaying with time constant
+        ``attitude_tau`` (see :func:`jaxcomp.kinematics.extrapolate_attitude`).
+      attitude_tau: tau [s] of "damped", > 0.
       near, far: renderer depth normalisation [m] (far >= 1.8 depth_fill.far_depth).
       bg_color: colour of holes when ``hole_fill="none"``.
       lowering: rasterizer lowering ("auto", "scatter" or "tiled").
@@ -99,6 +110,8 @@ class PipelineConfig:
     hole_fill: str = "push_pull"
     substeps: int = 8
     integrator: str = "arc"
+    attitude: str = "hold"
+    attitude_tau: float = kinematics.DEFAULT_ATTITUDE_TAU
     near: float = 0.05
     far: float = 100.0
     bg_color: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -118,6 +131,12 @@ class PipelineConfig:
             raise ValueError(f"unknown hole_fill {self.hole_fill!r}")
         if self.radius_rule not in ("pixel", "paper"):
             raise ValueError(f"unknown radius rule {self.radius_rule!r}")
+        if self.attitude not in kinematics.ATTITUDES:
+            raise ValueError(f"unknown attitude model {self.attitude!r}; one of "
+                             f"{', '.join(kinematics.ATTITUDES)}")
+        if not (math.isfinite(self.attitude_tau) and self.attitude_tau > 0):
+            raise ValueError(f"PipelineConfig.attitude_tau must be a finite number > 0, got "
+                             f"{self.attitude_tau}")
 
     def render_config(self, with_depth: bool = False) -> render.RenderConfig:
         """The rasterizer settings this pipeline uses."""
@@ -202,37 +221,64 @@ def command_window_size(cmd_times: np.ndarray, spans) -> int:
 
 def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
                        t_known: float | None = None, window: int | None = None,
-                       commands: tuple[np.ndarray, np.ndarray] | None = None) -> KinematicPlan:
+                       commands: tuple[np.ndarray, np.ndarray] | None = None,
+                       odom_frame: int | None = None) -> KinematicPlan:
     """The :class:`KinematicPlan` that rolls a recorded robot forward from one of its frames.
 
-    The base state at the frame is ``planar_from_pose(T_world_camera @ inv(T_base_camera))``
-    (x, y, theta integrated; z, roll, pitch held), and the commands are the
-    :func:`command_window` from the frame's time to ``t_known``.
+    The rollout starts from the odometry of ``odom_frame`` (default: ``frame``, the image's):
+    its base state ``planar_from_pose(T_world_camera @ inv(T_base_camera))`` (x, y, theta
+    integrated; z, roll, pitch held or extrapolated), the rates of (z, roll, pitch) there as
+    the backward difference from the frame before it (zeros at frame 0), and the
+    :func:`command_window` from its time to ``t_known``. A later ``odom_frame`` is odometry that
+    arrived ahead of the video: the image, and its pose as :func:`compensate`'s source pose,
+    stay those of ``frame``.
 
     Args:
       seq: a :class:`jaxcomp.data.Sequence` (poses, timestamps, meta.T_base_camera, commands).
-      frame: index of the frame the rollout starts from.
-      display_times: (F,) display times [s] relative to the frame's time, non-decreasing.
+      frame: index of the image frame.
+      display_times: (F,) display times [s] relative to ``frame``'s time, non-decreasing; none
+        before ``odom_frame``'s time.
       t_known: absolute time [s] up to which commands are known (default: the last display
         time).
       window: static command window size (None: no padding).
       commands: ``seq.commands()`` if already read, to avoid copying them per call.
+      odom_frame: index of the odometry the rollout starts from (default ``frame``).
 
     Returns:
-      The plan, float32 numpy leaves.
+      The plan, float32 numpy leaves; its times are relative to ``odom_frame``'s time.
+
+    Raises:
+      ValueError: a display time before ``odom_frame``'s time, or ``odom_frame`` outside the
+        sequence.
     """
+    odom = frame if odom_frame is None else int(odom_frame)
+    if not 0 <= odom < len(seq.timestamps):
+        raise ValueError(f"odom_frame {odom} outside the sequence's {len(seq.timestamps)} "
+                         "frames")
     cmd_times, cmd_values = seq.commands() if commands is None else commands
-    display_times = np.asarray(display_times, np.float64)
-    t_frame = float(seq.timestamps[frame])
-    t_known = t_frame + float(display_times[-1]) if t_known is None else float(t_known)
-    ctimes, cvals = command_window(cmd_times, cmd_values, t_frame, t_known, window)
+    ts = np.asarray(seq.timestamps, np.float64)
+    lead = float(ts[odom] - ts[frame])
+    display_times = np.asarray(display_times, np.float64) - lead
+    if display_times.size and display_times[0] < 0:
+        raise ValueError(f"display time {display_times[0] + lead:g} s is before the odometry "
+                         f"of frame {odom} ({lead:g} s after frame {frame})")
+    t_odom = float(ts[odom])
+    t_known = t_odom + float(display_times[-1]) if t_known is None else float(t_known)
+    ctimes, cvals = command_window(cmd_times, cmd_values, t_odom, t_known, window)
     T_bc = np.asarray(seq.meta.T_base_camera, np.float64)
-    T_wb = np.asarray(seq.poses[frame], np.float64) @ np.linalg.inv(T_bc)
+    inv_bc = np.linalg.inv(T_bc)
     f32 = np.float32
-    state0 = np.asarray(camera.planar_from_pose(np.asarray(T_wb, f32)), f32)
+
+    def state(i: int) -> np.ndarray:
+        T_wb = np.asarray(seq.poses[i], np.float64) @ inv_bc
+        return np.asarray(camera.planar_from_pose(np.asarray(T_wb, f32)), f32)
+
+    state0 = state(odom)
+    rates0 = np.zeros(3, f32) if odom == 0 else np.asarray(
+        kinematics.attitude_rates(state(odom - 1), state0, f32(ts[odom] - ts[odom - 1])), f32)
     return KinematicPlan(state0=state0, command_times=ctimes.astype(f32),
                          commands=cvals.astype(f32), display_times=display_times.astype(f32),
-                         T_base_camera=T_bc.astype(f32))
+                         T_base_camera=T_bc.astype(f32), rates0=rates0)
 
 
 class Compensated(NamedTuple):
@@ -318,7 +364,8 @@ def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> A
         mu, eta = slip_gains(params)
         return kinematics.rollout_cameras(
             target.state0, target.command_times, target.commands, target.display_times,
-            target.T_base_camera, mu, eta, config.substeps, config.integrator
+            target.T_base_camera, mu, eta, config.substeps, config.integrator,
+            rates0=target.rates0, attitude=config.attitude, tau=config.attitude_tau
         ).astype(dtype)
     raise TypeError(f"target must be a PoseTarget or KinematicPlan, got {type(target)}")
 

@@ -116,11 +116,13 @@ BAD_NUMBERS = {
     "--cs-zref": ["0", "-1.5", "nan", "inf", "x"],
     "--ms-ssim-scales": ["0", "6", "-1", "nan", "x"],
     "--grid-frames": ["-1", "nan", "x", "0.5"],
+    "--odom-lead": ["-1", "nan", "x", "1.5"],
+    "--attitude-tau": ["0", "-0.1", "nan", "inf", "x"],
 }
 OFFLINE_CASES = [(opt, v) for opt, vals in BAD_NUMBERS.items() for v in vals] + [
     ("--methods", "magic"), ("--methods", "last,last"), ("--methods", ","),
     ("--poses", "odometry"), ("--ground", "sky"), ("--radius", "big"), ("--sky", "blue"),
-    ("--interior", "all"),
+    ("--interior", "all"), ("--attitude", "spin"),
 ]
 
 
@@ -216,6 +218,12 @@ def test_offline_missing_input_is_one_line(seqs, tmp_path, capsys, monkeypatch, 
     (["--tune-cs", "SEQ", "--out", "r.json"], "--out and --report need --data"),
     (["--data", "SEQ", "--out", "r.json", "--no-lpips", "--lpips-weights", "w.npz"],
      "not allowed with argument"),
+    (["--data", "SEQ", "--out", "r.json", "--dynamics", "d.json", "--eta", "0.9"],
+     "--dynamics excludes --mu and --eta"),
+    (["--data", "SEQ", "--out", "r.json", "--odom-lead", "1", "--attitude", "rate"],
+     "--attitude, --odom-lead need --poses kinematics"),
+    (["--data", "SEQ", "--out", "r.json", "--poses", "kinematics", "--attitude-tau", "0.1"],
+     "--attitude-tau is the time constant of --attitude damped"),
 ])
 def test_offline_incomplete_command_is_a_usage_error(seqs, tmp_path, capsys, monkeypatch, argv,
                                                      msg):
@@ -225,6 +233,50 @@ def test_offline_incomplete_command_is_a_usage_error(seqs, tmp_path, capsys, mon
     _refused(["eval", "offline", "--no-progress", *argv], capsys, 2, "jaxcomp eval offline: "
              "error:", msg)
     assert list(tmp_path.iterdir()) == []
+
+
+DYNAMICS = {"format": "jaxcomp-dynamics/1", "config": {"group_by": "sequence"},
+            "groups": {"default": {"mu": 0.9, "eta": 0.8, "gamma": None, "steps": 3}}}
+
+
+@pytest.mark.parametrize("case, names", [
+    ("missing", ("dynamics file not found",)),
+    ("not_json", ("invalid JSON",)),
+    ("format", ("not a jaxcomp-dynamics/1 file", "'jaxcomp-dynamics/0'")),
+    ("mu_zero", ("groups.default.mu must be a finite number > 0, got 0",)),
+    ("eta_negative", ("groups.default.eta must be a finite number > 0, got -0.5",)),
+    ("gamma_zero", ("groups.default.gamma must be a finite number > 0, got 0.0",)),
+    ("no_default", ("'default' group",)),
+    ("no_match", ("no group matches the sequences", "other-drive", "synth-early-s1")),
+])
+def test_offline_bad_dynamics_file_is_one_line(seqs, tmp_path, capsys, monkeypatch, case,
+                                               names):
+    """Refused before any frame; a file that is itself bad, before any sequence is read."""
+    _forbid(monkeypatch, *OFFLINE_WORK, *(() if case == "no_match" else LOADING))
+    path = tmp_path / "dyn" / "dynamics.json"
+    path.parent.mkdir()
+    obj = json.loads(json.dumps(DYNAMICS))
+    default = obj["groups"]["default"]
+    if case == "format":
+        obj["format"] = "jaxcomp-dynamics/0"
+    elif case == "mu_zero":
+        default["mu"] = 0
+    elif case == "eta_negative":
+        default["eta"] = -0.5
+    elif case == "gamma_zero":
+        default["gamma"] = 0.0
+    elif case == "no_default":
+        obj["groups"] = {"synth-early-s1": default}
+    elif case == "no_match":
+        obj["groups"]["other-drive"] = dict(default)
+    if case == "not_json":
+        path.write_text("{not json\n")
+    elif case != "missing":
+        path.write_text(json.dumps(obj))
+    _refused(_offline(seqs, tmp_path, "--poses", "kinematics", "--methods", "last,ours",
+                      "--delays", "1", "--dynamics", str(path)), capsys, 1,
+             "jaxcomp: error:", str(path), *names)
+    assert not (tmp_path / "r.json").exists()
 
 
 @pytest.mark.parametrize("case", ["out_dir", "out_under_file", "out_suffix", "data", "ckpt"])

@@ -213,6 +213,9 @@ def test_eval_config_domains():
     from jaxcomp.evaluation import config as config_mod
 
     assert config_mod.MAX_MS_SSIM_SCALES == len(metrics.MS_SSIM_WEIGHTS)
+    from jaxcomp import kinematics
+
+    assert config_mod.ATTITUDES == kinematics.ATTITUDES
     c = evaluation.EvalConfig(delays=[5, 1, 5], methods=["ours", "last"])
     assert c.delays == (1, 5) and c.methods == ("ours", "last")
     for kw, msg in (({"delays": (1, 0)}, "delays must be an integer >= 1, got 0"),
@@ -225,6 +228,107 @@ def test_eval_config_domains():
                     ({"ms_ssim_scales": 6}, r"ms_ssim_scales must be an integer in \[1, 5\]"),
                     ({"grid_frames": -1}, "grid_frames must be an integer >= 0"),
                     ({"poses": "odometry"}, "poses must be one of gt, kinematics"),
-                    ({"no_lpips": True, "lpips_weights": "w.npz"}, "no_lpips excludes")):
+                    ({"no_lpips": True, "lpips_weights": "w.npz"}, "no_lpips excludes"),
+                    ({"odom_lead": -1, "poses": "kinematics"},
+                     "odom_lead must be an integer >= 0"),
+                    ({"attitude": "spin"}, "attitude must be one of hold, rate, damped, recorded"),
+                    ({"attitude_tau": 0.0}, "attitude_tau must be a finite number > 0"),
+                    ({"dynamics": "d.json", "mu": 0.9}, "dynamics excludes mu and eta"),
+                    ({"odom_lead": 1}, "odom_lead=1 needs poses=kinematics"),
+                    ({"attitude": "rate"}, "attitude=rate needs poses=kinematics"),
+                    ({"attitude_tau": 0.1, "poses": "kinematics"},
+                     "attitude_tau is the time constant of attitude=damped")):
         with pytest.raises(ValueError, match=msg):
             evaluation.EvalConfig(**kw)
+
+
+def test_odometry_lead_starts_each_delay_from_its_own_odometry(data):
+    from jaxcomp.data import load_sequence
+    from jaxcomp.evaluation.predictors import Predictor
+
+    seq = load_sequence(data / "data" / "early")
+    t = 2
+
+    def poses(**kw):
+        cfg = evaluation.EvalConfig(delays=(1, 3), methods=("homography",),
+                                    poses="kinematics", **kw)
+        pred = Predictor(cfg, seq, None, 8)
+        return pred._target_poses(pred.inputs(t))
+
+    rec = seq.poses[[t + 1, t + 3]]
+    np.testing.assert_allclose(poses(odom_lead=3), rec, atol=2e-5)  # K >= k: the recorded pose
+    np.testing.assert_allclose(poses(odom_lead=5, attitude="damped"), rec, atol=2e-5)
+    k0, k1 = poses(), poses(odom_lead=1)
+    np.testing.assert_allclose(k1[0], rec[0], atol=2e-5)
+    # Delay 3 rolls out from t + 1: two frames of model error instead of three.
+    assert 1e-4 < np.abs(k1[1] - rec[1]).max() < np.abs(k0[1] - rec[1]).max()
+    # The oracle: the rollout's x, y, heading, the recorded z, roll, pitch.
+    from jaxcomp import camera
+
+    inv_bc = np.linalg.inv(seq.meta.T_base_camera)
+    oracle = camera.planar_from_pose(poses(attitude="recorded") @ inv_bc)
+    np.testing.assert_allclose(oracle[:, :3], camera.planar_from_pose(k0 @ inv_bc)[:, :3],
+                               atol=2e-5)
+    np.testing.assert_allclose(oracle[:, 3:], camera.planar_from_pose(rec @ inv_bc)[:, 3:],
+                               atol=2e-5)
+    np.testing.assert_allclose(k0, np.asarray(pipeline.target_poses(
+        pipeline.default_params(), pipeline.PipelineConfig(64, 96),
+        pipeline.plan_from_sequence(seq, t, seq.timestamps[[t + 1, t + 3]] - seq.timestamps[t],
+                                    window=8))), atol=1e-6)
+
+
+def test_odometry_lead_and_attitude_run_end_to_end(data, gt_run):
+    res_gt, _ = gt_run
+    cfg = evaluation.EvalConfig(delays=(1, 3), methods=("homography", "ours"),
+                                poses="kinematics", stride=3, mu=0.9, eta=0.8, odom_lead=1,
+                                attitude="damped")
+    res = evaluation.evaluate([data / "data"], cfg, progress=False).results
+    look = lambda rs: {(r["sequence"], r["method"], r["delay"]): r["psnr"]  # noqa: E731
+                       for r in rs["results"] if r["sequence"] != "*"}
+    a, g = look(res), look(res_gt)
+    for (s, m, k), v in a.items():
+        assert math.isfinite(v)
+        if k == 1:  # the odometry of t + 1 is the recorded pose: --poses gt's numbers
+            assert v == pytest.approx(g[(s, m, k)], abs=0.02), (s, m)
+    assert res["config"]["odom_lead"] == 1 and res["config"]["attitude"] == "damped"
+
+
+def _dynamics_file(path, gamma=2e-5):
+    path.write_text(json.dumps({
+        "format": "jaxcomp-dynamics/1",
+        "groups": {"synth-early-s1": {"mu": 0.7, "eta": 0.6, "gamma": gamma, "loss": 0.1,
+                                      "steps": 10, "sequences": ["synth-early-s1"]},
+                   "default": {"mu": 1.0, "eta": 1.0, "gamma": None, "loss": None,
+                               "steps": 10, "sequences": []}},
+        "config": {"group_by": "sequence"}}))
+    return path
+
+
+def test_dynamics_file_gives_each_sequence_its_group(data, tmp_path):
+    dyn = _dynamics_file(tmp_path / "dynamics.json")
+    base = ["eval", "offline", "--data", str(data / "data"), "--delays", "1", "3", "--methods",
+            "cs,ours", "--poses", "kinematics", "--stride", "3", "--no-lpips", "--no-progress"]
+    assert main([*base, "--dynamics", str(dyn), "--out", str(tmp_path / "d.json")]) == 0
+    res = json.loads((tmp_path / "d.json").read_text())
+    used = res["config"]["params_used"]
+    assert used["synth-early-s1"] == {"group": "synth-early-s1", "mu": 0.7, "eta": 0.6,
+                                      "gamma": 2e-5, "gamma_from": "dynamics"}
+    assert used["synth-middle-s2"] == {"group": "default", "mu": 1.0, "eta": 1.0,
+                                       "gamma": pipeline.DEFAULT_GAMMA, "gamma_from": "default"}
+    assert res["config"]["dynamics"] == str(dyn) and str(dyn) in res["config"]["provenance"][
+        "data"]
+    cfg = dict(delays=(1, 3), methods=("cs", "ours"), poses="kinematics", stride=3,
+               no_lpips=True)
+    explicit = evaluation.evaluate([data / "data" / "early"], evaluation.EvalConfig(
+        mu=0.7, eta=0.6, gamma=2e-5, **cfg), progress=False).results
+    unit = evaluation.evaluate([data / "data"], evaluation.EvalConfig(**cfg),
+                               progress=False).results
+
+    def psnr(rs, seq):
+        return {(r["method"], r["delay"]): r["psnr"] for r in rs["results"]
+                if r["sequence"] == seq}
+
+    early, middle = psnr(res, "synth-early-s1"), psnr(res, "synth-middle-s2")
+    assert early == psnr(explicit, "synth-early-s1")
+    assert all(early[key] != v for key, v in psnr(unit, "synth-early-s1").items())
+    assert middle == psnr(unit, "synth-middle-s2")  # the default group: mu = eta = 1

@@ -88,3 +88,54 @@ def test_rollout_holds_out_of_plane_terms_and_composes_camera():
     st = camera.planar_from_pose(poses[1] @ camera.inverse(T_bc))
     np.testing.assert_allclose(st[3:], state0[3:], atol=1e-5)
     assert float(st[2]) == pytest.approx(0.5 + 0.2 * 0.4, abs=1e-5)
+
+
+def test_attitude_models_closed_forms():
+    zrp0 = jnp.asarray([0.3, 0.02, -0.03])
+    rates = jnp.asarray([0.05, -0.2, 0.1])
+    t = jnp.asarray([0.0, 0.01, 0.1, 5.0])
+    hold = kinematics.extrapolate_attitude(zrp0, rates, t, "hold")
+    np.testing.assert_allclose(hold, np.broadcast_to(zrp0, (4, 3)))
+    rate = kinematics.extrapolate_attitude(zrp0, rates, t, "rate")
+    np.testing.assert_allclose(rate, zrp0 + rates * np.asarray(t)[:, None], atol=1e-7)
+    tau = 0.04
+    damped = kinematics.extrapolate_attitude(zrp0, rates, t, "damped", tau)
+    want = zrp0 + rates * (tau * (1 - np.exp(-np.asarray(t) / tau)))[:, None]
+    np.testing.assert_allclose(damped, want, atol=1e-7)
+    # Like the constant rate for t << tau; settles rates tau away from the start.
+    np.testing.assert_allclose(damped[1] - zrp0, rate[1] - zrp0, rtol=0.15)
+    np.testing.assert_allclose(damped[3], zrp0 + tau * rates, atol=1e-7)
+    with pytest.raises(ValueError, match="unknown attitude model 'spin'"):
+        kinematics.extrapolate_attitude(zrp0, rates, t, "spin")
+
+
+def test_attitude_rates_are_the_backward_difference_wrapped():
+    prev = jnp.asarray([[0.0, 0.0, 0.0, 0.30, 3.10, 0.01], [5.0, 1.0, 2.0, 0.0, 0.0, 0.0]])
+    cur = jnp.asarray([[0.1, 0.0, 0.0, 0.31, -3.10, 0.02], [9.0, 2.0, 1.0, 0.0, 0.0, 0.0]])
+    r = kinematics.attitude_rates(prev, cur, jnp.asarray([0.05, 0.1]))
+    # Roll crosses +-pi: 3.10 -> -3.10 is +0.083 rad, not -6.2; x, y, theta are not read.
+    np.testing.assert_allclose(r[0], [0.2, (2 * np.pi - 6.2) / 0.05, 0.2], rtol=1e-4)
+    np.testing.assert_allclose(r[1], 0.0, atol=1e-7)
+
+
+def test_rollout_extrapolates_attitude_and_stays_differentiable():
+    state0 = jnp.asarray([1.0, 2.0, 0.5, 0.3, 0.02, -0.03])
+    rates0 = jnp.asarray([0.05, -0.2, 0.1])
+    q = jnp.asarray([0.0, 0.1, 0.4])
+    cmds = (jnp.asarray([0.0]), jnp.asarray([[0.5, 0.2]]))
+    held = kinematics.rollout(state0, *cmds, q, rates0=rates0)  # "hold" ignores the rates
+    np.testing.assert_allclose(held, kinematics.rollout(state0, *cmds, q), atol=1e-7)
+    for model in ("rate", "damped"):
+        T = kinematics.rollout(state0, *cmds, q, rates0=rates0, attitude=model, tau=0.2)
+        st = camera.planar_from_pose(T)
+        want = kinematics.extrapolate_attitude(state0[3:], rates0, q, model, 0.2)
+        np.testing.assert_allclose(st[:, 3:], want, atol=1e-5)
+        np.testing.assert_allclose(st[:, :3], camera.planar_from_pose(held)[:, :3], atol=1e-6)
+    with jax.enable_x64(True):
+        def f(state0, rates0, tau):
+            return kinematics.rollout(state0, *cmds, q, 0.9, 0.8, rates0=rates0,
+                                      attitude="damped", tau=tau)
+
+        x = (jnp.asarray(state0, jnp.float64), jnp.asarray(rates0, jnp.float64), 0.2)
+        assert f(*x).dtype == jnp.float64
+        check_grads(f, x, order=1, modes=("rev", "fwd"), atol=1e-5, rtol=1e-5)

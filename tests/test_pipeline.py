@@ -35,7 +35,8 @@ def plan(dtype=jnp.float32):
         command_times=jnp.asarray([-0.05, 0.1, 0.2], dtype),
         commands=jnp.asarray([[0.4, 0.2], [0.5, -0.3], [0.3, 0.1]], dtype),
         display_times=jnp.asarray([0.1, 0.25, 0.4], dtype),
-        T_base_camera=jnp.asarray(T_BC, dtype))
+        T_base_camera=jnp.asarray(T_BC, dtype),
+        rates0=jnp.asarray([0.02, -0.1, 0.05], dtype))
 
 
 def source_pose():
@@ -47,7 +48,9 @@ def test_plan_equals_its_poses():
     cfg = PipelineConfig(H, W)
     params = pipeline.default_params()
     a = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan())
-    poses = kinematics.rollout_cameras(*plan(), 1.0, 1.0, 8)
+    p = plan()
+    poses = kinematics.rollout_cameras(p.state0, p.command_times, p.commands, p.display_times,
+                                       p.T_base_camera, 1.0, 1.0, 8)
     np.testing.assert_allclose(a.poses, poses, atol=1e-5)
     b = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), PoseTarget(a.poses))
     np.testing.assert_allclose(a.images, b.images, atol=1e-6)
@@ -79,7 +82,7 @@ def test_learnables_live_in_params():
     np.testing.assert_allclose(pipeline.slip_gains(params), (0.8, 1.3), rtol=1e-6)
     # The plan is data: no field of it is a learnable.
     assert set(KinematicPlan._fields) == {"state0", "command_times", "commands",
-                                          "display_times", "T_base_camera"}
+                                          "display_times", "T_base_camera", "rates0"}
     for bad in ({"gamma": 0.0}, {"mu": -1.0}, {"eta": float("nan")}):
         with pytest.raises(ValueError, match="must be a finite number > 0"):
             pipeline.default_params(**bad)
@@ -195,3 +198,69 @@ def test_synth_reprojection_matches_next_frame(stage):
     assert same.mean() >= 0.3
     assert psnr(same) > 26, psnr(same)
     assert psnr(~holes) > last + 3, (psnr(~holes), last)
+
+
+def _drive(n_frames=40, seed=3):
+    """A recorded drive as the duck-typed sequence plan_from_sequence reads (no images)."""
+    from types import SimpleNamespace
+
+    cfg = synth.SynthConfig(stage="middle", n_frames=n_frames, seed=seed)
+    traj = synth.simulate_trajectory(cfg)
+    T_bc = np.asarray(synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
+                                                cfg.camera_pitch_deg), np.float64)
+    return SimpleNamespace(timestamps=traj.frame_times, poses=traj.T_world_base @ T_bc,
+                           meta=SimpleNamespace(T_base_camera=T_bc),
+                           commands=lambda: (traj.cmd_times, traj.cmds)), traj
+
+
+def test_plan_from_sequence_rates_and_odometry_lead():
+    seq, traj = _drive()
+    ts = seq.timestamps
+    display = ts[[11, 14]] - ts[10]
+    p0 = pipeline.plan_from_sequence(seq, 0, ts[[1]] - ts[0])
+    assert all(isinstance(f, np.ndarray) for f in p0) and p0.rates0.shape == (3,)
+    np.testing.assert_array_equal(p0.rates0, 0.0)  # no odometry before frame 0
+    p = pipeline.plan_from_sequence(seq, 10, display)
+    # (z, roll, pitch) rates: the backward difference of the recorded terrain motion.
+    roll_pitch_z = (traj.terrain[10] - traj.terrain[9]) / (ts[10] - ts[9])
+    np.testing.assert_allclose(p.rates0, roll_pitch_z[[2, 0, 1]], rtol=1e-3, atol=1e-4)
+    # Odometry two frames ahead of the image: the rollout starts there, its times relative
+    # to that frame; at display time 0 the pose is the recorded one.
+    lead = pipeline.plan_from_sequence(seq, 10, ts[[13, 14]] - ts[10], odom_frame=12)
+    np.testing.assert_allclose(lead.display_times, ts[[13, 14]] - ts[12], atol=1e-6)
+    np.testing.assert_allclose(lead.state0, camera.planar_from_pose(
+        traj.T_world_base[12].astype(np.float32)), atol=1e-5)
+    assert lead.command_times[0] <= 0 < lead.command_times[1]
+    at12 = pipeline.plan_from_sequence(seq, 10, ts[[12, 14]] - ts[10], odom_frame=12)
+    params = pipeline.default_params()
+    for att in ("hold", "rate", "damped"):
+        poses = pipeline.target_poses(params, PipelineConfig(H, W, attitude=att), at12)
+        np.testing.assert_allclose(poses[0], seq.poses[12], atol=2e-5)
+    with pytest.raises(ValueError, match="before the odometry of frame 12"):
+        pipeline.plan_from_sequence(seq, 10, display[:1], odom_frame=12)
+
+
+def test_attitude_setting_and_its_default_tau_on_a_drive():
+    for kw, msg in (({"attitude": "spin"}, "unknown attitude model 'spin'"),
+                    ({"attitude_tau": 0.0}, "attitude_tau must be a finite number > 0")):
+        with pytest.raises(ValueError, match=msg):
+            PipelineConfig(H, W, **kw)
+    seq, _ = _drive(n_frames=60, seed=5)
+    ts = seq.timestamps
+    fn = jax.jit(pipeline.target_poses, static_argnums=1)
+    params = pipeline.default_params(mu=0.9, eta=0.8)  # the drive's true slip gains
+    inv_bc = np.linalg.inv(seq.meta.T_base_camera)
+    err = {}
+    for att in ("hold", "rate", "damped"):
+        cfg = PipelineConfig(H, W, attitude=att)
+        e = []
+        for t in range(1, 59):
+            plan = pipeline.plan_from_sequence(seq, t, ts[[t + 1]] - ts[t], window=8)
+            pose = np.asarray(fn(params, cfg, plan))[0]
+            got = camera.planar_from_pose(pose @ inv_bc)[3:]
+            e.append(np.asarray(got) - camera.planar_from_pose(seq.poses[t + 1] @ inv_bc)[3:])
+        err[att] = np.sqrt(np.mean(np.square(e), 0))
+    # One frame ahead the terrain's motion is still nearly linear: extrapolating its rate
+    # beats holding the attitude in every term, the damped model too.
+    assert np.all(err["rate"] < 0.8 * err["hold"]), err
+    assert np.all(err["damped"] < 0.9 * err["hold"]), err

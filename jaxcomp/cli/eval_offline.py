@@ -9,7 +9,10 @@ Example::
 For every evaluated frame t (every ``--stride`` frames) and delay k, each method predicts
 I_{t+k} from frame t alone, its pose, the commands and the timestamps. ``--poses gt`` renders
 at the recorded pose of frame t + k; ``--poses kinematics`` rolls the skid-steer model forward
-from the commands (``--mu``, ``--eta``). ``cs`` (crop-and-scale) always predicts its window from
+from the commands (``--mu``, ``--eta``, or per sequence from a ``--dynamics`` file of
+``jaxcomp train dynamics``), its attitude held or extrapolated (``--attitude``), and with
+``--odom-lead K`` from odometry K frames fresher than the image (delay k starts from the
+recorded pose of frame t + min(K, k)). ``cs`` (crop-and-scale) always predicts its window from
 the commands, whatever ``--poses`` says, since that is the method. See
 :mod:`jaxcomp.evaluation` for the results.json schema.
 
@@ -68,10 +71,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="'sensor' or a depth checkpoint / training workdir (default sensor)")
     parser.add_argument("--poses", choices=choices("poses"), default="gt",
                         help="target poses: recorded (gt, default) or rolled out from commands")
-    parser.add_argument("--mu", type=t("mu"), default=1.0,
+    parser.add_argument("--mu", type=t("mu"), default=None,
                         help="kinematic slip gain mu, > 0 (default 1)")
-    parser.add_argument("--eta", type=t("eta"), default=1.0,
+    parser.add_argument("--eta", type=t("eta"), default=None,
                         help="kinematic slip gain eta, > 0 (default 1)")
+    parser.add_argument("--dynamics", metavar="FILE",
+                        help="dynamics.json (or a `jaxcomp train dynamics` workdir): mu, eta "
+                        "(and gamma) per sequence from its group; excludes --mu/--eta")
+    parser.add_argument("--attitude", choices=choices("attitude"), default="hold",
+                        help="--poses kinematics: hold the last odometry's z, roll, pitch "
+                        "(default), extrapolate their rates, a damped rate, or take the "
+                        "recorded ones (an oracle, to measure what attitude costs)")
+    parser.add_argument("--attitude-tau", type=t("attitude_tau"), default=None, metavar="S",
+                        help="time constant [s] of --attitude damped, > 0 (default: the "
+                        "pipeline's)")
+    parser.add_argument("--odom-lead", type=t("odom_lead"), default=0, metavar="K",
+                        help="--poses kinematics: odometry K >= 0 frames fresher than the "
+                        "image (default 0)")
     parser.add_argument("--stride", type=t("stride"), default=1,
                         help="evaluate every S-th frame (S >= 1, default 1)")
     parser.add_argument("--seed", type=t("seed"), default=0,
@@ -142,6 +158,18 @@ def _check_paths(args: argparse.Namespace) -> str | None:
         raise UsageError("--out results.json is required with --data")
     if not args.data and (args.out or args.report):
         raise UsageError("--out and --report need --data (--tune-cs alone prints its search)")
+    if args.dynamics is not None and (args.mu is not None or args.eta is not None):
+        raise UsageError("--dynamics excludes --mu and --eta (the file gives them per "
+                         "sequence)")
+    rollout_only = [o for o, given in (("--attitude", args.attitude != "hold"),
+                                       ("--attitude-tau", args.attitude_tau is not None),
+                                       ("--odom-lead", args.odom_lead != 0)) if given]
+    if rollout_only and args.poses != "kinematics":
+        verb = "needs" if len(rollout_only) == 1 else "need"
+        raise UsageError(f"{', '.join(rollout_only)} {verb} --poses kinematics (the recorded "
+                         "poses are not rolled out)")
+    if args.attitude_tau is not None and args.attitude != "damped":
+        raise UsageError("--attitude-tau is the time constant of --attitude damped")
     if args.data:
         out = check_output(args.out, kind="file", suffixes=(".json",), what="--out")
         if args.report:
@@ -180,7 +208,10 @@ def run(args: argparse.Namespace) -> int:
                                     interior=args.interior or base.interior)
     config = evaluation.EvalConfig(
         delays=tuple(args.delays), methods=tuple(args.methods), depth=args.depth,
-        poses=args.poses, mu=args.mu, eta=args.eta, stride=args.stride, seed=args.seed,
+        poses=args.poses, mu=1.0 if args.mu is None else args.mu,
+        eta=1.0 if args.eta is None else args.eta, dynamics=args.dynamics,
+        attitude=args.attitude, attitude_tau=args.attitude_tau, odom_lead=args.odom_lead,
+        stride=args.stride, seed=args.seed,
         cs_zref=args.cs_zref, ground=args.ground, gamma=args.gamma, radius=args.radius,
         footprint=args.footprint, depth_fill=depth_fill, ms_ssim_scales=args.ms_ssim_scales,
         lpips_weights=lpips_weights, no_lpips=args.no_lpips, grid_frames=args.grid_frames,
@@ -190,9 +221,15 @@ def run(args: argparse.Namespace) -> int:
     plan = evaluation.prepare(args.data, config) if args.data else None
     tuned = None
     if args.tune_cs:
+        mu, eta = config.mu, config.eta
+        if args.dynamics is not None:
+            from jaxcomp.dynamics import load_dynamics
+
+            # The training sequences are not grouped: the file's pooled fit.
+            dyn = plan.dynamics if plan is not None else load_dynamics(args.dynamics)
+            mu, eta = dyn.groups["default"].mu, dyn.groups["default"].eta
         zref, table = evaluation.tune_cs(args.tune_cs, args.delays, stride=args.stride,
-                                         mu=args.mu, eta=args.eta,
-                                         progress=not args.no_progress)
+                                         mu=mu, eta=eta, progress=not args.no_progress)
         tuned = {"sequences": list(args.tune_cs), "grid": table, "best": zref}
         print("cs Z_ref grid (mean PSNR): "
               + ", ".join(f"{z:g} m: {p:.3f} dB" for z, p in table) + f"; best {zref:g} m")

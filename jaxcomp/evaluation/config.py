@@ -19,6 +19,10 @@ TELEA_RADIUS = 3
 POSES = ("gt", "kinematics")
 GROUNDS = ("base", "world")
 RADII = ("pixel", "paper")
+# jaxcomp.kinematics.ATTITUDES, spelled out so that the settings import without jax; the
+# evaluation adds the "recorded" oracle.
+ATTITUDES = ("hold", "rate", "damped")
+EVAL_ATTITUDES = (*ATTITUDES, "recorded")
 MAX_MS_SSIM_SCALES = 5  # len(jaxcomp.metrics.MS_SSIM_WEIGHTS), without importing the metrics
 
 
@@ -37,6 +41,17 @@ class EvalConfig:
         checkpoint (converted, or a training workdir: its latest step) for ``ours``.
       poses: "gt" or "kinematics".
       mu, eta: slip gains (> 0) of the kinematic model (``poses="kinematics"`` and ``cs``).
+      dynamics: a ``dynamics.json`` (or a ``jaxcomp train dynamics`` workdir holding one): each
+        sequence takes mu, eta (and gamma, where the file has one and ``gamma`` is None) from
+        its group (:func:`jaxcomp.dynamics.params_for`); excludes mu and eta.
+      attitude: how ``poses="kinematics"`` predicts (z, roll, pitch): "hold", "rate" or
+        "damped" (:attr:`jaxcomp.pipeline.PipelineConfig.attitude`), or "recorded", an oracle
+        for measurement: the rollout's x, y and heading with the recorded z, roll and pitch of
+        frame t + k, which splits the gap to ``poses="gt"`` into its attitude part and the
+        rest.
+      attitude_tau: tau [s] of "damped" (> 0; None: the pipeline's).
+      odom_lead: K >= 0, odometry K frames fresher than the image: for delay k the rollout
+        starts from the recorded pose of frame t + min(K, k) (``poses="kinematics"``).
       stride: evaluate every ``stride``-th frame t (>= 1).
       seed: picks the frames of the qualitative grids (>= 0; every method is deterministic).
       cs_zref: Z_ref [m] of crop-and-scale (> 0).
@@ -60,6 +75,10 @@ class EvalConfig:
     poses: str = setting("gt", choices=POSES)
     mu: float = setting(1.0, gt=0.0)
     eta: float = setting(1.0, gt=0.0)
+    dynamics: str | None = None
+    attitude: str = setting("hold", choices=EVAL_ATTITUDES)
+    attitude_tau: float | None = setting(None, gt=0.0)
+    odom_lead: int = setting(0, ge=0)
     stride: int = setting(1, ge=1)
     seed: int = setting(0, ge=0)
     cs_zref: float = setting(baselines.CS_ZREF_DEFAULT, gt=0.0)
@@ -84,6 +103,20 @@ class EvalConfig:
             raise ConfigError("eval: no_lpips excludes lpips_weights")
         if self.lpips_weights is not None:
             object.__setattr__(self, "lpips_weights", os.fspath(self.lpips_weights))
+        if self.dynamics is not None:
+            object.__setattr__(self, "dynamics", os.fspath(self.dynamics))
+            if (self.mu, self.eta) != (1.0, 1.0):
+                raise ConfigError("eval: dynamics excludes mu and eta (the file gives them "
+                                  "per sequence)")
+        if self.poses != "kinematics":
+            given = [f"{k}={v}" for k, v, d in (("attitude", self.attitude, "hold"),
+                                                ("odom_lead", self.odom_lead, 0))
+                     if v != d] + (["attitude_tau"] if self.attitude_tau is not None else [])
+            if given:
+                raise ConfigError(f"eval: {', '.join(given)} needs poses=kinematics (the "
+                                  "recorded poses are not rolled out)")
+        if self.attitude_tau is not None and self.attitude != "damped":
+            raise ConfigError("eval: attitude_tau is the time constant of attitude=damped")
 
     @property
     def uses_network(self) -> bool:

@@ -7,6 +7,12 @@
   ``INPAINT_TELEA`` (radius 3) on the holes mask;
 * ``ours-holes``: the raw renders, holes left in the background colour (green, as in the paper's
   renders), for inspection.
+
+With ``poses="kinematics"`` the target poses are one :class:`jaxcomp.pipeline.KinematicPlan`
+from frame t, rolled out inside the graph. With an odometry lead K > 0 each delay k starts
+from its own odometry frame t + min(K, k), so its poses are rolled out first (one vmapped,
+jitted call) and given as a :class:`jaxcomp.pipeline.PoseTarget`; so are the poses of the
+``attitude="recorded"`` oracle, whose z, roll and pitch are replaced by the recorded ones.
 """
 
 from __future__ import annotations
@@ -74,6 +80,46 @@ def _rollout_poses(params, config, plan):
     return _jitted_target_poses()(params, config, plan)
 
 
+@functools.cache
+def _jitted_each_plan():
+    import jax
+
+    from jaxcomp import pipeline
+
+    def each(params, config, plans):
+        return jax.vmap(lambda p: pipeline.target_poses(params, config, p))(plans)
+
+    return jax.jit(each, static_argnums=1)
+
+
+def with_recorded_attitude(poses: np.ndarray, recorded: np.ndarray,
+                           T_base_camera: np.ndarray) -> np.ndarray:
+    """Camera poses with the base's x, y, heading of ``poses`` and z, roll, pitch of
+    ``recorded``.
+
+    Args:
+      poses: (F, 4, 4) predicted T_world_camera; recorded: (F, 4, 4) recorded ones.
+      T_base_camera: (4, 4).
+
+    Returns:
+      (F, 4, 4) float64 T_world_camera.
+    """
+    from jaxcomp import camera
+
+    inv_bc = np.linalg.inv(T_base_camera)
+    a = np.asarray(camera.planar_from_pose(np.asarray(poses, np.float64) @ inv_bc), np.float64)
+    b = np.asarray(camera.planar_from_pose(np.asarray(recorded, np.float64) @ inv_bc),
+                   np.float64)
+    s = np.concatenate([a[:, :3], b[:, 3:]], -1)
+    return np.asarray(camera.pose_from_planar(*s.T), np.float64) @ T_base_camera
+
+
+def _rollout_each(params, config, plans) -> np.ndarray:
+    """(F, 4, 4) float64 camera poses of F stacked one-display-time KinematicPlans, each
+    rolled out from its own start (one compilation per plan shape)."""
+    return np.asarray(_jitted_each_plan()(params, config, plans), np.float64)[:, 0]
+
+
 class Predictor:
     """Runs the methods on one frame of one sequence; holds the per-sequence static settings.
 
@@ -82,10 +128,17 @@ class Predictor:
       seq: the :class:`jaxcomp.data.Sequence`.
       depth_model: (params, DepthConfig) of a depth network, or None for the sensor depth.
       window: static command-window size (one compilation for every frame).
+      dynamics: a loaded :class:`jaxcomp.dynamics.Dynamics` (``config.dynamics``), or None.
+
+    Attributes:
+      mu, eta: the slip gains the sequence is evaluated with.
+      used: the values taken and from where (:func:`jaxcomp.dynamics.params_for`), for
+        results.json.
     """
 
-    def __init__(self, config: EvalConfig, seq, depth_model, window: int):
+    def __init__(self, config: EvalConfig, seq, depth_model, window: int, dynamics=None):
         from jaxcomp import pipeline
+        from jaxcomp.dynamics import params_for
 
         self.config = config
         self.seq = seq
@@ -97,11 +150,19 @@ class Predictor:
             require_commands(seq, (self.cmd_times, self.cmd_values))
         self.window = window
         h, w = seq.meta.height, seq.meta.width
-        gamma = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
         depth_params, depth_cfg = depth_model if depth_model is not None else (None, None)
-        self.params = pipeline.default_params(gamma, depth_params, config.mu, config.eta)
+        self.params, self.used = params_for(dynamics, seq.meta, config.gamma, depth_params,
+                                            config.mu, config.eta)
+        self.mu, self.eta = self.used["mu"], self.used["eta"]
+        # The oracle rolls the attitude out held, then replaces it (with_recorded_attitude).
+        oracle = config.attitude == "recorded"
         common: dict[str, Any] = {"height": h, "width": w, "radius_rule": config.radius,
-                                  "depth_model": depth_cfg}
+                                  "depth_model": depth_cfg,
+                                  "attitude": "hold" if oracle else config.attitude}
+        # The plan goes into the graph whole unless the poses are made outside it.
+        self.in_graph = config.poses == "kinematics" and config.odom_lead == 0 and not oracle
+        if config.attitude_tau is not None:
+            common["attitude_tau"] = float(config.attitude_tau)
         if config.footprint is not None:
             common["footprint_px"] = float(config.footprint)
         if config.depth_fill is not None:
@@ -131,24 +192,41 @@ class Predictor:
                                                          ts[idx[-1]], self.window)
         display = ts[idx] - ts[t]
         # Built once per frame: homography, ours and the raw render all roll out the same plan.
-        plan = None if cfg.poses == "gt" else self.pipeline.plan_from_sequence(
-            self.seq, t, display, window=self.window, commands=(self.cmd_times, self.cmd_values))
+        plan = lead_plans = None
+        if cfg.poses == "kinematics" and cfg.odom_lead == 0:
+            plan = self.pipeline.plan_from_sequence(
+                self.seq, t, display, window=self.window,
+                commands=(self.cmd_times, self.cmd_values))
+        elif cfg.poses == "kinematics":
+            # One start per plan: delay k rolls out from the odometry of t + min(K, k) alone.
+            each = [self.pipeline.plan_from_sequence(
+                self.seq, t, display[j:j + 1], window=self.window,
+                commands=(self.cmd_times, self.cmd_values), odom_frame=t + min(cfg.odom_lead, k))
+                for j, k in enumerate(cfg.delays)]
+            lead_plans = type(each[0])(*(np.stack(f) for f in zip(*each, strict=True)))
         return {"t": t, "rgb": rgb, "depth": depth, "pose": self.seq.poses[t],
                 "gt_poses": self.seq.poses[idx], "cmd_times": ctimes, "cmd_values": cvals,
-                "display": display, "plan": plan}
+                "display": display, "plan": plan, "lead_plans": lead_plans}
 
     def _plan(self, inp: dict):
         return inp["plan"]
 
     def _target(self, inp: dict):
-        if self.config.poses == "gt":
-            return self.pipeline.PoseTarget(np.asarray(inp["gt_poses"], np.float32))
-        return self._plan(inp)
+        if self.in_graph:
+            return self._plan(inp)
+        return self.pipeline.PoseTarget(np.asarray(self._target_poses(inp), np.float32))
 
     def _target_poses(self, inp: dict) -> np.ndarray:
         if self.config.poses == "gt":
             return inp["gt_poses"]
-        return np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)), np.float64)
+        if inp["lead_plans"] is not None:
+            poses = _rollout_each(self.params, self.cfg_raw, inp["lead_plans"])
+        else:
+            poses = np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)),
+                               np.float64)
+        if self.config.attitude == "recorded":
+            poses = with_recorded_attitude(poses, inp["gt_poses"], self.T_bc)
+        return poses
 
     # --------------------------------------------------------------------------- methods
     def last(self, inp: dict) -> np.ndarray:
@@ -157,7 +235,7 @@ class Predictor:
     def cs(self, inp: dict) -> np.ndarray:
         # Crop-and-scale works from the commands whatever the pose source: that is the method.
         motion = baselines.predicted_motion(inp["cmd_times"], inp["cmd_values"], inp["display"],
-                                            self.config.mu, self.config.eta)
+                                            self.mu, self.eta)
         return baselines.crop_and_scale(inp["rgb"], self.meta.K, motion, self.config.cs_zref)
 
     def homography(self, inp: dict) -> np.ndarray:

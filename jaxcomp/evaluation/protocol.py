@@ -120,6 +120,7 @@ class EvalPlan:
       scales: MS-SSIM scales (:func:`pick_scales`).
       depth_model: (params, DepthConfig) of the depth network, or None for the sensor depth.
       lpips: the :class:`jaxcomp.metrics.LpipsMetric`, or None for null LPIPS.
+      dynamics: the :class:`jaxcomp.dynamics.Dynamics` of ``config.dynamics``, or None.
     """
 
     config: EvalConfig
@@ -131,6 +132,7 @@ class EvalPlan:
     scales: int
     depth_model: Any
     lpips: Any
+    dynamics: Any = None
 
 
 # Where LPIPS weights come from when none are given (README, "LPIPS weights").
@@ -175,10 +177,12 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
             depth_model=None) -> EvalPlan:
     """Loads and checks everything an offline evaluation reads, before any frame is scored.
 
-    Every sequence is refused here rather than halfway through the run: a sequence too short
-    for the delays, without depth where the sensor depth is used, without commands where a
-    method rolls the robot forward, or too small for the metrics; then the LPIPS weights and
-    the depth checkpoint are loaded.
+    Every sequence is refused here rather than halfway through the run: a ``dynamics.json``
+    that is unreadable, of another format or with a non-positive value (read first), a
+    sequence too short for the delays, without depth where the sensor depth is used, without
+    commands where a method rolls the robot forward, or too small for the metrics, a
+    ``dynamics.json`` none of whose groups names one of the sequences; then the LPIPS weights
+    and the depth checkpoint are loaded.
 
     Args:
       paths: sequence directories (or folders of them, see
@@ -191,6 +195,7 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
       The :class:`EvalPlan` for :func:`run`.
 
     Raises:
+      ConfigError: the dynamics file is bad or matches none of the sequences.
       SequenceError: a path holds no sequence, or a sequence is invalid or unusable (above).
       JaxcompError: the images are too small for MS-SSIM or the configured scales.
       CheckpointError: the depth checkpoint or LPIPS weights cannot be loaded.
@@ -199,8 +204,15 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
     from jaxcomp.data import load_sequence, resolve_sequences
     from jaxcomp.models.lpips import MIN_SIZE
 
+    dynamics = None
+    if config.dynamics is not None:
+        from jaxcomp.dynamics import load_dynamics
+
+        dynamics = load_dynamics(config.dynamics)
     seq_paths = resolve_sequences(paths)
     seqs = [load_sequence(p) for p in seq_paths]
+    if dynamics is not None:
+        dynamics.check_matches([s.meta for s in seqs])
     sensor_depth = depth_model is None and config.depth == "sensor" and any(
         m.startswith("ours") for m in config.methods)
     frames = [check_sequence(s, config, sensor_depth) for s in seqs]
@@ -223,7 +235,7 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
     kmax = max(config.delays)
     window = max(window_size(s, f, kmax) for s, f in zip(seqs, frames, strict=True))
     return EvalPlan(config, list(seq_paths), seqs, unique_names(seqs), frames, window, scales,
-                    depth_model, lpips_metric)
+                    depth_model, lpips_metric, dynamics)
 
 
 def run(plan: EvalPlan, progress: bool = True,
@@ -249,7 +261,8 @@ def run(plan: EvalPlan, progress: bool = True,
     config, frames, scales = plan.config, plan.frames, plan.scales
     lpips_metric = plan.lpips
     # Every sequence's methods are set up before the first frame is scored.
-    preds = [Predictor(config, s, plan.depth_model, plan.window) for s in plan.seqs]
+    preds = [Predictor(config, s, plan.depth_model, plan.window, plan.dynamics)
+             for s in plan.seqs]
     rng = np.random.default_rng(config.seed)
     methods = config.methods
     rows: list[dict] = []
@@ -302,6 +315,7 @@ def run(plan: EvalPlan, progress: bool = True,
 
     data = list(plan.paths) + ([config.depth] if config.uses_network else [])
     data += [config.lpips_weights] if lpips_metric is not None else []
+    data += [plan.dynamics.path] if plan.dynamics is not None else []
     if lpips_metric is not None:
         lpips_note = lpips_metric.path
     else:
@@ -311,6 +325,9 @@ def run(plan: EvalPlan, progress: bool = True,
         "data": [repo_relative(p) for p in plan.paths], "sequences": plan.names,
         "ms_ssim_scales": scales, "psnr_cap_db": PSNR_CAP, "lpips": lpips_note,
         "frames_evaluated": {n: len(f) for n, f in zip(plan.names, frames, strict=True)},
+        # Per sequence: its dynamics group (null without a file), mu, eta, gamma and where
+        # gamma came from ("given", "dynamics" or "default").
+        "params_used": {n: p.used for n, p in zip(plan.names, preds, strict=True)},
         "jaxcomp_version": __version__, "jax_backend": jax.default_backend(),
         "device": str(jax.devices()[0]),
         "provenance": provenance(argv, data),
