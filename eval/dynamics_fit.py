@@ -74,7 +74,7 @@ def _fit(data, workdir: Path, fresh: bool, **kw) -> tuple[dict, float, float | N
     return {k: g.to_json() for k, g in d.groups.items()}, seconds, _rate(workdir)
 
 
-def run_grid(args) -> dict:
+def run_grid(args, command) -> dict:
     rows = []
     root = Path(args.data_root)
     truths = list(itertools.product(GRID, GRID)) if not args.truths else [
@@ -103,7 +103,7 @@ def run_grid(args) -> dict:
                          "drives": "middle stage, seed 0 row-keeping + seed 1 turning, 48 "
                                    "frames at 16 Hz", "pose_weight": 0.0, "tolerance": TOL},
             "rows": rows, "converged": sum(r["converged"] for r in rows), "total": len(rows),
-            "provenance": provenance(None, data)}
+            "provenance": provenance(command, data)}
 
 
 def _eval(paths, dynamics_path, stride: int) -> dict:
@@ -118,7 +118,7 @@ def _eval(paths, dynamics_path, stride: int) -> dict:
             if r["method"] == "ours" and r["stage"] == "all"}
 
 
-def run_terrains(args) -> dict:
+def run_terrains(args, command) -> dict:
     from jaxcomp.dynamics import Dynamics, GroupDynamics, write_dynamics
 
     root = Path(args.data_root) / "terrains"
@@ -177,13 +177,70 @@ def run_terrains(args) -> dict:
                          "eval": {"delays": [1, 5, 10], "stride": args.stride,
                                   "method": "ours", "poses": "kinematics", "odom_lead": 0}},
             "fits": fits, "recovery": recovery, "eval_psnr": evals,
-            "provenance": provenance(None, [str(root)])}
+            "provenance": provenance(command, [str(root)])}
 
 
-def main(argv=None) -> int:
+def _pct(x: float) -> str:
+    return f"{100 * x:+.1f}%"
+
+
+def markdown_table(result: dict) -> str:
+    """The README's tables of a ``grid`` or ``terrains`` results file."""
+    if "rows" in result:  # grid
+        rows = {(r["mu_true"], r["eta_true"]): r for r in result["rows"]}
+        mus = sorted({k[0] for k in rows})
+        etas = sorted({k[1] for k in rows})
+        st = result["settings"]
+        rates = sorted(r["steps_per_s"] for r in result["rows"] if r["steps_per_s"])
+        lines = [f"{result['converged']} of {result['total']} truths converged (both gains "
+                 f"within {100 * st['tolerance']:.0f}%) from μ = η = 1 in {st['steps']} steps of "
+                 f"batch {st['batch']} (pyramid levels {st['levels']}, lr {st['lr']:g}), "
+                 f"{rates[len(rates) // 2]:.1f} steps/s median. Cell: fitted μ / η, ✓ "
+                 "converged.", "",
+                 "| true μ \\ true η | " + " | ".join(f"{e:g}" for e in etas) + " |",
+                 "|---|" + "---:|" * len(etas)]
+        for m in mus:
+            cells = []
+            for e in etas:
+                r = rows.get((m, e))
+                cells.append("–" if r is None else f"{r['mu']:.3f} / {r['eta']:.3f} "
+                             + ("✓" if r["converged"] else "✗"))
+            lines.append(f"| {m:g} | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+    terr = result["terrains"]
+    rec = result["recovery"]
+    fits = result["fits"]
+    lines = ["| terrain (true μ, η) | fit | μ | η | γ | error μ / η | within 5% |",
+             "|---|---|---:|---:|---:|---:|:---:|"]
+    for n, t in terr.items():
+        for key, label in (("photometric", "photometric, pose weight 0"),
+                           ("photometric+gamma", "photometric, γ learned too"),
+                           ("poses", "`--fit poses` (odometry least squares)")):
+            r = rec[key][n]
+            gam = "–" if r["gamma"] is None else f"{r['gamma']:.2e}"
+            lines.append(f"| {n} ({t['mu']:g}, {t['eta']:g}) | {label} | {r['mu']:.3f} | "
+                         f"{r['eta']:.3f} | {gam} | {_pct(r['mu_rel_err'])} / "
+                         f"{_pct(r['eta_rel_err'])} | {'✓' if r['within_5pct'] else '✗'} |")
+    rate = fits["photometric"]["steps_per_s"]
+    lines += ["", f"Photometric fit: {fits['photometric']['seconds']:.0f} s for "
+              f"{result['settings']['steps']} steps ({rate:.2f} steps/s, batch "
+              f"{result['settings']['batch']} source frames × 3 delays at 320×180).", "",
+              "| terrain | k | true μ, η | learned | learned, γ too | `--fit poses` | μ = η = 1 |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for n, ev in result["eval_psnr"].items():
+        for k in sorted(ev["true"], key=int):
+            vals = [ev[v][k] for v in ("true", "learned", "learned+gamma", "poses_fit",
+                                       "mu=eta=1")]
+            lines.append(f"| {n} | {k} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", choices=("grid", "terrains"))
-    p.add_argument("--out", required=True)
+    p.add_argument("what", nargs="?", choices=("grid", "terrains"))
+    p.add_argument("--out")
+    p.add_argument("--markdown", metavar="JSON",
+                   help="print the README's table of an earlier run's JSON, and exit")
     p.add_argument("--data-root", default="data/dynamics")
     p.add_argument("--steps", type=int, default=None,
                    help="fit steps (default 100 for grid, 240 for terrains)")
@@ -194,15 +251,25 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=0.05)
     p.add_argument("--stride", type=int, default=3, help="eval stride (terrains)")
     p.add_argument("--fresh", action="store_true", help="refit even if a workdir exists")
-    args = p.parse_args(argv)
+    return p
+
+
+def run(args, command) -> None:
+    if args.what is None or args.out is None:
+        raise SystemExit("dynamics_fit: give grid|terrains and --out (or --markdown JSON)")
     if args.steps is None:
         args.steps = 100 if args.what == "grid" else 240
     if args.batch is None:
         args.batch = 4 if args.what == "grid" else 6
-    res = run_grid(args) if args.what == "grid" else run_terrains(args)
+    res = run_grid(args, command) if args.what == "grid" else run_terrains(args, command)
     write_json(args.out, res)
     print(f"wrote {args.out}", file=sys.stderr)
-    return 0
+
+
+def main(argv=None) -> int:
+    from jaxcomp.evaluation.report import script_main
+
+    return script_main(argv, __file__, build_parser, run, markdown_table)
 
 
 if __name__ == "__main__":

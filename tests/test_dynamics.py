@@ -318,3 +318,31 @@ def test_cli_refuses_unknown_learnable(capsys, tmp_path):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "unknown name(s) zeta" in err and len(err.splitlines()) == 1
+
+
+def test_learn_depth_end_to_end_moves_the_network_and_writes_a_depth_checkpoint(drives,
+                                                                                tmp_path):
+    # --learn mu,eta,gamma,depth: the depth network's weights get gradients from the same
+    # future-frame loss, and the finetuned network is a depth checkpoint of its own.
+    from test_training import TINY
+
+    from jaxcomp.checkpoint import load_depth_model, save_checkpoint
+    from jaxcomp.models.depth import init_depth_params
+    from jaxcomp.tasks.dynamics import train_dynamics
+
+    params0 = init_depth_params(TINY, 0)
+    save_checkpoint(tmp_path / "net", params0, {"kind": "depth", "model": TINY.to_dict(),
+                                                "source": {}, "step": 0})
+    out = tmp_path / "e2e"
+    train_dynamics(_config(drives, learn=("mu", "eta", "gamma", "depth"), depth=str(
+        tmp_path / "net"), steps=3, batch=2, delays=(3,), stride=6, size=(64, 36)), out,
+        progress=False)
+    g = dynamics.load_dynamics(out).groups["loam"]
+    assert g.gamma is not None and g.gamma != pytest.approx(1e-5, rel=1e-6)
+    tuned, cfg = load_depth_model(out / "depth")
+    assert cfg == TINY
+    moved = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+             for a, b in zip(jax.tree.leaves(tuned), jax.tree.leaves(params0), strict=True)]
+    assert max(moved) > 0
+    with pytest.raises(Exception, match="not a depth model"):
+        load_depth_model(out)  # the dynamics workdir itself is not a depth checkpoint

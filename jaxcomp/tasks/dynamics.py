@@ -481,7 +481,8 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     """Fits mu, eta (gamma, depth) per group; resumes ``out`` if it holds a run.
 
     Writes ``out/config.json``, ``checkpoints/``, ``metrics.jsonl`` (through
-    :func:`jaxcomp.training.fit`), then ``dynamics.json`` and ``dynamics.png``.
+    :func:`jaxcomp.training.fit`), then ``dynamics.json`` and ``dynamics.png``; with depth in
+    ``learn`` also ``out/depth``, the finetuned network as a depth checkpoint.
 
     Args:
       config: the settings.
@@ -560,6 +561,14 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
                     turn_rad={g: t for g, t in zip(samples.groups, samples.turn, strict=True)})
     dyn = dynamics.Dynamics(groups, config.group_by, cfg_json)
     dynamics.write_dynamics(out / "dynamics.json", dyn)
+    if "depth" in config.learn:
+        # The finetuned network as a depth checkpoint of its own, for --depth elsewhere.
+        from jaxcomp.checkpoint import save_checkpoint
+
+        save_checkpoint(out / "depth", final["depth"], {
+            "kind": "depth", "model": depth_model.to_dict(), "step": int(state.step),
+            "source": {"init": str(Path(config.depth).resolve()),
+                       "trained_by": "jaxcomp train dynamics --learn ...,depth"}})
     metrics_path = out / "metrics.jsonl"
     if metrics_path.exists() and metrics_path.stat().st_size:
         plot_fit(metrics_path, samples.groups, out / "dynamics.png")
