@@ -142,6 +142,10 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "host_memory": _host_memory,
     "compensate": _compensate,
     "demo": _demo,
+    "dynamics_grid": _script_block("dynamics_fit.py", "dynamics_grid.json"),
+    "dynamics_terrains": _script_block("dynamics_fit.py", "dynamics_terrains.json"),
+    "dynamics_split": _script_block("dynamics_split.py", "dynamics_split.json"),
+    "dynamics_online": _script_block("dynamics_online.py", "dynamics_online.json"),
 }
 
 _BLOCK = re.compile(

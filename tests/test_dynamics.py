@@ -225,13 +225,17 @@ def _config(drives, **kw):
     return DynamicsTrainConfig(**base)
 
 
-def test_train_dynamics_recovers_mu_eta(drives, tmp_path):
-    # Learns a trivial task: from mu = eta = 1 the photometric fit (no pose supervision) moves
-    # both gains most of the way to the drives' truth in 40 steps.
-    from jaxcomp.tasks import dynamics as task
+def test_train_dynamics_recovers_mu_eta(drives, tmp_path, capsys):
+    # Learns a trivial task, through the command line: from mu = eta = 1 the photometric fit
+    # (no pose supervision) moves both gains most of the way to the drives' truth in 40 steps.
+    from jaxcomp.cli import main
 
     out = tmp_path / "run"
-    task.train_dynamics(_config(drives), out, progress=False)
+    assert main(["train", "dynamics", "--data", str(drives), "--out", str(out), "--delays", "2",
+                 "5", "--steps", "40", "--batch", "4", "--lr", "0.06", "--ckpt-every", "20",
+                 "--log-every", "5", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "wrote dynamics.json" in printed and "loam: mu=" in printed
     d = dynamics.load_dynamics(out / "dynamics.json")
     assert set(d.groups) == {"loam", "default"} and d.group_by == "terrain"
     g = d.groups["loam"]
@@ -244,6 +248,25 @@ def test_train_dynamics_recovers_mu_eta(drives, tmp_path):
     logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in logged] == list(range(5, 41, 5))
     assert {"mu/loam", "eta/loam", "gamma", "loss", "photo"} <= set(logged[0])
+
+
+def test_per_group_parameters_have_one_entry_per_group(drives):
+    from jaxcomp.tasks import dynamics as task
+
+    cfg = _config(drives, group_by="sequence", learn=("mu", "eta", "gamma"),
+                  per_group=("gamma",))
+    samples = task.prepare_samples(cfg, progress=False)
+    assert samples.groups == ["synth-middle-s1", "synth-middle-s2", "default"]
+    assert [len(p) for p in samples.pools[:2]] == [len(samples.pools[2]) // 2] * 2
+    assert samples.turn[0] > task.ETA_MIN_TURN_RAD > samples.turn[1]  # s1 turns, s2 does not
+    p = task._init_params(cfg, len(samples.groups), None)
+    assert p["log_gamma"].shape == (3,) and p["dynamics"]["log_mu"].shape == (3,)
+    idx, gids = task._batch_rows(samples, step=4, batch=6, seed=0)
+    assert sorted(gids.tolist()) == [0, 0, 1, 1, 2, 2]  # round robin over the groups
+    for i, g in zip(idx, gids, strict=True):
+        assert i in samples.pools[g]
+    with pytest.raises(ConfigError, match="per_group gamma needs gamma in learn"):
+        _config(drives, per_group=("gamma",))
 
 
 def test_killed_fit_resumes_with_the_same_command(drives, tmp_path, monkeypatch):

@@ -273,16 +273,19 @@ def test_depth_train_config_validates_with_one_line_naming_the_option():
 
 
 def test_shipped_configs_parse():
-    from jaxcomp.tasks import load_config
-    from jaxcomp.tasks.depth import DepthTrainConfig
+    import dataclasses
+
+    from jaxcomp.tasks import load_config, task_entry
 
     paths = sorted((REPO / "train" / "configs").glob("*.json"))
-    assert {p.name for p in paths} >= {"depth_terra.json", "depth_synth_tiny.json"}
+    assert {p.name for p in paths} >= {"depth_terra.json", "depth_synth_tiny.json",
+                                       "dynamics_terrains.json"}
     for p in paths:
         task, config = load_config(p)
-        assert task == "depth" and isinstance(config, DepthTrainConfig), p
+        assert isinstance(config, task_entry(task)[0]), p
         # Every field is spelled out, so a renamed or removed field cannot go unnoticed.
-        assert set(json.loads(p.read_text())) == {"task", *config.to_dict()}, p
+        fields = {f.name for f in dataclasses.fields(config)}
+        assert set(json.loads(p.read_text())) == {"task", *fields}, p
     _, terra = load_config(REPO / "train" / "configs" / "depth_terra.json")
     assert (terra.lr, terra.head_lr_mult, terra.weight_decay, terra.batch) == (5e-6, 10, 0.01, 32)
 

@@ -24,7 +24,8 @@ qualitative grids.
 ``results.json``::
 
     {"config": {..., "data": [repo-relative sequence paths], ...,
-                "provenance": {"commit", "dirty", "command", "data"}},
+                "params_used": {sequence: {"group", "mu", "eta", "gamma", "gamma_from"}},
+                "provenance": {"commit", "dirty", "command", "data", "machine"}},
      "results": [{"sequence", "stage", "method", "delay", "delay_ms", "psnr", "ms_ssim",
                   "lpips", "psnr_covered", "coverage", "fps", "n"}, ...]}
 
