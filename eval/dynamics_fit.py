@@ -19,6 +19,14 @@ Two measurements, each a results file:
 
       python eval/dynamics_fit.py terrains --out eval/results/dynamics_terrains.json
 
+* ``e2e``: the end-to-end fit with network depth at 160x96: a tiny Depth Anything trained on
+  the synthetic world by ``eval/depth_learns.py`` lifts the frames instead of the sensor depth;
+  on ``soft`` drives (seeds 0-1 of each stage, seed 1 turning) it fits mu, eta with sensor
+  depth, with the network frozen, and with ``--learn mu,eta,gamma,depth`` (the network's
+  weights finetuned in the same loss), then evaluates each on seeds 100-101 of each stage::
+
+      python eval/dynamics_fit.py e2e --out eval/results/dynamics_e2e.json
+
 Sequences go under ``--data-root`` (default ``data/dynamics``, reused when present), training
 workdirs under ``DATA_ROOT/runs`` (a rerun resumes or reuses them: delete them to refit).
 """
@@ -180,12 +188,93 @@ def run_terrains(args, command) -> dict:
             "provenance": provenance(command, [str(root)])}
 
 
+def _eval_depth(paths, dynamics_path, depth: str, stride: int) -> dict:
+    from jaxcomp import evaluation
+
+    cfg = evaluation.EvalConfig(delays=(1, 5, 10), methods=("ours",), poses="kinematics",
+                                stride=stride, no_lpips=True, grid_frames=0, depth=depth,
+                                dynamics=None if dynamics_path is None else str(dynamics_path))
+    out = evaluation.evaluate(paths, cfg, progress=False)
+    return {int(r["delay"]): r["psnr"] for r in out.results["results"]
+            if r["method"] == "ours" and r["stage"] == "all"}
+
+
+def run_e2e(args, command) -> dict:
+    import subprocess
+
+    from jaxcomp.data.synth import SynthConfig, generate_sequence
+
+    root = Path(args.data_root) / "e2e"
+    depth_dir = root / "depth_learn"
+    if not (depth_dir / "train" / "metrics.jsonl").is_file():
+        subprocess.run([sys.executable, str(Path(__file__).with_name("depth_learns.py")),
+                        "--workdir", str(depth_dir), "--reuse-data", "--no-progress",
+                        "--out", str(root / "depth_learns.json")], check=True)
+    net = str(depth_dir / "train")
+    mu, eta = TERRAINS["soft"]
+    train, test = [], []
+    for st in STAGES:
+        for s in (0, 1):
+            path = root / "train" / f"soft-{st}-s{s}"
+            if not (path / "sequence.json").is_file():
+                generate_sequence(SynthConfig(stage=st, width=160, height=96, n_frames=48,
+                                              mu=mu, eta=eta, seed=s, turning=bool(s % 2),
+                                              terrain="soft"), path, progress=False)
+            train.append(path)
+        for s in (100, 101):
+            path = root / "test" / f"soft-{st}-s{s}"
+            if not (path / "sequence.json").is_file():
+                generate_sequence(SynthConfig(stage=st, width=160, height=96, n_frames=48,
+                                              mu=mu, eta=eta, seed=s, turning=bool(s % 2),
+                                              terrain="soft"), path, progress=False)
+            test.append(path)
+    runs = Path(args.data_root) / "runs" / "e2e"
+    common = dict(group_by="terrain", steps=args.steps, batch=args.batch, lr=args.lr)
+    variants = {"sensor depth": ({}, "sensor"),
+                "network depth, frozen": ({"depth": net}, net),
+                "network depth, finetuned (mu,eta,gamma,depth)": (
+                    {"depth": net, "learn": ("mu", "eta", "gamma", "depth")}, None)}
+    rows = []
+    for name, (kw, eval_depth) in variants.items():
+        wd = runs / name.split(",")[0].replace(" ", "_") / ("tuned" if eval_depth is None
+                                                             else "fixed")
+        groups, secs, rate = _fit(train, wd, args.fresh, **{**common, **kw})
+        g = groups["soft"]
+        depth = str(wd / "depth") if eval_depth is None else eval_depth
+        rows.append({"variant": name, "mu": g["mu"], "eta": g["eta"], "gamma": g["gamma"],
+                     "mu_rel_err": g["mu"] / mu - 1, "eta_rel_err": g["eta"] / eta - 1,
+                     "seconds": secs, "steps_per_s": rate,
+                     "psnr": _eval_depth(test, wd / "dynamics.json", depth, args.stride),
+                     "psnr_mu_eta_1": _eval_depth(test, None, depth, args.stride)})
+        print(f"{name}: ({g['mu']:.3f}, {g['eta']:.3f}) {rows[-1]['psnr']}", file=sys.stderr)
+    return {"what": "end-to-end fit with network depth (160x96)",
+            "truth": {"mu": mu, "eta": eta},
+            "settings": {**common, "delays": [1, 3, 5], "size": "160x96",
+                         "train": "seeds 0-1 of each stage (1 turning)",
+                         "test": "seeds 100-101 of each stage (101 turning)",
+                         "depth_network": "eval/depth_learns.py's tiny Depth Anything",
+                         "eval": {"delays": [1, 5, 10], "stride": args.stride}},
+            "rows": rows, "provenance": provenance(command, [str(root)])}
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:+.1f}%"
 
 
 def markdown_table(result: dict) -> str:
     """The README's tables of a ``grid`` or ``terrains`` results file."""
+    if result.get("what", "").startswith("end-to-end"):
+        lines = ["| depth | fitted μ / η (truth 0.8 / 0.6) | γ | PSNR k=1 / 5 / 10, learned | "
+                 "PSNR k=1 / 5 / 10, μ = η = 1 |", "|---|---:|---:|---:|---:|"]
+        for r in result["rows"]:
+            gam = "–" if r["gamma"] is None else f"{r['gamma']:.2e}"
+            p = " / ".join(f"{r['psnr'][k]:.2f}" for k in sorted(r["psnr"], key=int))
+            q = " / ".join(f"{r['psnr_mu_eta_1'][k]:.2f}"
+                           for k in sorted(r["psnr_mu_eta_1"], key=int))
+            lines.append(f"| {r['variant']} | {r['mu']:.3f} / {r['eta']:.3f} "
+                         f"({_pct(r['mu_rel_err'])} / {_pct(r['eta_rel_err'])}) | {gam} | {p} | "
+                         f"{q} |")
+        return "\n".join(lines)
     if "rows" in result:  # grid
         rows = {(r["mu_true"], r["eta_true"]): r for r in result["rows"]}
         mus = sorted({k[0] for k in rows})
@@ -237,13 +326,13 @@ def markdown_table(result: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", nargs="?", choices=("grid", "terrains"))
+    p.add_argument("what", nargs="?", choices=("grid", "terrains", "e2e"))
     p.add_argument("--out")
     p.add_argument("--markdown", metavar="JSON",
                    help="print the README's table of an earlier run's JSON, and exit")
     p.add_argument("--data-root", default="data/dynamics")
     p.add_argument("--steps", type=int, default=None,
-                   help="fit steps (default 100 for grid, 240 for terrains)")
+                   help="fit steps (default 100 for grid, 240 for terrains, 150 for e2e)")
     p.add_argument("--batch", type=int, default=None, help="default 4 (grid), 6 (terrains)")
     p.add_argument("--levels", type=int, default=1)
     p.add_argument("--truths", default=None,
@@ -256,12 +345,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args, command) -> None:
     if args.what is None or args.out is None:
-        raise SystemExit("dynamics_fit: give grid|terrains and --out (or --markdown JSON)")
+        raise SystemExit("dynamics_fit: give grid|terrains|e2e and --out (or --markdown JSON)")
     if args.steps is None:
-        args.steps = 100 if args.what == "grid" else 240
+        args.steps = {"grid": 100, "terrains": 240, "e2e": 150}[args.what]
     if args.batch is None:
-        args.batch = 4 if args.what == "grid" else 6
-    res = run_grid(args, command) if args.what == "grid" else run_terrains(args, command)
+        args.batch = 6 if args.what == "terrains" else 4
+    run_what = {"grid": run_grid, "terrains": run_terrains, "e2e": run_e2e}[args.what]
+    res = run_what(args, command)
     write_json(args.out, res)
     print(f"wrote {args.out}", file=sys.stderr)
 

@@ -144,6 +144,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "demo": _demo,
     "dynamics_grid": _script_block("dynamics_fit.py", "dynamics_grid.json"),
     "dynamics_terrains": _script_block("dynamics_fit.py", "dynamics_terrains.json"),
+    "dynamics_e2e": _script_block("dynamics_fit.py", "dynamics_e2e.json"),
     "dynamics_split": _script_block("dynamics_split.py", "dynamics_split.json"),
     "dynamics_online": _script_block("dynamics_online.py", "dynamics_online.json"),
 }

@@ -2,7 +2,7 @@
 # Regenerates every results file under eval/results/ from the current code, then the README's
 # tables from those files. Run it from a clean checkout (the results record the commit):
 #
-#     bash eval/reproduce.sh            # everything, about 25 minutes on 2 CPU cores
+#     bash eval/reproduce.sh            # everything, about 90 minutes on 2 CPU cores
 #     bash eval/reproduce.sh footprint  # one entry (names below)
 #     bash eval/reproduce.sh tables     # only the README tables, from the JSON files
 #
@@ -65,6 +65,13 @@ run offline_kinematics $PY eval/eval_offline.py --synth data/synth --delays 1 5 
     --no-progress --out $R/offline_synth_kinematics.json
 run demo $JAXCOMP demo --out $R/demo --no-progress
 if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/demo.mp4; fi  # 1 MB; the grid and JSON stay
+# The slip-gain fits (steps/s and per-frame update costs are timed) and their evaluations.
+run dynamics_online $PY eval/dynamics_online.py --out $R/dynamics_online.json
+run dynamics_terrains $PY eval/dynamics_fit.py terrains --out $R/dynamics_terrains.json
+run dynamics_grid $PY eval/dynamics_fit.py grid --out $R/dynamics_grid.json
+run dynamics_e2e $PY eval/dynamics_fit.py e2e --out $R/dynamics_e2e.json
+run dynamics_split $PY eval/dynamics_split.py --terrain soft \
+    --dynamics data/dynamics/runs/terrains/photometric/dynamics.json --out $R/dynamics_split.json
 
 # The measurements without timings last (their tables are PSNR, AbsRel and coverage only).
 run footprint $PY eval/footprint.py --out $R/footprint.json
