@@ -336,9 +336,33 @@ def pose_loss(poses: Array, target_poses: Array, T_base_camera: Array,
                     + (heading_scale * dth) ** 2)
 
 
+def rollout_with_target_attitude(params: dict, config: pipeline.PipelineConfig,
+                                 plan, target_poses: Array, dtype) -> Array:
+    """(F, 4, 4) camera poses: x, y, theta rolled out with the slip gains, z, roll, pitch of
+    the recorded target frames.
+
+    The terrain's roll, pitch and bob between frames are what no planar model predicts, and
+    what biases a photometric fit of mu and eta when they are held; a recorded target frame's
+    attitude (gravity direction from an IMU, height) carries no wheel slip, so the fit can
+    take it and still learn mu and eta from the images alone.
+    """
+    from jaxcomp import kinematics
+
+    mu, eta = pipeline.slip_gains(params)
+    T_bc = jnp.asarray(plan.T_base_camera, dtype)
+    planar = kinematics.rollout_planar(
+        jnp.asarray(plan.state0, dtype)[:3], plan.command_times, plan.commands,
+        plan.display_times, mu, eta, config.substeps, config.integrator).astype(dtype)
+    zrp = camera.planar_from_pose(jnp.asarray(target_poses, dtype) @ camera.inverse(T_bc))[:, 3:]
+    T_wb = camera.pose_from_planar(planar[:, 0], planar[:, 1], planar[:, 2], zrp[:, 0],
+                                   zrp[:, 1], zrp[:, 2])
+    return camera.camera_pose(T_wb, T_bc)
+
+
 def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: FrameSample,
                       level_weights: Array, photometric: bool = True,
-                      pose_weight: float = 0.0) -> tuple[Array, dict]:
+                      pose_weight: float = 0.0,
+                      target_attitude: bool = False) -> tuple[Array, dict]:
     """The loss of one sample: photometric (and optionally a pose term).
 
     Args:
@@ -350,6 +374,9 @@ def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: Fra
       photometric: include the photometric term (False: the pose-only ``--fit poses``
         reference, no rendering at all).
       pose_weight: weight of :func:`pose_loss` (0: none; photometric only).
+      target_attitude: render at the rolled-out x, y, theta with the recorded target frames'
+        z, roll, pitch (:func:`rollout_with_target_attitude`) instead of the plan's attitude
+        model.
 
     Returns:
       (loss, aux) with aux {"photo", "pose", "coverage", "psnr_covered"} (zeros where not
@@ -359,10 +386,14 @@ def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: Fra
     zero = jnp.zeros((), pipeline.compute_dtype(p))
     aux = {"photo": zero, "pose": zero, "coverage": zero, "psnr_covered": zero}
     loss = zero
+    poses = None
+    if target_attitude:
+        poses = rollout_with_target_attitude(p, config, sample.plan, sample.target_poses,
+                                             zero.dtype)
     if photometric:
         depth = None if config.depth_model is not None else sample.depth
-        out = pipeline.compensate(p, config, sample.rgb, depth, sample.K, sample.pose,
-                                  sample.plan)
+        target = sample.plan if poses is None else pipeline.PoseTarget(poses)
+        out = pipeline.compensate(p, config, sample.rgb, depth, sample.K, sample.pose, target)
         target = pipeline.as_float_image(sample.targets, out.images.dtype)
         photo, cov = photometric_loss(out.images, target, ~out.holes, level_weights)
         m = (~out.holes).astype(out.images.dtype)[..., None]
@@ -371,7 +402,8 @@ def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: Fra
                    psnr_covered=-10.0 * jnp.log10(jnp.maximum(mse, 1e-10)))
         loss = loss + photo
     if not photometric or pose_weight > 0:
-        poses = pipeline.target_poses(p, config, sample.plan, zero.dtype)
+        if poses is None:
+            poses = pipeline.target_poses(p, config, sample.plan, zero.dtype)
         pl = pose_loss(poses, jnp.asarray(sample.target_poses, zero.dtype),
                        jnp.asarray(sample.plan.T_base_camera, zero.dtype))
         aux["pose"] = pl

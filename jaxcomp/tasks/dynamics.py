@@ -82,6 +82,10 @@ class DynamicsTrainConfig:
       fit: "photometric" (the future-frame loss) or "poses" (least squares on the recorded
         odometry alone, the reference).
       pose_weight: weight of an added pose term in the photometric fit (0: none).
+      attitude: the rollout's z, roll and pitch during the fit: PipelineConfig's "hold",
+        "rate" or "damped", or "target", the recorded target frames' (an IMU's attitude and
+        height: no slip in them, and mu, eta still come from the images alone). The
+        terrain's unmodelled attitude is what biases the photometric fit.
       levels: pyramid levels of the coarse-to-fine loss (1, the default: full resolution
         only; measured faster to converge on the synthetic drives).
       coarse_fraction: part of the steps spent coarse-to-fine.
@@ -104,6 +108,7 @@ class DynamicsTrainConfig:
     optimizer: str = setting("adam", choices=OPTIMIZERS)
     fit: str = setting("photometric", choices=FITS)
     pose_weight: float = setting(0.0, ge=0.0)
+    attitude: str = setting("hold", choices=("hold", "rate", "damped", "target"))
     levels: int = setting(1, ge=1, le=6)
     coarse_fraction: float = setting(0.6, ge=0.0, le=1.0)
     mu0: float = setting(1.0, gt=0.0)
@@ -390,7 +395,8 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
 
         def one(smp, lw):
             return dynamics.future_frame_loss(p, pcfg, smp, lw, photometric=photometric,
-                                              pose_weight=config.pose_weight)
+                                              pose_weight=config.pose_weight,
+                                              target_attitude=config.attitude == "target")
 
         losses, aux = jax.vmap(one)(sample, batch["level_weights"])
         metrics = {k: jnp.mean(v) for k, v in aux.items() if k != "coverage" or photometric}
@@ -413,8 +419,9 @@ def pipeline_config(config: DynamicsTrainConfig, height: int, width: int, depth_
     """The static graph settings of the fit: holes left open (they are out of the loss)."""
     from jaxcomp import pipeline
 
+    attitude = "hold" if config.attitude == "target" else config.attitude
     return pipeline.PipelineConfig(height=height, width=width, hole_fill="none",
-                                   depth_model=depth_model)
+                                   depth_model=depth_model, attitude=attitude)
 
 
 def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfig,
