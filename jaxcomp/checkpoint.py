@@ -8,7 +8,8 @@ Two layouts are accepted everywhere a ``CKPT`` is asked for (``--ckpt``, ``--dep
   the latest step is used.
 
 ``config.json`` is ``{"kind": "depth", "model": {...DepthConfig fields...}, "source": {...}}``
-(a workdir adds ``"train": {...}``).
+(a workdir adds ``"train": {...}``); an inpainter's is ``{"kind": "inpaint", "model":
+{...InpaintConfig fields...}, ...}`` (:func:`load_inpaint_model`).
 
 Every failure to read one is a ``CheckpointError`` of one line naming the path; a depth
 checkpoint's parameters are checked against its model config when loaded. The converters read
@@ -151,6 +152,14 @@ def load_checkpoint(path: str | os.PathLike):
     Raises:
         CheckpointError: the path is neither layout, or orbax cannot read it.
     """
+    tree, cfg = _load_tree(path)
+    return (tree["params"] if "step" in cfg else tree), cfg
+
+
+def _load_tree(path: str | os.PathLike):
+    """(tree, config dict): a converted checkpoint's ``params`` tree, or a workdir's latest
+    training state {"step", "params", "opt_state"[, "model_state"]} (then the config dict
+    gains "step"). Raises CheckpointError as :func:`load_checkpoint`."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: checkpoint not found")
@@ -181,7 +190,7 @@ def load_checkpoint(path: str | os.PathLike):
         raise CheckpointError(f"{step_dir}: no 'params' in the saved training state")
     cfg = dict(cfg)
     cfg["step"] = step
-    return state["params"], cfg
+    return state, cfg
 
 
 def depth_param_problems(params, config) -> list[str]:
@@ -276,6 +285,51 @@ def load_depth_model(path: str | os.PathLike):
             "`jaxcomp train depth --init` or convert with --relative"
         )
     return params, config
+
+
+def load_inpaint_model(path: str | os.PathLike):
+    """Loads an inpaint checkpoint (converted or workdir) and checks it against its config.
+
+    A converted checkpoint's tree is the flax variables ``{"params", "batch_stats"}``; a
+    training workdir (``jaxcomp.training.fit`` with model state) holds the flax ``params`` as
+    its params and ``{"batch_stats": ...}`` as its model state.
+
+    Args:
+        path: checkpoint directory or training workdir.
+
+    Returns:
+        (variables {"params", "batch_stats"}, InpaintConfig).
+
+    Raises:
+        CheckpointError: another kind of checkpoint (named), an invalid model config, or
+        variables that are not that model's (names or shapes); one line.
+    """
+    from jaxcomp.models.inpaint import InpaintConfig, variable_problems
+
+    tree, cfg = _load_tree(path)
+    if cfg.get("kind") != "inpaint":
+        raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not an inpaint model")
+    try:
+        config = InpaintConfig.from_dict(cfg["model"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(
+            f"{path}/{CONFIG_NAME}: invalid inpaint model config ({_reason(e)})"
+        ) from None
+    if "step" in cfg:
+        state = tree.get("model_state") or {}
+        tree = {"params": tree["params"], "batch_stats": state.get("batch_stats")}
+    if not isinstance(tree, dict) or not isinstance(tree.get("params"), dict) \
+            or not isinstance(tree.get("batch_stats"), dict):
+        raise CheckpointError(f"{path}: lacks the 'params'/'batch_stats' trees of an inpaint "
+                              "model")
+    variables = {"params": tree["params"], "batch_stats": tree["batch_stats"]}
+    problems = variable_problems(variables, config)
+    if problems:
+        raise CheckpointError(
+            f"{path}: variables do not match its model config ({len(problems)} "
+            f"difference(s), e.g. {problems[0]})"
+        )
+    return variables, config
 
 
 def read_torch_file(path: str | os.PathLike) -> Any:

@@ -10,7 +10,8 @@ Every learnable quantity of the graph lives in ``params``, one plain dict pytree
 
     {"log_gamma": (),                          # blending temperature, gamma = exp(log_gamma)
      "dynamics": {"log_mu": (), "log_eta": ()},  # slip gains of Eq. (1) of kinematics
-     "depth": network weights or None}
+     "depth": network weights or None,
+     "inpaint": {"params", "batch_stats"}}      # the learned hole filler (only when given)
 
 The log parametrisation keeps gamma, mu and eta positive under any optimiser step (a gamma
 <= 0 has no meaning in the Pulsar blend) and makes their steps scale-free. The inputs are data
@@ -35,6 +36,7 @@ from jaxcomp import camera, fill, kinematics, render
 Array = jnp.ndarray
 
 DEFAULT_GAMMA = 1e-5  # the paper's value for depth comparison and the real-time node
+HOLE_FILLS = ("push_pull", "net", "none")
 
 
 class PoseTarget(NamedTuple):
@@ -86,7 +88,8 @@ class PipelineConfig:
       footprint_px: s, the "pixel" rule's radius in source pixels.
       paper_R: R of the "paper" rule.
       depth_fill: policy for unknown sensor depth.
-      hole_fill: "push_pull" (pyramid fill of the render's holes) or "none".
+      hole_fill: "push_pull" (pyramid fill of the render's holes), "net" (the learned
+        inpainter, ``inpaint_model`` with weights ``params["inpaint"]``) or "none".
       substeps: integration steps per display interval of the kinematic rollout.
       integrator: "arc" (exact per step) or "euler".
       attitude: how the rollout predicts (z, roll, pitch): "hold" the last odometry's (the
@@ -99,6 +102,12 @@ class PipelineConfig:
       window, tile, capacity: rasterizer capacities (see RenderConfig).
       depth_model: a :class:`jaxcomp.models.depth.DepthConfig` when depth comes from the
         network (params["depth"] then holds its weights), else None.
+      inpaint_model: a :class:`jaxcomp.models.inpaint.InpaintConfig` for ``hole_fill="net"``
+        (params["inpaint"] then holds its variables), else None.
+      refine_band: with ``hole_fill="net"``, a ring of this many pixels around the holes is
+        blended towards the network's output too (weight falling linearly from 1 at the hole
+        to 0 past the ring; see :func:`jaxcomp.models.inpaint.composite`); 0: only hole
+        pixels change.
     """
 
     height: int
@@ -120,6 +129,8 @@ class PipelineConfig:
     tile: int = 16
     capacity: int = 768
     depth_model: Any = None
+    inpaint_model: Any = None
+    refine_band: int = 0
 
     def __post_init__(self):
         # The far plane's corner rays are up to ~1.7x longer than its depth; past `far` the
@@ -127,8 +138,17 @@ class PipelineConfig:
         if self.far < 1.8 * self.depth_fill.far_depth:
             raise ValueError(f"PipelineConfig.far ({self.far}) must be at least 1.8x "
                              f"depth_fill.far_depth ({self.depth_fill.far_depth})")
-        if self.hole_fill not in ("push_pull", "none"):
-            raise ValueError(f"unknown hole_fill {self.hole_fill!r}")
+        if self.hole_fill not in HOLE_FILLS:
+            raise ValueError(f"unknown hole_fill {self.hole_fill!r}; one of "
+                             f"{', '.join(HOLE_FILLS)}")
+        if self.hole_fill == "net" and self.inpaint_model is None:
+            raise ValueError("hole_fill='net' needs PipelineConfig.inpaint_model (an "
+                             "InpaintConfig; its weights go in params['inpaint'])")
+        if isinstance(self.refine_band, bool) or not isinstance(self.refine_band,
+                                                                int | np.integer) \
+                or self.refine_band < 0:
+            raise ValueError(f"PipelineConfig.refine_band must be an integer >= 0, got "
+                             f"{self.refine_band!r}")
         if self.radius_rule not in ("pixel", "paper"):
             raise ValueError(f"unknown radius rule {self.radius_rule!r}")
         if self.attitude not in kinematics.ATTITUDES:
@@ -313,16 +333,20 @@ class CompensatedInfo(NamedTuple):
 
 
 def default_params(gamma: float = DEFAULT_GAMMA, depth_params=None, mu: float = 1.0,
-                   eta: float = 1.0) -> dict:
+                   eta: float = 1.0, inpaint_params=None) -> dict:
     """The pipeline's learnable parameters, as a plain dict pytree (see the module docstring).
 
     Args:
       gamma: blending temperature (> 0).
       depth_params: the depth network's weights, or None for sensor depth.
       mu, eta: slip gains of Eq. (1) (> 0); 1, 1 is the paper's Dubins car.
+      inpaint_params: the inpainter's variables ``{"params", "batch_stats"}`` (for
+        ``hole_fill="net"``), or None.
 
     Returns:
-      {"log_gamma": () float32, "dynamics": {"log_mu", "log_eta"}: () float32, "depth": ...}.
+      {"log_gamma": () float32, "dynamics": {"log_mu", "log_eta"}: () float32, "depth": ...},
+      and "inpaint" only when ``inpaint_params`` is given (so that the tree of a pipeline
+      without the network stays the same).
 
     Raises:
       ValueError: gamma, mu or eta is not a finite positive number.
@@ -331,10 +355,13 @@ def default_params(gamma: float = DEFAULT_GAMMA, depth_params=None, mu: float = 
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {float(v)}")
     f32 = jnp.float32
-    return {"log_gamma": jnp.log(jnp.asarray(gamma, f32)),
-            "dynamics": {"log_mu": jnp.log(jnp.asarray(mu, f32)),
-                         "log_eta": jnp.log(jnp.asarray(eta, f32))},
-            "depth": depth_params}
+    params = {"log_gamma": jnp.log(jnp.asarray(gamma, f32)),
+              "dynamics": {"log_mu": jnp.log(jnp.asarray(mu, f32)),
+                           "log_eta": jnp.log(jnp.asarray(eta, f32))},
+              "depth": depth_params}
+    if inpaint_params is not None:
+        params["inpaint"] = inpaint_params
+    return params
 
 
 def gamma_of(params) -> Array:
@@ -425,13 +452,59 @@ def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep
     return jax.vmap(one)(poses)
 
 
-def fill_holes(config: PipelineConfig, images: Array, holes: Array) -> Array:
-    """The inpainter slot: push-pull fill of the holes (or none)."""
+def fill_holes(config: PipelineConfig, images: Array, holes: Array, params=None,
+               rgb: Array | None = None, depth: Array | None = None) -> Array:
+    """The inpainter slot: push-pull or the learned network fills the holes (or nothing).
+
+    Args:
+      config: static settings (``hole_fill``, ``inpaint_model``, ``refine_band``).
+      images: (F, H, W, 3) raw renders.
+      holes: (F, H, W) bool.
+      params: pipeline params (``params["inpaint"]`` for "net").
+      rgb: (H, W, 3) the source frame I_t in [0, 1] (for "net").
+      depth: (F, H, W) expected depth of the renders (for a net with ``depth_input``).
+
+    Returns:
+      (F, H, W, 3) filled images, in ``images``' dtype.
+    """
     if config.hole_fill == "none":
         return images
     if config.hole_fill == "push_pull":
         return jax.vmap(lambda im, ho: push_pull_rgb(im, ho))(images, holes)
+    if config.hole_fill == "net":
+        return net_fill(params, config, rgb, images, holes, depth)
     raise ValueError(f"unknown hole_fill {config.hole_fill!r}")
+
+
+def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: Array,
+             depth: Array | None = None) -> Array:
+    """The learned inpainter on F renders of one frame, composited into the renders.
+
+    The network (inference mode: BatchNorm's running statistics) sees I_t once, broadcast
+    over the renders; hole pixels take its output, and a ``config.refine_band`` ring around
+    them is blended (:func:`jaxcomp.models.inpaint.composite`); other pixels stay the
+    render's, bit for bit.
+
+    Args:
+      params: pipeline params holding ``"inpaint"``: {"params", "batch_stats"}.
+      config: static settings (``inpaint_model``, ``refine_band``).
+      rgb: (H, W, 3) source frame in [0, 1].
+      images: (F, H, W, 3) raw renders; holes: (F, H, W) bool.
+      depth: (F, H, W) render depth, for a model with ``depth_input``.
+
+    Returns:
+      (F, H, W, 3) in ``images``' dtype.
+    """
+    from jaxcomp.models.inpaint import composite, predict_inpaint
+
+    variables = params.get("inpaint") if params is not None else None
+    if variables is None:
+        raise ValueError("hole_fill='net' needs the inpainter's variables in "
+                         "params['inpaint'] (default_params(inpaint_params=...))")
+    model = config.inpaint_model
+    out = predict_inpaint(variables, model, rgb[None], images, holes,
+                          depth if model.depth_input else None)
+    return composite(images, out, holes, config.refine_band)
 
 
 def push_pull_rgb(image: Array, holes: Array) -> Array:
@@ -455,9 +528,10 @@ def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
     T_src = jnp.asarray(T_world_cam_t, dtype)
     depth, keep = source_depth(params, config, rgb, depth_t, K, T_src)
     poses = target_poses(params, config, target, dtype)
+    net_depth = config.hole_fill == "net" and config.inpaint_model.depth_input
     out = render_frames(params, config, rgb, depth, keep, K, T_src, poses,
-                        with_depth=return_info)
-    images = fill_holes(config, out.image, out.holes)
+                        with_depth=return_info or net_depth)
+    images = fill_holes(config, out.image, out.holes, params, rgb, out.depth)
     result = Compensated(images, out.holes, poses)
     if return_info:
         return result, CompensatedInfo(out.image, out.depth, depth, out.overflow)
@@ -470,8 +544,9 @@ def compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t,
     """Predicts the frames at future poses from the last received frame, in one jit.
 
     Args:
-      params: the learnables, {"log_gamma", "dynamics": {"log_mu", "log_eta"}, "depth"}; see
-        :func:`default_params`. Float64 leaves (with x64 enabled) run the graph in float64.
+      params: the learnables, {"log_gamma", "dynamics": {"log_mu", "log_eta"}, "depth"[,
+        "inpaint"]}; see :func:`default_params`. Float64 leaves (with x64 enabled) run the
+        graph in float64.
       config: static :class:`PipelineConfig`.
       rgb_t: (H, W, 3) last frame, uint8 or float32 in [0, 1].
       depth_t: (H, W) sensor depth [m] (0 = unknown), or None to run the depth network.

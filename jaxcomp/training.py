@@ -3,7 +3,8 @@
 Used by the depth finetuning (``jaxcomp train depth``) and meant for the inpainter and the
 mu/eta learning. A task supplies
 
-* ``loss_fn(params, batch, rng) -> (loss, metrics)``, pure and jit-able;
+* ``loss_fn(params, batch, rng) -> (loss, metrics)``, pure and jit-able (or the model-state
+  form below);
 * an optax ``GradientTransformation``;
 * ``get_batch(step) -> dict of numpy arrays`` (leading axis = global batch), a pure function of
   the step so that a resumed run sees the same data as an uninterrupted one.
@@ -21,6 +22,16 @@ mu/eta learning. A task supplies
 * on resume, metrics rows logged after the restored step (a run killed between a log and the
   next checkpoint) are dropped, so each step is logged once; an unreadable latest checkpoint
   is moved to ``WORKDIR/corrupt/<step>`` with a warning and the previous one is used.
+
+Model state (the one mechanism for state that is not trained by gradients, e.g. BatchNorm's
+running statistics): pass ``fit(..., init_model_state=TREE)`` and the loss function becomes
+``loss_fn(params, model_state, batch, rng) -> (loss, (metrics, new_model_state))``; the new
+state (same structure) replaces the old one after each step. It lives in
+``TrainState.model_state``, is replicated like the parameters (so a BatchNorm over the sharded
+batch computes global statistics: XLA all-reduces the means), and is saved in the checkpoint
+as ``model_state`` beside ``params`` and restored on resume. Without ``init_model_state``,
+``model_state`` is ``{}``, the loss function keeps its 3-argument form and checkpoints hold
+exactly {"step", "params", "opt_state"}, as before.
 
 Data parallelism: ``jax.make_mesh((n,), ("data",))`` over all devices, the batch sharded
 ``NamedSharding(mesh, P("data"))``, parameters and optimizer state replicated (``P()``); XLA
@@ -73,41 +84,57 @@ class TrainState(NamedTuple):
         step: int32 scalar, number of optimizer steps taken.
         params: parameter pytree.
         opt_state: optax state for ``params``.
+        model_state: state the loss function updates but gradients do not (e.g. BatchNorm
+            statistics, ``{"batch_stats": ...}``); ``{}`` when the task has none.
     """
 
     step: jax.Array
     params: Any
     opt_state: Any
+    model_state: Any = {}  # shared but never mutated: each step returns a new state
 
 
-def create_train_state(params, tx: optax.GradientTransformation) -> TrainState:
-    """A step-0 TrainState for ``params`` (float arrays) and optimizer ``tx``."""
+def create_train_state(params, tx: optax.GradientTransformation,
+                       model_state=None) -> TrainState:
+    """A step-0 TrainState for ``params`` (float arrays), optimizer ``tx`` and optional
+    ``model_state`` (None: ``{}``)."""
     params = jax.tree.map(jnp.asarray, params)
-    return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params))
+    model_state = {} if model_state is None else jax.tree.map(jnp.asarray, model_state)
+    return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), model_state)
 
 
 def make_train_step(
-    loss_fn: Callable[[Any, Any, jax.Array], tuple[jax.Array, dict]],
+    loss_fn: Callable,
     tx: optax.GradientTransformation,
+    with_model_state: bool = False,
 ):
     """Builds ``train_step(state, batch, rng) -> (state, metrics)`` (not yet jitted).
 
     Args:
-        loss_fn: ``(params, batch, rng) -> (scalar loss, dict of scalar metrics)``.
+        loss_fn: ``(params, batch, rng) -> (scalar loss, dict of scalar metrics)``; with
+            ``with_model_state``, ``(params, model_state, batch, rng) -> (scalar loss,
+            (metrics, new model_state))``.
         tx: the optimizer.
+        with_model_state: the loss function takes and returns ``state.model_state``.
 
     Returns:
         The step function; metrics gain "loss" and "grad_norm".
     """
 
     def train_step(state: TrainState, batch, rng):
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, batch, rng
-        )
+        if with_model_state:
+            (loss, (metrics, model_state)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                state.params, state.model_state, batch, rng
+            )
+        else:
+            (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                state.params, batch, rng
+            )
+            model_state = state.model_state
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
-        return TrainState(state.step + 1, params, opt_state), metrics
+        return TrainState(state.step + 1, params, opt_state, model_state), metrics
 
     return train_step
 
@@ -163,7 +190,12 @@ def replicate(tree, mesh: jax.sharding.Mesh):
 
 
 def _state_dict(state: TrainState) -> dict:
-    return {"step": state.step, "params": state.params, "opt_state": state.opt_state}
+    d = {"step": state.step, "params": state.params, "opt_state": state.opt_state}
+    # Saved only when there is some, so that checkpoints without model state stay the same
+    # tree as before it existed (and old workdirs resume).
+    if jax.tree.leaves(state.model_state):
+        d["model_state"] = state.model_state
+    return d
 
 
 def _check_config(workdir: Path, config: dict) -> None:
@@ -226,7 +258,8 @@ def _restore_latest(workdir: Path, state: TrainState, max_to_keep: int):
                   "trying the previous one", file=sys.stderr)
             mgr = _manager(workdir, max_to_keep)
             continue
-        return TrainState(restored["step"], restored["params"], restored["opt_state"]), mgr
+        return TrainState(restored["step"], restored["params"], restored["opt_state"],
+                          restored.get("model_state", state.model_state)), mgr
     if tried:
         raise CheckpointError(f"{workdir / CHECKPOINTS_NAME}: no readable checkpoint (steps "
                               f"{', '.join(map(str, tried))} were damaged; moved to "
@@ -270,6 +303,7 @@ def fit(
     mesh: jax.sharding.Mesh | None = None,
     progress: bool = True,
     desc: str = "train",
+    init_model_state=None,
 ) -> tuple[TrainState, list[dict]]:
     """Trains to ``steps``, resuming from the workdir's latest checkpoint.
 
@@ -277,7 +311,8 @@ def fit(
         workdir: run directory (created).
         init_params: starting parameters for a fresh run (also the restore template).
         tx: optimizer.
-        loss_fn: ``(params, batch, rng) -> (loss, metrics)``.
+        loss_fn: ``(params, batch, rng) -> (loss, metrics)``; with ``init_model_state``,
+            ``(params, model_state, batch, rng) -> (loss, (metrics, new_model_state))``.
         get_batch: ``step -> batch`` (numpy pytree, leading axis = batch).
         steps: total number of optimizer steps of the run.
         config: JSON-able run config (``kind``, ``model``, ...) saved as ``config.json``.
@@ -288,6 +323,8 @@ def fit(
         mesh: data mesh (default ``data_mesh()``).
         progress: show a tqdm bar.
         desc: bar label.
+        init_model_state: starting model state for a fresh run (also the restore template),
+            e.g. ``{"batch_stats": ...}``; None: the task has none (see the module docstring).
 
     Returns:
         (final state, list of the metrics rows logged by this call).
@@ -311,14 +348,15 @@ def fit(
     mesh = mesh or data_mesh()
     rep = NamedSharding(mesh, P())
 
-    state = replicate(create_train_state(init_params, tx), mesh)
+    with_model_state = init_model_state is not None
+    state = replicate(create_train_state(init_params, tx, init_model_state), mesh)
     state, mgr = _restore_latest(workdir, state, max_to_keep)
     start = int(jax.device_get(state.step))
     if lead:
         _truncate_metrics(workdir / METRICS_NAME, start)
 
     step_fn = jax.jit(
-        make_train_step(loss_fn, tx),
+        make_train_step(loss_fn, tx, with_model_state),
         donate_argnums=(0,),
         out_shardings=(jax.tree.map(lambda _: rep, state), rep),
     )

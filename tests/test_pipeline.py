@@ -264,3 +264,95 @@ def test_attitude_setting_and_its_default_tau_on_a_drive():
     # beats holding the attitude in every term, the damped model too.
     assert np.all(err["rate"] < 0.8 * err["hold"]), err
     assert np.all(err["damped"] < 0.9 * err["hold"]), err
+
+
+# ------------------------------------------------------------------- the learned hole filler
+
+
+def _net_setup(depth_input=True, band=1):
+    """A tiny inpainter with non-trivial statistics and mask/depth weights, and a pipeline that
+    fills with it."""
+    from jaxcomp.models import inpaint as ip
+
+    model = ip.variant_config("tiny", depth_input=depth_input)
+    v = ip.init_inpaint_params(model, 0)
+    r = np.random.default_rng(1)
+    v["batch_stats"] = jax.tree_util.tree_map_with_path(
+        lambda p, x: jnp.asarray(r.uniform(0.5, 1.5, x.shape) if p[-1].key == "var"
+                                 else r.normal(0, 0.1, x.shape), jnp.float32),
+        v["batch_stats"])  # fmt: skip
+    v["params"]["mask_stem"] = jnp.asarray(r.normal(0, 0.3, v["params"]["mask_stem"].shape),
+                                           jnp.float32)  # fmt: skip
+    cfg = PipelineConfig(H, W, hole_fill="net", inpaint_model=model, refine_band=band)
+    return model, v, cfg
+
+
+def test_composite_leaves_covered_pixels_untouched_outside_the_band():
+    from jaxcomp.models.inpaint import band_weights, composite
+
+    r = np.random.default_rng(0)
+    render = jnp.asarray(r.uniform(size=(2, 20, 24, 3)), jnp.float32)
+    filled = jnp.asarray(r.uniform(size=(2, 20, 24, 3)), jnp.float32)
+    holes = np.zeros((2, 20, 24), bool)
+    holes[0, 5:8, 6:9] = True
+    holes[1, 12, 3] = True
+    out = np.asarray(composite(render, filled, holes))
+    np.testing.assert_array_equal(out[~holes], np.asarray(render)[~holes])
+    np.testing.assert_array_equal(out[holes], np.asarray(filled)[holes])
+    band = 2
+    out = np.asarray(composite(render, filled, holes, band))
+    # Chessboard distance of each pixel to the nearest hole, by brute force.
+    yy, xx = np.mgrid[0:20, 0:24]
+    dist = np.full(holes.shape, 99)
+    for b, y, x in zip(*np.nonzero(holes), strict=True):
+        dist[b] = np.minimum(dist[b], np.maximum(np.abs(yy - y), np.abs(xx - x)))
+    far = dist > band
+    np.testing.assert_array_equal(out[far], np.asarray(render)[far])
+    np.testing.assert_array_equal(out[holes], np.asarray(filled)[holes])
+    w = np.asarray(band_weights(holes, band))
+    np.testing.assert_allclose(w, np.clip(1 - dist / (band + 1), 0, 1), atol=1e-6)
+    ring = dist == 1
+    want = np.asarray(render) + (2 / 3) * (np.asarray(filled) - np.asarray(render))
+    np.testing.assert_allclose(out[ring], want[ring], atol=1e-6)
+
+
+def test_compensate_with_the_net_equals_render_then_model():
+    from jaxcomp.models.inpaint import composite, predict_inpaint
+
+    model, v, cfg = _net_setup(depth_input=True, band=1)
+    rgb, depth = frame()
+    params = pipeline.default_params(inpaint_params=v)
+    got = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan())
+    # The two-step reference: the raw render (no fill) and its depth, then the network.
+    raw, info = pipeline.compensate(pipeline.default_params(), PipelineConfig(H, W,
+                                    hole_fill="none"), rgb, depth, K, source_pose(), plan(),
+                                    return_info=True)  # fmt: skip
+    assert raw.holes.any() and (~raw.holes).any()
+    net = jax.jit(predict_inpaint, static_argnums=1)(
+        v, model, jnp.asarray(rgb, jnp.float32) / 255, raw.images, raw.holes, info.depth)
+    want = composite(raw.images, net, raw.holes, 1)
+    np.testing.assert_array_equal(got.holes, raw.holes)
+    np.testing.assert_allclose(got.images, want, atol=1e-5)
+    assert float(jnp.abs(got.images - raw.images)[raw.holes].min()) > 1e-3  # holes were filled
+    with pytest.raises(ValueError, match=r"needs the inpainter's variables in params\['inp"):
+        pipeline.compensate(pipeline.default_params(), cfg, rgb, depth, K, source_pose(), plan())
+    for kw, msg in (({"hole_fill": "net"}, "needs PipelineConfig.inpaint_model"),
+                    ({"refine_band": -1}, "refine_band must be an integer >= 0"),
+                    ({"hole_fill": "telea"}, "unknown hole_fill 'telea'")):
+        with pytest.raises(ValueError, match=msg):
+            PipelineConfig(H, W, **kw)
+
+
+def test_net_fill_compiles_once(monkeypatch):
+    model, v, cfg = _net_setup(depth_input=False, band=0)
+    # compensate's body looks _compensate up when it traces: wrapped, it fails on a retrace.
+    monkeypatch.setattr(pipeline, "_compensate",
+                        chex.assert_max_traces(pipeline._compensate, n=1))  # fmt: skip
+    before = pipeline.compensate._cache_size()
+    for seed in range(3):
+        rgb, depth = frame(seed)
+        # Other weights and statistics each call: values, not the trace.
+        vs = jax.tree.map(lambda x, s=seed: x * (1.0 + 0.1 * s), v)
+        params = pipeline.default_params(1e-4 * (seed + 1), inpaint_params=vs)
+        pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan())
+    assert pipeline.compensate._cache_size() - before == 1

@@ -418,3 +418,157 @@ def test_fit_refuses_non_positive_periods(tmp_path, kw):
     with pytest.raises(ConfigError, match="must be an integer >= 1"):
         _fit(tmp_path, steps, **kw)
     assert not (tmp_path / "checkpoints").exists()
+
+
+# ----------------------------------------------------- model state (BatchNorm statistics)
+
+_BN_TX_LR = 3e-3
+
+
+def _inpaint_batch(n=2, seed=0):
+    r = np.random.default_rng(seed)
+    frame = r.uniform(size=(n, 16, 16, 3)).astype(np.float32)
+    holes = np.zeros((n, 16, 16), bool)
+    holes[:, 4:10, 5:12] = True
+    render = np.where(holes[..., None], 0.0, np.roll(frame, 2, axis=2)).astype(np.float32)
+    return {"frame": frame, "render": render, "holes": holes, "target": frame}
+
+
+def _inpaint_loss(params, model_state, batch, rng):
+    """L1 of the tiny inpainter in train mode: BatchNorm updates its statistics."""
+    from jaxcomp.models.inpaint import apply_inpaint, variant_config
+
+    variables = {"params": params, **model_state}
+    out, aux = apply_inpaint(variables, variant_config("tiny"), batch["frame"], batch["render"],
+                             batch["holes"], train=True)  # fmt: skip
+    loss = jnp.mean(jnp.abs(out - batch["target"]))
+    return loss, ({"l1": loss}, {"batch_stats": aux["batch_stats"]})
+
+
+@pytest.fixture(scope="module")
+def bn_steps():
+    """Two optimizer steps of the tiny inpainter on one fixed batch, one device."""
+    import optax
+
+    from jaxcomp.models.inpaint import init_inpaint_params, variant_config
+
+    v = init_inpaint_params(variant_config("tiny"), 0)
+    tx = optax.adam(_BN_TX_LR)
+    step = jax.jit(make_train_step(_inpaint_loss, tx, with_model_state=True))
+    s0 = create_train_state(v["params"], tx, {"batch_stats": v["batch_stats"]})
+    batch = jax.tree.map(jnp.asarray, _inpaint_batch())
+    s1, m1 = step(s0, batch, jax.random.key(1))
+    s1 = jax.device_get(s1)
+    _, m2 = step(jax.tree.map(jnp.asarray, s1), batch, jax.random.key(1))
+    return jax.device_get(s0), s1, jax.device_get(m1), jax.device_get(m2)
+
+
+def test_one_step_with_batch_norm_state_lowers_the_loss(bn_steps):
+    s0, s1, m1, m2 = bn_steps
+    assert float(m2["loss"]) < float(m1["loss"]), (m1["loss"], m2["loss"])
+    # The statistics moved (momentum 0.9 toward the batch's), the optimizer never saw them.
+    moved = jax.tree.map(lambda a, b: float(np.abs(a - b).max()), s1.model_state,
+                         s0.model_state)  # fmt: skip
+    assert min(jax.tree.leaves(moved)) > 0
+    assert "batch_stats" not in s1.params and len(jax.tree.leaves(s1.opt_state)) > 1
+
+
+def _toy_with_state():
+    params, toy_loss, toy_batch = _toy()
+
+    def loss_fn(p, state, batch, rng):
+        loss, metrics = toy_loss(p, batch, rng)
+        # A running mean of the inputs, as BatchNorm keeps one: not trained, only updated.
+        mean = 0.9 * state["mean"] + 0.1 * jnp.mean(batch["x"], axis=0)
+        return loss, (metrics, {"mean": mean, "count": state["count"] + 1})
+
+    return params, loss_fn, toy_batch, {"mean": jnp.zeros((3,)), "count": jnp.zeros((),
+                                                                                   jnp.int32)}
+
+
+def test_model_state_is_saved_and_restored_on_resume(tmp_path):
+    params, loss_fn, get_batch, state0 = _toy_with_state()
+    kw = dict(init_params=params, tx=make_depth_optimizer(6, lr=0.05), loss_fn=loss_fn,
+              get_batch=get_batch, config={"kind": "toy"}, progress=False, ckpt_every=2,
+              init_model_state=state0)  # fmt: skip
+    full, _ = fit(tmp_path / "a", steps=6, **kw)
+    assert int(full.model_state["count"]) == 6
+    fit(tmp_path / "b", steps=3, **kw)
+    resumed, rows = fit(tmp_path / "b", steps=6, log_every=1, **kw)
+    assert [r["step"] for r in rows] == [4, 5, 6]
+    # Restored at step 3, not restarted from init_model_state: the count runs on to 6.
+    assert int(resumed.model_state["count"]) == 6
+    np.testing.assert_allclose(resumed.model_state["mean"], full.model_state["mean"], rtol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6),
+                 resumed.params, full.params)  # fmt: skip
+    # A task without model state keeps the checkpoint it always had.
+    plain, _ = _fit(tmp_path / "c", 2)
+    assert plain.model_state == {}
+    assert "model_state" in (tmp_path / "b" / "checkpoints" / "6" / "state" / "_METADATA"
+                             ).read_text()  # fmt: skip
+    assert "model_state" not in (tmp_path / "c" / "checkpoints" / "2" / "state" / "_METADATA"
+                                 ).read_text()  # fmt: skip
+
+
+_TWO_DEVICES_BN = r"""
+import sys, jax, numpy as np, optax
+assert jax.device_count() == 2, jax.devices()
+from jaxcomp.models.inpaint import init_inpaint_params, variant_config
+from jaxcomp.training import create_train_state, data_mesh, make_train_step, replicate, shard_batch
+from tests.test_training import _BN_TX_LR, _inpaint_batch, _inpaint_loss
+v = init_inpaint_params(variant_config("tiny"), 0)
+tx = optax.adam(_BN_TX_LR)
+mesh = data_mesh()
+state = replicate(create_train_state(v["params"], tx, {"batch_stats": v["batch_stats"]}), mesh)
+batch = shard_batch(_inpaint_batch(), mesh)
+assert batch["frame"].addressable_shards[0].data.shape[0] == 1  # one row per device
+step = jax.jit(make_train_step(_inpaint_loss, tx, with_model_state=True))
+s, m = step(state, batch, jax.random.key(1))
+s = jax.device_get(s)
+np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
+         **{f"p{i}": x for i, x in enumerate(jax.tree.leaves(s.params))},
+         **{f"s{i}": x for i, x in enumerate(jax.tree.leaves(s.model_state))})
+"""
+
+
+def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
+    # BatchNorm over a batch sharded one row per device: the statistics are the global batch's
+    # (XLA all-reduces them), so the step is the one-device step.
+    flags = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
+             "--xla_llvm_disable_expensive_passes=true")  # fmt: skip
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    out = tmp_path / "two.npz"
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES_BN, str(out)], env=env, cwd=REPO,
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    two = np.load(out)
+    _, s1, m1, _ = bn_steps
+    np.testing.assert_allclose(float(two["loss"]), float(m1["loss"]), rtol=1e-5)
+    np.testing.assert_allclose(float(two["grad_norm"]), float(m1["grad_norm"]), rtol=1e-4)
+    stats = jax.tree.leaves(s1.model_state)
+    assert len(stats) > 10
+    for i, x in enumerate(stats):
+        np.testing.assert_allclose(two[f"s{i}"], x, rtol=1e-4, atol=1e-6)
+    # Adam's first step is ~lr * sign(grad): near-zero gradients may flip sign under another
+    # reduction order, so parameters agree to a fraction of one step (lr 3e-3).
+    err = max(float(np.abs(two[f"p{i}"] - x).max())
+              for i, x in enumerate(jax.tree.leaves(s1.params)))  # fmt: skip
+    assert err < 1e-4, err
+
+
+def test_an_inpaint_workdir_loads_as_an_inpaint_model(tmp_path):
+    import optax
+
+    from jaxcomp.checkpoint import load_inpaint_model
+    from jaxcomp.models.inpaint import init_inpaint_params, variant_config
+
+    tiny = variant_config("tiny")
+    v = init_inpaint_params(tiny, 0)
+    state, _ = fit(tmp_path, init_params=v["params"], tx=optax.adam(_BN_TX_LR),
+                   loss_fn=_inpaint_loss, get_batch=lambda step: _inpaint_batch(),
+                   steps=1, config={"kind": "inpaint", "model": tiny.to_dict()},
+                   progress=False, init_model_state={"batch_stats": v["batch_stats"]})
+    got, config = load_inpaint_model(tmp_path)
+    assert config == tiny
+    jax.tree.map(np.testing.assert_array_equal, got,
+                 {"params": state.params, "batch_stats": state.model_state["batch_stats"]})

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     "convert": {
         "depth": ("jaxcomp.cli.convert_depth", "convert Depth Anything V2 weights to a checkpoint"),
         "lpips": ("jaxcomp.cli.convert_lpips", "convert LPIPS AlexNet weights (torch-free file)"),
+        "resnet18": ("jaxcomp.cli.convert_resnet18", "torchvision ResNet-18 -> inpainter init"),
     },
     "eval": {
         "offline": ("jaxcomp.cli.eval_offline", "paper-style offline evaluation of methods"),
