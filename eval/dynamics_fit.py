@@ -11,8 +11,9 @@ Two measurements, each a results file:
 
 * ``terrains``: two terrains, ``soft`` (mu, eta) = (0.8, 0.6) and ``firm`` (1.2, 0.9), trained
   on seeds 0-5 of each stage (odd seeds ``--turning``) with ``--group-by terrain``: the
-  photometric fit (pose weight 0, started at mu = eta = 1, never from the pose fit), the same
-  with gamma learned, and the ``--fit poses`` reference (least squares on the odometry).
+  photometric fit (pose weight 0, started at mu = eta = 1, never from the pose fit) with the
+  attitude held and with ``--attitude target`` (the target frames' recorded z, roll, pitch),
+  the same with gamma learned, and the ``--fit poses`` reference (least squares on the odometry).
   Then ``eval offline --poses kinematics`` on the held-out seeds 100-105 of each stage (odd
   ones turning), never trained on, with ``ours`` at k = 1, 5, 10 for: the true gains, each
   fit's dynamics.json, and mu = eta = 1::
@@ -20,9 +21,9 @@ Two measurements, each a results file:
       python eval/dynamics_fit.py terrains --out eval/results/dynamics_terrains.json
 
 * ``e2e``: the end-to-end fit with network depth at 160x96: a tiny Depth Anything trained on
-  the synthetic world by ``eval/depth_learns.py`` lifts the frames instead of the sensor depth;
-  on ``soft`` drives (seeds 0-1 of each stage, seed 1 turning) it fits mu, eta with sensor
-  depth, with the network frozen, and with ``--learn mu,eta,gamma,depth`` (the network's
+  the synthetic world by ``eval/depth_learns.py`` (600 steps) lifts the frames instead of the
+  sensor depth; on ``soft`` drives (seeds 0-1 of each stage, seed 1 turning) it fits mu, eta
+  with sensor depth, with the network frozen, and with ``--learn mu,eta,gamma,depth`` (the network's
   weights finetuned in the same loss), then evaluates each on seeds 100-101 of each stage::
 
       python eval/dynamics_fit.py e2e --out eval/results/dynamics_e2e.json
@@ -143,8 +144,9 @@ def run_terrains(args, command) -> dict:
     common = dict(group_by="terrain", steps=args.steps, batch=args.batch, lr=args.lr,
                   levels=args.levels)
     fits = {}
-    for key, kw in (("photometric", {}), ("photometric+gamma", {"learn": ("mu", "eta",
-                                                                          "gamma")}),
+    for key, kw in (("photometric", {}),
+                    ("photometric+imu", {"attitude": "target"}),
+                    ("photometric+gamma", {"learn": ("mu", "eta", "gamma")}),
                     ("poses", {"fit": "poses", "steps": 300})):
         groups, secs, rate = _fit(train, runs / key.replace("+", "_"), args.fresh,
                                   **{**common, **kw})
@@ -162,6 +164,7 @@ def run_terrains(args, command) -> dict:
         evals[name] = {
             "true": _eval(paths, truth_path, args.stride),
             "learned": _eval(paths, fits["photometric"]["dynamics"], args.stride),
+            "learned+imu": _eval(paths, fits["photometric+imu"]["dynamics"], args.stride),
             "learned+gamma": _eval(paths, fits["photometric+gamma"]["dynamics"], args.stride),
             "poses_fit": _eval(paths, fits["poses"]["dynamics"], args.stride),
             "mu=eta=1": _eval(paths, None, args.stride),
@@ -209,6 +212,7 @@ def run_e2e(args, command) -> dict:
     if not (depth_dir / "train" / "metrics.jsonl").is_file():
         subprocess.run([sys.executable, str(Path(__file__).with_name("depth_learns.py")),
                         "--workdir", str(depth_dir), "--reuse-data", "--no-progress",
+                        "--steps", "600",
                         "--out", str(root / "depth_learns.json")], check=True)
     net = str(depth_dir / "train")
     mu, eta = TERRAINS["soft"]
@@ -302,7 +306,8 @@ def markdown_table(result: dict) -> str:
     lines = ["| terrain (true μ, η) | fit | μ | η | γ | error μ / η | within 5% |",
              "|---|---|---:|---:|---:|---:|:---:|"]
     for n, t in terr.items():
-        for key, label in (("photometric", "photometric, pose weight 0"),
+        for key, label in (("photometric", "photometric, pose weight 0, attitude held"),
+                           ("photometric+imu", "photometric, pose weight 0, `--attitude target`"),
                            ("photometric+gamma", "photometric, γ learned too"),
                            ("poses", "`--fit poses` (odometry least squares)")):
             r = rec[key][n]
@@ -314,12 +319,13 @@ def markdown_table(result: dict) -> str:
     lines += ["", f"Photometric fit: {fits['photometric']['seconds']:.0f} s for "
               f"{result['settings']['steps']} steps ({rate:.2f} steps/s, batch "
               f"{result['settings']['batch']} source frames × 3 delays at 320×180).", "",
-              "| terrain | k | true μ, η | learned | learned, γ too | `--fit poses` | μ = η = 1 |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+              "| terrain | k | true μ, η | learned | learned, `--attitude target` | "
+              "learned, γ too | `--fit poses` | μ = η = 1 |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for n, ev in result["eval_psnr"].items():
         for k in sorted(ev["true"], key=int):
-            vals = [ev[v][k] for v in ("true", "learned", "learned+gamma", "poses_fit",
-                                       "mu=eta=1")]
+            vals = [ev[v][k] for v in ("true", "learned", "learned+imu", "learned+gamma",
+                                       "poses_fit", "mu=eta=1")]
             lines.append(f"| {n} | {k} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return "\n".join(lines)
 

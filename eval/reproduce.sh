@@ -71,7 +71,7 @@ run dynamics_terrains $PY eval/dynamics_fit.py terrains --out $R/dynamics_terrai
 run dynamics_grid $PY eval/dynamics_fit.py grid --out $R/dynamics_grid.json
 run dynamics_e2e $PY eval/dynamics_fit.py e2e --out $R/dynamics_e2e.json
 run dynamics_split $PY eval/dynamics_split.py --terrain soft \
-    --dynamics data/dynamics/runs/terrains/photometric/dynamics.json --out $R/dynamics_split.json
+    --dynamics data/dynamics/runs/terrains/photometric_imu/dynamics.json --seeds 100,101,102 --out $R/dynamics_split.json
 
 # The measurements without timings last (their tables are PSNR, AbsRel and coverage only).
 run footprint $PY eval/footprint.py --out $R/footprint.json
