@@ -152,14 +152,15 @@ def load_checkpoint(path: str | os.PathLike):
     Raises:
         CheckpointError: the path is neither layout, or orbax cannot read it.
     """
-    tree, cfg = _load_tree(path)
-    return (tree["params"] if "step" in cfg else tree), cfg
+    tree, cfg, workdir = _load_tree(path)
+    return (tree["params"] if workdir else tree), cfg
 
 
 def _load_tree(path: str | os.PathLike):
-    """(tree, config dict): a converted checkpoint's ``params`` tree, or a workdir's latest
-    training state {"step", "params", "opt_state"[, "model_state"]} (then the config dict
-    gains "step"). Raises CheckpointError as :func:`load_checkpoint`."""
+    """(tree, config dict, is_workdir): a converted checkpoint's ``params`` tree, or a workdir's
+    latest training state {"step", "params", "opt_state"[, "model_state"]} (then the config
+    dict gains "step"). The layout, not the config, says which: a converted checkpoint's
+    config may record a step too. Raises CheckpointError as :func:`load_checkpoint`."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: checkpoint not found")
@@ -174,7 +175,7 @@ def _load_tree(path: str | os.PathLike):
             params = _restore_tree((path / PARAMS_NAME).absolute())
         except Exception as e:  # orbax raises a variety of types on corrupt data
             raise CheckpointError(f"{path / PARAMS_NAME}: cannot restore ({_reason(e)})") from e
-        return params, cfg
+        return params, cfg, False
     step = latest_step(path)
     if step is None:
         raise CheckpointError(
@@ -190,7 +191,7 @@ def _load_tree(path: str | os.PathLike):
         raise CheckpointError(f"{step_dir}: no 'params' in the saved training state")
     cfg = dict(cfg)
     cfg["step"] = step
-    return state, cfg
+    return state, cfg, True
 
 
 def depth_param_problems(params, config) -> list[str]:
@@ -292,7 +293,8 @@ def load_inpaint_model(path: str | os.PathLike):
 
     A converted checkpoint's tree is the flax variables ``{"params", "batch_stats"}``; a
     training workdir (``jaxcomp.training.fit`` with model state) holds the flax ``params`` as
-    its params and ``{"batch_stats": ...}`` as its model state.
+    its params and ``{"batch_stats": ...}`` as its model state (a joint ``train inpaint
+    --learn-gamma`` run's params are ``{"inpaint": flax params, "log_gamma"}``).
 
     Args:
         path: checkpoint directory or training workdir.
@@ -306,7 +308,7 @@ def load_inpaint_model(path: str | os.PathLike):
     """
     from jaxcomp.models.inpaint import InpaintConfig, variable_problems
 
-    tree, cfg = _load_tree(path)
+    tree, cfg, workdir = _load_tree(path)
     if cfg.get("kind") != "inpaint":
         raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not an inpaint model")
     try:
@@ -315,9 +317,13 @@ def load_inpaint_model(path: str | os.PathLike):
         raise CheckpointError(
             f"{path}/{CONFIG_NAME}: invalid inpaint model config ({_reason(e)})"
         ) from None
-    if "step" in cfg:
+    if workdir:
         state = tree.get("model_state") or {}
-        tree = {"params": tree["params"], "batch_stats": state.get("batch_stats")}
+        params = tree["params"]
+        # A joint run (train inpaint --learn-gamma) trains the renderer's log gamma beside it.
+        if isinstance(params, dict) and set(params) == {"inpaint", "log_gamma"}:
+            params = params["inpaint"]
+        tree = {"params": params, "batch_stats": state.get("batch_stats")}
     if not isinstance(tree, dict) or not isinstance(tree.get("params"), dict) \
             or not isinstance(tree.get("batch_stats"), dict):
         raise CheckpointError(f"{path}: lacks the 'params'/'batch_stats' trees of an inpaint "

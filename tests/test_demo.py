@@ -7,6 +7,7 @@ compared instead.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -51,6 +52,7 @@ def test_schedule_arrival_at_a_tick_is_shown_then():
     (["--seconds", "nan"], "--seconds: must be a finite number in (0, 3600], got nan"),
     (["--gamma", "0"], "--gamma: must be a finite number > 0, got 0"),
     (["--mu", "x"], "--mu: must be a finite number > 0, got 'x'"),
+    (["--odom-delay-ms", "-1"], "--odom-delay-ms: must be a finite number in [0, 60000], got -1"),
 ])
 def test_bad_arguments_are_one_line_usage_errors(argv, word, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
@@ -60,6 +62,40 @@ def test_bad_arguments_are_one_line_usage_errors(argv, word, capsys, tmp_path):
     assert not (tmp_path / "o").exists()
     with pytest.raises(ValueError, match="gamma must be a finite number > 0"):
         DemoConfig(gamma=0.0)
+
+
+def test_schedule_with_an_odometry_stream():
+    t = np.arange(40) / 30.0
+    net = network.NetworkConfig(delay_ms=250.0, skip=5, odom_delay_ms=0.0)
+    s = plan_display(t, net, odometry=True)
+    base = plan_display(t, net)
+    # Same images and horizons; the rollout starts from each tick's own odometry (no delay),
+    # so every tick is its own group.
+    assert np.array_equal(s.ticks, base.ticks) and np.array_equal(s.shown, base.shown)
+    assert np.array_equal(s.odom, s.ticks) and s.max_group == 1
+    assert [g[0] for g in s.groups] == s.shown.tolist()
+    assert np.array_equal(base.odom, base.shown)
+    # 100 ms: three frames of 30 Hz behind each tick, never older than the shown image (its
+    # pose travels with it).
+    s = plan_display(t, dataclasses.replace(net, odom_delay_ms=100.0), odometry=True)
+    assert np.array_equal(s.odom, np.maximum(s.ticks - 3, s.shown))
+    assert np.all(s.odom >= s.shown)
+
+
+def test_dynamics_file_is_checked_before_work(tmp_path, capsys, monkeypatch):
+    from jaxcomp.data import synth
+
+    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
+    assert main(["demo", "--dynamics", "d.json", "--mu", "0.9", "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--dynamics excludes --mu and --eta" in err
+    bad = tmp_path / "dynamics.json"
+    bad.write_text('{"format": "something-else"}')
+    assert main(["demo", "--dynamics", str(bad), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a jaxcomp-dynamics/1 file" in err
 
 
 def test_bad_output_is_refused_before_work(tmp_path, capsys, monkeypatch):
@@ -141,6 +177,11 @@ def test_tiny_run_outputs(tiny_run, capsys):
     assert m["compensated"]["psnr"] > m["received"]["psnr"] + 0.5
     assert m["compensated"]["ssim"] > m["received"]["ssim"]
     assert res["timing"]["compile_s"] > 0 and res["timing"]["frame_ms"] > 0
+    # Without --dynamics, --odom-delay-ms and --adapt, demo.json keeps its layout.
+    assert not {"dynamics", "adapt"} & set(res) and "odometry" not in st
+    assert not {"dynamics", "odom_delay_ms", "adapt"} & set(s) and s["gamma"] == 1e-5
+    assert not {"mu", "eta", "odom_frame"} & set(res["per_tick"][0])
+    assert not (out / "adapt.png").exists()
 
     cap = cv2.VideoCapture(str(out / "demo.mp4"))
     assert cap.isOpened()
@@ -176,3 +217,51 @@ def test_plan_with_true_gains_reaches_the_true_pose(tiny_run):
     poses1 = np.asarray(pipeline.target_poses(pipeline.default_params(), cfg, plan))
     err1 = np.abs(np.asarray(camera.planar_from_pose(poses1 @ T_cb))[-1, 0] - true[-1, 0])
     assert err1 > 5e-3
+
+
+def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
+    # One run with all three options: the file's gains start the adapter, odometry without
+    # delay starts every rollout at the tick's own pose, and each new frame updates the gains.
+    from jaxcomp.dynamics import Dynamics, GroupDynamics, write_dynamics
+
+    dyn = tmp_path / "dynamics.json"
+    write_dynamics(dyn, Dynamics({"default": GroupDynamics(0.95, 0.85, 2e-5),
+                                  "late": GroupDynamics(1.3, 1.3)}, "stage"))
+    out = tmp_path / "o"
+    rc = main(["demo", "--seconds", "1", "--size", f"{W}x{H}", "--out", str(out),
+               "--no-progress", "--dynamics", str(dyn), "--odom-delay-ms", "0", "--adapt"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "group default: mu 0.95, eta 0.85, gamma 2e-05 (gamma dynamics)" in text
+    assert "adapt: mu 0.950 -> " in text and "adapt.png" in text
+    res = json.loads((out / "demo.json").read_text())
+    assert res["complete"] is True
+    d = res["dynamics"]
+    assert (d["group"], d["mu"], d["eta"], d["gamma"], d["gamma_from"]) == (
+        "default", 0.95, 0.85, 2e-5, "dynamics")
+    s = res["settings"]
+    assert s["dynamics"] == str(dyn) and s["gamma"] is None and s["odom_delay_ms"] == 0.0
+    assert s["adapt"] is True
+    ticks = res["per_tick"]
+    assert all(r["odom_frame"] >= r["frame_shown"] for r in ticks)
+    assert res["stream"]["odometry"]["lead_ms"]["min"] > 0
+    assert res["stream"]["future_frames_per_call"] == 1
+    # From the tick's own odometry the rollout is exact: far better than from the image's.
+    base = json.loads((tiny_run / "demo.json").read_text())["metrics"]["compensated"]["psnr"]
+    assert res["metrics"]["compensated"]["psnr"] > base + 1.0
+    a = res["adapt"]
+    assert a["start"] == {"mu": 0.95, "eta": 0.85} and a["truth"] == {"mu": 0.9, "eta": 0.8}
+    assert a["updates"] == res["stream"]["received_frames_shown"] - 1 == 4
+    assert pytest.approx(ticks[0]["mu"], rel=1e-6) == 0.95
+    # The gains change exactly at the ticks that show a new frame.
+    for prev, row in zip(ticks, ticks[1:], strict=False):
+        if row["frame_shown"] == prev["frame_shown"]:
+            assert (row["mu"], row["eta"]) == (prev["mu"], prev["eta"])
+    assert [u["mu"] for u in a["per_update"]] == [
+        r["mu"] for prev, r in zip(ticks, ticks[1:], strict=False)
+        if r["frame_shown"] != prev["frame_shown"]]
+    assert a["final"]["mu"] != 0.95 and "converged_time_s" in a
+    assert a["update_ms_median"] > 0 and a["rejected"] == 0
+    img = cv2.imread(str(out / "adapt.png"))
+    assert img is not None and img.shape[0] > 100
+    assert res["files"]["adapt_plot"] == "adapt.png"

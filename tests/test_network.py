@@ -13,6 +13,8 @@ from jaxcomp.data.network import (
     emulate,
     expected_loss_fraction,
     latest_available,
+    latest_odometry,
+    odometry_arrivals,
     replay_schedule,
 )
 from jaxcomp.domains import domain_of
@@ -152,3 +154,60 @@ def test_config_validation():
     assert NetworkConfig(skip=np.int64(5)).skip == 5
     with pytest.raises(ValueError, match="increasing"):
         emulate(np.array([0.0, 0.2, 0.1]), NetworkConfig())
+
+
+def test_odometry_is_one_message_per_frame_never_skipped():
+    t = _stream(10.0)
+    cfg = NetworkConfig(delay_ms=250.0, skip=5, burst_rate_hz=0.5, burst_mean_s=1.0,
+                        odom_delay_ms=40.0, seed=4)
+    recv = odometry_arrivals(t, cfg)
+    # Every frame's odometry arrives, skipped or lost images included, 40 ms after capture.
+    assert recv.shape == t.shape
+    np.testing.assert_allclose(recv - t, 0.04, atol=1e-6)
+    assert len(emulate(t, cfg)) < t.size / 6 + 1
+    # None: the images' delay.
+    same = odometry_arrivals(t, NetworkConfig(delay_ms=250.0, skip=5))
+    np.testing.assert_allclose(same - t, 0.25, atol=1e-6)
+    assert NetworkConfig(delay_ms=250.0).odometry_delay_ms == 250.0
+    assert NetworkConfig(delay_ms=250.0, odom_delay_ms=0.0).odometry_delay_ms == 0.0
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "uniform"])
+def test_odometry_jitter_and_its_own_random_stream(kind):
+    t = _stream(600.0)
+    base = dict(delay_ms=300.0, jitter_ms=20.0, jitter=kind, keep_order=False, seed=9)
+    lat_ms = (odometry_arrivals(t, NetworkConfig(**base, odom_delay_ms=80.0)) - t) * 1e3
+    assert lat_ms.mean() == pytest.approx(80.0, abs=1.0)
+    assert lat_ms.std() == pytest.approx(20.0, rel=0.03)
+    # Adding the channel changes no image's arrival.
+    a = emulate(t, NetworkConfig(**base))
+    b = emulate(t, NetworkConfig(**base, odom_delay_ms=80.0))
+    np.testing.assert_array_equal(a.receive_time, b.receive_time)
+    # Its jitter is not the images' jitter.
+    img_lat = a.latency * 1e3 - 300.0
+    assert abs(np.corrcoef(img_lat, lat_ms - 80.0)[0, 1]) < 0.05
+
+
+def test_latest_odometry():
+    t = np.array([0.0, 0.1, 0.2, 0.3])
+    recv = odometry_arrivals(t, NetworkConfig(delay_ms=500.0, odom_delay_ms=50.0))
+    np.testing.assert_array_equal(latest_odometry(recv, [0.0, 0.05, 0.149, 0.1501, 0.9]),
+                                  [-1, 0, 0, 1, 3])
+    # Out of order: the newest captured frame that has arrived, never an older one later.
+    t = _stream(30.0)
+    recv = odometry_arrivals(t, NetworkConfig(odom_delay_ms=30.0, jitter_ms=40.0,
+                                              keep_order=False, seed=3))
+    assert np.any(np.diff(recv) < 0)
+    d = np.arange(t[0], t[-1] + 1.0, 1 / 30.0)
+    got = latest_odometry(recv, d)
+    assert np.all(np.diff(got[got >= 0]) >= 0)
+    for tau, j in zip(d[::37], got[::37], strict=True):
+        arrived = np.flatnonzero(recv <= tau)
+        assert j == (arrived.max() if arrived.size else -1)
+    assert latest_odometry(np.zeros(0), [1.0]).tolist() == [-1]
+
+
+def test_odometry_delay_domain():
+    with pytest.raises(ConfigError, match=r"odom_delay_ms must be a finite number >= 0"):
+        NetworkConfig(odom_delay_ms=-1.0)
+    assert domain_of(NetworkConfig, "odom_delay_ms").optional

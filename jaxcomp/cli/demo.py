@@ -6,9 +6,15 @@ frame with the compensation graph. Writes demo.mp4 ("received (delayed)" | "jaxc
 (compensated)" | "ground truth"), demo_grid.png and demo.json into ``--out``, and prints a
 summary. See :mod:`jaxcomp.demo`.
 
+``--dynamics FILE`` takes mu, eta (and gamma, unless ``--gamma`` is given) from a
+``jaxcomp train dynamics`` result; ``--odom-delay-ms MS`` sends odometry as its own stream with
+that latency and starts each tick's rollout from the newest that arrived; ``--adapt`` adapts
+mu and eta online from the arriving frames (and writes adapt.png).
+
 Example::
 
     jaxcomp demo --stage middle --seconds 4 --size 320x180 --delay-ms 250 --skip 5 --out demo_out
+    jaxcomp demo --adapt --odom-delay-ms 50 --out demo_adapt
 """
 
 from __future__ import annotations
@@ -40,12 +46,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="Gaussian latency jitter, standard deviation in ms (default 0)")
     parser.add_argument("--seed", type=t("seed"), default=0,
                         help="seed of world, drive and link")
-    parser.add_argument("--gamma", type=t("gamma"), default=DEFAULT_GAMMA,
-                        help=f"renderer blending temperature (default {DEFAULT_GAMMA:g})")
-    parser.add_argument("--mu", type=t("mu"), default=1.0,
+    parser.add_argument("--gamma", type=t("gamma"), default=None,
+                        help=f"renderer blending temperature (default {DEFAULT_GAMMA:g}, or the "
+                        "--dynamics file's)")
+    parser.add_argument("--mu", type=t("mu"), default=None,
                         help="slip gain mu of the predictor's kinematic model (default 1)")
-    parser.add_argument("--eta", type=t("eta"), default=1.0,
+    parser.add_argument("--eta", type=t("eta"), default=None,
                         help="slip gain eta of the predictor's kinematic model (default 1)")
+    parser.add_argument("--dynamics", metavar="FILE",
+                        help="dynamics.json (or a `jaxcomp train dynamics` workdir): mu, eta "
+                        "(and gamma) from the demo sequence's group, else default; excludes "
+                        "--mu/--eta")
+    parser.add_argument("--odom-delay-ms", type=t("odom_delay_ms"), default=None, metavar="MS",
+                        help="send odometry as its own stream with this delay (one message per "
+                        "frame, skipped frames too) and start the rollout from the newest that "
+                        "arrived (default: no separate stream)")
+    parser.add_argument("--adapt", action="store_true",
+                        help="adapt mu, eta online from the arriving frames (jaxcomp.adapt); "
+                        "writes adapt.png")
     parser.add_argument("--out", default="demo_out", help="output directory (default demo_out/)")
     parser.add_argument("--keep-sequence", action="store_true",
                         help="keep the synthetic sequence in OUT/sequence")
@@ -57,16 +75,25 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from jaxcomp.demo import DemoConfig, run_demo, summary_table
+    from jaxcomp.errors import UsageError
+    from jaxcomp.pipeline import DEFAULT_GAMMA
 
+    if args.dynamics is not None and (args.mu is not None or args.eta is not None):
+        raise UsageError("--dynamics excludes --mu and --eta (the file gives them)")
+    gamma = args.gamma
+    if gamma is None and args.dynamics is None:
+        gamma = DEFAULT_GAMMA
     w, h = args.size
     config = DemoConfig(
         stage=args.stage, width=w, height=h, seconds=args.seconds, delay_ms=args.delay_ms,
-        skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
-        mu=args.mu, eta=args.eta)  # fmt: skip
+        skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=gamma,
+        mu=1.0 if args.mu is None else args.mu, eta=1.0 if args.eta is None else args.eta,
+        dynamics=args.dynamics, odom_delay_ms=args.odom_delay_ms, adapt=args.adapt)  # fmt: skip
     out = Path(args.out)
     seq_dir = out / "sequence" if args.keep_sequence else None
     result = run_demo(config, out, progress=not args.no_progress, sequence_dir=seq_dir,
                       log=lambda m: print(m, file=sys.stderr))  # fmt: skip
     print(summary_table(result))
-    print(f"wrote {out / 'demo.mp4'}, {out / 'demo_grid.png'}, {out / 'demo.json'}")
+    extra = f", {out / 'adapt.png'}" if args.adapt else ""
+    print(f"wrote {out / 'demo.mp4'}, {out / 'demo_grid.png'}, {out / 'demo.json'}{extra}")
     return 0

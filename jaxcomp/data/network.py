@@ -25,6 +25,17 @@ in this order:
    each other; :func:`latest_available` then still shows the newest *captured* frame that has
    arrived, so an overtaken frame is never displayed after a newer one.
 
+**Odometry** travels as its own stream (:func:`odometry_arrivals`): one message per captured
+frame, carrying that frame's robot pose. Its messages are tiny, so on a real link they arrive
+long before the video frame they travel with. They are **not skipped** (``skip`` drops images
+only) and **not lost** to the drop-out bursts (a few hundred bytes get through, or are resent,
+where a video frame is not; this is the simpler model, stated here as one). Their latency
+follows the images' jitter model, with ``odom_delay_ms`` in place of ``delay_ms`` (None: the
+same delay as the images) and the same ``jitter_ms``, ``jitter`` and ``keep_order``, drawn
+from a random stream of their own, so that adding the channel changes no image's arrival. A
+consumer starts its rollout from the newest odometry that has arrived
+(:func:`latest_odometry`), and the point cloud still from the newest image.
+
 Operator commands are **not** delayed: the operator issues them, so at display time ``tau`` every
 command with a timestamp ``<= tau`` is known (:func:`commands_known_at`). The real-time replay
 combines the two streams as follows: at each display time ``tau`` it shows the newest arrived
@@ -53,6 +64,8 @@ __all__ = [
     "commands_known_at",
     "expected_loss_fraction",
     "sent_mask",
+    "odometry_arrivals",
+    "latest_odometry",
 ]
 
 _JITTER_KINDS = ("gaussian", "uniform")
@@ -71,6 +84,8 @@ class NetworkConfig:
       burst_mean_s: mean burst duration in seconds (exponential, >= 0).
       keep_order: if True, frames arrive in send order (receive time = running max).
       seed: seed of the random generator (>= 0); equal configs give equal arrivals.
+      odom_delay_ms: fixed one-way latency of the odometry stream in milliseconds (>= 0);
+        None: the same as ``delay_ms`` (see :func:`odometry_arrivals`).
 
     The allowed values are declared on the fields (:mod:`jaxcomp.domains`); a value outside
     them raises :class:`jaxcomp.errors.ConfigError` (a ValueError) naming the field.
@@ -84,9 +99,15 @@ class NetworkConfig:
     burst_mean_s: float = setting(0.0, ge=0.0)
     keep_order: bool = True
     seed: int = setting(0, ge=0)
+    odom_delay_ms: float | None = setting(None, ge=0.0)
 
     def __post_init__(self) -> None:
         check_fields(self, prefix="NetworkConfig.")
+
+    @property
+    def odometry_delay_ms(self) -> float:
+        """The odometry stream's fixed latency [ms]: ``odom_delay_ms``, else ``delay_ms``."""
+        return self.delay_ms if self.odom_delay_ms is None else self.odom_delay_ms
 
 
 @dataclass(frozen=True)
@@ -134,6 +155,28 @@ def expected_loss_fraction(config: NetworkConfig) -> float:
     return 1.0 - math.exp(-config.burst_rate_hz * config.burst_mean_s)
 
 
+def _check_timestamps(timestamps: np.ndarray) -> np.ndarray:
+    t = np.asarray(timestamps, dtype=np.float64)
+    if t.ndim != 1:
+        raise ValueError(f"timestamps must be 1-D, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("timestamps must be finite")
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("timestamps must be strictly increasing")
+    return t
+
+
+def _jitter(rng: np.random.Generator, config: NetworkConfig, n: int) -> np.ndarray:
+    """(n,) zero-mean latency jitter [ms] of the configured distribution."""
+    sigma = config.jitter_ms
+    if sigma <= 0:
+        return np.zeros(n)
+    if config.jitter == "gaussian":
+        return rng.normal(0.0, sigma, size=n)
+    half = math.sqrt(3.0) * sigma
+    return rng.uniform(-half, half, size=n)
+
+
 def _burst_intervals(
     rng: np.random.Generator, t0: float, t1: float, rate: float, mean_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -165,13 +208,7 @@ def emulate(timestamps: np.ndarray, config: NetworkConfig) -> Arrivals:
     Raises:
       ValueError: if timestamps are not a finite, strictly increasing 1-D array.
     """
-    t = np.asarray(timestamps, dtype=np.float64)
-    if t.ndim != 1:
-        raise ValueError(f"timestamps must be 1-D, got shape {t.shape}")
-    if not np.all(np.isfinite(t)):
-        raise ValueError("timestamps must be finite")
-    if t.size > 1 and not np.all(np.diff(t) > 0):
-        raise ValueError("timestamps must be strictly increasing")
+    t = _check_timestamps(timestamps)
     n = int(t.size)
     rng = np.random.default_rng(config.seed)
 
@@ -193,15 +230,7 @@ def emulate(timestamps: np.ndarray, config: NetworkConfig) -> Arrivals:
         idx = idx[~lost]
 
     send = t[idx]
-    sigma = config.jitter_ms
-    if sigma > 0:
-        if config.jitter == "gaussian":
-            jit = rng.normal(0.0, sigma, size=idx.size)
-        else:
-            half = math.sqrt(3.0) * sigma
-            jit = rng.uniform(-half, half, size=idx.size)
-    else:
-        jit = np.zeros(idx.size)
+    jit = _jitter(rng, config, idx.size)
     latency_s = np.maximum(0.0, config.delay_ms + jit) * 1e-3
     recv = send + latency_s
     if config.keep_order:
@@ -216,6 +245,54 @@ def emulate(timestamps: np.ndarray, config: NetworkConfig) -> Arrivals:
         n_frames=n,
         n_sent=n_sent,
     )
+
+
+def odometry_arrivals(timestamps: np.ndarray, config: NetworkConfig) -> np.ndarray:
+    """When the odometry message of every frame reaches the operator (see the module
+    docstring: one per frame, never skipped or lost).
+
+    The latency of frame i's message is ``max(0, odometry_delay_ms + j_i)`` ms, ``j_i`` the
+    configured jitter drawn from a random stream separate from the images'; with
+    ``keep_order`` the receive times are their running maximum.
+
+    Args:
+      timestamps: (N,) float capture times [s], strictly increasing.
+      config: the link (``odom_delay_ms``, ``jitter_ms``, ``jitter``, ``keep_order``,
+        ``seed``).
+
+    Returns:
+      (N,) float64 receive time of each frame's odometry, in frame order.
+
+    Raises:
+      ValueError: if timestamps are not a finite, strictly increasing 1-D array.
+    """
+    t = _check_timestamps(timestamps)
+    rng = np.random.default_rng([int(config.seed), 1])
+    jit = _jitter(rng, config, t.size)
+    recv = t + np.maximum(0.0, config.odometry_delay_ms + jit) * 1e-3
+    if config.keep_order and recv.size:
+        recv = np.maximum.accumulate(recv)
+    return recv
+
+
+def latest_odometry(receive_times: np.ndarray, display_times: np.ndarray) -> np.ndarray:
+    """The newest frame whose odometry has arrived by each display time.
+
+    Args:
+      receive_times: (N,) float64 output of :func:`odometry_arrivals` (frame order).
+      display_times: (T,) float display times [s] (any order).
+
+    Returns:
+      (T,) int64 frame index per display time, or -1 where none has arrived yet.
+    """
+    r = np.asarray(receive_times, dtype=np.float64)
+    d = np.asarray(display_times, dtype=np.float64)
+    if r.size == 0:
+        return np.full(d.shape, -1, dtype=np.int64)
+    order = np.lexsort((np.arange(r.size), r))
+    newest = np.maximum.accumulate(order)
+    k = np.searchsorted(r[order], d, side="right") - 1
+    return np.where(k >= 0, newest[np.maximum(k, 0)], -1).astype(np.int64)
 
 
 def latest_available(arrivals: Arrivals, display_times: np.ndarray) -> np.ndarray:
