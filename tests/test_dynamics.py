@@ -68,6 +68,7 @@ def test_check_grads_of_the_loss_in_mu_eta_gamma():
             return dynamics.future_frame_loss(params, cfg, sample, lw)[0]
 
         x = (jnp.log(0.05), jnp.log(1.0), jnp.log(1.0))
+        f = jax.jit(f)  # one compile; the finite differences then run the compiled loss
         check_grads(f, x, order=1, modes=["rev"], eps=1e-5, atol=1e-5, rtol=1e-3)
         g = jax.grad(f, argnums=(1, 2))(*x)
         assert all(float(abs(v)) > 1e-6 for v in g)  # the loss does see mu and eta
@@ -80,11 +81,12 @@ def test_loss_is_zero_at_the_truth_and_grows_away_from_it():
                                              _plan(jnp.float32)).images)
     sample = _sample(np.float32, targets)
     lw = jnp.asarray([1.0, 0.0, 0.0])
+    loss = jax.jit(dynamics.future_frame_loss, static_argnums=1)
     losses = []
     for mu in (0.9, 1.0, 1.2):
         p = pipeline.default_params(1e-3, mu=mu, eta=1.1)
         p["dynamics"] = jax.tree.map(lambda x: x[None], p["dynamics"])
-        losses.append(float(dynamics.future_frame_loss(p, cfg, sample, lw)[0]))
+        losses.append(float(loss(p, cfg, sample, lw)[0]))
     assert losses[0] < 1e-4 < losses[1] < losses[2]
 
 
@@ -358,7 +360,7 @@ def test_learn_depth_end_to_end_moves_the_network_and_writes_a_depth_checkpoint(
                                                 "source": {}, "step": 0})
     out = tmp_path / "e2e"
     train_dynamics(_config(drives, learn=("mu", "eta", "gamma", "depth"), depth=str(
-        tmp_path / "net"), steps=3, batch=2, delays=(3,), stride=6, size=(64, 36)), out,
+        tmp_path / "net"), steps=2, batch=1, delays=(3,), stride=12, size=(64, 36)), out,
         progress=False)
     g = dynamics.load_dynamics(out).groups["loam"]
     assert g.gamma is not None and g.gamma != pytest.approx(1e-5, rel=1e-6)

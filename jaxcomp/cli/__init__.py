@@ -32,11 +32,13 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     "eval": {
         "offline": ("jaxcomp.cli.eval_offline", "paper-style offline evaluation of methods"),
         "depth": ("jaxcomp.cli.eval_depth", "Table I depth evaluation (AbsRel, delta1, PSNR t+5)"),
+        "inpaint": ("jaxcomp.cli.eval_inpaint", "Table II hole fillers (Telea, push-pull, nets)"),
     },
     "train": {
         "depth": ("jaxcomp.cli.train_depth", "finetune the metric depth network"),
         "dynamics": ("jaxcomp.cli.train_dynamics",
                      "learn the slip gains mu, eta (and gamma) per terrain from future frames"),
+        "inpaint": ("jaxcomp.cli.train_inpaint", "train the learned hole filler on the renders"),
     },
 }
 

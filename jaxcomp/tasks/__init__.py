@@ -32,6 +32,7 @@ __all__ = ["TASKS", "task_entry", "config_from_dict", "parse_override", "load_co
 TASKS: dict[str, tuple[str, str, str]] = {
     "depth": ("jaxcomp.tasks.depth", "DepthTrainConfig", "train_depth"),
     "dynamics": ("jaxcomp.tasks.dynamics", "DynamicsTrainConfig", "train_dynamics"),
+    "inpaint": ("jaxcomp.tasks.inpaint", "InpaintTrainConfig", "train_inpaint"),
 }
 
 
