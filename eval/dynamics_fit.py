@@ -146,6 +146,7 @@ def run_terrains(args, command) -> dict:
     fits = {}
     for key, kw in (("photometric", {}),
                     ("photometric+imu", {"attitude": "target"}),
+                    ("photometric+imu-b12", {"attitude": "target", "batch": 12}),
                     ("photometric+gamma", {"learn": ("mu", "eta", "gamma")}),
                     ("poses", {"fit": "poses", "steps": 300})):
         groups, secs, rate = _fit(train, runs / key.replace("+", "_"), args.fresh,
@@ -165,6 +166,8 @@ def run_terrains(args, command) -> dict:
             "true": _eval(paths, truth_path, args.stride),
             "learned": _eval(paths, fits["photometric"]["dynamics"], args.stride),
             "learned+imu": _eval(paths, fits["photometric+imu"]["dynamics"], args.stride),
+            "learned+imu-b12": _eval(paths, fits["photometric+imu-b12"]["dynamics"],
+                                     args.stride),
             "learned+gamma": _eval(paths, fits["photometric+gamma"]["dynamics"], args.stride),
             "poses_fit": _eval(paths, fits["poses"]["dynamics"], args.stride),
             "mu=eta=1": _eval(paths, None, args.stride),
@@ -308,6 +311,7 @@ def markdown_table(result: dict) -> str:
     for n, t in terr.items():
         for key, label in (("photometric", "photometric, pose weight 0, attitude held"),
                            ("photometric+imu", "photometric, pose weight 0, `--attitude target`"),
+                           ("photometric+imu-b12", "the same, `--batch 12`"),
                            ("photometric+gamma", "photometric, γ learned too"),
                            ("poses", "`--fit poses` (odometry least squares)")):
             r = rec[key][n]
@@ -319,13 +323,13 @@ def markdown_table(result: dict) -> str:
     lines += ["", f"Photometric fit: {fits['photometric']['seconds']:.0f} s for "
               f"{result['settings']['steps']} steps ({rate:.2f} steps/s, batch "
               f"{result['settings']['batch']} source frames × 3 delays at 320×180).", "",
-              "| terrain | k | true μ, η | learned | learned, `--attitude target` | "
-              "learned, γ too | `--fit poses` | μ = η = 1 |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "| terrain | k | true μ, η | learned | learned, `--attitude target` | the same, "
+              "batch 12 | learned, γ too | `--fit poses` | μ = η = 1 |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, ev in result["eval_psnr"].items():
         for k in sorted(ev["true"], key=int):
-            vals = [ev[v][k] for v in ("true", "learned", "learned+imu", "learned+gamma",
-                                       "poses_fit", "mu=eta=1")]
+            vals = [ev[v][k] for v in ("true", "learned", "learned+imu", "learned+imu-b12",
+                                       "learned+gamma", "poses_fit", "mu=eta=1")]
             lines.append(f"| {n} | {k} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return "\n".join(lines)
 
