@@ -94,7 +94,7 @@ def run_grid(args, command) -> dict:
             _synth(d / f"s{seed}", "middle", seed, mu, eta, None, 48)
         groups, secs, rate = _fit([d], root / "runs" / f"grid-l{args.levels}" / f"mu{mu}_eta{eta}",
                                   args.fresh, steps=args.steps, batch=args.batch,
-                                  levels=args.levels, lr=args.lr)
+                                  levels=args.levels, lr=args.lr, attitude="hold")
         g = groups["default"]
         err_mu, err_eta = g["mu"] / mu - 1, g["eta"] / eta - 1
         row = {"mu_true": mu, "eta_true": eta, "mu": g["mu"], "eta": g["eta"],
@@ -109,6 +109,7 @@ def run_grid(args, command) -> dict:
     return {"what": "convergence of the photometric fit from mu = eta = 1",
             "settings": {"steps": args.steps, "batch": args.batch, "levels": args.levels,
                          "lr": args.lr, "delays": [1, 3, 5], "size": "320x180",
+                         "attitude": "hold",
                          "drives": "middle stage, seed 0 row-keeping + seed 1 turning, 48 "
                                    "frames at 16 Hz", "pose_weight": 0.0, "tolerance": TOL},
             "rows": rows, "converged": sum(r["converged"] for r in rows), "total": len(rows),
@@ -144,10 +145,11 @@ def run_terrains(args, command) -> dict:
     common = dict(group_by="terrain", steps=args.steps, batch=args.batch, lr=args.lr,
                   levels=args.levels)
     fits = {}
-    for key, kw in (("photometric", {}),
+    for key, kw in (("photometric", {"attitude": "hold"}),
                     ("photometric+imu", {"attitude": "target"}),
                     ("photometric+imu-b12", {"attitude": "target", "batch": 12}),
-                    ("photometric+gamma", {"learn": ("mu", "eta", "gamma")}),
+                    ("photometric+gamma", {"learn": ("mu", "eta", "gamma"),
+                                           "attitude": "hold"}),
                     ("poses", {"fit": "poses", "steps": 300})):
         groups, secs, rate = _fit(train, runs / key.replace("+", "_"), args.fresh,
                                   **{**common, **kw})
@@ -237,10 +239,11 @@ def run_e2e(args, command) -> dict:
             test.append(path)
     runs = Path(args.data_root) / "runs" / "e2e"
     common = dict(group_by="terrain", steps=args.steps, batch=args.batch, lr=args.lr)
-    variants = {"sensor depth": ({}, "sensor"),
-                "network depth, frozen": ({"depth": net}, net),
+    variants = {"sensor depth": ({"attitude": "hold"}, "sensor"),
+                "network depth, frozen": ({"depth": net, "attitude": "hold"}, net),
                 "network depth, finetuned (mu,eta,gamma,depth)": (
-                    {"depth": net, "learn": ("mu", "eta", "gamma", "depth")}, None)}
+                    {"depth": net, "learn": ("mu", "eta", "gamma", "depth"),
+                     "attitude": "hold"}, None)}
     rows = []
     for name, (kw, eval_depth) in variants.items():
         wd = runs / name.split(",")[0].replace(" ", "_") / ("tuned" if eval_depth is None

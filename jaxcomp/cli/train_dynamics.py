@@ -84,9 +84,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-weight", dest="pose_weight", type=t("pose_weight"),
                         help="weight of an added pose term (default 0: none)")
     parser.add_argument("--attitude", choices=dom("attitude").choices,
-                        help="the rollout's z, roll, pitch during the fit: hold (default), "
-                             "rate, damped (see eval offline --attitude), or target: the "
-                             "recorded target frames' (IMU attitude, no slip in it)")  # fmt: skip
+                        help="the rollout's z, roll, pitch during the fit: target (default: "
+                             "the recorded target frames', an IMU's, no slip in it), or hold, "
+                             "rate, damped (see eval offline --attitude)")  # fmt: skip
     parser.add_argument("--levels", type=t("levels"),
                         help=f"coarse-to-fine pyramid levels, {dom('levels').describe()} "
                              f"(default {d['levels']})")  # fmt: skip

@@ -82,10 +82,11 @@ class DynamicsTrainConfig:
       fit: "photometric" (the future-frame loss) or "poses" (least squares on the recorded
         odometry alone, the reference).
       pose_weight: weight of an added pose term in the photometric fit (0: none).
-      attitude: the rollout's z, roll and pitch during the fit: PipelineConfig's "hold",
-        "rate" or "damped", or "target", the recorded target frames' (an IMU's attitude and
-        height: no slip in them, and mu, eta still come from the images alone). The
-        terrain's unmodelled attitude is what biases the photometric fit.
+      attitude: the rollout's z, roll and pitch during the fit: "target" (the default), the
+        recorded target frames' (an IMU's attitude and the height: no slip in them; mu, eta
+        still come from the images alone, never from recorded x, y, theta), or
+        PipelineConfig's "hold", "rate" or "damped". The terrain's unmodelled attitude is
+        what biases a fit that holds it (README, "Two terrains").
       levels: pyramid levels of the coarse-to-fine loss (1, the default: full resolution
         only; measured faster to converge on the synthetic drives).
       coarse_fraction: part of the steps spent coarse-to-fine.
@@ -108,7 +109,7 @@ class DynamicsTrainConfig:
     optimizer: str = setting("adam", choices=OPTIMIZERS)
     fit: str = setting("photometric", choices=FITS)
     pose_weight: float = setting(0.0, ge=0.0)
-    attitude: str = setting("hold", choices=("hold", "rate", "damped", "target"))
+    attitude: str = setting("target", choices=("hold", "rate", "damped", "target"))
     levels: int = setting(1, ge=1, le=6)
     coarse_fraction: float = setting(0.6, ge=0.0, le=1.0)
     mu0: float = setting(1.0, gt=0.0)
