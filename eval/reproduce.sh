@@ -66,7 +66,7 @@ run offline_kinematics $PY eval/eval_offline.py --synth data/synth --delays 1 5 
 run demo $JAXCOMP demo --out $R/demo --no-progress
 if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/demo.mp4; fi  # 1 MB; the grid and JSON stay
 # The slip-gain fits (steps/s and per-frame update costs are timed) and their evaluations.
-run dynamics_online $PY eval/dynamics_online.py --out $R/dynamics_online.json
+run dynamics_online $PY eval/dynamics_online.py --demo --out $R/dynamics_online.json
 run dynamics_terrains $PY eval/dynamics_fit.py terrains --out $R/dynamics_terrains.json
 run dynamics_grid $PY eval/dynamics_fit.py grid --out $R/dynamics_grid.json
 run dynamics_e2e $PY eval/dynamics_fit.py e2e --out $R/dynamics_e2e.json
