@@ -322,10 +322,11 @@ def markdown_table(result: dict) -> str:
             lines.append(f"| {n} ({t['mu']:g}, {t['eta']:g}) | {label} | {r['mu']:.3f} | "
                          f"{r['eta']:.3f} | {gam} | {_pct(r['mu_rel_err'])} / "
                          f"{_pct(r['eta_rel_err'])} | {'✓' if r['within_5pct'] else '✗'} |")
-    rate = fits["photometric"]["steps_per_s"]
-    lines += ["", f"Photometric fit: {fits['photometric']['seconds']:.0f} s for "
-              f"{result['settings']['steps']} steps ({rate:.2f} steps/s, batch "
-              f"{result['settings']['batch']} source frames × 3 delays at 320×180).", "",
+    rates = ", ".join(f"{k} {f['steps_per_s']:.2f}" for k, f in fits.items()
+                      if f["steps_per_s"] and k != "poses")
+    lines += ["", f"Steps/s of the photometric fits ({result['settings']['steps']} steps, "
+              "batch 6 or 12 source frames × 3 delays at 320×180; median over the logged "
+              f"rows): {rates}.", "",
               "| terrain | k | true μ, η | learned | learned, `--attitude target` | the same, "
               "batch 12 | learned, γ too | `--fit poses` | μ = η = 1 |",
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
