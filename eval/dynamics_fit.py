@@ -92,9 +92,12 @@ def run_grid(args, command) -> dict:
         d = root / "grid" / f"mu{mu}_eta{eta}"
         for seed in (0, 1):
             _synth(d / f"s{seed}", "middle", seed, mu, eta, None, 48)
-        groups, secs, rate = _fit([d], root / "runs" / f"grid-l{args.levels}" / f"mu{mu}_eta{eta}",
+        runs = root / "runs" / (f"grid-l{args.levels}" + (
+            "" if args.optimizer == "adam" else f"-{args.optimizer}-lr{args.lr:g}"))
+        groups, secs, rate = _fit([d], runs / f"mu{mu}_eta{eta}",
                                   args.fresh, steps=args.steps, batch=args.batch,
-                                  levels=args.levels, lr=args.lr, attitude="hold")
+                                  levels=args.levels, lr=args.lr, attitude="hold",
+                                  optimizer=args.optimizer)
         g = groups["default"]
         err_mu, err_eta = g["mu"] / mu - 1, g["eta"] / eta - 1
         row = {"mu_true": mu, "eta_true": eta, "mu": g["mu"], "eta": g["eta"],
@@ -109,7 +112,7 @@ def run_grid(args, command) -> dict:
     return {"what": "convergence of the photometric fit from mu = eta = 1",
             "settings": {"steps": args.steps, "batch": args.batch, "levels": args.levels,
                          "lr": args.lr, "delays": [1, 3, 5], "size": "320x180",
-                         "attitude": "hold",
+                         "attitude": "hold", "optimizer": args.optimizer,
                          "drives": "middle stage, seed 0 row-keeping + seed 1 turning, 48 "
                                    "frames at 16 Hz", "pose_weight": 0.0, "tolerance": TOL},
             "rows": rows, "converged": sum(r["converged"] for r in rows), "total": len(rows),
@@ -293,7 +296,8 @@ def markdown_table(result: dict) -> str:
         rates = sorted(r["steps_per_s"] for r in result["rows"] if r["steps_per_s"])
         lines = [f"{result['converged']} of {result['total']} truths converged (both gains "
                  f"within {100 * st['tolerance']:.0f}%) from μ = η = 1 in {st['steps']} steps of "
-                 f"batch {st['batch']} (pyramid levels {st['levels']}, lr {st['lr']:g}), "
+                 f"batch {st['batch']} ({st.get('optimizer', 'adam')}, pyramid levels "
+                 f"{st['levels']}, lr {st['lr']:g}), "
                  f"{rates[len(rates) // 2]:.1f} steps/s median. Cell: fitted μ / η, ✓ "
                  "converged.", "",
                  "| true μ \\ true η | " + " | ".join(f"{e:g}" for e in etas) + " |",
@@ -352,6 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truths", default=None,
                    help="grid: only these truths, 'mu:eta,mu:eta' (an ablation's subset)")
     p.add_argument("--lr", type=float, default=0.05)
+    p.add_argument("--optimizer", default="adam", choices=("adam", "lbfgs"),
+                   help="grid: the fit's optimizer (the comparison behind the default)")
     p.add_argument("--stride", type=int, default=3, help="eval stride (terrains)")
     p.add_argument("--fresh", action="store_true", help="refit even if a workdir exists")
     return p

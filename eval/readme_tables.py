@@ -143,6 +143,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "compensate": _compensate,
     "demo": _demo,
     "dynamics_grid": _script_block("dynamics_fit.py", "dynamics_grid.json"),
+    "dynamics_grid_lbfgs": _script_block("dynamics_fit.py", "dynamics_grid_lbfgs.json"),
     "dynamics_terrains": _script_block("dynamics_fit.py", "dynamics_terrains.json"),
     "dynamics_e2e": _script_block("dynamics_fit.py", "dynamics_e2e.json"),
     "dynamics_split": _script_block("dynamics_split.py", "dynamics_split.json"),

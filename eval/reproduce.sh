@@ -69,6 +69,8 @@ if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/demo.mp4; fi  # 1
 run dynamics_online $PY eval/dynamics_online.py --demo --out $R/dynamics_online.json
 run dynamics_terrains $PY eval/dynamics_fit.py terrains --out $R/dynamics_terrains.json
 run dynamics_grid $PY eval/dynamics_fit.py grid --out $R/dynamics_grid.json
+run dynamics_grid_lbfgs $PY eval/dynamics_fit.py grid --optimizer lbfgs --lr 1 \
+    --truths 0.6:0.6,0.6:1.4,1.0:1.0,1.4:0.6,1.4:1.4 --out $R/dynamics_grid_lbfgs.json
 run dynamics_e2e $PY eval/dynamics_fit.py e2e --out $R/dynamics_e2e.json
 run dynamics_split $PY eval/dynamics_split.py --terrain soft \
     --dynamics data/dynamics/runs/terrains/photometric_imu/dynamics.json --seeds 100,101,102 --out $R/dynamics_split.json

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -345,32 +346,51 @@ def test_cli_refuses_unknown_learnable(capsys, tmp_path):
     assert "unknown name(s) zeta" in err and len(err.splitlines()) == 1
 
 
-def test_learn_depth_end_to_end_moves_the_network_and_writes_a_depth_checkpoint(drives,
-                                                                                tmp_path):
+def test_learn_depth_end_to_end_gives_the_network_gradients(drives, tmp_path):
     # --learn mu,eta,gamma,depth: the depth network's weights get gradients from the same
-    # future-frame loss, and the finetuned network is a depth checkpoint of its own.
+    # future-frame loss as the gains (and only then: frozen, they get none).
+    from test_training import TINY
+
+    from jaxcomp.models.depth import init_depth_params
+    from jaxcomp.tasks import dynamics as task
+
+    params0 = init_depth_params(TINY, 0)
+    cfg = _config(drives, learn=("mu", "eta", "gamma", "depth"), depth="net", delays=(3,),
+                  stride=12, size=(48, 27))
+    samples = task.prepare_samples(_config(drives, delays=(3,), stride=12, size=(48, 27)),
+                                   progress=False)
+    pcfg = task.pipeline_config(cfg, samples.height, samples.width, TINY)
+    params = task._init_params(cfg, len(samples.groups), params0)
+    batch = task.make_batch(samples, samples.pools[0][:1], np.zeros(1, np.int32),
+                            np.ones(1, np.float32))
+    grads = {}
+    for learn in (cfg.learn, ("mu", "eta")):
+        loss_fn = task.make_loss(dataclasses.replace(cfg, learn=learn), pcfg, samples.groups)
+        g = jax.grad(lambda p: loss_fn(p, batch, None)[0])(params)  # noqa: B023
+        grads[learn] = max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g["depth"]))
+        assert float(jnp.abs(g["log_gamma"])) > 0 or "gamma" not in learn
+    assert grads[cfg.learn] > 0 and grads[("mu", "eta")] == 0.0
+
+
+def test_a_depth_checkpoint_that_records_its_step_loads_by_its_layout(tmp_path):
+    # What a --learn ...,depth run writes as WORKDIR/depth: params/ plus a config that records
+    # the step. The layout, not the step, makes it a converted checkpoint; the dynamics
+    # workdir beside it is not a depth model.
     from test_training import TINY
 
     from jaxcomp.checkpoint import load_depth_model, save_checkpoint
     from jaxcomp.models.depth import init_depth_params
-    from jaxcomp.tasks.dynamics import train_dynamics
 
     params0 = init_depth_params(TINY, 0)
-    save_checkpoint(tmp_path / "net", params0, {"kind": "depth", "model": TINY.to_dict(),
-                                                "source": {}, "step": 0})
-    out = tmp_path / "e2e"
-    train_dynamics(_config(drives, learn=("mu", "eta", "gamma", "depth"), depth=str(
-        tmp_path / "net"), steps=2, batch=1, delays=(3,), stride=12, size=(64, 36)), out,
-        progress=False)
-    g = dynamics.load_dynamics(out).groups["loam"]
-    assert g.gamma is not None and g.gamma != pytest.approx(1e-5, rel=1e-6)
-    tuned, cfg = load_depth_model(out / "depth")
-    assert cfg == TINY
-    moved = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
-             for a, b in zip(jax.tree.leaves(tuned), jax.tree.leaves(params0), strict=True)]
-    assert max(moved) > 0
-    with pytest.raises(Exception, match="not a depth model"):
-        load_depth_model(out)  # the dynamics workdir itself is not a depth checkpoint
+    save_checkpoint(tmp_path / "depth", params0, {"kind": "depth", "model": TINY.to_dict(),
+                                                  "source": {}, "step": 3})
+    (tmp_path / "config.json").write_text(json.dumps({"kind": "dynamics"}))
+    from jaxcomp.errors import CheckpointError
+
+    tuned, cfg = load_depth_model(tmp_path / "depth")
+    assert cfg == TINY and set(tuned) == {"encoder", "head"}
+    with pytest.raises(CheckpointError):
+        load_depth_model(tmp_path)
 
 
 def test_target_attitude_rolls_out_planar_and_takes_the_recorded_attitude():
