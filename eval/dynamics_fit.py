@@ -119,12 +119,12 @@ def run_grid(args, command) -> dict:
             "provenance": provenance(command, data)}
 
 
-def _eval(paths, dynamics_path, stride: int) -> dict:
+def _eval(paths, dynamics_path, stride: int, depth: str = "sensor") -> dict:
     """Mean PSNR of ``ours`` over the sequences at each delay, --poses kinematics."""
     from jaxcomp import evaluation
 
     cfg = evaluation.EvalConfig(delays=(1, 5, 10), methods=("ours",), poses="kinematics",
-                                stride=stride, no_lpips=True, grid_frames=0,
+                                stride=stride, no_lpips=True, grid_frames=0, depth=depth,
                                 dynamics=None if dynamics_path is None else str(dynamics_path))
     out = evaluation.evaluate(paths, cfg, progress=False)
     return {int(r["delay"]): r["psnr"] for r in out.results["results"]
@@ -199,17 +199,6 @@ def run_terrains(args, command) -> dict:
             "provenance": provenance(command, [str(root)])}
 
 
-def _eval_depth(paths, dynamics_path, depth: str, stride: int) -> dict:
-    from jaxcomp import evaluation
-
-    cfg = evaluation.EvalConfig(delays=(1, 5, 10), methods=("ours",), poses="kinematics",
-                                stride=stride, no_lpips=True, grid_frames=0, depth=depth,
-                                dynamics=None if dynamics_path is None else str(dynamics_path))
-    out = evaluation.evaluate(paths, cfg, progress=False)
-    return {int(r["delay"]): r["psnr"] for r in out.results["results"]
-            if r["method"] == "ours" and r["stage"] == "all"}
-
-
 def run_e2e(args, command) -> dict:
     import subprocess
 
@@ -257,8 +246,8 @@ def run_e2e(args, command) -> dict:
         rows.append({"variant": name, "mu": g["mu"], "eta": g["eta"], "gamma": g["gamma"],
                      "mu_rel_err": g["mu"] / mu - 1, "eta_rel_err": g["eta"] / eta - 1,
                      "seconds": secs, "steps_per_s": rate,
-                     "psnr": _eval_depth(test, wd / "dynamics.json", depth, args.stride),
-                     "psnr_mu_eta_1": _eval_depth(test, None, depth, args.stride)})
+                     "psnr": _eval(test, wd / "dynamics.json", args.stride, depth),
+                     "psnr_mu_eta_1": _eval(test, None, args.stride, depth)})
         print(f"{name}: ({g['mu']:.3f}, {g['eta']:.3f}) {rows[-1]['psnr']}", file=sys.stderr)
     return {"what": "end-to-end fit with network depth (160x96)",
             "truth": {"mu": mu, "eta": eta},
