@@ -53,11 +53,13 @@ TOL = 0.05
 
 
 def _synth(path: Path, stage: str, seed: int, mu: float, eta: float, terrain: str | None,
-           frames: int) -> Path:
+           frames: int, size: tuple[int, int] = (320, 180)) -> Path:
+    """A synthetic drive (odd seeds turning) at ``path``, rendered unless already there."""
     from jaxcomp.data.synth import SynthConfig, generate_sequence
 
     if not (path / "sequence.json").is_file():
-        generate_sequence(SynthConfig(stage=stage, n_frames=frames, mu=mu, eta=eta, seed=seed,
+        generate_sequence(SynthConfig(stage=stage, width=size[0], height=size[1],
+                                      n_frames=frames, mu=mu, eta=eta, seed=seed,
                                       turning=bool(seed % 2), terrain=terrain), path,
                           progress=False, overwrite=True)
     return path
@@ -202,8 +204,6 @@ def run_terrains(args, command) -> dict:
 def run_e2e(args, command) -> dict:
     import subprocess
 
-    from jaxcomp.data.synth import SynthConfig, generate_sequence
-
     root = Path(args.data_root) / "e2e"
     depth_dir = root / "depth_learn"
     if not (depth_dir / "train" / "metrics.jsonl").is_file():
@@ -213,22 +213,10 @@ def run_e2e(args, command) -> dict:
                         "--out", str(root / "depth_learns.json")], check=True)
     net = str(depth_dir / "train")
     mu, eta = TERRAINS["soft"]
-    train, test = [], []
-    for st in STAGES:
-        for s in (0, 1):
-            path = root / "train" / f"soft-{st}-s{s}"
-            if not (path / "sequence.json").is_file():
-                generate_sequence(SynthConfig(stage=st, width=160, height=96, n_frames=48,
-                                              mu=mu, eta=eta, seed=s, turning=bool(s % 2),
-                                              terrain="soft"), path, progress=False)
-            train.append(path)
-        for s in (100, 101):
-            path = root / "test" / f"soft-{st}-s{s}"
-            if not (path / "sequence.json").is_file():
-                generate_sequence(SynthConfig(stage=st, width=160, height=96, n_frames=48,
-                                              mu=mu, eta=eta, seed=s, turning=bool(s % 2),
-                                              terrain="soft"), path, progress=False)
-            test.append(path)
+    train = [_synth(root / "train" / f"soft-{st}-s{s}", st, s, mu, eta, "soft", 48, (160, 96))
+             for st in STAGES for s in (0, 1)]
+    test = [_synth(root / "test" / f"soft-{st}-s{s}", st, s, mu, eta, "soft", 48, (160, 96))
+            for st in STAGES for s in (100, 101)]
     runs = Path(args.data_root) / "runs" / "e2e"
     common = dict(group_by="terrain", steps=args.steps, batch=args.batch, lr=args.lr)
     variants = {"sensor depth": ({"attitude": "hold"}, "sensor"),
