@@ -103,8 +103,8 @@ class DemoConfig:
       skip: frames skipped between two sent frames (1 of every skip + 1 is sent).
       jitter_ms: latency jitter standard deviation [ms] (Gaussian; 0 = none).
       seed: seed of the world, the drive and the link.
-      gamma: blending temperature of the renderer; None: the ``dynamics`` file's, else the
-        default.
+      gamma: blending temperature of the renderer; None: the inpainter's (the gamma its
+        training renders used), else the ``dynamics`` file's, else the default.
       mu, eta: slip gains of the kinematic plan (the predictor's model; with ``adapt``, where
         the adapter starts).
       true_mu, true_eta: slip gains of the simulated robot (the world's truth).
@@ -114,6 +114,9 @@ class DemoConfig:
       odom_delay_ms: latency [ms] of the odometry stream; None: no separate stream (the
         rollout starts from the shown image's pose).
       adapt: adapt (mu, eta) online from the arriving frames (:mod:`jaxcomp.adapt`).
+      inpaint: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`): None for the
+        network shipped in the package (push-pull when there is none), "none" for push-pull,
+        or an inpaint checkpoint.
     """
 
     stage: str = setting("middle", choices=tuple(synth.STAGE_PARAMS))
@@ -125,7 +128,7 @@ class DemoConfig:
     skip: int = setting(5, ge=0)
     jitter_ms: float = setting(0.0, ge=0.0, le=60000.0)
     seed: int = setting(0, ge=0)
-    gamma: float | None = setting(pipeline.DEFAULT_GAMMA, gt=0.0, optional=True)
+    gamma: float | None = setting(None, gt=0.0, optional=True)
     mu: float = setting(1.0, gt=0.0)
     eta: float = setting(1.0, gt=0.0)
     true_mu: float = setting(0.9, gt=0.0)
@@ -134,9 +137,12 @@ class DemoConfig:
     dynamics: str | None = setting(None, kind="str")
     odom_delay_ms: float | None = setting(None, ge=0.0, le=60000.0)
     adapt: bool = False
+    inpaint: str | None = setting(None, kind="str")
 
     def __post_init__(self) -> None:
         check_fields(self, prefix="demo: ")
+        if self.inpaint is not None:
+            object.__setattr__(self, "inpaint", os.fspath(self.inpaint))
         if self.dynamics is not None:
             object.__setattr__(self, "dynamics", os.fspath(self.dynamics))
             if (self.mu, self.eta) != (1.0, 1.0):
@@ -343,6 +349,9 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         from jaxcomp.dynamics import load_dynamics
 
         dyn = load_dynamics(config.dynamics)
+    from jaxcomp.fillers import resolve_inpainter
+
+    inpainter = resolve_inpainter(config.inpaint)
     net = config.network()
     rate = float(config.display_hz)
     # Lead frames before the first arrival (delay, plus 4 sigma of jitter), then the ticks.
@@ -357,7 +366,8 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
     out.mkdir(parents=True, exist_ok=True)
     usual_mode(out, directory=True)
     result: dict[str, Any] = {"format": "jaxcomp-demo/1", "complete": False,
-                              "settings": _settings(config), "provenance": provenance()}
+                              "settings": _settings(config, inpainter),
+                              "provenance": provenance()}
     write_json(out / "demo.json", result)
     scratch = out / ".demo-sequence.tmp"
     shutil.rmtree(scratch, ignore_errors=True)  # a killed run's leftover
@@ -373,7 +383,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         synth.generate_sequence(scfg, seq_path, progress=progress, overwrite=True)
         synth_s = time.perf_counter() - t0
         seq = load_sequence(seq_path)
-        _replay(config, seq, schedule, out, progress, tqdm, say, result, dyn)
+        _replay(config, seq, schedule, out, progress, tqdm, say, result, dyn, inpainter)
         result["complete"] = True
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -384,35 +394,46 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
     return result
 
 
-_OPTIONAL_SETTINGS = {"dynamics": None, "odom_delay_ms": None, "adapt": False}
+_OPTIONAL_SETTINGS = {"dynamics": None, "odom_delay_ms": None, "adapt": False,
+                      "inpaint": None}
 
 
-def _settings(config: DemoConfig) -> dict[str, Any]:
+def _settings(config: DemoConfig, inpainter=None) -> dict[str, Any]:
+    from jaxcomp.fillers import describe
+
     # The options of the dynamics issue appear only when used: the default demo's demo.json
     # keeps its layout.
     d = {k: v for k, v in dataclasses.asdict(config).items()
          if k not in _OPTIONAL_SETTINGS or v != _OPTIONAL_SETTINGS[k]}
-    return {**d, "depth": "sensor", "hole_fill": "push_pull"}
+    return {**d, "depth": "sensor", "hole_fill": describe(config.inpaint, inpainter)}
 
 
 def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: Path,
-            progress: bool, tqdm, say, result: dict[str, Any], dyn=None) -> dict[str, Any]:
+            progress: bool, tqdm, say, result: dict[str, Any], dyn=None,
+            inpainter=None) -> dict[str, Any]:
     """Compensates every tick, writes the video and the grid; fills ``result`` (the JSON
     contents), also when interrupted, and returns it."""
     w, h = config.width, config.height
     F = schedule.max_group
+    from jaxcomp.fillers import describe, filler_gamma, with_filler
+
     pcfg = pipeline.PipelineConfig(height=h, width=w)
     used = None
+    # gamma: an explicit one, else the inpainter's, else the dynamics file's, else the default.
+    gamma, gamma_from = filler_gamma(config.gamma, inpainter)
     if dyn is not None:
         from jaxcomp.dynamics import params_for
 
-        params, used = params_for(dyn, seq.meta, gamma=config.gamma)
+        params, used = params_for(dyn, seq.meta, gamma=gamma, gamma_from=gamma_from)
         used = {"file": dyn.path, **used}
         say(f"dynamics {dyn.path}: group {used['group']}, mu {used['mu']:.4g}, eta "
             f"{used['eta']:.4g}, gamma {used['gamma']:.3g} ({used['gamma_from']})")
     else:
-        gamma = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
+        gamma = pipeline.DEFAULT_GAMMA if gamma is None else gamma
         params = pipeline.default_params(gamma, mu=config.mu, eta=config.eta)
+    pcfg, params = with_filler(pcfg, params, inpainter, size=(w, h), warn=say)
+    fill = describe(config.inpaint, inpainter)
+    say(f"hole filler: {fill['source']}" + (f" ({fill['model']} network)" if inpainter else ""))
     K = jnp.asarray(seq.meta.K, jnp.float32)
     commands = seq.commands()
     ts = seq.timestamps

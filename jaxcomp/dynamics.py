@@ -212,7 +212,8 @@ def write_dynamics(path: str | os.PathLike, dynamics: Dynamics) -> Path:
 
 
 def params_for(dynamics: Dynamics | None, meta, gamma: float | None = None, depth_params=None,
-               mu: float = 1.0, eta: float = 1.0) -> tuple[dict, dict]:
+               mu: float = 1.0, eta: float = 1.0,
+               gamma_from: str | None = None) -> tuple[dict, dict]:
     """Pipeline params for a sequence, with its group's mu, eta (and gamma) from ``dynamics``.
 
     Args:
@@ -222,13 +223,15 @@ def params_for(dynamics: Dynamics | None, meta, gamma: float | None = None, dept
         file's); None: the file's gamma if it has one, else the pipeline default.
       depth_params: the depth network's weights, or None.
       mu, eta: used without ``dynamics``.
+      gamma_from: where a given ``gamma`` came from, for ``used`` (default "given"; e.g.
+        "inpainter").
 
     Returns:
       (params, used): ``used`` says which values were taken and from where
       ({"group", "mu", "eta", "gamma", "gamma_from"}).
     """
     group = None
-    gamma_from = "given" if gamma is not None else "default"
+    gamma_from = (gamma_from or "given") if gamma is not None else "default"
     if dynamics is not None:
         group, g = dynamics.for_sequence(meta)
         mu, eta = g.mu, g.eta

@@ -179,7 +179,12 @@ def test_tiny_run_outputs(tiny_run, capsys):
     assert res["timing"]["compile_s"] > 0 and res["timing"]["frame_ms"] > 0
     # Without --dynamics, --odom-delay-ms and --adapt, demo.json keeps its layout.
     assert not {"dynamics", "adapt"} & set(res) and "odometry" not in st
-    assert not {"dynamics", "odom_delay_ms", "adapt"} & set(s) and s["gamma"] == 1e-5
+    assert not {"dynamics", "odom_delay_ms", "adapt", "inpaint"} & set(s) and s["gamma"] is None
+    # The default filler: the shipped network when the package has one, else push-pull.
+    from jaxcomp.fillers import shipped_inpainter_path
+
+    shipped = shipped_inpainter_path() is not None
+    assert s["hole_fill"]["source"] == ("shipped" if shipped else "push-pull")
     assert not {"mu", "eta", "odom_frame"} & set(res["per_tick"][0])
     assert not (out / "adapt.png").exists()
 

@@ -233,3 +233,84 @@ def test_bad_inputs_are_one_line(drives, trained, tmp_path, capsys):
                  "--freeze-encoder"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--freeze-encoder needs --init" in err and "\n" not in err
+
+
+def test_export_keeps_the_filler(trained, tmp_path):
+    from jaxcomp.fillers import resolve_inpainter
+    from jaxcomp.tasks.inpaint import export_inpainter, load_inpainter
+
+    out = export_inpainter(trained, tmp_path / "ship", {"commit": "abc"})
+    a, b = load_inpainter(trained), resolve_inpainter(out)
+    assert (b.model, b.gamma, b.refine_band, b.image_size, b.step) == (
+        a.model, a.gamma, a.refine_band, a.image_size, a.step) and b.step == 6
+    for x, y in zip(jax.tree.leaves(a.variables), jax.tree.leaves(b.variables), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["source"] == {"workdir": str(trained), "commit": "abc"}
+    assert not (out / "checkpoints").exists()  # no optimizer state
+
+
+def test_eval_offline_fills_ours_with_the_network(drives, trained, tmp_path, capsys):
+    """``ours`` takes --inpaint's network (its gamma too); ``ours-pushpull`` stays push-pull;
+    ``--inpaint none`` makes ``ours`` push-pull."""
+    base = ["eval", "offline", "--data", str(drives), "--methods", "ours,ours-pushpull",
+            "--delays", "1", "3", "--stride", "4", "--no-lpips", "--no-progress"]
+    res = {}
+    for name, spec in (("net", str(trained)), ("none", "none")):
+        out = tmp_path / f"{name}.json"
+        assert main([*base, "--inpaint", spec, "--out", str(out)]) == 0
+        res[name] = json.loads(out.read_text())
+    capsys.readouterr()
+    by = {(n, r["method"], r["delay"]): r for n, d in res.items() for r in d["results"]
+          if r["sequence"] == "*" and r["stage"] == "all"}
+    for k in (1, 3):
+        # Push-pull whatever --inpaint says; the network's fill differs from it.
+        assert by[("net", "ours-pushpull", k)]["psnr"] == by[("none", "ours-pushpull", k)]["psnr"]
+        assert by[("none", "ours", k)]["psnr"] == by[("none", "ours-pushpull", k)]["psnr"]
+        assert by[("net", "ours", k)]["psnr"] != by[("net", "ours-pushpull", k)]["psnr"]
+    net, none = res["net"]["config"], res["none"]["config"]
+    assert net["filler"]["filler"] == "net" and net["filler"]["source"] == str(trained)
+    assert none["filler"] == {"filler": "push-pull", "source": "push-pull"}
+    used = next(iter(net["params_used"].values()))
+    assert (used["gamma"], used["gamma_from"]) == (1e-5, "inpainter")
+    assert str(trained) in " ".join(net["provenance"]["data"])
+
+
+def test_the_filler_rule(trained, tmp_path):
+    import dataclasses
+
+    from jaxcomp import pipeline
+    from jaxcomp.checkpoint import CheckpointError, save_checkpoint
+    from jaxcomp.dynamics import params_for
+    from jaxcomp.fillers import filler_gamma, resolve_inpainter, with_filler
+
+    assert resolve_inpainter("none") is None and resolve_inpainter("None") is None
+    with pytest.raises(CheckpointError, match="no such checkpoint directory"):
+        resolve_inpainter(tmp_path / "nothing")
+    depth = save_checkpoint(tmp_path / "depth", {"w": np.zeros(2, np.float32)},
+                            {"kind": "depth", "model": {}})
+    with pytest.raises(CheckpointError, match="a 'depth' checkpoint, not an inpaint model"):
+        resolve_inpainter(depth)
+    inp = resolve_inpainter(trained)
+    cfg = pipeline.PipelineConfig(height=24, width=32)
+    c, p = with_filler(cfg, pipeline.default_params(), inp)
+    assert (c.hole_fill, c.inpaint_model, c.refine_band) == ("net", inp.model, inp.refine_band)
+    assert p["inpaint"] is inp.variables
+    c, p = with_filler(cfg, {**pipeline.default_params(), "inpaint": 1}, None)
+    assert c.hole_fill == "push_pull" and "inpaint" not in p
+    raw = dataclasses.replace(cfg, hole_fill="none")
+    assert with_filler(raw, {}, inp)[0] is raw  # the unfilled render stays unfilled
+    # gamma: explicit, else the inpainter's, else the dynamics file's, else the default.
+    odd = inp._replace(gamma=0.02)
+    assert filler_gamma(0.5, odd) == (0.5, "given")
+    assert filler_gamma(None, odd) == (0.02, "inpainter")
+    assert filler_gamma(None, None) == (None, None)
+    assert filler_gamma(None, inp._replace(gamma=None)) == (None, None)
+    _, used = params_for(None, None, *filler_gamma(None, odd)[:1],
+                         gamma_from=filler_gamma(None, odd)[1])
+    assert (used["gamma"], used["gamma_from"]) == (0.02, "inpainter")
+    warned = []
+    with_filler(cfg, {}, inp, size=(320, 180), warn=warned.append)
+    assert len(warned) == 1 and "trained at 32x24; running it at 320x180" in warned[0]
+    with_filler(cfg, {}, inp, size=(48, 30), warn=warned.append)
+    assert len(warned) == 1  # within 2x: no warning

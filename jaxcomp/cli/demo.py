@@ -47,8 +47,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=t("seed"), default=0,
                         help="seed of world, drive and link")
     parser.add_argument("--gamma", type=t("gamma"), default=None,
-                        help=f"renderer blending temperature (default {DEFAULT_GAMMA:g}, or the "
-                        "--dynamics file's)")
+                        help="renderer blending temperature (default: the inpainter's, else the "
+                        f"--dynamics file's, else {DEFAULT_GAMMA:g})")
+    parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
+                        help="hole filler: an inpaint checkpoint (jaxcomp train inpaint), or "
+                        "none for push-pull (default: the network shipped in the package)")
     parser.add_argument("--mu", type=t("mu"), default=None,
                         help="slip gain mu of the predictor's kinematic model (default 1)")
     parser.add_argument("--eta", type=t("eta"), default=None,
@@ -76,19 +79,16 @@ def run(args: argparse.Namespace) -> int:
 
     from jaxcomp.demo import DemoConfig, run_demo, summary_table
     from jaxcomp.errors import UsageError
-    from jaxcomp.pipeline import DEFAULT_GAMMA
 
     if args.dynamics is not None and (args.mu is not None or args.eta is not None):
         raise UsageError("--dynamics excludes --mu and --eta (the file gives them)")
-    gamma = args.gamma
-    if gamma is None and args.dynamics is None:
-        gamma = DEFAULT_GAMMA
     w, h = args.size
     config = DemoConfig(
         stage=args.stage, width=w, height=h, seconds=args.seconds, delay_ms=args.delay_ms,
-        skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=gamma,
+        skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
         mu=1.0 if args.mu is None else args.mu, eta=1.0 if args.eta is None else args.eta,
-        dynamics=args.dynamics, odom_delay_ms=args.odom_delay_ms, adapt=args.adapt)  # fmt: skip
+        dynamics=args.dynamics, odom_delay_ms=args.odom_delay_ms, adapt=args.adapt,
+        inpaint=args.inpaint)  # fmt: skip
     out = Path(args.out)
     seq_dir = out / "sequence" if args.keep_sequence else None
     result = run_demo(config, out, progress=not args.no_progress, sequence_dir=seq_dir,

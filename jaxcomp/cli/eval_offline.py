@@ -13,7 +13,10 @@ from the commands (``--mu``, ``--eta``, or per sequence from a ``--dynamics`` fi
 ``jaxcomp train dynamics``), its attitude held or extrapolated (``--attitude``), and with
 ``--odom-lead K`` from odometry K frames fresher than the image (delay k starts from the
 recorded pose of frame t + min(K, k)). ``cs`` (crop-and-scale) always predicts its window from
-the commands, whatever ``--poses`` says, since that is the method. See
+the commands, whatever ``--poses`` says, since that is the method. ``ours`` fills the render's
+holes with the learned network shipped in the package (``--inpaint CKPT`` for another,
+``--inpaint none`` for push-pull); ``ours-pushpull``, ``ours-telea`` and ``ours-holes`` are the
+same render with the other fillers, side by side. See
 :mod:`jaxcomp.evaluation` for the results.json schema.
 
 ``--tune-cs TRAIN...`` first grid-searches crop-and-scale's reference depth Z_ref on training
@@ -109,8 +112,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="grid-search the cs reference depth on these training sequences")
     parser.add_argument("--ground", choices=choices("ground"), default="base",
                         help="homography plane: the robot base's z=0 (default) or the world's")
+    parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
+                        help="hole filler of ours: an inpaint checkpoint (jaxcomp train "
+                        "inpaint), or none for push-pull (default: the network shipped in the "
+                        "package)")
     parser.add_argument("--gamma", type=t("gamma"), default=None,
-                        help="blending temperature of ours, > 0 (default: the pipeline's)")
+                        help="blending temperature of ours, > 0 (default: the inpainter's, "
+                        "else the --dynamics file's, else the pipeline's)")
     parser.add_argument("--radius", choices=choices("radius"), default="pixel",
                         help="sphere radius rule of ours (default pixel)")
     parser.add_argument("--footprint", type=t("footprint"), default=None,
@@ -212,7 +220,8 @@ def run(args: argparse.Namespace) -> int:
         eta=1.0 if args.eta is None else args.eta, dynamics=args.dynamics,
         attitude=args.attitude, attitude_tau=args.attitude_tau, odom_lead=args.odom_lead,
         stride=args.stride, seed=args.seed,
-        cs_zref=args.cs_zref, ground=args.ground, gamma=args.gamma, radius=args.radius,
+        cs_zref=args.cs_zref, ground=args.ground, gamma=args.gamma, inpaint=args.inpaint,
+        radius=args.radius,
         footprint=args.footprint, depth_fill=depth_fill, ms_ssim_scales=args.ms_ssim_scales,
         lpips_weights=lpips_weights, no_lpips=args.no_lpips, grid_frames=args.grid_frames,
     )  # fmt: skip

@@ -7,8 +7,9 @@ and LPIPS (:mod:`jaxcomp.metrics`). A delay k is k frames at the sequence's own 
 paper; each result row also reports ``delay_ms``, the median of t_{t+k} - t_t.
 
 Methods (:data:`METHODS`, :mod:`~jaxcomp.evaluation.predictors`): the baselines ``last``,
-``cs``, ``homography`` and the pipeline ``ours`` with its push-pull fill, ``ours-telea`` (the
-holes inpainted by OpenCV) and ``ours-holes`` (the holes left green).
+``cs``, ``homography`` and the pipeline ``ours`` with its default filler (the learned network
+when one is shipped or given, else push-pull), ``ours-pushpull``, ``ours-telea`` (the holes
+inpainted by OpenCV) and ``ours-holes`` (the holes left green).
 
 Target poses (``poses``): ``"gt"`` renders at the recorded pose of frame t + k (the paper's
 offline evaluation); ``"kinematics"`` rolls the skid-steer model forward from the base pose at t

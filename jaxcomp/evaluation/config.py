@@ -10,7 +10,7 @@ from jaxcomp import baselines
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
 
-METHODS = ("last", "cs", "homography", "ours", "ours-telea", "ours-holes")
+METHODS = ("last", "cs", "homography", "ours", "ours-pushpull", "ours-telea", "ours-holes")
 # PSNR of identical images is +inf; per-frame values are capped at 100 dB so that one static
 # frame cannot make a sequence mean infinite (or the JSON invalid).
 PSNR_CAP = 100.0
@@ -56,7 +56,11 @@ class EvalConfig:
       seed: picks the frames of the qualitative grids (>= 0; every method is deterministic).
       cs_zref: Z_ref [m] of crop-and-scale (> 0).
       ground: the homography's plane, "base" or "world" (:func:`jaxcomp.baselines.ground_plane`).
-      gamma: blending temperature of ``ours`` (> 0), None for the pipeline's.
+      inpaint: the hole filler of ``ours`` (:func:`jaxcomp.fillers.resolve_inpainter`): None
+        for the default (the network shipped in the package, else push-pull), "none" for
+        push-pull, or an inpaint checkpoint's path. ``ours-pushpull`` is always push-pull.
+      gamma: blending temperature of ``ours*`` (> 0); None: the inpainter's (the gamma its
+        training renders used), else a dynamics file's, else the pipeline's.
       radius, footprint: the renderer's sphere-radius rule and its s (> 0; None: the
         pipeline's), see PipelineConfig.
       depth_fill: a :class:`jaxcomp.fill.DepthFill`, None for the pipeline default.
@@ -83,6 +87,7 @@ class EvalConfig:
     seed: int = setting(0, ge=0)
     cs_zref: float = setting(baselines.CS_ZREF_DEFAULT, gt=0.0)
     ground: str = setting("base", choices=GROUNDS)
+    inpaint: str | None = None
     gamma: float | None = setting(None, gt=0.0)
     radius: str = setting("pixel", choices=RADII)
     footprint: float | None = setting(None, gt=0.0)
@@ -103,6 +108,8 @@ class EvalConfig:
             raise ConfigError("eval: no_lpips excludes lpips_weights")
         if self.lpips_weights is not None:
             object.__setattr__(self, "lpips_weights", os.fspath(self.lpips_weights))
+        if self.inpaint is not None:
+            object.__setattr__(self, "inpaint", os.fspath(self.inpaint))
         if self.dynamics is not None:
             object.__setattr__(self, "dynamics", os.fspath(self.dynamics))
             if (self.mu, self.eta) != (1.0, 1.0):

@@ -2,7 +2,10 @@
 
 * ``last``, ``cs``, ``homography``: the baselines of :mod:`jaxcomp.baselines`. ``cs`` always
   predicts its window from the commands (that is the method), whatever ``poses`` says;
-* ``ours``: :func:`jaxcomp.pipeline.compensate` with its push-pull hole filler;
+* ``ours``: :func:`jaxcomp.pipeline.compensate` with the default hole filler: the learned
+  network (the shipped one, or ``inpaint``'s checkpoint; :mod:`jaxcomp.fillers`), push-pull
+  when there is none or ``inpaint="none"``;
+* ``ours-pushpull``: the same graph filled by push-pull;
 * ``ours-telea``: the same renders with holes left open, filled on the host by OpenCV's
   ``INPAINT_TELEA`` (radius 3) on the holes mask;
 * ``ours-holes``: the raw renders, holes left in the background colour (green, as in the paper's
@@ -136,9 +139,11 @@ class Predictor:
         results.json.
     """
 
-    def __init__(self, config: EvalConfig, seq, depth_model, window: int, dynamics=None):
+    def __init__(self, config: EvalConfig, seq, depth_model, window: int, dynamics=None,
+                 inpainter=None):
         from jaxcomp import pipeline
         from jaxcomp.dynamics import params_for
+        from jaxcomp.fillers import filler_gamma, with_filler
 
         self.config = config
         self.seq = seq
@@ -151,8 +156,11 @@ class Predictor:
         self.window = window
         h, w = seq.meta.height, seq.meta.width
         depth_params, depth_cfg = depth_model if depth_model is not None else (None, None)
-        self.params, self.used = params_for(dynamics, seq.meta, config.gamma, depth_params,
-                                            config.mu, config.eta)
+        # gamma: an explicit one, else the inpainter's (its training renders'), else the
+        # dynamics file's, else the default.
+        gamma, gamma_from = filler_gamma(config.gamma, inpainter)
+        self.params, self.used = params_for(dynamics, seq.meta, gamma, depth_params,
+                                            config.mu, config.eta, gamma_from=gamma_from)
         self.mu, self.eta = self.used["mu"], self.used["eta"]
         # The oracle rolls the attitude out held, then replaces it (with_recorded_attitude).
         oracle = config.attitude == "recorded"
@@ -167,7 +175,8 @@ class Predictor:
             common["footprint_px"] = float(config.footprint)
         if config.depth_fill is not None:
             common["depth_fill"] = config.depth_fill
-        self.cfg_fill = pipeline.PipelineConfig(hole_fill="push_pull", **common)
+        self.cfg_pushpull = pipeline.PipelineConfig(hole_fill="push_pull", **common)
+        self.cfg_fill, self.params = with_filler(self.cfg_pushpull, self.params, inpainter)
         self.cfg_raw = pipeline.PipelineConfig(hole_fill="none", bg_color=HOLE_COLOR, **common)
         self.pipeline = pipeline
         self.uses_sensor = depth_model is None
@@ -248,8 +257,13 @@ class Predictor:
         return np.asarray(out.images), np.asarray(out.holes)
 
     def ours(self, inp: dict) -> tuple[np.ndarray, np.ndarray]:
-        """The filled renders and the render's holes (before the fill)."""
+        """The filled renders (the default filler: the network, else push-pull) and the
+        render's holes (before the fill)."""
         return self._compensate(inp, self.cfg_fill)
+
+    def ours_pushpull(self, inp: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The renders filled by push-pull, and their holes."""
+        return self._compensate(inp, self.cfg_pushpull)
 
     def raw(self, inp: dict) -> tuple[np.ndarray, np.ndarray]:
         """The unfilled renders (holes in HOLE_COLOR) and their holes."""
@@ -269,12 +283,12 @@ def run_methods(pred: Predictor, inp: dict, methods: tuple[str, ...]
     images: dict[str, np.ndarray] = {}
     holes: dict[str, np.ndarray | None] = {}
     seconds: dict[str, float] = {}
-    for m in ("last", "cs", "homography", "ours"):
+    for m in ("last", "cs", "homography", "ours", "ours-pushpull"):
         if m in methods:
             t0 = time.perf_counter()
-            out = getattr(pred, m)(inp)
+            out = getattr(pred, m.replace("-", "_"))(inp)
             seconds[m] = time.perf_counter() - t0
-            images[m], holes[m] = out if m == "ours" else (out, None)
+            images[m], holes[m] = out if m.startswith("ours") else (out, None)
     if "last" in methods:
         holes["last"] = np.zeros(images["last"].shape[:3], bool)
     if "ours-telea" in methods or "ours-holes" in methods:

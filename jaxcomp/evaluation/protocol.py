@@ -15,6 +15,7 @@ from jaxcomp.evaluation.config import PSNR_CAP, EvalConfig
 from jaxcomp.evaluation.predictors import Predictor, require_commands, run_methods
 from jaxcomp.evaluation.rows import aggregate
 from jaxcomp.evaluation.scoring import as_float, score_predictions
+from jaxcomp.fillers import describe as describe_filler
 
 
 @dataclasses.dataclass
@@ -121,6 +122,8 @@ class EvalPlan:
       depth_model: (params, DepthConfig) of the depth network, or None for the sensor depth.
       lpips: the :class:`jaxcomp.metrics.LpipsMetric`, or None for null LPIPS.
       dynamics: the :class:`jaxcomp.dynamics.Dynamics` of ``config.dynamics``, or None.
+      inpainter: ``ours``'s network (:func:`jaxcomp.fillers.resolve_inpainter` of
+        ``config.inpaint``), or None for push-pull.
     """
 
     config: EvalConfig
@@ -133,6 +136,7 @@ class EvalPlan:
     depth_model: Any
     lpips: Any
     dynamics: Any = None
+    inpainter: Any = None
 
 
 # Where LPIPS weights come from when none are given (README, "LPIPS weights").
@@ -232,10 +236,18 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
         from jaxcomp.checkpoint import load_depth_model
 
         depth_model = load_depth_model(config.depth)
+    inpainter = None
+    if "ours" in config.methods:
+        from jaxcomp.fillers import check_size, resolve_inpainter
+
+        inpainter = resolve_inpainter(config.inpaint)
+        if inpainter is not None and inpainter.image_size is not None:
+            for w, h in sorted({(s.meta.width, s.meta.height) for s in seqs}):
+                check_size(inpainter, (w, h))
     kmax = max(config.delays)
     window = max(window_size(s, f, kmax) for s, f in zip(seqs, frames, strict=True))
     return EvalPlan(config, list(seq_paths), seqs, unique_names(seqs), frames, window, scales,
-                    depth_model, lpips_metric, dynamics)
+                    depth_model, lpips_metric, dynamics, inpainter)
 
 
 def run(plan: EvalPlan, progress: bool = True,
@@ -261,7 +273,7 @@ def run(plan: EvalPlan, progress: bool = True,
     config, frames, scales = plan.config, plan.frames, plan.scales
     lpips_metric = plan.lpips
     # Every sequence's methods are set up before the first frame is scored.
-    preds = [Predictor(config, s, plan.depth_model, plan.window, plan.dynamics)
+    preds = [Predictor(config, s, plan.depth_model, plan.window, plan.dynamics, plan.inpainter)
              for s in plan.seqs]
     rng = np.random.default_rng(config.seed)
     methods = config.methods
@@ -316,6 +328,7 @@ def run(plan: EvalPlan, progress: bool = True,
     data = list(plan.paths) + ([config.depth] if config.uses_network else [])
     data += [config.lpips_weights] if lpips_metric is not None else []
     data += [plan.dynamics.path] if plan.dynamics is not None else []
+    data += [config.inpaint] if plan.inpainter is not None and config.inpaint else []
     if lpips_metric is not None:
         lpips_note = lpips_metric.path
     else:
@@ -326,8 +339,10 @@ def run(plan: EvalPlan, progress: bool = True,
         "ms_ssim_scales": scales, "psnr_cap_db": PSNR_CAP, "lpips": lpips_note,
         "frames_evaluated": {n: len(f) for n, f in zip(plan.names, frames, strict=True)},
         # Per sequence: its dynamics group (null without a file), mu, eta, gamma and where
-        # gamma came from ("given", "dynamics" or "default").
+        # gamma came from ("given", "inpainter", "dynamics" or "default").
         "params_used": {n: p.used for n, p in zip(plan.names, preds, strict=True)},
+        # What ``ours`` filled the holes with (the shipped network, a checkpoint, push-pull).
+        "filler": describe_filler(config.inpaint, plan.inpainter),
         "jaxcomp_version": __version__, "jax_backend": jax.default_backend(),
         "device": str(jax.devices()[0]),
         "provenance": provenance(argv, data),

@@ -600,6 +600,39 @@ def load_inpainter(path: str | os.PathLike) -> Inpainter:
                      step if step is not None else pipe.get("step"))
 
 
+def export_inpainter(workdir: str | os.PathLike, out: str | os.PathLike,
+                     source: dict | None = None) -> Path:
+    """Writes a training workdir's latest state as a standalone inpaint checkpoint.
+
+    The result (``config.json`` + orbax ``params``: the flax variables ``{"params",
+    "batch_stats"}``, no optimizer state) loads with :func:`load_inpainter` like the workdir:
+    same model, gamma (a joint run's learned value, fixed), refine band, training size and
+    step. This is how the package's shipped weights are made (``eval/ship_inpainter.py``).
+
+    Args:
+      workdir: a ``jaxcomp train inpaint`` workdir.
+      out: the checkpoint directory to write (replaced atomically when it exists).
+      source: JSON-able facts recorded under ``"source"`` (commit, command, results file).
+
+    Returns:
+      ``out``.
+
+    Raises:
+      CheckpointError: ``workdir`` is not an inpaint workdir (one line).
+    """
+    import dataclasses as dc
+
+    from jaxcomp.checkpoint import save_checkpoint
+
+    inp = load_inpainter(workdir)
+    pipe = {"gamma": inp.gamma, "learn_gamma": False, "refine_band": inp.refine_band,
+            "image_size": list(inp.image_size) if inp.image_size else None, "step": inp.step}
+    model = dc.replace(inp.model, dtype="float32")  # stored and served in float32
+    return save_checkpoint(out, inp.variables, {
+        "kind": "inpaint", "model": model.to_dict(), "pipeline": pipe,
+        "source": {"workdir": os.fspath(workdir), **(source or {})}})
+
+
 def plot_curve(metrics_path: Path, out_png: Path) -> None:
     """curve.png: the training loss against the step (and gamma, when it was learned)."""
     import io
