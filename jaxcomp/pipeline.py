@@ -417,6 +417,83 @@ def source_depth(params, config: PipelineConfig, rgb: Array, depth: Array | None
     return d, jnp.ones(d.shape, bool)
 
 
+class PreparedFrame(NamedTuple):
+    """The receiver stage's output: one frame lifted to spheres, ready to render from any pose.
+
+    What :func:`prepare_frame` computes once per received frame (the depth network or the sensor
+    depth and its fill policy, then y = K^-1 X D) so that :func:`display_frame` can render it
+    at every display tick without redoing it (N = H W, one sphere per pixel).
+
+    Attributes:
+      points: (N, 3) sphere centres in the source camera frame [m] (rendering forms the
+        source-to-target transform first, so world coordinates never cost float32 precision).
+      colors: (N, 3) colours in [0, 1] (the source image, row-major; its (H, W, 3) view is
+        what the learned hole filler sees as I_t).
+      radii: (N,) sphere radii [m].
+      valid: (N,) bool, spheres that exist (depth known and kept by the fill policy).
+      depth: (H, W) the depth the cloud was lifted from, after filling.
+      K: (3, 3) intrinsics (the source and the display cameras share them).
+      T_world_camera: (4, 4) camera-to-world pose of the source frame.
+    """
+
+    points: Array
+    colors: Array
+    radii: Array
+    valid: Array
+    depth: Array
+    K: Array
+    T_world_camera: Array
+
+
+def lift_cloud(config: PipelineConfig, rgb: Array, depth: Array, keep: Array, K: Array,
+               T_world_src: Array) -> PreparedFrame:
+    """(rgb, depth) to one sphere per pixel: centres y = K^-1 X D, colours, radii, validity.
+
+    Args:
+      config: static settings (the radius rule).
+      rgb: (H, W, 3) float colours in [0, 1].
+      depth: (H, W) metric depth; keep: (H, W) bool of pixels to lift.
+      K: (3, 3) intrinsics.
+      T_world_src: (4, 4) pose of the source camera.
+
+    Returns:
+      The :class:`PreparedFrame`.
+    """
+    w = depth.shape[1]
+    pts = camera.unproject(depth, K).reshape(-1, 3)  # y = K^-1 X D
+    radii = render.sphere_radii(pts, K, w, config.radius_rule, config.footprint_px,
+                                config.paper_R)
+    cols = rgb.reshape(-1, 3)
+    valid = keep.reshape(-1) & (depth.reshape(-1) > 0)
+    return PreparedFrame(pts, cols, radii, valid, depth, K, T_world_src)
+
+
+def render_cloud(params, config: PipelineConfig, cloud: PreparedFrame, poses: Array,
+                 with_depth: bool = False):
+    """Renders a prepared cloud at each pose (vmapped over poses).
+
+    Args:
+      params: pipeline params (uses "log_gamma").
+      config: static settings.
+      cloud: the :class:`PreparedFrame`.
+      poses: (F, 4, 4) target camera-to-world poses.
+      with_depth: also accumulate expected depth.
+
+    Returns:
+      A RenderOutput with a leading F axis.
+    """
+    rcfg = config.render_config(with_depth)
+
+    def one(T_world_dst):
+        # X~ = [K|0] T_dst^-1 T_src Y, with the relative transform formed first so that large
+        # world coordinates do not cost float32 precision.
+        T = camera.relative_transform(cloud.T_world_camera, T_world_dst)
+        return render.rasterize(rcfg, gamma_of(params), camera.transform_points(T, cloud.points),
+                                cloud.colors, cloud.radii, cloud.valid, cloud.K)
+
+    return jax.vmap(one)(poses)
+
+
 def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep: Array,
                   K: Array, T_world_src: Array, poses: Array, with_depth: bool = False):
     """Lifts (rgb, depth) to spheres and renders them at each pose (vmapped).
@@ -434,22 +511,8 @@ def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep
     Returns:
       A RenderOutput with a leading F axis.
     """
-    h, w = depth.shape
-    pts = camera.unproject(depth, K).reshape(-1, 3)  # y = K^-1 X D
-    radii = render.sphere_radii(pts, K, w, config.radius_rule, config.footprint_px,
-                                config.paper_R)
-    cols = rgb.reshape(-1, 3)
-    valid = keep.reshape(-1) & (depth.reshape(-1) > 0)
-    rcfg = config.render_config(with_depth)
-
-    def one(T_world_dst):
-        # X~ = [K|0] T_dst^-1 T_src Y, with the relative transform formed first so that large
-        # world coordinates do not cost float32 precision.
-        T = camera.relative_transform(T_world_src, T_world_dst)
-        return render.rasterize(rcfg, gamma_of(params), camera.transform_points(T, pts),
-                                cols, radii, valid, K)
-
-    return jax.vmap(one)(poses)
+    cloud = lift_cloud(config, rgb, depth, keep, K, T_world_src)
+    return render_cloud(params, config, cloud, poses, with_depth)
 
 
 def fill_holes(config: PipelineConfig, images: Array, holes: Array, params=None,
@@ -520,22 +583,79 @@ def compute_dtype(params) -> jnp.dtype:
     return jnp.result_type(jnp.float32, *[d for d in dtypes if jnp.issubdtype(d, jnp.floating)])
 
 
-def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t, target,
-                return_info: bool = False):
+def _prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
+                   ) -> PreparedFrame:
     dtype = compute_dtype(params)
     rgb = as_float_image(jnp.asarray(rgb_t), dtype)
     K = jnp.asarray(K, dtype)
     T_src = jnp.asarray(T_world_cam_t, dtype)
     depth, keep = source_depth(params, config, rgb, depth_t, K, T_src)
+    return lift_cloud(config, rgb, depth, keep, K, T_src)
+
+
+def _display_frame(params, config: PipelineConfig, cloud: PreparedFrame, target,
+                   return_info: bool = False):
+    dtype = cloud.points.dtype
     poses = target_poses(params, config, target, dtype)
     net_depth = config.hole_fill == "net" and config.inpaint_model.depth_input
-    out = render_frames(params, config, rgb, depth, keep, K, T_src, poses,
-                        with_depth=return_info or net_depth)
+    out = render_cloud(params, config, cloud, poses, with_depth=return_info or net_depth)
+    rgb = cloud.colors.reshape(config.height, config.width, 3)
     images = fill_holes(config, out.image, out.holes, params, rgb, out.depth)
     result = Compensated(images, out.holes, poses)
     if return_info:
-        return result, CompensatedInfo(out.image, out.depth, depth, out.overflow)
+        return result, CompensatedInfo(out.image, out.depth, cloud.depth, out.overflow)
     return result
+
+
+def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t, target,
+                return_info: bool = False):
+    # Exactly the runtime's two stages, in one jit: one code path for the offline graph and
+    # the live feed.
+    cloud = _prepare_frame(params, config, rgb_t, depth_t, K, T_world_cam_t)
+    return _display_frame(params, config, cloud, target, return_info)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
+                  ) -> PreparedFrame:
+    """The receiver stage of :func:`compensate`, as its own jit: depth, fill, point cloud.
+
+    The live runtime (:mod:`jaxcomp.runtime`) runs it once per received frame on its receiver
+    thread, so that the display (:func:`display_frame`) never waits on the depth network.
+    ``display_frame(params, config, prepare_frame(params, config, rgb, depth, K, T), target)``
+    equals ``compensate(params, config, rgb, depth, K, T, target)``.
+
+    Args:
+      params: the learnables (uses "depth" for network depth); see :func:`default_params`.
+      config: static :class:`PipelineConfig`.
+      rgb_t: (H, W, 3) the frame, uint8 or float32 in [0, 1].
+      depth_t: (H, W) sensor depth [m] (0 = unknown), or None to run the depth network.
+      K: (3, 3) intrinsics.
+      T_world_cam_t: (4, 4) camera-to-world pose of the frame.
+
+    Returns:
+      The :class:`PreparedFrame` (float32; float64 with float64 params).
+    """
+    return _prepare_frame(params, config, rgb_t, depth_t, K, T_world_cam_t)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "return_info"))
+def display_frame(params, config: PipelineConfig, cloud: PreparedFrame, target,
+                  return_info: bool = False):
+    """The display stage of :func:`compensate`, as its own jit: rollout, render, hole fill.
+
+    Args:
+      params: the learnables (uses "log_gamma", "dynamics" and, for the learned filler,
+        "inpaint").
+      config: static :class:`PipelineConfig` (the one the cloud was prepared with).
+      cloud: a :class:`PreparedFrame` of :func:`prepare_frame`.
+      target: a :class:`PoseTarget` or a :class:`KinematicPlan` (F future frames).
+      return_info: also return a :class:`CompensatedInfo`.
+
+    Returns:
+      :class:`Compensated` (images, holes, poses), and the info when asked.
+    """
+    return _display_frame(params, config, cloud, target, return_info)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "return_info"))

@@ -1,0 +1,397 @@
+"""Where the display's frames go: mp4 videos, a ROS bag and the per-tick scores, on their own
+thread.
+
+:class:`OutputWriter` takes each :class:`~jaxcomp.runtime.core.DisplayFrame` from a queue (the
+display thread only hands it over) and
+
+* scores the compensated frame and the delayed raw frame against the tick's ground truth
+  (PSNR and SSIM of the uint8 frames, :mod:`jaxcomp.metrics`), where the tick has one;
+* writes ``compensated.mp4`` (the operator's feed) and ``side_by_side.mp4`` (delayed raw |
+  compensated | ground truth, with an overlay of the shown frame's link delay, its age, the
+  display's FPS and STALE when it is stale), each mp4v at the display rate (:class:`VideoSink`);
+* writes ``out.bag`` (:class:`BagSink`): ``/pred/out_img`` and ``/pred/orig_img`` as
+  ``sensor_msgs/Image`` rgb8 (or JPEG ``CompressedImage`` on ``.../compressed``) and
+  ``/pred/odom`` (``nav_msgs/Odometry``, the predicted base pose), with real header stamps.
+
+Every file is written under a hidden temporary name and renamed when it is closed, also when
+the run is interrupted, so that a video or a bag is valid up to its last frame; a killed run
+leaves only the temporary names.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcomp import metrics
+from jaxcomp._io import usual_mode
+from jaxcomp.errors import JaxcompError
+from jaxcomp.runtime.core import CameraModel, DisplayFrame
+
+__all__ = ["VideoSink", "BagSink", "OutputWriter", "BAG_TOPICS", "PANEL_LABELS"]
+
+BAG_TOPICS = {"out": "/pred/out_img", "orig": "/pred/orig_img", "odom": "/pred/odom"}
+PANEL_LABELS = ("received (delayed)", "compensated", "ground truth")
+_RED, _WHITE = (255, 64, 64), (255, 255, 255)
+
+
+def _partial(path: Path) -> Path:
+    """A hidden temp name beside ``path`` that keeps its extension (cv2 picks by it)."""
+    return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
+class VideoSink:
+    """An mp4v video written frame by frame, renamed into place on :meth:`close`.
+
+    Args:
+      path: the .mp4 to write.
+      fps: frame rate.
+      size: (width, height).
+    """
+
+    def __init__(self, path: Path, fps: float, size: tuple[int, int]) -> None:
+        self.path = Path(path)
+        self.tmp = _partial(self.path)
+        self.size = size
+        self.frames = 0
+        self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"),
+                                      float(fps), size)
+        if not self.writer.isOpened():
+            raise JaxcompError(f"{self.tmp}: cannot open an mp4v video writer")
+
+    def write(self, rgb: np.ndarray) -> None:
+        """Appends one (H, W, 3) uint8 RGB frame."""
+        self.writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        self.frames += 1
+
+    def close(self) -> int:
+        """Finalises the file; returns the number of frames (no file when there are none)."""
+        self.writer.release()
+        if self.frames and self.tmp.exists() and self.tmp.stat().st_size > 0:
+            usual_mode(self.tmp)
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+        return self.frames
+
+
+class BagSink:
+    """The node's topics as a ROS 1 bag (default) or a ROS 2 bag folder.
+
+    Every message's receive time is its tick's display time. ``/pred/out_img`` is stamped with
+    the display time (the moment it depicts), ``/pred/orig_img`` with the shown frame's own
+    capture stamp, ``/pred/odom`` (frame odom -> base_link) with the display time. Ticks before
+    the first frame arrives, and dropped ticks, publish nothing.
+
+    Args:
+      path: ``out.bag`` (ROS 1) or a folder (ROS 2).
+      camera: the camera (its mount turns the rendered camera pose into the base pose).
+      ros2: write ROS 2 (sqlite3).
+      images: "rgb8" (``sensor_msgs/Image``) or "jpeg" (``CompressedImage`` on
+        ``<topic>/compressed``).
+    """
+
+    def __init__(self, path: Path, camera: CameraModel, ros2: bool = False,
+                 images: str = "rgb8") -> None:
+        from rosbags.rosbag1 import Writer as Writer1
+        from rosbags.rosbag2 import Writer as Writer2
+
+        from jaxcomp.data import rosbag_msgs as rm
+        from jaxcomp.data.bag.write import BAG_FRAMES
+
+        if images not in ("rgb8", "jpeg"):
+            raise JaxcompError(f"bag images must be rgb8 or jpeg, got {images!r}")
+        self.path, self.ros2, self.images = Path(path), ros2, images
+        self.fac = rm.MessageFactory(ros2)
+        self.inv_bc = np.linalg.inv(np.asarray(camera.T_base_camera, np.float64))
+        self.frames = BAG_FRAMES
+        self.messages = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp_parent = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-",
+                                                dir=self.path.parent))
+        self.tmp = self.tmp_parent / self.path.name
+        self.writer = Writer2(self.tmp, version=Writer2.VERSION_LATEST) if ros2 else \
+            Writer1(self.tmp)
+        self.writer.open()
+        img_type = rm.COMPRESSED_IMAGE if images == "jpeg" else rm.IMAGE
+        suffix = "/compressed" if images == "jpeg" else ""
+        self.topics = {"out": BAG_TOPICS["out"] + suffix, "orig": BAG_TOPICS["orig"] + suffix,
+                       "odom": BAG_TOPICS["odom"]}
+        self.conns = {
+            "out": self.writer.add_connection(self.topics["out"], img_type, typestore=self.fac.ts),
+            "orig": self.writer.add_connection(self.topics["orig"], img_type,
+                                               typestore=self.fac.ts),
+            "odom": self.writer.add_connection(self.topics["odom"], rm.ODOMETRY,
+                                               typestore=self.fac.ts),
+        }
+
+    def _ns(self, t: float) -> int:
+        from jaxcomp.errors import BagError
+
+        if not 0 <= t < 2**31:
+            raise BagError(f"{self.path}: time {t!r} s is outside ROS time [0, 2^31) s")
+        return round(float(t) * 1e9)
+
+    def _image(self, ns: int, rgb: np.ndarray):
+        cam = self.frames["camera"]
+        if self.images == "jpeg":
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                                   [cv2.IMWRITE_JPEG_QUALITY, 90])
+            if not ok:
+                raise JaxcompError(f"{self.path}: cannot JPEG-encode a frame")
+            return self.fac.compressed_image(ns, cam, buf.tobytes(), "jpeg")
+        return self.fac.image(ns, cam, np.ascontiguousarray(rgb), "rgb8")
+
+    def write(self, df: DisplayFrame) -> None:
+        """Writes one tick's three messages (nothing before the first frame or when
+        dropped)."""
+        if df.source_stamp is None or df.dropped or df.raw is None:
+            return
+        ns = self._ns(df.time)
+        put = self.writer.write
+        put(self.conns["out"], ns, self.fac.serialize(self._image(ns, df.image)))
+        put(self.conns["orig"], ns, self.fac.serialize(self._image(self._ns(df.source_stamp),
+                                                                   df.raw)))
+        T_wb = np.asarray(df.T_world_camera, np.float64) @ self.inv_bc
+        put(self.conns["odom"], ns, self.fac.serialize(self.fac.odometry(
+            ns, self.frames["odom"], self.frames["base"], T_wb)))
+        self.messages += 3
+
+    def close(self) -> int:
+        """Closes the bag (valid up to its last message) and renames it into place; returns
+        the number of messages."""
+        try:
+            self.writer.close()
+            if self.tmp.is_dir():
+                usual_mode(self.tmp, directory=True)
+                for f in self.tmp.iterdir():
+                    usual_mode(f)
+            else:
+                usual_mode(self.tmp)
+            if self.path.exists():
+                if self.path.is_dir():
+                    shutil.rmtree(self.path)
+                else:
+                    self.path.unlink()
+            os.replace(self.tmp, self.path)
+        finally:
+            shutil.rmtree(self.tmp_parent, ignore_errors=True)
+        return self.messages
+
+
+@jax.jit
+def _score(pred: jax.Array, truth: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(B,) PSNR [dB] and SSIM of uint8 batches (B, H, W, 3)."""
+    x = pred.astype(jnp.float32) / 255.0
+    y = truth.astype(jnp.float32) / 255.0
+    return metrics.psnr(x, y), metrics.ssim(x, y)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _fit_scale(text: str, width: int, height: int) -> float:
+    scale = 0.5
+    while scale > 0.2:
+        (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        if w <= width and h + base <= height:
+            break
+        scale -= 0.05
+    return scale
+
+
+def overlay(image: np.ndarray, lines: list[tuple[str, tuple[int, int, int]]]) -> np.ndarray:
+    """Text lines drawn at the bottom left of a copy of ``image`` (on a dark band)."""
+    out = image.copy()
+    h, w = out.shape[:2]
+    y = h - 3
+    for text, colour in reversed(lines):
+        scale = _fit_scale(text, w - 4, max(h // 6, 8))
+        (_, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        top = max(y - th - base, 0)
+        out[top:y + 1] = (out[top:y + 1] * 0.4).astype(np.uint8)
+        cv2.putText(out, text, (2, y - base), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1,
+                    cv2.LINE_AA)
+        y = top - 1
+        if y < 8:
+            break
+    return out
+
+
+class OutputWriter:
+    """The output thread: scores, side-by-side panels, videos and the bag.
+
+    Args:
+      out_dir: where compensated.mp4, side_by_side.mp4 (and the bag) go.
+      camera: the camera.
+      fps: the display rate.
+      ground_truth: index -> (H, W, 3) uint8 the source frame (called on this thread).
+      bag: makes the :class:`BagSink` (called on this thread, which alone writes it: a ROS 2
+        bag's sqlite3 connection belongs to the thread that opened it), or None.
+      videos: write the two videos.
+      score: score each tick against its ground truth (PSNR and SSIM cost this thread about
+        as much as the display's render; off for wall-clock timing on a small CPU).
+
+    Raises:
+      JaxcompError: an output that cannot be opened.
+    """
+
+    def __init__(self, out_dir: Path, camera: CameraModel, fps: float,
+                 ground_truth: Callable[[int], np.ndarray],
+                 bag: Callable[[], BagSink] | None = None, videos: bool = True,
+                 score: bool = True) -> None:
+        from jaxcomp.demo import compose_panels, label_height
+
+        self._compose, self._strip = compose_panels, label_height(camera.width)
+        self.out_dir, self.camera, self.fps = Path(out_dir), camera, float(fps)
+        self.ground_truth, self._make_bag, self.score = ground_truth, bag, score
+        self.bag: BagSink | None = None
+        w, h = camera.width, camera.height
+        self.videos: dict[str, VideoSink] = {}
+        if videos:
+            self.videos["compensated"] = VideoSink(self.out_dir / "compensated.mp4", fps, (w, h))
+            self.videos["side_by_side"] = VideoSink(self.out_dir / "side_by_side.mp4", fps,
+                                                    (3 * w, h + self._strip))
+        self.rows: list[dict[str, Any]] = []
+        self._queue: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self._recent: list[float] = []
+        self.counts: dict[str, int] = {}
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="jaxcomp-outputs", daemon=True)
+        self._thread.start()
+        self._ready.wait()
+        if self._error is not None:
+            self._thread.join()
+            self._close_videos()
+            self.check()
+
+    def put(self, df: DisplayFrame, gt_index: int) -> None:
+        """Hands one tick over (returns at once); ``gt_index`` -1: no ground truth."""
+        self.check()
+        self._queue.put((df, int(gt_index)))
+
+    def check(self) -> None:
+        """Re-raises an error of the output thread on the caller's thread."""
+        if self._error is not None:
+            raise self._error
+
+    def _work(self) -> None:
+        try:
+            if self._make_bag is not None:
+                self.bag = self._make_bag()
+            if self.score:  # compiled before the first tick, not during it
+                z = jnp.zeros((2, self.camera.height, self.camera.width, 3), jnp.uint8)
+                jax.block_until_ready(_score(z, z))
+        except BaseException as e:
+            self._error = e
+            return
+        finally:
+            self._ready.set()
+        try:
+            while True:
+                item = self._queue.get()
+                if item is None:
+                    return
+                if self._error is not None:
+                    continue  # drain: the caller sees the error
+                try:
+                    self._write(*item)
+                except BaseException as e:
+                    self._error = e
+        finally:
+            if self.bag is not None:
+                try:
+                    self.counts["bag_messages"] = self.bag.close()
+                except BaseException as e:
+                    self._error = self._error or e
+
+    def _close_videos(self) -> None:
+        for name, sink in self.videos.items():
+            self.counts[f"{name}.mp4"] = sink.close()
+
+    def _fps(self, df: DisplayFrame) -> float:
+        # The display's rate over the last second: emitted frames on the wall clock, ticks on
+        # simulated time.
+        if df.dropped:
+            return self._recent_rate()
+        t = df.emitted_wall if math.isfinite(df.emitted_wall) else df.time
+        self._recent.append(t)
+        while self._recent and self._recent[0] < t - 1.0 + 1e-9:
+            self._recent.pop(0)
+        return self._recent_rate()
+
+    def _recent_rate(self) -> float:
+        r = self._recent
+        return (len(r) - 1) / (r[-1] - r[0]) if len(r) > 1 and r[-1] > r[0] else self.fps
+
+    def _write(self, df: DisplayFrame, gt_index: int) -> None:
+        t0 = time.perf_counter()
+        h, w = self.camera.height, self.camera.width
+        # Without scoring the ground truth is still shown (it is read anyway).
+        truth = self.ground_truth(gt_index) if gt_index >= 0 else None
+        row = df.row()
+        row["gt_index"] = gt_index if gt_index >= 0 else None
+        timing = {k: row.pop(k) for k in ("plan_ms", "display_ms", "latency_ms")}
+        scores = {"psnr_compensated": None, "psnr_raw": None, "ssim_compensated": None,
+                  "ssim_raw": None}
+        if self.score and truth is not None and df.raw is not None:
+            p, s = _score(jnp.asarray(np.stack([df.image, df.raw])),
+                          jnp.asarray(np.stack([truth, truth])))
+            p, s = np.asarray(p), np.asarray(s)
+            scores = {"psnr_compensated": _finite(p[0]), "psnr_raw": _finite(p[1]),
+                      "ssim_compensated": _finite(s[0]), "ssim_raw": _finite(s[1])}
+        row.update(scores)
+        fps = self._fps(df)
+        if self.videos:
+            self.videos["compensated"].write(df.image)
+            blank = np.full((h, w, 3), 48, np.uint8)
+            raw = df.raw if df.raw is not None else blank
+            gt = truth if truth is not None else blank
+            if df.source_stamp is None:
+                lines = [("waiting for the first frame", _WHITE)]
+                labels = PANEL_LABELS
+            else:
+                lines = [(f"delay {row['delay_ms']:.0f} ms age {row['age_ms']:.0f} ms "
+                          f"{fps:.1f} FPS", _WHITE)]
+                if df.stale:
+                    lines.append(("STALE", _RED))
+                labels = (f"{PANEL_LABELS[0]} {row['horizon_ms']:.0f} ms", PANEL_LABELS[1],
+                          PANEL_LABELS[2] if truth is not None else "no ground truth")
+            panel = self._compose((raw, overlay(df.image, lines), gt), labels)
+            self.videos["side_by_side"].write(panel)
+        if self.bag is not None:
+            self.bag.write(df)
+        timing["output_ms"] = (time.perf_counter() - t0) * 1e3
+        row["fps"] = fps
+        row["timing"] = timing
+        self.rows.append(row)
+
+    def close(self) -> dict[str, int]:
+        """Writes what is queued, then finalises every file (also after an error).
+
+        Returns:
+          {"compensated.mp4": frames, "side_by_side.mp4": frames, "bag_messages": n}.
+
+        Raises:
+          The output thread's error, if it had one (after the files are finalised).
+        """
+        self._queue.put(None)
+        self._thread.join()  # the thread closes the bag
+        self._close_videos()
+        self.check()
+        return dict(self.counts)

@@ -1,0 +1,695 @@
+"""``replay``: a recorded drive through the delayed link and the live runtime, scored.
+
+:func:`replay` plays a source (:mod:`jaxcomp.runtime.sources`: a bag or a sequence) through a
+link (:mod:`jaxcomp.runtime.link`: the emulator, or a recorded latency trace) into a
+:class:`~jaxcomp.runtime.core.Runtime`, ticks its display at ``fps`` from the source's first
+stamp to its last, and hands every frame to the :class:`~jaxcomp.runtime.outputs.OutputWriter`
+(videos, bag, scores). It writes into ``out_dir``:
+
+* ``compensated.mp4``, ``side_by_side.mp4`` and ``out.bag`` (``out_bag/``, a folder, with
+  ``ros2``): see :mod:`jaxcomp.runtime.outputs`;
+* ``stats.json`` (format ``jaxcomp-replay/1``): the settings, the source, the link, per display
+  frame its time, source stamp, delay, age, horizon, staleness, ground-truth frame and the
+  PSNR / SSIM of the compensated and the delayed raw frame against it, and (under "timing") its
+  stage timings and latency; per received frame its arrival, decode / receiver-stage / adapter
+  times; summary percentiles; the mean scores and the PSNR gain of compensated over raw.
+
+**Clocks.** By default the display runs on simulated time: before each tick every event up to
+it is handed over and the receiver has prepared every frame that arrived, so that processing
+takes no time. The frames are those a fast enough machine shows in real time, identical on
+every run (the timings in stats.json are measured, but nothing depends on them). With
+``realtime`` a feeder thread delivers the events on the wall clock, the receiver prepares
+frames as they come (skipping to the newest when it falls behind), and the display loop
+sleeps until each tick and renders whatever is ready; a tick it reaches after the next one was
+due is dropped (the previous frame is repeated in the videos), one emitted more than a period
+late is late, and the latency from tick to emitted frame is measured. Scoring and encoding
+run on the output thread either way.
+
+**Interrupts.** The outputs are a stream: stats.json is written first with ``"complete":
+false``; on Ctrl-C (or any error) the videos and the bag are finalised, valid up to the last
+frame handed over, and stats.json keeps ``"complete": false`` (``"interrupted": true``) with
+the ticks done; a finished run rewrites it with ``"complete": true``.
+
+A display tick's ground truth is the source frame within half a display period of it (the
+nearest), else none; ticks without one, and ticks before the first frame arrives, are not
+scored.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from jaxcomp import pipeline
+from jaxcomp._io import check_output, provenance, usual_mode, write_json
+from jaxcomp.data import network
+from jaxcomp.data.bag.config import PRESETS, Topics
+from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import ConfigError, JaxcompError
+from jaxcomp.runtime.core import (
+    TIE_S,
+    DisplayFrame,
+    Runtime,
+    RuntimeConfig,
+    SimClock,
+    WallClock,
+    decode_rgb,
+    window_size,
+)
+from jaxcomp.runtime.link import (
+    FrameCache,
+    LinkPlayer,
+    LinkSchedule,
+    emulated_schedule,
+    ground_truth_ticks,
+    load_latency_trace,
+    trace_schedule,
+)
+from jaxcomp.runtime.outputs import BagSink, OutputWriter
+from jaxcomp.runtime.sources import ReplaySource, open_source
+
+__all__ = ["ReplayConfig", "Graph", "load_graph", "replay", "summary_table", "FORMAT",
+           "DEPTH_NET_SHORT_SIDE"]
+
+FORMAT = "jaxcomp-replay/1"
+DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """Settings of a replay (the options of ``jaxcomp replay``).
+
+    Attributes:
+      preset, topics: a bag's topics (see ``jaxcomp extract``); not for a sequence.
+      stage, terrain: a bag's crop stage and terrain (its ``dynamics`` group); a sequence has
+        its own.
+      fps: display rate [Hz].
+      seconds: replay at most this much of the source [s] (None: all of it).
+      delay_ms, skip, jitter_ms, jitter, burst_rate_hz, burst_mean_s, reorder, seed: the
+        emulated link (:class:`jaxcomp.data.network.NetworkConfig`; ``reorder`` lets frames
+        overtake each other).
+      odom_delay_ms: latency of the odometry channel [ms] (None: ``delay_ms``; odometry is
+        never skipped or lost).
+      latency_trace: a ``send_time_s,delay_ms`` CSV replacing the emulator's delay, jitter and
+        bursts (:mod:`jaxcomp.runtime.link`).
+      realtime: pace against the wall clock (default: simulated time).
+      depth: "sensor" (the source's depth, filled by the pipeline's policy), "net" (Depth
+        Anything V2 Small with random weights: for timing only) or a depth checkpoint.
+      depth_short_side: the depth network's input short side (None: 518 for "net", the
+        checkpoint's own otherwise).
+      inpaint: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`: None the shipped
+        network, "none" push-pull, or a checkpoint).
+      gamma: blending temperature (None: the inpainter's, the dynamics file's, the default).
+      mu, eta: slip gains of the rollout (excluded by ``dynamics``).
+      dynamics: a dynamics.json (or a workdir holding one): mu, eta (and gamma) of the
+        source's group.
+      adapt: adapt mu and eta online from the arriving frames.
+      ros2: write the bag as ROS 2 (``out_bag/``) instead of ROS 1 (``out.bag``).
+      bag_images: "rgb8" Image or "jpeg" CompressedImage in the bag.
+      bag: write the bag at all.
+      videos: write the two videos.
+      score: score every display frame against its ground truth (PSNR, SSIM) on the output
+        thread; off for wall-clock timing on a small CPU, where it competes with the display.
+    """
+
+    preset: str | None = setting(None, choices=tuple(PRESETS))
+    topics: Topics | None = None
+    stage: str | None = setting(None, choices=STAGES)
+    terrain: str | None = setting(None, pattern=TERRAIN_PATTERN)
+    fps: float = setting(30.0, gt=0.0, le=1000.0)
+    seconds: float | None = setting(None, gt=0.0, le=86400.0)
+    delay_ms: float = setting(250.0, ge=0.0, le=60000.0)
+    skip: int = setting(5, ge=0, le=100000)
+    jitter_ms: float = setting(0.0, ge=0.0, le=60000.0)
+    jitter: str = setting("gaussian", choices=("gaussian", "uniform"))
+    burst_rate_hz: float = setting(0.0, ge=0.0, le=1000.0)
+    burst_mean_s: float = setting(0.0, ge=0.0, le=3600.0)
+    reorder: bool = False
+    seed: int = setting(0, ge=0)
+    odom_delay_ms: float | None = setting(None, ge=0.0, le=60000.0)
+    latency_trace: str | None = setting(None, kind="str")
+    realtime: bool = False
+    depth: str = setting("sensor", kind="str")
+    depth_short_side: int | None = setting(None, kind="int", ge=14, le=4096)
+    inpaint: str | None = setting(None, kind="str")
+    gamma: float | None = setting(None, gt=0.0)
+    mu: float = setting(1.0, gt=0.0)
+    eta: float = setting(1.0, gt=0.0)
+    dynamics: str | None = setting(None, kind="str")
+    adapt: bool = False
+    ros2: bool = False
+    bag_images: str = setting("rgb8", choices=("rgb8", "jpeg"))
+    bag: bool = True
+    videos: bool = True
+    score: bool = True
+
+    def __post_init__(self) -> None:
+        check_fields(self, prefix="replay: ")
+        for name in ("latency_trace", "dynamics", "inpaint", "depth"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, os.fspath(v))
+        if self.dynamics is not None and (self.mu, self.eta) != (1.0, 1.0):
+            raise ConfigError("replay: dynamics excludes mu and eta (the file gives them)")
+        if self.latency_trace is not None and (self.jitter_ms or self.burst_rate_hz
+                                               or self.burst_mean_s):
+            raise ConfigError("replay: a latency trace replaces jitter and bursts (drop "
+                              "--jitter-ms / --burst-*)")
+        if self.depth_short_side is not None and self.depth == "sensor":
+            raise ConfigError("replay: depth_short_side is the depth network's (give --depth "
+                              "net or a checkpoint)")
+        if self.depth_short_side is not None and self.depth_short_side % 14:
+            raise ConfigError(f"replay: depth_short_side must be a multiple of 14 (the patch "
+                              f"size), got {self.depth_short_side}")
+        self.network()  # the link's own checks
+
+    def network(self) -> network.NetworkConfig:
+        """The emulated link."""
+        return network.NetworkConfig(
+            delay_ms=float(self.delay_ms), skip=int(self.skip), jitter_ms=float(self.jitter_ms),
+            jitter=self.jitter, burst_rate_hz=float(self.burst_rate_hz),
+            burst_mean_s=float(self.burst_mean_s), keep_order=not self.reorder,
+            seed=int(self.seed),
+            odom_delay_ms=None if self.odom_delay_ms is None else float(self.odom_delay_ms))
+
+
+def _percentiles(values) -> dict[str, float | None]:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
+    if v.size == 0:
+        return {"n": 0, "mean": None, "p50": None, "p95": None, "p99": None, "max": None}
+    return {"n": int(v.size), "mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
+            "p95": float(np.percentile(v, 95)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+def _depth_model(config: ReplayConfig):
+    """(depth params or None, DepthConfig or None, a description)."""
+    if config.depth == "sensor":
+        return None, None, {"source": "sensor"}
+    from jaxcomp.models.depth import init_depth_params, variant_config
+
+    if config.depth == "net":
+        side = config.depth_short_side or DEPTH_NET_SHORT_SIDE
+        cfg = variant_config("vits", input_size=int(side))
+        return init_depth_params(cfg, 0), cfg, {
+            "source": "net", "model": "Depth Anything V2 Small, random weights (timing only)",
+            "input_short_side": int(side)}
+    from jaxcomp.checkpoint import load_depth_model
+
+    if not Path(config.depth).exists():
+        from jaxcomp.errors import CheckpointError
+
+        raise CheckpointError(f"{config.depth}: --depth checkpoint not found (or give 'sensor' "
+                              "or 'net')")
+    params, cfg = load_depth_model(config.depth)
+    if config.depth_short_side is not None:
+        cfg = cfg.replace(input_size=int(config.depth_short_side))
+    return params, cfg, {"source": config.depth, "input_short_side": int(cfg.input_size)}
+
+
+def _schedule(config: ReplayConfig, timestamps: np.ndarray) -> LinkSchedule:
+    net = config.network()
+    if config.latency_trace is None:
+        return emulated_schedule(timestamps, net)
+    trace = load_latency_trace(config.latency_trace)
+    return trace_schedule(timestamps, trace, skip=config.skip, keep_order=not config.reorder,
+                          odom=net if config.odom_delay_ms is not None else None)
+
+
+def _window(source: ReplaySource, schedule: LinkSchedule, ticks: np.ndarray) -> int:
+    """The command window the display (and the adapter) needs over this replay: the commands
+    from the pose each tick rolls out from to the tick (one compile)."""
+    ts = source.timestamps
+    ct = np.asarray(source.commands[0], np.float64)
+    odom = network.latest_odometry(schedule.odom_arrival, ticks + TIE_S)
+    order = np.argsort(schedule.frame_arrival, kind="stable")
+    arr = schedule.frame_arrival[order]
+    newest = np.maximum.accumulate(order)
+    k = np.searchsorted(arr, ticks + TIE_S, side="right") - 1
+    shown = np.where(k >= 0, newest[np.maximum(k, 0)], -1)
+    start = np.maximum(odom, shown)
+    ok = start >= 0
+    t0 = ts[np.maximum(start, 0)]
+    i0 = np.maximum(np.searchsorted(ct, t0, side="right") - 1, 0)
+    i1 = np.maximum(np.searchsorted(ct, ticks, side="right"), i0 + 1)
+    need = int((i1 - i0)[ok].max()) if ok.any() else 1
+    # The adapter's spans: from one arrived frame to the next.
+    got = np.sort(np.unique(order[np.isfinite(arr)]))
+    if got.size > 1:
+        a0 = np.maximum(np.searchsorted(ct, ts[got[:-1]], side="right") - 1, 0)
+        a1 = np.maximum(np.searchsorted(ct, ts[got[1:]], side="right"), a0 + 1)
+        need = max(need, int((a1 - a0).max()))
+    return window_size(need)
+
+
+class Graph(NamedTuple):
+    """The compensation graph a replay (or a live node) runs, resolved from its settings.
+
+    Attributes:
+      pipeline_config: the static settings (size, depth network, hole filler).
+      params: the learnables (gamma, the slip gains, depth and inpainter weights).
+      gains: (mu, eta) the rollout starts with (where ``adapt`` starts from).
+      use_sensor_depth: lift frames with their sensor depth (else the network).
+      info: JSON-able: the depth source, the hole filler, gamma, the gains and where they
+        came from.
+    """
+
+    pipeline_config: pipeline.PipelineConfig
+    params: dict
+    gains: tuple[float, float]
+    use_sensor_depth: bool
+    info: dict[str, Any]
+
+
+def load_graph(config: ReplayConfig, meta, camera, log: Callable[[str], None] | None = None
+               ) -> Graph:
+    """Loads what the settings name (dynamics file, inpainter, depth network) and builds the
+    graph for a camera: one rule for replay and for a live node.
+
+    gamma is the explicit one, else the inpainter's, else the dynamics file's, else the
+    default (:mod:`jaxcomp.fillers`); mu and eta the dynamics file's group of ``meta`` (its
+    name, stage or terrain), else ``config.mu``, ``config.eta``.
+
+    Args:
+      config: the settings (depth, inpaint, gamma, mu, eta, dynamics, adapt).
+      meta: the stream's SequenceMeta (the dynamics group).
+      camera: its :class:`~jaxcomp.runtime.core.CameraModel`.
+      log: one-line notes (e.g. a filler far from its training size).
+
+    Raises:
+      JaxcompError: a dynamics file, inpaint or depth checkpoint that cannot be used.
+    """
+    from jaxcomp.fillers import describe, filler_gamma, resolve_inpainter, with_filler
+
+    dyn = None
+    if config.dynamics is not None:
+        from jaxcomp.dynamics import load_dynamics
+
+        dyn = load_dynamics(config.dynamics)
+    inpainter = resolve_inpainter(config.inpaint)
+    depth_params, depth_cfg, depth_info = _depth_model(config)
+    pcfg = pipeline.PipelineConfig(height=camera.height, width=camera.width,
+                                   depth_model=depth_cfg)
+    gamma, gamma_from = filler_gamma(config.gamma, inpainter)
+    used = None
+    if dyn is not None:
+        from jaxcomp.dynamics import params_for
+
+        params, used = params_for(dyn, meta, gamma=gamma, depth_params=depth_params,
+                                  gamma_from=gamma_from)
+        used = {"file": dyn.path, **used}
+        gains = (used["mu"], used["eta"])
+    else:
+        params = pipeline.default_params(pipeline.DEFAULT_GAMMA if gamma is None else gamma,
+                                         depth_params, config.mu, config.eta)
+        gains = (config.mu, config.eta)
+    pcfg, params = with_filler(pcfg, params, inpainter, size=(camera.width, camera.height),
+                               warn=log)
+    info = {"size": [camera.width, camera.height], "depth": depth_info,
+            "hole_fill": describe(config.inpaint, inpainter),
+            "gamma": float(pipeline.gamma_of(params)),
+            "gamma_from": used["gamma_from"] if used else (gamma_from or "default"),
+            "mu": float(gains[0]), "eta": float(gains[1]), "adapt": bool(config.adapt),
+            **({"dynamics": used} if used is not None else {})}
+    return Graph(pcfg, params, (float(gains[0]), float(gains[1])), config.depth == "sensor",
+                 info)
+
+
+def replay(config: ReplayConfig, src: str | os.PathLike, out_dir: str | os.PathLike,
+           progress: bool = True, on_tick: Callable[[DisplayFrame], None] | None = None,
+           log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Replays ``src`` through the link and the runtime; writes the outputs into ``out_dir``.
+
+    Args:
+      config: the settings.
+      src: a ``jaxcomp-sequence/1`` directory, a ROS 1 ``.bag`` or a ROS 2 bag folder.
+      out_dir: the output folder (created; its outputs are replaced).
+      progress: show a tqdm bar over the display frames.
+      on_tick: called on the display thread with each frame after it is handed to the
+        outputs (an exception from it stops the replay like Ctrl-C, with the outputs
+        finalised).
+      log: where one-line notes go (default: nowhere).
+
+    Returns:
+      The contents of stats.json.
+
+    Raises:
+      JaxcompError (one line): a source, trace, checkpoint or dynamics file that cannot be
+        used, an output that cannot be written, a source too short for one display frame or
+        whose frames never arrive; all checked before the first frame.
+    """
+    t_start = time.perf_counter()
+    say = log or (lambda _m: None)
+    out = check_output(Path(out_dir), "dir", what="--out")
+    bag_name = "out_bag" if config.ros2 else "out.bag"
+    if config.bag:
+        check_output(out / bag_name, "dir" if config.ros2 else "file", what="the bag")
+    if config.latency_trace is not None:
+        load_latency_trace(config.latency_trace)  # refused before the source is read
+    source = open_source(src, preset=config.preset, topics=config.topics,
+                         use_depth=config.depth == "sensor", stage=config.stage,
+                         terrain=config.terrain)
+    try:
+        graph = load_graph(config, source.meta, source.camera, say)
+        return _run(config, source, graph, out, bag_name, progress, on_tick, say, t_start)
+    finally:
+        source.close()
+
+
+_OUTPUTS = ("compensated.mp4", "side_by_side.mp4", "out.bag", "out_bag")
+
+
+def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, bag_name: str,
+         progress: bool, on_tick, say, t_start: float) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    ts = source.timestamps
+    where = str(source.path)
+    if ts.size < 2:
+        raise JaxcompError(f"{where}: {ts.size} frame(s): a replay needs at least 2")
+    if config.depth == "sensor" and not source.has_depth:
+        raise JaxcompError(f"{where}: --depth sensor, but the source has no depth (give --depth "
+                           "net or a depth checkpoint)")
+    fps = float(config.fps)
+    duration = float(ts[-1] - ts[0])
+    if config.seconds is not None:
+        duration = min(duration, float(config.seconds))
+    n_ticks = int(round(duration * fps))
+    if n_ticks < 1:
+        raise JaxcompError(f"{where}: {duration:.3f} s of source is less than one display "
+                           f"period at {fps:g} FPS")
+    ticks = ts[0] + np.arange(n_ticks, dtype=np.float64) / fps
+    schedule = _schedule(config, ts)
+    t_end = float(ticks[-1])
+    arrived = np.isfinite(schedule.frame_arrival) & (schedule.frame_arrival <= t_end + TIE_S)
+    if not arrived.any():
+        raise JaxcompError(f"{where}: no frame arrives within the {duration:.3f} s replayed "
+                           f"(delay {config.delay_ms:g} ms)")
+    gt = ground_truth_ticks(ts, ticks, fps)
+    cam = source.camera
+    window = _window(source, schedule, ticks)
+    rcfg = RuntimeConfig(fps=fps, expected_interval_s=schedule.expected_interval,
+                         command_window=window, sync=not config.realtime)
+    clock = WallClock(float(ticks[0])) if config.realtime else SimClock(float(ticks[0]))
+
+    out.mkdir(parents=True, exist_ok=True)
+    usual_mode(out, directory=True)
+    for name in _OUTPUTS:  # an earlier run's: the folder describes this run alone
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink(missing_ok=True)
+    stats: dict[str, Any] = {
+        "format": FORMAT, "complete": False, "interrupted": False,
+        "settings": _settings(config), "source": source.describe(), "link": schedule.model,
+        "graph": {**graph.info, "command_window": window},
+        "clock": _clock_note(config.realtime),
+        "provenance": provenance(data=[str(source.path)]),
+    }
+    write_json(out / "stats.json", stats)
+
+    runtime = Runtime(cam, graph.pipeline_config, graph.params, rcfg,
+                      use_sensor_depth=graph.use_sensor_depth,
+                      adapt_from=graph.gains if config.adapt else None, clock=clock)
+    cache = FrameCache(source.frames(), LinkPlayer.frame_needs(schedule, t_end, gt, ts.size)
+                       + _first_need(schedule, t_end, ts.size))
+    player = LinkPlayer(source, schedule, runtime, cache, t_end)
+
+    def gt_image(i: int) -> np.ndarray:
+        return decode_rgb(cache.get(i).rgb, f"{source.path}: frame {i}")
+
+    def make_bag() -> BagSink:
+        return BagSink(out / bag_name, cam, ros2=config.ros2, images=config.bag_images)
+
+    writer = None
+    feeder = None
+    counts: dict[str, int] = {}
+    compile_s: dict[str, float] = {}
+    done = 0
+    try:
+        say(f"compiling the receiver and display stages ({cam.width}x{cam.height}, depth "
+            f"{graph.info['depth']['source']}, filler {graph.info['hole_fill']['source']})")
+        first = int(np.flatnonzero(arrived)[np.argmin(schedule.frame_arrival[arrived])])
+        compile_s = runtime.warmup(cache.get(first))
+        writer = OutputWriter(out, cam, fps, gt_image, bag=make_bag if config.bag else None,
+                              videos=config.videos, score=config.score)
+        bar = tqdm(total=n_ticks, desc="replay", unit="frame", disable=not progress)
+        try:
+            if config.realtime:
+                feeder = _Feeder(player, clock)
+                clock.start(float(ticks[0]))
+                feeder.start()
+            period = 1.0 / fps
+            for k, tau in enumerate(ticks):
+                if config.realtime:
+                    feeder.check()
+                    due = clock.wall(tau)
+                    if time.perf_counter() > due + period:
+                        df = runtime.dropped(float(tau), due)
+                    else:
+                        clock.sleep_until(float(tau))
+                        df = runtime.tick(float(tau), due)
+                else:
+                    player.run_until(float(tau))
+                    clock.sleep_until(float(tau))
+                    df = runtime.tick(float(tau))
+                writer.put(df, int(gt[k]))
+                done = k + 1
+                bar.update(1)
+                if on_tick is not None:
+                    on_tick(df)
+        finally:
+            bar.close()
+    except BaseException as e:
+        stats["interrupted"] = isinstance(e, KeyboardInterrupt)
+        stats["error"] = None if stats["interrupted"] else (str(e) or type(e).__name__)
+        raise
+    finally:
+        # Ctrl-C while the outputs are finalised is held back until they are: a video or a
+        # bag cut off there would not be valid, and threads still inside XLA at exit abort.
+        with _held_interrupts() as held:
+            if feeder is not None:
+                feeder.stop()
+            runtime.close()
+            try:
+                if writer is not None:
+                    counts = writer.close()
+            finally:
+                stats.update(_results(runtime, writer, schedule, n_ticks, done, compile_s,
+                                      counts, config, bag_name, t_start, t_end))
+                if held:
+                    stats["interrupted"] = True
+                write_json(out / "stats.json", stats)
+    stats["complete"] = True
+    write_json(out / "stats.json", stats)
+    return stats
+
+
+@contextlib.contextmanager
+def _held_interrupts():
+    """SIGINT is noted instead of raised inside the block (main thread only); raised as
+    KeyboardInterrupt when the block ends, unless an exception is on its way already.
+
+    Yields:
+      A list that is non-empty once an interrupt was held.
+    """
+    held: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield held
+        return
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, lambda *_: held.append(1))
+    try:
+        yield held
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if held and sys.exc_info()[0] is None:
+        raise KeyboardInterrupt
+
+
+def _first_need(schedule: LinkSchedule, t_end: float, n: int) -> np.ndarray:
+    """One extra read of the first frame that arrives (the warm-up compiles on it)."""
+    need = np.zeros(n, np.int64)
+    arr = schedule.frame_arrival
+    ok = np.isfinite(arr) & (arr <= t_end + TIE_S)
+    need[int(np.flatnonzero(ok)[np.argmin(arr[ok])])] = 1
+    return need
+
+
+class _Feeder:
+    """The robot and the link on the wall clock: a thread that sleeps until each event."""
+
+    def __init__(self, player: LinkPlayer, clock: WallClock) -> None:
+        self.player, self.clock = player, clock
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="jaxcomp-link", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _work(self) -> None:
+        try:
+            while not self._stop.is_set():
+                t = self.player.next_time()
+                if t is None:
+                    return
+                while not self._stop.is_set() and self.clock.now() < t:
+                    time.sleep(min(max(self.clock.wall(t) - time.perf_counter(), 0.0), 0.02))
+                if not self._stop.is_set():
+                    self.player.run_until(self.clock.now())
+        except BaseException as e:
+            self._error = e
+
+    def check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=60)
+
+
+def _settings(config: ReplayConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(config)
+    d["topics"] = None if config.topics is None else dataclasses.asdict(config.topics)
+    return d
+
+
+def _clock_note(realtime: bool) -> dict[str, str]:
+    if realtime:
+        return {"kind": "realtime", "note": "paced against the wall clock: the receiver and "
+                "the display run as fast as they can; late, dropped and latency are measured"}
+    return {"kind": "simulated", "note": "processing takes no simulated time: every frame "
+            "that arrived by a tick is prepared before it (what a fast enough machine shows in "
+            "real time); deterministic; timings are measured but change nothing"}
+
+
+def _mean(rows, key) -> float | None:
+    v = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(v)) if v else None
+
+
+def _results(runtime: Runtime, writer: OutputWriter | None, schedule: LinkSchedule,
+             n_ticks: int, done: int, compile_s: dict, counts: dict, config: ReplayConfig,
+             bag_name: str, t_start: float, t_end: float) -> dict[str, Any]:
+    rows = writer.rows if writer is not None else []
+    frames = list(runtime.receiver.records)
+    shown = [r for r in rows if r["source_index"] is not None]
+    scored = [r for r in rows if r["psnr_compensated"] is not None
+              and r["psnr_raw"] is not None]
+    gains = [r["psnr_compensated"] - r["psnr_raw"] for r in scored]
+    status = [f.get("status") for f in frames]
+    stream = {
+        "ticks": n_ticks, "ticks_done": len(rows), "ticks_handed_over": done,
+        "ticks_with_frame": len(shown),
+        "ticks_with_ground_truth": sum(r["gt_index"] is not None for r in rows),
+        "ticks_scored": len(scored),
+        "stale_ticks": sum(bool(r["stale"]) for r in rows),
+        "dropped_ticks": sum(bool(r["dropped"]) for r in rows),
+        "late_ticks": sum(bool(r["late"]) for r in rows),
+        "frames_in_source": int(schedule.frame_arrival.size), "frames_sent": schedule.n_sent,
+        "frames_arrived": schedule.n_arrived,
+        "frames_arrived_in_replay": int(np.sum(schedule.frame_arrival <= t_end + TIE_S)),
+        "frames_received": len(frames),
+        "frames_prepared": status.count("prepared"),
+        "frames_dropped_by_receiver": status.count("dropped"),
+        "frames_overtaken": status.count("overtaken"),
+        "expected_interval_ms": schedule.expected_interval * 1e3,
+        "stale_after_ms": runtime.config.stale_factor * schedule.expected_interval * 1e3,
+    }
+    summary = {
+        "age_ms": _percentiles(r["age_ms"] for r in rows),
+        "horizon_ms": _percentiles(r["horizon_ms"] for r in rows),
+        "delay_ms": _percentiles(r["delay_ms"] for r in rows),
+        "psnr_compensated": _percentiles(r["psnr_compensated"] for r in scored),
+        "psnr_raw": _percentiles(r["psnr_raw"] for r in scored),
+        "psnr_gain_db": _percentiles(gains),
+    }
+    metrics = {
+        "compensated": {"psnr": _mean(scored, "psnr_compensated"),
+                        "ssim": _mean(scored, "ssim_compensated")},
+        "raw": {"psnr": _mean(scored, "psnr_raw"), "ssim": _mean(scored, "ssim_raw")},
+        "psnr_gain_db": float(np.mean(gains)) if gains else None,
+        "ticks": len(scored),
+        "note": ("means over the ticks that show a frame and have a ground-truth frame within "
+                 "half a display period, on the displayed uint8 frames; raw is the delayed "
+                 "frame shown as it arrived") if config.score else "not scored (score off)",
+    }
+    timing = {
+        "compile_s": compile_s,
+        "plan_ms": _percentiles(r["timing"]["plan_ms"] for r in rows),
+        "display_ms": _percentiles(r["timing"]["display_ms"] for r in rows),
+        "output_ms": _percentiles(r["timing"]["output_ms"] for r in rows),
+        "latency_ms": _percentiles(r["timing"]["latency_ms"] for r in rows),
+        "decode_ms": _percentiles(f.get("decode_ms") for f in frames),
+        "prepare_ms": _percentiles(f.get("prepare_ms") for f in frames),
+        "adapt_ms": _percentiles(f.get("adapt_ms") for f in frames),
+        "total_s": time.perf_counter() - t_start,
+        "note": "plan + display: the display thread per tick (display = rollout, render, fill "
+                "and the copy to the host); decode + prepare: the receiver thread per frame "
+                "(prepare = depth, fill, point cloud); output: scoring and encoding on the "
+                "output thread; latency: tick due to frame emitted (realtime only)",
+    }
+    files = {"stats": "stats.json"}
+    if config.videos:
+        files.update({"compensated": "compensated.mp4", "side_by_side": "side_by_side.mp4"})
+    if config.bag:
+        files["bag"] = bag_name
+    res = {"stream": stream, "summary": summary, "metrics": metrics, "timing": timing,
+           "counts": counts, "files": files, "per_tick": rows, "per_frame": frames}
+    if runtime.adapter is not None:
+        mu, eta = runtime.adapter.gains
+        res["adapt"] = {"start": {"mu": runtime.adapter.start[0],
+                                  "eta": runtime.adapter.start[1]},
+                        "final": {"mu": mu, "eta": eta},
+                        "updates": len(runtime.adapter.updates),
+                        "rejected": sum(u["adapt_verdict"] != "accepted"
+                                        for u in runtime.adapter.updates)}
+    return res
+
+
+def summary_table(stats: dict[str, Any]) -> str:
+    """A few human-readable lines about a replay's stats.json."""
+    s, st, m, t = stats["settings"], stats["stream"], stats["metrics"], stats["timing"]
+    g = stats["graph"]
+
+    def fmt(v, spec):
+        return "n/a" if v is None else format(v, spec)
+
+    link = (f"trace {s['latency_trace']}" if s["latency_trace"] else
+            f"delay {s['delay_ms']:g} ms, skip {s['skip']}, jitter {s['jitter_ms']:g} ms")
+    lines = [
+        f"jaxcomp replay {stats['source']['path']}: {g['size'][0]}x{g['size'][1]}, {link}, "
+        f"{s['fps']:g} FPS ({stats['clock']['kind']} clock)",
+        f"  depth {g['depth']['source']}, filler {g['hole_fill']['source']}, mu {g['mu']:.3g}, "
+        f"eta {g['eta']:.3g}, gamma {g['gamma']:.3g}" + (", adapt" if g["adapt"] else ""),
+        f"  {st['ticks_done']}/{st['ticks']} display frames, {st['ticks_with_frame']} with a "
+        f"frame, {st['stale_ticks']} stale; {st['frames_arrived']} of {st['frames_in_source']} "
+        f"frames arrived, {st['frames_prepared']} prepared",
+        f"  PSNR compensated {fmt(m['compensated']['psnr'], '.2f')} dB vs raw "
+        f"{fmt(m['raw']['psnr'], '.2f')} dB (gain {fmt(m['psnr_gain_db'], '+.2f')} dB); SSIM "
+        f"{fmt(m['compensated']['ssim'], '.3f')} vs {fmt(m['raw']['ssim'], '.3f')} over "
+        f"{m['ticks']} ticks",
+        f"  display {fmt(t['display_ms']['p50'], '.1f')} ms median "
+        f"(p95 {fmt(t['display_ms']['p95'], '.1f')}); receiver "
+        f"{fmt(t['prepare_ms']['p50'], '.1f')} ms median per frame",
+    ]
+    if stats["clock"]["kind"] == "realtime":
+        lines.append(f"  latency p95 {fmt(t['latency_ms']['p95'], '.1f')} ms; "
+                     f"{st['dropped_ticks']} dropped, {st['late_ticks']} late")
+    return "\n".join(lines)
