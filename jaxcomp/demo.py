@@ -1,56 +1,59 @@
-"""The end-to-end demo: a delayed synthetic drive, compensated tick by tick on a 30 Hz display.
+"""The end-to-end demo: a synthetic drive recorded as a bag, replayed through the live runtime.
 
-What :func:`run_demo` does, with nothing precomputed or faked:
+``jaxcomp demo`` runs the same code as ``jaxcomp replay`` and the ROS node
+(:mod:`jaxcomp.runtime`), on a drive it makes itself, with nothing precomputed or faked:
 
 1. Renders a synthetic crop-row drive with :mod:`jaxcomp.data.synth` *at the display rate*
-   (30 Hz by default), so that every display tick ``tau_i = t_i`` has an exact ground-truth
-   frame: frame ``i`` of the sequence is what the camera sees at display tick ``i``.
-2. Emulates the slow link with :mod:`jaxcomp.data.network` (``skip`` frames dropped at the
-   sender, ``delay_ms`` latency): at tick ``i`` the operator holds the newest frame ``j`` that
-   has arrived, captured ``tau_i - t_j`` seconds ago. The demo starts at the first tick that has
-   a frame (before it the operator's screen is empty).
-3. Predicts the current view from frame ``j`` with :func:`jaxcomp.pipeline.compensate`: the
-   sequence's sensor depth, the camera pose of frame ``j``, and a :class:`KinematicPlan` rolled
-   out from the operator's commands (commands.csv), built by
-   :func:`jaxcomp.pipeline.plan_from_sequence`. Commands are not delayed: at tick ``tau`` the
-   operator knows every command sent at or before ``tau`` (the rollout never reads later ones).
-   The slip gains (``params["dynamics"]``) default to mu = eta = 1 (the paper's Dubins car)
-   while the world's true ones are 0.9 and 0.8, so the prediction carries a realistic model
+   (30 Hz by default), so that every display tick has an exact ground-truth frame. The world
+   drives with slip gains 0.9 and 0.8 (``true_mu``, ``true_eta``) while the predictor's
+   default is mu = eta = 1 (the paper's Dubins car): the prediction carries a realistic model
    error.
-4. The ticks that share a received frame are predicted by one compensate call (the graph is
-   vmapped over future poses), padded to a fixed F (the most ticks any frame is shown for) so
-   the graph compiles once; it is compiled ahead of time, which also gives the compile time.
-5. Scores "last received frame" and "compensated" against the ground truth of each tick with
-   :mod:`jaxcomp.metrics` (PSNR, SSIM, and MS-SSIM when the short side is >= 161 px; null
-   below, since 5-scale MS-SSIM is undefined there), on the uint8 frames that are displayed.
+2. Writes it as a ROS 1 bag with the TerraSentia topics (:func:`jaxcomp.data.bag.write_bag`,
+   what ``jaxcomp bag`` writes): PNG CompressedImage, 32FC1 depth, odometry, the commands.
+3. Replays the bag with :func:`jaxcomp.runtime.replay.replay` on the simulated clock: the
+   emulated link (``skip`` frames dropped, ``delay_ms`` latency, jitter) and the odometry
+   channel (``odom_delay_ms``, default the video's delay; odometry is never skipped) feed the
+   runtime's receiver thread, and its display ticks at ``display_hz`` from the first tick at
+   which a frame has arrived (before it the operator's screen is empty), for ``seconds``. Each
+   tick rolls the robot forward from the newest odometry with the commands sent up to the
+   tick (commands carry no delay), renders the newest received frame's point cloud there and
+   fills the holes. The replay writes ``compensated.mp4``, ``side_by_side.mp4`` and
+   ``stats.json`` (:mod:`jaxcomp.runtime.outputs`).
+4. On each tick (replay's ``on_tick`` hook) scores three ways of showing the tick against its
+   ground truth, on the uint8 frames: ``ours`` (the runtime's compensated frame), ``last``
+   (the delayed raw frame the runtime shows it from) and ``cs`` (crop-and-scale,
+   :func:`jaxcomp.baselines.crop_and_scale`, of that same raw frame by the motion
+   :func:`jaxcomp.baselines.predicted_motion` rolls out from the commands known at the tick,
+   with the predictor's mu and eta at the tick). PSNR and SSIM, and MS-SSIM when the short
+   side is >= 161 px (null below: 5-scale MS-SSIM is undefined there). A few ticks go into
+   ``demo_grid.png`` (delayed | compensated | ground truth).
 
-Options (each off by default, when the demo runs as described above):
+Options (each off by default):
 
-* ``dynamics``: a ``dynamics.json`` of ``jaxcomp train dynamics``; the predictor's mu, eta (and
-  gamma, unless one is given) are its group's for the demo sequence (by its name, stage or
-  terrain, else ``default``: :func:`jaxcomp.dynamics.params_for`). demo.json's ``dynamics``
-  says which values were used and from where.
-* ``odom_delay_ms``: odometry arrives as its own stream (:func:`jaxcomp.data.network.
-  odometry_arrivals`: one message per frame, skipped frames included) with this latency. At
-  each tick the rollout starts from the newest odometry that has arrived (or the shown
-  image's own, which travels with it, if that is newer): the plan's ``state0`` is the base
-  pose at that odometry frame and its commands start there; the point cloud, and
-  ``compensate``'s source pose, stay those of the newest image. Ticks are then grouped by
-  (image, odometry) pairs, so a call holds fewer future frames.
-* ``adapt``: :mod:`jaxcomp.adapt` runs online. Each arriving frame updates (mu, eta), its
-  prediction made from the frame shown before it, before the ticks that show it; demo.json
-  records mu and eta per tick and the time the gains take to come within 5% of the world's
-  truth and stay there, and ``adapt.png`` plots them against time (the truth dashed).
+* ``dynamics``: a ``dynamics.json`` of ``jaxcomp train dynamics``; mu, eta (and gamma, unless
+  one is given) are its group's for the demo drive (by its name, stage or terrain, else
+  ``default``: :func:`jaxcomp.dynamics.params_for`). demo.json's ``dynamics`` says which.
+* ``odom_delay_ms``: the odometry channel's latency (default: ``delay_ms``).
+* ``adapt``: the runtime's online adapter (:class:`jaxcomp.runtime.OnlineAdapter`): each
+  arriving frame updates (mu, eta), its prediction made from the frame received before it;
+  demo.json records mu and eta per tick and the time the gains take to come within 5% of the
+  world's truth and stay there, and ``adapt.png`` plots them against time (the truth dashed).
+* ``inpaint``: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`: the shipped network
+  by default, push-pull when none is shipped or with "none", or a checkpoint).
+* ``depth``: "sensor" (the drive's rendered depth) or a depth checkpoint (learned weights).
 
-Outputs (written atomically: temp file, then rename): ``demo.mp4`` (mp4v, display rate,
-panels "received (delayed)" | "jaxcomp (compensated)" | "ground truth"), ``demo_grid.png``
-(a few ticks stacked), ``demo.json`` (settings, network statistics, mean metrics, timing
-and a per-tick table) and, with ``adapt``, ``adapt.png``.
+Outputs in ``out_dir`` (each written atomically: temp file, then rename): ``compensated.mp4``,
+``side_by_side.mp4`` and ``stats.json`` (the replay's), ``demo_grid.png``, ``demo.json``
+(settings, graph, stream statistics, the table's mean metrics, timing and a per-tick table)
+and, with ``adapt``, ``adapt.png``. They are a stream: on Ctrl-C the videos are finalised
+valid up to the last tick and demo.json says ``"complete": false``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
 import math
 import os
 import shutil
@@ -64,30 +67,33 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import adapt, metrics, pipeline
+from jaxcomp import adapt, baselines, metrics, pipeline
 from jaxcomp._io import atomic_write_bytes, check_output, provenance, usual_mode, write_json
 from jaxcomp.data import network, synth
-from jaxcomp.data.sequence import Sequence, load_sequence
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
+from jaxcomp.runtime.core import TIE_S, DisplayFrame, window_size
+from jaxcomp.runtime.link import emulated_schedule, ground_truth_ticks
+from jaxcomp.runtime.panels import PANEL_LABELS, compose_panels
 
 __all__ = [
     "DemoConfig",
-    "DisplaySchedule",
-    "PANEL_LABELS",
     "MS_SSIM_MIN_SIDE",
-    "plan_display",
-    "compose_panels",
+    "METHODS",
+    "FORMAT",
     "run_demo",
     "summary_table",
 ]
 
-PANEL_LABELS = ("received (delayed)", "jaxcomp (compensated)", "ground truth")
+FORMAT = "jaxcomp-demo/2"
 # 5-scale MS-SSIM needs the short side > (11 - 1) * 2**4 (see jaxcomp.metrics.ms_ssim).
 MS_SSIM_MIN_SIDE = (metrics.WIN_SIZE - 1) * 2 ** (len(metrics.MS_SSIM_WEIGHTS) - 1) + 1
-# A frame that arrives exactly at a display tick is shown at that tick; timestamps are sums of
-# float64 multiples of 1/rate, so exact ties can come out a few ulps late.
-_TIE_S = 1e-9
+# The table's rows: demo.json key, the name in the table, what it shows.
+METHODS = (("compensated", "ours", "compensated"),
+           ("received", "last", "delayed raw frame"),
+           ("cs", "cs", "crop-and-scale"))
+# Outputs of an earlier run that this one replaces (demo.mp4: the demo before the runtime).
+_OUTPUTS = ("demo.json", "demo_grid.png", "adapt.png", "stats.json", "demo.mp4")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +103,8 @@ class DemoConfig:
     Attributes:
       stage: crop stage of the synthetic world ("early", "middle", "late").
       width, height: image size [px].
-      seconds: display time to show [s] (ticks at ``display_hz``).
+      seconds: display time to show [s] (ticks at ``display_hz``, from the first tick that
+        has a frame).
       display_hz: display (and camera) rate [Hz].
       delay_ms: one-way network latency [ms].
       skip: frames skipped between two sent frames (1 of every skip + 1 is sent).
@@ -111,12 +118,13 @@ class DemoConfig:
       grid_ticks: ticks shown in demo_grid.png.
       dynamics: a dynamics.json (or a training workdir holding one) giving mu, eta (and gamma)
         instead; excludes ``mu`` and ``eta``.
-      odom_delay_ms: latency [ms] of the odometry stream; None: no separate stream (the
-        rollout starts from the shown image's pose).
+      odom_delay_ms: latency [ms] of the odometry channel; None: ``delay_ms``.
       adapt: adapt (mu, eta) online from the arriving frames (:mod:`jaxcomp.adapt`).
       inpaint: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`): None for the
         network shipped in the package (push-pull when there is none), "none" for push-pull,
         or an inpaint checkpoint.
+      depth: "sensor" (the drive's depth) or a depth checkpoint (a training workdir or its
+        export).
     """
 
     stage: str = setting("middle", choices=tuple(synth.STAGE_PARAMS))
@@ -138,21 +146,30 @@ class DemoConfig:
     odom_delay_ms: float | None = setting(None, ge=0.0, le=60000.0)
     adapt: bool = False
     inpaint: str | None = setting(None, kind="str")
+    depth: str = setting("sensor", kind="str")
 
     def __post_init__(self) -> None:
         check_fields(self, prefix="demo: ")
-        if self.inpaint is not None:
-            object.__setattr__(self, "inpaint", os.fspath(self.inpaint))
-        if self.dynamics is not None:
-            object.__setattr__(self, "dynamics", os.fspath(self.dynamics))
-            if (self.mu, self.eta) != (1.0, 1.0):
-                raise ConfigError("demo: dynamics excludes mu and eta (the file gives them)")
+        for name in ("inpaint", "dynamics", "depth"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, os.fspath(v))
+        if self.dynamics is not None and (self.mu, self.eta) != (1.0, 1.0):
+            raise ConfigError("demo: dynamics excludes mu and eta (the file gives them)")
+        if self.depth == "net":
+            raise ConfigError("demo: depth 'net' has random weights (timing only: jaxcomp "
+                              "bench or replay); give sensor or a depth checkpoint")
         self.network()  # the link's own checks
 
     @property
     def n_ticks(self) -> int:
         """Display ticks requested."""
         return max(1, int(round(self.seconds * self.display_hz)))
+
+    @property
+    def name(self) -> str:
+        """The drive's name (its sequence's, and its bag's stem)."""
+        return f"demo-{self.stage}-s{self.seed}"
 
     def network(self) -> network.NetworkConfig:
         """The emulated link."""
@@ -161,237 +178,63 @@ class DemoConfig:
             seed=int(self.seed),
             odom_delay_ms=None if self.odom_delay_ms is None else float(self.odom_delay_ms))
 
+    def replay_config(self, start_s: float):
+        """The :class:`jaxcomp.runtime.ReplayConfig` that replays the demo's bag: this link,
+        graph and gains, the display from ``start_s`` for ``seconds``, the videos; no output
+        bag, and no scoring on the output thread (the demo's ``on_tick`` hook scores ours,
+        last and cs in one place)."""
+        from jaxcomp.runtime.replay import ReplayConfig
 
-@dataclasses.dataclass(frozen=True)
-class DisplaySchedule:
-    """Which frame the operator holds at each display tick.
-
-    Attributes:
-      ticks: (T,) int64 sequence index of each displayed tick (its ground-truth frame).
-      shown: (T,) int64 index of the newest received frame at that tick.
-      horizon: (T,) float64 seconds from the shown frame's capture to the tick.
-      groups: consecutive runs of ticks that show the same frame and start their rollout
-        from the same odometry, as (frame, tick positions into ``ticks``) pairs (the
-        odometry frame of a group is ``odom[positions[0]]``).
-      n_sent: frames that passed the skip filter.
-      n_arrived: frames that arrived before the last tick.
-      odom: (T,) int64 the frame whose odometry the rollout starts from at each tick
-        (``shown`` without an odometry stream).
-    """
-
-    ticks: np.ndarray
-    shown: np.ndarray
-    horizon: np.ndarray
-    groups: tuple[tuple[int, np.ndarray], ...]
-    n_sent: int
-    n_arrived: int
-    odom: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        if self.odom is None:
-            object.__setattr__(self, "odom", self.shown)
-
-    @property
-    def max_group(self) -> int:
-        """F: the most ticks any received frame is shown for (the static batch size)."""
-        return max(len(g) for _, g in self.groups)
+        return ReplayConfig(
+            preset="terrasentia", stage=self.stage, fps=float(self.display_hz),
+            seconds=float(self.n_ticks / self.display_hz), start_s=float(start_s),
+            delay_ms=float(self.delay_ms), skip=int(self.skip),
+            jitter_ms=float(self.jitter_ms), seed=int(self.seed),
+            odom_delay_ms=self.odom_delay_ms, depth=self.depth, inpaint=self.inpaint,
+            gamma=self.gamma, mu=float(self.mu), eta=float(self.eta), dynamics=self.dynamics,
+            adapt=bool(self.adapt), bag=False, videos=True, score=False)
 
 
-def plan_display(timestamps: np.ndarray, net: network.NetworkConfig,
-                 odometry: bool = False) -> DisplaySchedule:
-    """Emulates the link over a stream whose frames double as the display ticks.
-
-    Args:
-      timestamps: (N,) float64 capture times [s]; tick i is displayed at ``timestamps[i]``.
-      net: the link.
-      odometry: odometry has its own stream (``net.odom_delay_ms``): each tick's rollout
-        starts from the newest odometry that has arrived, or the shown image's own pose if
-        that is newer (it travels with the image).
-
-    Returns:
-      The schedule of the ticks from the first one that has a frame.
+def _drive_frames(config: DemoConfig) -> tuple[int, int]:
+    """(frames to render, index of the first display tick): lead frames until the first
+    frame arrives, then one frame per tick and one more (the display's last tick is one
+    period before the drive's last stamp).
 
     Raises:
-      ValueError: if no frame arrives before the last tick.
+      JaxcompError: no frame arrives within the first seconds of the drive.
     """
-    t = np.asarray(timestamps, np.float64)
-    arrivals = network.emulate(t, net)
-    shown, horizon = network.replay_schedule(arrivals, t, t + _TIE_S)
-    ticks = np.flatnonzero(shown >= 0)
-    if ticks.size == 0:
-        raise ValueError(f"no frame arrives within the {t[-1] - t[0]:.3f} s stream "
-                         f"(delay {net.delay_ms} ms)")
-    shown, horizon = shown[ticks], np.maximum(horizon[ticks] - _TIE_S, 0.0)
-    odom = shown
-    if odometry:
-        newest = network.latest_odometry(network.odometry_arrivals(t, net), t + _TIE_S)
-        odom = np.maximum(newest[ticks], shown)
-    change = (shown[1:] != shown[:-1]) | (odom[1:] != odom[:-1])
-    starts = np.flatnonzero(np.r_[True, change])
-    ends = np.r_[starts[1:], len(shown)]
-    groups = tuple((int(shown[s]), np.arange(s, e)) for s, e in zip(starts, ends, strict=True))
-    n_arrived = int(np.sum(arrivals.receive_time <= t[-1] + _TIE_S))
-    return DisplaySchedule(ticks.astype(np.int64), shown.astype(np.int64), horizon, groups,
-                           arrivals.n_sent, n_arrived, odom.astype(np.int64))
+    rate = float(config.display_hz)
+    net = config.network()
+    # The first arrival is the first frame's (always sent): its delay plus 4 sigma of jitter.
+    lead = int(math.ceil((config.delay_ms + 4.0 * config.jitter_ms) * 1e-3 * rate - 1e-6))
+    for _ in range(4):  # a jitter draw beyond 4 sigma: a longer lead
+        n = lead + config.n_ticks + 1
+        ts = np.arange(n, dtype=np.float64) / rate
+        arrival = emulated_schedule(ts, net).frame_arrival
+        if np.isfinite(arrival).any():
+            first = int(np.searchsorted(ts, float(np.min(arrival)) - TIE_S, side="left"))
+            if first <= lead:
+                return n, first
+            lead = first
+    raise JaxcompError(f"demo: no frame arrives within {lead / rate:.3f} s (delay "
+                       f"{config.delay_ms:g} ms, jitter {config.jitter_ms:g} ms)")
 
 
-def _fit_text(text: str, max_width: int, max_height: int) -> tuple[float, int]:
-    """Largest Hershey font scale (<= 0.5) whose rendering fits the box; and its thickness."""
-    scale = 0.5
-    while scale > 0.2:
-        (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        if w <= max_width and h + base <= max_height:
-            break
-        scale -= 0.05
-    return scale, 1
+def _check_inputs(config: DemoConfig):
+    """Loads (and so checks) the dynamics file and the inpainter, and that a depth checkpoint
+    exists, before any work; returns the inpainter (None: push-pull)."""
+    from jaxcomp.fillers import resolve_inpainter
 
-
-def label_height(width: int) -> int:
-    """Height [px] of the label strip above each panel (even, so the video size stays even)."""
-    return 16 if width >= 200 else 12
-
-
-def compose_panels(images: tuple[np.ndarray, ...], labels: tuple[str, ...]) -> np.ndarray:
-    """Side-by-side panels with a text label strip above each.
-
-    Args:
-      images: equally sized (H, W, 3) uint8 RGB images.
-      labels: one label per image.
-
-    Returns:
-      (H + strip, n W, 3) uint8 RGB.
-    """
-    h, w = images[0].shape[:2]
-    strip = label_height(w)
-    out = np.zeros((h + strip, w * len(images), 3), np.uint8)
-    for k, (im, text) in enumerate(zip(images, labels, strict=True)):
-        out[strip:, k * w:(k + 1) * w] = im
-        scale, thick = _fit_text(text, w - 4, strip)
-        (_, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
-        y = (strip + th) // 2
-        cv2.putText(out, text, (k * w + 2, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
-                    thick, cv2.LINE_AA)
-    return out
-
-
-def _tmp_path(path: Path) -> Path:
-    """A temp name next to ``path`` that keeps its extension (cv2 picks writers by it)."""
-    return path.with_name(f".{path.stem}.partial{path.suffix}")
-
-
-def _to_uint8(x: jax.Array) -> np.ndarray:
-    return np.asarray(jnp.round(jnp.clip(x, 0.0, 1.0) * 255.0).astype(jnp.uint8))
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _mean(values: list[float]) -> float | None:
-    return _finite_or_none(float(np.mean(values))) if values else None
-
-
-@jax.jit
-def _score(pred: jax.Array, truth: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(F,) PSNR and SSIM of uint8 batches (F, H, W, 3)."""
-    x = pred.astype(jnp.float32) / 255.0
-    y = truth.astype(jnp.float32) / 255.0
-    return metrics.psnr(x, y), metrics.ssim(x, y)
-
-
-@jax.jit
-def _score_ms(pred: jax.Array, truth: jax.Array) -> jax.Array:
-    """(F,) 5-scale MS-SSIM of uint8 batches (F, H, W, 3)."""
-    return metrics.ms_ssim(pred.astype(jnp.float32) / 255.0, truth.astype(jnp.float32) / 255.0)
-
-
-def _pad(x: np.ndarray, n: int) -> np.ndarray:
-    """Pads the leading axis to n by repeating the last entry."""
-    if len(x) == n:
-        return x
-    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)], 0)
-
-
-def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = True,
-             sequence_dir: str | os.PathLike | None = None,
-             log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Runs the demo and writes demo.mp4, demo_grid.png and demo.json into ``out_dir``.
-
-    The outputs are a stream: demo.json is written first with ``"complete": false``, and again
-    at the end with ``"complete": true``. If the run is interrupted (Ctrl-C) or fails half way,
-    the video is finalised valid up to the last frame written and demo.json keeps
-    ``"complete": false`` with the ticks done so far; a killed run leaves it so as well.
-
-    Args:
-      config: the settings.
-      out_dir: output directory (created).
-      progress: show tqdm bars.
-      sequence_dir: keep the synthetic sequence there (default: a hidden temporary folder in
-        ``out_dir``, removed at the end; a leftover of a killed run is removed by the next).
-      log: where to send one-line progress notes (default: nowhere).
-
-    Returns:
-      The contents of demo.json.
-
-    Raises:
-      JaxcompError: if no frame arrives within the requested time, an output cannot be
-        written, or the dynamics file is bad (all checked before any work).
-    """
-    from tqdm import tqdm
-
-    t_start = time.perf_counter()
-    say = log or (lambda _msg: None)
-    out = check_output(Path(out_dir), "dir", what="--out")
-    if sequence_dir is not None:
-        check_output(sequence_dir, "dir", what="the sequence folder")
-    dyn = None
     if config.dynamics is not None:
         from jaxcomp.dynamics import load_dynamics
 
-        dyn = load_dynamics(config.dynamics)
-    from jaxcomp.fillers import resolve_inpainter
-
+        load_dynamics(config.dynamics)
     inpainter = resolve_inpainter(config.inpaint)
-    net = config.network()
-    rate = float(config.display_hz)
-    # Lead frames before the first arrival (delay, plus 4 sigma of jitter), then the ticks.
-    lead = int(math.ceil((config.delay_ms + 4.0 * config.jitter_ms) * 1e-3 * rate - 1e-6))
-    n_frames = lead + config.n_ticks
-    timestamps = np.arange(n_frames, dtype=np.float64) / rate
-    try:
-        schedule = plan_display(timestamps, net, odometry=config.odom_delay_ms is not None)
-    except ValueError as e:
-        raise JaxcompError(f"demo: {e}") from None
+    if config.depth != "sensor" and not Path(config.depth).exists():
+        from jaxcomp.errors import CheckpointError
 
-    out.mkdir(parents=True, exist_ok=True)
-    usual_mode(out, directory=True)
-    result: dict[str, Any] = {"format": "jaxcomp-demo/1", "complete": False,
-                              "settings": _settings(config, inpainter),
-                              "provenance": provenance()}
-    write_json(out / "demo.json", result)
-    scratch = out / ".demo-sequence.tmp"
-    shutil.rmtree(scratch, ignore_errors=True)  # a killed run's leftover
-    try:
-        seq_path = Path(sequence_dir) if sequence_dir is not None else scratch
-        scfg = synth.SynthConfig(
-            stage=config.stage, width=config.width, height=config.height, n_frames=n_frames,
-            rate_hz=rate, mu=config.true_mu, eta=config.true_eta, seed=config.seed,
-            name=f"demo-{config.stage}-s{config.seed}")  # fmt: skip
-        say(f"rendering the synthetic drive: {n_frames} frames at {rate:g} Hz, "
-            f"{config.width}x{config.height}, stage {config.stage}")
-        t0 = time.perf_counter()
-        synth.generate_sequence(scfg, seq_path, progress=progress, overwrite=True)
-        synth_s = time.perf_counter() - t0
-        seq = load_sequence(seq_path)
-        _replay(config, seq, schedule, out, progress, tqdm, say, result, dyn, inpainter)
-        result["complete"] = True
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-        if "timing" in result:
-            result["timing"]["synth_s"] = synth_s
-            result["timing"]["total_s"] = time.perf_counter() - t_start
-        write_json(out / "demo.json", result)
-    return result
+        raise CheckpointError(f"{config.depth}: --depth checkpoint not found (or give sensor)")
+    return inpainter
 
 
 _OPTIONAL_SETTINGS = {"dynamics": None, "odom_delay_ms": None, "adapt": False,
@@ -401,333 +244,419 @@ _OPTIONAL_SETTINGS = {"dynamics": None, "odom_delay_ms": None, "adapt": False,
 def _settings(config: DemoConfig, inpainter=None) -> dict[str, Any]:
     from jaxcomp.fillers import describe
 
-    # The options of the dynamics issue appear only when used: the default demo's demo.json
-    # keeps its layout.
+    # The options appear only when used: the default demo's demo.json keeps its layout.
     d = {k: v for k, v in dataclasses.asdict(config).items()
          if k not in _OPTIONAL_SETTINGS or v != _OPTIONAL_SETTINGS[k]}
-    return {**d, "depth": "sensor", "hole_fill": describe(config.inpaint, inpainter)}
+    return {**d, "hole_fill": describe(config.inpaint, inpainter)}
 
 
-def _replay(config: DemoConfig, seq: Sequence, schedule: DisplaySchedule, out: Path,
-            progress: bool, tqdm, say, result: dict[str, Any], dyn=None,
-            inpainter=None) -> dict[str, Any]:
-    """Compensates every tick, writes the video and the grid; fills ``result`` (the JSON
-    contents), also when interrupted, and returns it."""
-    w, h = config.width, config.height
-    F = schedule.max_group
-    from jaxcomp.fillers import describe, filler_gamma, with_filler
+# ---------------------------------------------------------------------------- the scores
+@functools.partial(jax.jit, static_argnames="ms")
+def _score(pred: jax.Array, truth: jax.Array, ms: bool):
+    """(B,) PSNR [dB], SSIM and (with ``ms``) 5-scale MS-SSIM of uint8 batches (B, H, W, 3).
 
-    pcfg = pipeline.PipelineConfig(height=h, width=w)
-    used = None
-    # gamma: an explicit one, else the inpainter's, else the dynamics file's, else the default.
-    gamma, gamma_from = filler_gamma(config.gamma, inpainter)
-    if dyn is not None:
-        from jaxcomp.dynamics import params_for
+    SSIM is MS-SSIM's first scale: one pass gives both (:func:`jaxcomp.metrics.ssim` and
+    :func:`jaxcomp.metrics.ms_ssim` with its weights, sharing the full-size blur, which is
+    most of the cost of either)."""
+    x = pred.astype(jnp.float32) / 255.0
+    y = truth.astype(jnp.float32) / 255.0
+    psnr = metrics.psnr(x, y)
+    s, cs = metrics._ssim_cs(x, y)
+    ssim = jnp.mean(s, axis=-1)
+    if not ms:
+        return psnr, ssim, None
+    levels = [jax.nn.relu(cs)]
+    for j in range(1, len(metrics.MS_SSIM_WEIGHTS)):
+        x, y = metrics._avg_pool2(x), metrics._avg_pool2(y)
+        s, cs = metrics._ssim_cs(x, y)
+        if j < len(metrics.MS_SSIM_WEIGHTS) - 1:
+            levels.append(jax.nn.relu(cs))
+    levels.append(jax.nn.relu(s))
+    w = jnp.asarray(metrics.MS_SSIM_WEIGHTS, jnp.float32)[:, None, None]
+    return psnr, ssim, jnp.mean(jnp.prod(jnp.stack(levels) ** w, axis=0), axis=-1)
 
-        params, used = params_for(dyn, seq.meta, gamma=gamma, gamma_from=gamma_from)
-        used = {"file": dyn.path, **used}
-        say(f"dynamics {dyn.path}: group {used['group']}, mu {used['mu']:.4g}, eta "
-            f"{used['eta']:.4g}, gamma {used['gamma']:.3g} ({used['gamma_from']})")
-    else:
-        gamma = pipeline.DEFAULT_GAMMA if gamma is None else gamma
-        params = pipeline.default_params(gamma, mu=config.mu, eta=config.eta)
-    pcfg, params = with_filler(pcfg, params, inpainter, size=(w, h), warn=say)
-    fill = describe(config.inpaint, inpainter)
-    say(f"hole filler: {fill['source']}" + (f" ({fill['model']} network)" if inpainter else ""))
-    K = jnp.asarray(seq.meta.K, jnp.float32)
-    commands = seq.commands()
-    ts = seq.timestamps
-    window = pipeline.command_window_size(commands[0], [
-        (ts[schedule.odom[pos[0]]], ts[schedule.ticks[pos[-1]]]) for _, pos in schedule.groups])
-    use_ms = min(w, h) >= MS_SSIM_MIN_SIDE
-    n_ticks = len(schedule.ticks)
-    grid_at = set(np.unique(np.linspace(0, n_ticks - 1, min(config.grid_ticks, n_ticks))
-                            .round().astype(int)).tolist())
 
-    def group_args(frame: int, pos: np.ndarray, params):
-        odom = int(schedule.odom[pos[0]])
-        # The horizon is shortened by the tie tolerance; odometry that arrived exactly at the
-        # tick must still lie at or before it.
-        rel = np.maximum(_pad(schedule.horizon[pos], F), ts[odom] - ts[frame])
-        tau_last = float(ts[schedule.ticks[pos[-1]]])
-        plan = pipeline.plan_from_sequence(seq, frame, rel, t_known=tau_last, window=window,
-                                           commands=commands, odom_frame=odom)
-        rgb = seq.rgb(frame)
-        depth = seq.depth(frame)
-        if depth is None:
-            raise JaxcompError(f"{seq.path}: frame {frame} has no depth")
-        T = jnp.asarray(seq.poses[frame], jnp.float32)
-        return rgb, (params, jnp.asarray(rgb), jnp.asarray(depth), K, T, plan)
+def score_frames(frames: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray | None]:
+    """PSNR, SSIM and (for a short side >= :data:`MS_SSIM_MIN_SIDE`) MS-SSIM of each frame.
 
-    frame0, pos0 = schedule.groups[0]
-    _, args0 = group_args(frame0, pos0, params)
-    say(f"compiling the compensation graph ({F} future frames per call, {w}x{h})")
-    t0 = time.perf_counter()
-    compiled = pipeline.compensate.lower(args0[0], pcfg, *args0[1:]).compile()
-    compile_s = time.perf_counter() - t0
-    start = (used["mu"], used["eta"]) if used is not None else (config.mu, config.eta)
-    online = (_Online(config, seq, schedule, params, start, commands, say) if config.adapt
-              else None)
+    Args:
+      frames: (B, H, W, 3) uint8 the frames shown.
+      truth: (H, W, 3) uint8 the ground truth they are scored against.
 
-    video_path = out / "demo.mp4"
-    video_tmp = _tmp_path(video_path)
-    strip = label_height(w)
-    size = (3 * w, h + strip)
-    writer = cv2.VideoWriter(str(video_tmp), cv2.VideoWriter_fourcc(*"mp4v"),
-                             float(config.display_hz), size)
-    if not writer.isOpened():
-        raise JaxcompError(f"{video_tmp}: cannot open an mp4v video writer")
-    call_ms: list[float] = []
-    per_tick: list[dict[str, Any]] = []
-    scores: dict[str, dict[str, list[float]]] = {
-        k: {"psnr": [], "ssim": [], "ms_ssim": []} for k in ("received", "compensated")}
-    grid_rows: list[np.ndarray] = []
-    horizon_ms = schedule.horizon * 1e3
+    Returns:
+      {"psnr": (B,), "ssim": (B,), "ms_ssim": (B,) or None} float64.
+    """
+    use_ms = min(frames.shape[1:3]) >= MS_SSIM_MIN_SIDE
+    p, s, m = _score(jnp.asarray(frames), jnp.asarray(np.broadcast_to(truth, frames.shape)),
+                     use_ms)
+    return {"psnr": np.asarray(p, np.float64), "ssim": np.asarray(s, np.float64),
+            "ms_ssim": None if m is None else np.asarray(m, np.float64)}
 
-    def summary() -> dict[str, Any]:
-        # The first call is excluded from the steady-state time: it pays for buffer allocation.
-        steady = call_ms[1:] if len(call_ms) > 1 else call_ms
-        call_median = float(np.median(steady)) if steady else None
-        stream = {
-            "frames_rendered": len(seq), "frames_sent": schedule.n_sent,
-            "frames_arrived": schedule.n_arrived, "ticks": n_ticks,
-            "ticks_done": len(per_tick),
-            "first_tick_time_s": float(seq.timestamps[schedule.ticks[0]]),
-            "received_frames_shown": len({f for f, _ in schedule.groups}),
-            "future_frames_per_call": F,
-            "horizon_ms": {"min": float(horizon_ms.min()),
-                           "mean": float(horizon_ms.mean()),
-                           "max": float(horizon_ms.max())},
-        }
-        if config.odom_delay_ms is not None:
-            lead = (ts[schedule.odom] - ts[schedule.shown]) * 1e3
-            stream["odometry"] = {
-                "delay_ms": float(config.odom_delay_ms),
-                "lead_ms": {"min": float(lead.min()), "mean": float(lead.mean()),
-                            "max": float(lead.max())},
-                "note": "odometry ahead of the shown image: the rollout starts from it"}
-        files = {"video": "demo.mp4", "grid": "demo_grid.png", "json": "demo.json"}
-        extra: dict[str, Any] = {}
-        if used is not None:
-            extra["dynamics"] = used
-        if online is not None:
-            files["adapt_plot"] = "adapt.png"
-            extra["adapt"] = online.summary(per_tick)
-        return {
-            "stream": stream,
-            "metrics": {name: {key: _mean(v) for key, v in d.items()}
-                        for name, d in scores.items()},
-            "metrics_note": (
-                "means over ticks of the displayed uint8 frames against the ground-truth frame "
-                "of each tick; " + ("MS-SSIM is 5-scale" if use_ms else
-                                    f"MS-SSIM is null: it needs a short side >= "
-                                    f"{MS_SSIM_MIN_SIDE} px")),
-            "timing": {
-                "compile_s": compile_s, "calls": len(call_ms), "call_ms_median": call_median,
-                "frame_ms": None if call_median is None else call_median / F,
-                "frame_ms_note": f"median compensate call / {F} future frames (padded batch)",
-            },
-            **extra,
-            "files": files,
-            "per_tick": per_tick,
-        }  # fmt: skip
 
+def _finite(x) -> float | None:
+    return float(x) if x is not None and math.isfinite(float(x)) else None
+
+
+class _Ticks:
+    """Replay's ``on_tick`` hook: scores ours / last / cs at each tick and keeps the grid.
+
+    Args:
+      seq: the demo's sequence (the ground truth of each tick).
+      ticks: (T,) float64 the display times.
+      fps: the display rate.
+      grid_ticks: how many ticks go into the grid.
+    """
+
+    def __init__(self, seq, ticks: np.ndarray, fps: float, grid_ticks: int) -> None:
+        self.seq = seq
+        self.K = np.asarray(seq.meta.K, np.float64)
+        self.commands = tuple(np.asarray(x, np.float64) for x in seq.commands())
+        self.gt = ground_truth_ticks(seq.timestamps, ticks, fps)
+        n = len(ticks)
+        self.grid_at = set(np.unique(np.linspace(0, n - 1, min(grid_ticks, n)).round()
+                                     .astype(int)).tolist())
+        self.scores: dict[int, dict[str, Any]] = {}
+        self.grid: list[np.ndarray] = []
+
+    def crop_and_scale(self, df: DisplayFrame) -> np.ndarray:
+        """(H, W, 3) uint8 crop-and-scale of the tick's raw frame by the motion the commands
+        known at the tick predict from the frame's stamp to the tick, with its mu and eta."""
+        ct, cv = self.commands
+        t0, t1 = float(df.source_stamp), float(df.time)
+        times, values = pipeline.command_window(ct, cv, t0, t1)
+        # Padded to a multiple of 16 commands: a few compiles of the rollout, not one per tick.
+        times, values = pipeline.command_window(ct, cv, t0, t1, window_size(len(times)))
+        motion = baselines.predicted_motion(times, values, np.array([max(t1 - t0, 0.0)]),
+                                            float(df.mu), float(df.eta))
+        pred = baselines.crop_and_scale(df.raw, self.K, motion)[0]
+        return np.round(pred * 255.0).astype(np.uint8)
+
+    def __call__(self, df: DisplayFrame) -> None:
+        gt = int(self.gt[df.tick])
+        truth = self.seq.rgb(gt) if gt >= 0 else None
+        if df.raw is not None and truth is not None:
+            cs = self.crop_and_scale(df)
+            got = score_frames(np.stack([df.image, df.raw, cs]), truth)
+            self.scores[df.tick] = {
+                f"{key}_{name}": None if got[key] is None else _finite(got[key][k])
+                for key in ("psnr", "ssim", "ms_ssim")
+                for k, (name, _, _) in enumerate(METHODS)}
+        if df.tick in self.grid_at:
+            h, w = df.image.shape[:2]
+            blank = np.full((h, w, 3), 48, np.uint8)
+            horizon = "" if df.horizon_s is None else f" {df.horizon_s * 1e3:.0f} ms"
+            self.grid.append(compose_panels(
+                (df.raw if df.raw is not None else blank, df.image,
+                 truth if truth is not None else blank),
+                (PANEL_LABELS[0] + horizon, PANEL_LABELS[1],
+                 PANEL_LABELS[2] if truth is not None else "no ground truth")))
+
+
+def _write_grid(path: Path, rows: list[np.ndarray]) -> None:
+    if not rows:
+        return
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.concatenate(rows, 0), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise JaxcompError(f"{path}: cannot encode the grid image")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+# ---------------------------------------------------------------------------- the run
+def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = True,
+             sequence_dir: str | os.PathLike | None = None,
+             log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Runs the demo and writes its outputs into ``out_dir`` (see the module docstring).
+
+    demo.json is written first with ``"complete": false``, and again at the end with
+    ``"complete": true``. If the run is interrupted (Ctrl-C) or fails half way, the videos are
+    finalised valid up to the last tick handed over and demo.json keeps ``"complete": false``
+    (``"interrupted": true`` on Ctrl-C) with the ticks done so far; a killed run leaves it so
+    as well.
+
+    Args:
+      config: the settings.
+      out_dir: output directory (created).
+      progress: show tqdm bars.
+      sequence_dir: keep the synthetic sequence there, and its bag beside it as
+        ``<name>.bag`` (default: a hidden temporary folder in ``out_dir``, removed at the
+        end; a leftover of a killed run is removed by the next).
+      log: where to send one-line progress notes (default: nowhere).
+
+    Returns:
+      The contents of demo.json.
+
+    Raises:
+      JaxcompError: if no frame arrives within the requested time, an output cannot be
+        written, or the dynamics file, the inpainter or the depth checkpoint is bad (all
+        checked before any work).
+    """
+    from jaxcomp.runtime.replay import replay
+
+    t_start = time.perf_counter()
+    say = log or (lambda _msg: None)
+    out = check_output(Path(out_dir), "dir", what="--out")
+    scratch = out / ".demo-drive.tmp"
+    seq_path = Path(sequence_dir) if sequence_dir is not None else scratch / "sequence"
+    bag_path = seq_path.parent / f"{config.name}.bag"
+    if sequence_dir is not None:
+        check_output(seq_path, "dir", what="the sequence folder")
+        check_output(bag_path, "file", what="the drive's bag")
+    inpainter = _check_inputs(config)
+    n_frames, first = _drive_frames(config)
+    rate = float(config.display_hz)
+    start_s = first / rate
+    ticks = start_s + np.arange(config.n_ticks, dtype=np.float64) / rate
+
+    out.mkdir(parents=True, exist_ok=True)
+    usual_mode(out, directory=True)
+    for name in _OUTPUTS:  # an earlier run's: the folder describes this run alone
+        (out / name).unlink(missing_ok=True)
+    result: dict[str, Any] = {"format": FORMAT, "complete": False, "interrupted": False,
+                              "settings": _settings(config, inpainter),
+                              "provenance": provenance()}
+    write_json(out / "demo.json", result)
+    shutil.rmtree(scratch, ignore_errors=True)  # a killed run's leftover
+    times: dict[str, float] = {}
+    hook: _Ticks | None = None
+    stats: dict[str, Any] | None = None
     try:
-        bar = tqdm(total=n_ticks, desc="demo", unit="tick", disable=not progress)
-        for frame, pos in schedule.groups:
-            if online is not None:
-                params = online.arrive(frame)
-            rgb, args = group_args(frame, pos, params)
-            t0 = time.perf_counter()
-            res = compiled(*args)
-            images = jax.block_until_ready(res.images)
-            call_ms.append((time.perf_counter() - t0) * 1e3)
-            pred = _to_uint8(images)
-            truth = np.stack([seq.rgb(int(i)) for i in schedule.ticks[pos]])
-            truth_p = _pad(truth, F)
-            recv_p = np.broadcast_to(rgb, truth_p.shape)
-            named = {"received": recv_p, "compensated": pred}
-            got = {}
-            for name, x in named.items():
-                p, s = _score(jnp.asarray(x), jnp.asarray(truth_p))
-                m = _score_ms(jnp.asarray(x), jnp.asarray(truth_p)) if use_ms else None
-                got[name] = (np.asarray(p), np.asarray(s), None if m is None else np.asarray(m))
-            for k, p_ in enumerate(pos):
-                tick = int(schedule.ticks[p_])
-                row: dict[str, Any] = {"tick": int(p_), "frame_shown": frame,
-                                       "time_s": float(seq.timestamps[tick]),
-                                       "horizon_ms": float(schedule.horizon[p_] * 1e3)}
-                if config.odom_delay_ms is not None:
-                    row["odom_frame"] = int(schedule.odom[p_])
-                if online is not None:
-                    row["mu"], row["eta"] = online.gains
-                panel = compose_panels(
-                    (rgb, pred[k], truth[k]),
-                    (f"{PANEL_LABELS[0]} {row['horizon_ms']:.0f} ms", PANEL_LABELS[1],
-                     PANEL_LABELS[2]))
-                writer.write(cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
-                if int(p_) in grid_at:
-                    grid_rows.append(panel)
-                # Recorded once the tick is in the video, so that an interrupted run's
-                # demo.json describes exactly the frames the video holds.
-                for name, (p, s, m) in got.items():
-                    vals = {"psnr": float(p[k]), "ssim": float(s[k]),
-                            "ms_ssim": None if m is None else float(m[k])}
-                    for key, v in vals.items():
-                        if v is not None:
-                            scores[name][key].append(v)
-                        row[f"{key}_{name}"] = None if v is None else _finite_or_none(v)
-                per_tick.append(row)
-            bar.update(len(pos))
-        bar.close()
-    except BaseException:
-        # A stream: the video stays valid up to the last frame, demo.json says incomplete.
-        _finish_files(writer, video_tmp, video_path, grid_rows, out)
-        result.update(summary())
-        if online is not None:
-            online.plot(out / "adapt.png", per_tick)
+        scfg = synth.SynthConfig(
+            stage=config.stage, width=config.width, height=config.height, n_frames=n_frames,
+            rate_hz=rate, mu=config.true_mu, eta=config.true_eta, seed=config.seed,
+            name=config.name)  # fmt: skip
+        say(f"rendering the synthetic drive: {n_frames} frames at {rate:g} Hz, "
+            f"{config.width}x{config.height}, stage {config.stage}, written as {bag_path.name}")
+        t0 = time.perf_counter()
+        seq_path.parent.mkdir(parents=True, exist_ok=True)
+        synth.generate_sequence(scfg, seq_path, bag=bag_path, progress=progress,
+                                overwrite=True)
+        times["synth_s"] = time.perf_counter() - t0
+        from jaxcomp.data.sequence import load_sequence
+
+        seq = load_sequence(seq_path)
+        hook = _Ticks(seq, ticks, rate, config.grid_ticks)
+        rcfg = config.replay_config(start_s)
+        say(f"replaying {bag_path.name}: delay {config.delay_ms:g} ms, skip {config.skip}, "
+            f"display {rate:g} Hz from t = {start_s:.3f} s (the first arrival) for "
+            f"{config.n_ticks} ticks, simulated clock")
+        t0 = time.perf_counter()
+        try:
+            stats = replay(rcfg, bag_path, out, progress=progress, on_tick=hook, log=say)
+        finally:
+            times["replay_s"] = time.perf_counter() - t0
+        result["complete"] = True
+    except BaseException as e:
+        result["interrupted"] = isinstance(e, KeyboardInterrupt)
+        if not result["interrupted"]:
+            result["error"] = str(e) or type(e).__name__
         raise
-    _finish_files(writer, video_tmp, video_path, grid_rows, out)
-    result.update(summary())
-    if online is not None:
-        online.plot(out / "adapt.png", per_tick)
+    finally:
+        try:
+            if stats is None:
+                stats = _read_stats(out / "stats.json")  # what an interrupted replay wrote
+            if stats is not None and hook is not None:
+                result.update(_summary(config, stats, hook, n_frames, start_s))
+                _write_grid(out / "demo_grid.png", hook.grid)
+                if config.adapt:
+                    _plot_adapt(out / "adapt.png", config, result["per_tick"])
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+            if "timing" in result:
+                result["timing"].update(times)
+                result["timing"]["total_s"] = time.perf_counter() - t_start
+            write_json(out / "demo.json", result)
     return result
 
 
-class _Online:
-    """The demo's online adapter: one :func:`jaxcomp.adapt.adapt_step` per arriving frame."""
-
-    def __init__(self, config: DemoConfig, seq: Sequence, schedule: DisplaySchedule,
-                 params: dict, start: tuple[float, float], commands, say) -> None:
-        self.seq, self.commands, self.params = seq, commands, params
-        mu, eta = self.start = (float(start[0]), float(start[1]))
-        self.truth = (float(config.true_mu), float(config.true_eta))
-        self.cfg = adapt.AdaptConfig(height=config.height, width=config.width,
-                                     gamma=float(pipeline.gamma_of(params)))
-        self.state = adapt.init_state(self.cfg, mu, eta)
-        frames = list(dict.fromkeys(f for f, _ in schedule.groups))
-        ts = seq.timestamps
-        pairs = list(zip(frames[:-1], frames[1:], strict=True))
-        self.window = pipeline.command_window_size(commands[0],
-                                                   [(ts[i], ts[j]) for i, j in pairs])
-        self.updates: list[dict[str, Any]] = []
-        self.last: int | None = None
-        self.ms: list[float] = []
-        self.compiled = None
-        self.compile_s = 0.0
-        if pairs:
-            obs, inp = adapt.inputs_from_sequence(seq, *pairs[0], self.window, commands)
-            say(f"compiling the online adapter ({self.cfg.size[1]}x{self.cfg.size[0]}, "
-                f"{self.cfg.steps} step(s) per frame)")
-            t0 = time.perf_counter()
-            self.compiled = adapt.adapt_step.lower(self.cfg, self.state, obs, inp).compile()
-            self.compile_s = time.perf_counter() - t0
-
-    @property
-    def gains(self) -> tuple[float, float]:
-        return adapt.gains(self.state)
-
-    def arrive(self, frame: int) -> dict:
-        """Updates the gains with ``frame`` (if it is new), predicted from the frame before;
-        returns the pipeline params to show it with."""
-        if frame != self.last and self.last is not None and self.compiled is not None:
-            obs, inp = adapt.inputs_from_sequence(self.seq, self.last, frame, self.window,
-                                                  self.commands)
-            t0 = time.perf_counter()
-            self.state = self.compiled(self.state, obs, inp)
-            jax.block_until_ready(self.state.params)
-            ms = (time.perf_counter() - t0) * 1e3
-            self.ms.append(ms)
-            mu, eta = self.gains
-            ts = self.seq.timestamps
-            self.updates.append({"frame": int(frame), "source": int(self.last),
-                                 "drive_s": float(ts[frame] - ts[0]), "mu": mu, "eta": eta,
-                                 "loss": _finite_or_none(float(self.state.loss)),
-                                 "verdict": adapt.VERDICTS[int(self.state.verdict)],
-                                 "ms": ms})
-        if frame != self.last:
-            self.last = frame
-        return {**self.params, "dynamics": self.state.params}
-
-    def summary(self, per_tick: list[dict[str, Any]]) -> dict[str, Any]:
-        mus = np.array([r["mu"] for r in per_tick])
-        etas = np.array([r["eta"] for r in per_tick])
-        k = adapt.converged_at(mus, etas, *self.truth) if per_tick else None
-        steady = self.ms[1:] if len(self.ms) > 1 else self.ms
-        return {
-            "config": dataclasses.asdict(self.cfg),
-            "start": {"mu": self.start[0], "eta": self.start[1]},
-            "truth": {"mu": self.truth[0], "eta": self.truth[1]},
-            "final": {"mu": float(mus[-1]), "eta": float(etas[-1])} if per_tick else None,
-            "converged_time_s": None if k is None else per_tick[k]["time_s"],
-            "converged_note": "display time of the first tick from which mu and eta both stay "
-                              "within 5% of the world's truth to the end (null: not at the end)",
-            "updates": len(self.updates),
-            "rejected": sum(u["verdict"] != "accepted" for u in self.updates),
-            "compile_s": self.compile_s,
-            "update_ms_median": float(np.median(steady)) if steady else None,
-            "update_ms_p95": float(np.percentile(steady, 95)) if steady else None,
-            "per_update": self.updates,
-        }
-
-    def plot(self, path: Path, per_tick: list[dict[str, Any]]) -> None:
-        if not per_tick:
-            return
-        adapt.plot_gains(path, [{"t": [r["time_s"] for r in per_tick],
-                                 "mu": [r["mu"] for r in per_tick],
-                                 "eta": [r["eta"] for r in per_tick], "label": "adapted"}],
-                         self.truth, title="jaxcomp demo --adapt: mu, eta per display tick")
+def _read_stats(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
-def _finish_files(writer, video_tmp: Path, video_path: Path, grid_rows: list[np.ndarray],
-                  out: Path) -> None:
-    """Closes the video (renamed into place if it holds a frame) and writes the grid."""
-    writer.release()
-    if video_tmp.exists() and video_tmp.stat().st_size > 0:
-        usual_mode(video_tmp)
-        os.replace(video_tmp, video_path)
-    else:
-        video_tmp.unlink(missing_ok=True)
-    if grid_rows:
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(np.concatenate(grid_rows, 0),
-                                                    cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise JaxcompError(f"{out / 'demo_grid.png'}: cannot encode the grid image")
-        atomic_write_bytes(out / "demo_grid.png", buf.tobytes())
+def _stats3(values) -> dict[str, float] | None:
+    v = np.asarray([x for x in values if x is not None], np.float64)
+    if v.size == 0:
+        return None
+    return {"min": float(v.min()), "mean": float(v.mean()), "max": float(v.max())}
 
 
+def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
+    v = [r[key] for r in rows if r.get(key) is not None]
+    return _finite(float(np.mean(v))) if v else None
+
+
+def _summary(config: DemoConfig, stats: dict[str, Any], hook: _Ticks, n_frames: int,
+             start_s: float) -> dict[str, Any]:
+    """demo.json's results from the replay's stats and the hook's scores (also partial)."""
+    rate = float(config.display_hz)
+    rows = stats.get("per_tick", [])
+    per_tick = []
+    for r in rows:
+        row = {"tick": r["tick"], "time_s": r["time_s"], "frame_shown": r["source_index"],
+               "gt_frame": r.get("gt_index"), "horizon_ms": r["horizon_ms"],
+               "age_ms": r["age_ms"], "stale": r["stale"],
+               "odom_frame": None if r["odom_stamp"] is None else
+               int(round(r["odom_stamp"] * rate)),
+               "mu": r["mu"], "eta": r["eta"]}
+        row.update(hook.scores.get(r["tick"], {f"{k}_{n}": None for k in
+                                               ("psnr", "ssim", "ms_ssim")
+                                               for n, _, _ in METHODS}))
+        per_tick.append(row)
+    # Scored: SSIM is always finite; PSNR is infinite (null) where a frame equals its ground
+    # truth exactly (a frame shown at its own capture time), and left out of the PSNR means.
+    scored = [r for r in per_tick if r["ssim_compensated"] is not None]
+    shown = [r for r in per_tick if r["frame_shown"] is not None]
+    st = stats.get("stream", {})
+    odom_delay = config.delay_ms if config.odom_delay_ms is None else config.odom_delay_ms
+    lead = [(r["odom_stamp"] - r["source_stamp"]) * 1e3 for r in rows
+            if r["odom_stamp"] is not None and r["source_stamp"] is not None]
+    stream = {
+        "ticks": config.n_ticks, "ticks_done": len(per_tick), "ticks_scored": len(scored),
+        "first_tick_time_s": start_s, "clock": "simulated",
+        "frames_rendered": n_frames, "frames_sent": st.get("frames_sent"),
+        "frames_arrived": st.get("frames_arrived_in_replay"),
+        "frames_prepared": st.get("frames_prepared"),
+        "received_frames_shown": len({r["frame_shown"] for r in shown}),
+        "future_frames_per_call": 1,
+        "stale_ticks": sum(bool(r["stale"]) for r in per_tick),
+        "horizon_ms": _stats3(r["horizon_ms"] for r in shown),
+        "age_ms": _stats3(r["age_ms"] for r in shown),
+        "odometry": {"delay_ms": float(odom_delay), "lead_ms": _stats3(lead),
+                     "note": "the rollout starts from the newest odometry that has arrived, "
+                             "this far ahead of the shown image (never skipped)"},
+    }
+    use_ms = min(config.width, config.height) >= MS_SSIM_MIN_SIDE
+    metric = {name: {k: _mean(scored, f"{k}_{name}") for k in ("psnr", "ssim", "ms_ssim")}
+              for name, _, _ in METHODS}
+    t = stats.get("timing", {})
+    compile_s = t.get("compile_s") or {}
+    display, prepare = t.get("display_ms") or {}, t.get("prepare_ms") or {}
+    timing = {
+        "compile_s": float(sum(compile_s.values())), "compile": compile_s,
+        "call_ms_median": display.get("p50"), "frame_ms": display.get("p50"),
+        "display_ms_p95": display.get("p95"), "receiver_ms_median": prepare.get("p50"),
+        "note": "compile: the receiver and display stages (and the adapter), before the first "
+                "tick; call = frame: the display stage per tick (one future frame: rollout, "
+                "render, fill); receiver: decode, depth and point cloud per arrived frame",
+    }
+    res: dict[str, Any] = {
+        "graph": stats.get("graph"),
+        "link": stats.get("link"),
+        "stream": stream,
+        "metrics": metric,
+        "metrics_note": (
+            "means over the ticks that show a frame, of the displayed uint8 frames against the "
+            "ground-truth frame of each tick: compensated = ours (the runtime's display), "
+            "received = last (the delayed raw frame it shows), cs = crop-and-scale of that "
+            "frame by the commands known at the tick, with the tick's mu and eta; PSNR leaves "
+            "out ticks where the frame equals the ground truth (infinite PSNR); "
+            + ("MS-SSIM is 5-scale" if use_ms else
+               f"MS-SSIM is null: it needs a short side >= {MS_SSIM_MIN_SIDE} px")),
+        "timing": timing,
+    }
+    graph = stats.get("graph") or {}
+    if "dynamics" in graph:
+        res["dynamics"] = graph["dynamics"]
+    files = {"compensated": "compensated.mp4", "side_by_side": "side_by_side.mp4",
+             "grid": "demo_grid.png", "stats": "stats.json", "json": "demo.json"}
+    if config.adapt:
+        files["adapt_plot"] = "adapt.png"
+        res["adapt"] = _adapt_summary(config, stats, per_tick)
+    res["files"] = files
+    res["per_tick"] = per_tick
+    return res
+
+
+def _adapt_summary(config: DemoConfig, stats: dict[str, Any], per_tick: list[dict[str, Any]]
+                   ) -> dict[str, Any]:
+    rows = [r for r in per_tick if r["mu"] is not None]
+    mus = np.array([r["mu"] for r in rows])
+    etas = np.array([r["eta"] for r in rows])
+    truth = (float(config.true_mu), float(config.true_eta))
+    k = adapt.converged_at(mus, etas, *truth) if rows else None
+    frames = [f for f in stats.get("per_frame", []) if "adapt_verdict" in f]
+    ms = [f["adapt_ms"] for f in frames if f.get("adapt_ms") is not None]
+    a = stats.get("adapt") or {}
+    g = stats.get("graph") or {}
+    start = a.get("start") or {"mu": g.get("mu"), "eta": g.get("eta")}
+    return {
+        "start": start, "truth": {"mu": truth[0], "eta": truth[1]},
+        "final": {"mu": float(mus[-1]), "eta": float(etas[-1])} if rows else None,
+        "converged_time_s": None if k is None else rows[k]["time_s"],
+        "converged_note": "display time of the first tick from which mu and eta both stay "
+                          "within 5% of the world's truth to the end (null: not at the end)",
+        "updates": len(frames),
+        "rejected": sum(f["adapt_verdict"] != "accepted" for f in frames),
+        "update_ms_median": float(np.median(ms)) if ms else None,
+        "update_ms_p95": float(np.percentile(ms, 95)) if ms else None,
+        "per_update": [{"frame": f["index"], "source": f["adapt_source"],
+                        "drive_s": f["stamp"], "arrival_s": f["arrival"], "mu": f["mu"],
+                        "eta": f["eta"], "loss": f.get("adapt_loss"),
+                        "verdict": f["adapt_verdict"], "ms": f.get("adapt_ms")}
+                       for f in frames],
+    }
+
+
+def _plot_adapt(path: Path, config: DemoConfig, per_tick: list[dict[str, Any]]) -> None:
+    rows = [r for r in per_tick if r["mu"] is not None]
+    if not rows:
+        return
+    adapt.plot_gains(path, [{"t": [r["time_s"] for r in rows], "mu": [r["mu"] for r in rows],
+                             "eta": [r["eta"] for r in rows], "label": "adapted"}],
+                     (float(config.true_mu), float(config.true_eta)),
+                     title="jaxcomp demo --adapt: mu, eta per display tick")
+
+
+# ---------------------------------------------------------------------------- the table
 def summary_table(result: dict[str, Any]) -> str:
-    """A short human-readable summary of :func:`run_demo`'s result."""
+    """A short human-readable summary of :func:`run_demo`'s result: what ran, and ours /
+    last / cs on the drive."""
     s, st, m, t = result["settings"], result["stream"], result["metrics"], result["timing"]
+    g = result.get("graph") or {}
 
     def fmt(v, spec):
         return "n/a" if v is None else format(v, spec)
 
-    lines = [
-        f"jaxcomp demo: stage {s['stage']}, {s['width']}x{s['height']}, delay {s['delay_ms']:g} ms,"
-        f" skip {s['skip']}, seed {s['seed']}, {st['ticks']} ticks at {s['display_hz']:g} Hz",
-        f"  horizon {st['horizon_ms']['min']:.0f}-{st['horizon_ms']['max']:.0f} ms "
-        f"(mean {st['horizon_ms']['mean']:.0f}); {st['received_frames_shown']} received frames",
-        f"  {'':24s} {'PSNR dB':>8s} {'SSIM':>7s} {'MS-SSIM':>8s}",
-    ]
-    rows = (("received", "last received frame"), ("compensated", "jaxcomp compensated"))
-    for name, label in rows:
-        r = m[name]
-        lines.append(f"  {label:24s} {fmt(r['psnr'], '8.2f')} {fmt(r['ssim'], '7.4f')} "
-                     f"{fmt(r['ms_ssim'], '8.4f'):>8s}")
-    lines.append(
-        f"  compile {t['compile_s']:.1f} s; compensate {t['call_ms_median']:.0f} ms per call "
-        f"of {st['future_frames_per_call']} frames ({t['frame_ms']:.1f} ms/frame); "
-        f"synth {t.get('synth_s', math.nan):.1f} s; total {t.get('total_s', math.nan):.1f} s")
+    fill = g.get("hole_fill") or s["hole_fill"]
+    if fill["source"] == "push-pull":
+        fill_text = "push-pull" + (" (no network shipped)" if s.get("inpaint") is None else "")
+    elif fill["source"] == "shipped":
+        fill_text = f"the shipped {fill.get('model')} network"
+    else:
+        fill_text = f"{fill['source']} ({fill.get('model')} network)"
+    depth = (g.get("depth") or {}).get("source", s["depth"])
     if "dynamics" in result:
         d = result["dynamics"]
-        lines.append(f"  dynamics {d['file']}: group {d['group']}: mu {d['mu']:.4g}, eta "
-                     f"{d['eta']:.4g}, gamma {d['gamma']:.3g} (gamma {d['gamma_from']})")
-    if "odometry" in st:
+        dyn = (f"dynamics {d['file']}: group {d['group']}: mu {d['mu']:.4g}, eta "
+               f"{d['eta']:.4g}, gamma {d['gamma']:.3g} (gamma {d['gamma_from']})")
+    else:
+        dyn = (f"dynamics mu {g.get('mu', s['mu']):.4g}, eta {g.get('eta', s['eta']):.4g} "
+               f"(--mu/--eta), gamma {fmt(g.get('gamma'), '.3g')}")
+    lines = [
+        f"jaxcomp demo: stage {s['stage']}, {s['width']}x{s['height']}, delay {s['delay_ms']:g} ms,"
+        f" skip {s['skip']}, seed {s['seed']}, {st['ticks_done']}/{st['ticks']} ticks at "
+        f"{s['display_hz']:g} Hz (bag replayed through the runtime, simulated clock)",
+        f"  depth {depth}; hole filler {fill_text}; {dyn}; the world drives with "
+        f"{s['true_mu']:g}, {s['true_eta']:g}",
+    ]
+    if st["horizon_ms"] is not None:
         o = st["odometry"]
-        lines.append(f"  odometry stream {o['delay_ms']:g} ms: rollout starts "
-                     f"{o['lead_ms']['min']:.0f}-{o['lead_ms']['max']:.0f} ms after the shown "
-                     f"image (mean {o['lead_ms']['mean']:.0f})")
+        lines.append(
+            f"  horizon {st['horizon_ms']['min']:.0f}-{st['horizon_ms']['max']:.0f} ms "
+            f"(mean {st['horizon_ms']['mean']:.0f}) from {st['received_frames_shown']} received "
+            f"frames; odometry channel {o['delay_ms']:g} ms")
+    lines.append(f"  {'':24s} {'PSNR dB':>8s} {'SSIM':>7s} {'MS-SSIM':>8s}")
+    for key, label, what in METHODS:
+        r = m[key]
+        lines.append(f"  {label + ' (' + what + ')':24s} {fmt(r['psnr'], '8.2f')} "
+                     f"{fmt(r['ssim'], '7.4f')} {fmt(r['ms_ssim'], '8.4f'):>8s}")
+    lines.append(
+        f"  compile {t['compile_s']:.1f} s; display {fmt(t['call_ms_median'], '.1f')} ms per "
+        f"tick, receiver {fmt(t['receiver_ms_median'], '.1f')} ms per frame; synth "
+        f"{t.get('synth_s', math.nan):.1f} s, replay {t.get('replay_s', math.nan):.1f} s, "
+        f"total {t.get('total_s', math.nan):.1f} s")
     if "adapt" in result:
         a = result["adapt"]
         fin, tr = a["final"] or {"mu": math.nan, "eta": math.nan}, a["truth"]

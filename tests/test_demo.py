@@ -1,149 +1,46 @@
-"""``jaxcomp demo``: the display schedule, command knowledge, the plan, and a tiny end-to-end run.
+"""``jaxcomp demo``: a synthetic drive written as a bag and replayed through the live runtime.
 
-The end-to-end run is 1 s of display at 96x64 (30 ticks). 5-scale MS-SSIM needs a short side
->= 161 px, so at this size demo.json reports it as null (with a note); PSNR and SSIM are
-compared instead.
+Every run is 1 s of display at 64x36 (30 ticks at 30 Hz), the size of the runtime's tests, so
+that the runtime's two jitted stages compile once for the module. 5-scale MS-SSIM needs a short
+side >= 161 px, so at this size demo.json reports it as null; the scoring helper is checked at
+161 px on its own.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import contextlib
+import io
 import json
 import math
+import re
 
 import cv2
 import numpy as np
 import pytest
 
-from jaxcomp import camera, pipeline
+from jaxcomp import camera, metrics, pipeline
 from jaxcomp.cli import main
-from jaxcomp.data import network
 from jaxcomp.data.sequence import load_sequence
-from jaxcomp.demo import DemoConfig, plan_display
+from jaxcomp.demo import MS_SSIM_MIN_SIDE, DemoConfig, score_frames
 
-W, H = 96, 64
-
-
-def test_schedule_skip_and_delay():
-    t = np.arange(40) / 30.0
-    s = plan_display(t, network.NetworkConfig(delay_ms=250.0, skip=5))
-    # Frame 0 arrives at 0.25 s, first shown at tick 8 (0.267 s); one frame in 6 is sent.
-    assert s.ticks[0] == 8 and np.array_equal(s.ticks, np.arange(8, 40))
-    assert np.all(s.shown % 6 == 0)
-    np.testing.assert_allclose(s.horizon, t[s.ticks] - t[s.shown])
-    assert s.horizon.min() == pytest.approx(8 / 30) and s.horizon.max() == pytest.approx(13 / 30)
-    assert [g[0] for g in s.groups] == [0, 6, 12, 18, 24, 30] and s.max_group == 6
-    assert np.array_equal(np.concatenate([g[1] for g in s.groups]), np.arange(len(s.ticks)))
+W, H = 64, 36
+TINY = ["--seconds", "1", "--size", f"{W}x{H}", "--no-progress"]
+STRIP = 12  # the label strip above the side-by-side panels at this width
 
 
-def test_schedule_arrival_at_a_tick_is_shown_then():
-    # 200 ms = 6 ticks exactly: frame 0 is shown at tick 6 with a 200 ms horizon.
-    t = np.arange(20) / 30.0
-    s = plan_display(t, network.NetworkConfig(delay_ms=200.0, skip=2))
-    assert s.ticks[0] == 6 and s.shown[0] == 0
-    assert s.horizon[0] == pytest.approx(0.2, abs=1e-12)
-    with pytest.raises(ValueError, match="no frame arrives"):
-        plan_display(t[:3], network.NetworkConfig(delay_ms=500.0))
-
-
-@pytest.mark.parametrize("argv, word", [
-    (["--size", "20x20"], "--size: width must be an integer in [32, 4096], got 20"),
-    (["--skip", "-1"], "--skip: must be an integer >= 0, got -1"),
-    (["--seconds", "nan"], "--seconds: must be a finite number in (0, 3600], got nan"),
-    (["--gamma", "0"], "--gamma: must be a finite number > 0, got 0"),
-    (["--mu", "x"], "--mu: must be a finite number > 0, got 'x'"),
-    (["--odom-delay-ms", "-1"], "--odom-delay-ms: must be a finite number in [0, 60000], got -1"),
-])
-def test_bad_arguments_are_one_line_usage_errors(argv, word, capsys, tmp_path):
-    with pytest.raises(SystemExit) as e:
-        main(["demo", *argv, "--out", str(tmp_path / "o")])
-    err = capsys.readouterr().err
-    assert e.value.code == 2 and err.count("\n") == 1 and word in err, err
-    assert not (tmp_path / "o").exists()
-    with pytest.raises(ValueError, match="gamma must be a finite number > 0"):
-        DemoConfig(gamma=0.0)
-
-
-def test_schedule_with_an_odometry_stream():
-    t = np.arange(40) / 30.0
-    net = network.NetworkConfig(delay_ms=250.0, skip=5, odom_delay_ms=0.0)
-    s = plan_display(t, net, odometry=True)
-    base = plan_display(t, net)
-    # Same images and horizons; the rollout starts from each tick's own odometry (no delay),
-    # so every tick is its own group.
-    assert np.array_equal(s.ticks, base.ticks) and np.array_equal(s.shown, base.shown)
-    assert np.array_equal(s.odom, s.ticks) and s.max_group == 1
-    assert [g[0] for g in s.groups] == s.shown.tolist()
-    assert np.array_equal(base.odom, base.shown)
-    # 100 ms: three frames of 30 Hz behind each tick, never older than the shown image (its
-    # pose travels with it).
-    s = plan_display(t, dataclasses.replace(net, odom_delay_ms=100.0), odometry=True)
-    assert np.array_equal(s.odom, np.maximum(s.ticks - 3, s.shown))
-    assert np.all(s.odom >= s.shown)
-
-
-def test_dynamics_file_is_checked_before_work(tmp_path, capsys, monkeypatch):
-    from jaxcomp.data import synth
-
-    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
-    assert main(["demo", "--dynamics", "d.json", "--mu", "0.9", "--out",
-                 str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--dynamics excludes --mu and --eta" in err
-    bad = tmp_path / "dynamics.json"
-    bad.write_text('{"format": "something-else"}')
-    assert main(["demo", "--dynamics", str(bad), "--out", str(tmp_path / "o"),
-                 "--no-progress"]) == 1
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "not a jaxcomp-dynamics/1 file" in err
-
-
-def test_bad_output_is_refused_before_work(tmp_path, capsys, monkeypatch):
-    from jaxcomp.data import synth
-
-    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
-    (tmp_path / "file").write_text("x")
-    assert main(["demo", "--out", str(tmp_path / "file"), "--no-progress"]) == 1
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "existing file (expected a folder)" in err
-    assert (tmp_path / "file").read_text() == "x"
-
-
-def test_interrupt_leaves_a_valid_incomplete_stream(tmp_path, capsys, monkeypatch):
-    # Ctrl-C half way: exit 130, the video valid up to the last frame, demo.json incomplete.
-    import jaxcomp.demo as demo_mod
-
-    real, calls = demo_mod.compose_panels, []
-
-    def compose(*a):
-        calls.append(1)
-        if len(calls) == 9:
-            raise KeyboardInterrupt
-        return real(*a)
-
-    monkeypatch.setattr(demo_mod, "compose_panels", compose)
-    out = tmp_path / "o"
-    rc = main(["demo", "--seconds", "1", "--size", f"{W}x{H}", "--out", str(out),
-               "--no-progress"])
-    assert rc == 130
-    res = json.loads((out / "demo.json").read_text())
-    assert res["complete"] is False and res["stream"]["ticks_done"] == 8
-    assert len(res["per_tick"]) == 8 and res["provenance"]["command"]
-    cap = cv2.VideoCapture(str(out / "demo.mp4"))
+def _video_frames(path, shape=None) -> int:
+    cap = cv2.VideoCapture(str(path))
+    assert cap.isOpened(), path
     n = 0
-    while cap.read()[0]:
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        if shape is not None:
+            assert frame.shape == shape
         n += 1
-    assert n == 8
-    assert sorted(p.name for p in out.iterdir()) == ["demo.json", "demo.mp4", "demo_grid.png"]
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    rc = main(["demo", "--seconds", "1", "--size", f"{W}x{H}", "--out", str(out),
-               "--no-progress", "--keep-sequence"])  # fmt: skip
-    assert rc == 0
-    return out
+    cap.release()
+    return n
 
 
 def _finite_numbers(x):
@@ -157,56 +54,218 @@ def _finite_numbers(x):
         yield x
 
 
-def test_tiny_run_outputs(tiny_run, capsys):
-    out = tiny_run
-    for name in ("demo.mp4", "demo_grid.png", "demo.json"):
-        assert (out / name).is_file(), name
-    assert not list(out.glob(".*partial*")), "temporary files left behind"
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """The default demo at 64x36 for 1 s, its sequence and bag kept; (out, stdout)."""
+    out = tmp_path_factory.mktemp("demo")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["demo", *TINY, "--out", str(out), "--keep-sequence"])
+    assert rc == 0
+    return out, buf.getvalue()
+
+
+# ------------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("argv, word", [
+    (["--size", "20x20"], "--size: width must be an integer in [32, 4096], got 20"),
+    (["--skip", "-1"], "--skip: must be an integer >= 0, got -1"),
+    (["--seconds", "nan"], "--seconds: must be a finite number in (0, 3600], got nan"),
+    (["--gamma", "0"], "--gamma: must be a finite number > 0, got 0"),
+    (["--mu", "x"], "--mu: must be a finite number > 0, got 'x'"),
+    (["--delay-ms", "-5"], "--delay-ms: must be a finite number in [0, 60000], got -5"),
+    (["--jitter-ms", "inf"], "--jitter-ms: must be a finite number in [0, 60000], got inf"),
+    (["--odom-delay-ms", "-1"], "--odom-delay-ms: must be a finite number in [0, 60000], got -1"),
+    (["--stage", "autumn"], "--stage: invalid choice: 'autumn'"),
+])
+def test_bad_arguments_are_one_line_usage_errors(argv, word, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        main(["demo", *argv, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and word in err, err
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(ValueError, match="gamma must be a finite number > 0"):
+        DemoConfig(gamma=0.0)
+
+
+@pytest.mark.parametrize("argv, word, rc", [
+    (["--dynamics", "d.json", "--mu", "0.9"], "--dynamics excludes --mu and --eta", 2),
+    (["--inpaint", "no/such/ckpt"], "--inpaint no/such/ckpt: no such checkpoint directory", 1),
+    (["--depth", "net"], "depth 'net' has random weights", 1),
+    (["--depth", "no/such/depth"], "--depth checkpoint not found", 1),
+])
+def test_bad_inputs_are_refused_before_work(argv, word, rc, tmp_path, capsys, monkeypatch):
+    from jaxcomp.data import synth
+
+    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
+    assert main(["demo", *argv, "--out", str(tmp_path / "o"), "--no-progress"]) == rc
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and word in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_link_that_delivers_nothing_is_refused_before_work(tmp_path, capsys, monkeypatch):
+    import jaxcomp.demo as demo_mod
+    from jaxcomp.data import synth
+
+    real = demo_mod.emulated_schedule
+
+    def lost(ts, net):  # every frame lost on the way
+        s = real(ts, net)
+        s.frame_arrival[:] = np.inf
+        return s
+
+    monkeypatch.setattr(demo_mod, "emulated_schedule", lost)
+    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
+    assert main(["demo", "--out", str(tmp_path / "o"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "demo: no frame arrives within" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_dynamics_and_output_are_refused_before_work(tmp_path, capsys, monkeypatch):
+    from jaxcomp.data import synth
+
+    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("worked"))
+    bad = tmp_path / "dynamics.json"
+    bad.write_text('{"format": "something-else"}')
+    assert main(["demo", "--dynamics", str(bad), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a jaxcomp-dynamics/1 file" in err
+    (tmp_path / "file").write_text("x")
+    assert main(["demo", "--out", str(tmp_path / "file"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "existing file (expected a folder)" in err
+    assert (tmp_path / "file").read_text() == "x"
+
+
+# ------------------------------------------------------------------------------ the run
+def test_tiny_run_outputs(tiny_run):
+    out, text = tiny_run
+    names = {p.name for p in out.iterdir()}
+    assert names == {"compensated.mp4", "side_by_side.mp4", "stats.json", "demo_grid.png",
+                     "demo.json", "sequence", "demo-middle-s0.bag"}, names
+    assert not list(out.glob(".*")), "temporary files left behind"
     res = json.loads((out / "demo.json").read_text())
-    assert res["complete"] is True and res["stream"]["ticks_done"] == res["stream"]["ticks"]
+    assert res["complete"] is True and res["interrupted"] is False
     assert all(math.isfinite(v) for v in _finite_numbers(res))
-    s, st, m = res["settings"], res["stream"], res["metrics"]
-    assert (s["width"], s["height"], s["delay_ms"], s["skip"]) == (W, H, 250.0, 5)
-    assert st["ticks"] == 30 and len(res["per_tick"]) == 30
-    assert st["future_frames_per_call"] == 6
-    for name in ("received", "compensated"):
-        assert m[name]["ms_ssim"] is None  # below 161 px
+    s, st, m, g = res["settings"], res["stream"], res["metrics"], res["graph"]
+    assert (s["width"], s["height"], s["delay_ms"], s["skip"], s["display_hz"]) == (
+        W, H, 250.0, 5, 30.0)
+    assert (s["mu"], s["eta"], s["true_mu"], s["true_eta"]) == (1.0, 1.0, 0.9, 0.8)
+    # 30 ticks from the first arrival (frame 0 at 250 ms, shown from tick 8 at 267 ms on), all
+    # showing a frame and scored against their own ground-truth frame.
+    assert st["ticks"] == st["ticks_done"] == st["ticks_scored"] == len(res["per_tick"]) == 30
+    assert st["first_tick_time_s"] == pytest.approx(8 / 30)
+    rows = res["per_tick"]
+    assert [r["gt_frame"] for r in rows] == list(range(8, 38))
+    assert all(r["frame_shown"] % 6 == 0 for r in rows) and st["received_frames_shown"] == 5
+    assert st["horizon_ms"]["min"] == pytest.approx(8 / 30 * 1e3)
+    assert st["odometry"]["delay_ms"] == 250.0 and st["future_frames_per_call"] == 1
+    # The graph it says it used: sensor depth, the default filler, mu = eta = 1.
+    from jaxcomp.fillers import shipped_inpainter_path
+
+    shipped = shipped_inpainter_path() is not None
+    assert g["depth"]["source"] == "sensor" and (g["mu"], g["eta"]) == (1.0, 1.0)
+    assert g["hole_fill"]["source"] == s["hole_fill"]["source"] == (
+        "shipped" if shipped else "push-pull")
+    assert not {"dynamics", "odom_delay_ms", "adapt", "inpaint"} & set(s) and s["gamma"] is None
+    assert not {"dynamics", "adapt"} & set(res) and not (out / "adapt.png").exists()
+    # The table: ours, last and cs, PSNR and SSIM; MS-SSIM null below 161 px.
+    for name in ("received", "compensated", "cs"):
+        assert m[name]["ms_ssim"] is None
         assert m[name]["psnr"] > 5 and 0 < m[name]["ssim"] < 1
     assert "MS-SSIM is null" in res["metrics_note"]
     # The point of the project: the prediction beats showing the stale frame.
     assert m["compensated"]["psnr"] > m["received"]["psnr"] + 0.5
     assert m["compensated"]["ssim"] > m["received"]["ssim"]
-    assert res["timing"]["compile_s"] > 0 and res["timing"]["frame_ms"] > 0
-    # Without --dynamics, --odom-delay-ms and --adapt, demo.json keeps its layout.
-    assert not {"dynamics", "adapt"} & set(res) and "odometry" not in st
-    assert not {"dynamics", "odom_delay_ms", "adapt", "inpaint"} & set(s) and s["gamma"] is None
-    # The default filler: the shipped network when the package has one, else push-pull.
-    from jaxcomp.fillers import shipped_inpainter_path
-
-    shipped = shipped_inpainter_path() is not None
-    assert s["hole_fill"]["source"] == ("shipped" if shipped else "push-pull")
-    assert not {"mu", "eta", "odom_frame"} & set(res["per_tick"][0])
-    assert not (out / "adapt.png").exists()
-
-    cap = cv2.VideoCapture(str(out / "demo.mp4"))
-    assert cap.isOpened()
-    n = 0
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        assert frame.shape == (H + 12, 3 * W, 3)
-        n += 1
-    cap.release()
-    assert n == st["ticks"]
+    assert m["cs"]["psnr"] > m["received"]["psnr"]  # C+S's zoom helps a forward drive too
+    table = {}
+    for line in text.splitlines():
+        hit = re.match(r"\s+(ours|last|cs) \(.*?\)\s+([\d.]+)\s+([\d.]+)\s+n/a$", line)
+        if hit:
+            table[hit[1]] = (float(hit[2]), float(hit[3]))
+    assert set(table) == {"ours", "last", "cs"}, text
+    for label, key in (("ours", "compensated"), ("last", "received"), ("cs", "cs")):
+        assert table[label] == (round(m[key]["psnr"], 2), round(m[key]["ssim"], 4))
+    assert f"depth sensor; hole filler {'the shipped' if shipped else 'push-pull'}" in text
+    assert "dynamics mu 1, eta 1 (--mu/--eta)" in text
+    t = res["timing"]
+    assert t["compile_s"] > 0 and t["frame_ms"] > 0 and t["total_s"] >= t["replay_s"] > 0
+    # The videos and the grid.
+    assert _video_frames(out / "compensated.mp4", (H, W, 3)) == 30
+    assert _video_frames(out / "side_by_side.mp4", (H + STRIP, 3 * W, 3)) == 30
     grid = cv2.imread(str(out / "demo_grid.png"))
-    assert grid.shape == (4 * (H + 12), 3 * W, 3)
+    assert grid.shape == (4 * (H + STRIP), 3 * W, 3)
+    assert json.loads((out / "stats.json").read_text())["complete"] is True
+
+
+def test_demo_is_replay_of_its_bag(tiny_run, tmp_path):
+    # One code path: replaying the demo's bag with its settings (and replay's own scoring)
+    # gives the demo's frames and scores.
+    import dataclasses
+
+    from jaxcomp.runtime import replay
+
+    out, _ = tiny_run
+    res = json.loads((out / "demo.json").read_text())
+    cfg = DemoConfig(width=W, height=H, seconds=1.0).replay_config(
+        res["stream"]["first_tick_time_s"])
+    stats = replay(dataclasses.replace(cfg, score=True, videos=False),
+                   out / "demo-middle-s0.bag", tmp_path / "r", progress=False)
+    rows = stats["per_tick"]
+    assert len(rows) == len(res["per_tick"]) == 30
+    for a, b in zip(res["per_tick"], rows, strict=True):
+        assert a["frame_shown"] == b["source_index"] and a["gt_frame"] == b["gt_index"]
+        assert a["psnr_compensated"] == pytest.approx(b["psnr_compensated"], abs=1e-4)
+        assert a["psnr_received"] == pytest.approx(b["psnr_raw"], abs=1e-4)
+        assert a["ssim_compensated"] == pytest.approx(b["ssim_compensated"], abs=1e-5)
+
+
+def test_cs_is_crop_and_scale_from_the_commands_known_at_the_tick(tiny_run):
+    from jaxcomp import baselines
+    from jaxcomp.demo import _Ticks
+    from jaxcomp.runtime.core import DisplayFrame
+
+    out, _ = tiny_run
+    seq = load_sequence(out / "sequence")
+    ticks = (8 + np.arange(30)) / 30
+    hook = _Ticks(seq, ticks, 30.0, 4)
+    raw = seq.rgb(6)
+    df = DisplayFrame(5, ticks[5], raw, raw=raw, source_index=6,
+                      source_stamp=float(seq.timestamps[6]), mu=0.9, eta=0.8)
+    got = hook.crop_and_scale(df)
+    ct, cv = seq.commands()
+    known = ct <= ticks[5] + 1e-9
+    times, values = pipeline.command_window(ct[known], cv[known], seq.timestamps[6], ticks[5])
+    motion = baselines.predicted_motion(times, values, [ticks[5] - seq.timestamps[6]], 0.9, 0.8)
+    want = np.round(baselines.crop_and_scale(raw, seq.meta.K, motion)[0] * 255).astype(np.uint8)
+    assert motion[0, 0] > 0.01  # it drives forward: the window zooms in
+    # The same warp (the padded window integrates the same commands, up to rounding).
+    assert np.abs(got.astype(int) - want).max() <= 1 and np.mean(got != want) < 0.01
+    assert np.abs(got.astype(int) - raw).mean() > 2
+
+
+def test_ms_ssim_from_161_px():
+    rng = np.random.default_rng(0)
+    truth = rng.integers(0, 256, (MS_SSIM_MIN_SIDE, 170, 3), np.uint8)
+    frames = np.stack([truth, np.clip(truth.astype(int) + rng.integers(-40, 40, truth.shape),
+                                      0, 255).astype(np.uint8)])
+    # SSIM and MS-SSIM in one pass: jaxcomp.metrics' own MS-SSIM.
+    got = score_frames(frames, truth)
+    assert got["ms_ssim"] is not None and got["ms_ssim"][0] == pytest.approx(1.0, abs=1e-5)
+    assert 0 < got["ms_ssim"][1] < got["ms_ssim"][0]
+    x, y = frames.astype(np.float32) / 255, np.stack([truth, truth]).astype(np.float32) / 255
+    np.testing.assert_allclose(got["ms_ssim"], metrics.ms_ssim(x, y), atol=1e-6)
+    assert got["psnr"][1] == pytest.approx(float(metrics.psnr(x, y)[1]), abs=1e-4)
+    small = score_frames(frames[:, 1:, 1:], truth[1:, 1:])
+    assert small["ms_ssim"] is None and small["ssim"][1] < 1
 
 
 def test_plan_with_true_gains_reaches_the_true_pose(tiny_run):
-    # Rolling out the sequence's commands with the world's own mu, eta from a received frame
+    # Rolling out the drive's commands with the world's own mu, eta from a received frame
     # lands on the true base position and heading of later frames (terrain motion aside).
-    seq = load_sequence(tiny_run / "sequence")
+    seq = load_sequence(tiny_run[0] / "sequence")
     src = seq.meta.source
     j, later = 6, np.array([8, 11, 14])
     rel = seq.timestamps[later] - seq.timestamps[j]
@@ -224,6 +283,38 @@ def test_plan_with_true_gains_reaches_the_true_pose(tiny_run):
     assert err1 > 5e-3
 
 
+def test_interrupt_leaves_a_valid_incomplete_stream(tmp_path, capsys, monkeypatch):
+    # Ctrl-C at the 9th display tick: exit 130, the videos valid up to the 8 ticks done, the
+    # grid of what was reached, demo.json incomplete and describing exactly those ticks.
+    from jaxcomp.runtime import core
+
+    real, calls = core.Runtime.tick, []
+
+    def tick(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 9:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(core.Runtime, "tick", tick)
+    out = tmp_path / "o"
+    assert main(["demo", "--seconds", "0.5", "--size", f"{W}x{H}", "--no-progress", "--out",
+                 str(out)]) == 130
+    res = json.loads((out / "demo.json").read_text())
+    assert res["complete"] is False and res["interrupted"] is True
+    assert res["stream"]["ticks_done"] == len(res["per_tick"]) == 8
+    assert res["stream"]["ticks"] == 15 and res["provenance"]["command"]
+    assert res["metrics"]["compensated"]["psnr"] is not None
+    assert _video_frames(out / "compensated.mp4") == 8
+    assert _video_frames(out / "side_by_side.mp4") == 8
+    # The grid's ticks are 0, 5, 9 and 14: the two reached.
+    assert cv2.imread(str(out / "demo_grid.png")).shape == (2 * (H + STRIP), 3 * W, 3)
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["complete"] is False and stats["interrupted"] is True
+    assert sorted(p.name for p in out.iterdir()) == [
+        "compensated.mp4", "demo.json", "demo_grid.png", "side_by_side.mp4", "stats.json"]
+
+
 def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     # One run with all three options: the file's gains start the adapter, odometry without
     # delay starts every rollout at the tick's own pose, and each new frame updates the gains.
@@ -233,8 +324,8 @@ def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     write_dynamics(dyn, Dynamics({"default": GroupDynamics(0.95, 0.85, 2e-5),
                                   "late": GroupDynamics(1.3, 1.3)}, "stage"))
     out = tmp_path / "o"
-    rc = main(["demo", "--seconds", "1", "--size", f"{W}x{H}", "--out", str(out),
-               "--no-progress", "--dynamics", str(dyn), "--odom-delay-ms", "0", "--adapt"])
+    rc = main(["demo", *TINY, "--out", str(out), "--dynamics", str(dyn), "--odom-delay-ms", "0",
+               "--adapt"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "group default: mu 0.95, eta 0.85, gamma 2e-05 (gamma dynamics)" in text
@@ -246,25 +337,25 @@ def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
         "default", 0.95, 0.85, 2e-5, "dynamics")
     s = res["settings"]
     assert s["dynamics"] == str(dyn) and s["gamma"] is None and s["odom_delay_ms"] == 0.0
-    assert s["adapt"] is True
+    assert s["adapt"] is True and res["graph"]["adapt"] is True
     ticks = res["per_tick"]
-    assert all(r["odom_frame"] >= r["frame_shown"] for r in ticks)
+    # Odometry without delay: every rollout starts at the tick's own frame.
+    assert all(r["odom_frame"] == r["gt_frame"] >= r["frame_shown"] for r in ticks)
     assert res["stream"]["odometry"]["lead_ms"]["min"] > 0
-    assert res["stream"]["future_frames_per_call"] == 1
-    # From the tick's own odometry the rollout is exact: far better than from the image's.
-    base = json.loads((tiny_run / "demo.json").read_text())["metrics"]["compensated"]["psnr"]
-    assert res["metrics"]["compensated"]["psnr"] > base + 1.0
+    # From the tick's own odometry the rollout is exact: better than from 250 ms before.
+    base = json.loads((tiny_run[0] / "demo.json").read_text())["metrics"]["compensated"]
+    assert res["metrics"]["compensated"]["psnr"] > base["psnr"] + 0.5
     a = res["adapt"]
     assert a["start"] == {"mu": 0.95, "eta": 0.85} and a["truth"] == {"mu": 0.9, "eta": 0.8}
     assert a["updates"] == res["stream"]["received_frames_shown"] - 1 == 4
-    assert pytest.approx(ticks[0]["mu"], rel=1e-6) == 0.95
+    assert ticks[0]["mu"] == pytest.approx(0.95, rel=1e-6)
     # The gains change exactly at the ticks that show a new frame.
     for prev, row in zip(ticks, ticks[1:], strict=False):
         if row["frame_shown"] == prev["frame_shown"]:
             assert (row["mu"], row["eta"]) == (prev["mu"], prev["eta"])
-    assert [u["mu"] for u in a["per_update"]] == [
+    assert [u["mu"] for u in a["per_update"]] == pytest.approx([
         r["mu"] for prev, r in zip(ticks, ticks[1:], strict=False)
-        if r["frame_shown"] != prev["frame_shown"]]
+        if r["frame_shown"] != prev["frame_shown"]])
     assert a["final"]["mu"] != 0.95 and "converged_time_s" in a
     assert a["update_ms_median"] > 0 and a["rejected"] == 0
     img = cv2.imread(str(out / "adapt.png"))

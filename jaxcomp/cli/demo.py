@@ -1,15 +1,17 @@
 """``jaxcomp demo``: a delay-compensated clip of the built-in synthetic world (no downloads).
 
-Renders a 30 Hz synthetic crop-row drive, sends it through an emulated slow link (``--skip``
-frames dropped, ``--delay-ms`` latency) and predicts every display tick from the newest received
-frame with the compensation graph. Writes demo.mp4 ("received (delayed)" | "jaxcomp
-(compensated)" | "ground truth"), demo_grid.png and demo.json into ``--out``, and prints a
-summary. See :mod:`jaxcomp.demo`.
+Renders a 30 Hz synthetic crop-row drive, writes it as a ROS 1 bag and replays the bag through
+the live runtime (what ``jaxcomp replay`` and ``jaxcomp ros`` run) on the simulated clock: an
+emulated slow link (``--skip`` frames dropped, ``--delay-ms`` latency), the receiver, and the
+display at 30 Hz. Writes compensated.mp4, side_by_side.mp4 (received (delayed) | compensated |
+ground truth), stats.json, demo_grid.png and demo.json into ``--out``, and prints a table of
+ours (compensated) against last (the delayed frame) and cs (crop-and-scale) on that drive. See
+:mod:`jaxcomp.demo`.
 
 ``--dynamics FILE`` takes mu, eta (and gamma, unless ``--gamma`` is given) from a
-``jaxcomp train dynamics`` result; ``--odom-delay-ms MS`` sends odometry as its own stream with
-that latency and starts each tick's rollout from the newest that arrived; ``--adapt`` adapts
-mu and eta online from the arriving frames (and writes adapt.png).
+``jaxcomp train dynamics`` result; ``--odom-delay-ms MS`` is the odometry channel's latency
+(default: the video's); ``--adapt`` adapts mu and eta online from the arriving frames (and
+writes adapt.png); ``--inpaint`` and ``--depth`` take learned weights.
 
 Example::
 
@@ -51,7 +53,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         f"--dynamics file's, else {DEFAULT_GAMMA:g})")
     parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
                         help="hole filler: an inpaint checkpoint (jaxcomp train inpaint), or "
-                        "none for push-pull (default: the network shipped in the package)")
+                        "none for push-pull (default: the network shipped in the package, "
+                        "else push-pull)")
     parser.add_argument("--mu", type=t("mu"), default=None,
                         help="slip gain mu of the predictor's kinematic model (default 1)")
     parser.add_argument("--eta", type=t("eta"), default=None,
@@ -61,15 +64,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "(and gamma) from the demo sequence's group, else default; excludes "
                         "--mu/--eta")
     parser.add_argument("--odom-delay-ms", type=t("odom_delay_ms"), default=None, metavar="MS",
-                        help="send odometry as its own stream with this delay (one message per "
-                        "frame, skipped frames too) and start the rollout from the newest that "
-                        "arrived (default: no separate stream)")
+                        help="delay of the odometry channel in ms (one message per frame, "
+                        "skipped frames too; the rollout starts from the newest that arrived; "
+                        "default: --delay-ms)")
+    parser.add_argument("--depth", default="sensor", metavar="sensor|CKPT",
+                        help="depth of the received frames: the drive's sensor depth (default) "
+                        "or a depth checkpoint (jaxcomp train depth)")
     parser.add_argument("--adapt", action="store_true",
                         help="adapt mu, eta online from the arriving frames (jaxcomp.adapt); "
                         "writes adapt.png")
     parser.add_argument("--out", default="demo_out", help="output directory (default demo_out/)")
     parser.add_argument("--keep-sequence", action="store_true",
-                        help="keep the synthetic sequence in OUT/sequence")
+                        help="keep the synthetic sequence in OUT/sequence and its bag as "
+                        "OUT/demo-STAGE-sSEED.bag")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -88,12 +95,11 @@ def run(args: argparse.Namespace) -> int:
         skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
         mu=1.0 if args.mu is None else args.mu, eta=1.0 if args.eta is None else args.eta,
         dynamics=args.dynamics, odom_delay_ms=args.odom_delay_ms, adapt=args.adapt,
-        inpaint=args.inpaint)  # fmt: skip
+        inpaint=args.inpaint, depth=args.depth)  # fmt: skip
     out = Path(args.out)
     seq_dir = out / "sequence" if args.keep_sequence else None
     result = run_demo(config, out, progress=not args.no_progress, sequence_dir=seq_dir,
                       log=lambda m: print(m, file=sys.stderr))  # fmt: skip
     print(summary_table(result))
-    extra = f", {out / 'adapt.png'}" if args.adapt else ""
-    print(f"wrote {out / 'demo.mp4'}, {out / 'demo_grid.png'}, {out / 'demo.json'}{extra}")
+    print(f"wrote {', '.join(str(out / f) for f in result['files'].values())}")
     return 0

@@ -40,11 +40,11 @@ from jaxcomp import metrics
 from jaxcomp._io import usual_mode
 from jaxcomp.errors import JaxcompError
 from jaxcomp.runtime.core import CameraModel, DisplayFrame
+from jaxcomp.runtime.panels import PANEL_LABELS, compose_panels, label_height, overlay
 
-__all__ = ["VideoSink", "BagSink", "OutputWriter", "BAG_TOPICS", "PANEL_LABELS"]
+__all__ = ["VideoSink", "BagSink", "OutputWriter", "BAG_TOPICS", "PANEL_LABELS", "overlay"]
 
 BAG_TOPICS = {"out": "/pred/out_img", "orig": "/pred/orig_img", "odom": "/pred/odom"}
-PANEL_LABELS = ("received (delayed)", "compensated", "ground truth")
 _RED, _WHITE = (255, 64, 64), (255, 255, 255)
 
 
@@ -204,34 +204,6 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _fit_scale(text: str, width: int, height: int) -> float:
-    scale = 0.5
-    while scale > 0.2:
-        (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        if w <= width and h + base <= height:
-            break
-        scale -= 0.05
-    return scale
-
-
-def overlay(image: np.ndarray, lines: list[tuple[str, tuple[int, int, int]]]) -> np.ndarray:
-    """Text lines drawn at the bottom left of a copy of ``image`` (on a dark band)."""
-    out = image.copy()
-    h, w = out.shape[:2]
-    y = h - 3
-    for text, colour in reversed(lines):
-        scale = _fit_scale(text, w - 4, max(h // 6, 8))
-        (_, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        top = max(y - th - base, 0)
-        out[top:y + 1] = (out[top:y + 1] * 0.4).astype(np.uint8)
-        cv2.putText(out, text, (2, y - base), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1,
-                    cv2.LINE_AA)
-        y = top - 1
-        if y < 8:
-            break
-    return out
-
-
 class OutputWriter:
     """The output thread: scores, side-by-side panels, videos and the bag.
 
@@ -254,9 +226,7 @@ class OutputWriter:
                  ground_truth: Callable[[int], np.ndarray],
                  bag: Callable[[], BagSink] | None = None, videos: bool = True,
                  score: bool = True) -> None:
-        from jaxcomp.demo import compose_panels, label_height
-
-        self._compose, self._strip = compose_panels, label_height(camera.width)
+        self._strip = label_height(camera.width)
         self.out_dir, self.camera, self.fps = Path(out_dir), camera, float(fps)
         self.ground_truth, self._make_bag, self.score = ground_truth, bag, score
         self.bag: BagSink | None = None
@@ -372,7 +342,7 @@ class OutputWriter:
                     lines.append(("STALE", _RED))
                 labels = (f"{PANEL_LABELS[0]} {row['horizon_ms']:.0f} ms", PANEL_LABELS[1],
                           PANEL_LABELS[2] if truth is not None else "no ground truth")
-            panel = self._compose((raw, overlay(df.image, lines), gt), labels)
+            panel = compose_panels((raw, overlay(df.image, lines), gt), labels)
             self.videos["side_by_side"].write(panel)
         if self.bag is not None:
             self.bag.write(df)

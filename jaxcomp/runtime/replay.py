@@ -3,8 +3,8 @@
 :func:`replay` plays a source (:mod:`jaxcomp.runtime.sources`: a bag or a sequence) through a
 link (:mod:`jaxcomp.runtime.link`: the emulator, or a recorded latency trace) into a
 :class:`~jaxcomp.runtime.core.Runtime`, ticks its display at ``fps`` from the source's first
-stamp to its last, and hands every frame to the :class:`~jaxcomp.runtime.outputs.OutputWriter`
-(videos, bag, scores). It writes into ``out_dir``:
+stamp (or ``start_s`` after it) to its last, and hands every frame to the
+:class:`~jaxcomp.runtime.outputs.OutputWriter` (videos, bag, scores). It writes into ``out_dir``:
 
 * ``compensated.mp4``, ``side_by_side.mp4`` and ``out.bag`` (``out_bag/``, a folder, with
   ``ros2``): see :mod:`jaxcomp.runtime.outputs`;
@@ -98,6 +98,9 @@ class ReplayConfig:
         its own.
       fps: display rate [Hz].
       seconds: replay at most this much of the source [s] (None: all of it).
+      start_s: the first display tick, this long after the source's first stamp [s] (None: at
+        it); ``seconds`` counts from there. Events before it are handed over at the first
+        tick (``jaxcomp demo`` starts at the first frame's arrival).
       delay_ms, skip, jitter_ms, jitter, burst_rate_hz, burst_mean_s, reorder, seed: the
         emulated link (:class:`jaxcomp.data.network.NetworkConfig`; ``reorder`` lets frames
         overtake each other).
@@ -131,6 +134,7 @@ class ReplayConfig:
     terrain: str | None = setting(None, pattern=TERRAIN_PATTERN)
     fps: float = setting(30.0, gt=0.0, le=1000.0)
     seconds: float | None = setting(None, gt=0.0, le=86400.0)
+    start_s: float | None = setting(None, ge=0.0, le=86400.0)
     delay_ms: float = setting(250.0, ge=0.0, le=60000.0)
     skip: int = setting(5, ge=0, le=100000)
     jitter_ms: float = setting(0.0, ge=0.0, le=60000.0)
@@ -384,14 +388,18 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
         raise JaxcompError(f"{where}: --depth sensor, but the source has no depth (give --depth "
                            "net or a depth checkpoint)")
     fps = float(config.fps)
-    duration = float(ts[-1] - ts[0])
+    t_first = float(ts[0]) + (config.start_s or 0.0)
+    duration = float(ts[-1]) - t_first
+    if config.start_s is not None and duration <= 0:
+        raise JaxcompError(f"{where}: start_s {config.start_s:g} s is past the source's "
+                           f"{float(ts[-1] - ts[0]):.3f} s")
     if config.seconds is not None:
         duration = min(duration, float(config.seconds))
     n_ticks = int(round(duration * fps))
     if n_ticks < 1:
         raise JaxcompError(f"{where}: {duration:.3f} s of source is less than one display "
                            f"period at {fps:g} FPS")
-    ticks = ts[0] + np.arange(n_ticks, dtype=np.float64) / fps
+    ticks = t_first + np.arange(n_ticks, dtype=np.float64) / fps
     schedule = _schedule(config, ts)
     t_end = float(ticks[-1])
     arrived = np.isfinite(schedule.frame_arrival) & (schedule.frame_arrival <= t_end + TIE_S)
