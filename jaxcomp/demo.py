@@ -96,6 +96,10 @@ METHODS = (("compensated", "ours", "compensated"),
 _OUTPUTS = ("demo.json", "demo_grid.png", "adapt.png", "stats.json", "demo.mp4")
 
 
+# The demo's world: held out from the shipped inpainter's training worlds (seeds 0-5 of each
+# stage, eval/inpaint_table.py) and its Table II (100-105).
+DEFAULT_SEED = 7
+
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
     """Settings of a demo run.
@@ -109,7 +113,8 @@ class DemoConfig:
       delay_ms: one-way network latency [ms].
       skip: frames skipped between two sent frames (1 of every skip + 1 is sent).
       jitter_ms: latency jitter standard deviation [ms] (Gaussian; 0 = none).
-      seed: seed of the world, the drive and the link.
+      seed: seed of the world, the drive and the link (default :data:`DEFAULT_SEED`, a world
+        the shipped inpainter was not trained on).
       gamma: blending temperature of the renderer; None: the inpainter's (the gamma its
         training renders used), else the ``dynamics`` file's, else the default.
       mu, eta: slip gains of the kinematic plan (the predictor's model; with ``adapt``, where
@@ -135,7 +140,7 @@ class DemoConfig:
     delay_ms: float = setting(250.0, ge=0.0, le=60000.0)
     skip: int = setting(5, ge=0)
     jitter_ms: float = setting(0.0, ge=0.0, le=60000.0)
-    seed: int = setting(0, ge=0)
+    seed: int = setting(DEFAULT_SEED, ge=0)
     gamma: float | None = setting(None, gt=0.0, optional=True)
     mu: float = setting(1.0, gt=0.0)
     eta: float = setting(1.0, gt=0.0)

@@ -144,7 +144,7 @@ def test_tiny_run_outputs(tiny_run):
     out, text = tiny_run
     names = {p.name for p in out.iterdir()}
     assert names == {"compensated.mp4", "side_by_side.mp4", "stats.json", "demo_grid.png",
-                     "demo.json", "sequence", "demo-middle-s0.bag"}, names
+                     "demo.json", "sequence", "demo-middle-s7.bag"}, names
     assert not list(out.glob(".*")), "temporary files left behind"
     res = json.loads((out / "demo.json").read_text())
     assert res["complete"] is True and res["interrupted"] is False
@@ -212,7 +212,7 @@ def test_demo_is_replay_of_its_bag(tiny_run, tmp_path):
     cfg = DemoConfig(width=W, height=H, seconds=1.0).replay_config(
         res["stream"]["first_tick_time_s"])
     stats = replay(dataclasses.replace(cfg, score=True, videos=False),
-                   out / "demo-middle-s0.bag", tmp_path / "r", progress=False)
+                   out / "demo-middle-s7.bag", tmp_path / "r", progress=False)
     rows = stats["per_tick"]
     assert len(rows) == len(res["per_tick"]) == 30
     for a, b in zip(res["per_tick"], rows, strict=True):

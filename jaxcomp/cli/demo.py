@@ -29,7 +29,7 @@ from jaxcomp.cli.options import size_type
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``demo`` arguments (types and ranges from :class:`jaxcomp.demo.DemoConfig`)."""
-    from jaxcomp.demo import DemoConfig
+    from jaxcomp.demo import DEFAULT_SEED, DemoConfig
     from jaxcomp.domains import arg_type
     from jaxcomp.pipeline import DEFAULT_GAMMA
 
@@ -46,8 +46,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="frames skipped between sent frames of the 30 Hz stream (default 5)")
     parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0,
                         help="Gaussian latency jitter, standard deviation in ms (default 0)")
-    parser.add_argument("--seed", type=t("seed"), default=0,
-                        help="seed of world, drive and link")
+    parser.add_argument("--seed", type=t("seed"), default=DEFAULT_SEED,
+                        help=f"seed of world, drive and link (default {DEFAULT_SEED})")
     parser.add_argument("--gamma", type=t("gamma"), default=None,
                         help="renderer blending temperature (default: the inpainter's, else the "
                         f"--dynamics file's, else {DEFAULT_GAMMA:g})")
