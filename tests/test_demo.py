@@ -324,8 +324,9 @@ def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     write_dynamics(dyn, Dynamics({"default": GroupDynamics(0.95, 0.85, 2e-5),
                                   "late": GroupDynamics(1.3, 1.3)}, "stage"))
     out = tmp_path / "o"
+    # --inpaint none: the shipped inpainter's gamma would win over the file's.
     rc = main(["demo", *TINY, "--out", str(out), "--dynamics", str(dyn), "--odom-delay-ms", "0",
-               "--adapt"])
+               "--adapt", "--inpaint", "none"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "group default: mu 0.95, eta 0.85, gamma 2e-05 (gamma dynamics)" in text
@@ -344,7 +345,10 @@ def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     assert res["stream"]["odometry"]["lead_ms"]["min"] > 0
     # From the tick's own odometry the rollout is exact: better than from 250 ms before.
     base = json.loads((tiny_run[0] / "demo.json").read_text())["metrics"]["compensated"]
-    assert res["metrics"]["compensated"]["psnr"] > base["psnr"] + 0.5
+    # Better gains and fresh odometry beat the default run (whose filler, the shipped network
+    # run at 5x below its training size, differs: the margin is smaller than the fill's).
+    assert res["metrics"]["compensated"]["psnr"] > base["psnr"]
+    assert res["metrics"]["compensated"]["psnr"] > res["metrics"]["received"]["psnr"] + 0.5
     a = res["adapt"]
     assert a["start"] == {"mu": 0.95, "eta": 0.85} and a["truth"] == {"mu": 0.9, "eta": 0.8}
     assert a["updates"] == res["stream"]["received_frames_shown"] - 1 == 4

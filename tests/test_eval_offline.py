@@ -307,7 +307,8 @@ def _dynamics_file(path, gamma=2e-5):
 def test_dynamics_file_gives_each_sequence_its_group(data, tmp_path):
     dyn = _dynamics_file(tmp_path / "dynamics.json")
     base = ["eval", "offline", "--data", str(data / "data"), "--delays", "1", "3", "--methods",
-            "cs,ours", "--poses", "kinematics", "--stride", "3", "--no-lpips", "--no-progress"]
+            "cs,ours", "--poses", "kinematics", "--stride", "3", "--no-lpips", "--no-progress",
+            "--inpaint", "none"]  # push-pull: the shipped inpainter's gamma would win
     assert main([*base, "--dynamics", str(dyn), "--out", str(tmp_path / "d.json")]) == 0
     res = json.loads((tmp_path / "d.json").read_text())
     used = res["config"]["params_used"]
@@ -318,7 +319,7 @@ def test_dynamics_file_gives_each_sequence_its_group(data, tmp_path):
     assert res["config"]["dynamics"] == str(dyn) and str(dyn) in res["config"]["provenance"][
         "data"]
     cfg = dict(delays=(1, 3), methods=("cs", "ours"), poses="kinematics", stride=3,
-               no_lpips=True)
+               no_lpips=True, inpaint="none")
     explicit = evaluation.evaluate([data / "data" / "early"], evaluation.EvalConfig(
         mu=0.7, eta=0.6, gamma=2e-5, **cfg), progress=False).results
     unit = evaluation.evaluate([data / "data"], evaluation.EvalConfig(**cfg),

@@ -238,12 +238,9 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
         depth_model = load_depth_model(config.depth)
     inpainter = None
     if "ours" in config.methods:
-        from jaxcomp.fillers import check_size, resolve_inpainter
+        from jaxcomp.fillers import resolve_inpainter
 
         inpainter = resolve_inpainter(config.inpaint)
-        if inpainter is not None and inpainter.image_size is not None:
-            for w, h in sorted({(s.meta.width, s.meta.height) for s in seqs}):
-                check_size(inpainter, (w, h))
     kmax = max(config.delays)
     window = max(window_size(s, f, kmax) for s, f in zip(seqs, frames, strict=True))
     return EvalPlan(config, list(seq_paths), seqs, unique_names(seqs), frames, window, scales,
@@ -273,6 +270,11 @@ def run(plan: EvalPlan, progress: bool = True,
     config, frames, scales = plan.config, plan.frames, plan.scales
     lpips_metric = plan.lpips
     # Every sequence's methods are set up before the first frame is scored.
+    if plan.inpainter is not None and plan.inpainter.image_size is not None:
+        from jaxcomp.fillers import check_size
+
+        for w, h in sorted({(s.meta.width, s.meta.height) for s in plan.seqs}):
+            check_size(plan.inpainter, (w, h))
     preds = [Predictor(config, s, plan.depth_model, plan.window, plan.dynamics, plan.inpainter)
              for s in plan.seqs]
     rng = np.random.default_rng(config.seed)
