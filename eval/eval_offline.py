@@ -4,7 +4,7 @@ Every argument goes to ``jaxcomp eval offline`` (see ``jaxcomp eval offline --he
 ``--synth DIR``, which first renders (once; existing sequences are kept) the synthetic benchmark
 of the README into ``DIR``:
 
-* ``DIR/eval``: 2 sequences per stage (early, middle, late; seeds 1 and 2), 320x180, 16 Hz,
+* ``DIR/eval``: 2 sequences per stage (early, middle, late; seeds 106 and 107), 320x180, 16 Hz,
   60 frames, used as ``--data`` when no ``--data`` is given;
 * ``DIR/train``: one sequence per stage (seeds 101, 102, 103) for ``--tune-cs DIR/train``.
 
@@ -12,8 +12,8 @@ The README's table (``results.json`` records this command line and the data in
 ``config.provenance``); with no arguments at all, the script runs exactly this::
 
     python eval/eval_offline.py --synth data/synth --delays 1 5 10 \\
-        --methods last,cs,homography,ours,ours-telea --depth sensor --poses gt --stride 3 \\
-        --out eval/results/offline_synth.json --report eval/results/offline_synth
+        --methods last,cs,homography,ours,ours-pushpull,ours-telea --depth sensor --poses gt \\
+        --stride 3 --out eval/results/offline_synth.json --report eval/results/offline_synth
 """
 
 from __future__ import annotations
@@ -22,13 +22,15 @@ import argparse
 import sys
 from pathlib import Path
 
-EVAL_SEEDS = (1, 2)
+# Held out from the shipped inpainter's training worlds (seeds 0-5 of each stage,
+# eval/inpaint_table.py) and from its Table II (100-105).
+EVAL_SEEDS = (106, 107)
 TRAIN_SEEDS = {"early": 101, "middle": 102, "late": 103}
 STAGES = ("early", "middle", "late")
 README_ARGS = ("--synth", "data/synth", "--delays", "1", "5", "10", "--methods",
-               "last,cs,homography,ours,ours-telea", "--depth", "sensor", "--poses", "gt",
-               "--stride", "3", "--out", "eval/results/offline_synth.json", "--report",
-               "eval/results/offline_synth")
+               "last,cs,homography,ours,ours-pushpull,ours-telea", "--depth", "sensor",
+               "--poses", "gt", "--stride", "3", "--out", "eval/results/offline_synth.json",
+               "--report", "eval/results/offline_synth")
 
 
 def make_synth(root: Path, progress: bool = True) -> list[Path]:

@@ -113,22 +113,79 @@ def _compensate() -> str:
 def _demo() -> str:
     file = "demo/demo.json"
     d = _load(file)
-    s, m, t, st = d["settings"], d["metrics"], d["timing"], d["stream"]
+    s, m, t, st, g = d["settings"], d["metrics"], d["timing"], d["stream"], d["graph"]
     fmt = lambda v, spec: "–" if v is None else format(v, spec)  # noqa: E731
+    hf = g["hole_fill"]
+    fill = {"push-pull": "push-pull",
+            "shipped": f"the shipped `{hf.get('model')}` network"}.get(hf["source"],
+                                                                        f"`{hf['source']}`")
     lines = [_source(d, file), "",
              f"Stage {s['stage']}, {s['width']}×{s['height']}, {s['delay_ms']:g} ms delay, skip "
-             f"{s['skip']}, {st['ticks']} ticks at {s['display_hz']:g} Hz, μ = {s['mu']:g}, "
-             f"η = {s['eta']:g} (the world drives with {s['true_mu']:g}, {s['true_eta']:g}); "
-             f"compile {t['compile_s']:.1f} s, {t['call_ms_median']:.0f} ms per compensate "
-             f"call of {st['future_frames_per_call']} frames ({t['frame_ms']:.1f} ms per frame), "
-             f"{t['total_s']:.0f} s in all.", "",
+             f"{s['skip']}, odometry {st['odometry']['delay_ms']:g} ms behind; {st['ticks']} "
+             f"ticks at {s['display_hz']:g} Hz from the first arrival "
+             f"({st['received_frames_shown']} received frames, horizon "
+             f"{st['horizon_ms']['min']:.0f}–{st['horizon_ms']['max']:.0f} ms). Depth "
+             f"{g['depth']['source']}, hole filler {fill}, μ = {g['mu']:g}, η = {g['eta']:g} "
+             f"(the world drives with {s['true_mu']:g}, {s['true_eta']:g}). Compile "
+             f"{t['compile_s']:.1f} s, display stage {fmt(t['call_ms_median'], '.1f')} ms per "
+             f"tick, receiver {fmt(t['receiver_ms_median'], '.1f')} ms per arrived frame, "
+             f"{t['total_s']:.0f} s in all (with rendering the drive).", "",
              "| shown at each tick | PSNR dB | SSIM | MS-SSIM |", "|---|---:|---:|---:|"]
-    for key, label in (("received", "last received frame"),
-                       ("compensated", "jaxcomp compensated")):
+    for key, label in (("compensated", "ours: jaxcomp compensated"),
+                       ("received", "last: the delayed frame"),
+                       ("cs", "cs: crop-and-scale of the delayed frame")):
         r = m[key]
         lines.append(f"| {label} | {fmt(r['psnr'], '.2f')} | {fmt(r['ssim'], '.3f')} | "
                      f"{fmt(r['ms_ssim'], '.3f')} |")
     return "\n".join(lines)
+
+
+# The short comparison runs of the learned filler (issue 13), in the README's order.
+INPAINT_RUNS = (
+    ("base", "L1, whole image"), ("holes", "L1, holes only"),
+    ("msssim", "MS-SSIM, holes only"), ("l1msssim", "L1 + MS-SSIM, holes only"),
+    ("band4", "L1, holes only, 4 px band"), ("joint", "L1, holes only, γ learned"),
+    ("cont", "L1, holes only: 300 more steps from `holes`"),
+    ("frozen", "the same, encoder frozen"),
+)
+
+
+def _inpaint_compare() -> str:
+    """One row per short run: its settings, the trained filler's all-stage PSNR and hole PSNR
+    at each delay, and the same run's Telea and push-pull for reference."""
+    lines, files = [], []
+    for name, label in INPAINT_RUNS:
+        file = f"inpaint_cmp_{name}.json"
+        if not (RESULTS / file).is_file():
+            continue
+        d = _load(file)
+        rows = [r for r in d["table"]["results"] if r["stage"] == "all"]
+        net = d["train"]["method"]
+        by = {(r["method"], r["delay"]): r for r in rows}
+        delays = sorted({r["delay"] for r in rows})
+        if not lines:
+            head = ["run", "settings", "γ"] + [f"{m} t+{k}" for k in delays
+                                               for m in ("PSNR", "hole PSNR")]
+            lines = ["| " + " | ".join(head) + " |", "|---|---|---:|" + "---:|" * (2 * len(delays))]
+            ref = {m: by for m in ("telea", "push-pull")}
+            for m in ("telea", "push-pull"):
+                cells = [f"{ref[m][(m, k)][c]:.2f}" for k in delays for c in ("psnr", "psnr_holes")]
+                lines.append("| " + " | ".join([m, "(classical, same frames)", "–", *cells]) + " |")
+        cells = [f"{by[(net, k)][c]:.2f}" for k in delays for c in ("psnr", "psnr_holes")]
+        lines.append("| " + " | ".join([f"`{name}`", label, f"{d['train']['gamma']:.2g}", *cells])
+                     + " |")
+        files.append(file)
+    if not files:
+        raise SystemExit("readme_tables: no eval/results/inpaint_cmp_*.json; run bash "
+                         "eval/reproduce.sh inpaint_cmp first")
+    d0 = _load(files[0])
+    p = _provenance(d0)
+    commits = sorted({(_provenance(_load(f)).get("commit") or "?")[:10] for f in files})
+    head = (f"_Generated from `eval/results/inpaint_cmp_*.json` ({len(files)} files), made by "
+            f"`eval/inpaint_table.py --steps 300 --batch 8 --eval-seeds 100 101 102 103 "
+            f"--stride 2 --name cmp-RUN ...` (each file records its own command) at commit "
+            f"`{', '.join(commits)}` on {_machine_text(p.get('machine', {}))}._")
+    return head + "\n\n" + "\n".join(lines)
 
 
 BLOCKS: dict[str, Callable[[], str]] = {
@@ -148,6 +205,10 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "dynamics_e2e": _script_block("dynamics_fit.py", "dynamics_e2e.json"),
     "dynamics_split": _script_block("dynamics_split.py", "dynamics_split.json"),
     "dynamics_online": _script_block("dynamics_online.py", "dynamics_online.json"),
+    "inpaint_table": _script_block("inpaint_table.py", "inpaint_table.json"),
+    "inpaint_compare": _inpaint_compare,
+    "bench_inpaint": _script_block("bench_inpaint.py", "bench_inpaint.json"),
+    "runtime_realtime": _script_block("runtime_realtime.py", "runtime_realtime.json"),
 }
 
 _BLOCK = re.compile(

@@ -55,16 +55,18 @@ if [ "$only" = all ] || [ "${only#offline}" != "$only" ]; then
   fi
 fi
 run offline $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
-    --methods last,cs,homography,ours,ours-telea --depth sensor --poses gt --stride 3 \
+    --methods last,cs,homography,ours,ours-pushpull,ours-telea --depth sensor --poses gt --stride 3 \
     --no-progress --out $R/offline_synth.json --report $R/offline_synth
 if [ "$only" = all ] || [ "$only" = offline ]; then  # one qualitative grid is kept (1-2 MB each)
-  find $R/offline_synth -name 'grid_*.png' ! -name 'grid_synth-middle-s1_*' -delete
+  find $R/offline_synth -name 'grid_*.png' ! -name 'grid_synth-middle-s106_*' -delete
 fi
 run offline_kinematics $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
-    --methods last,cs,homography,ours,ours-telea --depth sensor --poses kinematics --stride 3 \
+    --methods last,cs,homography,ours,ours-pushpull,ours-telea --depth sensor --poses kinematics --stride 3 \
     --no-progress --out $R/offline_synth_kinematics.json
+run bench_inpaint $PY eval/bench_inpaint.py --out $R/bench_inpaint.json
+run runtime_realtime $PY eval/runtime_realtime.py --no-progress --out $R/runtime_realtime.json
 run demo $JAXCOMP demo --out $R/demo --no-progress
-if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/demo.mp4; fi  # 1 MB; the grid and JSON stay
+if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/compensated.mp4 $R/demo/side_by_side.mp4; fi  # the grid and JSON stay
 # The slip-gain fits (steps/s and per-frame update costs are timed) and their evaluations.
 run dynamics_online $PY eval/dynamics_online.py --demo --out $R/dynamics_online.json
 run dynamics_terrains $PY eval/dynamics_fit.py terrains --out $R/dynamics_terrains.json
@@ -74,6 +76,28 @@ run dynamics_grid_lbfgs $PY eval/dynamics_fit.py grid --optimizer lbfgs --lr 1 \
 run dynamics_e2e $PY eval/dynamics_fit.py e2e --out $R/dynamics_e2e.json
 run dynamics_split $PY eval/dynamics_split.py --terrain soft \
     --dynamics data/dynamics/runs/terrains/photometric_imu/dynamics.json --seeds 100,101,102 --out $R/dynamics_split.json
+
+# The learned hole filler (issue 13): the main run (~1 h on 2 cores; its weights are the ones
+# shipped in jaxcomp/weights/inpaint_small, by eval/ship_inpainter.py), then the short
+# comparison runs (~10 min each), all at 320x180 on drives rendered under data/inpaint.
+run inpaint_table $PY eval/inpaint_table.py --steps 1200 --loss-region holes \
+    --out $R/inpaint_table.json
+C="--steps 300 --batch 8 --eval-seeds 100 101 102 103 --stride 2 --no-progress"
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-base --out $R/inpaint_cmp_base.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-holes --loss-region holes \
+    --out $R/inpaint_cmp_holes.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-msssim --loss-region holes \
+    --loss ms-ssim --out $R/inpaint_cmp_msssim.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-l1msssim --loss-region holes \
+    --loss l1+ms-ssim --out $R/inpaint_cmp_l1msssim.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-band4 --loss-region holes \
+    --refine-band 4 --out $R/inpaint_cmp_band4.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-joint --loss-region holes \
+    --learn-gamma --out $R/inpaint_cmp_joint.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-cont --loss-region holes \
+    --init data/inpaint/runs/cmp-holes --out $R/inpaint_cmp_cont.json
+run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-frozen --loss-region holes \
+    --init data/inpaint/runs/cmp-holes --freeze-encoder --out $R/inpaint_cmp_frozen.json
 
 # The measurements without timings last (their tables are PSNR, AbsRel and coverage only).
 run footprint $PY eval/footprint.py --out $R/footprint.json
