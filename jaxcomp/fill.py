@@ -21,6 +21,7 @@ rendered image's holes. Everything runs inside jit at static shapes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -64,29 +65,110 @@ class DepthFill:
                              f"got {self.interior!r}")
 
 
-def _runs_touching(mask: Array, reach: Array, axis: int) -> Array:
-    """Pixels of ``mask`` whose run along ``axis`` contains a ``reach`` pixel.
+# The sky's connectivity fill works on bit-packed masks: bit b of word j of row y is pixel
+# (y, 32 j + b), so a propagation step is a few integer ops on H x W/32 words. The former run
+# labelling (a cumsum and a segment_max scatter over every pixel, per pass) took 100 ms at 720p
+# on the 2-core CPU, where this takes 5 ms (`jaxcomp bench`'s sky_fill).
+_BITS = 32
+_U32 = jnp.uint32
 
-    A run is a maximal segment of True pixels of ``mask`` along the axis; runs are labelled by
-    a cumulative count of the False pixels before them, then ``segment_max`` spreads ``reach``
-    over each run.
+
+def _pack(mask: Array) -> Array:
+    """(H, W) bool -> (H, ceil(W / 32)) uint32, bit b of word j = column 32 j + b (zeros past
+    W)."""
+    h, w = mask.shape
+    nw = -(-w // _BITS)
+    m = jnp.pad(mask, ((0, 0), (0, nw * _BITS - w))).reshape(h, nw, _BITS).astype(_U32)
+    return jnp.sum(m << jnp.arange(_BITS, dtype=_U32), axis=-1, dtype=_U32)
+
+
+def _unpack(words: Array, width: int) -> Array:
+    """The inverse of :func:`_pack`: (H, nw) uint32 -> (H, width) bool."""
+    h, nw = words.shape
+    bits = (words[..., None] >> jnp.arange(_BITS, dtype=_U32)) & _U32(1)
+    return bits.reshape(h, nw * _BITS)[:, :width].astype(bool)
+
+
+def _shift_along(x: Array, k, axis: int, towards_high: bool) -> Array:
+    """``x`` moved by ``k`` entries along ``axis``, zeros shifted in: out[i] = x[i - k]
+    (``towards_high``) or x[i + k]. ``k`` is an int or a traced integer; dynamic_slice clamps
+    its start, so k >= the length gives zeros."""
+    n = x.shape[axis]
+    if isinstance(k, int):
+        pad = [(0, 0)] * x.ndim
+        pad[axis] = (k, 0) if towards_high else (0, k)
+        kept = (slice(0, n - k) if towards_high else slice(k, n))
+        return jnp.pad(x[(slice(None),) * axis + (kept,)], pad)
+    z = jnp.zeros_like(x)
+    if towards_high:
+        return jax.lax.dynamic_slice_in_dim(jnp.concatenate([z, x], axis), n - k, n, axis)
+    return jax.lax.dynamic_slice_in_dim(jnp.concatenate([x, z], axis), k, n, axis)
+
+
+def _down(x: Array, k: Array) -> Array:
+    """Rows of a (2, H, nw) stack moved down by k: out[:, y] = x[:, y - k]."""
+    return _shift_along(x, k, 1, True)
+
+
+def _bits_over(x: Array, r: Array, right: bool) -> Array:
+    """Packed rows (H, nw) moved by r columns, 0 < r < 32 (traced uint32): out[c] = x[c - r]
+    (``right``) or x[c + r]; the bits that leave a word enter its neighbour."""
+    nb = _shift_along(x, 1, 1, right)  # the neighbour word the bits cross from
+    if right:
+        return (x << r) | (nb >> (_U32(_BITS) - r))
+    return (x >> r) | (nb << (_U32(_BITS) - r))
+
+
+def _row_steps(width: int) -> tuple[Array, Array]:
+    """The doubling steps along rows, split at a word: (r,) uint32 bit steps 1, 2, .., 16 and
+    (m,) word steps 1, 2, 4, .. (each 32 columns), together spanning ``width``."""
+    n = max(1, (width - 1).bit_length())
+    nbits = min(n, 5)  # 2^5 = 32 columns: a whole word
+    return (2 ** jnp.arange(nbits)).astype(_U32), 2 ** jnp.arange(n - nbits)
+
+
+def _steps(length: int) -> Array:
+    """The doubling steps 1, 2, 4, ... that span ``length``: (n,) ints with 2^n >= length.
+
+    jax's default integer (int64 under x64): with int32 steps under x64, XLA CPU failed to
+    compile the scan when run vmapped outside jit ("Failed to translate module to LLVM IR").
     """
-    m = jnp.moveaxis(mask, axis, -1)
-    r = jnp.moveaxis(reach, axis, -1)
-    lanes, length = m.shape
-    run = jnp.cumsum(~m, axis=-1)  # equal along a run of True pixels
-    key = (jnp.arange(lanes)[:, None] * (length + 1) + run).reshape(-1)
-    hit = jax.ops.segment_max((r & m).reshape(-1).astype(jnp.int32), key,
-                              num_segments=lanes * (length + 1))
-    out = (hit[key].reshape(lanes, length) > 0) & m
-    return jnp.moveaxis(out, -1, axis)
+    return 2 ** jnp.arange(max(1, (length - 1).bit_length()))
+
+
+def _ladder(p: Array, shift, length: int) -> Array:
+    """(n, ...) the runs' masks of each doubling step: q_0 = p and q_{i+1} = q_i & shift(q_i,
+    2^i): q_i holds where the mask holds on the 2^i pixels that end at the pixel.
+
+    They depend on the mask alone, so they are computed once, before the rounds.
+    """
+    def step(q, k):
+        return q & shift(q, k), q
+
+    return jax.lax.scan(step, p, _steps(length))[1]
+
+
+def _spread(seed, ladder, shift, ks):
+    """Hillis-Steele: ``seed`` spread forward through runs, out |= q_i & shift(out, 2^i).
+
+    Each step is one iteration of a scan: unrolled, XLA fuses the steps into one another and
+    recomputes each (``out`` is read twice per step), exponentially.
+    """
+    def step(out, kq):
+        k, q = kq
+        return out | (q & shift(out, k)), None
+
+    return jax.lax.scan(step, seed, (ks, ladder))[0]
 
 
 def connected_to_top(mask: Array, max_rounds: int = 64) -> Array:
     """Pixels of ``mask`` 4-connected to the top row through ``mask``.
 
     Alternates whole-run propagation down columns and along rows until nothing changes (a few
-    rounds for sky-like shapes; ``max_rounds`` bounds pathological spirals).
+    rounds for sky-like shapes; ``max_rounds`` bounds pathological spirals). A run is a maximal
+    segment of True pixels along a column or row; a pass marks every run that holds a marked
+    pixel, in both directions at once. The masks are bit-packed (32 pixels a word) and a pass
+    is a doubling (Hillis-Steele) scan over them: log2(H) steps down columns, log2(W) along rows.
 
     Args:
       mask: (H, W) bool.
@@ -95,7 +177,44 @@ def connected_to_top(mask: Array, max_rounds: int = 64) -> Array:
     Returns:
       (H, W) bool.
     """
-    seed = jnp.zeros_like(mask).at[0].set(mask[0])
+    h, w = mask.shape
+    p = _pack(mask)
+    both = lambda x: jnp.stack([x, x[::-1]])  # noqa: E731  (down, and up as down upside down)
+    kv = _steps(h)
+    qv = _ladder(both(p), _down, h)
+    # Along rows, rightwards and leftwards side by side: bit steps (1 to 16 columns, across
+    # neighbouring words), then whole-word steps (32, 64, ... columns).
+    row_ks = _row_steps(w)
+
+    def row_shift(ab, k, words: bool):
+        if words:
+            return _shift_along(ab[0], k, 1, True), _shift_along(ab[1], k, 1, False)
+        return _bits_over(ab[0], k, True), _bits_over(ab[1], k, False)
+
+    def ladder_step(q, k, words):
+        s = row_shift(q, k, words)
+        return (q[0] & s[0], q[1] & s[1]), q
+
+    q, qh = (p, p), []
+    for words, ks in enumerate(row_ks):
+        q, ys = jax.lax.scan(functools.partial(ladder_step, words=bool(words)), q, ks)
+        qh.append(ys)
+
+    def vertical(g):
+        out = _spread(both(g), qv, _down, kv)
+        return out[0] | out[1][::-1]
+
+    def spread_step(ab, kq, words):
+        k, q1, q2 = kq
+        s = row_shift(ab, k, words)
+        return (ab[0] | (q1 & s[0]), ab[1] | (q2 & s[1])), None
+
+    def horizontal(g):
+        ab = (g, g)
+        for words, (ks, q) in enumerate(zip(row_ks, qh, strict=True)):
+            ab = jax.lax.scan(functools.partial(spread_step, words=bool(words)), ab,
+                              (ks, *q))[0]
+        return ab[0] | ab[1]
 
     def cond(c):
         prev, cur, i = c
@@ -103,13 +222,12 @@ def connected_to_top(mask: Array, max_rounds: int = 64) -> Array:
 
     def body(c):
         _, cur, i = c
-        nxt = _runs_touching(mask, cur, 0)
-        nxt = _runs_touching(mask, nxt, 1)
-        return cur, nxt, i + 1
+        return cur, horizontal(vertical(cur)), i + 1
 
-    first = _runs_touching(mask, seed, 0)
+    seed = jnp.zeros_like(p).at[0].set(p[0])
+    first = vertical(seed)
     _, out, _ = jax.lax.while_loop(cond, body, (seed, first, jnp.int32(0)))
-    return out
+    return _unpack(out, w)
 
 
 def push_pull(values: Array, valid: Array, levels: int | None = None) -> Array:
@@ -143,14 +261,19 @@ def push_pull(values: Array, valid: Array, levels: int | None = None) -> Array:
         sv = sv.reshape(sv.shape[0] // 2, 2, sv.shape[1] // 2, 2, -1).sum((1, 3))
         sw = sw.reshape(sw.shape[0] // 2, 2, sw.shape[1] // 2, 2).sum((1, 3))
         pyr.append((sv, sw))
-    # Normalise every level to a weighted mean (weights still marking where data was).
-    means = [(sv / jnp.maximum(sw, 1e-12)[..., None], sw > 0) for sv, sw in pyr]
+    # Normalise every level to a weighted mean (weights still marking where data was). The
+    # full-resolution level needs none: where it has data (valid) the output is v itself.
+    means = [(sv / jnp.maximum(sw, 1e-12)[..., None], sw > 0) for sv, sw in pyr[1:]]
     filled, _ = means[-1]
     for mv, ok in reversed(means[:-1]):
-        up = jnp.repeat(jnp.repeat(filled, 2, 0), 2, 1)[: mv.shape[0], : mv.shape[1]]
-        filled = jnp.where(ok[..., None], mv, up)
-    out = jnp.where(valid[..., None], v, filled)
+        filled = jnp.where(ok[..., None], mv, _upsample2(filled, mv.shape[:2]))
+    out = jnp.where(valid[..., None], v, _upsample2(filled, (h, w)))
     return out[..., 0] if squeeze else out
+
+
+def _upsample2(x: Array, shape: tuple[int, int]) -> Array:
+    """Nearest 2x upsampling of an (h, w, C) level, cropped to ``shape``."""
+    return jnp.repeat(jnp.repeat(x, 2, 0), 2, 1)[: shape[0], : shape[1]]
 
 
 def rays_up(K: Array, R_world_camera: Array, height: int, width: int) -> Array:
@@ -191,8 +314,15 @@ def fill_depth(depth: Array, policy: DepthFill, K: Array | None = None,
     if policy.interior == "neighbors":
         # Average only the sensor's own valid depth, not the far plane: a dropout next to the
         # sky should not be pulled 50 m away.
-        d = jnp.where(interior, push_pull(jnp.where(known, depth, 0.0), known), d)
-        d = jnp.where(interior & ~jnp.any(known), policy.far_depth, d)
+        # Without any valid depth there is nothing to average: those pixels go far (a guard:
+        # every pixel is then sky). The branch also materialises the fill: XLA otherwise fuses
+        # push-pull's pull chain into every consumer of the depth (the unprojection, the
+        # radii, the rasterizer's passes) and recomputes it in each (3x push-pull's own time
+        # at 720p on the CPU).
+        d = jax.lax.cond(
+            jnp.any(known),
+            lambda d: jnp.where(interior, push_pull(jnp.where(known, depth, 0.0), known), d),
+            lambda d: jnp.where(interior, jnp.asarray(policy.far_depth, d.dtype), d), d)
     elif policy.interior == "near":
         d = jnp.where(interior, policy.min_depth, d)
     elif policy.interior == "far":

@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     "demo": ("jaxcomp.cli.demo", "render a delay-compensated clip of the built-in synthetic world"),
     "replay": ("jaxcomp.cli.replay",
                "replay a bag or sequence through the delayed link and the live runtime"),
+    "bench": ("jaxcomp.cli.bench", "time the whole compensation graph and its stages"),
     "ros": ("jaxcomp.cli.ros", "the live ROS 1 node: compensated feed at a steady rate"),
     "check": ("jaxcomp.cli.check", "validate a jaxcomp-sequence/1 directory"),
     "extract": ("jaxcomp.cli.extract", "extract ROS 1/2 bags into jaxcomp-sequence/1 directories"),

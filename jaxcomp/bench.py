@@ -1,0 +1,472 @@
+"""``jaxcomp bench``: the jit inference benchmark of the whole compensation graph and its stages.
+
+For each image size it renders one middle-stage synthetic frame (the exact ray-cast depth with
+the sky and everything past 20 m unknown, plus a few rectangular sensor drop-outs), and a target
+pose a little ahead (by default 0.3 m forward and 5 degrees of yaw to the left, so that holes
+appear; with ``frames`` F > 1, the k-th of the F future poses is (k + 1) / F of that motion).
+Then it compiles, each under its own ``jax.jit`` and ahead of time
+(``jit(f).lower(...).compile()``, timed):
+
+* ``compensate``: :func:`jaxcomp.pipeline.compensate` from the uint8 RGB (and the sensor depth)
+  to the final frames, the whole graph;
+* its stages, through the pipeline's own public functions with the inputs ``compensate``
+  gives them: ``depth_net`` (:func:`~jaxcomp.pipeline.source_depth` with the network) or
+  ``depth_fill`` (the same with sensor depth: the :class:`~jaxcomp.fill.DepthFill` policy),
+  with its part ``sky_fill`` (:func:`jaxcomp.fill.connected_to_top`, the sky's connectivity
+  fill, alone), ``render`` (:func:`~jaxcomp.pipeline.render_frames`: unprojection and the
+  rasterizer) and ``inpaint`` (:func:`~jaxcomp.pipeline.fill_holes` with the chosen filler).
+
+It times every function ``repeats`` times after one warm-up call, interleaved round by round so
+that all of them see the same background load on a shared machine (a ratio of two of them, as
+``compensate / render``, is judged within one run), and reports the median, 95th percentile and
+minimum in ms, the output frames per second, each stage's share of ``compensate`` and the ratio
+of ``compensate`` to the rasterizer alone (the runtime issue's target: within 1.25x at 1280x720
+with sensor depth and one future frame).
+
+``depth="net"`` builds Depth Anything V2 ViT-S with random weights (its speed does not depend on
+them; the results say so); a checkpoint path loads those weights. DAv2 resizes every input to
+its short side (``depth_short_side``, 518 by default), so every image size costs the network
+about the same unless that is set.
+
+Example::
+
+    from jaxcomp.bench import BenchConfig, format_table, run_bench
+    result = run_bench(BenchConfig(sizes=((1280, 720),), repeats=10))
+    print(format_table(result))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from jaxcomp.domains import check_fields, setting
+from jaxcomp.errors import ConfigError, JaxcompError
+
+__all__ = ["BenchConfig", "DEFAULT_SIZES", "MIN_SIDE", "TARGET_RATIO", "run_bench", "format_table",
+           "synth_frame", "ahead_poses"]
+
+# 320x180, 640x360, the bags' 832x468 and 720p (width, height).
+DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
+# The runtime issue's target: compensate within 1.25x of the rasterizer alone at 1280x720,
+# sensor depth, one future frame.
+TARGET_RATIO = 1.25
+TARGET_SIZE = (1280, 720)
+DAV2_SHORT_SIDE = 518
+# Sensor drop-outs added to the ray-cast depth: this many rectangles of 1/40 of each side.
+DROPOUTS = 40
+MIN_SIDE = 8  # px, the smallest image side benchmarked
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """What ``jaxcomp bench`` measures.
+
+    Attributes:
+      sizes: (width, height) image sizes [px], each side >= MIN_SIDE (8).
+      depth: "sensor" (the synthetic sensor depth, filled by the default DepthFill policy),
+        "net" (DAv2-S with random weights) or a depth checkpoint directory.
+      depth_short_side: the depth network's input short side [px] (a multiple of the patch
+        size is not needed: DAv2 rounds); None: the model's own (518 for "net").
+      inpaint: the hole filler: None (the default filler: the shipped network when present,
+        else push-pull), "none" (push-pull) or an inpaint checkpoint directory.
+      frames: future frames per ``compensate`` call, F >= 1.
+      repeats: timed calls of each function, after one warm-up, >= 1.
+      device: "cpu" or "gpu" (refused when jax sees no GPU).
+      forward_m: forward motion of the last future pose [m].
+      yaw_deg: yaw to the left of the last future pose [deg].
+      seed: seed of the synthetic world and the drop-outs.
+    """
+
+    sizes: tuple[tuple[int, int], ...] = DEFAULT_SIZES
+    depth: str = setting("sensor", kind="str")
+    depth_short_side: int | None = setting(None, kind="int", ge=14)
+    inpaint: str | None = setting(None, kind="str")
+    frames: int = setting(1, ge=1)
+    repeats: int = setting(10, ge=1)
+    device: str = setting("cpu", choices=("cpu", "gpu"))
+    forward_m: float = setting(0.3)
+    yaw_deg: float = setting(5.0)
+    seed: int = setting(0, ge=0)
+
+    def __post_init__(self):
+        check_fields(self)
+        sizes = tuple(tuple(s) for s in self.sizes)
+        if not sizes:
+            raise ConfigError("sizes must list at least one WxH")
+        for s in sizes:
+            if len(s) != 2 or any(isinstance(v, bool) or not isinstance(v, int | np.integer)
+                                  for v in s) or min(s) < MIN_SIDE:
+                raise ConfigError(f"sizes: each size must be two integers >= {MIN_SIDE} (WxH), "
+                                  f"got {'x'.join(map(str, s))}")
+        object.__setattr__(self, "sizes", tuple((int(w), int(h)) for w, h in sizes))
+        if not self.depth:
+            raise ConfigError("depth must be sensor, net or a checkpoint path, got ''")
+        if self.inpaint == "":
+            raise ConfigError("inpaint must be none or a checkpoint path, got ''")
+
+
+# ------------------------------------------------------------------------------ the inputs
+def synth_frame(width: int, height: int, seed: int = 0):
+    """A middle-stage synthetic frame with sensor-like depth.
+
+    The exact ray-cast depth has the sky and everything outside [0.2, 20] m unknown (0); the
+    sensor's drop-outs are added as :data:`DROPOUTS` rectangles of 1/40 of each side, so that the
+    fill policy meets both kinds of unknown depth (sky and interior).
+
+    Returns:
+      (rgb (H, W, 3) uint8, depth (H, W) float32 [m], K (3, 3) float64,
+      T_world_camera (4, 4) float64).
+    """
+    from jaxcomp.data import synth
+
+    cfg = synth.SynthConfig(stage="middle", width=width, height=height, n_frames=1, seed=seed)
+    traj = synth.simulate_trajectory(cfg)
+    world = synth.world_for(cfg, traj)
+    K = synth.synth_intrinsics(width, height)
+    T_bc = synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
+                                     cfg.camera_pitch_deg)
+    T = traj.T_world_base[0] @ T_bc
+    rgb, depth = synth.render_view(world, K, T, width, height)
+    rng = np.random.default_rng(seed)
+    bh, bw = max(1, height // 40), max(1, width // 40)
+    for y, x in zip(rng.integers(0, height - bh + 1, DROPOUTS),
+                    rng.integers(0, width - bw + 1, DROPOUTS), strict=True):
+        depth[y:y + bh, x:x + bw] = 0.0
+    return rgb, depth, np.asarray(K, np.float64), np.asarray(T, np.float64)
+
+
+def ahead_poses(T_world_src: np.ndarray, frames: int, forward_m: float,
+                yaw_deg: float) -> np.ndarray:
+    """(F, 4, 4) float64 future camera poses: the k-th at (k + 1) / F of ``forward_m`` ahead
+    (optical z) and ``yaw_deg`` to the left (about the camera's y axis, which points down)."""
+    out = []
+    for k in range(frames):
+        f = (k + 1) / frames
+        a = -math.radians(yaw_deg) * f  # a left turn is negative about y-down
+        T = np.eye(4)
+        T[:3, :3] = [[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0],
+                     [-math.sin(a), 0.0, math.cos(a)]]
+        T[2, 3] = forward_m * f
+        out.append(np.asarray(T_world_src, np.float64) @ T)
+    return np.stack(out)
+
+
+# ------------------------------------------------------------------- models, filler, device
+def _device(name: str):
+    """The jax device to run on; a JaxcompError (one line) when ``gpu`` has none."""
+    import jax
+
+    if name == "cpu":
+        return jax.devices("cpu")[0]
+    try:
+        devices = jax.devices("gpu")
+    except RuntimeError:
+        devices = []
+    if not devices:
+        seen = ", ".join(sorted({d.platform for d in jax.devices()}))
+        raise JaxcompError(f"--device gpu: jax sees no GPU (only {seen}); install the jax CUDA "
+                           "wheel on a machine with one, or use --device cpu")
+    return devices[0]
+
+
+def _depth_model(config: BenchConfig) -> tuple[Any, Any, dict]:
+    """(DepthConfig or None, weights or None, the JSON's description of the depth source)."""
+    if config.depth == "sensor":
+        return None, None, {"source": "sensor", "fill": "DepthFill() defaults"}
+    if config.depth == "net":
+        from jaxcomp.models.depth import init_depth_params, variant_config
+
+        model = variant_config("vits", max_depth=20.0,
+                               input_size=config.depth_short_side or DAV2_SHORT_SIDE)
+        return model, init_depth_params(model, 0), {
+            "source": "network", "model": "Depth Anything V2 ViT-S (metric head)",
+            "weights": "random (seed 0): the timing does not depend on them",
+            "input_short_side": model.input_size}
+    from jaxcomp.checkpoint import load_depth_model
+
+    if not os.path.isdir(config.depth):
+        raise JaxcompError(f"--depth {config.depth}: neither sensor, net nor a checkpoint "
+                           "directory")
+    params, model = load_depth_model(config.depth)
+    if config.depth_short_side is not None:
+        model = model.replace(input_size=config.depth_short_side)
+    from jaxcomp._io import repo_relative
+
+    return model, params, {"source": "network", "checkpoint": repo_relative(config.depth),
+                           "weights": "the checkpoint's",
+                           "input_short_side": model.input_size}
+
+
+def _filler(spec: str | None, pconfig, params) -> tuple[Any, dict, dict]:
+    """(PipelineConfig, params, the JSON's description) with the hole filler ``spec``
+    (:mod:`jaxcomp.fillers`' rule) and the gamma it was trained at, as every front end does."""
+    import jax.numpy as jnp
+
+    from jaxcomp import fillers
+
+    inpainter = fillers.resolve_inpainter(spec)
+    # No size: the training-size warning is about fill quality, not speed.
+    pconfig, params = fillers.with_filler(pconfig, params, inpainter)
+    gamma, source = fillers.filler_gamma(None, inpainter)
+    if gamma is not None:
+        params["log_gamma"] = jnp.log(jnp.asarray(gamma, jnp.float32))
+    info = fillers.describe(spec, inpainter)
+    info["render_gamma"] = {"value": gamma, "from": source} if gamma is not None else \
+        {"value": float(jnp.exp(params["log_gamma"])), "from": "default"}
+    return pconfig, params, info
+
+
+# --------------------------------------------------------------------------------- timing
+def _compile(fn: Callable, args: tuple) -> tuple[Callable, float]:
+    """(compiled executable, seconds to lower and compile ``jax.jit(fn)`` for ``args``)."""
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def _summary(times_s: list[float]) -> dict:
+    ts = np.asarray(times_s) * 1e3
+    return {"median_ms": float(np.median(ts)), "p95_ms": float(np.percentile(ts, 95)),
+            "min_ms": float(ts.min()), "times_ms": [float(t) for t in ts]}
+
+
+def _time_interleaved(calls: dict[str, tuple[Callable, tuple]], repeats: int) -> dict:
+    """Seconds of each call, ``repeats`` rounds after one warm-up round; in each round every
+    function runs once, so that all see the same background load."""
+    import jax
+
+    for fn, args in calls.values():
+        jax.block_until_ready(fn(*args))
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, (fn, args) in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+STAGE_WHAT = {
+    "depth_net": "source_depth: the depth network (resize, ViT, DPT head, resize back, clip)",
+    "depth_fill": "source_depth: the sensor depth's fill policy (sky connectivity, push-pull)",
+    "sky_fill": "fill.connected_to_top: the sky's connectivity fill (part of depth_fill)",
+    "render": "render_frames: unprojection, sphere radii and the rasterizer (vmapped over F)",
+    "inpaint": "fill_holes: the hole filler",
+}
+
+
+def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height: int,
+                say: Callable[[str], None]) -> dict:
+    """One size's row: compile times, compensate's timing and the stage split."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcomp import fill, pipeline
+
+    rgb, depth, K, T_src = synth_frame(width, height, config.seed)
+    poses = ahead_poses(T_src, config.frames, config.forward_m, config.yaw_deg)
+    pconfig = dataclasses.replace(pconfig, height=height, width=width)
+    sensor = pconfig.depth_model is None
+    put = lambda x: jax.device_put(x, device)  # noqa: E731
+    params = put(params)
+    f32 = jnp.float32
+    rgb_u8 = put(jnp.asarray(rgb))
+    rgb_f = put(jnp.asarray(rgb, f32) / 255.0)
+    depth_j = put(jnp.asarray(depth, f32)) if sensor else None
+    K_j, T_j = put(jnp.asarray(K, f32)), put(jnp.asarray(T_src, f32))
+    target = pipeline.PoseTarget(put(jnp.asarray(poses, f32)))
+    # compensate renders with depth only for a filler that reads it (see pipeline._compensate).
+    with_depth = pconfig.hole_fill == "net" and pconfig.inpaint_model.depth_input
+    policy = pconfig.depth_fill
+
+    def comp(p, rgb, d, K, T, target):
+        return pipeline.compensate(p, pconfig, rgb, d, K, T, target)
+
+    def src(p, rgb, d, K, T):
+        return pipeline.source_depth(p, pconfig, rgb, d, K, T)
+
+    def sky(d):  # the unknown pixels as fill.fill_depth finds them
+        known = jnp.isfinite(d) & (d >= policy.min_depth) & (d <= policy.max_depth)
+        return fill.connected_to_top(~known)
+
+    def rend(p, rgb, d, keep, K, T, poses):
+        return pipeline.render_frames(p, pconfig, rgb, d, keep, K, T, poses, with_depth)
+
+    def inp(p, images, holes, rgb, rdepth):
+        return pipeline.fill_holes(pconfig, images, holes, p, rgb, rdepth)
+
+    compile_s: dict[str, float] = {}
+    calls: dict[str, tuple[Callable, tuple]] = {}
+
+    def add(name: str, fn: Callable, args: tuple):
+        say(f"{width}x{height}: compiling {name}")
+        compiled, seconds = _compile(fn, args)
+        compile_s[name] = seconds
+        calls[name] = (compiled, args)
+        return compiled(*args)
+
+    result = add("compensate", comp, (params, rgb_u8, depth_j, K_j, T_j, target))
+    d_src, keep = add("depth_fill" if sensor else "depth_net", src,
+                      (params, rgb_f, depth_j, K_j, T_j))
+    if sensor:
+        add("sky_fill", sky, (depth_j,))
+    out = add("render", rend, (params, rgb_f, d_src, keep, K_j, T_j, target.T_world_camera))
+    add("inpaint", inp, (params, out.image, out.holes, rgb_f, out.depth))
+    say(f"{width}x{height}: timing {len(calls)} functions x {config.repeats}")
+    times = _time_interleaved(calls, config.repeats)
+
+    comp_t = _summary(times.pop("compensate"))
+    med_s = comp_t["median_ms"] / 1e3
+    comp_t.update(calls_per_s=1.0 / med_s, fps=config.frames / med_s,
+                  ms_per_frame=comp_t["median_ms"] / config.frames)
+    stages = []
+    for name, ts in times.items():
+        row = {"name": name, "what": STAGE_WHAT[name],
+               "part_of": "depth_fill" if name == "sky_fill" else None, **_summary(ts)}
+        row["share_of_compensate"] = row["median_ms"] / comp_t["median_ms"]
+        stages.append(row)
+    top = [s for s in stages if s["part_of"] is None]
+    stages_sum = sum(s["median_ms"] for s in top)
+    render_ms = next(s["median_ms"] for s in stages if s["name"] == "render")
+    return {
+        "width": width, "height": height, "frames": config.frames,
+        "points": int(np.sum(np.asarray(keep) & (np.asarray(d_src) > 0))),
+        "unknown_depth_fraction": None if not sensor else float(np.mean(depth <= 0)),
+        "hole_fraction": float(np.asarray(result.holes).mean()),
+        "overflow": [int(v) for v in np.asarray(out.overflow)],
+        "compile_s": compile_s,
+        "compensate": comp_t,
+        "stages": stages,
+        "stages_sum_ms": stages_sum,
+        "other_ms": comp_t["median_ms"] - stages_sum,
+        "compensate_over_render": comp_t["median_ms"] / render_ms,
+    }
+
+
+def run_bench(config: BenchConfig, progress: bool = True) -> dict:
+    """Runs the benchmark (see the module docstring).
+
+    Args:
+      config: what to measure.
+      progress: one line per step on stderr.
+
+    Returns:
+      A JSON-able dict: "config", "device" (the jax device, its platform and kind, every jax
+      device), "lowering" (the rasterizer's, resolved), "depth", "filler" (what ran), "sizes"
+      (one row per size: "compile_s" per function, "compensate" {"median_ms", "p95_ms",
+      "min_ms", "times_ms", "fps", "calls_per_s", "ms_per_frame"}, "stages" (name, what,
+      part_of, median/p95/min ms, share_of_compensate), "stages_sum_ms", "other_ms",
+      "compensate_over_render", "hole_fraction", ...) and "target" (the 1280x720 ratio check,
+      None when that case was not run).
+
+    Raises:
+      JaxcompError: no GPU for ``device="gpu"``, a depth or inpaint checkpoint that cannot be
+        read or is of another kind (one line); all checked before any timing.
+    """
+    import jax
+
+    from jaxcomp import pipeline
+
+    say = (lambda m: print(f"jaxcomp bench: {m}", file=sys.stderr, flush=True)) if progress \
+        else (lambda _m: None)
+    device = _device(config.device)
+    depth_model, depth_params, depth_info = _depth_model(config)
+    # The rasterizer's lowering follows PipelineConfig's default ("auto": scatter on the CPU,
+    # tiled elsewhere), but "auto" reads jax's default backend: on a GPU machine benchmarked
+    # with --device cpu, pin the CPU's lowering.
+    lowering = "auto" if device.platform == jax.default_backend() else (
+        "scatter" if device.platform == "cpu" else "tiled")
+    w0, h0 = config.sizes[0]
+    pconfig = pipeline.PipelineConfig(height=h0, width=w0, depth_model=depth_model,
+                                      lowering=lowering)
+    params = pipeline.default_params(depth_params=depth_params)
+    pconfig, params, filler_info = _filler(config.inpaint, pconfig, params)
+    resolved = pconfig.render_config().resolved_lowering()
+    result: dict[str, Any] = {
+        "config": dataclasses.asdict(config),
+        "device": {"device": str(device), "platform": device.platform,
+                   "kind": device.device_kind, "jax_devices": [str(d) for d in jax.devices()]},
+        "lowering": resolved, "depth": depth_info, "filler": filler_info,
+        "pose": {"forward_m": config.forward_m, "yaw_deg": config.yaw_deg,
+                 "frames": config.frames},
+        "sizes": [], "target": None,
+    }
+    if depth_model is not None:
+        from jaxcomp.models.depth import network_input_size
+
+        depth_info["network_input_hw"] = {
+            f"{w}x{h}": list(network_input_size(h, w, depth_model.input_size,
+                                                depth_model.patch_size))
+            for w, h in config.sizes}
+    with jax.default_device(device):
+        for w, h in config.sizes:
+            row = _bench_size(config, pconfig, params, device, w, h, say)
+            result["sizes"].append(row)
+            say(f"{w}x{h}: compensate {row['compensate']['median_ms']:.1f} ms, "
+                f"{row['compensate_over_render']:.2f}x the render")
+    for row in result["sizes"]:
+        if ((row["width"], row["height"]) == TARGET_SIZE and config.frames == 1
+                and depth_model is None):
+            ratio = row["compensate_over_render"]
+            result["target"] = {"size": "1280x720", "depth": "sensor", "frames": 1,
+                                "filler": filler_info["filler"],
+                                "compensate_over_render": ratio, "limit": TARGET_RATIO,
+                                "met": bool(ratio <= TARGET_RATIO)}
+    return result
+
+
+# ---------------------------------------------------------------------------------- table
+def format_table(result: dict) -> str:
+    """The result as a text table: one block per size, compensate and then each stage.
+
+    Args:
+      result: :func:`run_bench`'s dict (or its JSON).
+
+    Returns:
+      Text, one line per function, with a heading naming the device, depth and filler.
+    """
+    dev = result["device"]
+    depth = result["depth"]
+    depth_txt = depth["source"] if depth["source"] == "sensor" else (
+        f"network ({depth.get('checkpoint') or 'DAv2-S, random weights'}, short side "
+        f"{depth['input_short_side']})")
+    filler = result["filler"]
+    filler_txt = filler["filler"] + (f" ({filler['source']}, {filler['model']})"
+                                     if filler["filler"] == "net" else "")
+    lines = [f"device {dev['kind']} ({dev['platform']}), lowering {result['lowering']}; "
+             f"depth {depth_txt}; filler {filler_txt}; {result['pose']['frames']} future "
+             f"frame(s), pose {result['pose']['forward_m']:g} m ahead, "
+             f"{result['pose']['yaw_deg']:g} deg yaw; {result['config']['repeats']} repeats",
+             "",
+             f"{'size':>9s}  {'function':12s} {'median ms':>9s} {'p95 ms':>8s} "
+             f"{'min ms':>8s} {'share':>6s} {'compile s':>9s}"]
+    for row in result["sizes"]:
+        size = f"{row['width']}x{row['height']}"
+        c = row["compensate"]
+        lines.append(f"{size:>9s}  {'compensate':12s} {c['median_ms']:9.1f} {c['p95_ms']:8.1f} "
+                     f"{c['min_ms']:8.1f} {'100%':>6s} {row['compile_s']['compensate']:9.2f}")
+        for s in row["stages"]:
+            name = ("  " + s["name"]) if s["part_of"] else s["name"]
+            lines.append(f"{'':>9s}  {name:12s} {s['median_ms']:9.1f} {s['p95_ms']:8.1f} "
+                         f"{s['min_ms']:8.1f} {s['share_of_compensate']:6.0%} "
+                         f"{row['compile_s'][s['name']]:9.2f}")
+        lines.append(f"{'':>9s}  {'=> ':12s}{c['fps']:.1f} FPS ({c['ms_per_frame']:.1f} ms per "
+                     f"frame); compensate / render {row['compensate_over_render']:.2f}x; "
+                     f"holes {row['hole_fraction']:.1%}")
+    t = result.get("target")
+    if t:
+        lines += ["", f"target at 1280x720, sensor depth, one frame, {t['filler']} filler: "
+                      f"compensate / render "
+                      f"{t['compensate_over_render']:.2f}x (<= {t['limit']:g}: "
+                      f"{'met' if t['met'] else 'not met'})"]
+    return "\n".join(lines)
