@@ -140,6 +140,17 @@ def _demo() -> str:
     return "\n".join(lines)
 
 
+def _bench_graph(file: str) -> Callable[[], str]:
+    """``jaxcomp bench --out``'s JSON as its own text table (jaxcomp.bench.format_table)."""
+    def make() -> str:
+        from jaxcomp.bench import format_table
+
+        d = _load(file)
+        return _source(d, file) + "\n\n```text\n" + format_table(d).rstrip("\n") + "\n```"
+
+    return make
+
+
 # The short comparison runs of the learned filler (issue 13), in the README's order.
 INPAINT_RUNS = (
     ("base", "L1, whole image"), ("holes", "L1, holes only"),
@@ -209,6 +220,9 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "inpaint_compare": _inpaint_compare,
     "bench_inpaint": _script_block("bench_inpaint.py", "bench_inpaint.json"),
     "runtime_realtime": _script_block("runtime_realtime.py", "runtime_realtime.json"),
+    "bench_graph": _bench_graph("bench_graph.json"),
+    "bench_graph_pushpull": _bench_graph("bench_graph_pushpull.json"),
+    "bench_graph_depthnet": _bench_graph("bench_graph_depthnet.json"),
 }
 
 _BLOCK = re.compile(

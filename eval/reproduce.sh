@@ -63,6 +63,11 @@ fi
 run offline_kinematics $PY eval/eval_offline.py --synth data/synth --delays 1 5 10 \
     --methods last,cs,homography,ours,ours-pushpull,ours-telea --depth sensor --poses kinematics --stride 3 \
     --no-progress --out $R/offline_synth_kinematics.json
+run bench_graph $JAXCOMP bench --no-progress --out $R/bench_graph.json
+run bench_graph_pushpull $JAXCOMP bench --inpaint none --size 1280x720 --no-progress \
+    --out $R/bench_graph_pushpull.json
+run bench_graph_depthnet $JAXCOMP bench --depth net --size 320x180 832x468 --repeats 3 \
+    --no-progress --out $R/bench_graph_depthnet.json
 run bench_inpaint $PY eval/bench_inpaint.py --out $R/bench_inpaint.json
 run runtime_realtime $PY eval/runtime_realtime.py --no-progress --out $R/runtime_realtime.json
 run demo $JAXCOMP demo --out $R/demo --no-progress
