@@ -93,7 +93,7 @@ run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-holes --loss-region hole
     --out $R/inpaint_cmp_holes.json
 run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-msssim --loss-region holes \
     --loss ms-ssim --out $R/inpaint_cmp_msssim.json
-run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-l1msssim --loss-region holes \
+run inpaint_cmp_sum $PY eval/inpaint_table.py $C --name cmp-l1msssim --loss-region holes \
     --loss l1+ms-ssim --out $R/inpaint_cmp_l1msssim.json
 run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-band4 --loss-region holes \
     --refine-band 4 --out $R/inpaint_cmp_band4.json
