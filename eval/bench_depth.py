@@ -1,18 +1,29 @@
-"""Benchmark: flax Depth Anything V2 (jit) vs transformers' PyTorch eager forward.
+"""Benchmark: flax Depth Anything V2 (jit) vs transformers' PyTorch forward (sdpa and eager).
 
 Both run the same random ViT-S metric weights (built in transformers, converted with
 ``jaxcomp.models.convert_depth``) on already-sized inputs (the network only, no resize), batch 1.
 The jit time is reported as compile (first call) and the median of ``--repeats`` timed calls;
-torch as the median of ``--repeats`` calls after one warm-up, under ``torch.no_grad``.
-The two are interleaved call by call so that both see the same background load.
+torch as the median of ``--repeats`` calls after one warm-up, under ``torch.no_grad``, once with
+transformers' default attention (``sdpa``) and once with ``eager``. All are interleaved call by
+call so that every row sees the same background load.
+
+``--split`` also times the two parts on their own, in both frameworks: the encoder (patch
+embedding, position embeddings and the ViT blocks, up to the four normed intermediates) and
+the head (transformers' neck + head; the flax DPT head), each on the other part's output.
+``--attention einsum,dpa`` times flax with each attention implementation (``ViTConfig.attention``).
+``--xla-flags NAME[=FLAGS] ...`` runs the whole benchmark once per variant in a subprocess with
+``XLA_FLAGS`` set (XLA reads it once per process), torch included, so that each variant's
+ratios come from one run; a bare NAME is one of the presets in ``XLA_PRESETS``.
 
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
+    python eval/bench_depth.py --split --attention einsum,dpa --xla-flags default onednn
     python eval/bench_depth.py --dtype bfloat16      # flax in bf16 (GPU)
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
     python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
 
-Writes a JSON with one row per (framework, size) and the provenance (commit, command line); with
-no arguments, eval/results/bench_depth.json, the file the README's table is from.
+Writes a JSON with one row per (variant, framework, attention, part, size) and the provenance
+(commit, command line); with no arguments, eval/results/bench_depth.json, the file the README's
+table is from.
 """
 
 from __future__ import annotations
@@ -65,21 +76,195 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+# Named XLA_FLAGS variants for --xla-flags (XLA CPU options of jaxlib 0.10; an unknown flag or
+# value makes XLA abort, so the set is tied to the installed jaxlib). jaxlib 0.10's CPU default
+# hands dots, convolutions and reductions to YNNPACK (``__ynn_fusion`` in the optimised HLO);
+# oneDNN only gets the dots once YNNPACK's dot types are off. ``xla_cpu_use_xnnpack`` and
+# ``xla_cpu_experimental_onednn_custom_call`` change nothing in this wheel's HLO, so they are not
+# offered.
+_NO_YNN = "--xla_cpu_experimental_ynn_fusion_type="
+_ONEDNN_DOT = "--xla_cpu_use_onednn=true --xla_cpu_experimental_onednn_fusion_type=dot"
+XLA_PRESETS = {
+    "default": "",
+    # Every dot, convolution and reduction in XLA's own (Eigen / LLVM) kernels.
+    "eigen": _NO_YNN,
+    # Dots in oneDNN (the library of torch's CPU matmuls, AMX for bf16), convolutions in YNNPACK.
+    "onednn": "--xla_cpu_experimental_ynn_fusion_type=individual_convolution " + _ONEDNN_DOT,
+    # Dots in oneDNN, convolutions in Eigen.
+    "onednn-eigen-conv": f"{_NO_YNN} {_ONEDNN_DOT}",
+    # YNNPACK for each dot and convolution alone, without fusing reductions (softmax) into them.
+    "ynn-individual": "--xla_cpu_experimental_ynn_fusion_type="
+    "individual_convolution,individual_dot",
+    "fast-math": "--xla_cpu_enable_fast_math=true",
+}
+
+
+def _variant(spec: str) -> tuple[str, str]:
+    name, sep, flags = spec.partition("=")
+    if sep:
+        return name, flags
+    if name not in XLA_PRESETS:
+        raise SystemExit(f"unknown --xla-flags preset {name!r} (one of {sorted(XLA_PRESETS)}, "
+                         f"or NAME=FLAGS)")
+    return name, XLA_PRESETS[name]
+
+
+def _label(r: dict) -> str:
+    if r["framework"] == "flax-jit":
+        return f"flax-jit ({r['attention']})"
+    return f"torch ({r['attn_implementation']})"
+
+
 def markdown_table(result: dict) -> str:
-    """The rows of a result as the README's markdown table: each framework (as the JSON names
-    it, with torch's attention implementation), dtype, median ms and the ratio of its median to
-    the flax row's of the same size."""
-    flax = {r["size"]: r["median_s"] for r in result["rows"] if r["framework"] == "flax-jit"}
-    lines = ["| size | framework | dtype | ms (median) | ratio to flax-jit |",
-             "|---|---|---|---:|---:|"]
+    """The rows of a result as the README's markdown table: variant (XLA flags), framework
+    (flax with its attention implementation, torch with transformers'), part, dtype, median ms
+    and the ratio of its median to the first flax row's of the same variant, part and size."""
+    base = {}
+    for r in result["rows"]:
+        if r["framework"] == "flax-jit":
+            base.setdefault((r.get("variant", ""), r.get("part", "all"), r["size"]), r["median_s"])
+    lines = ["| size | XLA flags | part | framework | dtype | ms (median) | ratio to flax-jit |",
+             "|---|---|---|---|---|---:|---:|"]
     for r in result["rows"]:
         name = r["framework"]
         if r.get("attn_implementation"):
             name += f" (attention: {r['attn_implementation']})"
-        ratio = f"{r['median_s'] / flax[r['size']]:.2f}" if r["size"] in flax else "–"
+        if r.get("attention"):
+            name += f" (attention: {r['attention']})"
+        key = (r.get("variant", ""), r.get("part", "all"), r["size"])
+        ratio = f"{r['median_s'] / base[key]:.2f}" if key in base else "–"
         size = r["size"].replace("x", "×")
-        lines.append(f"| {size} | {name} | {r['dtype']} | {r['median_s'] * 1000:.0f} | {ratio} |")
+        lines.append(f"| {size} | {r.get('variant') or 'default'} | {r.get('part', 'all')} | "
+                     f"{name} | {r['dtype']} | {r['median_s'] * 1000:.0f} | {ratio} |")
     return "\n".join(lines)
+
+
+def _torch_peers(torch, model) -> dict:
+    """The same weights with transformers' two attention implementations, sdpa and eager.
+
+    DepthAnythingForDepthEstimation itself refuses sdpa (so a model built from its config runs
+    eager); its Dinov2 backbone, where all the attention is, supports it and is set directly.
+    """
+    import copy
+
+    peers = {}
+    for impl in ("sdpa", "eager"):
+        m = copy.deepcopy(model)
+        m.backbone.set_attn_implementation(impl)
+        got = m.backbone.encoder.layer[0].attention.config._attn_implementation
+        if got != impl:
+            raise RuntimeError(f"transformers kept attention {got!r}, asked for {impl!r}")
+        peers[impl] = m.eval()
+    return peers
+
+
+def _run(args, variant: str) -> dict:
+    """One benchmark in this process (XLA_FLAGS already fixed): every size, every row."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcomp.models import convert_depth as cd
+    from jaxcomp.models.depth import variant_config
+    from jaxcomp.models.dpt import DPTHead
+    from jaxcomp.models.vit import ViT
+
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    attentions = args.attention.split(",")
+    torch = _import_torch()
+    model = _vits_model(torch)
+    peers = {} if args.no_torch else _torch_peers(torch, model)
+    state = cd.hf_to_official({k: v.numpy() for k, v in model.state_dict().items()})
+    config = variant_config("vits", interpolate_offset=0.0, max_depth=20.0, dtype=args.dtype)
+    params = jax.device_put(cd.official_to_params(state, config))
+
+    def encoder_fn(vit_cfg):
+        def enc(p, x):
+            return ViT(vit_cfg).apply({"params": p["encoder"]}, x)[1]["intermediates"]
+        return enc
+
+    def head_fn(p, inter, grid):
+        return DPTHead(config.dpt).apply({"params": p["head"]}, inter, grid)
+
+    jhead = jax.jit(head_fn, static_argnums=2)
+    flax_fwd = {}
+    for att in attentions:
+        vit_cfg = dataclasses.replace(config.vit, attention=att)
+        enc = encoder_fn(vit_cfg)
+
+        def full(p, x, enc=enc):
+            grid = (x.shape[1] // config.patch_size, x.shape[2] // config.patch_size)
+            return head_fn(p, enc(p, x), grid)
+
+        flax_fwd[att] = (jax.jit(full), jax.jit(enc))
+
+    rows = []
+    device = str(jax.devices()[0].device_kind)
+    for h, w in sizes:
+        grid = (h // config.patch_size, w // config.patch_size)
+        x = np.random.RandomState(0).randn(1, h, w, 3).astype(np.float32)
+        xj = jax.device_put(jnp.asarray(x))
+        xt = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+        fns, meta, outs = [], [], {}
+        for att, (full, enc) in flax_fwd.items():
+            base = dict(framework="flax-jit", device=device, dtype=args.dtype, attention=att)
+            t0 = time.perf_counter()
+            outs[att] = np.asarray(full(params, xj).block_until_ready(), np.float32)
+            fns.append(lambda full=full, xj=xj: full(params, xj).block_until_ready())
+            meta.append(dict(base, part="all", compile_s=time.perf_counter() - t0))
+            if args.split:
+                t0 = time.perf_counter()
+                inter = jax.block_until_ready(enc(params, xj))
+                fns.append(lambda enc=enc, xj=xj: jax.block_until_ready(enc(params, xj)))
+                meta.append(dict(base, part="encoder", compile_s=time.perf_counter() - t0))
+                if att == attentions[0]:  # the head does not depend on the attention
+                    t0 = time.perf_counter()
+                    jhead(params, inter, grid).block_until_ready()
+                    fns.append(lambda i=inter, g=grid: jhead(params, i, g).block_until_ready())
+                    meta.append(dict(base, part="head", attention="",
+                                     compile_s=time.perf_counter() - t0))
+        ref = None
+        with torch.no_grad():
+            for impl, m in peers.items():
+                base = dict(framework="torch-eager", device="cpu", dtype="float32",
+                            attn_implementation=impl, torch_threads=torch.get_num_threads())
+                out = m(pixel_values=xt).predicted_depth.numpy()  # warm-up
+                ref = out if ref is None else ref
+                fns.append(lambda m=m, xt=xt: m(pixel_values=xt))
+                meta.append(dict(base, part="all"))
+                if args.split:
+                    fm = m.backbone.forward_with_filtered_kwargs(xt).feature_maps
+                    fns.append(lambda m=m, xt=xt: m.backbone.forward_with_filtered_kwargs(xt))
+                    meta.append(dict(base, part="encoder"))
+                    if impl == "sdpa":  # the neck and head have no attention
+                        fns.append(lambda m=m, fm=fm, g=grid: m.head(m.neck(list(fm), *g), *g))
+                        meta.append(dict(base, part="head", attn_implementation=""))
+            times = [[] for _ in fns]
+            # Interleaved so that all rows see the same background load on a shared machine.
+            for _ in range(args.repeats):
+                for i, fn in enumerate(fns):
+                    times[i].append(_timed(fn))
+        for md, tt in zip(meta, times, strict=True):
+            med = statistics.median(tt)
+            row = dict(md, variant=variant, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                       size=f"{h}x{w}", median_s=med, min_s=min(tt), times_s=tt, fps=1.0 / med)
+            if md["framework"] == "flax-jit" and md["part"] == "all" and ref is not None:
+                row["max_abs_diff_m"] = float(np.abs(outs[md["attention"]] - ref).max())
+            rows.append(row)
+        for r in rows[-len(meta):]:
+            print(f"[{variant or 'default'}] {h}x{w} {r['part']:7s} {_label(r):22s} "
+                  f"median {r['median_s'] * 1000:6.0f} ms (min {r['min_s'] * 1000:6.0f})"
+                  + (f"  compile {r['compile_s']:.1f} s" if "compile_s" in r else ""),
+                  flush=True)  # fmt: skip
+        for part in ("all", "encoder", "head"):
+            mine = [r for r in rows[-len(meta):] if r["part"] == part]
+            fl = [r for r in mine if r["framework"] == "flax-jit"]
+            for t in (r for r in mine if r["framework"] != "flax-jit"):
+                t["torch_over_flax_time"] = {_label(f): t["median_s"] / f["median_s"] for f in fl}
+                print(f"    {part:7s} {_label(t)} / " + ", ".join(
+                    f"{k}: {v:.2f}" for k, v in t["torch_over_flax_time"].items()), flush=True)
+    return dict(jax=jax.__version__, torch=torch.__version__, rows=rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,80 +273,68 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", default="518x924,518x518", help="HxW list, multiples of 14")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--attention", default="einsum",
+                   help="flax attention implementations to time, comma-separated: einsum, dpa")
+    p.add_argument("--split", action="store_true",
+                   help="also time the encoder and the head on their own, in both frameworks")
+    p.add_argument("--xla-flags", nargs="+", metavar="NAME[=FLAGS]",
+                   help=f"run once per XLA_FLAGS variant, each in a subprocess; presets: "
+                        f"{', '.join(XLA_PRESETS)}")  # fmt: skip
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
     p.add_argument("--out", default="eval/results/bench_depth.json")
     p.add_argument("--markdown", metavar="JSON",
                    help="print the table of an earlier run's JSON as markdown, and exit")
+    p.add_argument("--_variant", default=None, help=argparse.SUPPRESS)  # subprocess worker
     args = p.parse_args(argv)
     if args.markdown:
         print(markdown_table(json.loads(Path(args.markdown).read_text())))
         return 0
+    for a in args.attention.split(","):
+        if a not in ("einsum", "dpa"):
+            raise SystemExit(f"unknown --attention {a!r} (einsum or dpa)")
+    if args._variant is not None:  # a worker: run here, the parent merges
+        write_json(args.out, _run(args, args._variant))
+        return 0
     prov = provenance([__file__, *argv])  # at the start: the code that runs
-    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    if args.xla_flags:
+        import subprocess
+        import tempfile
 
-    import jax
-    import jax.numpy as jnp
-
-    from jaxcomp.models import convert_depth as cd
-    from jaxcomp.models.depth import depth_forward, variant_config
-
-    torch = _import_torch()
-    model = _vits_model(torch)
-    state = cd.hf_to_official({k: v.numpy() for k, v in model.state_dict().items()})
-    config = variant_config("vits", interpolate_offset=0.0, max_depth=20.0, dtype=args.dtype)
-    params = jax.device_put(cd.official_to_params(state, config))
-    fwd = jax.jit(depth_forward, static_argnums=1)
-
-    rows = []
-    device = jax.devices()[0]
-    for h, w in sizes:
-        x = np.random.RandomState(0).randn(1, h, w, 3).astype(np.float32)
-        xj = jax.device_put(jnp.asarray(x))
-        t0 = time.perf_counter()
-        out = fwd(params, config, xj).block_until_ready()
-        compile_s = time.perf_counter() - t0
-        xt = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-        flax_fn = lambda xj=xj: fwd(params, config, xj).block_until_ready()  # noqa: E731
-        torch_fn = lambda xt=xt: model(pixel_values=xt)  # noqa: E731
-        ft, tt = [], []
-        with torch.no_grad():
-            ref = None if args.no_torch else model(pixel_values=xt).predicted_depth.numpy()
-            # Interleaved so both frameworks see the same background load on a shared machine.
-            for _ in range(args.repeats):
-                ft.append(_timed(flax_fn))
-                if not args.no_torch:
-                    tt.append(_timed(torch_fn))
-        fmed = statistics.median(ft)
-        rows.append(dict(framework="flax-jit", device=str(device.device_kind), dtype=args.dtype,
-                         size=f"{h}x{w}", compile_s=compile_s, median_s=fmed, min_s=min(ft),
-                         times_s=ft, fps=1.0 / fmed))  # fmt: skip
-        print(f"flax jit  {h}x{w} {args.dtype}: compile {compile_s:.2f} s, median "
-              f"{fmed * 1000:.0f} ms (min {min(ft) * 1000:.0f}; {1 / fmed:.2f} FPS)",
-              flush=True)  # fmt: skip
-        if args.no_torch:
-            continue
-        tmed = statistics.median(tt)
-        err = float(np.abs(np.asarray(out, np.float32) - ref).max())
-        rows.append(dict(framework="torch-eager", device="cpu", dtype="float32", size=f"{h}x{w}",
-                         median_s=tmed, min_s=min(tt), times_s=tt, fps=1.0 / tmed,
-                         attn_implementation=model.config._attn_implementation,
-                         torch_threads=torch.get_num_threads(),
-                         torch_over_flax_time=tmed / fmed, max_abs_diff_m=err))  # fmt: skip
-        print(f"torch     {h}x{w} float32: median {tmed * 1000:.0f} ms (min "
-              f"{min(tt) * 1000:.0f}; {1 / tmed:.2f} FPS); torch/flax time {tmed / fmed:.2f} "
-              f"(min/min {min(tt) / min(ft):.2f}); max |diff| {err:.1e} m", flush=True)  # fmt: skip
-
+        variants = [_variant(v) for v in args.xla_flags]
+        rows, versions = [], {}
+        rest = [a for a in argv]
+        i = rest.index("--xla-flags")
+        j = i + 1
+        while j < len(rest) and not rest[j].startswith("--"):
+            j += 1
+        rest = rest[:i] + rest[j:]
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, flags in variants:
+                out = os.path.join(tmp, f"{len(rows)}_{name}.json")
+                env = dict(os.environ, XLA_FLAGS=flags)
+                print(f"== variant {name}: XLA_FLAGS={flags!r}", flush=True)
+                cmd = [sys.executable, __file__, *rest, "--out", out, "--_variant", name]
+                rc = subprocess.run(cmd, env=env).returncode
+                if rc:
+                    print(f"variant {name} failed (exit {rc}); skipped", flush=True)
+                    continue
+                got = json.loads(Path(out).read_text())
+                rows += got["rows"]
+                versions = {k: got[k] for k in ("jax", "torch")}
+    else:
+        got = _run(args, "")
+        rows, versions = got["rows"], {k: got[k] for k in ("jax", "torch")}
     result = dict(
         model="Depth Anything V2 ViT-S (random weights, converted)",
         batch=1,
         host=platform.node(),
         cpu_count=os.cpu_count(),
-        jax=jax.__version__,
-        torch=torch.__version__,
+        **versions,
         rows=rows,
         provenance=prov,
     )
     write_json(args.out, result)
+    print(markdown_table(result))
     print(f"wrote {args.out}")
     return 0
 

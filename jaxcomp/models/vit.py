@@ -46,6 +46,10 @@ class ViTConfig:
             which is offset 0.
         layer_norm_eps: LayerNorm epsilon.
         dtype: compute dtype name ("float32" or "bfloat16"); parameters stay float32.
+        attention: "einsum" (explicit q k^T, float32 softmax, v in the head-major layout) or
+            "dpa" (``jax.nn.dot_product_attention``, XLA implementation, in its (B, T, heads,
+            head_dim) layout); the same function, kept selectable so that
+            ``eval/bench_depth.py --attention`` can time both.
     """
 
     embed_dim: int = 384
@@ -58,6 +62,7 @@ class ViTConfig:
     interpolate_offset: float = 0.1
     layer_norm_eps: float = 1e-6
     dtype: str = "float32"
+    attention: str = "einsum"
 
 
 # --------------------------------------------------------------------------------------------
@@ -221,6 +226,12 @@ class Attention(nn.Module):
         b, t, d = x.shape
         hd = d // c.num_heads
         qkv = FusedQKV(c.num_heads, c.dtype, name="qkv")(x)
+        if c.attention == "dpa":
+            q, k, v = (jnp.swapaxes(qkv[i], 1, 2) for i in range(3))  # (B, T, heads, hd)
+            o = jax.nn.dot_product_attention(q, k, v, implementation="xla").reshape(b, t, d)
+            return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
+        if c.attention != "einsum":
+            raise ValueError(f"unknown attention {c.attention!r} (expected 'einsum' or 'dpa')")
         q, k, v = qkv[0] * (hd**-0.5), qkv[1], qkv[2]
         scores = jnp.matmul(q, jnp.swapaxes(k, -1, -2))
         att = jax.nn.softmax(scores.astype(jnp.float32), axis=-1).astype(scores.dtype)
