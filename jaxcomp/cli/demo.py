@@ -28,10 +28,12 @@ from jaxcomp.cli.options import size_type
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Adds the ``demo`` arguments (types and ranges from :class:`jaxcomp.demo.DemoConfig`)."""
+    """Adds the ``demo`` arguments (types and ranges from :class:`jaxcomp.demo.DemoConfig`): the
+    link's and the graph's of :mod:`jaxcomp.cli.runtime_options` (no ``--fps``: the display
+    runs at 30 Hz; no ``--depth net``) and the demo's own."""
+    from jaxcomp.cli.runtime_options import add_graph_options, add_link_options
     from jaxcomp.demo import DEFAULT_SEED, DemoConfig
     from jaxcomp.domains import arg_type
-    from jaxcomp.pipeline import DEFAULT_GAMMA
 
     t = lambda name: arg_type(DemoConfig, name)  # noqa: E731
     parser.add_argument("--stage", default="middle", choices=("early", "middle", "late"),
@@ -40,39 +42,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="display time to show, in seconds (default 4)")
     parser.add_argument("--size", type=size_type(DemoConfig), default=(320, 180),
                         help="WxH (default 320x180; MS-SSIM needs a short side >= 161)")
-    parser.add_argument("--delay-ms", type=t("delay_ms"), default=250.0,
-                        help="one-way network delay in ms (default 250)")
-    parser.add_argument("--skip", type=t("skip"), default=5,
-                        help="frames skipped between sent frames of the 30 Hz stream (default 5)")
+    add_link_options(parser, DemoConfig, fps=None, help_texts={
+        "skip": "frames skipped between sent frames of the 30 Hz stream (default 5)"})
     parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0,
                         help="Gaussian latency jitter, standard deviation in ms (default 0)")
     parser.add_argument("--seed", type=t("seed"), default=DEFAULT_SEED,
                         help=f"seed of world, drive and link (default {DEFAULT_SEED})")
-    parser.add_argument("--gamma", type=t("gamma"), default=None,
-                        help="renderer blending temperature (default: the inpainter's, else the "
-                        f"--dynamics file's, else {DEFAULT_GAMMA:g})")
-    parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
-                        help="hole filler: an inpaint checkpoint (jaxcomp train inpaint), or "
-                        "none for push-pull (default: the network shipped in the package, "
-                        "else push-pull)")
-    parser.add_argument("--mu", type=t("mu"), default=None,
-                        help="slip gain mu of the predictor's kinematic model (default 1)")
-    parser.add_argument("--eta", type=t("eta"), default=None,
-                        help="slip gain eta of the predictor's kinematic model (default 1)")
-    parser.add_argument("--dynamics", metavar="FILE",
-                        help="dynamics.json (or a `jaxcomp train dynamics` workdir): mu, eta "
-                        "(and gamma) from the demo sequence's group, else default; excludes "
-                        "--mu/--eta")
-    parser.add_argument("--odom-delay-ms", type=t("odom_delay_ms"), default=None, metavar="MS",
-                        help="delay of the odometry channel in ms (one message per frame, "
-                        "skipped frames too; the rollout starts from the newest that arrived; "
-                        "default: --delay-ms)")
-    parser.add_argument("--depth", default="sensor", metavar="sensor|CKPT",
-                        help="depth of the received frames: the drive's sensor depth (default) "
-                        "or a depth checkpoint (jaxcomp train depth)")
-    parser.add_argument("--adapt", action="store_true",
-                        help="adapt mu, eta online from the arriving frames (jaxcomp.adapt); "
-                        "writes adapt.png")
+    add_graph_options(parser, DemoConfig, depth_net=False, help_texts={
+        "adapt": "adapt mu, eta online from the arriving frames (jaxcomp.adapt); writes "
+                 "adapt.png"})
     parser.add_argument("--out", default="demo_out", help="output directory (default demo_out/)")
     parser.add_argument("--keep-sequence", action="store_true",
                         help="keep the synthetic sequence in OUT/sequence and its bag as "
@@ -84,18 +62,13 @@ def run(args: argparse.Namespace) -> int:
     """Runs the demo; prints the summary table."""
     from pathlib import Path
 
+    from jaxcomp.cli.runtime_options import runtime_kwargs
     from jaxcomp.demo import DemoConfig, run_demo, summary_table
-    from jaxcomp.errors import UsageError
 
-    if args.dynamics is not None and (args.mu is not None or args.eta is not None):
-        raise UsageError("--dynamics excludes --mu and --eta (the file gives them)")
+    shared = runtime_kwargs(args)  # --dynamics with --mu/--eta: refused before any work
     w, h = args.size
-    config = DemoConfig(
-        stage=args.stage, width=w, height=h, seconds=args.seconds, delay_ms=args.delay_ms,
-        skip=args.skip, jitter_ms=args.jitter_ms, seed=args.seed, gamma=args.gamma,
-        mu=1.0 if args.mu is None else args.mu, eta=1.0 if args.eta is None else args.eta,
-        dynamics=args.dynamics, odom_delay_ms=args.odom_delay_ms, adapt=args.adapt,
-        inpaint=args.inpaint, depth=args.depth)  # fmt: skip
+    config = DemoConfig(**shared, stage=args.stage, width=w, height=h, seconds=args.seconds,
+                        jitter_ms=args.jitter_ms, seed=args.seed)
     out = Path(args.out)
     seq_dir = out / "sequence" if args.keep_sequence else None
     result = run_demo(config, out, progress=not args.no_progress, sequence_dir=seq_dir,

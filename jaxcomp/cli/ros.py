@@ -25,9 +25,6 @@ import argparse
 import sys
 from pathlib import Path
 
-# Options of `jaxcomp replay` that the node takes as they are (dest names).
-_SHARED = ("preset", "topics", "stage", "terrain", "fps", "delay_ms", "skip", "odom_delay_ms",
-           "depth", "depth_short_side", "inpaint", "gamma", "mu", "eta", "dynamics", "adapt")
 # The link's options: the node adds them to the live link's own delay, none by default.
 _LINK_HELP = {
     "delay_ms": "extra emulated one-way delay of the video in ms, on top of the live link's "
@@ -37,30 +34,19 @@ _LINK_HELP = {
 }
 
 
-def _borrow(parser: argparse.ArgumentParser, dests: tuple[str, ...]) -> None:
-    """Adds ``jaxcomp replay``'s own option definitions (types, ranges, help) for ``dests``
-    to ``parser``, as argparse's ``parents=`` does, from a scratch replay parser."""
-    from jaxcomp.cli import replay
-
-    scratch = argparse.ArgumentParser(add_help=False)
-    replay.configure(scratch)
-    actions = {a.dest: a for a in scratch._actions}
-    for dest in dests:
-        action = actions[dest]
-        if dest in _LINK_HELP:
-            action.default = 0.0 if dest == "delay_ms" else 0 if dest == "skip" else None
-            action.help = _LINK_HELP[dest]
-        elif action.help:  # live topics, not a bag's
-            action.help = action.help.replace("bag topics", "topics").replace("a bag's",
-                                                                              "the drive's")
-        parser._add_action(action)
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Adds the ``ros`` arguments: replay's where they apply, and the node's own."""
+    """Adds the ``ros`` arguments: replay's where they apply (the topics', the link's, with no
+    emulated delay by default, and the graph's of :mod:`jaxcomp.cli.runtime_options`), and the
+    node's own."""
     from jaxcomp.cli.options import parse_size
+    from jaxcomp.cli.runtime_options import add_graph_options, add_link_options, add_topic_options
+    from jaxcomp.runtime.replay import ReplayConfig
 
-    _borrow(parser, _SHARED)
+    # NodeConfig checks its shared fields as ReplayConfig (NodeConfig.graph_settings), so the
+    # options parse with replay's types and ranges.
+    add_topic_options(parser, ReplayConfig, live=True)
+    add_link_options(parser, ReplayConfig, delay_ms=0.0, skip=0, help_texts=_LINK_HELP)
+    add_graph_options(parser, ReplayConfig)
     parser.add_argument("--size", type=parse_size, default=None, metavar="WxH",
                         help="compile the graph for this camera size at start-up, before the "
                         "first message (default: when the first camera_info comes)")
@@ -75,31 +61,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the node until Ctrl-C (or rosnode kill)."""
+    from jaxcomp.cli.runtime_options import runtime_kwargs
     from jaxcomp.errors import ConfigError, UsageError
-    from jaxcomp.runtime.ros import run_node
+    from jaxcomp.runtime.ros import NodeConfig, run_node
 
-    if args.dynamics is not None and (args.mu is not None or args.eta is not None):
-        raise UsageError("--dynamics excludes --mu and --eta (the file gives them)")
+    shared = runtime_kwargs(args)  # --dynamics with --mu/--eta: refused before anything else
     if args.stats is not None:
         from jaxcomp._io import check_output
 
         check_output(args.stats, "file", what="--stats")
     try:
-        config = _config(args)
+        config = NodeConfig(**shared, command_window=args.command_window, size=args.size,
+                            name=args.name, stats=None if args.stats is None else str(args.stats))
     except ConfigError as e:  # options that do not fit together: a usage error
         raise UsageError(str(e).removeprefix("ros: ")) from None
     run_node(config, log=lambda m: print(m, file=sys.stderr, flush=True))
     return 0
-
-
-def _config(args: argparse.Namespace):
-    from jaxcomp.runtime.ros import NodeConfig
-
-    return NodeConfig(
-        preset=args.preset, topics=args.topics, stage=args.stage, terrain=args.terrain,
-        fps=args.fps, delay_ms=args.delay_ms, skip=args.skip, odom_delay_ms=args.odom_delay_ms,
-        depth=args.depth, depth_short_side=args.depth_short_side, inpaint=args.inpaint,
-        gamma=args.gamma, mu=1.0 if args.mu is None else args.mu,
-        eta=1.0 if args.eta is None else args.eta, dynamics=args.dynamics, adapt=args.adapt,
-        command_window=args.command_window, size=args.size, name=args.name,
-        stats=None if args.stats is None else str(args.stats))  # fmt: skip

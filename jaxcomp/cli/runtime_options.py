@@ -1,0 +1,211 @@
+"""The options of the commands that run the runtime: ``jaxcomp replay``, ``jaxcomp ros`` and
+``jaxcomp demo``, defined once.
+
+Three groups, each added by one function, with types and ranges from the command's config
+dataclass ``cls`` (:func:`jaxcomp.domains.arg_type`, so a bad value is refused in the words of
+that config):
+
+* :func:`add_topic_options`: ``--preset``, ``--topics``, ``--stage``, ``--terrain``;
+* :func:`add_link_options`: ``--fps``, ``--delay-ms``, ``--skip``, ``--odom-delay-ms``;
+* :func:`add_graph_options`: ``--depth``, ``--depth-short-side``, ``--inpaint``, ``--gamma``,
+  ``--mu``, ``--eta``, ``--dynamics``, ``--adapt``;
+
+and :func:`runtime_kwargs`, which turns the parsed namespace into the keyword arguments of the
+config (:class:`~jaxcomp.runtime.replay.ReplayConfig`, :class:`~jaxcomp.runtime.ros.NodeConfig`,
+:class:`~jaxcomp.demo.DemoConfig`) that those options give. A command adds its own options
+around them with ``parser.add_argument``.
+
+Example::
+
+    def configure(parser):
+        add_topic_options(parser, ReplayConfig)
+        add_link_options(parser, ReplayConfig)
+        add_graph_options(parser, ReplayConfig)
+
+    def run(args):
+        config = ReplayConfig(**runtime_kwargs(args), realtime=args.realtime)
+
+This is not a command (it is not in :data:`jaxcomp.cli.COMMANDS`).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+# The dests (config field names) of each group, in the order the options are added.
+TOPIC_OPTIONS = ("preset", "topics", "stage", "terrain")
+LINK_OPTIONS = ("fps", "delay_ms", "skip", "odom_delay_ms")
+GRAPH_OPTIONS = ("depth", "depth_short_side", "inpaint", "gamma", "mu", "eta", "dynamics",
+                 "adapt")
+
+# A hidden namespace entry (like the CLI's own ``_module``): the dests the helpers added to
+# this parser, so that runtime_kwargs takes exactly those and not a command's own options.
+_ADDED = "_runtime_options"
+
+
+def add_topic_options(parser: argparse.ArgumentParser, cls, *, live: bool = False) -> None:
+    """Adds ``--preset``, ``--topics``, ``--stage`` and ``--terrain`` (all default None).
+
+    Args:
+      parser: the command's parser.
+      cls: the config dataclass whose ``preset``, ``stage`` and ``terrain`` fields give the
+        types and ranges (:class:`~jaxcomp.runtime.replay.ReplayConfig`).
+      live: the topics of a live drive (``jaxcomp ros``) rather than of a bag: the help speaks
+        of "topics" and "the drive's" instead of "bag topics" and "a bag's".
+    """
+    from jaxcomp.cli.extract import _ROLES, _Checked, parse_topics
+    from jaxcomp.domains import arg_type, domain_of
+
+    bag, source = ("", "the drive's") if live else ("bag ", "a bag's")
+    parser.add_argument("--preset", type=arg_type(cls, "preset"), default=None,
+                        help=f"{bag}topics and camera mount of a robot "
+                        f"({', '.join(domain_of(cls, 'preset').choices)})")
+    parser.add_argument("--topics", nargs="+", default=None, metavar="ROLE=TOPIC",
+                        action=_Checked, parse=parse_topics,
+                        help=f"{bag}topics overriding the preset's; roles: {', '.join(_ROLES)}")
+    parser.add_argument("--stage", type=arg_type(cls, "stage"), default=None,
+                        help=f"{source} crop stage (its --dynamics group; default unknown)")
+    parser.add_argument("--terrain", type=arg_type(cls, "terrain"), default=None,
+                        metavar="NAME", help=f"{source} terrain name (its --dynamics group)")
+    _record(parser, TOPIC_OPTIONS)
+
+
+def add_link_options(parser: argparse.ArgumentParser, cls, *, fps: float | None = 30.0,
+                     delay_ms: float = 250.0, skip: int = 5,
+                     help_texts: Mapping[str, str] | None = None) -> None:
+    """Adds ``--fps``, ``--delay-ms``, ``--skip`` and ``--odom-delay-ms`` (default None: the
+    video's delay), the display rate and the emulated link.
+
+    Args:
+      parser: the command's parser.
+      cls: the config dataclass whose fields of those names give the types and ranges.
+      fps: the default display rate [Hz]; None: no ``--fps`` (the command's rate is fixed).
+      delay_ms: the default one-way delay of the video [ms].
+      skip: the default number of frames skipped between sent frames.
+      help_texts: help texts replacing the default ones, by dest (``"delay_ms"``, ...); a
+        text that names a default should name the one given here.
+
+    Raises:
+      ValueError: ``help_texts`` names a dest that is not one of the group's (a typo).
+    """
+    from jaxcomp.domains import arg_type
+
+    text = _help_texts(help_texts, LINK_OPTIONS)
+    if fps is not None:
+        parser.add_argument("--fps", type=arg_type(cls, "fps"), default=fps,
+                            help=text("fps", f"display rate in Hz (default {fps:g})"))
+    parser.add_argument("--delay-ms", type=arg_type(cls, "delay_ms"), default=delay_ms,
+                        help=text("delay_ms",
+                                  f"one-way delay of the video in ms (default {delay_ms:g})"))
+    parser.add_argument("--skip", type=arg_type(cls, "skip"), default=skip,
+                        help=text("skip", f"frames skipped between sent frames (default {skip})"))
+    parser.add_argument("--odom-delay-ms", type=arg_type(cls, "odom_delay_ms"), default=None,
+                        metavar="MS",
+                        help=text("odom_delay_ms", "delay of the odometry channel in ms "
+                                  "(default: --delay-ms; odometry is never skipped or lost: the "
+                                  "rollout starts from the newest message that arrived)"))
+    _record(parser, LINK_OPTIONS if fps is not None else LINK_OPTIONS[1:])
+
+
+def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool = True,
+                      help_texts: Mapping[str, str] | None = None) -> None:
+    """Adds the options of the compensation graph: ``--depth``, ``--depth-short-side``,
+    ``--inpaint``, ``--gamma``, ``--mu``, ``--eta``, ``--dynamics`` and ``--adapt``.
+
+    ``--mu`` and ``--eta`` default to None, so that :func:`runtime_kwargs` can tell them from
+    their default 1 next to ``--dynamics``.
+
+    Args:
+      parser: the command's parser.
+      cls: the config dataclass whose fields of those names give the types and ranges.
+      depth_net: the command runs the depth network with random weights (``--depth net``, for
+        timing) and takes ``--depth-short-side``; False: ``--depth`` is sensor or a checkpoint
+        only, and there is no ``--depth-short-side``.
+      help_texts: help texts replacing the default ones, by dest (``"adapt"``, ...).
+
+    Raises:
+      ValueError: ``help_texts`` names a dest that is not one of the group's (a typo).
+    """
+    from jaxcomp.domains import arg_type
+    from jaxcomp.pipeline import DEFAULT_GAMMA
+
+    text = _help_texts(help_texts, GRAPH_OPTIONS)
+    net = ", net (Depth Anything V2 Small with random weights, for timing)" if depth_net else ""
+    parser.add_argument("--depth", default="sensor",
+                        metavar="sensor|net|CKPT" if depth_net else "sensor|CKPT",
+                        help=text("depth", f"depth of the received frames: the source's sensor "
+                                  f"depth (default){net} or a depth checkpoint (jaxcomp train "
+                                  f"depth)"))
+    if depth_net:
+        from jaxcomp.runtime.replay import DEPTH_NET_SHORT_SIDE
+
+        parser.add_argument("--depth-short-side", type=arg_type(cls, "depth_short_side"),
+                            default=None, metavar="PX",
+                            help=text("depth_short_side", f"the depth network's input short "
+                                      f"side, a multiple of 14 (default {DEPTH_NET_SHORT_SIDE} "
+                                      f"for net, the checkpoint's own)"))
+    parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
+                        help=text("inpaint", "hole filler: an inpaint checkpoint (jaxcomp train "
+                                  "inpaint), or none for push-pull (default: the network "
+                                  "shipped in the package, else push-pull)"))
+    parser.add_argument("--gamma", type=arg_type(cls, "gamma"), default=None,
+                        help=text("gamma", f"renderer blending temperature (default: the "
+                                  f"inpainter's, else the --dynamics file's, else "
+                                  f"{DEFAULT_GAMMA:g})"))
+    for gain in ("mu", "eta"):
+        parser.add_argument(f"--{gain}", type=arg_type(cls, gain), default=None,
+                            help=text(gain, f"slip gain {gain} of the rollout's kinematic model "
+                                      f"(default 1)"))
+    parser.add_argument("--dynamics", metavar="JSON", default=None,
+                        help=text("dynamics", "dynamics.json (or a `jaxcomp train dynamics` "
+                                  "workdir): mu, eta (and gamma) of the source's group, else "
+                                  "of the file's default group; excludes --mu/--eta"))
+    parser.add_argument("--adapt", action="store_true",
+                        help=text("adapt", "adapt mu and eta online from the arriving frames "
+                                  "(jaxcomp.adapt)"))
+    _record(parser, GRAPH_OPTIONS if depth_net
+            else tuple(d for d in GRAPH_OPTIONS if d != "depth_short_side"))
+
+
+def runtime_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The config keyword arguments of the options the ``add_*_options`` helpers added.
+
+    One entry per option the helpers added to the parser that parsed ``args`` (by dest, which
+    is the config field's name), as parsed, except that ``mu`` and ``eta`` not given are 1 (the
+    configs' default). A namespace that did not come from such a parser gives ``{}``.
+
+    Args:
+      args: the parsed command line.
+
+    Returns:
+      ``{field: value}``, e.g. ``{"preset": None, ..., "mu": 1.0, "eta": 1.0, ...}``.
+
+    Raises:
+      UsageError: ``--dynamics`` with ``--mu`` or ``--eta`` (the file gives them).
+    """
+    from jaxcomp.errors import UsageError
+
+    kwargs = {dest: getattr(args, dest) for dest in getattr(args, _ADDED, ())}
+    if kwargs.get("dynamics") is not None and (kwargs.get("mu") is not None
+                                               or kwargs.get("eta") is not None):
+        raise UsageError("--dynamics excludes --mu and --eta (the file gives them)")
+    for gain in ("mu", "eta"):
+        if gain in kwargs and kwargs[gain] is None:
+            kwargs[gain] = 1.0
+    return kwargs
+
+
+def _record(parser: argparse.ArgumentParser, dests: Iterable[str]) -> None:
+    """Adds ``dests`` to the parser's list of options the helpers added (see _ADDED)."""
+    parser.set_defaults(**{_ADDED: (*(parser.get_default(_ADDED) or ()), *dests)})
+
+
+def _help_texts(overrides: Mapping[str, str] | None, group: tuple[str, ...]):
+    """``text(dest, default_text)``: the override of ``dest``'s help, else its default text."""
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(group))
+    if unknown:
+        raise ValueError(f"help for options not in the group {group}: {', '.join(unknown)}")
+    return lambda dest, default: overrides.get(dest, default)
