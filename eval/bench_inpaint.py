@@ -54,15 +54,10 @@ def _renders(delays: list[int]):
     from jaxcomp.data import synth
 
     w, h = 320, 180
-    cfg = synth.SynthConfig(stage="middle", width=w, height=h, n_frames=max(delays) + 1,
-                            rate_hz=16.0, seed=104, turning=False)
-    traj = synth.simulate_trajectory(cfg)
-    world = synth.world_for(cfg, traj)
-    K = synth.synth_intrinsics(w, h)
-    T_bc = synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
-                                     cfg.camera_pitch_deg)
-    poses = [traj.T_world_base[i] @ T_bc for i in range(max(delays) + 1)]
-    rgb, depth = synth.render_view(world, K, poses[0], w, h)
+    frame = synth.synth_frame(synth.SynthConfig(stage="middle", width=w, height=h,
+                                                n_frames=max(delays) + 1, rate_hz=16.0,
+                                                seed=104, turning=False))
+    rgb, depth, K, poses = frame.rgb, frame.depth, frame.K, frame.poses
     pcfg = pipeline.PipelineConfig(height=h, width=w, hole_fill="none")
     target = pipeline.PoseTarget(jnp.asarray(np.stack([poses[k] for k in delays]), jnp.float32))
     out = pipeline.compensate(pipeline.default_params(), pcfg, rgb, depth,

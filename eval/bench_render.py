@@ -51,19 +51,6 @@ def moved_pose(T_world_src: np.ndarray) -> np.ndarray:
     return T_world_src @ T
 
 
-def synth_frame(width: int, height: int, seed: int = 0):
-    """A middle-stage synthetic frame: (rgb uint8, depth float32, K, T_world_camera)."""
-    cfg = synth.SynthConfig(stage="middle", width=width, height=height, n_frames=1, seed=seed)
-    traj = synth.simulate_trajectory(cfg)
-    world = synth.world_for(cfg, traj)
-    K = synth.synth_intrinsics(width, height)
-    T_bc = synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
-                                     cfg.camera_pitch_deg)
-    T = traj.T_world_base[0] @ T_bc
-    rgb, depth = synth.render_view(world, K, T, width, height)
-    return rgb, depth, K, T
-
-
 def numpy_splat(points: np.ndarray, colors: np.ndarray, K: np.ndarray, T_dst_src: np.ndarray,
                 height: int, width: int) -> np.ndarray:
     """The floor: a plain numpy z-buffer forward splat, nearest point per pixel wins.
@@ -140,7 +127,9 @@ def compile_and_memory(jitted, *args) -> dict:
 
 
 def bench_size(width: int, height: int, repeats: int) -> dict:
-    rgb, depth, K, T_src = synth_frame(width, height)
+    frame = synth.synth_frame(synth.SynthConfig(stage="middle", width=width, height=height,
+                                                n_frames=1, seed=0))
+    rgb, depth, K, T_src = frame.rgb, frame.depth, frame.K, frame.T_world_camera
     T_dst = moved_pose(T_src)
     T_dst_src = np.linalg.inv(T_dst) @ T_src
     Kj = jnp.asarray(K, jnp.float32)

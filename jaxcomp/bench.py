@@ -1,7 +1,8 @@
 """``jaxcomp bench``: the jit inference benchmark of the whole compensation graph and its stages.
 
-For each image size it renders one middle-stage synthetic frame (the exact ray-cast depth with
-the sky and everything past 20 m unknown, plus a few rectangular sensor drop-outs), and a target
+For each image size it renders one middle-stage synthetic frame
+(:func:`jaxcomp.data.synth.synth_frame`: the exact ray-cast depth with the sky and everything
+past 20 m unknown, plus :data:`DROPOUTS` rectangular sensor drop-outs), and a target
 pose a little ahead (by default 0.3 m forward and 5 degrees of yaw to the left, so that holes
 appear; with ``frames`` F > 1, the k-th of the F future poses is (k + 1) / F of that motion).
 Then it compiles, each under its own ``jax.jit`` and ahead of time
@@ -51,7 +52,7 @@ from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
 
 __all__ = ["BenchConfig", "DEFAULT_SIZES", "MIN_SIDE", "TARGET_RATIO", "run_bench", "format_table",
-           "synth_frame", "ahead_poses"]
+           "ahead_poses"]
 
 # 320x180, 640x360, the bags' 832x468 and 720p (width, height).
 DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
@@ -60,7 +61,8 @@ DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
 TARGET_RATIO = 1.25
 TARGET_SIZE = (1280, 720)
 DAV2_SHORT_SIDE = 518
-# Sensor drop-outs added to the ray-cast depth: this many rectangles of 1/40 of each side.
+# Sensor drop-outs added to the ray-cast depth: this many rectangles of 1/40 of each side
+# (jaxcomp.data.synth.synth_frame), so that the fill policy meets interior holes beside the sky.
 DROPOUTS = 40
 MIN_SIDE = 8  # px, the smallest image side benchmarked
 
@@ -114,35 +116,6 @@ class BenchConfig:
 
 
 # ------------------------------------------------------------------------------ the inputs
-def synth_frame(width: int, height: int, seed: int = 0):
-    """A middle-stage synthetic frame with sensor-like depth.
-
-    The exact ray-cast depth has the sky and everything outside [0.2, 20] m unknown (0); the
-    sensor's drop-outs are added as :data:`DROPOUTS` rectangles of 1/40 of each side, so that the
-    fill policy meets both kinds of unknown depth (sky and interior).
-
-    Returns:
-      (rgb (H, W, 3) uint8, depth (H, W) float32 [m], K (3, 3) float64,
-      T_world_camera (4, 4) float64).
-    """
-    from jaxcomp.data import synth
-
-    cfg = synth.SynthConfig(stage="middle", width=width, height=height, n_frames=1, seed=seed)
-    traj = synth.simulate_trajectory(cfg)
-    world = synth.world_for(cfg, traj)
-    K = synth.synth_intrinsics(width, height)
-    T_bc = synth.synth_T_base_camera(cfg.camera_height, cfg.camera_forward,
-                                     cfg.camera_pitch_deg)
-    T = traj.T_world_base[0] @ T_bc
-    rgb, depth = synth.render_view(world, K, T, width, height)
-    rng = np.random.default_rng(seed)
-    bh, bw = max(1, height // 40), max(1, width // 40)
-    for y, x in zip(rng.integers(0, height - bh + 1, DROPOUTS),
-                    rng.integers(0, width - bw + 1, DROPOUTS), strict=True):
-        depth[y:y + bh, x:x + bw] = 0.0
-    return rgb, depth, np.asarray(K, np.float64), np.asarray(T, np.float64)
-
-
 def ahead_poses(T_world_src: np.ndarray, frames: int, forward_m: float,
                 yaw_deg: float) -> np.ndarray:
     """(F, 4, 4) float64 future camera poses: the k-th at (k + 1) / F of ``forward_m`` ahead
@@ -272,8 +245,11 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
     import jax.numpy as jnp
 
     from jaxcomp import fill, pipeline
+    from jaxcomp.data.synth import SynthConfig, synth_frame
 
-    rgb, depth, K, T_src = synth_frame(width, height, config.seed)
+    frame = synth_frame(SynthConfig(stage="middle", width=width, height=height, n_frames=1,
+                                    seed=config.seed), dropouts=DROPOUTS)
+    rgb, depth, K, T_src = frame.rgb, frame.depth, frame.K, frame.T_world_camera
     poses = ahead_poses(T_src, config.frames, config.forward_m, config.yaw_deg)
     pconfig = dataclasses.replace(pconfig, height=height, width=width)
     sensor = pconfig.depth_model is None

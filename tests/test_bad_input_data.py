@@ -358,7 +358,7 @@ def _bad_bags(work: Path) -> None:
 def test_extract_refuses_paths_before_reading(work, capfd, monkeypatch, argv, needle):
     _bad_bags(work)
     _forbid(monkeypatch, "jaxcomp.data.bag.extract_bag")
-    _forbid(monkeypatch, "jaxcomp.data.bag.reader._Bag.messages")
+    _forbid(monkeypatch, "jaxcomp.data.bag.reader.Bag.messages")
     _refused(["extract", *argv, "--preset", "terrasentia", "--no-progress"], capfd, work, 1,
              needle)  # fmt: skip
 

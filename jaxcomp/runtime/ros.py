@@ -611,13 +611,13 @@ class RosNode:
         """T_base_camera and where it came from, as the bag reader resolves it (/tf_static
         chained from the odometry's child frame to the camera's, else the preset's); None:
         wait (for odometry, or for /tf_static a while after camera_info)."""
-        from jaxcomp.data.bag.calib import _tf_chain
+        from jaxcomp.data.bag.calib import tf_chain
 
         if not self._odom_seen:
             return None
         base, cam = self._frames["base"], self._frames["camera"]
         if self._tf:
-            T = _tf_chain(self._tf, base, cam)
+            T = tf_chain(self._tf, base, cam)
             if T is not None and np.all(np.isfinite(T)):
                 return T, f"{self.topics.tf_static}: {base} -> {cam}"
         waited = now - self._camera_info[1] if math.isfinite(now) else math.inf

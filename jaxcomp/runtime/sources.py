@@ -13,7 +13,8 @@ Both give what the robot would send, without extracting anything to disk first:
 A bag is read as ``jaxcomp extract`` reads it (:mod:`jaxcomp.data.bag`: the same topic
 selection, presets, calibration and sync rules, so a frame is a colour image at its own stamp
 with odometry interpolated there), in two streaming passes: pass 1 for the stamps, poses,
-commands and calibration, pass 2 (``frames()``) for the images. Beyond extraction it refuses a
+commands and calibration, pass 2 (``frames()``, through
+:func:`jaxcomp.data.bag.extract.pair_frames`) for the images. Beyond extraction it refuses a
 bag whose odometry stops more than ``ODOM_END_TOLERANCE_S`` before its last image (the replay
 would silently lose its end).
 """
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -131,51 +131,38 @@ class BagSource(ReplaySource):
     def __init__(self, path: str | os.PathLike, preset: str | None = None, topics=None,
                  use_depth: bool = True, stage: str | None = None,
                  terrain: str | None = None) -> None:
-        from jaxcomp.data.bag.calib import _resolve_K, _resolve_T_base_camera
         from jaxcomp.data.bag.config import ExtractConfig, Topics
-        from jaxcomp.data.bag.extract import _require_topics, _resolve_topics, bag_stem
-        from jaxcomp.data.bag.reader import _Bag
-        from jaxcomp.data.bag.scan import _pass1
-        from jaxcomp.data.bag.sync import _sync
+        from jaxcomp.data.bag.extract import bag_stem, plan_bag, select_topics
+        from jaxcomp.data.bag.reader import Bag
+        from jaxcomp.data.bag.scan import pass1
         from jaxcomp.data.sequence import SequenceMeta
 
         self.path = Path(path)
         config = ExtractConfig(preset=preset, topics=topics or Topics(), use_depth=use_depth,
                                stage=stage or "unknown", terrain=terrain)
-        self._bag = bag = _Bag(self.path)
+        self._bag = bag = Bag(self.path)
         try:
             self.kind = "ros2 bag" if bag.is2 else "ros1 bag"
-            topics = _resolve_topics(bag, config)
-            _require_topics(bag, topics, config)
-            if not use_depth or (topics.depth is not None
-                                 and topics.depth not in bag.topic_types()):
-                topics = replace(topics, depth=None)
-            self.topics = topics
-            p1 = _pass1(bag, topics)
+            self.topics = topics = select_topics(bag, config)
+            p1 = pass1(bag, topics)
             self._check_odometry_span(p1, topics)
-            K = _resolve_K(p1, config, bag, topics)
-            T_bc, T_src = _resolve_T_base_camera(p1, config, bag, topics)
-            plan = _sync(p1, config, bag, topics)
-            T_wc = plan.T_odom_base @ T_bc
-            if not np.all(np.isfinite(T_wc)):
-                raise BagError(f"{self.path}: non-finite camera pose after interpolation")
-            self._plan = plan
+            bp = plan_bag(bag, topics, p1, config)
+            self._plan = plan = bp.plan
             ci = p1.camera_info
             w, h = (ci["width"], ci["height"]) if ci is not None else self._first_size()
-            t = np.asarray(plan.times, np.float64)
-            rate = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 1.0
             self.source = {"bag": str(self.path), "preset": preset,
                            "topics": {k: getattr(topics, k) for k in Topics.__dataclass_fields__},
-                           "T_base_camera_from": T_src, "images_in_bag": len(p1.image_stamps),
+                           "T_base_camera_from": bp.T_base_camera_from,
+                           "images_in_bag": len(p1.image_stamps),
                            "frames_dropped": {k: v for k, v in plan.dropped.items() if v}}
             self.meta = SequenceMeta(name=bag_stem(self.path), stage=config.stage,
-                                     rate_hz=float(rate), width=int(w), height=int(h), K=K,
+                                     rate_hz=bp.rate_hz, width=int(w), height=int(h), K=bp.K,
                                      depth_scale=1000.0, depth_range=(0.2, 20.0),
-                                     T_base_camera=T_bc, source=self.source,
+                                     T_base_camera=bp.T_base_camera, source=self.source,
                                      terrain=config.terrain)
             self.camera = _camera(self.meta)
-            self.timestamps = t
-            self.poses = T_wc
+            self.timestamps = np.asarray(plan.times, np.float64)
+            self.poses = bp.T_world_camera
             ct = np.asarray(p1.cmd_times, np.int64)
             order = np.argsort(ct, kind="stable")
             self.commands = (ct[order] / 1e9,
@@ -187,7 +174,7 @@ class BagSource(ReplaySource):
 
     def _check_odometry_span(self, p1, topics) -> None:
         if not p1.image_stamps or not p1.odom_stamps:
-            return  # _sync names the empty topic
+            return  # sync names the empty topic
         img_end, odo_end = p1.image_stamps[-1], p1.odom_stamps[-1]
         gap = (img_end - odo_end) / 1e9
         if gap > ODOM_END_TOLERANCE_S:
@@ -210,38 +197,12 @@ class BagSource(ReplaySource):
 
     def frames(self) -> Iterator[SourceFrame]:
         """Pass 2: each synced frame's image (and depth) in stamp order."""
-        from jaxcomp.data import rosbag_msgs as rm
+        from jaxcomp.data.bag.extract import pair_frames
 
-        plan, topics = self._plan, self.topics
-        n = plan.image_ns.size
-        frame_of = {int(ns): i for i, ns in enumerate(plan.image_ns)}
-        users: dict[int, int] = {}
-        if plan.depth_ns is not None:
-            for ns in plan.depth_ns:
-                users[int(ns)] = users.get(int(ns), 0) + 1
-        rgbs: dict[int, Any] = {}
-        depths: dict[int, Any] = {}
-        nxt = 0
-        wanted = [x for x in (topics.image, topics.depth if plan.depth_ns is not None
-                              else None) if x]
-        for topic, msgtype, _recv, msg in self._bag.messages(wanted):
-            ns = rm.stamp_ns(msg.header.stamp)
-            if topic == topics.image and ns in frame_of:
-                rgbs[frame_of[ns]] = (msgtype, msg)
-            elif topic == topics.depth and ns in users:
-                depths[ns] = (msgtype, msg)
-            else:
-                continue
-            while nxt < n and nxt in rgbs and (plan.depth_ns is None
-                                               or int(plan.depth_ns[nxt]) in depths):
-                yield self._frame(nxt, rgbs.pop(nxt), depths, users)
-                nxt += 1
-        if nxt < n:
-            raise BagError(f"{self.path}: frame {nxt} (stamp "
-                           f"{rm.fmt_stamp(int(plan.image_ns[nxt]))} s): its image was not "
-                           "found in the second pass")
+        for i, rgb_item, depth_item in pair_frames(self._bag, self.topics, self._plan):
+            yield self._frame(i, rgb_item, depth_item)
 
-    def _frame(self, i: int, rgb_item, depths: dict, users: dict) -> SourceFrame:
+    def _frame(self, i: int, rgb_item, depth_item) -> SourceFrame:
         from jaxcomp.data import rosbag_msgs as rm
 
         plan = self._plan
@@ -253,14 +214,11 @@ class BagSource(ReplaySource):
         else:
             rgb = rm.decode_color(msg, msgtype, where)
         depth = None
-        if plan.depth_ns is not None:
+        if depth_item is not None:
             dns = int(plan.depth_ns[i])
-            mt, dmsg = depths[dns]
+            mt, dmsg = depth_item
             depth = rm.decode_depth(dmsg, mt, f"{self.path}: topic {self.topics.depth}, frame "
                                               f"{i} at stamp {rm.fmt_stamp(dns)} s")
-            users[dns] -= 1
-            if users[dns] == 0:
-                del depths[dns]
         return SourceFrame(i, float(self.timestamps[i]), rgb, depth, self.poses[i])
 
     def close(self) -> None:

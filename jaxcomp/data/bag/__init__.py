@@ -7,14 +7,17 @@ TerraSentia preset's topics.
 
 * :mod:`~jaxcomp.data.bag.config`: topic names, robot presets (the TerraSentia camera mount) and
   ``ExtractConfig`` (the options' domains, and the checks of K, the mount and the depth range);
-* :mod:`~jaxcomp.data.bag.reader`: an open bag, its reader errors turned into one-line
+* :mod:`~jaxcomp.data.bag.reader`: ``Bag``, an open bag, its reader errors turned into one-line
   ``BagError`` messages, and ``check_bag_input`` (is it a bag at all);
-* :mod:`~jaxcomp.data.bag.scan`: pass 1, the stamps, poses, commands and calibration of a bag
+* :mod:`~jaxcomp.data.bag.scan`: ``pass1``, the stamps, poses, commands and calibration of a bag
   (and its two clocks);
-* :mod:`~jaxcomp.data.bag.calib`: K and the camera mount, and their precedence;
-* :mod:`~jaxcomp.data.bag.sync`: which images become frames, with which pose, depth and command;
+* :mod:`~jaxcomp.data.bag.calib`: ``resolve_K`` and ``resolve_T_base_camera``, K and the camera
+  mount, and their precedence;
+* :mod:`~jaxcomp.data.bag.sync`: ``sync``, which images become frames, with which pose, depth
+  and command;
 * :mod:`~jaxcomp.data.bag.extract`: ``extract_bag``, ``extract_bags`` (several, in
-  parallel), topic selection and pass 2 (the writing);
+  parallel), and the steps the replay's bag source shares: ``select_topics`` (topic
+  selection), ``plan_bag`` (calibration and sync after pass 1) and ``pair_frames`` (pass 2);
 * :mod:`~jaxcomp.data.bag.write`: ``write_bag`` (and ``check_bag_output``).
 
 ROS message decoding and encoding live in :mod:`jaxcomp.data.rosbag_msgs`.

@@ -24,13 +24,13 @@ from jaxcomp.data.bag.config import (
     intrinsics_matrix,
     rigid_matrix,
 )
-from jaxcomp.data.bag.reader import _Bag
-from jaxcomp.data.bag.scan import _Pass1
+from jaxcomp.data.bag.reader import Bag
+from jaxcomp.data.bag.scan import Pass1
 from jaxcomp.data.sequence.schema import K_problem
 from jaxcomp.errors import BagError
 
 
-def _tf_chain(edges: list[tuple[str, str, np.ndarray]], src: str, dst: str) -> np.ndarray | None:
+def tf_chain(edges: list[tuple[str, str, np.ndarray]], src: str, dst: str) -> np.ndarray | None:
     """T_src_dst (4, 4) by breadth-first search over the static transforms, or None."""
     if src == dst:
         return np.eye(4)
@@ -53,14 +53,30 @@ def _tf_chain(edges: list[tuple[str, str, np.ndarray]], src: str, dst: str) -> n
     return None
 
 
-def _resolve_T_base_camera(
-    p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics
+def resolve_T_base_camera(
+    p: Pass1, config: ExtractConfig, bag: Bag, topics: Topics
 ) -> tuple[np.ndarray, str]:
+    """The camera mount, by the precedence of the module docstring: flag, /tf_static, preset.
+
+    Args:
+      p: pass 1 of the bag (its static transforms and frame names).
+      config: the extraction settings (``T_base_camera``, ``preset``).
+      bag: the bag (for its path in errors).
+      topics: the roles' topics (``tf_static``).
+
+    Returns:
+      (T_base_camera (4, 4) float64, where it came from: "flag", "<tf topic>: base -> camera"
+      or "preset <name>").
+
+    Raises:
+      BagError: a non-finite /tf_static chain, or no source of the mount at all.
+      ConfigError: an invalid ``--T-base-camera`` matrix.
+    """
     if config.T_base_camera is not None:
         return rigid_matrix(config.T_base_camera, "--T-base-camera"), "flag"
     base, cam = p.odom_child or "", p.image_frame_id or ""
     if p.tf:
-        T = _tf_chain(p.tf, base, cam)
+        T = tf_chain(p.tf, base, cam)
         if T is not None:
             if not np.all(np.isfinite(T)):
                 raise BagError(f"{bag.path}: topic {topics.tf_static}: non-finite transform "
@@ -76,7 +92,24 @@ def _resolve_T_base_camera(
     )
 
 
-def _resolve_K(p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics) -> np.ndarray:
+def resolve_K(p: Pass1, config: ExtractConfig, bag: Bag, topics: Topics) -> np.ndarray:
+    """The intrinsics: ``config.K`` if given, else the first camera_info's.
+
+    Args:
+      p: pass 1 of the bag (its first camera_info).
+      config: the extraction settings (``K``, ``ignore_distortion``).
+      bag: the bag (for its path and topic list in errors).
+      topics: the roles' topics (``camera_info``, ``image``: "rect" in either name marks a
+        rectified stream).
+
+    Returns:
+      (3, 3) float64 K.
+
+    Raises:
+      BagError: no camera_info and no ``--K``, an invalid K, or non-zero distortion on a stream
+        not marked rectified (without ``ignore_distortion``).
+      ConfigError: an invalid ``--K``.
+    """
     if config.K is not None:
         return intrinsics_matrix(config.K, "--K")
     ci = p.camera_info

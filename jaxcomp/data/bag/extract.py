@@ -6,19 +6,24 @@ preset's, else (without a preset) the bag's only topic of the right type.
 * **Pass 1** (:mod:`~jaxcomp.data.bag.scan`) keeps only stamps, poses, commands, the
   camera_info and the static transforms;
 * **Sync** (:mod:`~jaxcomp.data.bag.sync`) chooses the frames, and
-  :mod:`~jaxcomp.data.bag.calib` gives K and the camera mount;
-* **Pass 2** iterates the image and depth topics again, decodes only the chosen messages and
-  writes each frame as soon as its colour and depth images have both been seen (a small buffer
-  absorbs the arrival skew between the two topics). The :class:`SequenceWriter` writes into a
-  ``.partial-*`` directory and renames it at the end, so a killed run never leaves a sequence
-  that looks complete.
+  :mod:`~jaxcomp.data.bag.calib` gives K and the camera mount (:func:`plan_bag`, both);
+* **Pass 2** (:func:`pair_frames`) iterates the image and depth topics again and gives each
+  chosen frame as soon as its colour and depth images have both been seen (a small buffer
+  absorbs the arrival skew between the two topics); only these messages are decoded and written.
+  The :class:`SequenceWriter` writes into a ``.partial-*`` directory and renames it at the end,
+  so a killed run never leaves a sequence that looks complete.
+
+The replay's :class:`jaxcomp.runtime.sources.BagSource` reads a bag through the same
+:func:`select_topics`, :func:`~jaxcomp.data.bag.scan.pass1`, :func:`plan_bag` and
+:func:`pair_frames`.
 """
 
 from __future__ import annotations
 
 import os
 import sys
-from dataclasses import replace
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +31,11 @@ import numpy as np
 
 from jaxcomp._io import check_output
 from jaxcomp.data import rosbag_msgs as rm
-from jaxcomp.data.bag.calib import _resolve_K, _resolve_T_base_camera
+from jaxcomp.data.bag.calib import resolve_K, resolve_T_base_camera
 from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics
-from jaxcomp.data.bag.reader import _Bag, check_bag_input
-from jaxcomp.data.bag.scan import _pass1
-from jaxcomp.data.bag.sync import _sync
+from jaxcomp.data.bag.reader import Bag, check_bag_input
+from jaxcomp.data.bag.scan import Pass1, pass1
+from jaxcomp.data.bag.sync import Plan, sync
 from jaxcomp.errors import BagError, JaxcompError
 
 
@@ -79,7 +84,7 @@ _ROLE_WORDS = {
 }
 
 
-def _resolve_topics(bag: _Bag, config: ExtractConfig) -> Topics:
+def _resolve_topics(bag: Bag, config: ExtractConfig) -> Topics:
     """Topic per role: explicit > preset > the bag's only topic of the right type."""
     preset = PRESETS[config.preset].topics if config.preset else Topics()
     topics = preset.merged(config.topics)
@@ -103,7 +108,7 @@ def _resolve_topics(bag: _Bag, config: ExtractConfig) -> Topics:
     return Topics(**chosen, tf_static=topics.tf_static)
 
 
-def _require_topics(bag: _Bag, topics: Topics, config: ExtractConfig) -> None:
+def _require_topics(bag: Bag, topics: Topics, config: ExtractConfig) -> None:
     have = bag.topic_types()
     required = ["image", "odom", "cmd"] + ([] if config.K is not None else ["camera_info"])
     for role in required:
@@ -122,6 +127,139 @@ def _require_topics(bag: _Bag, topics: Topics, config: ExtractConfig) -> None:
                 f"{bag.path}: topic {name} has type {have[name]}, expected "
                 f"{' or '.join(types)} for the {_ROLE_WORDS[role]}"
             )
+
+
+def select_topics(bag: Bag, config: ExtractConfig) -> Topics:
+    """Each role's topic, checked against the bag.
+
+    Explicit (``config.topics``) > preset > the bag's only topic of the right type. The depth
+    topic is dropped (None) when ``config.use_depth`` is off or the bag lacks it: depth is
+    optional.
+
+    Args:
+      bag: the open bag.
+      config: the extraction settings (``preset``, ``topics``, ``use_depth``, ``K``).
+
+    Returns:
+      The Topics to read.
+
+    Raises:
+      BagError: several candidate topics for a role, a required topic (image, odometry,
+        commands, camera_info without ``--K``) missing, or a topic of the wrong type.
+    """
+    topics = _resolve_topics(bag, config)
+    _require_topics(bag, topics, config)
+    if not config.use_depth or (topics.depth is not None
+                                and topics.depth not in bag.topic_types()):
+        topics = replace(topics, depth=None)
+    return topics
+
+
+@dataclass(frozen=True)
+class BagPlan:
+    """What calibration and sync make of a bag's pass 1: everything but the images.
+
+    Attributes:
+      K: (3, 3) float64 intrinsics.
+      T_base_camera: (4, 4) float64 camera mount.
+      T_base_camera_from: where the mount came from ("flag", the /tf_static chain, a preset).
+      plan: the synced frames (:class:`~jaxcomp.data.bag.sync.Plan`).
+      T_world_camera: (F, 4, 4) float64 camera pose of each frame, world = the odometry frame.
+      rate_hz: ``config.rate_hz``, else 1 / the median frame interval (1.0 for one frame).
+    """
+
+    K: np.ndarray
+    T_base_camera: np.ndarray
+    T_base_camera_from: str
+    plan: Plan
+    T_world_camera: np.ndarray
+    rate_hz: float
+
+
+def plan_bag(bag: Bag, topics: Topics, p1: Pass1, config: ExtractConfig) -> BagPlan:
+    """K, the camera mount (:mod:`~jaxcomp.data.bag.calib`) and the frames
+    (:mod:`~jaxcomp.data.bag.sync`) of a bag after pass 1.
+
+    Args:
+      bag: the open bag.
+      topics: the topics read (:func:`select_topics`).
+      p1: pass 1 of the bag (:func:`~jaxcomp.data.bag.scan.pass1`).
+      config: the extraction settings.
+
+    Returns:
+      The :class:`BagPlan`.
+
+    Raises:
+      BagError: no usable K or camera mount, nothing to sync, or a non-finite camera pose.
+      ConfigError: an invalid ``--K`` or ``--T-base-camera``.
+    """
+    K = resolve_K(p1, config, bag, topics)
+    T_bc, T_src = resolve_T_base_camera(p1, config, bag, topics)
+    plan = sync(p1, config, bag, topics)
+    T_wc = plan.T_odom_base @ T_bc
+    if not np.all(np.isfinite(T_wc)):
+        raise BagError(f"{bag.path}: non-finite camera pose after interpolation")
+    rate = config.rate_hz
+    if rate is None:
+        rate = 1.0 / float(np.median(np.diff(plan.times))) if plan.times.size > 1 else 1.0
+    return BagPlan(K, T_bc, T_src, plan, T_wc, float(rate))
+
+
+def pair_frames(bag: Bag, topics: Topics, plan: Plan
+                ) -> Iterator[tuple[int, tuple[str, Any], tuple[str, Any] | None]]:
+    """Pass 2: each planned frame's colour (and depth) message, in frame order, undecoded.
+
+    A frame is given as soon as both of its messages have been read; those that arrive early
+    wait in a buffer, and a depth message shared by several frames is kept until its last one.
+
+    Args:
+      bag: the open bag.
+      topics: the topics read.
+      plan: the synced frames.
+
+    Yields:
+      (frame index i, (msgtype, colour message), (msgtype, depth message) or None without
+      depth).
+
+    Raises:
+      BagError: a frame's colour or depth image is not in the bag on this pass.
+    """
+    n = plan.image_ns.size
+    frame_of_image = {int(ns): i for i, ns in enumerate(plan.image_ns)}
+    depth_users: dict[int, int] = {}
+    if plan.depth_ns is not None:
+        for ns in plan.depth_ns:
+            depth_users[int(ns)] = depth_users.get(int(ns), 0) + 1
+    pending_rgb: dict[int, tuple[str, Any]] = {}
+    pending_depth: dict[int, tuple[str, Any]] = {}
+    nxt = 0
+    wanted = [t for t in (topics.image, topics.depth if plan.depth_ns is not None else None) if t]
+    for topic, msgtype, _recv, msg in bag.messages(wanted):
+        ns = rm.stamp_ns(msg.header.stamp)
+        if topic == topics.image and ns in frame_of_image:
+            pending_rgb[frame_of_image[ns]] = (msgtype, msg)
+        elif topic == topics.depth and ns in depth_users:
+            pending_depth[ns] = (msgtype, msg)
+        else:
+            continue
+        while nxt < n and nxt in pending_rgb and (
+            plan.depth_ns is None or int(plan.depth_ns[nxt]) in pending_depth
+        ):
+            depth_item = None
+            if plan.depth_ns is not None:
+                dns = int(plan.depth_ns[nxt])
+                depth_item = pending_depth[dns]
+                depth_users[dns] -= 1
+                if depth_users[dns] == 0:
+                    del pending_depth[dns]
+            yield nxt, pending_rgb.pop(nxt), depth_item
+            nxt += 1
+    if nxt < n:
+        missing = "colour image" if nxt not in pending_rgb else "depth image"
+        raise BagError(
+            f"{bag.path}: frame {nxt} (stamp {rm.fmt_stamp(int(plan.image_ns[nxt]))} s): its "
+            f"{missing} was not found in the second pass"
+        )
 
 
 def extract_bag(
@@ -152,27 +290,15 @@ def extract_bag(
     path = Path(bag_path)
     out = check_extract_paths(path, out_dir, config)
     name = out.name
-    bag = _Bag(path)
+    bag = Bag(path)
     try:
-        topics = _resolve_topics(bag, config)
-        _require_topics(bag, topics, config)
-        if not config.use_depth:
-            topics = replace(topics, depth=None)
-        elif topics.depth is not None and topics.depth not in bag.topic_types():
-            topics = replace(topics, depth=None)  # depth is optional
-        p1 = _pass1(bag, topics)
-        K = _resolve_K(p1, config, bag, topics)
-        T_bc, T_src = _resolve_T_base_camera(p1, config, bag, topics)
-        plan = _sync(p1, config, bag, topics)
-        T_wc = plan.T_odom_base @ T_bc
-        if not np.all(np.isfinite(T_wc)):
-            raise BagError(f"{bag.path}: non-finite camera pose after interpolation")
+        topics = select_topics(bag, config)
+        p1 = pass1(bag, topics)
+        bp = plan_bag(bag, topics, p1, config)
+        K, T_bc, plan = bp.K, bp.T_base_camera, bp.plan
         rgb_format = config.rgb_format
         if rgb_format == "auto":
             rgb_format = "jpg" if p1.image_jpeg else "png"
-        rate = config.rate_hz
-        if rate is None:
-            rate = 1.0 / float(np.median(np.diff(plan.times))) if plan.times.size > 1 else 1.0
         ci = p1.camera_info
         source = {
             "bag": str(path),
@@ -181,7 +307,7 @@ def extract_bag(
             "odom_frame": p1.odom_frame,
             "base_frame": p1.odom_child,
             "camera_frame": p1.image_frame_id,
-            "T_base_camera_from": T_src,
+            "T_base_camera_from": bp.T_base_camera_from,
             "sync_tolerance_s": config.sync_tolerance_s,
             "odom_max_gap_s": config.odom_max_gap_s,
             "rate_hz": config.rate_hz,
@@ -201,7 +327,7 @@ def extract_bag(
                     f"{topics.camera_info} says {ci['width']}x{ci['height']}"
                 )
             meta = SequenceMeta(
-                name=name, stage=config.stage, rate_hz=float(rate), width=int(w), height=int(h),
+                name=name, stage=config.stage, rate_hz=bp.rate_hz, width=int(w), height=int(h),
                 K=K, depth_scale=float(config.depth_scale),
                 depth_range=tuple(config.depth_range), T_base_camera=T_bc, source=source,
                 terrain=config.terrain,
@@ -213,7 +339,7 @@ def extract_bag(
             return state["writer"]
 
         try:
-            _pass2(bag, topics, plan, T_wc, make_writer, state, progress, name)
+            _pass2(bag, topics, plan, bp.T_world_camera, make_writer, state, progress, name)
             writer = state["writer"]
             if writer is None:
                 raise BagError(f"{bag.path}: topic {topics.image}: no chosen image found in "
@@ -235,45 +361,17 @@ def extract_bag(
 def _pass2(bag, topics, plan, T_wc, make_writer, state, progress, name) -> None:
     from tqdm import tqdm
 
-    n = plan.image_ns.size
-    frame_of_image = {int(ns): i for i, ns in enumerate(plan.image_ns)}
-    depth_users: dict[int, int] = {}
-    if plan.depth_ns is not None:
-        for ns in plan.depth_ns:
-            depth_users[int(ns)] = depth_users.get(int(ns), 0) + 1
-    pending_rgb: dict[int, tuple[str, Any]] = {}
-    pending_depth: dict[int, tuple[str, Any]] = {}
-    nxt = 0
-    wanted = [t for t in (topics.image, topics.depth if plan.depth_ns is not None else None) if t]
-    bar = tqdm(total=n, desc=f"extract {name}", unit="frame", disable=not progress, leave=False)
+    bar = tqdm(total=plan.image_ns.size, desc=f"extract {name}", unit="frame",
+               disable=not progress, leave=False)  # fmt: skip
     try:
-        for topic, msgtype, _recv, msg in bag.messages(wanted):
-            ns = rm.stamp_ns(msg.header.stamp)
-            if topic == topics.image and ns in frame_of_image:
-                pending_rgb[frame_of_image[ns]] = (msgtype, msg)
-            elif topic == topics.depth and ns in depth_users:
-                pending_depth[ns] = (msgtype, msg)
-            else:
-                continue
-            while nxt < n and nxt in pending_rgb and (
-                plan.depth_ns is None or int(plan.depth_ns[nxt]) in pending_depth
-            ):
-                _write_frame(bag, topics, plan, T_wc, nxt, pending_rgb.pop(nxt), pending_depth,
-                             depth_users, make_writer, state)  # fmt: skip
-                nxt += 1
-                bar.update(1)
+        for i, rgb_item, depth_item in pair_frames(bag, topics, plan):
+            _write_frame(bag, topics, plan, T_wc, i, rgb_item, depth_item, make_writer, state)
+            bar.update(1)
     finally:
         bar.close()
-    if nxt < n:
-        missing = "colour image" if nxt not in pending_rgb else "depth image"
-        raise BagError(
-            f"{bag.path}: frame {nxt} (stamp {rm.fmt_stamp(int(plan.image_ns[nxt]))} s): its "
-            f"{missing} was not found in the second pass"
-        )
 
 
-def _write_frame(bag, topics, plan, T_wc, i, rgb_item, pending_depth, depth_users, make_writer,
-                 state) -> None:  # fmt: skip
+def _write_frame(bag, topics, plan, T_wc, i, rgb_item, depth_item, make_writer, state) -> None:
     ns = int(plan.image_ns[i])
     where = f"{bag.path}: topic {topics.image}, frame {i} at stamp {rm.fmt_stamp(ns)} s"
     rgb = rm.decode_color(rgb_item[1], rgb_item[0], where)
@@ -283,17 +381,13 @@ def _write_frame(bag, topics, plan, T_wc, i, rgb_item, pending_depth, depth_user
         raise BagError(f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]}, frame 0 was "
                        f"{meta.width}x{meta.height}")  # fmt: skip
     depth = None
-    if plan.depth_ns is not None:
+    if depth_item is not None:
         dns = int(plan.depth_ns[i])
         dwhere = f"{bag.path}: topic {topics.depth}, frame {i} at stamp {rm.fmt_stamp(dns)} s"
-        mt, dmsg = pending_depth[dns]
-        depth = rm.decode_depth(dmsg, mt, dwhere)
+        depth = rm.decode_depth(depth_item[1], depth_item[0], dwhere)
         if depth.shape != (meta.height, meta.width):
             raise BagError(f"{dwhere}: depth is {depth.shape[1]}x{depth.shape[0]}, the colour "
                            f"images are {meta.width}x{meta.height}")  # fmt: skip
-        depth_users[dns] -= 1
-        if depth_users[dns] == 0:
-            del pending_depth[dns]
     v, w = plan.commands[i]
     writer.add_frame(plan.times[i], rgb, depth, T_wc[i], float(v), float(w))
 

@@ -70,8 +70,22 @@ def check_bag_input(path: Path) -> None:
                        "mapping)")  # fmt: skip
 
 
-class _Bag:
-    """An open AnyReader with errors turned into BagError naming the bag."""
+class Bag:
+    """An open bag: a ``rosbags`` AnyReader whose errors become one-line BagErrors naming it.
+
+    Args:
+      path: a ROS 1 ``.bag`` file or a ROS 2 bag folder (checked first by
+        :func:`check_bag_input`).
+
+    Attributes:
+      path: the bag's path.
+      reader: the open ``rosbags.highlevel.AnyReader``.
+      errors: the reader's exception types that are turned into BagError.
+      is2: True for a ROS 2 bag.
+
+    Raises:
+      BagError: not a bag, or one that cannot be opened (corrupt or truncated).
+    """
 
     def __init__(self, path: Path):
         from rosbags.highlevel import AnyReader
@@ -87,20 +101,33 @@ class _Bag:
         self.is2 = self.reader.is2
 
     def close(self) -> None:
+        """Closes the reader; a bag that failed mid-read and refuses to close is let be."""
         try:
             self.reader.close()
         except self.errors:
             pass  # a bag that failed mid-read may refuse to close; nothing is left to release
 
     def topic_types(self) -> dict[str, str]:
+        """Each topic's message type (e.g. ``sensor_msgs/msg/Image``), by topic name."""
         return {c.topic: c.msgtype for c in self.reader.connections}
 
     def topic_list(self) -> str:
+        """The topics and their types as one line for error messages ("none" when empty)."""
         tt = self.topic_types()
         return ", ".join(f"{t} ({ty})" for t, ty in sorted(tt.items())) or "none"
 
     def messages(self, topics: list[str]) -> Iterator[tuple[str, str, int, Any]]:
-        """(topic, msgtype, receive time ns, deserialised message) in bag order."""
+        """The messages of ``topics``, in bag order.
+
+        Args:
+          topics: topic names; names the bag lacks are ignored.
+
+        Yields:
+          (topic, msgtype, receive time [ns] int, deserialised message).
+
+        Raises:
+          BagError: a message cannot be read or deserialised (naming the topic and time).
+        """
         conns = [c for c in self.reader.connections if c.topic in topics]
         if not conns:
             return

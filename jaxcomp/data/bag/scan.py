@@ -20,13 +20,27 @@ import numpy as np
 
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.config import Topics
-from jaxcomp.data.bag.reader import _Bag
+from jaxcomp.data.bag.reader import Bag
 from jaxcomp.errors import BagError
 
 
 @dataclass
-class _Pass1:
-    """What pass 1 keeps of a bag (stamps in integer nanoseconds), for sync and calibration."""
+class Pass1:
+    """What pass 1 keeps of a bag (stamps in integer nanoseconds), for sync and calibration.
+
+    Attributes:
+      image_stamps, depth_stamps, odom_stamps: header stamps [ns] of each image, depth image
+        and odometry message, in bag order (strictly increasing).
+      image_frame_id: the first image's ``frame_id`` (the optical frame), leading "/" removed.
+      image_jpeg: the first image is a JPEG ``CompressedImage``.
+      odom_t, odom_q: each odometry message's (3,) translation and (4,) quaternion (x, y, z, w).
+      odom_frame, odom_child: the first odometry message's frame and child frame (the base).
+      cmd_times: each command's time [ns]: the receive time of a Twist, the header stamp of a
+        TwistStamped; cmd_values: its (v [m/s], omega [rad/s]).
+      camera_info: the first camera_info's fields (:func:`jaxcomp.data.rosbag_msgs.
+        camera_info_fields`), or None.
+      tf: the static transforms, (parent, child, (4, 4) T_parent_child).
+    """
 
     image_stamps: list[int] = field(default_factory=list)
     image_frame_id: str | None = None
@@ -51,8 +65,21 @@ def _check_order(stamps: list[int], ns: int, topic: str, path: Path) -> None:
         )
 
 
-def _pass1(bag: _Bag, topics: Topics) -> _Pass1:
-    p = _Pass1()
+def pass1(bag: Bag, topics: Topics) -> Pass1:
+    """Pass 1: reads the small messages of ``topics`` (images only for their headers).
+
+    Args:
+      bag: the open bag.
+      topics: the roles' topics (None or absent topics are skipped).
+
+    Returns:
+      The :class:`Pass1` of the bag.
+
+    Raises:
+      BagError: an unsupported image or depth encoding, stamps out of order, a non-finite or
+        non-unit odometry pose, or a non-finite command (naming the topic and stamp).
+    """
+    p = Pass1()
     wanted = [t for t in (topics.image, topics.depth, topics.camera_info, topics.odom,
                           topics.cmd, topics.tf_static) if t]  # fmt: skip
     for topic, msgtype, recv, msg in bag.messages(wanted):

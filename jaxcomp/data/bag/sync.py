@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxcomp.data.bag.config import ExtractConfig, Topics
-from jaxcomp.data.bag.reader import _Bag
-from jaxcomp.data.bag.scan import _Pass1
+from jaxcomp.data.bag.reader import Bag
+from jaxcomp.data.bag.scan import Pass1
 from jaxcomp.data.poses import interpolate_poses, pose_from_tq
 from jaxcomp.errors import BagError
 
@@ -42,16 +42,41 @@ def _select_rate(stamps_s: np.ndarray, rate_hz: float) -> np.ndarray:
 
 
 @dataclass
-class _Plan:
-    image_ns: np.ndarray  # (F,) int64
-    depth_ns: np.ndarray | None  # (F,) int64
-    times: np.ndarray  # (F,) float64 seconds
-    T_odom_base: np.ndarray  # (F, 4, 4)
-    commands: np.ndarray  # (F, 2)
+class Plan:
+    """The frames of a bag: which images, with which depth image, pose and command.
+
+    Attributes:
+      image_ns: (F,) int64 header stamp [ns] of each frame's colour image.
+      depth_ns: (F,) int64 header stamp [ns] of each frame's depth image, or None (no depth).
+      times: (F,) float64 frame times [s] (the image stamps).
+      T_odom_base: (F, 4, 4) float64 base pose in the odometry frame, interpolated at each frame.
+      commands: (F, 2) float64 (v [m/s], omega [rad/s]) in effect at each frame.
+      dropped: images dropped, by reason (zero counts included).
+    """
+
+    image_ns: np.ndarray
+    depth_ns: np.ndarray | None
+    times: np.ndarray
+    T_odom_base: np.ndarray
+    commands: np.ndarray
     dropped: dict[str, int]
 
 
-def _sync(p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics) -> _Plan:
+def sync(p: Pass1, config: ExtractConfig, bag: Bag, topics: Topics) -> Plan:
+    """Chooses the frames by the rules of the module docstring.
+
+    Args:
+      p: pass 1 of the bag.
+      config: the extraction settings (``odom_max_gap_s``, ``sync_tolerance_s``, ``rate_hz``).
+      bag: the bag (for its path in errors).
+      topics: the roles' topics (``depth`` None: no depth).
+
+    Returns:
+      The :class:`Plan`, F >= 1 frames in stamp order.
+
+    Raises:
+      BagError: no images, odometry or commands, or none of the images could be synced.
+    """
     img = np.asarray(p.image_stamps, dtype=np.int64)
     if img.size == 0:
         raise BagError(f"{bag.path}: image topic {topics.image} has no messages")
@@ -112,7 +137,7 @@ def _sync(p: _Pass1, config: ExtractConfig, bag: _Bag, topics: Topics) -> _Plan:
     else:
         # Query exactly at sample times where they coincide (np.interp-style is exact there).
         T_ob = interpolate_poses(odo_s, poses, np.clip(times, odo_s[0], odo_s[-1]))
-    return _Plan(
+    return Plan(
         image_ns=img[idx],
         depth_ns=None if depth_ns is None else depth_ns[idx],
         times=times,

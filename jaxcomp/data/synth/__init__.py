@@ -8,6 +8,8 @@
 * :mod:`~jaxcomp.data.synth.camera`: the ZED 2 intrinsics and the camera mount on the base;
 * :mod:`~jaxcomp.data.synth.config`: ``SynthConfig``, everything a synthetic sequence depends on;
 * :mod:`~jaxcomp.data.synth.trajectory`: the skid-steer drive (commands, exact arcs, terrain);
+* :mod:`~jaxcomp.data.synth.frame`: ``synth_frame``, one rendered frame of a drive with its
+  camera (and optional sensor drop-outs), the benchmarks' input;
 * :mod:`~jaxcomp.data.synth.writer`: ``generate_sequence``, a drive written as a
   jaxcomp-sequence/1 (and optionally a bag), all-or-nothing, its outputs checked first
   (``check_synth_outputs``).
@@ -17,6 +19,7 @@ T_world_camera = T_world_base @ T_base_camera.
 
 from jaxcomp.data.synth.camera import ZED_K, ZED_SIZE, synth_intrinsics, synth_T_base_camera
 from jaxcomp.data.synth.config import SynthConfig
+from jaxcomp.data.synth.frame import SynthFrame, synth_frame
 from jaxcomp.data.synth.raycast import render_view
 from jaxcomp.data.synth.textures import sky_colour, soil_colour
 from jaxcomp.data.synth.trajectory import (
@@ -50,6 +53,8 @@ __all__ = [
     "simulate_trajectory",
     "world_for",
     "integrate_skid_steer",
+    "SynthFrame",
+    "synth_frame",
     "generate_sequence",
     "check_synth_outputs",
     "CMD_RATE_HZ",
