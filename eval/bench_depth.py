@@ -10,13 +10,15 @@ call so that every row sees the same background load.
 ``--split`` also times the two parts on their own, in both frameworks: the encoder (patch
 embedding, position embeddings and the ViT blocks, up to the four normed intermediates) and
 the head (transformers' neck + head; the flax DPT head), each on the other part's output.
-``--attention einsum,dpa`` times flax with each attention implementation (``ViTConfig.attention``).
+``--attention fused,einsum`` (the default) times flax with each attention implementation
+(``ViTConfig.attention``: the fused CPU kernel of :mod:`jaxcomp.models.fused_attention`, which
+the depth model uses by default, and XLA's einsums; also ``dpa``).
 ``--xla-flags NAME[=FLAGS] ...`` runs the whole benchmark once per variant in a subprocess with
 ``XLA_FLAGS`` set (XLA reads it once per process), torch included, so that each variant's
 ratios come from one run; a bare NAME is one of the presets in ``XLA_PRESETS``.
 
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
-    python eval/bench_depth.py --split --attention einsum,dpa --xla-flags default onednn
+    python eval/bench_depth.py --split --attention fused,einsum,dpa --xla-flags default onednn
     python eval/bench_depth.py --dtype bfloat16      # flax in bf16 (GPU)
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
     python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
@@ -273,8 +275,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", default="518x924,518x518", help="HxW list, multiples of 14")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    p.add_argument("--attention", default="einsum",
-                   help="flax attention implementations to time, comma-separated: einsum, dpa")
+    p.add_argument("--attention", default="fused,einsum",
+                   help="flax attention implementations to time, comma-separated: fused (the "
+                        "CPU kernel, the default model's), einsum, dpa, auto (default "
+                        "fused,einsum)")
     p.add_argument("--split", action="store_true",
                    help="also time the encoder and the head on their own, in both frameworks")
     p.add_argument("--xla-flags", nargs="+", metavar="NAME[=FLAGS]",
@@ -289,9 +293,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         print(markdown_table(json.loads(Path(args.markdown).read_text())))
         return 0
+    from jaxcomp.models.vit import ATTENTIONS
+
     for a in args.attention.split(","):
-        if a not in ("einsum", "dpa"):
-            raise SystemExit(f"unknown --attention {a!r} (einsum or dpa)")
+        if a not in ATTENTIONS:
+            raise SystemExit(f"unknown --attention {a!r} ({', '.join(ATTENTIONS)})")
     if args._variant is not None:  # a worker: run here, the parent merges
         write_json(args.out, _run(args, args._variant))
         return 0

@@ -27,6 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcomp.models import fused_attention
+
+ATTENTIONS = ("auto", "fused", "einsum", "dpa")  # ViTConfig.attention's values
+
 
 @dataclasses.dataclass(frozen=True)
 class ViTConfig:
@@ -46,10 +50,13 @@ class ViTConfig:
             which is offset 0.
         layer_norm_eps: LayerNorm epsilon.
         dtype: compute dtype name ("float32" or "bfloat16"); parameters stay float32.
-        attention: "einsum" (explicit q k^T, float32 softmax, v in the head-major layout) or
-            "dpa" (``jax.nn.dot_product_attention``, XLA implementation, in its (B, T, heads,
-            head_dim) layout); the same function, kept selectable so that
-            ``eval/bench_depth.py --attention`` can time both.
+        attention: how softmax(q k^T / sqrt(head_dim)) v is computed; the same function each
+            way, kept selectable so that ``eval/bench_depth.py --attention`` can time them:
+            "auto" (default: "fused" where its kernel builds, else "einsum"), "fused" (the
+            flash-attention kernel of :mod:`jaxcomp.models.fused_attention` on CPU in float32,
+            an error where it cannot be built; einsums on other platforms and dtypes), "einsum"
+            (explicit q k^T, float32 softmax) or "dpa" (``jax.nn.dot_product_attention``, XLA
+            implementation).
     """
 
     embed_dim: int = 384
@@ -62,7 +69,7 @@ class ViTConfig:
     interpolate_offset: float = 0.1
     layer_norm_eps: float = 1e-6
     dtype: str = "float32"
-    attention: str = "einsum"
+    attention: str = "auto"
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,8 +237,14 @@ class Attention(nn.Module):
             q, k, v = (jnp.swapaxes(qkv[i], 1, 2) for i in range(3))  # (B, T, heads, hd)
             o = jax.nn.dot_product_attention(q, k, v, implementation="xla").reshape(b, t, d)
             return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
+        if c.attention in ("auto", "fused"):
+            o = fused_attention.attention(qkv[0], qkv[1], qkv[2], hd**-0.5,
+                                          require=c.attention == "fused")
+            o = jnp.swapaxes(o, 1, 2).reshape(b, t, d)
+            return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
         if c.attention != "einsum":
-            raise ValueError(f"unknown attention {c.attention!r} (expected 'einsum' or 'dpa')")
+            raise ValueError(f"unknown attention {c.attention!r} (expected one of "
+                             f"{', '.join(ATTENTIONS)})")
         q, k, v = qkv[0] * (hd**-0.5), qkv[1], qkv[2]
         scores = jnp.matmul(q, jnp.swapaxes(k, -1, -2))
         att = jax.nn.softmax(scores.astype(jnp.float32), axis=-1).astype(scores.dtype)

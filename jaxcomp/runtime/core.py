@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import queue
 import threading
 import time
@@ -81,6 +82,7 @@ __all__ = [
     "decode_rgb",
     "decode_depth",
     "window_size",
+    "background_thread",
     "STALE_FACTOR",
 ]
 
@@ -89,6 +91,32 @@ WINDOW_STEP = 16  # command windows grow in steps of this many commands (one com
 # A frame arriving exactly at a display tick is shown at that tick; stamps are sums of float64
 # multiples of a period, so exact ties can come out a few ulps late.
 TIE_S = 1e-9
+# The receiver, the link and the output threads run this much nicer than the display, so that
+# on a small CPU decoding, scoring and video encoding wait for the display's tick, not it for
+# them (10: the kernel then gives them about a tenth of a contended core).
+BACKGROUND_NICE = 10
+
+
+def background_thread(nice: int = BACKGROUND_NICE) -> bool:
+    """Lowers the calling thread's CPU priority by ``nice`` (Linux: niceness is per thread,
+    and threads the caller starts afterwards, e.g. a video encoder's, inherit it).
+
+    The display thread is the one with a deadline every period; the others only need to keep
+    up on average. Lowering them needs no privilege, unlike raising the display.
+
+    Args:
+      nice: how much nicer, 0 to 19.
+
+    Returns:
+      Whether the priority was lowered (False where the platform has no per-thread niceness).
+    """
+    try:
+        tid = threading.get_native_id()
+        now = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, now + int(nice)))
+    except (AttributeError, OSError):  # no per-thread niceness (not Linux): keep going
+        return False
+    return True
 
 
 # ------------------------------------------------------------------------------ the inputs
@@ -478,6 +506,7 @@ class Receiver:
                              "arrival": float(arrival), **kw})
 
     def _work(self) -> None:
+        background_thread()
         while True:
             item = self._queue.get()
             if item is None:

@@ -39,7 +39,7 @@ import numpy as np
 from jaxcomp import metrics
 from jaxcomp._io import usual_mode
 from jaxcomp.errors import JaxcompError
-from jaxcomp.runtime.core import CameraModel, DisplayFrame
+from jaxcomp.runtime.core import CameraModel, DisplayFrame, background_thread
 from jaxcomp.runtime.panels import PANEL_LABELS, compose_panels, label_height, overlay
 
 __all__ = ["VideoSink", "BagSink", "OutputWriter", "BAG_TOPICS", "PANEL_LABELS", "overlay"]
@@ -231,11 +231,10 @@ class OutputWriter:
         self.ground_truth, self._make_bag, self.score = ground_truth, bag, score
         self.bag: BagSink | None = None
         w, h = camera.width, camera.height
+        # Opened on the output thread, whose lowered priority the encoders' threads inherit.
+        self._video_specs = {"compensated": (w, h), "side_by_side": (3 * w, h + self._strip)}
+        self._videos = bool(videos)
         self.videos: dict[str, VideoSink] = {}
-        if videos:
-            self.videos["compensated"] = VideoSink(self.out_dir / "compensated.mp4", fps, (w, h))
-            self.videos["side_by_side"] = VideoSink(self.out_dir / "side_by_side.mp4", fps,
-                                                    (3 * w, h + self._strip))
         self.rows: list[dict[str, Any]] = []
         self._queue: queue.Queue = queue.Queue()
         self._error: BaseException | None = None
@@ -262,6 +261,10 @@ class OutputWriter:
 
     def _work(self) -> None:
         try:
+            background_thread()
+            if self._videos:
+                for name, size in self._video_specs.items():
+                    self.videos[name] = VideoSink(self.out_dir / f"{name}.mp4", self.fps, size)
             if self._make_bag is not None:
                 self.bag = self._make_bag()
             if self.score:  # compiled before the first tick, not during it

@@ -66,6 +66,7 @@ from jaxcomp.runtime.core import (
     RuntimeConfig,
     SimClock,
     WallClock,
+    background_thread,
     decode_rgb,
     window_size,
 )
@@ -203,6 +204,7 @@ def _depth_model(config: ReplayConfig):
     """(depth params or None, DepthConfig or None, a description)."""
     if config.depth == "sensor":
         return None, None, {"source": "sensor"}
+    from jaxcomp.models import fused_attention
     from jaxcomp.models.depth import init_depth_params, variant_config
 
     if config.depth == "net":
@@ -210,7 +212,7 @@ def _depth_model(config: ReplayConfig):
         cfg = variant_config("vits", input_size=int(side))
         return init_depth_params(cfg, 0), cfg, {
             "source": "net", "model": "Depth Anything V2 Small, random weights (timing only)",
-            "input_short_side": int(side)}
+            "input_short_side": int(side), "attention": fused_attention.describe()}
     from jaxcomp.checkpoint import load_depth_model
 
     if not Path(config.depth).exists():
@@ -221,7 +223,8 @@ def _depth_model(config: ReplayConfig):
     params, cfg = load_depth_model(config.depth)
     if config.depth_short_side is not None:
         cfg = cfg.replace(input_size=int(config.depth_short_side))
-    return params, cfg, {"source": config.depth, "input_short_side": int(cfg.input_size)}
+    return params, cfg, {"source": config.depth, "input_short_side": int(cfg.input_size),
+                         "attention": fused_attention.describe()}
 
 
 def _schedule(config: ReplayConfig, timestamps: np.ndarray) -> LinkSchedule:
@@ -552,6 +555,7 @@ class _Feeder:
 
     def _work(self) -> None:
         try:
+            background_thread()
             while not self._stop.is_set():
                 t = self.player.next_time()
                 if t is None:
