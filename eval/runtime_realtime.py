@@ -6,7 +6,9 @@ replay`` on it with ``--realtime`` (250 ms delay, skip 5, sensor depth, the defa
 filler: the shipped network) and its videos on (encoded on the output thread), scoring off
 (scoring competes with the display on a 2-core CPU; simulated time gives the same frames,
 scored), and a second time on simulated time with scoring, for the PSNR of the compensated
-and the delayed feed against ground truth. The issue's targets (CPU, 320x180): at most 1% of
+and the delayed feed against ground truth. First it times the graph alone (``jaxcomp bench`` at
+the same size, nothing else running), the display stage's floor on this machine at this hour.
+The issue's targets (CPU, 320x180): at most 1% of
 display frames dropped or late, and p95 from display tick to emitted frame under 33 ms.
 
     python eval/runtime_realtime.py --out eval/results/runtime_realtime.json
@@ -56,12 +58,24 @@ def _keep(stats: dict) -> dict:
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> dict:
+    from jaxcomp.bench import BenchConfig, run_bench
     from jaxcomp.runtime.replay import ReplayConfig, replay
 
     prov = provenance(argv)
     seq = _drive(args)
     out = {"script": "eval/runtime_realtime.py", "sequence": repo_relative(seq),
            "size": list(args.size), "seconds": args.seconds, "fps": args.fps}
+    # The graph alone on the idle machine, in the same run: whether this CPU, at this hour (a
+    # shared VM's speed varies), can make the display's budget at all.
+    idle = run_bench(BenchConfig(sizes=(tuple(args.size),), inpaint=args.inpaint, repeats=20),
+                     progress=False)["sizes"][0]
+    out["idle_graph_ms"] = {
+        "compensate_median": idle["compensate"]["median_ms"],
+        "compensate_p95": idle["compensate"]["p95_ms"],
+        "stages_median": {st["name"]: st["median_ms"] for st in idle["stages"]},
+        "budget": 1e3 / args.fps,
+        "note": "jaxcomp bench of the whole graph at this size, nothing else running: the "
+                "display stage's floor"}
     with tempfile.TemporaryDirectory() as tmp:
         rt = replay(ReplayConfig(fps=args.fps, delay_ms=250.0, skip=5, realtime=True,
                                  score=False, bag=False, inpaint=args.inpaint),
@@ -97,6 +111,10 @@ def markdown_table(result: dict) -> str:
         f"({100 * tg['dropped_or_late_fraction']:.2f}%) |",
         f"| tick → emitted frame, p50 / p95 ms | {f(t['latency_ms'], 'p50')} / "
         f"{f(t['latency_ms'], 'p95')} |",
+        *([f"| the graph alone on the idle machine (same run), median / p95 ms | "
+           f"{result['idle_graph_ms']['compensate_median']:.1f} / "
+           f"{result['idle_graph_ms']['compensate_p95']:.1f} (budget "
+           f"{result['idle_graph_ms']['budget']:.1f}) |"] if "idle_graph_ms" in result else []),
         f"| display stage (rollout, render, fill), p50 / p95 ms | "
         f"{f(t['display_ms'], 'p50')} / {f(t['display_ms'], 'p95')} |",
         f"| receiver stage per arrived frame (depth fill, cloud), p50 ms | "
