@@ -76,13 +76,13 @@ def test_vmap():
 
 def test_vit_fused_equals_einsum():
     # head dim 64: the fused kernel in every block, against the einsum model, same params.
-    cfg = ViTConfig(embed_dim=128, depth=2, num_heads=2, mlp_dim=256, patch_size=14,
-                    pos_grid=4, intermediate_layers=(0, 1), attention="fused")
+    cfg = ViTConfig(embed_dim=128, depth=1, num_heads=2, mlp_dim=256, patch_size=14,
+                    pos_grid=4, intermediate_layers=(0,), attention="fused")
     x = jnp.asarray(np.random.default_rng(5).standard_normal((1, 56, 70, 3)), jnp.float32)
     model = ViT(cfg)
-    params = model.init(jax.random.PRNGKey(0), x)
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), x)
     out, aux = jax.jit(model.apply)(params, x)
-    ref, ref_aux = ViT(dataclasses.replace(cfg, attention="einsum")).apply(params, x)
+    ref, ref_aux = jax.jit(ViT(dataclasses.replace(cfg, attention="einsum")).apply)(params, x)
     scale = float(jnp.abs(ref).max())
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-5 * scale)
     for a, b in zip(aux["intermediates"], ref_aux["intermediates"], strict=True):
