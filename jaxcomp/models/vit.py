@@ -240,15 +240,12 @@ class Attention(nn.Module):
         if c.attention in ("auto", "fused"):
             o = fused_attention.attention(qkv[0], qkv[1], qkv[2], hd**-0.5,
                                           require=c.attention == "fused")
-            o = jnp.swapaxes(o, 1, 2).reshape(b, t, d)
-            return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
-        if c.attention != "einsum":
+        elif c.attention == "einsum":
+            o = fused_attention.reference_attention(qkv[0], qkv[1], qkv[2], hd**-0.5)
+        else:
             raise ValueError(f"unknown attention {c.attention!r} (expected one of "
                              f"{', '.join(ATTENTIONS)})")
-        q, k, v = qkv[0] * (hd**-0.5), qkv[1], qkv[2]
-        scores = jnp.matmul(q, jnp.swapaxes(k, -1, -2))
-        att = jax.nn.softmax(scores.astype(jnp.float32), axis=-1).astype(scores.dtype)
-        o = jnp.swapaxes(jnp.matmul(att, v), 1, 2).reshape(b, t, d)  # (B, T, D), head-major
+        o = jnp.swapaxes(o, 1, 2).reshape(b, t, d)  # (B, T, D), head-major
         return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
 
 
