@@ -15,7 +15,12 @@ Then it compiles, each under its own ``jax.jit`` and ahead of time
   ``depth_fill`` (the same with sensor depth: the :class:`~jaxcomp.fill.DepthFill` policy),
   with its part ``sky_fill`` (:func:`jaxcomp.fill.connected_to_top`, the sky's connectivity
   fill, alone), ``render`` (:func:`~jaxcomp.pipeline.render_frames`: unprojection and the
-  rasterizer) and ``inpaint`` (:func:`~jaxcomp.pipeline.fill_holes` with the chosen filler).
+  rasterizer) and ``inpaint`` (:func:`~jaxcomp.pipeline.fill_holes` with the chosen filler);
+* the live runtime's two jits (table rows ``rt receiver`` and ``rt display``):
+  :func:`~jaxcomp.pipeline.prepare_frame`, once per arriving frame, and
+  :func:`~jaxcomp.pipeline.display_frame`, once per display tick. ``rt display`` is the
+  display loop's floor: the learned filler's encoding of the source frame runs in the
+  receiver's stage, so the display costs less than ``render`` plus ``inpaint``.
 
 It times every function ``repeats`` times after one warm-up call, interleaved round by round so
 that all of them see the same background load on a shared machine (a ratio of two of them, as
@@ -239,6 +244,13 @@ STAGE_WHAT = {
     "render": "render_frames: unprojection, sphere radii and the rasterizer (vmapped over F)",
     "inpaint": "fill_holes: the hole filler",
 }
+# The live runtime's split of compensate into two jits (jaxcomp.runtime): the receiver's, once
+# per arriving frame, and the display's, once per display tick.
+RUNTIME_WHAT = {
+    "receiver": "prepare_frame: depth, its fill, the point cloud and the learned filler's "
+                "frame encoding (once per arriving frame)",
+    "display": "display_frame: rollout, render and hole filler (once per display tick)",
+}
 
 
 def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height: int,
@@ -284,6 +296,12 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
     def inp(p, images, holes, rgb, rdepth):
         return pipeline.fill_holes(pconfig, images, holes, p, rgb, rdepth)
 
+    def prep(p, rgb, d, K, T):
+        return pipeline.prepare_frame(p, pconfig, rgb, d, K, T)
+
+    def disp(p, cloud, target):
+        return pipeline.display_frame(p, pconfig, cloud, target)
+
     compile_s: dict[str, float] = {}
     calls: dict[str, tuple[Callable, tuple]] = {}
 
@@ -301,8 +319,14 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
         add("sky_fill", sky, (depth_j,))
     out = add("render", rend, (params, rgb_f, d_src, keep, K_j, T_j, target.T_world_camera))
     add("inpaint", inp, (params, out.image, out.holes, rgb_f, out.depth))
+    cloud = add("receiver", prep, (params, rgb_u8, depth_j, K_j, T_j))
+    add("display", disp, (params, cloud, target))
     say(f"{width}x{height}: timing {len(calls)} functions x {config.repeats}")
     times = _time_interleaved(calls, config.repeats)
+    runtime = []
+    for name in RUNTIME_WHAT:
+        row = {"name": name, "what": RUNTIME_WHAT[name], **_summary(times.pop(name))}
+        runtime.append(row)
 
     comp_t = _summary(times.pop("compensate"))
     med_s = comp_t["median_ms"] / 1e3
@@ -314,6 +338,8 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
                "part_of": "depth_fill" if name == "sky_fill" else None, **_summary(ts)}
         row["share_of_compensate"] = row["median_ms"] / comp_t["median_ms"]
         stages.append(row)
+    for row in runtime:
+        row["share_of_compensate"] = row["median_ms"] / comp_t["median_ms"]
     top = [s for s in stages if s["part_of"] is None]
     stages_sum = sum(s["median_ms"] for s in top)
     render_ms = next(s["median_ms"] for s in stages if s["name"] == "render")
@@ -326,6 +352,7 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
         "compile_s": compile_s,
         "compensate": comp_t,
         "stages": stages,
+        "runtime_stages": runtime,
         "stages_sum_ms": stages_sum,
         "other_ms": comp_t["median_ms"] - stages_sum,
         "compensate_over_render": comp_t["median_ms"] / render_ms,
@@ -344,7 +371,8 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
       device), "lowering" (the rasterizer's, resolved), "depth", "filler" (what ran), "sizes"
       (one row per size: "compile_s" per function, "compensate" {"median_ms", "p95_ms",
       "min_ms", "times_ms", "fps", "calls_per_s", "ms_per_frame"}, "stages" (name, what,
-      part_of, median/p95/min ms, share_of_compensate), "stages_sum_ms", "other_ms",
+      part_of, median/p95/min ms, share_of_compensate), "runtime_stages" (the live runtime's
+      "receiver" and "display" jits, the same fields but part_of), "stages_sum_ms", "other_ms",
       "compensate_over_render", "hole_fraction", ...) and "target" (the 1280x720 ratio check,
       None when that case was not run).
 
@@ -439,6 +467,10 @@ def format_table(result: dict) -> str:
             lines.append(f"{'':>9s}  {name:12s} {s['median_ms']:9.1f} {s['p95_ms']:8.1f} "
                          f"{s['min_ms']:8.1f} {s['share_of_compensate']:6.0%} "
                          f"{row['compile_s'][s['name']]:9.2f}")
+        for s in row.get("runtime_stages", ()):
+            lines.append(f"{'':>9s}  {'rt ' + s['name']:12s} {s['median_ms']:9.1f} "
+                         f"{s['p95_ms']:8.1f} {s['min_ms']:8.1f} "
+                         f"{s['share_of_compensate']:6.0%} {row['compile_s'][s['name']]:9.2f}")
         lines.append(f"{'':>9s}  {'=> ':12s}{c['fps']:.1f} FPS ({c['ms_per_frame']:.1f} ms per "
                      f"frame); compensate / render {row['compensate_over_render']:.2f}x; "
                      f"holes {row['hole_fraction']:.1%}")

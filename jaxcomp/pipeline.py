@@ -434,6 +434,9 @@ class PreparedFrame(NamedTuple):
       depth: (H, W) the depth the cloud was lifted from, after filling.
       K: (3, 3) intrinsics (the source and the display cameras share them).
       T_world_camera: (4, 4) camera-to-world pose of the source frame.
+      frame_features: with the learned hole filler, the frame stream's encoder levels of
+        the source image (:func:`jaxcomp.models.inpaint.encode_frame`), which every display
+        tick of this frame shares; else None.
     """
 
     points: Array
@@ -443,6 +446,7 @@ class PreparedFrame(NamedTuple):
     depth: Array
     K: Array
     T_world_camera: Array
+    frame_features: tuple[Array, ...] | None = None
 
 
 def lift_cloud(config: PipelineConfig, rgb: Array, depth: Array, keep: Array, K: Array,
@@ -516,7 +520,8 @@ def render_frames(params, config: PipelineConfig, rgb: Array, depth: Array, keep
 
 
 def fill_holes(config: PipelineConfig, images: Array, holes: Array, params=None,
-               rgb: Array | None = None, depth: Array | None = None) -> Array:
+               rgb: Array | None = None, depth: Array | None = None,
+               frame_features=None) -> Array:
     """The inpainter slot: push-pull or the learned network fills the holes (or nothing).
 
     Args:
@@ -526,6 +531,8 @@ def fill_holes(config: PipelineConfig, images: Array, holes: Array, params=None,
       params: pipeline params (``params["inpaint"]`` for "net").
       rgb: (H, W, 3) the source frame I_t in [0, 1] (for "net").
       depth: (F, H, W) expected depth of the renders (for a net with ``depth_input``).
+      frame_features: :func:`frame_features` of ``rgb`` (for "net"; optional, the same
+        result).
 
     Returns:
       (F, H, W, 3) filled images, in ``images``' dtype.
@@ -535,12 +542,39 @@ def fill_holes(config: PipelineConfig, images: Array, holes: Array, params=None,
     if config.hole_fill == "push_pull":
         return jax.vmap(lambda im, ho: push_pull_rgb(im, ho))(images, holes)
     if config.hole_fill == "net":
-        return net_fill(params, config, rgb, images, holes, depth)
+        return net_fill(params, config, rgb, images, holes, depth, frame_features)
     raise ValueError(f"unknown hole_fill {config.hole_fill!r}")
 
 
+def _inpaint_variables(params):
+    variables = params.get("inpaint") if params is not None else None
+    if variables is None:
+        raise ValueError("hole_fill='net' needs the inpainter's variables in "
+                         "params['inpaint'] (default_params(inpaint_params=...))")
+    return variables
+
+
+def frame_features(params, config: PipelineConfig, rgb: Array) -> tuple[Array, ...] | None:
+    """What the hole filler needs of the source frame alone, once per frame.
+
+    Args:
+      params: pipeline params (``params["inpaint"]`` for "net").
+      config: static settings.
+      rgb: (H, W, 3) the source frame I_t in [0, 1].
+
+    Returns:
+      The learned filler's frame-stream encoder levels
+      (:func:`jaxcomp.models.inpaint.encode_frame`); None for the other fillers.
+    """
+    if config.hole_fill != "net":
+        return None
+    from jaxcomp.models.inpaint import encode_frame
+
+    return encode_frame(_inpaint_variables(params), config.inpaint_model, rgb)
+
+
 def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: Array,
-             depth: Array | None = None) -> Array:
+             depth: Array | None = None, frame_features=None) -> Array:
     """The learned inpainter on F renders of one frame, composited into the renders.
 
     The network (inference mode: BatchNorm's running statistics) sees I_t once, broadcast
@@ -554,19 +588,18 @@ def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: A
       rgb: (H, W, 3) source frame in [0, 1].
       images: (F, H, W, 3) raw renders; holes: (F, H, W) bool.
       depth: (F, H, W) render depth, for a model with ``depth_input``.
+      frame_features: the frame stream's encoder levels (:func:`frame_features` of ``rgb``),
+        or None to encode ``rgb`` here.
 
     Returns:
       (F, H, W, 3) in ``images``' dtype.
     """
     from jaxcomp.models.inpaint import composite, predict_inpaint
 
-    variables = params.get("inpaint") if params is not None else None
-    if variables is None:
-        raise ValueError("hole_fill='net' needs the inpainter's variables in "
-                         "params['inpaint'] (default_params(inpaint_params=...))")
+    variables = _inpaint_variables(params)
     model = config.inpaint_model
     out = predict_inpaint(variables, model, rgb[None], images, holes,
-                          depth if model.depth_input else None)
+                          depth if model.depth_input else None, frame_features)
     return composite(images, out, holes, config.refine_band)
 
 
@@ -590,7 +623,10 @@ def _prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_ca
     K = jnp.asarray(K, dtype)
     T_src = jnp.asarray(T_world_cam_t, dtype)
     depth, keep = source_depth(params, config, rgb, depth_t, K, T_src)
-    return lift_cloud(config, rgb, depth, keep, K, T_src)
+    cloud = lift_cloud(config, rgb, depth, keep, K, T_src)
+    # The filler's frame stream depends on the source frame alone: in the receiver stage,
+    # once per frame, not at every display tick.
+    return cloud._replace(frame_features=frame_features(params, config, rgb))
 
 
 def _display_frame(params, config: PipelineConfig, cloud: PreparedFrame, target,
@@ -600,7 +636,8 @@ def _display_frame(params, config: PipelineConfig, cloud: PreparedFrame, target,
     net_depth = config.hole_fill == "net" and config.inpaint_model.depth_input
     out = render_cloud(params, config, cloud, poses, with_depth=return_info or net_depth)
     rgb = cloud.colors.reshape(config.height, config.width, 3)
-    images = fill_holes(config, out.image, out.holes, params, rgb, out.depth)
+    images = fill_holes(config, out.image, out.holes, params, rgb, out.depth,
+                        cloud.frame_features)
     result = Compensated(images, out.holes, poses)
     if return_info:
         return result, CompensatedInfo(out.image, out.depth, cloud.depth, out.overflow)
@@ -618,10 +655,12 @@ def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
 @functools.partial(jax.jit, static_argnames=("config",))
 def prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
                   ) -> PreparedFrame:
-    """The receiver stage of :func:`compensate`, as its own jit: depth, fill, point cloud.
+    """The receiver stage of :func:`compensate`, as its own jit: depth, fill, point cloud
+    (and the learned filler's encoding of the frame).
 
     The live runtime (:mod:`jaxcomp.runtime`) runs it once per received frame on its receiver
-    thread, so that the display (:func:`display_frame`) never waits on the depth network.
+    thread, so that the display (:func:`display_frame`) never waits on the depth network, nor
+    re-encodes the same source frame at every tick.
     ``display_frame(params, config, prepare_frame(params, config, rgb, depth, K, T), target)``
     equals ``compensate(params, config, rgb, depth, K, T, target)``.
 

@@ -37,7 +37,12 @@ def _check_row(row: dict, stages: list[str], frames: int) -> None:
         assert comp[key] > 0, key
     assert comp["min_ms"] <= comp["median_ms"] <= comp["p95_ms"]
     np.testing.assert_allclose(comp["fps"], frames * 1e3 / comp["median_ms"])
-    assert set(row["compile_s"]) == {"compensate", *stages}
+    assert set(row["compile_s"]) == {"compensate", *stages, "receiver", "display"}
+    # The runtime's two jits, timed in the same interleaved rounds.
+    assert [s["name"] for s in row["runtime_stages"]] == ["receiver", "display"]
+    for s in row["runtime_stages"]:
+        assert s["min_ms"] <= s["median_ms"] <= s["p95_ms"] and s["what"]
+        np.testing.assert_allclose(s["share_of_compensate"], s["median_ms"] / comp["median_ms"])
     assert all(v > 0 for v in row["compile_s"].values())
     by_name = {s["name"]: s for s in row["stages"]}
     for s in row["stages"]:
@@ -75,7 +80,7 @@ def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     assert prov["command"] == ["jaxcomp", *argv]
     assert prov["machine"]["cpu"] and isinstance(prov["machine"]["vector_extensions"], list)
     for word in ("compensate", "depth_fill", "sky_fill", "render", "inpaint", "FPS",
-                 "compensate / render"):
+                 "compensate / render", "rt receiver", "rt display"):
         assert word in printed
     assert printed.rstrip().endswith(f"wrote {out}")
 

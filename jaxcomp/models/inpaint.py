@@ -246,6 +246,12 @@ class ResNetEncoder(nn.Module):
         return y, {"features": tuple(feats)}
 
 
+def _with_zero_extra(frame: jax.Array, e: int) -> jax.Array:
+    """The frame stream's input: RGB and ``e`` zero channels, so that it passes the render
+    stream's stem exactly as the 3-channel conv1 (the mask kernel sees zeros)."""
+    return jnp.concatenate([frame, jnp.zeros((*frame.shape[:3], e), frame.dtype)], -1)
+
+
 def _upsample2(x: jax.Array) -> jax.Array:
     """Nearest-neighbour x2 upsampling of (B, H, W, C)."""
     return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
@@ -295,7 +301,9 @@ class InpaintNet(nn.Module):
     """Frame and render streams through one encoder, bottleneck, decoder, RGB head.
 
     Called on already normalised, padded inputs: ``frame`` (Bf, H, W, 3) with Bf 1 (broadcast
-    over the renders) or B, and ``render`` (B, H, W, 3 + E). Returns ``(output, aux)``: output
+    over the renders) or B, and ``render`` (B, H, W, 3 + E). ``frame_features``, the frame
+    stream's encoder levels from :func:`encode_frame` (inference only), replace the frame's
+    pass through the encoder (``frame`` is then unused). Returns ``(output, aux)``: output
     float32 (B, H, W, 3) in [-1, 1] (tanh), ``aux["frame_features"]`` /
     ``aux["render_features"]`` the encoder levels of each stream.
     """
@@ -304,22 +312,35 @@ class InpaintNet(nn.Module):
     train: bool = False
 
     @nn.compact
-    def __call__(self, frame: jax.Array, render: jax.Array):
+    def __call__(self, frame: jax.Array, render: jax.Array, frame_features=None):
         c = self.config
         dt = jnp.dtype(c.dtype)
         bf, b = frame.shape[0], render.shape[0]
         e = c.extra_channels
         k = c.stem_kernel
         mask_kernel = self.param("mask_stem", nn.initializers.zeros, (k, k, e, c.stem_width))
-        frame = jnp.concatenate([frame, jnp.zeros((*frame.shape[:3], e), frame.dtype)], -1)
-        x = jnp.concatenate([frame, render], axis=0).astype(dt)
-        _, enc = ResNetEncoder(c, self.train, name="encoder")(x, mask_kernel)
+        encoder = ResNetEncoder(c, self.train, name="encoder")
 
-        def streams(f):
-            ff, fr = f[:bf], f[bf:]
-            return jnp.broadcast_to(ff, fr.shape) if bf != b else ff, fr
+        def broadcast(ff, fr):
+            return jnp.broadcast_to(ff, fr.shape) if ff.shape[0] != b else ff
 
-        levels = [streams(f) for f in enc["features"]]
+        if frame_features is None:
+            x = jnp.concatenate([_with_zero_extra(frame, e), render], axis=0).astype(dt)
+            _, enc = encoder(x, mask_kernel)
+            levels = [(broadcast(f[:bf], f[bf:]), f[bf:]) for f in enc["features"]]
+        else:
+            # The frame stream's levels, computed once per source frame (:func:`encode_frame`):
+            # with running statistics each stream's encoder output is its own, so this equals
+            # the stacked pass. Under train=True BatchNorm mixes the two streams' statistics.
+            if self.train:
+                raise ValueError("frame_features are for inference: under train=True "
+                                 "BatchNorm normalises over both streams together")
+            _, enc = encoder(render.astype(dt), mask_kernel)
+            if len(frame_features) != len(enc["features"]):
+                raise ValueError(f"frame_features has {len(frame_features)} levels, the "
+                                 f"encoder {len(enc['features'])}")
+            levels = [(broadcast(ff.astype(fr.dtype), fr), fr)
+                      for ff, fr in zip(frame_features, enc["features"], strict=True)]
         y = Bottleneck(c, name="bottleneck")(*levels[-1])
         y = Decoder(c, self.train, name="decoder")(y, levels[::-1])
         # The last nearest x2 upsampling commutes with the 1x1 head and the tanh: done last,
@@ -454,7 +475,8 @@ def preprocess(config: InpaintConfig, frame: jax.Array, render: jax.Array, holes
 
 
 def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: jax.Array,
-                  holes: jax.Array, depth: jax.Array | None = None, *, train: bool = False):
+                  holes: jax.Array, depth: jax.Array | None = None, *, train: bool = False,
+                  frame_features=None):
     """The network from images to its prediction, pure and jit-able (``config`` static).
 
     Args:
@@ -463,6 +485,9 @@ def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: ja
         frame, render, holes, depth: see :func:`preprocess` (batched).
         train: BatchNorm normalises with the batch's statistics and updates the running
             ones (else it uses the running ones).
+        frame_features: :func:`encode_frame` of ``frame``, computed once per source frame,
+            so that only the render stream runs the encoder (inference only; the same
+            output).
 
     Returns:
         (image, aux): image float32 (B, H, W, 3) in [0, 1], the network's fill for every pixel
@@ -475,17 +500,20 @@ def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: ja
     net = InpaintNet(config, train=train)
     v = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
     if train:
+        if frame_features is not None:
+            raise ValueError("frame_features are for inference (train=False)")
         (out, aux), updated = net.apply(v, f, r, mutable=["batch_stats"])
         stats = updated["batch_stats"]
     else:
-        out, aux = net.apply(v, f, r)
+        out, aux = net.apply(v, f, r, frame_features)
         stats = v["batch_stats"]
     image = (out[:, :h, :w] + 1.0) * 0.5
     return image, {**aux, "batch_stats": stats}
 
 
 def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: jax.Array,
-                    holes: jax.Array, depth: jax.Array | None = None) -> jax.Array:
+                    holes: jax.Array, depth: jax.Array | None = None, frame_features=None
+                    ) -> jax.Array:
     """Inference (running BatchNorm statistics) on one image or a batch.
 
     Args:
@@ -496,6 +524,8 @@ def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: 
         render: float (H, W, 3) or (B, H, W, 3) RGB in [0, 1].
         holes: bool (H, W) or (B, H, W).
         depth: float (H, W) or (B, H, W) render depth [m], for ``config.depth_input``.
+        frame_features: :func:`encode_frame` of ``frame`` (optional; the same output, with
+            the frame's encoder pass done beforehand).
 
     Returns:
         float32 (H, W, 3) or (B, H, W, 3) in [0, 1], shaped like ``render``.
@@ -506,8 +536,37 @@ def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: 
     if single:
         render, holes = render[None], holes[None]
         depth = None if depth is None else depth[None]
-    out, _ = apply_inpaint(variables, config, frame, render, holes, depth)
+    out, _ = apply_inpaint(variables, config, frame, render, holes, depth,
+                           frame_features=frame_features)
     return out[0] if single else out
+
+
+def encode_frame(variables, config: InpaintConfig, frame: jax.Array) -> tuple[jax.Array, ...]:
+    """The frame stream's encoder levels (inference), for :func:`predict_inpaint`.
+
+    The delayed frame I_t is the same at every display tick until the next one arrives, so
+    the live runtime encodes it once, on its receiver thread, and the display runs only the
+    render stream through the encoder (``frame_features``).
+
+    Args:
+        variables: ``{"params", "batch_stats"}`` of the whole network.
+        config: the network's config.
+        frame: float (H, W, 3) or (1, H, W, 3) RGB in [0, 1].
+
+    Returns:
+        Tuple of (1, h, w, C) arrays in the config's dtype: the stem's ReLU output, then
+        layer1 .. layerN, of the padded frame (``aux["frame_features"]`` of the full pass).
+    """
+    if frame.ndim == 3:
+        frame = frame[None]
+    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    f = _pad_to((jnp.asarray(frame, jnp.float32) - mean) / std, config.multiple)
+    f = _with_zero_extra(f, config.extra_channels).astype(jnp.dtype(config.dtype))
+    v = {"params": variables["params"]["encoder"],
+         "batch_stats": variables["batch_stats"]["encoder"]}
+    _, aux = ResNetEncoder(config).apply(v, f, variables["params"]["mask_stem"])
+    return tuple(aux["features"])
 
 
 def band_weights(holes: jax.Array, band: int) -> jax.Array:
