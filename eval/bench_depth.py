@@ -13,13 +13,19 @@ the head (transformers' neck + head; the flax DPT head), each on the other part'
 ``--attention fused,einsum`` (the default) times flax with each attention implementation
 (``ViTConfig.attention``: the fused CPU kernel of :mod:`jaxcomp.models.fused_attention`, which
 the depth model uses by default, and XLA's einsums; also ``dpa``).
+``--dtype float32,bfloat16`` also times both frameworks in bfloat16 (flax: bf16 compute with
+float32 parameters, attention ``auto``, i.e. XLA's einsums, since the fused kernel is float32;
+torch: the model and input cast to bf16, sdpa). Each whole-model row records its largest and
+mean absolute difference from torch's float32 output [m], and each flax row the relative L2
+error of its encoder's intermediates against the first flax row's (random weights saturate
+the metric depth head, so the features say more about what bf16 costs).
 ``--xla-flags NAME[=FLAGS] ...`` runs the whole benchmark once per variant in a subprocess with
 ``XLA_FLAGS`` set (XLA reads it once per process), torch included, so that each variant's
 ratios come from one run; a bare NAME is one of the presets in ``XLA_PRESETS``.
 
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
     python eval/bench_depth.py --split --attention fused,einsum,dpa --xla-flags default onednn
-    python eval/bench_depth.py --dtype bfloat16      # flax in bf16 (GPU)
+    python eval/bench_depth.py --dtype float32,bfloat16   # also both frameworks in bf16
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
     python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
 
@@ -31,6 +37,7 @@ table is from.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -112,9 +119,10 @@ def _variant(spec: str) -> tuple[str, str]:
 
 
 def _label(r: dict) -> str:
+    bf = ", bf16" if r.get("dtype") == "bfloat16" else ""
     if r["framework"] == "flax-jit":
-        return f"flax-jit ({r['attention']})"
-    return f"torch ({r['attn_implementation']})"
+        return f"flax-jit ({r['attention']}{bf})"
+    return f"torch ({r['attn_implementation']}{bf})"
 
 
 def markdown_table(result: dict) -> str:
@@ -141,8 +149,9 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _torch_peers(torch, model) -> dict:
-    """The same weights with transformers' two attention implementations, sdpa and eager.
+def _torch_peers(torch, model, dtypes: list[str]) -> dict:
+    """The same weights with transformers' two attention implementations, sdpa and eager, in
+    float32, and with sdpa in bfloat16 when ``dtypes`` has it: {(impl, dtype): model}.
 
     DepthAnythingForDepthEstimation itself refuses sdpa (so a model built from its config runs
     eager); its Dinov2 backbone, where all the attention is, supports it and is set directly.
@@ -150,14 +159,23 @@ def _torch_peers(torch, model) -> dict:
     import copy
 
     peers = {}
-    for impl in ("sdpa", "eager"):
+    wanted = [("sdpa", "float32"), ("eager", "float32")]
+    wanted += [("sdpa", "bfloat16")] if "bfloat16" in dtypes else []
+    for impl, dtype in wanted:
         m = copy.deepcopy(model)
         m.backbone.set_attn_implementation(impl)
         got = m.backbone.encoder.layer[0].attention.config._attn_implementation
         if got != impl:
             raise RuntimeError(f"transformers kept attention {got!r}, asked for {impl!r}")
-        peers[impl] = m.eval()
+        peers[(impl, dtype)] = m.to(getattr(torch, dtype)).eval()
     return peers
+
+
+def _flax_rows(attentions: list[str], dtypes: list[str]) -> list[tuple[str, str]]:
+    """(dtype, attention) of each flax row: every attention in float32; in bfloat16 "auto"
+    (the einsums: the fused kernel is float32 only)."""
+    rows = [("float32", a) for a in attentions] if "float32" in dtypes else []
+    return rows + ([("bfloat16", "auto")] if "bfloat16" in dtypes else [])
 
 
 def _run(args, variant: str) -> dict:
@@ -174,32 +192,35 @@ def _run(args, variant: str) -> dict:
 
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     attentions = args.attention.split(",")
+    dtypes = args.dtype.split(",")
     torch = _import_torch()
     model = _vits_model(torch)
-    peers = {} if args.no_torch else _torch_peers(torch, model)
+    peers = {} if args.no_torch else _torch_peers(torch, model, dtypes)
     state = cd.hf_to_official({k: v.numpy() for k, v in model.state_dict().items()})
-    config = variant_config("vits", interpolate_offset=0.0, max_depth=20.0, dtype=args.dtype)
-    params = jax.device_put(cd.official_to_params(state, config))
+    config = variant_config("vits", interpolate_offset=0.0, max_depth=20.0)
+    params = jax.device_put(cd.official_to_params(state, config))  # float32 in every dtype
 
     def encoder_fn(vit_cfg):
         def enc(p, x):
             return ViT(vit_cfg).apply({"params": p["encoder"]}, x)[1]["intermediates"]
         return enc
 
-    def head_fn(p, inter, grid):
-        return DPTHead(config.dpt).apply({"params": p["head"]}, inter, grid)
+    def head_fn(p, inter, grid, dpt=config.dpt):
+        return DPTHead(dpt).apply({"params": p["head"]}, inter, grid)
 
-    jhead = jax.jit(head_fn, static_argnums=2)
+    jhead = {dt: jax.jit(functools.partial(head_fn, dpt=config.replace(dtype=dt).dpt),
+                         static_argnums=2) for dt in dtypes}
     flax_fwd = {}
-    for att in attentions:
-        vit_cfg = dataclasses.replace(config.vit, attention=att)
+    for dt, att in _flax_rows(attentions, dtypes):
+        cfg = config.replace(dtype=dt)
+        vit_cfg = dataclasses.replace(cfg.vit, attention=att)
         enc = encoder_fn(vit_cfg)
 
-        def full(p, x, enc=enc):
+        def full(p, x, enc=enc, dpt=cfg.dpt):
             grid = (x.shape[1] // config.patch_size, x.shape[2] // config.patch_size)
-            return head_fn(p, enc(p, x), grid)
+            return head_fn(p, enc(p, x), grid, dpt)
 
-        flax_fwd[att] = (jax.jit(full), jax.jit(enc))
+        flax_fwd[(dt, att)] = (jax.jit(full), jax.jit(enc))
 
     rows = []
     device = str(jax.devices()[0].device_kind)
@@ -208,36 +229,48 @@ def _run(args, variant: str) -> dict:
         x = np.random.RandomState(0).randn(1, h, w, 3).astype(np.float32)
         xj = jax.device_put(jnp.asarray(x))
         xt = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-        fns, meta, outs = [], [], {}
-        for att, (full, enc) in flax_fwd.items():
-            base = dict(framework="flax-jit", device=device, dtype=args.dtype, attention=att)
+        fns, meta, outs, feats = [], [], {}, {}
+        for (dt, att), (full, enc) in flax_fwd.items():
+            base = dict(framework="flax-jit", device=device, dtype=dt, attention=att)
             t0 = time.perf_counter()
-            outs[att] = np.asarray(full(params, xj).block_until_ready(), np.float32)
+            outs[(dt, att)] = np.asarray(full(params, xj).block_until_ready(), np.float32)
             fns.append(lambda full=full, xj=xj: full(params, xj).block_until_ready())
             meta.append(dict(base, part="all", compile_s=time.perf_counter() - t0))
+            # The encoder's four intermediates against the first row's (float32): random
+            # weights saturate the depth output, its features are a fairer measure of bf16.
+            f = np.concatenate([np.asarray(a, np.float32).ravel()
+                                for a in jax.tree.leaves(enc(params, xj))])
+            feats.setdefault("ref", f)
+            meta[-1]["encoder_rel_err"] = float(np.linalg.norm(f - feats["ref"])
+                                                / np.linalg.norm(feats["ref"]))
             if args.split:
                 t0 = time.perf_counter()
                 inter = jax.block_until_ready(enc(params, xj))
                 fns.append(lambda enc=enc, xj=xj: jax.block_until_ready(enc(params, xj)))
                 meta.append(dict(base, part="encoder", compile_s=time.perf_counter() - t0))
-                if att == attentions[0]:  # the head does not depend on the attention
+                # The head does not depend on the attention: once per dtype.
+                if (dt, att) == next(k for k in flax_fwd if k[0] == dt):
+                    hd = jhead[dt]
                     t0 = time.perf_counter()
-                    jhead(params, inter, grid).block_until_ready()
-                    fns.append(lambda i=inter, g=grid: jhead(params, i, g).block_until_ready())
+                    hd(params, inter, grid).block_until_ready()
+                    fns.append(lambda i=inter, g=grid, hd=hd:
+                               hd(params, i, g).block_until_ready())
                     meta.append(dict(base, part="head", attention="",
                                      compile_s=time.perf_counter() - t0))
-        ref = None
+        ref, touts = None, {}
         with torch.no_grad():
-            for impl, m in peers.items():
-                base = dict(framework="torch-eager", device="cpu", dtype="float32",
+            for (impl, dt), m in peers.items():
+                base = dict(framework="torch-eager", device="cpu", dtype=dt,
                             attn_implementation=impl, torch_threads=torch.get_num_threads())
-                out = m(pixel_values=xt).predicted_depth.numpy()  # warm-up
-                ref = out if ref is None else ref
-                fns.append(lambda m=m, xt=xt: m(pixel_values=xt))
+                xin = xt.to(getattr(torch, dt))
+                out = m(pixel_values=xin).predicted_depth.float().numpy()  # warm-up
+                ref = out if ref is None else ref  # the first peer: sdpa in float32
+                touts[(impl, dt)] = out
+                fns.append(lambda m=m, xin=xin: m(pixel_values=xin))
                 meta.append(dict(base, part="all"))
                 if args.split:
-                    fm = m.backbone.forward_with_filtered_kwargs(xt).feature_maps
-                    fns.append(lambda m=m, xt=xt: m.backbone.forward_with_filtered_kwargs(xt))
+                    fm = m.backbone.forward_with_filtered_kwargs(xin).feature_maps
+                    fns.append(lambda m=m, xin=xin: m.backbone.forward_with_filtered_kwargs(xin))
                     meta.append(dict(base, part="encoder"))
                     if impl == "sdpa":  # the neck and head have no attention
                         fns.append(lambda m=m, fm=fm, g=grid: m.head(m.neck(list(fm), *g), *g))
@@ -251,8 +284,13 @@ def _run(args, variant: str) -> dict:
             med = statistics.median(tt)
             row = dict(md, variant=variant, xla_flags=os.environ.get("XLA_FLAGS", ""),
                        size=f"{h}x{w}", median_s=med, min_s=min(tt), times_s=tt, fps=1.0 / med)
-            if md["framework"] == "flax-jit" and md["part"] == "all" and ref is not None:
-                row["max_abs_diff_m"] = float(np.abs(outs[md["attention"]] - ref).max())
+            if md["part"] == "all" and ref is not None:
+                # Against torch's float32 sdpa output: what bf16 (or the other code) costs.
+                got = (outs[(md["dtype"], md["attention"])] if md["framework"] == "flax-jit"
+                       else touts[(md["attn_implementation"], md["dtype"])])
+                row["max_abs_diff_m"] = float(np.abs(got - ref).max())
+                row["mean_abs_diff_m"] = float(np.abs(got - ref).mean())
+                row["ref_mean_depth_m"] = float(np.abs(ref).mean())
             rows.append(row)
         for r in rows[-len(meta):]:
             print(f"[{variant or 'default'}] {h}x{w} {r['part']:7s} {_label(r):22s} "
@@ -274,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="518x924,518x518", help="HxW list, multiples of 14")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--dtype", default="float32",
+                   help="comma-separated: float32, bfloat16 (both frameworks; default float32)")
     p.add_argument("--attention", default="fused,einsum",
                    help="flax attention implementations to time, comma-separated: fused (the "
                         "CPU kernel, the default model's), einsum, dpa, auto (default "
@@ -298,6 +337,9 @@ def main(argv: list[str] | None = None) -> int:
     for a in args.attention.split(","):
         if a not in ATTENTIONS:
             raise SystemExit(f"unknown --attention {a!r} ({', '.join(ATTENTIONS)})")
+    for d in args.dtype.split(","):
+        if d not in ("float32", "bfloat16"):
+            raise SystemExit(f"unknown --dtype {d!r} (float32, bfloat16)")
     if args._variant is not None:  # a worker: run here, the parent merges
         write_json(args.out, _run(args, args._variant))
         return 0

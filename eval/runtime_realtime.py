@@ -69,13 +69,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     # shared VM's speed varies), can make the display's budget at all.
     idle = run_bench(BenchConfig(sizes=(tuple(args.size),), inpaint=args.inpaint, repeats=20),
                      progress=False)["sizes"][0]
+    rt_stages = {st["name"]: st for st in idle["runtime_stages"]}
     out["idle_graph_ms"] = {
         "compensate_median": idle["compensate"]["median_ms"],
         "compensate_p95": idle["compensate"]["p95_ms"],
+        "display_median": rt_stages["display"]["median_ms"],
+        "display_p95": rt_stages["display"]["p95_ms"],
+        "receiver_median": rt_stages["receiver"]["median_ms"],
         "stages_median": {st["name"]: st["median_ms"] for st in idle["stages"]},
         "budget": 1e3 / args.fps,
-        "note": "jaxcomp bench of the whole graph at this size, nothing else running: the "
-                "display stage's floor"}
+        "note": "jaxcomp bench at this size, nothing else running: the whole graph, and the "
+                "runtime's display jit alone (the display stage's floor)"}
     with tempfile.TemporaryDirectory() as tmp:
         rt = replay(ReplayConfig(fps=args.fps, delay_ms=250.0, skip=5, realtime=True,
                                  score=False, bag=False, inpaint=args.inpaint),
@@ -97,6 +101,19 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     return out
 
 
+def _idle_rows(idle: dict | None) -> list[str]:
+    """The probe rows: the graph, and the display's jit, alone on the idle machine."""
+    if idle is None:
+        return []
+    rows = [f"| the graph alone on the idle machine (same run), median / p95 ms | "
+            f"{idle['compensate_median']:.1f} / {idle['compensate_p95']:.1f} (budget "
+            f"{idle['budget']:.1f}) |"]
+    if "display_median" in idle:
+        rows.append(f"| the display stage alone on the idle machine, median / p95 ms | "
+                    f"{idle['display_median']:.1f} / {idle['display_p95']:.1f} |")
+    return rows
+
+
 def markdown_table(result: dict) -> str:
     """The realtime run's counts and latencies, and the simulated run's PSNRs."""
     rt, sim, tg = result["realtime"], result["simulated"], result["targets"]
@@ -111,10 +128,7 @@ def markdown_table(result: dict) -> str:
         f"({100 * tg['dropped_or_late_fraction']:.2f}%) |",
         f"| tick → emitted frame, p50 / p95 ms | {f(t['latency_ms'], 'p50')} / "
         f"{f(t['latency_ms'], 'p95')} |",
-        *([f"| the graph alone on the idle machine (same run), median / p95 ms | "
-           f"{result['idle_graph_ms']['compensate_median']:.1f} / "
-           f"{result['idle_graph_ms']['compensate_p95']:.1f} (budget "
-           f"{result['idle_graph_ms']['budget']:.1f}) |"] if "idle_graph_ms" in result else []),
+        *_idle_rows(result.get("idle_graph_ms")),
         f"| display stage (rollout, render, fill), p50 / p95 ms | "
         f"{f(t['display_ms'], 'p50')} / {f(t['display_ms'], 'p95')} |",
         f"| receiver stage per arrived frame (depth fill, cloud), p50 ms | "
