@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -26,14 +27,17 @@ def test_connected_to_top_matches_labelling(seed):
 
 
 def test_push_pull_keeps_valid_and_fills_holes():
+    # Jitted, as the pipeline runs it: op by op, each pyramid level's pads, reshapes and sums
+    # were ~180 small XLA compilations (the shapes halve at every level).
+    push_pull = jax.jit(fill.push_pull)
     rng = np.random.default_rng(0)
     img = rng.uniform(size=(33, 47, 3)).astype(np.float32)
     valid = rng.uniform(size=(33, 47)) > 0.3
-    out = np.asarray(fill.push_pull(jnp.asarray(img), jnp.asarray(valid)))
+    out = np.asarray(push_pull(jnp.asarray(img), jnp.asarray(valid)))
     np.testing.assert_array_equal(out[valid], img[valid])
     assert np.all(np.isfinite(out))
     assert out.min() >= img[valid].min() - 1e-6 and out.max() <= img[valid].max() + 1e-6
-    const = np.asarray(fill.push_pull(jnp.full((20, 30), 3.0), jnp.asarray(valid[:20, :30])))
+    const = np.asarray(push_pull(jnp.full((20, 30), 3.0), jnp.asarray(valid[:20, :30])))
     np.testing.assert_allclose(const, 3.0, rtol=1e-6)
 
 

@@ -68,6 +68,8 @@ def test_gradients_in_mu_eta_and_commands():
     with jax.enable_x64(True):
         times, cmds = switching_commands()
         q = jnp.asarray([0.2, 0.5, 0.8])
+
+        @jax.jit
         def f(mu, eta, cmds):
             return kinematics.rollout_planar(jnp.asarray([0.1, -0.2, 0.4]), times, cmds, q, mu,
                                              eta, 8)
@@ -119,19 +121,23 @@ def test_attitude_rates_are_the_backward_difference_wrapped():
 
 
 def test_rollout_extrapolates_attitude_and_stays_differentiable():
+    # Jitted (the integrator and attitude models static), as the pipeline runs it: op by op, the
+    # scans and their derivatives dispatched ~170 small XLA compilations.
+    rollout = jax.jit(kinematics.rollout, static_argnames=("substeps", "method", "attitude"))
     state0 = jnp.asarray([1.0, 2.0, 0.5, 0.3, 0.02, -0.03])
     rates0 = jnp.asarray([0.05, -0.2, 0.1])
     q = jnp.asarray([0.0, 0.1, 0.4])
     cmds = (jnp.asarray([0.0]), jnp.asarray([[0.5, 0.2]]))
-    held = kinematics.rollout(state0, *cmds, q, rates0=rates0)  # "hold" ignores the rates
-    np.testing.assert_allclose(held, kinematics.rollout(state0, *cmds, q), atol=1e-7)
+    held = rollout(state0, *cmds, q, rates0=rates0)  # "hold" ignores the rates
+    np.testing.assert_allclose(held, rollout(state0, *cmds, q), atol=1e-7)
     for model in ("rate", "damped"):
-        T = kinematics.rollout(state0, *cmds, q, rates0=rates0, attitude=model, tau=0.2)
+        T = rollout(state0, *cmds, q, rates0=rates0, attitude=model, tau=0.2)
         st = camera.planar_from_pose(T)
         want = kinematics.extrapolate_attitude(state0[3:], rates0, q, model, 0.2)
         np.testing.assert_allclose(st[:, 3:], want, atol=1e-5)
         np.testing.assert_allclose(st[:, :3], camera.planar_from_pose(held)[:, :3], atol=1e-6)
     with jax.enable_x64(True):
+        @jax.jit
         def f(state0, rates0, tau):
             return kinematics.rollout(state0, *cmds, q, 0.9, 0.8, rates0=rates0,
                                       attitude="damped", tau=tau)

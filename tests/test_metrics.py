@@ -335,7 +335,9 @@ def test_gradients(lpips_ref):
     x = rng.random((1, 32, 32, 3))
     y = np.clip(x + 0.1 * rng.standard_normal(x.shape), 0, 1)
     with jax.enable_x64(True):
-        params = jax.tree.map(lambda a: a.astype(np.float64), M.load_lpips(lpips_ref["npz"]))
+        # Converted on the host: eager astype compiled one XLA convert per weight shape.
+        params = jax.tree.map(lambda a: jax.numpy.asarray(np.asarray(a, np.float64)),
+                              M.load_lpips(lpips_ref["npz"]))
         assert M.lpips(params, x, y).dtype == np.float64
         check_grads(lambda a: M.psnr(a, y).sum(), (x,), order=1, modes=["rev"])
         check_grads(lambda a: M.ssim(a, y).sum(), (x,), order=1, modes=["rev"])

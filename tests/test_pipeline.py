@@ -49,8 +49,9 @@ def test_plan_equals_its_poses():
     params = pipeline.default_params()
     a = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan())
     p = plan()
-    poses = kinematics.rollout_cameras(p.state0, p.command_times, p.commands, p.display_times,
-                                       p.T_base_camera, 1.0, 1.0, 8)
+    # Jitted (substeps static): op by op, the rollout's scans compiled ~50 small XLA ops.
+    poses = jax.jit(kinematics.rollout_cameras, static_argnums=7)(
+        p.state0, p.command_times, p.commands, p.display_times, p.T_base_camera, 1.0, 1.0, 8)
     np.testing.assert_allclose(a.poses, poses, atol=1e-5)
     b = pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), PoseTarget(a.poses))
     np.testing.assert_allclose(a.images, b.images, atol=1e-6)
@@ -117,7 +118,9 @@ def test_check_grads_of_compensate_in_float64():
             assert out.images.dtype == jnp.float64
             return out.images
 
-        x = (jnp.log(0.05), jnp.log(0.9), jnp.log(1.2))
+        # Strongly typed, like the shifted points of the finite differences: a weakly typed
+        # start would compile the whole graph a second time.
+        x = tuple(jnp.log(jnp.float64(v)) for v in (0.05, 0.9, 1.2))
         check_grads(f, x, order=1, modes=["rev"], eps=1e-5, atol=1e-4, rtol=1e-3)
 
 
@@ -126,15 +129,19 @@ def test_one_descent_step_moves_mu_toward_the_truth():
     # from mu = 1 must give a gradient that lowers mu (and the loss).
     rgb, depth, k, cfg = _grad_scene(np.float32)
     T0 = source_pose()
-    truth = pipeline.compensate(pipeline.default_params(0.05, mu=0.8), cfg, rgb, depth, k, T0,
-                                plan()).images
+
+    def images(params):
+        return pipeline.compensate(params, cfg, rgb, depth, k, T0, plan()).images
+
+    # Every evaluation runs the graph's linearized forward (jax.vjp, value_and_grad): compiled
+    # once with the backward, where plain calls would compile the forward a third time.
+    truth = jax.vjp(images, pipeline.default_params(0.05, mu=0.8))[0]
 
     def loss(params):
-        out = pipeline.compensate(params, cfg, rgb, depth, k, T0, plan())
-        return jnp.mean(jnp.abs(out.images - truth))
+        return jnp.mean(jnp.abs(images(params) - truth))
 
     params = pipeline.default_params(0.05, mu=1.0)
-    g = jax.grad(loss)(params)
+    loss0, g = jax.value_and_grad(loss)(params)
     assert float(g["dynamics"]["log_mu"]) > 0  # descent lowers log mu, toward log 0.8
     # A normalised step of 0.1 in log mu alone (eta and gamma are right already).
     g_mu = g["dynamics"]["log_mu"]
@@ -142,7 +149,7 @@ def test_one_descent_step_moves_mu_toward_the_truth():
                                    "log_mu": params["dynamics"]["log_mu"] - 0.1 * jnp.sign(g_mu)}}
     mu1 = float(pipeline.slip_gains(step)[0])
     assert 0.8 < mu1 < 1.0
-    assert float(loss(step)) < float(loss(params))
+    assert float(jax.value_and_grad(loss)(step)[0]) < float(loss0)
 
 
 def test_depth_none_needs_a_network():
@@ -352,7 +359,8 @@ def test_net_fill_compiles_once(monkeypatch):
     for seed in range(3):
         rgb, depth = frame(seed)
         # Other weights and statistics each call: values, not the trace.
-        vs = jax.tree.map(lambda x, s=seed: x * (1.0 + 0.1 * s), v)
+        # (On the host, as float32 products: op by op, jax compiled one multiply per shape.)
+        vs = jax.tree.map(lambda x, s=seed: np.asarray(x) * np.float32(1.0 + 0.1 * s), v)
         params = pipeline.default_params(1e-4 * (seed + 1), inpaint_params=vs)
         pipeline.compensate(params, cfg, rgb, depth, K, source_pose(), plan())
     assert pipeline.compensate._cache_size() - before == 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import cv2
 import jax
@@ -18,6 +19,10 @@ from jaxcomp.render import RenderConfig, blend, rasterize, sphere_radii
 H, W = 12, 16
 K_SMALL = np.array([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]], np.float32)
 LOWERINGS = ["scatter", "tiled"]
+# One jit of the whole rasterizer (the config static), as every caller runs it: run eagerly, op
+# by op, it dispatched (and compiled) hundreds of small XLA ops, 5-10x slower than compiling
+# the one graph. One wrapper for the module, so tests at the same config and shapes share it.
+render = jax.jit(rasterize, static_argnums=0)
 
 
 def random_scene(n=70, seed=0, rpx=(0.3, 2.5)):
@@ -46,8 +51,7 @@ def small_config(lowering, **kw):
 def test_matches_brute_force(lowering, gamma, tol):
     centers, colors, radii, valid = random_scene()
     cfg = small_config(lowering)
-    out = jax.jit(rasterize, static_argnums=0)(cfg, gamma, centers, colors, radii, valid,
-                                               K_SMALL)
+    out = render(cfg, gamma, centers, colors, radii, valid, K_SMALL)
     assert int(out.overflow) == 0
     img, holes, depth = reference_render(centers, colors, radii, valid, K_SMALL, H, W, gamma,
                                          bg=cfg.bg_color)
@@ -59,8 +63,8 @@ def test_matches_brute_force(lowering, gamma, tol):
 
 def test_lowerings_agree():
     centers, colors, radii, valid = random_scene(seed=3)
-    a = rasterize(small_config("scatter"), 0.05, centers, colors, radii, valid, K_SMALL)
-    b = rasterize(small_config("tiled"), 0.05, centers, colors, radii, valid, K_SMALL)
+    a = render(small_config("scatter"), 0.05, centers, colors, radii, valid, K_SMALL)
+    b = render(small_config("tiled"), 0.05, centers, colors, radii, valid, K_SMALL)
     np.testing.assert_allclose(np.asarray(a.image), np.asarray(b.image), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(a.holes), np.asarray(b.holes))
 
@@ -69,7 +73,7 @@ def test_lowerings_agree():
 def test_overflow_is_counted(lowering):
     centers, colors, radii, valid = random_scene(rpx=(2.0, 3.0))
     cfg = small_config(lowering, window=2, capacity=3, tiles_per_axis=1)
-    out = rasterize(cfg, 1e-2, centers, colors, radii, valid, K_SMALL)
+    out = render(cfg, 1e-2, centers, colors, radii, valid, K_SMALL)
     assert int(out.overflow) > 0
 
 
@@ -85,6 +89,7 @@ def textured_image(h, w, seed=0):
     return np.clip(np.stack(chans, -1), 0, 1).astype(np.float32)
 
 
+@functools.partial(jax.jit, static_argnames="footprint")
 def cloud(depth, K, rgb, footprint=0.7):
     pts = camera.unproject(jnp.asarray(depth), jnp.asarray(K)).reshape(-1, 3)
     radii = sphere_radii(pts, jnp.asarray(K), depth.shape[1], "pixel", footprint)
@@ -105,7 +110,7 @@ def test_identity_reproduces_input(lowering):
     rgb = np.random.default_rng(1).uniform(0, 1, (h, w, 3)).astype(np.float32)
     pts, cols, radii, valid = cloud(depth, K, rgb, footprint=0.5)
     cfg = RenderConfig(h, w, lowering=lowering, window=2, tile=16, capacity=384)
-    out = rasterize(cfg, 1e-5, pts, cols, radii, valid, K)
+    out = render(cfg, 1e-5, pts, cols, radii, valid, K)
     cov = ~np.asarray(out.holes)
     assert cov.mean() >= 0.99
     assert psnr(np.asarray(out.image)[cov], rgb[cov]) > 40
@@ -122,8 +127,9 @@ def test_plane_matches_homography():
     T_world_dst = np.asarray(camera.from_rotation_translation(
         camera.rot_y(jnp.float32(np.deg2rad(2.0))), jnp.asarray([0.05, -0.02, 0.2])))
     T_dst_src = np.linalg.inv(T_world_dst)
-    out = rasterize(RenderConfig(h, w, window=3), 1e-5,
-                    camera.transform_points(jnp.asarray(T_dst_src), pts), cols, radii, valid, K)
+    out = render(RenderConfig(h, w, window=3), 1e-5,
+                 jax.jit(camera.transform_points)(jnp.asarray(T_dst_src), pts), cols, radii,
+                 valid, K)
     assert int(out.overflow) == 0
     # Plane n.X = d in the source frame: H = K (R + t n^T / d) K^-1 maps source to target pixels.
     R, t = T_dst_src[:3, :3], T_dst_src[:3, 3]
@@ -135,6 +141,23 @@ def test_plane_matches_homography():
     cov = ~np.asarray(out.holes)[m:-m, m:-m]
     assert cov.mean() > 0.99
     assert psnr(got[cov], ref[m:-m, m:-m][cov]) > 30
+
+
+def zbuffer_in_strips(centers, colors, radii, valid, K, height, width, rows=16):
+    """``zbuffer_render`` of the whole image, evaluated ``rows`` image rows at a time.
+
+    Each strip is the image of a camera whose principal point sits ``y0`` rows higher, so its
+    row v is row y0 + v of the full image (the offsets are exact in float64): the same numbers
+    as one call, without its (H W, N, 3) temporaries, which made one call 10x slower at 48x64
+    px and 1500 spheres.
+    """
+    parts = []
+    for y0 in range(0, height, rows):
+        k = np.array(K, np.float64)
+        k[1, 2] -= y0
+        parts.append(zbuffer_render(centers, colors, radii, valid, k, min(rows, height - y0),
+                                    width))
+    return tuple(np.concatenate(p, 0) for p in zip(*parts, strict=True))
 
 
 def test_small_gamma_is_a_zbuffer():
@@ -150,9 +173,9 @@ def test_small_gamma_is_a_zbuffer():
     colors = rng.uniform(0, 1, (n, 3)).astype(np.float32)
     valid = np.ones(n, bool)
     cfg = RenderConfig(h, w, window=5)
-    out = rasterize(cfg, 1e-5, centers, colors, radii, valid, K)
+    out = render(cfg, 1e-5, centers, colors, radii, valid, K)
     assert int(out.overflow) == 0
-    zimg, zholes, gap = zbuffer_render(centers, colors, radii, valid, K, h, w)
+    zimg, zholes, gap = zbuffer_in_strips(centers, colors, radii, valid, K, h, w)
     np.testing.assert_array_equal(np.asarray(out.holes), zholes)
     # A tie is two surfaces within 10 gamma (far - near) = 10 mm: there the blend may mix them.
     tie = gap < 10 * 1e-5 * (cfg.far - cfg.near)
@@ -174,8 +197,9 @@ def test_large_gamma_averages():
     colors = rng.uniform(0, 1, (n, 3)).astype(np.float32)
     valid = np.ones(n, bool)
     cfg = small_config("scatter", window=8, bg_color=(0.5, 0.5, 0.5))
-    soft = np.asarray(rasterize(cfg, 1.0, centers, colors, radii, valid, K_SMALL).image)
-    hard = np.asarray(rasterize(cfg, 1e-5, centers, colors, radii, valid, K_SMALL).image)
+    # One compile: gamma is traced, the two renders differ in its value only.
+    soft = np.asarray(render(cfg, 1.0, centers, colors, radii, valid, K_SMALL).image)
+    hard = np.asarray(render(cfg, 1e-5, centers, colors, radii, valid, K_SMALL).image)
     # The closeness-weighted mean sum(kappa c) / sum(kappa): the brute force with a flat depth
     # factor (huge gamma) and the background weighted out (bg logit eps/gamma = -10).
     img_ref, _, _ = reference_render(centers, colors, radii, valid, K_SMALL, H, W, 1e6,
@@ -199,6 +223,8 @@ def test_gradients_check(lowering):
         wimg = jnp.asarray(np.random.default_rng(0).normal(size=(H, W, 3)))
         K = jnp.asarray(K_SMALL, jnp.float64)
 
+        # Jitted: check_grads evaluates the loss and its VJP repeatedly at the same shapes.
+        @jax.jit
         def loss(gamma, centers, colors, twist):
             # Pose perturbation: small rotation about y and a translation.
             T = camera.from_rotation_translation(camera.rot_y(twist[0]), twist[1:])
@@ -209,7 +235,7 @@ def test_gradients_check(lowering):
         args = (jnp.float64(0.2), centers, colors, jnp.asarray([0.01, 0.02, -0.01, 0.03]))
         check_grads(loss, args, order=1, modes=("rev",), atol=2e-3, rtol=2e-3, eps=1e-6)
         g = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
-        assert all(bool(jnp.all(jnp.isfinite(x))) for x in g)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
         assert float(jnp.abs(g[0])) > 0, "gamma must get a gradient"
 
 
@@ -220,7 +246,7 @@ def test_gradients_finite_at_small_gamma():
     def loss(gamma, c):
         return rasterize(cfg, gamma, c, colors, radii, valid, K_SMALL).image.sum()
 
-    g = jax.grad(loss, argnums=(0, 1))(jnp.float32(1e-5), jnp.asarray(centers))
+    g = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.float32(1e-5), jnp.asarray(centers))
     assert np.isfinite(np.asarray(g[0])) and np.all(np.isfinite(np.asarray(g[1])))
 
 
@@ -324,11 +350,12 @@ def test_scatter_vjp_matches_tiled_autodiff():
                 out = rasterize(cfg, gamma, centers, colors, radii, valid, K)
                 return jnp.sum(out.image * wimg) + jnp.sum(out.depth * wimg[..., 1])
 
-            return jax.grad(loss, argnums=(0, 1, 2, 3, 4))(jnp.float64(0.05), centers, colors,
-                                                           radii, K)
+            return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3, 4)))(jnp.float64(0.05), centers,
+                                                                    colors, radii, K)
 
         for name, a, b in zip(("gamma", "centers", "colors", "radii", "K"), grads("scatter"),
                               grads("tiled"), strict=True):
-            assert float(jnp.max(jnp.abs(b))) > 0, name
-            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * float(jnp.max(jnp.abs(b))),
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.max(np.abs(b)) > 0, name
+            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * np.max(np.abs(b)),
                                        err_msg=name)
