@@ -65,7 +65,10 @@ def test_compiled_once_for_new_values(seq):
     cfg = config(gradient="autodiff", optimizer="adam", learning_rate=0.05, steps=2)
     chex.clear_trace_counter()
     traced = chex.assert_max_traces(adapt._step, n=1)
-    step = jax.jit(traced, static_argnames=("config",))
+    # Compiling is nearly all of this test's time; LLVM's optimisation passes are ~40% of it
+    # and have no say in how often the step is traced or compiled.
+    step = jax.jit(traced, static_argnames=("config",),
+                   compiler_options={"xla_backend_optimization_level": 0})
     state = adapt.init_state(cfg)
     for i in (0, 6, 12, 18):  # new frames, plans and states at the same shapes
         state = step(cfg, state, *pair(seq, i))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -15,6 +16,11 @@ from jaxcomp import camera, dynamics, pipeline
 from jaxcomp.errors import ConfigError, SequenceError
 
 T_BC = np.asarray(camera.look_from_base(0.1, 0.0, 0.35, pitch_down=0.05))
+# The graphs this module's own jits compile run on 12x16 and 48x27 images: compiling them is
+# nearly all of a test's time, LLVM's optimisation passes ~40% of it. Without them XLA's graph
+# passes are the same and the machine code slower, which at these sizes costs nothing (float
+# rounding may differ from -O3's in the last bits).
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def _plan(dtype, **kw):
@@ -51,14 +57,15 @@ def _sample(dtype, targets, group=0):
 
 
 def test_check_grads_of_the_loss_in_mu_eta_gamma():
-    from jax.test_util import check_grads
+    from jax.test_util import check_vjp
 
     with jax.enable_x64(True):
         rgb, depth, K, cfg, pose = _scene(np.float64)
         # Targets rendered at other gains, so that the loss is away from its minimum.
         truth = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64),
                              pipeline.default_params(0.05, mu=0.8, eta=1.3))
-        targets = pipeline.compensate(truth, cfg, rgb, depth, K, pose, _plan(jnp.float64)).images
+        render = jax.jit(pipeline.compensate, static_argnums=1, compiler_options=FAST_COMPILE)
+        targets = render(truth, cfg, rgb, depth, K, pose, _plan(jnp.float64)).images
         sample = _sample(np.float64, targets)
         lw = jnp.asarray([0.5, 0.5], jnp.float64)
 
@@ -68,21 +75,33 @@ def test_check_grads_of_the_loss_in_mu_eta_gamma():
                                    "log_eta": jnp.stack([log_eta])}}
             return dynamics.future_frame_loss(params, cfg, sample, lw)[0]
 
-        x = (jnp.log(0.05), jnp.log(1.0), jnp.log(1.0))
-        f = jax.jit(f)  # one compile; the finite differences then run the compiled loss
-        check_grads(f, x, order=1, modes=["rev"], eps=1e-5, atol=1e-5, rtol=1e-3)
-        g = jax.grad(f, argnums=(1, 2))(*x)
-        assert all(float(abs(v)) > 1e-6 for v in g)  # the loss does see mu and eta
+        # check_grads(f, x, order=1, modes=["rev"]) is check_vjp(f, partial(jax.vjp, f), x):
+        # reverse mode against central differences of f along a random direction. Here the
+        # loss and its gradient are one compiled program (jax.vjp of a jitted f compiles the
+        # forward, its linearization and the transpose apart); for a scalar loss the VJP of
+        # a cotangent ct is ct * gradient.
+        vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2)), compiler_options=FAST_COMPILE)
+
+        def f_vjp(*args):
+            value, grad = vg(*args)
+            return value, lambda ct: tuple(ct * g for g in grad)
+
+        # Strongly typed: the differences' shifted points run the same program (weakly typed
+        # scalars, as jnp.log(0.05) gives, would compile it again for them).
+        x = tuple(jnp.asarray(np.log(v), jnp.float64) for v in (0.05, 1.0, 1.0))
+        check_vjp(lambda *a: vg(*a)[0], f_vjp, x, eps=1e-5, atol=1e-5, rtol=1e-3)
+        g = vg(*x)[1]
+        assert all(float(abs(v)) > 1e-6 for v in g[1:])  # the loss does see mu and eta
 
 
 def test_loss_is_zero_at_the_truth_and_grows_away_from_it():
     rgb, depth, K, cfg, pose = _scene(np.float32)
     truth = pipeline.default_params(1e-3, mu=0.9, eta=1.1)
-    targets = np.asarray(pipeline.compensate(truth, cfg, rgb, depth, K, pose,
-                                             _plan(jnp.float32)).images)
+    render = jax.jit(pipeline.compensate, static_argnums=1, compiler_options=FAST_COMPILE)
+    targets = np.asarray(render(truth, cfg, rgb, depth, K, pose, _plan(jnp.float32)).images)
     sample = _sample(np.float32, targets)
     lw = jnp.asarray([1.0, 0.0, 0.0])
-    loss = jax.jit(dynamics.future_frame_loss, static_argnums=1)
+    loss = jax.jit(dynamics.future_frame_loss, static_argnums=1, compiler_options=FAST_COMPILE)
     losses = []
     for mu in (0.9, 1.0, 1.2):
         p = pipeline.default_params(1e-3, mu=mu, eta=1.1)
@@ -272,15 +291,53 @@ def test_per_group_parameters_have_one_entry_per_group(drives):
         _config(drives, per_group=("gamma",))
 
 
-def test_killed_fit_resumes_with_the_same_command(drives, tmp_path, monkeypatch):
+@contextlib.contextmanager
+def _compilation_cache(path):
+    """A persistent compilation cache in ``path`` for the block: every train_dynamics call jits
+    a new closure of the same step (and final loss), which it then loads instead of compiling
+    again."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    old = {n: getattr(jax.config, n) for n in names}
+    for n, v in zip(names, (str(path), 0.0, 0), strict=True):
+        jax.config.update(n, v)
+    cc.reset_cache()
+    try:
+        yield
+    finally:
+        for n, v in old.items():
+            jax.config.update(n, v)
+        cc.reset_cache()
+
+
+def _pose_config(drives):
+    # 60 steps at lr 0.1 end within 1% of both gains on these drives (150 at 0.05: within 0.6%).
+    return _config(drives, fit="poses", steps=60, lr=0.1, group_by="stage")
+
+
+@pytest.fixture(scope="module")
+def pose_fit(drives, tmp_path_factory):
+    """(workdir, compilation cache) of an uninterrupted ``fit="poses"`` run of
+    :func:`_pose_config`: the reference fit, and the resume test's uninterrupted run."""
+    from jaxcomp.tasks.dynamics import train_dynamics
+
+    root = tmp_path_factory.mktemp("pose_fit")
+    with _compilation_cache(root / "xla"):
+        train_dynamics(_pose_config(drives), root / "whole", progress=False)
+    return root / "whole", root / "xla"
+
+
+def test_killed_fit_resumes_with_the_same_command(drives, pose_fit, tmp_path, monkeypatch):
     # KeyboardInterrupt while the batch of step 28 is drawn (after the step-20 checkpoint and
     # the interrupt's own save): the same call resumes and ends where an uninterrupted run
     # does, each step logged once. The pose fit runs the same loop without rendering.
     from jaxcomp.tasks import dynamics as task
 
-    cfg = _config(drives, fit="poses", group_by="stage")
-    task.train_dynamics(cfg, tmp_path / "whole", progress=False)
-    whole = dynamics.load_dynamics(tmp_path / "whole").groups["middle"]
+    whole_dir, cache = pose_fit
+    cfg = _pose_config(drives)
+    whole = dynamics.load_dynamics(whole_dir).groups["middle"]
     killed = tmp_path / "killed"
     real = task.make_batch
     calls = {"n": 0}
@@ -291,25 +348,22 @@ def test_killed_fit_resumes_with_the_same_command(drives, tmp_path, monkeypatch)
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(task, "make_batch", dying)
-    with pytest.raises(KeyboardInterrupt):
+    with _compilation_cache(cache):
+        monkeypatch.setattr(task, "make_batch", dying)
+        with pytest.raises(KeyboardInterrupt):
+            task.train_dynamics(cfg, killed, progress=False)
+        assert not (killed / "dynamics.json").exists()
+        monkeypatch.setattr(task, "make_batch", real)
         task.train_dynamics(cfg, killed, progress=False)
-    assert not (killed / "dynamics.json").exists()
-    monkeypatch.setattr(task, "make_batch", real)
-    task.train_dynamics(cfg, killed, progress=False)
     again = dynamics.load_dynamics(killed).groups["middle"]
     assert again.mu == pytest.approx(whole.mu, rel=1e-5)
     assert again.eta == pytest.approx(whole.eta, rel=1e-5)
     rows = [json.loads(x)["step"] for x in (killed / "metrics.jsonl").read_text().splitlines()]
-    assert rows == list(range(5, 41, 5))
+    assert rows == list(range(5, 61, 5))
 
 
-def test_fit_poses_reference_recovers_gains(drives, tmp_path):
-    from jaxcomp.tasks.dynamics import train_dynamics
-
-    train_dynamics(_config(drives, fit="poses", steps=150, lr=0.05, group_by="stage"),
-                   tmp_path / "p", progress=False)
-    g = dynamics.load_dynamics(tmp_path / "p").groups["middle"]
+def test_fit_poses_reference_recovers_gains(pose_fit):
+    g = dynamics.load_dynamics(pose_fit[0]).groups["middle"]
     assert g.mu == pytest.approx(TRUE_MU, rel=0.05) and g.eta == pytest.approx(TRUE_ETA,
                                                                                rel=0.05)
 
@@ -363,13 +417,17 @@ def test_learn_depth_end_to_end_gives_the_network_gradients(drives, tmp_path):
     params = task._init_params(cfg, len(samples.groups), params0)
     batch = task.make_batch(samples, samples.pools[0][:1], np.zeros(1, np.int32),
                             np.ones(1, np.float32))
-    grads = {}
-    for learn in (cfg.learn, ("mu", "eta")):
-        loss_fn = task.make_loss(dataclasses.replace(cfg, learn=learn), pcfg, samples.groups)
-        g = jax.grad(lambda p: loss_fn(p, batch, None)[0])(params)  # noqa: B023
-        grads[learn] = max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g["depth"]))
-        assert float(jnp.abs(g["log_gamma"])) > 0 or "gamma" not in learn
-    assert grads[cfg.learn] > 0 and grads[("mu", "eta")] == 0.0
+    loss_fn = task.make_loss(cfg, pcfg, samples.groups)
+    g = jax.jit(jax.grad(lambda p, b: loss_fn(p, b, None)[0]),
+                compiler_options=FAST_COMPILE)(params, batch)
+    assert max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g["depth"])) > 0
+    assert float(jnp.abs(g["log_gamma"])) > 0
+    # Frozen (learn mu, eta): the same loss's gradient in the depth weights is exactly zero.
+    # (Taken in them alone: the stopped gradient leaves nothing to compute, or compile.)
+    frozen = task.make_loss(dataclasses.replace(cfg, learn=("mu", "eta")), pcfg, samples.groups)
+    g = jax.jit(jax.grad(lambda d, p, b: frozen({**p, "depth": d}, b, None)[0]))(
+        params["depth"], params, batch)
+    assert max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g)) == 0.0
 
 
 def test_a_depth_checkpoint_that_records_its_step_loads_by_its_layout(tmp_path):

@@ -136,13 +136,15 @@ def test_tuned_malloc_keeps_large_blocks_system_returns_them():
 
 
 # Page faults per call of a jitted op with a 64 MiB output, fewest of three rounds of 5 calls
-# after a warm-up. Minor faults count the pages that had to be mapped back in.
+# after a warm-up. Minor faults count the pages that had to be mapped back in. The op is a
+# cheap elementwise one: what is measured is where its output buffer comes from, and a
+# transcendental one (sin) only made each of the 27 calls compute-bound.
 SNIPPET = """
 import resource
 import jaxcomp
 import jax, jax.numpy as jnp
 from jaxcomp import _malloc
-f = jax.jit(lambda x: jnp.sin(x) * 2.0 + x)
+f = jax.jit(lambda x: x * 2.0 + 1.0)
 x = jnp.ones((4096, 4096), jnp.float32)
 for _ in range(12):
     f(x).block_until_ready()
