@@ -33,7 +33,12 @@ from jaxcomp.models.vit import interpolate_pos_embed
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 FIXTURE = SHARED / "fixtures" / "dav2_vits_official_tensors.json"
 
-forward = jax.jit(depth_forward, static_argnums=1)
+# The checks against torch (and bf16 against float32) run each graph once or twice on small
+# inputs: XLA's optimisation level 0 halves their compile time (mostly LLVM's per-fusion
+# passes) and moves no number by more than float32 rounding, far below their tolerances. The
+# checks against a command's output keep the command's own settings (compile_once).
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+forward = jax.jit(depth_forward, static_argnums=1, compiler_options=FAST_COMPILE)
 TINY_KW = dict(num_heads=2, intermediate_layers=(0, 1, 2, 3))  # not visible in .pth shapes
 TINY_SIZES = [(42, 70), (56, 56)]  # non-square (interpolated pos-embed) and the trained grid
 
@@ -116,6 +121,25 @@ def _save_pth(torch, state, path, wrapped=False):
 
 
 # --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compile_once(tmp_path_factory):
+    """The command-line checks compare the command's depth with ``predict_depth`` jitted here,
+    the same graph: a persistent compilation cache, for this module only, lets the second
+    compile load the first's (exactly the same executable, so the comparison stays exact)."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    old = {n: getattr(jax.config, n) for n in names}
+    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 0.5, 0), strict=True):
+        jax.config.update(n, v)
+    cc.reset_cache()
+    yield
+    for n, v in old.items():
+        jax.config.update(n, v)
+    cc.reset_cache()
 
 
 @pytest.fixture(scope="module")
@@ -325,7 +349,7 @@ def test_predict_depth_end_to_end(torch, tiny, tmp_path):
         net = tiny(pixel_values=torch.from_numpy(x.transpose(2, 0, 1)[None])).predicted_depth
         ref = F.interpolate(net[:, None], (40, 66), mode="bilinear", align_corners=True)[0, 0]
     ref = ref.numpy()
-    pred = jax.jit(predict_depth, static_argnums=1)
+    pred = jax.jit(predict_depth, static_argnums=1, compiler_options=FAST_COMPILE)
     out = np.asarray(pred(params, config, jnp.asarray(img / 255.0, jnp.float32)))
     assert out.shape == (40, 66)
     spread = float(ref.max() - ref.min())
@@ -420,7 +444,7 @@ def test_bf16_close_to_float32():
                          head_hidden=4, input_size=28)  # fmt: skip
     params = init_depth_params(config, 0)
     rgb = jnp.asarray(np.random.RandomState(5).rand(30, 40, 3).astype(np.float32))
-    pred = jax.jit(predict_depth, static_argnums=1)
+    pred = jax.jit(predict_depth, static_argnums=1, compiler_options=FAST_COMPILE)
     f32 = np.asarray(pred(params, config, rgb))
     bf16 = np.asarray(pred(params, config.replace(dtype="bfloat16"), rgb))
     assert bf16.dtype == np.float32 and f32.max() - f32.min() > 0.5

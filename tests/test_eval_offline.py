@@ -18,6 +18,27 @@ ROW_KEYS = ["sequence", "stage", "method", "delay", "delay_ms", "psnr", "ms_ssim
 ALL_METHODS = "last,cs,homography,ours,ours-telea,ours-holes"
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compile_once(tmp_path_factory):
+    """Some evaluations of this module compile a ``compensate`` graph that an earlier one
+    compiled already (jit's in-memory cache misses there: e.g. the odometry-lead run's is the
+    default run's): a persistent compilation cache, for this module only, lets each one after
+    the first load it instead."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    old = {n: getattr(jax.config, n) for n in names}
+    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 1.0, 0), strict=True):
+        jax.config.update(n, v)
+    cc.reset_cache()
+    yield
+    for n, v in old.items():
+        jax.config.update(n, v)
+    cc.reset_cache()
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")

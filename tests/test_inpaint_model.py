@@ -13,8 +13,12 @@ from jaxcomp.errors import CheckpointError
 from jaxcomp.models import inpaint as ip
 
 TINY = ip.variant_config("tiny")
+# XLA's optimisation level 0 halves the compile time of these small graphs, each run a few
+# times (mostly LLVM's per-fusion passes); it moves no number by more than float32 rounding.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 # One compile per shape and config instead of op-by-op dispatch (much faster on a small CPU).
-apply = jax.jit(ip.apply_inpaint, static_argnames=("config", "train"))
+apply = jax.jit(ip.apply_inpaint, static_argnames=("config", "train"),
+                compiler_options=FAST_COMPILE)
 
 
 def _inputs(b=2, h=20, w=28, seed=0, bf=1):
@@ -83,7 +87,8 @@ def test_tiny_forward_pads_crops_broadcasts_and_ignores_the_hole_colour():
     # The mask is an input: other holes over the same colours give another output.
     other = apply(v, TINY, frame, green, np.roll(holes, 3, axis=2))[0]
     assert float(jnp.abs(other - out).max()) > 1e-3
-    one = jax.jit(ip.predict_inpaint, static_argnums=1)(v, TINY, frame[0], render[0], holes[0])
+    one = jax.jit(ip.predict_inpaint, static_argnums=1, compiler_options=FAST_COMPILE)(
+        v, TINY, frame[0], render[0], holes[0])
     np.testing.assert_allclose(one, out[0], atol=1e-6)
 
 
@@ -125,10 +130,16 @@ def _torchvision_resnet18(seed=0):
     return m.eval(), torch
 
 
-def test_encoder_matches_torchvision_resnet18():
+@pytest.fixture(scope="module")
+def resnet18():
+    """One random torchvision ResNet-18 (eval, read only) for the module's tests."""
+    return _torchvision_resnet18()
+
+
+def test_encoder_matches_torchvision_resnet18(resnet18):
     from jaxcomp.models.convert_resnet import state_to_encoder
 
-    m, torch = _torchvision_resnet18()
+    m, torch = resnet18
     x = torch.randn(2, 3, 64, 96, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
         y = m.relu(m.bn1(m.conv1(x)))
@@ -140,8 +151,8 @@ def test_encoder_matches_torchvision_resnet18():
     c = ip.variant_config("resnet18")
     p, s = state_to_encoder({k: v.numpy() for k, v in m.state_dict().items()}, c)
     variables = {"params": {"encoder": p}, "batch_stats": {"encoder": s}}
-    got = jax.jit(ip.encode, static_argnums=1)(variables, c,
-                                               jnp.asarray(x.numpy().transpose(0, 2, 3, 1)))
+    got = jax.jit(ip.encode, static_argnums=1, compiler_options=FAST_COMPILE)(
+        variables, c, jnp.asarray(x.numpy().transpose(0, 2, 3, 1)))
     assert len(got) == 5
     for a, b in zip(got, want, strict=True):
         b = b.numpy().transpose(0, 2, 3, 1)
@@ -149,10 +160,10 @@ def test_encoder_matches_torchvision_resnet18():
         np.testing.assert_allclose(np.asarray(a), b, atol=1e-4, rtol=0)
 
 
-def test_convert_resnet18_cli_writes_an_inpaint_checkpoint(tmp_path, capsys):
+def test_convert_resnet18_cli_writes_an_inpaint_checkpoint(resnet18, tmp_path, capsys):
     from jaxcomp.cli import main
 
-    m, torch = _torchvision_resnet18()
+    m, torch = resnet18
     pth = tmp_path / "r18.pth"
     torch.save(m.state_dict(), pth)
     out = tmp_path / "ck"

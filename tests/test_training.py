@@ -25,6 +25,43 @@ TINY = DepthConfig(
 )  # fmt: skip
 
 
+# XLA CPU compiles a train step about twice as fast at optimisation level 0 (the time goes to
+# LLVM's per-fusion passes), with the same numbers for the checks made here: the BatchNorm
+# reference step and the two-device subprocesses (through XLA_FLAGS, read when jax starts) use
+# it. The depth reference goes through fit instead, as the command-line runs: one compile.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+_TWO_DEVICE_FLAGS = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
+                     "--xla_llvm_disable_expensive_passes=true")
+# Every depth training step of this module, through fit or the command line, is the one of
+# train/configs/depth_synth_tiny.json (lr 3e-4, head lr x1) over a 2-step schedule, at TINY with
+# batch 2, so that it is compiled once (compile_once).
+STEPS, LR, HEAD_LR_MULT = 2, 3e-4, 1.0
+
+
+def _depth_tx():
+    return make_depth_optimizer(STEPS, lr=LR, head_lr_mult=HEAD_LR_MULT)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compile_once(tmp_path_factory):
+    """The depth reference (``one_step``) and every command-line run of this module fit the
+    same step (``_depth_tx`` at TINY, batch 2), each fit with a jit of its own: a persistent
+    compilation cache, for this module only, lets each fit after the first load the step
+    instead of compiling it again."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    old = {n: getattr(jax.config, n) for n in names}
+    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 1.0, 0), strict=True):
+        jax.config.update(n, v)
+    cc.reset_cache()
+    yield
+    for n, v in old.items():
+        jax.config.update(n, v)
+    cc.reset_cache()
+
+
 def _depth_batch(n=2, seed=0):
     r = np.random.RandomState(seed)
     rgb = r.rand(n, 28, 28, 3).astype(np.float32)
@@ -52,21 +89,22 @@ def test_silog_loss():
 
 
 @pytest.fixture(scope="module")
-def one_step():
-    """Two depth-finetuning steps on one device (shared by the 1-vs-2-device comparison)."""
-    params = init_depth_params(TINY, 0)
-    tx = make_depth_optimizer(10, lr=1e-4)
-    batch = jax.tree.map(jnp.asarray, _depth_batch())
-    step = jax.jit(make_train_step(make_depth_loss(TINY), tx))
-    s1, m1 = step(create_train_state(params, tx), batch, jax.random.key(1))
+def one_step(tmp_path_factory):
+    """Two depth-finetuning steps through fit on one device (shared by the 1-vs-2-device
+    comparison): the state after the first, and the metrics rows of both."""
+    wd = tmp_path_factory.mktemp("one_step")
+    kw = dict(init_params=init_depth_params(TINY, 0), tx=_depth_tx(),
+              loss_fn=make_depth_loss(TINY), get_batch=lambda step: _depth_batch(),
+              config={"kind": "depth", "model": TINY.to_dict()}, log_every=1, progress=False)
+    s1, (m1,) = fit(wd, steps=1, **kw)
     s1 = jax.device_get(s1)
-    s2, m2 = step(jax.tree.map(jnp.asarray, s1), batch, jax.random.key(1))
-    return s1, jax.device_get(m1), jax.device_get(m2)
+    _, (m2,) = fit(wd, steps=2, **kw)  # resumes at step 1
+    return s1, m1, m2
 
 
 def test_one_step_lowers_loss(one_step):
     # metrics["loss"] is the loss at the step's input params, so the second step's is the loss
-    # after the first update.
+    # after the first update (the batch is the same).
     s1, m1, m2 = one_step
     before, after = float(m1["loss"]), float(m2["loss"])
     assert int(s1.step) == 1
@@ -161,11 +199,11 @@ def test_keyboard_interrupt_saves(tmp_path):
 _TWO_DEVICES = r"""
 import sys, jax, numpy as np
 assert jax.device_count() == 2, jax.devices()
-from jaxcomp.tasks.depth import make_depth_loss, make_depth_optimizer
+from jaxcomp.tasks.depth import make_depth_loss
 from jaxcomp.models.depth import init_depth_params
 from jaxcomp.training import create_train_state, data_mesh, make_train_step, replicate, shard_batch
-from tests.test_training import TINY, _depth_batch
-tx = make_depth_optimizer(10, lr=1e-4)
+from tests.test_training import TINY, _depth_batch, _depth_tx
+tx = _depth_tx()
 mesh = data_mesh()
 state = replicate(create_train_state(init_depth_params(TINY, 0), tx), mesh)
 batch = shard_batch(_depth_batch(), mesh)
@@ -179,11 +217,9 @@ np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
 
 
 def test_two_devices_match_one(one_step, tmp_path):
-    # The flag must be set before jax is imported, hence the subprocess; the last two flags only
-    # shorten XLA compile time.
-    flags = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
-             "--xla_llvm_disable_expensive_passes=true")  # fmt: skip
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    # The flag must be set before jax is imported, hence the subprocess.
+    env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(REPO))
     out = tmp_path / "two.npz"
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
@@ -193,7 +229,7 @@ def test_two_devices_match_one(one_step, tmp_path):
     np.testing.assert_allclose(float(two["loss"]), float(m1["loss"]), rtol=1e-5)
     np.testing.assert_allclose(float(two["grad_norm"]), float(m1["grad_norm"]), rtol=1e-4)
     # Adam's first step is ~lr * sign(grad): near-zero gradients may flip sign under another
-    # reduction order, so parameters agree to a small fraction of one step (head lr 1e-3).
+    # reduction order, so parameters agree to a small fraction of one step (lr 3e-4).
     leaves = jax.tree.leaves(s1.params)
     err = max(float(np.abs(two[f"p{i}"] - x).max()) for i, x in enumerate(leaves))
     assert err < 5e-5, err
@@ -220,9 +256,11 @@ def test_cli_train_depth_and_resume(tmp_path):
     params = init_depth_params(TINY, jax.random.key(0))
     save_checkpoint(tmp_path / "init", params, {"kind": "depth", "model": TINY.to_dict(),
                                                  "source": {}})  # fmt: skip
+    # The optimizer of train/configs/depth_synth_tiny.json (lr 3e-4, head x1) over 2 steps, as
+    # the other command-line runs here: the same step, compiled once (compile_once).
     args = ["train", "depth", "--data", str(tmp_path / "seq"), "--init", str(tmp_path / "init"),
-            "--out", str(tmp_path / "wd"), "--batch", "2", "--lr", "1e-4", "--no-progress",
-            "--log-every", "1"]  # fmt: skip
+            "--out", str(tmp_path / "wd"), "--batch", "2", "--lr", "3e-4", "--head-lr-mult", "1",
+            "--no-progress", "--log-every", "1"]  # fmt: skip
     assert main(args + ["--steps", "2", "--ckpt-every", "1"]) == 0
     assert latest_step(tmp_path / "wd") == 2
     assert sorted(p.name for p in (tmp_path / "wd" / "checkpoints").iterdir()) == ["1", "2"]
@@ -230,6 +268,7 @@ def test_cli_train_depth_and_resume(tmp_path):
     assert config == TINY
     cfg = json.loads((tmp_path / "wd" / "config.json").read_text())
     assert cfg["train"]["image_size"] == [28, 28] and cfg["kind"] == "depth"
+    assert (cfg["train"]["lr"], cfg["train"]["head_lr_mult"]) == (3e-4, 1.0)
     rows = [json.loads(s) for s in (tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2] and all(r["valid_px"] > 0 for r in rows)
     # Rerunning a finished run resumes at its last step and trains nothing more.
@@ -357,15 +396,18 @@ def test_cli_train_depth_config_and_flag_override(tiny_run, capsys):
     from jaxcomp.cli import main
 
     conf = tiny_run / "c.json"
+    # The file's optimizer is the shipped tiny config's, as in the other command-line runs here
+    # (one compiled step); --steps overrides its 5.
     conf.write_text(json.dumps({"task": "depth", "data": [str(tiny_run / "seq")],
                                 "init": str(tiny_run / "init"), "steps": 5, "batch": 2,
-                                "lr": 1e-4, "log_every": 1}))  # fmt: skip
+                                "lr": 3e-4, "head_lr_mult": 1.0, "log_every": 1}))  # fmt: skip
     wd = tiny_run / "wd"
-    assert main(["train", "depth", "--config", str(conf), "--out", str(wd), "--steps", "1",
+    assert main(["train", "depth", "--config", str(conf), "--out", str(wd), "--steps", "2",
                  "--no-progress"]) == 0  # fmt: skip
-    assert latest_step(wd) == 1
+    assert latest_step(wd) == 2
     train = json.loads((wd / "config.json").read_text())["train"]
-    assert train["steps"] == 1 and train["lr"] == 1e-4 and train["batch"] == 2
+    assert train["steps"] == 2 and train["batch"] == 2
+    assert train["lr"] == 3e-4 and train["head_lr_mult"] == 1.0  # the file's, not the defaults
     capsys.readouterr()
     assert main(["train", "depth", "--out", str(wd), "--init", "x"]) == 2  # a usage error
     assert capsys.readouterr().err.strip() == (
@@ -454,7 +496,8 @@ def bn_steps():
 
     v = init_inpaint_params(variant_config("tiny"), 0)
     tx = optax.adam(_BN_TX_LR)
-    step = jax.jit(make_train_step(_inpaint_loss, tx, with_model_state=True))
+    step = jax.jit(make_train_step(_inpaint_loss, tx, with_model_state=True),
+                   compiler_options=FAST_COMPILE)
     s0 = create_train_state(v["params"], tx, {"batch_stats": v["batch_stats"]})
     batch = jax.tree.map(jnp.asarray, _inpaint_batch())
     s1, m1 = step(s0, batch, jax.random.key(1))
@@ -534,9 +577,8 @@ np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
 def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
     # BatchNorm over a batch sharded one row per device: the statistics are the global batch's
     # (XLA all-reduces them), so the step is the one-device step.
-    flags = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
-             "--xla_llvm_disable_expensive_passes=true")  # fmt: skip
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(REPO))
     out = tmp_path / "two.npz"
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES_BN, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
