@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_cache import persistent_compilation_cache
 from torch_helpers import import_torch
 
 from jaxcomp.checkpoint import load_depth_model
@@ -128,18 +129,8 @@ def compile_once(tmp_path_factory):
     """The command-line checks compare the command's depth with ``predict_depth`` jitted here,
     the same graph: a persistent compilation cache, for this module only, lets the second
     compile load the first's (exactly the same executable, so the comparison stays exact)."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 0.5, 0), strict=True):
-        jax.config.update(n, v)
-    cc.reset_cache()
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
-    cc.reset_cache()
+    with persistent_compilation_cache(tmp_path_factory.mktemp("xla"), 0.5):
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
@@ -11,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_cache import persistent_compilation_cache
 
 from jaxcomp import camera, dynamics, pipeline
 from jaxcomp.errors import ConfigError, SequenceError
@@ -291,25 +291,11 @@ def test_per_group_parameters_have_one_entry_per_group(drives):
         _config(drives, per_group=("gamma",))
 
 
-@contextlib.contextmanager
 def _compilation_cache(path):
     """A persistent compilation cache in ``path`` for the block: every train_dynamics call jits
     a new closure of the same step (and final loss), which it then loads instead of compiling
     again."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    for n, v in zip(names, (str(path), 0.0, 0), strict=True):
-        jax.config.update(n, v)
-    cc.reset_cache()
-    try:
-        yield
-    finally:
-        for n, v in old.items():
-            jax.config.update(n, v)
-        cc.reset_cache()
+    return persistent_compilation_cache(path, 0.0)
 
 
 def _pose_config(drives):

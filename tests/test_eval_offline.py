@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from jax_cache import persistent_compilation_cache
 
 from jaxcomp import evaluation, pipeline
 from jaxcomp.cli import main
@@ -24,19 +25,8 @@ def compile_once(tmp_path_factory):
     compiled already (jit's in-memory cache misses there: e.g. the odometry-lead run's is the
     default run's): a persistent compilation cache, for this module only, lets each one after
     the first load it instead."""
-    import jax
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 1.0, 0), strict=True):
-        jax.config.update(n, v)
-    cc.reset_cache()
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
-    cc.reset_cache()
+    with persistent_compilation_cache(tmp_path_factory.mktemp("xla"), 1.0):
+        yield
 
 
 @pytest.fixture(scope="module")

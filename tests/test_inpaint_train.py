@@ -7,6 +7,7 @@ import json
 import jax
 import numpy as np
 import pytest
+from jax_cache import persistent_compilation_cache
 
 from jaxcomp.cli import main
 from jaxcomp.errors import SequenceError
@@ -40,18 +41,8 @@ def _config(drives, **kw):
 def compile_once(tmp_path_factory):
     """Every fit of this module but the joint one compiles the same step: a persistent
     compilation cache, for this module only, lets each fit after the first reuse it."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 0.0, 0), strict=True):
-        jax.config.update(n, v)
-    cc.reset_cache()
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
-    cc.reset_cache()
+    with persistent_compilation_cache(tmp_path_factory.mktemp("xla"), 0.0):
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_cache import persistent_compilation_cache
 
 from jaxcomp.checkpoint import latest_step, load_checkpoint, load_depth_model, save_checkpoint
 from jaxcomp.models.depth import DepthConfig, init_depth_params
@@ -48,18 +49,8 @@ def compile_once(tmp_path_factory):
     same step (``_depth_tx`` at TINY, batch 2), each fit with a jit of its own: a persistent
     compilation cache, for this module only, lets each fit after the first load the step
     instead of compiling it again."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    for n, v in zip(names, (str(tmp_path_factory.mktemp("xla")), 1.0, 0), strict=True):
-        jax.config.update(n, v)
-    cc.reset_cache()
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
-    cc.reset_cache()
+    with persistent_compilation_cache(tmp_path_factory.mktemp("xla"), 1.0):
+        yield
 
 
 def _depth_batch(n=2, seed=0):
