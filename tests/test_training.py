@@ -210,7 +210,7 @@ np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
 def test_two_devices_match_one(one_step, tmp_path):
     # The flag must be set before jax is imported, hence the subprocess.
     env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
-               PYTHONPATH=str(REPO))
+               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
     out = tmp_path / "two.npz"
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
@@ -569,7 +569,7 @@ def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
     # BatchNorm over a batch sharded one row per device: the statistics are the global batch's
     # (XLA all-reduces them), so the step is the one-device step.
     env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
-               PYTHONPATH=str(REPO))
+               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
     out = tmp_path / "two.npz"
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES_BN, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
