@@ -442,6 +442,13 @@ def _pad_to(x: jax.Array, multiple: int) -> jax.Array:
     return jnp.pad(x, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="reflect")
 
 
+def _frame_input(config: InpaintConfig, frame: jax.Array) -> jax.Array:
+    """The frame stream's input: (Bf, H, W, 3) RGB in [0, 1], ImageNet-normalised, padded."""
+    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    return _pad_to((jnp.asarray(frame, jnp.float32) - mean) / std, config.multiple)
+
+
 def preprocess(config: InpaintConfig, frame: jax.Array, render: jax.Array, holes: jax.Array,
                depth: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """The network's inputs: normalised, hole-masked, extra channels appended, padded.
@@ -464,14 +471,13 @@ def preprocess(config: InpaintConfig, frame: jax.Array, render: jax.Array, holes
     mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
     std = jnp.asarray(IMAGENET_STD, jnp.float32)
     holes = jnp.asarray(holes, bool)[..., None]
-    f = (jnp.asarray(frame, jnp.float32) - mean) / std
     r = (jnp.where(holes, mean, jnp.asarray(render, jnp.float32)) - mean) / std
     extra = [holes.astype(jnp.float32)]
     if config.depth_input:
         d = jnp.asarray(depth, jnp.float32)[..., None]
         extra.append(jnp.where(holes, 0.0, 1.0 / (1.0 + jnp.maximum(d, 0.0))))
     r = jnp.concatenate([r, *extra], axis=-1)
-    return _pad_to(f, config.multiple), _pad_to(r, config.multiple)
+    return _frame_input(config, frame), _pad_to(r, config.multiple)
 
 
 def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: jax.Array,
@@ -559,10 +565,8 @@ def encode_frame(variables, config: InpaintConfig, frame: jax.Array) -> tuple[ja
     """
     if frame.ndim == 3:
         frame = frame[None]
-    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
-    std = jnp.asarray(IMAGENET_STD, jnp.float32)
-    f = _pad_to((jnp.asarray(frame, jnp.float32) - mean) / std, config.multiple)
-    f = _with_zero_extra(f, config.extra_channels).astype(jnp.dtype(config.dtype))
+    f = _with_zero_extra(_frame_input(config, frame), config.extra_channels)
+    f = f.astype(jnp.dtype(config.dtype))
     v = {"params": variables["params"]["encoder"],
          "batch_stats": variables["batch_stats"]["encoder"]}
     _, aux = ResNetEncoder(config).apply(v, f, variables["params"]["mask_stem"])
