@@ -544,6 +544,40 @@ def test_the_display_never_waits_for_the_receiver_on_the_wall_clock(drive):
         rt.close()
 
 
+def test_wall_clock_runtimes_freeze_the_collector_while_they_run(drive):
+    """A full garbage collection walks every tracked object (45-72 ms with jax loaded, two
+    display ticks): a wall-clock runtime freezes what warmup left until its last close."""
+    import gc
+
+    assert gc.get_freeze_count() == 0
+    sim, frames = _runtime(drive)
+    try:
+        sim.warmup(frames[0])
+        assert gc.get_freeze_count() == 0  # simulated time has no deadline to protect
+    finally:
+        sim.close()
+    a, _ = _runtime(drive, sync=False)
+    b, _ = _runtime(drive, sync=False)
+    try:
+        a.warmup(frames[0])
+        frozen = gc.get_freeze_count()
+        assert frozen > 10_000  # jax, the graph and the test's own objects
+        b.warmup(frames[0])
+        a.close()
+        assert gc.get_freeze_count() > frozen // 2  # b still runs (frozen objects can die)
+        junk = [[] for _ in range(10)]
+        for x in junk:
+            x.append(x)  # cycles made after the freeze are still collected
+        del junk, x
+        assert gc.collect() >= 10
+    finally:
+        a.close()
+        b.close()
+    assert gc.get_freeze_count() == 0
+    b.close()  # closing twice thaws nothing twice
+    assert gc.get_freeze_count() == 0
+
+
 def test_network_depth_in_the_receiver(drive, monkeypatch, tmp_path):
     from jaxcomp.models import depth as depth_model
     from jaxcomp.models.depth import DepthConfig, init_depth_params, predict_depth

@@ -49,6 +49,7 @@ A clock is anything with ``now()`` (seconds on the stamps' clock), ``sleep_until
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import os
 import queue
@@ -117,6 +118,30 @@ def background_thread(nice: int = BACKGROUND_NICE) -> bool:
     except (AttributeError, OSError):  # no per-thread niceness (not Linux): keep going
         return False
     return True
+
+
+# A full (generation-2) collection walks every object the collector tracks. With jax, flax and
+# the graph loaded that took 45-72 ms on a 2-core VM, inside a display tick: one late and two
+# dropped ticks per 20 s at 320x180 (measured, gc.callbacks). What exists after warmup lives
+# as long as the run, so a wall-clock runtime freezes it out of the collector's walk
+# (gc.freeze); objects made afterwards are still collected, and close() thaws it.
+_GC_LOCK = threading.Lock()
+_GC_HOLDERS = [0]
+
+
+def _freeze_gc() -> None:
+    with _GC_LOCK:
+        if _GC_HOLDERS[0] == 0:
+            gc.collect()  # what is garbage now is freed, not frozen
+            gc.freeze()
+        _GC_HOLDERS[0] += 1
+
+
+def _thaw_gc() -> None:
+    with _GC_LOCK:
+        _GC_HOLDERS[0] -= 1
+        if _GC_HOLDERS[0] == 0:
+            gc.unfreeze()
 
 
 # ------------------------------------------------------------------------------ the inputs
@@ -723,8 +748,10 @@ def _display(params, config: pipeline.PipelineConfig, cloud: pipeline.PreparedFr
              plan: pipeline.KinematicPlan) -> tuple[np.ndarray, np.ndarray, float]:
     """The display stage for one tick: (H, W, 3) uint8 frame, (4, 4) pose, hole fraction."""
     res = pipeline.display_frame(params, config, cloud, plan)
+    # Indexed on the host: indexing the device arrays would dispatch two more ops per tick.
     image = np.asarray(_to_u8(res.images))[0]
-    return image, np.asarray(res.poses[0], np.float64), float(np.asarray(res.holes[0]).mean())
+    return (image, np.asarray(res.poses, np.float64)[0],
+            float(np.asarray(res.holes)[0].mean()))
 
 
 class Runtime:
@@ -777,6 +804,7 @@ class Runtime:
         self.receiver = Receiver(self._prepare, sync=self.config.sync, after=self.adapter)
         self._tick = 0
         self._last: DisplayFrame | None = None
+        self._gc_frozen = False
         self._gains = tuple(float(x) for x in pipeline.slip_gains(params))
 
     # ------------------------------------------------------------------ the robot's messages
@@ -861,6 +889,10 @@ class Runtime:
     def warmup(self, frame: SourceFrame) -> dict[str, float]:
         """Compiles both stages (and the adapter) on ``frame``, before the clock starts.
 
+        On the wall clock (``sync`` False) it then freezes the objects that exist into the
+        garbage collector's permanent generation until :meth:`close`, so that no full
+        collection stalls a display tick.
+
         Returns:
           {"receiver_s", "display_s"[, "adapt_s"]}: compile (first-call) times.
         """
@@ -886,6 +918,9 @@ class Runtime:
             jax.block_until_ready(adapt.adapt_step(self.adapter.config, self.adapter.state,
                                                    obs, inp).params)
             out["adapt_s"] = time.perf_counter() - t2
+        if not self.config.sync and not self._gc_frozen:
+            _freeze_gc()  # on the wall clock from here on: no full collection inside a tick
+            self._gc_frozen = True
         return out
 
     def tick(self, t: float, due_wall: float = math.nan) -> DisplayFrame:
@@ -960,8 +995,11 @@ class Runtime:
 
     # ------------------------------------------------------------------------------ the end
     def close(self) -> None:
-        """Stops the receiver thread."""
+        """Stops the receiver thread (and lets the collector walk what warmup froze)."""
         self.receiver.close()
+        if self._gc_frozen:
+            self._gc_frozen = False
+            _thaw_gc()
 
     def __enter__(self) -> Runtime:
         return self
