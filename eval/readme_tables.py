@@ -151,6 +151,66 @@ def _bench_graph(file: str) -> Callable[[], str]:
     return make
 
 
+# The same measurements on the two CPUs this project's sessions have run on: (file here, file
+# there). The second of each pair is a copy of the file the first one replaced, made at its own
+# commit (named in the table's line) by the same script.
+MACHINE_PAIRS = {"realtime": ("runtime_realtime.json", "runtime_realtime_xeon.json"),
+                 "graph": ("bench_graph.json", "bench_graph_xeon.json"),
+                 "depth": ("bench_depth.json", "bench_depth_xeon.json")}
+
+
+def _depth_ratio(d: dict, size: str, attention: str) -> str:
+    """torch (``attention``) over flax (fused) for the whole model at ``size``."""
+    rows = [r for r in d["rows"] if r["size"] == size and r["part"] == "all"
+            and r.get("dtype", "float32") == "float32" and not r.get("variant")]
+    flax = next(r for r in rows if r["framework"] == "flax-jit" and r["attention"] == "fused")
+    torch = next(r for r in rows if r["framework"] != "flax-jit"
+                 and r.get("attn_implementation") == attention)
+    return f"{torch['median_s'] / flax['median_s']:.2f}"
+
+
+def _graph_ms(d: dict, w: int, h: int) -> float:
+    """``compensate``'s median [ms] at ``w`` x ``h`` in a ``jaxcomp bench`` JSON."""
+    return next(s for s in d["sizes"] if (s["width"], s["height"]) == (w, h))["compensate"][
+        "median_ms"]
+
+
+def _machines() -> str:
+    """Key numbers of the realtime run, the graph and the depth network on both CPUs."""
+    runs = {k: tuple(_load(f) for f in files) for k, files in MACHINE_PAIRS.items()}
+    cols = []
+    for i in range(2):
+        ps = [_provenance(runs[k][i]) for k in MACHINE_PAIRS]
+        commits = ", ".join(f"`{(p.get('commit') or '?')[:7]}`" for p in ps)
+        files = ", ".join(f"`eval/results/{MACHINE_PAIRS[k][i]}`" for k in MACHINE_PAIRS)
+        cols.append((_machine_text(ps[0].get("machine", {})), files, commits))
+    lines = [f"_Generated from {cols[0][1]} (commits {cols[0][2]}) and {cols[1][1]} (commits "
+             f"{cols[1][2]})._", "",
+             f"| measure | {cols[0][0]} | {cols[1][0]} |", "|---|---:|---:|"]
+
+    def row(label: str, pair: str, f: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | " + " | ".join(f(d) for d in runs[pair]) + " |")
+
+    row("realtime 320×180: ticks dropped or late (target ≤ 1%)", "realtime",
+        lambda d: f"{100 * d['targets']['dropped_or_late_fraction']:.2f}%")
+    row("realtime 320×180: tick → emitted frame p95 ms (target < 33)", "realtime",
+        lambda d: f"{d['targets']['latency_p95_ms']:.1f}")
+    row("realtime 320×180: display stage alone, idle, median ms", "realtime",
+        lambda d: f"{d['idle_graph_ms']['display_median']:.1f}")
+    for w, h in ((320, 180), (1280, 720)):
+        row(f"`compensate` {w}×{h}, median ms", "graph",
+            lambda d, w=w, h=h: f"{_graph_ms(d, w, h):.1f}")
+    row("`compensate` / render at 1280×720 (target ≤ 1.25)", "graph",
+        lambda d: f"{d['target']['compensate_over_render']:.2f}")
+    for size in ("518x924", "518x518"):
+        label = size.replace("x", "×")
+        row(f"depth network {label}: torch sdpa / flax (goal ≥ 1)", "depth",
+            lambda d, size=size: _depth_ratio(d, size, "sdpa"))
+        row(f"depth network {label}: torch eager / flax", "depth",
+            lambda d, size=size: _depth_ratio(d, size, "eager"))
+    return "\n".join(lines)
+
+
 # The short comparison runs of the learned filler (issue 13), in the README's order.
 INPAINT_RUNS = (
     ("base", "L1, whole image"), ("holes", "L1, holes only"),
@@ -223,6 +283,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "bench_graph": _bench_graph("bench_graph.json"),
     "bench_graph_pushpull": _bench_graph("bench_graph_pushpull.json"),
     "bench_graph_depthnet": _bench_graph("bench_graph_depthnet.json"),
+    "machines": _machines,
 }
 
 _BLOCK = re.compile(
