@@ -283,6 +283,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "bench_graph": _bench_graph("bench_graph.json"),
     "bench_graph_pushpull": _bench_graph("bench_graph_pushpull.json"),
     "bench_graph_depthnet": _bench_graph("bench_graph_depthnet.json"),
+    "bench_graph_depthnet280": _bench_graph("bench_graph_depthnet280.json"),
     "machines": _machines,
 }
 

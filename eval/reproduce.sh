@@ -68,6 +68,8 @@ run bench_graph_pushpull $JAXCOMP bench --inpaint none --size 1280x720 --no-prog
     --out $R/bench_graph_pushpull.json
 run bench_graph_depthnet $JAXCOMP bench --depth net --size 320x180 832x468 --repeats 3 \
     --no-progress --out $R/bench_graph_depthnet.json
+run bench_graph_depthnet280 $JAXCOMP bench --depth net --depth-short-side 280 --size 320x180 \
+    832x468 --repeats 3 --no-progress --out $R/bench_graph_depthnet280.json
 run bench_inpaint $PY eval/bench_inpaint.py --out $R/bench_inpaint.json
 run runtime_realtime $PY eval/runtime_realtime.py --no-progress --out $R/runtime_realtime.json
 run demo $JAXCOMP demo --out $R/demo --no-progress
