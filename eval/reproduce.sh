@@ -72,6 +72,8 @@ run bench_graph_depthnet280 $JAXCOMP bench --depth net --depth-short-side 280 --
     832x468 --repeats 3 --no-progress --out $R/bench_graph_depthnet280.json
 run bench_inpaint $PY eval/bench_inpaint.py --out $R/bench_inpaint.json
 run runtime_realtime $PY eval/runtime_realtime.py --no-progress --out $R/runtime_realtime.json
+run runtime_realtime_640 $PY eval/runtime_realtime.py --size 640x360 --seconds 30 --no-progress \
+    --out $R/runtime_realtime_640x360.json
 run demo $JAXCOMP demo --out $R/demo --no-progress
 if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/compensated.mp4 $R/demo/side_by_side.mp4; fi  # the grid and JSON stay
 # The slip-gain fits (steps/s and per-frame update costs are timed) and their evaluations.
