@@ -578,6 +578,33 @@ def test_wall_clock_runtimes_freeze_the_collector_while_they_run(drive):
     assert gc.get_freeze_count() == 0
 
 
+def test_odometry_keeps_a_bounded_window(monkeypatch):
+    """A node running for hours holds minutes of odometry, not all of it, and still finds,
+    interpolates and orders what it keeps."""
+    monkeypatch.setattr(rcore, "ODOMETRY_KEEP_S", 1.0)
+    odo = rcore._Odometry(np.eye(4))
+
+    def pose(t):
+        T = np.eye(4)
+        T[0, 3] = t
+        return T
+
+    stamps = np.arange(500) / 100.0  # 5 s at 100 Hz
+    for t in stamps[::2]:
+        odo.add(t, pose(t), t)
+    for t in stamps[1::2][-50:]:  # the last half second's odd messages arrive late
+        odo.add(t, pose(t), t + 0.5)
+    kept = np.asarray(odo._stamps)
+    assert kept[-1] == stamps[-1] and odo.newest().stamp == stamps[-1]
+    assert kept[-1] - kept[0] <= 2.0 + 1e-9 and len(kept) < 300  # not 300 messages
+    assert np.all(np.diff(kept) > 0)
+    assert [s.stamp for s in odo._samples] == list(kept)
+    np.testing.assert_allclose(odo.pose_at(4.555)[0, 3], 4.555, atol=1e-9)
+    # The late messages took their places: the last half second is complete, at 100 Hz.
+    np.testing.assert_allclose(kept[-50:], stamps[-50:])
+    assert odo.at_frame(4.955, pose(4.955), 5.2).stamp == 4.955
+
+
 def test_network_depth_in_the_receiver(drive, monkeypatch, tmp_path):
     from jaxcomp.models import depth as depth_model
     from jaxcomp.models.depth import DepthConfig, init_depth_params, predict_depth

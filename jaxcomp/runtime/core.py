@@ -48,6 +48,7 @@ A clock is anything with ``now()`` (seconds on the stamps' clock), ``sleep_until
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import gc
 import math
@@ -88,6 +89,10 @@ __all__ = [
 ]
 
 STALE_FACTOR = 1.5  # a frame is stale once its age exceeds this many expected intervals
+# Odometry older than this behind the newest message is dropped (once twice as much has
+# gathered), so that a node running for hours holds minutes of it, not all: frames, however
+# late, are seconds old. [s]
+ODOMETRY_KEEP_S = 600.0
 WINDOW_STEP = 16  # command windows grow in steps of this many commands (one compile each)
 # A frame arriving exactly at a display tick is shown at that tick; stamps are sums of float64
 # multiples of a period, so exact ties can come out a few ulps late.
@@ -387,7 +392,8 @@ def _terms(T_world_camera: np.ndarray, inv_bc: np.ndarray, prev: OdometrySample 
 
 
 class _Odometry:
-    """Arrived odometry, sorted by stamp (thread-safe)."""
+    """Arrived odometry, sorted by stamp (thread-safe); the last ``ODOMETRY_KEEP_S`` (to
+    twice that) behind the newest message are kept."""
 
     def __init__(self, T_base_camera: np.ndarray) -> None:
         self.inv_bc = np.linalg.inv(np.asarray(T_base_camera, np.float64))
@@ -397,7 +403,8 @@ class _Odometry:
 
     def add(self, stamp: float, T_world_camera: np.ndarray, arrival: float) -> None:
         with self._lock:
-            k = int(np.searchsorted(self._stamps, stamp, side="left"))
+            # bisect on the list: np.searchsorted would copy it into an array on every call
+            k = bisect.bisect_left(self._stamps, stamp)
             if k < len(self._stamps) and self._stamps[k] == stamp:
                 return  # the same message twice
             prev = self._samples[k - 1] if k > 0 else None
@@ -410,6 +417,9 @@ class _Odometry:
                 nxt = self._samples[k + 1]
                 _, r = _terms(nxt.T_world_camera, self.inv_bc, s, nxt.stamp)
                 self._samples[k + 1] = nxt._replace(rates=r)
+            if self._stamps[-1] - self._stamps[0] > 2 * ODOMETRY_KEEP_S:
+                cut = bisect.bisect_left(self._stamps, self._stamps[-1] - ODOMETRY_KEEP_S)
+                del self._stamps[:cut], self._samples[:cut]
 
     def newest(self) -> OdometrySample | None:
         with self._lock:
@@ -424,7 +434,7 @@ class _Odometry:
         with self._lock:
             if not self._samples:
                 return None
-            k = int(np.searchsorted(self._stamps, stamp, side="left"))
+            k = bisect.bisect_left(self._stamps, stamp)
             if k < len(self._stamps) and self._stamps[k] == stamp:
                 return self._samples[k].T_world_camera
             if k == 0 or k == len(self._samples):
@@ -438,7 +448,7 @@ class _Odometry:
                  ) -> OdometrySample:
         """The pose a frame carries, as a sample (rates from the odometry before it)."""
         with self._lock:
-            k = int(np.searchsorted(self._stamps, stamp, side="left"))
+            k = bisect.bisect_left(self._stamps, stamp)
             prev = self._samples[k - 1] if k > 0 else None
         state, rates = _terms(T_world_camera, self.inv_bc, prev, stamp)
         return OdometrySample(float(stamp), np.asarray(T_world_camera, np.float64), state,
