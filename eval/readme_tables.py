@@ -160,13 +160,12 @@ MACHINE_PAIRS = {"realtime": ("runtime_realtime.json", "runtime_realtime_xeon.js
 
 
 def _depth_ratio(d: dict, size: str, attention: str) -> str:
-    """torch (``attention``) over flax (fused) for the whole model at ``size``."""
-    rows = [r for r in d["rows"] if r["size"] == size and r["part"] == "all"
-            and r.get("dtype", "float32") == "float32" and not r.get("variant")]
-    flax = next(r for r in rows if r["framework"] == "flax-jit" and r["attention"] == "fused")
-    torch = next(r for r in rows if r["framework"] != "flax-jit"
-                 and r.get("attn_implementation") == attention)
-    return f"{torch['median_s'] / flax['median_s']:.2f}"
+    """torch (``attention``) over flax (fused) for the whole model at ``size``, as
+    eval/bench_depth.py records it in the torch row (``torch_over_flax_time``)."""
+    row = next(r for r in d["rows"] if r["size"] == size and r["part"] == "all"
+               and r["framework"] != "flax-jit" and r.get("attn_implementation") == attention
+               and r.get("dtype", "float32") == "float32" and not r.get("variant"))
+    return f"{row['torch_over_flax_time']['flax-jit (fused)']:.2f}"
 
 
 def _graph_ms(d: dict, w: int, h: int) -> float:
