@@ -248,6 +248,7 @@ def main(argv=None) -> dict:
         result = json.loads(Path(args.markdown).read_text())
         print(markdown_table(result))
         return result
+    _malloc.tune()  # as the console script does (JAXCOMP_MALLOC=system: glibc's defaults)
     prov = provenance([__file__, *argv])  # at the start: the code that runs
     result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
               "machine": platform.processor() or platform.machine(),

@@ -1,15 +1,13 @@
 """jaxcomp: delay-compensated video feeds for field-robot teleoperation, in JAX.
 
 The top-level names are imported lazily so that ``import jaxcomp`` (and ``jaxcomp --help``)
-does not pay for importing jax. Importing it sets glibc's allocator to keep XLA's CPU buffers
-resident between calls (:mod:`jaxcomp._malloc`; ``JAXCOMP_MALLOC=system`` opts out).
+does not pay for importing jax. Importing it changes nothing in the process: the host
+allocator tuning of :mod:`jaxcomp._malloc` is applied by the entry points that want it (the
+``jaxcomp`` console script, a :class:`~jaxcomp.runtime.core.Runtime` on the wall clock, the
+benchmark scripts), and ``JAXCOMP_MALLOC=system`` opts out there too.
 """
 
-from jaxcomp import _malloc
-
 __version__ = "0.1.0"
-
-_malloc.tune()
 
 _LAZY = {
     "reproject": "jaxcomp.pipeline",

@@ -12,9 +12,16 @@ and 20-25% less wall time for both. numpy, for comparison, reuses its buffers al
 ``mmap`` for large blocks (``M_MMAP_MAX`` = 0), and a heap that is trimmed only past 1 GiB of
 free memory at its top, grown 256 MiB at a time (``M_TRIM_THRESHOLD``, ``M_TOP_PAD``). The
 price: freed memory up to that 1 GiB stays with the process, and threads share one arena's
-lock. ``import jaxcomp`` calls it, so it applies before XLA's worker threads first allocate;
-set ``JAXCOMP_MALLOC=system`` in the environment to leave the allocator alone. Elsewhere than
-Linux with glibc it does nothing.
+lock. These settings are process-wide, so a library import never applies them: the entry
+points that own their process call :func:`tune`, as early as they can (before XLA's worker
+threads first allocate):
+
+* the ``jaxcomp`` console script (:func:`jaxcomp.cli.main`), before it imports a command;
+* :class:`jaxcomp.runtime.core.Runtime` on the wall clock (``RuntimeConfig.sync=False``);
+* the benchmark scripts ``eval/bench_render.py`` and ``eval/bench_depth.py``.
+
+A program that embeds jaxcomp can call it too. ``JAXCOMP_MALLOC=system`` in the environment
+leaves the allocator alone wherever it is called. Elsewhere than Linux with glibc it does nothing.
 """
 
 from __future__ import annotations

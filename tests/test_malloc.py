@@ -1,4 +1,5 @@
-"""jaxcomp._malloc: what tune() reports, and that glibc then keeps large blocks resident."""
+"""jaxcomp._malloc: import changes nothing, the entry points tune, what tune() reports, and
+that glibc then keeps large blocks resident."""
 
 from __future__ import annotations
 
@@ -39,6 +40,21 @@ def _run(snippet: str, mode: str | None, timeout: float = 300) -> list[str]:
     ).stdout.split()
 
 
+# ------------------------------------------------------------ no side effect on import
+# Importing the library (and its heavy modules) changes nothing in the process: the state is
+# still None, in every mode of the environment.
+IMPORT_SNIPPET = """
+import jaxcomp, jaxcomp.pipeline, jaxcomp.runtime, jaxcomp.cli
+from jaxcomp import _malloc
+print(_malloc.state())
+"""
+
+
+@pytest.mark.parametrize("mode", [None, "tuned", "system"])
+def test_import_leaves_the_allocator_alone(mode):
+    assert _run(IMPORT_SNIPPET, mode) == ["None"]
+
+
 # --------------------------------------------------------------------- reported state
 @pytest.mark.parametrize(
     "mode,expected",
@@ -49,8 +65,42 @@ def _run(snippet: str, mode: str | None, timeout: float = 300) -> list[str]:
         (" System\n", "system"),
     ],
 )
-def test_import_reports_what_it_did(mode, expected):
-    assert _run("import jaxcomp._malloc as m; print(m.state())", mode) == [expected]
+def test_tune_reports_what_it_did(mode, expected):
+    assert _run("import jaxcomp._malloc as m; print(m.tune(), m.state())", mode) == [
+        expected, expected]
+
+
+# The entry points that own their process tune it: the console script (before it imports a
+# command), and a Runtime on the wall clock (not one on simulated time).
+CLI_SNIPPET = """
+import contextlib, io
+from jaxcomp import _malloc, cli
+with contextlib.redirect_stdout(io.StringIO()):
+    cli.main([])
+print(_malloc.state())
+"""
+RUNTIME_SNIPPET = """
+import numpy as np
+from jaxcomp import _malloc, pipeline
+from jaxcomp.runtime import CameraModel, Runtime, RuntimeConfig
+cam = CameraModel(64, 48, np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), np.eye(4))
+for sync in (True, False):
+    with Runtime(cam, pipeline.PipelineConfig(48, 64), pipeline.default_params(),
+                 RuntimeConfig(sync=sync)):
+        print(_malloc.state())
+"""
+
+
+@pytest.mark.parametrize("mode", [None, "system"])
+def test_console_script_tunes(mode):
+    want = "system" if mode == "system" else ("tuned" if GLIBC else "unsupported")
+    assert _run(CLI_SNIPPET, mode) == [want]
+
+
+@pytest.mark.parametrize("mode", [None, "system"])
+def test_wall_clock_runtime_tunes_simulated_time_does_not(mode):
+    want = "system" if mode == "system" else ("tuned" if GLIBC else "unsupported")
+    assert _run(RUNTIME_SNIPPET, mode) == ["None", want]
 
 
 def _fresh_module():
@@ -72,15 +122,11 @@ def test_state_is_none_until_tune_and_fixed_after(monkeypatch):
 
 
 @needs_glibc
-def test_tune_on_glibc_applies_the_settings_once(monkeypatch):
-    if _malloc.state() != "tuned":
-        pytest.skip("would tune the allocator of a pytest run started with it left alone")
-    monkeypatch.delenv(_malloc.ENV, raising=False)
-    m = _fresh_module()
-    # The settings are the ones the pytest process already has from `import jaxcomp`.
-    assert m.tune() == "tuned"
-    monkeypatch.setenv(_malloc.ENV, "system")
-    assert m.tune() == "tuned"
+def test_tune_on_glibc_applies_the_settings_once():
+    # In a subprocess: tuning the pytest process would change it for every later test.
+    snippet = ("import os; import jaxcomp._malloc as m; a = m.tune(); "
+               "os.environ[m.ENV] = 'system'; print(a, m.tune(), m.state())")
+    assert _run(snippet, None) == ["tuned", "tuned", "tuned"]
 
 
 def test_not_linux_is_unsupported(monkeypatch):
@@ -103,11 +149,14 @@ def test_settings_are_the_documented_values():
 # A 64 MiB block is above glibc's largest dynamic mmap threshold (32 MiB), so the system
 # allocator mmaps it and unmaps it on free; the tuned one serves it from the heap and keeps
 # it. Prints: state, fraction of the block returned to the OS by free, page faults of touching
-# a second such block (per page of it).
+# a second such block (per page of it). TUNE: whether the snippet calls tune() (an entry point)
+# or only imports the library.
 MALLOC_SNIPPET = """
 import ctypes, os, resource
-import jaxcomp
+import jaxcomp, jaxcomp.pipeline
 from jaxcomp import _malloc
+if TUNE:
+    _malloc.tune()
 libc = ctypes.CDLL(None)
 libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
 libc.free.argtypes = (ctypes.c_void_p,)
@@ -125,14 +174,28 @@ print(_malloc.state(), released, refault)
 """
 
 
+def _malloc_run(tune: bool, mode: str | None) -> tuple[str, float, float]:
+    state, released, refault = _run(MALLOC_SNIPPET.replace("TUNE", str(tune)), mode, timeout=60)
+    return state, float(released), float(refault)
+
+
 @needs_glibc
 def test_tuned_malloc_keeps_large_blocks_system_returns_them():
-    state, released, refault = _run(MALLOC_SNIPPET, None, timeout=60)
+    state, released, refault = _malloc_run(True, None)
     assert state == "tuned"
-    assert float(released) < 0.1 and float(refault) < 0.1, (released, refault)
-    state, released, refault = _run(MALLOC_SNIPPET, "system", timeout=60)
+    assert released < 0.1 and refault < 0.1, (released, refault)
+    state, released, refault = _malloc_run(True, "system")
     assert state == "system"
-    assert float(released) > 0.9 and float(refault) > 0.9, (released, refault)
+    assert released > 0.9 and refault > 0.9, (released, refault)
+
+
+@needs_glibc
+def test_importing_the_library_keeps_glibcs_behaviour():
+    # The behaviour, not only the state: after `import jaxcomp` alone, glibc still maps a
+    # large block and unmaps it on free, as in a process that never saw the library.
+    state, released, refault = _malloc_run(False, None)
+    assert state == "None"
+    assert released > 0.9 and refault > 0.9, (released, refault)
 
 
 # Page faults per call of a jitted op with a 64 MiB output, fewest of three rounds of 5 calls
@@ -141,9 +204,9 @@ def test_tuned_malloc_keeps_large_blocks_system_returns_them():
 # transcendental one (sin) only made each of the 27 calls compute-bound.
 SNIPPET = """
 import resource
-import jaxcomp
-import jax, jax.numpy as jnp
 from jaxcomp import _malloc
+_malloc.tune()  # as an entry point does, before jax starts its threads
+import jax, jax.numpy as jnp
 f = jax.jit(lambda x: x * 2.0 + 1.0)
 x = jnp.ones((4096, 4096), jnp.float32)
 for _ in range(12):

@@ -108,7 +108,15 @@ def _configure(p: argparse.ArgumentParser, module: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``jaxcomp`` console script."""
+    """Entry point of the ``jaxcomp`` console script.
+
+    It owns its process, so it tunes the host allocator first (:func:`jaxcomp._malloc.tune`,
+    before any command imports jax and XLA starts its threads; ``JAXCOMP_MALLOC=system`` opts
+    out).
+    """
+    from jaxcomp import _malloc
+
+    _malloc.tune()
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     args._argv = ["jaxcomp", *(sys.argv[1:] if argv is None else argv)]  # for provenance

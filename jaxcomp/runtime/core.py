@@ -802,6 +802,12 @@ class Runtime:
         self.use_sensor_depth = bool(use_sensor_depth)
         self.clock = clock if clock is not None else (SimClock() if self.config.sync
                                                       else WallClock())
+        if not self.config.sync:
+            # On the wall clock every page fault of XLA's buffers is latency: keep them
+            # resident (once per process; JAXCOMP_MALLOC=system opts out).
+            from jaxcomp import _malloc
+
+            _malloc.tune()
         self._K = np.asarray(camera_model.K, np.float32)
         self._commands = _Commands()
         self._odometry = _Odometry(camera_model.T_base_camera)
