@@ -10,11 +10,14 @@ call so that every row sees the same background load.
 ``--split`` also times the two parts on their own, in both frameworks: the encoder (patch
 embedding, position embeddings and the ViT blocks, up to the four normed intermediates) and
 the head (transformers' neck + head; the flax DPT head), each on the other part's output.
-``--attention fused,einsum`` (the default) times flax with each attention implementation
-(``ViTConfig.attention``: the fused CPU kernel of :mod:`jaxcomp.models.fused_attention`, which
-the depth model uses by default, and XLA's einsums; also ``dpa``).
+``--attention einsum,dpa`` (the default) times flax with each attention implementation
+(``ViTConfig.attention``: XLA's materialised einsums, ``jax.nn.dot_product_attention``; also
+``auto``, the model's default, and ``fused-cpu``, the opt-in C++ kernel), all in one process and
+interleaved call by call; each flax row records ``ratio_to_first_flax``, its median (and its
+minimum) over the first flax row's of the same part and size, and the run prints them. The CPU
+default of ``auto`` (``jaxcomp.models.vit.CPU_ATTENTION``) is set from such a run.
 ``--dtype float32,bfloat16`` also times both frameworks in bfloat16 (flax: bf16 compute with
-float32 parameters, attention ``auto``, i.e. XLA's einsums, since the fused kernel is float32;
+float32 parameters, attention ``auto``;
 torch: the model and input cast to bf16, sdpa). Each whole-model row records its largest and
 mean absolute difference from torch's float32 output [m], and each flax row the relative L2
 error of its encoder's intermediates against the first flax row's (random weights saturate
@@ -24,7 +27,8 @@ the metric depth head, so the features say more about what bf16 costs).
 ratios come from one run; a bare NAME is one of the presets in ``XLA_PRESETS``.
 
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
-    python eval/bench_depth.py --split --attention fused,einsum,dpa --xla-flags default onednn
+    python eval/bench_depth.py --split --attention einsum,dpa --xla-flags default onednn
+    python eval/bench_depth.py --sizes 518x518,518x924 --attention einsum,dpa,fused-cpu --no-torch
     python eval/bench_depth.py --dtype float32,bfloat16   # also both frameworks in bf16
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
     python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
@@ -173,7 +177,7 @@ def _torch_peers(torch, model, dtypes: list[str]) -> dict:
 
 def _flax_rows(attentions: list[str], dtypes: list[str]) -> list[tuple[str, str]]:
     """(dtype, attention) of each flax row: every attention in float32; in bfloat16 "auto"
-    (the einsums: the fused kernel is float32 only)."""
+    once (the model's default; the fused-cpu kernel is float32 only)."""
     rows = [("float32", a) for a in attentions] if "float32" in dtypes else []
     return rows + ([("bfloat16", "auto")] if "bfloat16" in dtypes else [])
 
@@ -300,6 +304,13 @@ def _run(args, variant: str) -> dict:
         for part in ("all", "encoder", "head"):
             mine = [r for r in rows[-len(meta):] if r["part"] == part]
             fl = [r for r in mine if r["framework"] == "flax-jit"]
+            for f in fl[1:]:  # each flax attention against the first, same part and size
+                f["ratio_to_first_flax"] = {"of": _label(fl[0]),
+                                            "median": f["median_s"] / fl[0]["median_s"],
+                                            "min": f["min_s"] / fl[0]["min_s"]}
+                print(f"    {part:7s} {_label(f)} / {_label(fl[0])}: median "
+                      f"{f['ratio_to_first_flax']['median']:.3f}, min "
+                      f"{f['ratio_to_first_flax']['min']:.3f}", flush=True)
             for t in (r for r in mine if r["framework"] != "flax-jit"):
                 t["torch_over_flax_time"] = {_label(f): t["median_s"] / f["median_s"] for f in fl}
                 print(f"    {part:7s} {_label(t)} / " + ", ".join(
@@ -314,10 +325,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dtype", default="float32",
                    help="comma-separated: float32, bfloat16 (both frameworks; default float32)")
-    p.add_argument("--attention", default="fused,einsum",
-                   help="flax attention implementations to time, comma-separated: fused (the "
-                        "CPU kernel, the default model's), einsum, dpa, auto (default "
-                        "fused,einsum)")
+    p.add_argument("--attention", default="einsum,dpa",
+                   help="flax attention implementations to time, comma-separated: einsum, dpa "
+                        "(jax.nn.dot_product_attention), auto (the model's default), fused-cpu "
+                        "(the opt-in C++ kernel) (default einsum,dpa)")
     p.add_argument("--split", action="store_true",
                    help="also time the encoder and the head on their own, in both frameworks")
     p.add_argument("--xla-flags", nargs="+", metavar="NAME[=FLAGS]",
@@ -332,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         print(markdown_table(json.loads(Path(args.markdown).read_text())))
         return 0
+    from jaxcomp import _malloc
+
+    _malloc.tune()  # as the console script does, before jax starts (JAXCOMP_MALLOC=system)
     from jaxcomp.models.vit import ATTENTIONS
 
     for a in args.attention.split(","):
@@ -344,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
         write_json(args.out, _run(args, args._variant))
         return 0
     prov = provenance([__file__, *argv])  # at the start: the code that runs
+    load_start = os.getloadavg()  # a shared machine: what else ran (1, 5, 15 min averages)
     if args.xla_flags:
         import subprocess
         import tempfile
@@ -377,6 +392,7 @@ def main(argv: list[str] | None = None) -> int:
         batch=1,
         host=platform.node(),
         cpu_count=os.cpu_count(),
+        load_avg={"start": list(load_start), "end": list(os.getloadavg())},
         **versions,
         rows=rows,
         provenance=prov,

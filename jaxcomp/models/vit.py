@@ -20,6 +20,7 @@ head-major). ``mask_token`` is unused at inference but kept so converted weights
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.linen as nn
@@ -27,9 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp.models import fused_attention
+ATTENTIONS = ("auto", "einsum", "dpa", "fused-cpu")  # ViTConfig.attention's values
 
-ATTENTIONS = ("auto", "fused", "einsum", "dpa")  # ViTConfig.attention's values
+# What "auto" takes on CPU: whichever of "einsum" and "dpa" made the whole depth model faster
+# in eval/bench_depth.py on this project's machine (eval/results/bench_depth_attention.json).
+CPU_ATTENTION = "einsum"
+# What "auto" takes on every other platform (GPU): jax.nn.dot_product_attention with
+# implementation=None, which lets JAX pick the implementation.
+DEFAULT_ATTENTION = "dpa"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,11 +58,12 @@ class ViTConfig:
         dtype: compute dtype name ("float32" or "bfloat16"); parameters stay float32.
         attention: how softmax(q k^T / sqrt(head_dim)) v is computed; the same function each
             way, kept selectable so that ``eval/bench_depth.py --attention`` can time them:
-            "auto" (default: "fused" where its kernel builds, else "einsum"), "fused" (the
-            flash-attention kernel of :mod:`jaxcomp.models.fused_attention` on CPU in float32,
-            an error where it cannot be built; einsums on other platforms and dtypes), "einsum"
-            (explicit q k^T, float32 softmax) or "dpa" (``jax.nn.dot_product_attention``, XLA
-            implementation).
+            "auto" (default: :data:`CPU_ATTENTION` when lowered for CPU, :data:`DEFAULT_ATTENTION`
+            elsewhere, chosen per platform at lowering), "einsum" (explicit q k^T, float32
+            softmax), "dpa" (``jax.nn.dot_product_attention`` with ``implementation=None``) or
+            "fused-cpu" (opt-in: the C++ flash-attention kernel of
+            :mod:`jaxcomp.models.fused_attention`, built with g++ when first traced, CPU and
+            float32 only; an error where it cannot be built). See :func:`describe_attention`.
     """
 
     embed_dim: int = 384
@@ -222,6 +229,77 @@ class FusedQKV(nn.Module):
         return qkv + bias.astype(dt).reshape(3, 1, nh, 1, hd)
 
 
+def einsum_attention(q: jax.Array, k: jax.Array, v: jax.Array, scale: float) -> jax.Array:
+    """softmax(q k^T * scale) v with XLA's materialised einsums (float32 softmax).
+
+    Args:
+      q, k, v: (..., T, D) with the same leading dims (the head-major layout).
+      scale: the logits' factor, usually D**-0.5.
+
+    Returns:
+      (..., T, D), q's dtype.
+    """
+    s = jnp.matmul(q * jnp.asarray(scale, q.dtype), jnp.swapaxes(k, -1, -2))
+    p = jax.nn.softmax(s.astype(jnp.float32), axis=-1).astype(q.dtype)
+    return jnp.matmul(p, v)
+
+
+def _attend(kind: str, qkv: jax.Array) -> jax.Array:
+    """Attention of the fused projection's (3, B, heads, T, hd) output: (B, T, heads * hd)."""
+    _, b, nh, t, hd = qkv.shape
+    if kind == "dpa":
+        q, k, v = (jnp.swapaxes(qkv[i], 1, 2) for i in range(3))  # (B, T, heads, hd)
+        o = jax.nn.dot_product_attention(q, k, v, implementation=None)
+        return o.reshape(b, t, nh * hd)
+    if kind == "einsum":
+        o = einsum_attention(qkv[0], qkv[1], qkv[2], hd**-0.5)
+    elif kind == "fused-cpu":
+        from jaxcomp.models import fused_attention  # opt-in: builds the kernel when traced
+
+        o = fused_attention.attention(qkv[0], qkv[1], qkv[2], hd**-0.5, require=True)
+    else:
+        raise ValueError(f"unknown attention {kind!r} (expected one of {', '.join(ATTENTIONS)})")
+    return jnp.swapaxes(o, 1, 2).reshape(b, t, nh * hd)  # head-major
+
+
+def resolve_attention(attention: str, platform: str) -> str:
+    """The implementation ``ViTConfig.attention`` takes when lowered for ``platform``."""
+    if attention not in ATTENTIONS:
+        raise ValueError(f"unknown attention {attention!r} (expected one of "
+                         f"{', '.join(ATTENTIONS)})")
+    if attention == "auto":
+        return CPU_ATTENTION if platform == "cpu" else DEFAULT_ATTENTION
+    return attention
+
+
+_DESCRIPTIONS = {
+    "einsum": "XLA einsums, materialised (T, T) scores, float32 softmax",
+    "dpa": "jax.nn.dot_product_attention, implementation=None",
+    "fused-cpu": "jaxcomp's C++ flash-attention kernel (XLA FFI, CPU, float32)",
+}
+
+
+def describe_attention(config=None, backend: str | None = None) -> dict:
+    """The attention a depth model or ViT config computes on ``backend``, for run records.
+
+    Args:
+      config: a :class:`ViTConfig`, or anything with a ``vit`` one (a depth model's config);
+        None: the default config.
+      backend: the platform (default: this process's default backend).
+
+    Returns:
+      JSON-able {"setting", "implementation", "backend", "description"}: the configured
+      value ("auto", ...), what it takes there ("einsum", "dpa", "fused-cpu") and one line.
+    """
+    if config is None:
+        config = ViTConfig()
+    config = getattr(config, "vit", config)
+    backend = backend or jax.default_backend()
+    impl = resolve_attention(config.attention, backend)
+    return {"setting": config.attention, "implementation": impl, "backend": backend,
+            "description": _DESCRIPTIONS[impl]}
+
+
 class Attention(nn.Module):
     """Multi-head self-attention, softmax(q k^T / sqrt(head_dim)) v, with the fused qkv."""
 
@@ -230,22 +308,14 @@ class Attention(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = self.config
-        b, t, d = x.shape
-        hd = d // c.num_heads
+        d = x.shape[-1]
         qkv = FusedQKV(c.num_heads, c.dtype, name="qkv")(x)
-        if c.attention == "dpa":
-            q, k, v = (jnp.swapaxes(qkv[i], 1, 2) for i in range(3))  # (B, T, heads, hd)
-            o = jax.nn.dot_product_attention(q, k, v, implementation="xla").reshape(b, t, d)
-            return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
-        if c.attention in ("auto", "fused"):
-            o = fused_attention.attention(qkv[0], qkv[1], qkv[2], hd**-0.5,
-                                          require=c.attention == "fused")
-        elif c.attention == "einsum":
-            o = fused_attention.reference_attention(qkv[0], qkv[1], qkv[2], hd**-0.5)
-        else:
-            raise ValueError(f"unknown attention {c.attention!r} (expected one of "
-                             f"{', '.join(ATTENTIONS)})")
-        o = jnp.swapaxes(o, 1, 2).reshape(b, t, d)  # (B, T, D), head-major
+        cpu, other = resolve_attention(c.attention, "cpu"), resolve_attention(c.attention, "gpu")
+        if cpu == other:
+            o = _attend(cpu, qkv)
+        else:  # "auto": each platform's own, picked when the graph is lowered
+            o = jax.lax.platform_dependent(qkv, cpu=functools.partial(_attend, cpu),
+                                           default=functools.partial(_attend, other))
         return nn.Dense(d, dtype=_dtype(c.dtype), name="proj")(o)
 
 
