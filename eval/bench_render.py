@@ -3,7 +3,9 @@
 For each image size it renders a one-sphere-per-pixel cloud of a synthetic crop-row frame
 (exact depth) from a moved pose, at the default footprint and at the paper's (R = 3e-3), with
 gamma in {0.1, 1e-5}, forward and forward+backward, and reports compile time, the median time
-per frame and XLA's buffer memory. In the same run it times the fastest plain-numpy z-buffer
+per frame, XLA's buffer memory and the process's minor page faults and system CPU time per call
+(the host allocator's cost, which other programs' load hardly changes; the load averages at the
+start and end are recorded too). In the same run it times the fastest plain-numpy z-buffer
 splat of the same cloud (nearest point wins, one pixel per point) as the floor, and prints each
 setting's ratio to it. The floor is timed again just before each setting, so that both see
 the load of the moment on a shared machine, and each ratio is of the two medians. The issue's
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import sys
@@ -94,9 +97,10 @@ def timeit(fn, repeats: int) -> tuple[float, float, float]:
     return first, float(np.median(ts)), float(np.min(ts))
 
 
-def time_against_floor(fn, floor, repeats: int) -> tuple[float, float, float, float]:
+def time_against_floor(fn, floor, repeats: int) -> tuple[float, float, float, float, dict]:
     """(median, minimum) of ``repeats`` calls of ``fn`` after a warm-up, then (median, minimum)
-    of as many calls of ``floor`` just before them; in seconds.
+    of as many calls of ``floor`` just before them; in seconds; and what ``fn``'s calls cost
+    the process per call (:func:`rusage_per_call`).
 
     The floor is timed beside every setting, so that both see the load of the moment on a
     shared machine, but in a block of its own: interleaved call by call, XLA's worker threads,
@@ -105,8 +109,21 @@ def time_against_floor(fn, floor, repeats: int) -> tuple[float, float, float, fl
     floor()
     fs = samples(floor, repeats)
     jax.block_until_ready(fn())
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     ts = samples(fn, repeats)
-    return float(np.median(ts)), float(np.min(ts)), float(np.median(fs)), float(np.min(fs))
+    usage = rusage_per_call(r0, resource.getrusage(resource.RUSAGE_SELF), repeats)
+    return (float(np.median(ts)), float(np.min(ts)), float(np.median(fs)), float(np.min(fs)),
+            usage)
+
+
+def rusage_per_call(r0, r1, calls: int) -> dict:
+    """Minor page faults and system / total CPU time [ms] of the process, per call: the host
+    allocator's cost (page faults of buffers mapped anew), which, unlike wall time, other
+    programs' load on a shared machine hardly changes."""
+    return {"minflt_per_call": (r1.ru_minflt - r0.ru_minflt) / calls,
+            "sys_ms_per_call": 1e3 * (r1.ru_stime - r0.ru_stime) / calls,
+            "cpu_ms_per_call": 1e3 * (r1.ru_stime - r0.ru_stime + r1.ru_utime - r0.ru_utime)
+            / calls}
 
 
 def compile_and_memory(jitted, *args) -> dict:
@@ -153,7 +170,7 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
           f"{floor_ms:.1f} ms (and again before each setting, below)")
     print(f"  {'radius':8s} {'gamma':>7s} {'pass':8s} {'window':>6s} {'compile s':>9s} "
           f"{'ms':>8s} {'floor':>6s} {'x floor':>7s} {'(min)':>6s} {'overflow':>8s} "
-          f"{'XLA MiB':>8s}")
+          f"{'XLA MiB':>8s} {'faults':>8s} {'sys ms':>6s}")
 
     for radius in ("pixel", "paper"):
         pcfg = PipelineConfig(height, width, radius_rule=radius)
@@ -180,7 +197,7 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
         for gamma in (0.1, 1e-5):
             g = jnp.float32(gamma)
             for name, fn in (("fwd", f_fwd), ("fwd+bwd", f_bwd)):
-                med, best, fl, fl_best = time_against_floor(
+                med, best, fl, fl_best, usage = time_against_floor(
                     lambda fn=fn, g=g: fn(g, pts, cols), floor, repeats)
                 mem = mems[name]
                 overflow = int(f_fwd(g, pts, cols)[1])
@@ -188,12 +205,13 @@ def bench_size(width: int, height: int, repeats: int) -> dict:
                        "lowering": rcfg.resolved_lowering(), "ms": 1e3 * med,
                        "ms_min": 1e3 * best, "floor_ms": 1e3 * fl, "floor_ms_min": 1e3 * fl_best,
                        "ratio_to_floor": med / fl, "ratio_of_min": best / fl_best,
-                       "overflow": overflow, **mem}
+                       "overflow": overflow, **usage, **mem}
                 out["settings"].append(row)
                 print(f"  {radius:8s} {gamma:7.0e} {name:8s} {rcfg.window:6d} "
                       f"{row['compile_s']:9.2f} {row['ms']:8.1f} {row['floor_ms']:6.1f} "
                       f"{row['ratio_to_floor']:7.2f} {row['ratio_of_min']:6.2f} {overflow:8d} "
-                      f"{mem.get('peak_mib', float('nan')):8.0f}")
+                      f"{mem.get('peak_mib', float('nan')):8.0f} "
+                      f"{row['minflt_per_call']:8.0f} {row['sys_ms_per_call']:6.1f}")
 
     # The full compensation graph: fill policy, unprojection, render, push-pull, F = 1 and 3.
     for n_future in (1, 3):
@@ -252,12 +270,14 @@ def main(argv=None) -> dict:
     prov = provenance([__file__, *argv])  # at the start: the code that runs
     result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
               "machine": platform.processor() or platform.machine(),
-              "jax": jax.__version__, "host_malloc": _malloc.state(), "sizes": []}
+              "jax": jax.__version__, "host_malloc": _malloc.state(),
+              "load_avg": {"start": list(os.getloadavg())}, "sizes": []}
     print(f"backend {result['backend']} ({result['device']}), jax {jax.__version__}, host "
           f"allocator {result['host_malloc']} (JAXCOMP_MALLOC=system: glibc's defaults)")
     for w, h in args.sizes:
         result["sizes"].append(bench_size(w, h, args.repeats))
     result["max_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["load_avg"]["end"] = list(os.getloadavg())
     target = [r for s in result["sizes"] if (s["width"], s["height"]) == (1280, 720)
               for r in s["settings"] if r["radius"] == "pixel" and r["gamma"] == 1e-5]
     if target:
