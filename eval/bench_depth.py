@@ -12,23 +12,23 @@ embedding, position embeddings and the ViT blocks, up to the four normed interme
 the head (transformers' neck + head; the flax DPT head), each on the other part's output.
 ``--attention einsum,dpa`` (the default) times flax with each attention implementation
 (``ViTConfig.attention``: XLA's materialised einsums, ``jax.nn.dot_product_attention``; also
-``auto``, the model's default, and ``fused-cpu``, the opt-in C++ kernel), all in one process and
-interleaved call by call; each flax row records ``ratio_to_first_flax``, its median (and its
-minimum) over the first flax row's of the same part and size, and the run prints them. The CPU
-default of ``auto`` (``jaxcomp.models.vit.CPU_ATTENTION``) is set from such a run.
+``auto``, the model's default), all in one process and interleaved call by call; each flax
+row records ``ratio_to_first_flax``, its median (and its minimum) over the first flax row's of
+the same part and size, and the run prints them. The CPU default of ``auto``
+(``jaxcomp.models.vit.CPU_ATTENTION``) is set from such a run.
 ``--dtype float32,bfloat16`` also times both frameworks in bfloat16 (flax: bf16 compute with
-float32 parameters, attention ``auto``;
-torch: the model and input cast to bf16, sdpa). Each whole-model row records its largest and
-mean absolute difference from torch's float32 output [m], and each flax row the relative L2
-error of its encoder's intermediates against the first flax row's (random weights saturate
-the metric depth head, so the features say more about what bf16 costs).
+float32 parameters, attention ``auto``; torch: the model and input cast to bf16, sdpa). Each
+whole-model row records its largest and mean absolute difference from torch's float32 output
+[m], and each flax row the relative L2 error of its encoder's intermediates against the first
+flax row's (random weights saturate the metric depth head, so the features say more about what
+bf16 costs).
 ``--xla-flags NAME[=FLAGS] ...`` runs the whole benchmark once per variant in a subprocess with
 ``XLA_FLAGS`` set (XLA reads it once per process), torch included, so that each variant's
 ratios come from one run; a bare NAME is one of the presets in ``XLA_PRESETS``.
 
     python eval/bench_depth.py                       # 518x924 and 518x518, float32, CPU
     python eval/bench_depth.py --split --attention einsum,dpa --xla-flags default onednn
-    python eval/bench_depth.py --sizes 518x518,518x924 --attention einsum,dpa,fused-cpu --no-torch
+    python eval/bench_depth.py --sizes 518x518,518x924 --attention einsum,dpa --no-torch --split
     python eval/bench_depth.py --dtype float32,bfloat16   # also both frameworks in bf16
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
     python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
@@ -59,7 +59,7 @@ def _import_torch():
     import torch
 
     # PyPI's torchvision lacks its C++ ops beside the CPU torch; define the two schemas that
-    # transformers' image utilities touch on import (see tests/torch_helpers.py).
+    # transformers' image utilities touch on import (see tests/helpers/torch_helpers.py).
     try:
         lib = torch.library.Library("torchvision", "DEF")
         lib.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
@@ -177,7 +177,7 @@ def _torch_peers(torch, model, dtypes: list[str]) -> dict:
 
 def _flax_rows(attentions: list[str], dtypes: list[str]) -> list[tuple[str, str]]:
     """(dtype, attention) of each flax row: every attention in float32; in bfloat16 "auto"
-    once (the model's default; the fused-cpu kernel is float32 only)."""
+    once (the model's default)."""
     rows = [("float32", a) for a in attentions] if "float32" in dtypes else []
     return rows + ([("bfloat16", "auto")] if "bfloat16" in dtypes else [])
 
@@ -327,8 +327,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma-separated: float32, bfloat16 (both frameworks; default float32)")
     p.add_argument("--attention", default="einsum,dpa",
                    help="flax attention implementations to time, comma-separated: einsum, dpa "
-                        "(jax.nn.dot_product_attention), auto (the model's default), fused-cpu "
-                        "(the opt-in C++ kernel) (default einsum,dpa)")
+                        "(jax.nn.dot_product_attention), auto (the model's default) (default "
+                        "einsum,dpa)")
     p.add_argument("--split", action="store_true",
                    help="also time the encoder and the head on their own, in both frameworks")
     p.add_argument("--xla-flags", nargs="+", metavar="NAME[=FLAGS]",
@@ -343,9 +343,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         print(markdown_table(json.loads(Path(args.markdown).read_text())))
         return 0
-    from jaxcomp import _malloc
-
-    _malloc.tune()  # as the console script does, before jax starts (JAXCOMP_MALLOC=system)
     from jaxcomp.models.vit import ATTENTIONS
 
     for a in args.attention.split(","):
@@ -354,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     for d in args.dtype.split(","):
         if d not in ("float32", "bfloat16"):
             raise SystemExit(f"unknown --dtype {d!r} (float32, bfloat16)")
+    from jaxcomp import _malloc
+
+    _malloc.tune()  # as the console script does, before jax starts (JAXCOMP_MALLOC=system)
     if args._variant is not None:  # a worker: run here, the parent merges
         write_json(args.out, _run(args, args._variant))
         return 0

@@ -19,16 +19,16 @@ def bench():
 
 
 def test_flax_rows_per_dtype(bench):
-    assert bench._flax_rows(["fused", "einsum"], ["float32"]) == [
-        ("float32", "fused"), ("float32", "einsum")]
-    # The fused kernel is float32 only: bf16 takes "auto" (the einsums), once.
-    assert bench._flax_rows(["fused", "einsum"], ["float32", "bfloat16"]) == [
-        ("float32", "fused"), ("float32", "einsum"), ("bfloat16", "auto")]
-    assert bench._flax_rows(["fused"], ["bfloat16"]) == [("bfloat16", "auto")]
+    assert bench._flax_rows(["einsum", "dpa"], ["float32"]) == [
+        ("float32", "einsum"), ("float32", "dpa")]
+    # bf16 takes the model's default ("auto"), once.
+    assert bench._flax_rows(["einsum", "dpa"], ["float32", "bfloat16"]) == [
+        ("float32", "einsum"), ("float32", "dpa"), ("bfloat16", "auto")]
+    assert bench._flax_rows(["dpa"], ["bfloat16"]) == [("bfloat16", "auto")]
 
 
 def test_table_ratios_and_labels(bench):
-    rows = [dict(framework="flax-jit", attention="fused", dtype="float32", part="all",
+    rows = [dict(framework="flax-jit", attention="einsum", dtype="float32", part="all",
                  size="518x518", median_s=1.0),
             dict(framework="flax-jit", attention="auto", dtype="bfloat16", part="all",
                  size="518x518", median_s=0.5),
@@ -45,3 +45,10 @@ def test_table_ratios_and_labels(bench):
 def test_unknown_dtype_is_refused(bench):
     with pytest.raises(SystemExit, match="unknown --dtype 'float16'"):
         bench.main(["--dtype", "float32,float16", "--out", "/dev/null"])
+
+
+def test_unknown_attention_is_refused(bench):
+    # The C++ kernel ("fused", later "fused-cpu") is gone: its names are refused.
+    for name in ("fused", "fused-cpu"):
+        with pytest.raises(SystemExit, match=f"unknown --attention '{name}'"):
+            bench.main(["--attention", f"einsum,{name}", "--out", "/dev/null"])

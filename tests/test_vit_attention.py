@@ -1,5 +1,5 @@
 """The ViT's attention choices: jax.nn.dot_product_attention against the einsums (values and
-gradients), what "auto" takes per platform, and that the default never builds C++ code."""
+gradients), what "auto" takes per platform, and that no attention needs a C++ compiler."""
 
 from __future__ import annotations
 
@@ -82,8 +82,9 @@ def test_resolution_and_description():
     assert vit.resolve_attention("auto", "cpu") == vit.CPU_ATTENTION
     assert vit.resolve_attention("auto", "cuda") == vit.resolve_attention("auto", "gpu") == "dpa"
     assert vit.resolve_attention("einsum", "cuda") == "einsum"
-    with pytest.raises(ValueError, match="unknown attention 'fused'"):
-        vit.resolve_attention("fused", "cpu")
+    for gone in ("fused", "fused-cpu"):  # the removed C++ kernel's names
+        with pytest.raises(ValueError, match=f"unknown attention '{gone}'"):
+            vit.resolve_attention(gone, "cpu")
     d = vit.describe_attention(SMALL, backend="cuda")
     assert d == {"setting": "auto", "implementation": "dpa", "backend": "cuda",
                  "description": "jax.nn.dot_product_attention, implementation=None"}
@@ -111,24 +112,24 @@ def test_auto_lowers_for_cpu_and_gpu_in_one_export(vit_params):
     assert exp.platforms == ("cpu", "cuda")
 
 
-# The default never compiles C++ while tracing: with no compiler at all, "auto" traces, runs
-# and never imports the fused-kernel module.
+# No attention compiles C++ (the fused CPU kernel was removed, eval/results/
+# bench_depth_attention.json): with no compiler at all, the default traces and runs.
 NO_CXX = """
-import sys, jax, jax.numpy as jnp
+import importlib.util, jax, jax.numpy as jnp
 from jaxcomp.models.vit import ViT, ViTConfig
 cfg = ViTConfig(embed_dim=128, depth=1, num_heads=2, mlp_dim=256, pos_grid=4,
                 intermediate_layers=(0,))
 x = jnp.ones((1, 28, 28, 3))
 params = jax.jit(ViT(cfg).init)(jax.random.PRNGKey(0), x)
 jax.block_until_ready(jax.jit(ViT(cfg).apply)(params, x))
-print("jaxcomp.models.fused_attention" in sys.modules)
+print(importlib.util.find_spec("jaxcomp.models.fused_attention") is None)
 """
 
 
-def test_default_builds_no_kernel(tmp_path):
+def test_default_needs_no_compiler(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu", CXX=str(tmp_path / "no-such-g++"),
                JAXCOMP_CACHE=str(tmp_path), PATH="/nonexistent")
     out = subprocess.run([sys.executable, "-c", NO_CXX], env=env, capture_output=True,
                          text=True, check=True, timeout=300).stdout.split()
-    assert out == ["False"]
+    assert out == ["True"]
     assert not list(tmp_path.iterdir())

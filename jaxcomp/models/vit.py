@@ -28,10 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ATTENTIONS = ("auto", "einsum", "dpa", "fused-cpu")  # ViTConfig.attention's values
+ATTENTIONS = ("auto", "einsum", "dpa")  # ViTConfig.attention's values
 
 # What "auto" takes on CPU: whichever of "einsum" and "dpa" made the whole depth model faster
-# in eval/bench_depth.py on this project's machine (eval/results/bench_depth_attention.json).
+# in eval/bench_depth.py on this project's machine. eval/results/bench_depth_attention.json
+# (2-core AMD EPYC VM, one run, interleaved): dpa took 1.19x the einsums' median time at
+# 518x518 and 1.47x at 518x924. (The C++ flash-attention kernel timed in the same run took
+# 1.08x and 1.02x, not the 1.2x speed-up that would have kept it; it was removed.)
 CPU_ATTENTION = "einsum"
 # What "auto" takes on every other platform (GPU): jax.nn.dot_product_attention with
 # implementation=None, which lets JAX pick the implementation.
@@ -60,10 +63,8 @@ class ViTConfig:
             way, kept selectable so that ``eval/bench_depth.py --attention`` can time them:
             "auto" (default: :data:`CPU_ATTENTION` when lowered for CPU, :data:`DEFAULT_ATTENTION`
             elsewhere, chosen per platform at lowering), "einsum" (explicit q k^T, float32
-            softmax), "dpa" (``jax.nn.dot_product_attention`` with ``implementation=None``) or
-            "fused-cpu" (opt-in: the C++ flash-attention kernel of
-            :mod:`jaxcomp.models.fused_attention`, built with g++ when first traced, CPU and
-            float32 only; an error where it cannot be built). See :func:`describe_attention`.
+            softmax) or "dpa" (``jax.nn.dot_product_attention`` with ``implementation=None``).
+            See :func:`describe_attention`.
     """
 
     embed_dim: int = 384
@@ -251,14 +252,9 @@ def _attend(kind: str, qkv: jax.Array) -> jax.Array:
         q, k, v = (jnp.swapaxes(qkv[i], 1, 2) for i in range(3))  # (B, T, heads, hd)
         o = jax.nn.dot_product_attention(q, k, v, implementation=None)
         return o.reshape(b, t, nh * hd)
-    if kind == "einsum":
-        o = einsum_attention(qkv[0], qkv[1], qkv[2], hd**-0.5)
-    elif kind == "fused-cpu":
-        from jaxcomp.models import fused_attention  # opt-in: builds the kernel when traced
-
-        o = fused_attention.attention(qkv[0], qkv[1], qkv[2], hd**-0.5, require=True)
-    else:
+    if kind != "einsum":
         raise ValueError(f"unknown attention {kind!r} (expected one of {', '.join(ATTENTIONS)})")
+    o = einsum_attention(qkv[0], qkv[1], qkv[2], hd**-0.5)
     return jnp.swapaxes(o, 1, 2).reshape(b, t, nh * hd)  # head-major
 
 
@@ -275,7 +271,6 @@ def resolve_attention(attention: str, platform: str) -> str:
 _DESCRIPTIONS = {
     "einsum": "XLA einsums, materialised (T, T) scores, float32 softmax",
     "dpa": "jax.nn.dot_product_attention, implementation=None",
-    "fused-cpu": "jaxcomp's C++ flash-attention kernel (XLA FFI, CPU, float32)",
 }
 
 
@@ -289,7 +284,7 @@ def describe_attention(config=None, backend: str | None = None) -> dict:
 
     Returns:
       JSON-able {"setting", "implementation", "backend", "description"}: the configured
-      value ("auto", ...), what it takes there ("einsum", "dpa", "fused-cpu") and one line.
+      value ("auto", ...), what it takes there ("einsum" or "dpa") and one line.
     """
     if config is None:
         config = ViTConfig()
