@@ -30,15 +30,24 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from jaxcomp import _malloc
 
-from jaxcomp import _malloc, camera, pipeline, render
-from jaxcomp._io import provenance, write_json
-from jaxcomp.cli.options import parse_size
-from jaxcomp.data import synth
-from jaxcomp.pipeline import PipelineConfig, PoseTarget
+if __name__ == "__main__":
+    # An entry point, as the console script: the host allocator is tuned before the imports
+    # below start XLA's threads (jaxcomp.camera makes arrays at import). Later, their glibc
+    # arenas exist already and keep mmapping large blocks (JAXCOMP_MALLOC=system: glibc's
+    # defaults). Imported (the tests), the module leaves the allocator alone.
+    _malloc.tune()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxcomp import camera, pipeline, render  # noqa: E402
+from jaxcomp._io import provenance, write_json  # noqa: E402
+from jaxcomp.cli.options import parse_size  # noqa: E402
+from jaxcomp.data import synth  # noqa: E402
+from jaxcomp.pipeline import PipelineConfig, PoseTarget  # noqa: E402
 
 # The benchmark's moved pose, in the source camera's frame: 0.15 m forward, 2 cm to the left and
 # 3 degrees of yaw (about 0.3 s of driving at 0.5 m/s).
@@ -266,7 +275,6 @@ def main(argv=None) -> dict:
         result = json.loads(Path(args.markdown).read_text())
         print(markdown_table(result))
         return result
-    _malloc.tune()  # as the console script does (JAXCOMP_MALLOC=system: glibc's defaults)
     prov = provenance([__file__, *argv])  # at the start: the code that runs
     result = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
               "machine": platform.processor() or platform.machine(),

@@ -13,14 +13,19 @@ and 20-25% less wall time for both. numpy, for comparison, reuses its buffers al
 free memory at its top, grown 256 MiB at a time (``M_TRIM_THRESHOLD``, ``M_TOP_PAD``). The
 price: freed memory up to that 1 GiB stays with the process, and threads share one arena's
 lock. These settings are process-wide, so a library import never applies them: the entry
-points that own their process call :func:`tune`, as early as they can (before XLA's worker
-threads first allocate):
+points that own their process call :func:`tune`, as early as they can:
 
 * the ``jaxcomp`` console script (:func:`jaxcomp.cli.main`), before it imports a command;
-* :class:`jaxcomp.runtime.core.Runtime` on the wall clock (``RuntimeConfig.sync=False``);
-* the benchmark scripts ``eval/bench_render.py`` and ``eval/bench_depth.py``.
+* the benchmark scripts ``eval/bench_render.py`` and ``eval/bench_depth.py``, run as scripts;
+* :class:`jaxcomp.runtime.core.Runtime` on the wall clock (``RuntimeConfig.sync=False``), for
+  a program that embeds it and did not call :func:`tune` itself.
 
-A program that embeds jaxcomp can call it too. ``JAXCOMP_MALLOC=system`` in the environment
+It pays only before XLA's worker threads first allocate (before the first jax array: importing
+``jaxcomp.camera`` makes some): a thread that already has a glibc arena of its own keeps it, and
+glibc's non-main arenas mmap large blocks even with ``M_MMAP_MAX`` = 0. Called later (the
+Runtime's case, unless the program's entry point called it first), the settings are applied
+but XLA's buffers are still mapped anew on every call. A program that embeds jaxcomp should
+call it first thing. ``JAXCOMP_MALLOC=system`` in the environment
 leaves the allocator alone wherever it is called. Elsewhere than Linux with glibc it does nothing.
 """
 

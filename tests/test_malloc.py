@@ -7,6 +7,7 @@ import importlib.util
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -89,6 +90,15 @@ for sync in (True, False):
                  RuntimeConfig(sync=sync)):
         print(_malloc.state())
 """
+
+
+def test_benchmark_script_tunes_only_when_run():
+    # eval/bench_render.py tunes before its imports when run as a script; imported (as the
+    # tests do), it leaves the allocator alone.
+    path = Path(__file__).resolve().parents[1] / "eval" / "bench_render.py"
+    snippet = (f"import importlib.util as u; s = u.spec_from_file_location('br', {str(path)!r}); "
+               "m = u.module_from_spec(s); s.loader.exec_module(m); print(m._malloc.state())")
+    assert _run(snippet, None) == ["None"]
 
 
 @pytest.mark.parametrize("mode", [None, "system"])

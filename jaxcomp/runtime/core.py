@@ -804,7 +804,8 @@ class Runtime:
                                                       else WallClock())
         if not self.config.sync:
             # On the wall clock every page fault of XLA's buffers is latency: keep them
-            # resident (once per process; JAXCOMP_MALLOC=system opts out).
+            # resident (once per process; JAXCOMP_MALLOC=system opts out). Only fully
+            # effective where the entry point tuned before jax started (jaxcomp._malloc).
             from jaxcomp import _malloc
 
             _malloc.tune()
