@@ -1,16 +1,18 @@
-"""Writes the README's measured tables from the results files under eval/results/.
+"""Writes the measured tables of the README and docs/ from the results files under eval/results/.
 
-Every table in the README sits between two markers::
+Every generated table sits between two markers, in README.md or any page of docs/::
 
     <!-- results:NAME -->
     ... generated ...
     <!-- /results:NAME -->
 
 and is generated here from its JSON file (never typed by hand), under a line that names the
-command, the commit and the machine recorded in that file. ``eval/reproduce.sh`` runs this last.
+command, the commit and the machine recorded in that file. A block is generated wherever its
+marker appears. ``eval/reproduce.sh`` runs this last.
 
-    python eval/readme_tables.py README.md            # rewrite the blocks in place
-    python eval/readme_tables.py README.md --check    # exit 1 if a block is out of date
+    python eval/readme_tables.py                              # README.md and docs/*.md
+    python eval/readme_tables.py README.md docs/*.md          # the same, named
+    python eval/readme_tables.py --check                      # exit 1 if a block is out of date
 """
 
 from __future__ import annotations
@@ -141,9 +143,9 @@ def _demo() -> str:
 
 
 def _bench_graph(file: str) -> Callable[[], str]:
-    """``jaxcomp bench --out``'s JSON as its own text table (jaxcomp.bench.format_table)."""
+    """``jaxcomp bench --out``'s JSON as its own text table (jaxcomp.apps.bench.format_table)."""
     def make() -> str:
-        from jaxcomp.bench import format_table
+        from jaxcomp.apps.bench import format_table
 
         d = _load(file)
         return _source(d, file) + "\n\n```text\n" + format_table(d).rstrip("\n") + "\n```"
@@ -258,7 +260,59 @@ def _inpaint_compare() -> str:
     return head + "\n\n" + "\n".join(lines)
 
 
+def _glance() -> str:
+    """The README's "results at a glance": one row per headline result, each linking to the
+    docs page that has the full table (the links are relative to the README)."""
+    off, kin = _load("offline_synth.json"), _load("offline_synth_kinematics.json")
+    inp, dyn, rt = (_load("inpaint_table.json"), _load("dynamics_terrains.json"),
+                    _load("runtime_realtime.json"))
+
+    def offline(d: dict, method: str, k: int) -> float:
+        return next(r["psnr"] for r in d["results"] if r["stage"] == "all"
+                    and r["method"] == method and r["delay"] == k)
+
+    def pair(d: dict, method: str) -> str:
+        return f"{offline(d, method, 5):.2f} / {offline(d, method, 10):.2f}"
+
+    rows_inp = {(r["method"], r["delay"]): r for r in inp["table"]["results"]
+                if r["stage"] == "all"}
+    net = inp["train"]["method"]
+
+    def holes(method: str) -> str:
+        return " / ".join(f"{rows_inp[(method, k)]['psnr_holes']:.2f}" for k in (5, 10))
+
+    fit = dyn["recovery"]["photometric+imu-b12"]
+    gains = "; ".join(f"{name} {fit[name]['mu']:.3f} / {fit[name]['eta']:.3f} (truth "
+                      f"{t['mu']:g} / {t['eta']:g})" for name, t in dyn["terrains"].items())
+    stream = rt["realtime"]["stream"]
+    ticks = stream["ticks"]
+    bad = stream["dropped_ticks"] + stream["late_ticks"]
+    machine = _provenance(rt).get("machine", {})
+    lines = [
+        "_Generated from `eval/results/offline_synth.json`, `offline_synth_kinematics.json`, "
+        "`inpaint_table.json`, `dynamics_terrains.json` and `runtime_realtime.json`; each "
+        "linked page names the command, commit and machine of its table._", "",
+        "| result | measured | details |", "|---|---|---|",
+        f"| PSNR at t+5 / t+10 [dB], held-out synthetic drives, recorded poses (Table III) | "
+        f"ours {pair(off, 'ours')}, last frame {pair(off, 'last')}, crop-and-scale "
+        f"{pair(off, 'cs')} | [evaluation](docs/evaluation.md#results-on-synthetic-data) |",
+        f"| the same, poses rolled out from the commands with μ = η = 1 | ours "
+        f"{pair(kin, 'ours')}, last frame {pair(kin, 'last')} | "
+        f"[evaluation](docs/evaluation.md#results-on-synthetic-data) |",
+        f"| hole PSNR at t+5 / t+10 [dB] of the fillers (Table II) | shipped network "
+        f"{holes(net)}, Telea {holes('telea')}, push-pull {holes('push-pull')} | "
+        f"[learning](docs/learning.md#table-ii-on-held-out-synthetic-drives) |",
+        f"| slip gains μ / η learned from future frames (`--attitude target --batch 12`) | "
+        f"{gains} | [learning](docs/learning.md#two-terrains-held-out-drives) |",
+        f"| live runtime, 320×180 at 30 Hz on the wall clock, 250 ms / skip 5 | {bad} of {ticks} "
+        f"ticks dropped or late, tick → frame p95 {rt['targets']['latency_p95_ms']:.1f} ms "
+        f"({_machine_text(machine)}) | [performance](docs/performance.md#the-live-runtime) |",
+    ]
+    return "\n".join(lines)
+
+
 BLOCKS: dict[str, Callable[[], str]] = {
+    "glance": _glance,
     "footprint": _script_block("footprint.py", "footprint.json"),
     "depth_fill": _script_block("depth_fill.py", "depth_fill.json"),
     "bench_depth": _script_block("bench_depth.py", "bench_depth.json"),
@@ -304,24 +358,35 @@ def render(text: str) -> tuple[str, list[str]]:
     return _BLOCK.sub(sub, text), names
 
 
+def default_files() -> list[Path]:
+    """README.md and every page of docs/, the files whose blocks this script keeps."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("readme", type=Path)
+    ap.add_argument("files", type=Path, nargs="*",
+                    help="Markdown files to regenerate (default: README.md and docs/*.md)")
     ap.add_argument("--check", action="store_true", help="only report blocks out of date")
     args = ap.parse_args(argv)
-    old = args.readme.read_text()
-    new, names = render(old)
-    if args.check:
+    files = args.files or default_files()
+    stale = []
+    for path in files:
+        old = path.read_text()
+        new, names = render(old)
+        if args.check:
+            if new != old:
+                stale.append(path)
+            continue
         if new != old:
-            print(f"{args.readme}: results tables out of date; run python eval/readme_tables.py "
-                  f"{args.readme}", file=sys.stderr)
-            return 1
-        return 0
-    if new != old:
-        from jaxcomp._io import atomic_write_bytes
+            from jaxcomp._io import atomic_write_bytes
 
-        atomic_write_bytes(args.readme, new.encode())
-    print(f"{args.readme}: {len(names)} results blocks ({', '.join(names)})", file=sys.stderr)
+            atomic_write_bytes(path, new.encode())
+        print(f"{path}: {len(names)} results blocks ({', '.join(names)})", file=sys.stderr)
+    if stale:
+        print(f"results tables out of date in {', '.join(map(str, stale))}; run python "
+              f"eval/readme_tables.py {' '.join(map(str, files))}", file=sys.stderr)
+        return 1
     return 0
 
 

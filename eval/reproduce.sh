@@ -118,4 +118,4 @@ run footprint $PY eval/footprint.py --out $R/footprint.json
 run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json
 run depth_learns $PY eval/depth_learns.py --out $R/depth_learns.json
 
-$PY eval/readme_tables.py README.md
+$PY eval/readme_tables.py  # README.md and every docs/*.md page

@@ -204,15 +204,15 @@ def _depth_model(config: ReplayConfig):
     """(depth params or None, DepthConfig or None, a description)."""
     if config.depth == "sensor":
         return None, None, {"source": "sensor"}
+    from jaxcomp.models import fused_attention
     from jaxcomp.models.depth import init_depth_params, variant_config
-    from jaxcomp.models.vit import describe_attention
 
     if config.depth == "net":
         side = config.depth_short_side or DEPTH_NET_SHORT_SIDE
         cfg = variant_config("vits", input_size=int(side))
         return init_depth_params(cfg, 0), cfg, {
             "source": "net", "model": "Depth Anything V2 Small, random weights (timing only)",
-            "input_short_side": int(side), "attention": describe_attention(cfg)}
+            "input_short_side": int(side), "attention": fused_attention.describe()}
     from jaxcomp.checkpoint import load_depth_model
 
     if not Path(config.depth).exists():
@@ -224,7 +224,7 @@ def _depth_model(config: ReplayConfig):
     if config.depth_short_side is not None:
         cfg = cfg.replace(input_size=int(config.depth_short_side))
     return params, cfg, {"source": config.depth, "input_short_side": int(cfg.input_size),
-                         "attention": describe_attention(cfg)}
+                         "attention": fused_attention.describe()}
 
 
 def _schedule(config: ReplayConfig, timestamps: np.ndarray) -> LinkSchedule:

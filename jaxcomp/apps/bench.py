@@ -159,7 +159,7 @@ def _depth_model(config: BenchConfig) -> tuple[Any, Any, dict]:
     """(DepthConfig or None, weights or None, the JSON's description of the depth source)."""
     if config.depth == "sensor":
         return None, None, {"source": "sensor", "fill": "DepthFill() defaults"}
-    from jaxcomp.models.vit import describe_attention
+    from jaxcomp.models import fused_attention
 
     if config.depth == "net":
         from jaxcomp.models.depth import init_depth_params, variant_config
@@ -169,7 +169,7 @@ def _depth_model(config: BenchConfig) -> tuple[Any, Any, dict]:
         return model, init_depth_params(model, 0), {
             "source": "network", "model": "Depth Anything V2 ViT-S (metric head)",
             "weights": "random (seed 0): the timing does not depend on them",
-            "input_short_side": model.input_size, "attention": describe_attention(model)}
+            "input_short_side": model.input_size, "attention": fused_attention.describe()}
     from jaxcomp.checkpoint import load_depth_model
 
     if not os.path.isdir(config.depth):
@@ -183,7 +183,7 @@ def _depth_model(config: BenchConfig) -> tuple[Any, Any, dict]:
     return model, params, {"source": "network", "checkpoint": repo_relative(config.depth),
                            "weights": "the checkpoint's",
                            "input_short_side": model.input_size,
-                           "attention": describe_attention(model)}
+                           "attention": fused_attention.describe()}
 
 
 def _filler(spec: str | None, pconfig, params) -> tuple[Any, dict, dict]:
