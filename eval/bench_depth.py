@@ -31,7 +31,7 @@ ratios come from one run; a bare NAME is one of the presets in ``XLA_PRESETS``.
     python eval/bench_depth.py --sizes 518x518,518x924 --attention einsum,dpa --no-torch --split
     python eval/bench_depth.py --dtype float32,bfloat16   # also both frameworks in bf16
     python eval/bench_depth.py --sizes 518x924 --repeats 10 --out eval/results/bench_gpu.json
-    python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the README's table
+    python eval/bench_depth.py --markdown eval/results/bench_depth.json   # the docs' table
 
 Writes a JSON with one row per (variant, framework, attention, part, size) and the provenance
 (commit, command line); with no arguments, eval/results/bench_depth.json, the file the README's

@@ -14,7 +14,7 @@ The issue's target: ``small`` at 320x180 under 15 ms per frame on this CPU (the 
 budget is 33 ms for everything).
 
     python eval/bench_inpaint.py --out eval/results/bench_inpaint.json
-    python eval/bench_inpaint.py --markdown eval/results/bench_inpaint.json   # README table
+    python eval/bench_inpaint.py --markdown eval/results/bench_inpaint.json   # the docs' table
 """
 
 from __future__ import annotations

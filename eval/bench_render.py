@@ -13,9 +13,9 @@ target (default footprint, gamma = 1e-5, 1280x720, CPU): forward <= 3x the floor
 forward+backward <= 6x.
 
     python eval/bench_render.py [--sizes 640x360 1280x720] [--repeats 9] [--out FILE]
-    python eval/bench_render.py --markdown eval/results/bench_render.json   # the README's table
+    python eval/bench_render.py --markdown eval/results/bench_render.json   # the docs' table
 
-With no arguments it writes eval/results/bench_render.json, the file the README's table is
+With no arguments it writes eval/results/bench_render.json, the file the docs' table is
 from; the JSON records the provenance (commit, command line).
 """
 

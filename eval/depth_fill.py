@@ -25,9 +25,9 @@ the variants.
 
     python eval/depth_fill.py                            # ~5 min on 2 CPU cores
     python eval/depth_fill.py --min-ranges 0.2,0.5,0.8 --out eval/results/depth_fill_08.json
-    python eval/depth_fill.py --markdown eval/results/depth_fill.json   # the README's table
+    python eval/depth_fill.py --markdown eval/results/depth_fill.json   # the docs' table
 
-With no arguments it writes eval/results/depth_fill.json, the file the README's table is from.
+With no arguments it writes eval/results/depth_fill.json, the file the docs' table is from.
 """
 
 from __future__ import annotations
@@ -288,7 +288,7 @@ def _policy_label(setting: dict) -> str:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's table of a result: per policy, the mean over stages of the full-image PSNR
+    """The docs' table of a result: per policy, the mean over stages of the full-image PSNR
     at each k for the first sensor variant, and the mean over k for every variant (the best
     policy of each variant in bold); the exact depth above, the last frame below."""
     ks = [str(k) for k in result["spec"]["ks"]]

@@ -31,9 +31,9 @@ line).
 
     python eval/depth_learns.py                     # ~9 min on 2 CPU cores
     python eval/depth_learns.py --steps 100 --workdir /tmp/dl    # a quick look, data kept
-    python eval/depth_learns.py --markdown eval/results/depth_learns.json   # the README's table
+    python eval/depth_learns.py --markdown eval/results/depth_learns.json   # the docs' table
 
-With no arguments it writes eval/results/depth_learns.json, the file the README's table is from.
+With no arguments it writes eval/results/depth_learns.json, the file the docs' table is from.
 
 The workdir (default: a temporary directory, removed afterwards unless ``--keep``; a given
 ``--workdir`` is kept) holds
@@ -344,7 +344,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's table of a result: the "all" row of each predictor, the best AbsRel and
+    """The docs' table of a result: the "all" row of each predictor, the best AbsRel and
     delta1 in bold."""
     labels = {"trained": f"trained ({result['trained_step']} steps)",
               "step0": "the same model at step 0",

@@ -72,7 +72,7 @@ def _rate(workdir: Path) -> float | None:
 
 
 def _fit(data, workdir: Path, fresh: bool, **kw) -> tuple[dict, float, float | None]:
-    from jaxcomp.dynamics import load_dynamics
+    from jaxcomp.data.gains import load_dynamics
     from jaxcomp.tasks.dynamics import DynamicsTrainConfig, train_dynamics
 
     if fresh:
@@ -125,7 +125,7 @@ def _eval(paths, dynamics_path, stride: int, depth: str = "sensor") -> dict:
     """Mean PSNR of ``ours`` over the sequences at each delay, --poses kinematics."""
     from jaxcomp import evaluation
 
-    cfg = evaluation.EvalConfig(delays=(1, 5, 10), methods=("ours",), poses="kinematics",
+    cfg = evaluation.EvalConfig.of(delays=(1, 5, 10), methods=("ours",), poses="kinematics",
                                 stride=stride, no_lpips=True, grid_frames=0, depth=depth,
                                 dynamics=None if dynamics_path is None else str(dynamics_path))
     out = evaluation.evaluate(paths, cfg, progress=False)
@@ -134,7 +134,7 @@ def _eval(paths, dynamics_path, stride: int, depth: str = "sensor") -> dict:
 
 
 def run_terrains(args, command) -> dict:
-    from jaxcomp.dynamics import Dynamics, GroupDynamics, write_dynamics
+    from jaxcomp.data.gains import Dynamics, GroupDynamics, write_dynamics
 
     root = Path(args.data_root) / "terrains"
     train, test = [], []
@@ -252,7 +252,7 @@ def _pct(x: float) -> str:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's tables of a ``grid`` or ``terrains`` results file."""
+    """The docs' tables of a ``grid`` or ``terrains`` results file."""
     if result.get("what", "").startswith("end-to-end"):
         lines = ["| depth | fitted μ / η (truth 0.8 / 0.6) | γ | PSNR k=1 / 5 / 10, learned | "
                  "PSNR k=1 / 5 / 10, μ = η = 1 |", "|---|---:|---:|---:|---:|"]
@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", nargs="?", choices=("grid", "terrains", "e2e"))
     p.add_argument("--out")
     p.add_argument("--markdown", metavar="JSON",
-                   help="print the README's table of an earlier run's JSON, and exit")
+                   help="print the docs' table of an earlier run's JSON, and exit")
     p.add_argument("--data-root", default="data/dynamics")
     p.add_argument("--steps", type=int, default=None,
                    help="fit steps (default 100 for grid, 240 for terrains, 150 for e2e)")

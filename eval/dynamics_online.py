@@ -146,11 +146,12 @@ def run_drive(seq, cfg: adapt.AdaptConfig, net: network.NetworkConfig, start, tr
 
 def run_demo_pair(args, out_dir: Path) -> dict:
     """``jaxcomp demo`` and ``jaxcomp demo --adapt`` on the same clip: both PSNRs."""
-    from jaxcomp.demo import DemoConfig, run_demo
+    from jaxcomp.apps.demo import DemoConfig, run_demo
+    from jaxcomp.graph import GraphSpec
 
     res = {}
     for name, on in (("fixed", False), ("adapt", True)):
-        cfg = DemoConfig(seconds=args.demo_seconds, adapt=on)
+        cfg = DemoConfig(seconds=args.demo_seconds, graph=GraphSpec(adapt=on))
         r = run_demo(cfg, out_dir / name, progress=not args.no_progress)
         res[name] = {"psnr_compensated": r["metrics"]["compensated"]["psnr"],
                      "psnr_received": r["metrics"]["received"]["psnr"],
@@ -253,7 +254,7 @@ def _config_json(cfg: adapt.AdaptConfig) -> dict:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's table: per drive, the time to converge and the gains at 2 s."""
+    """The docs' table: per drive, the time to converge and the gains at 2 s."""
     lines = ["| drive | converged at (drive time) | updates | μ, η at 2 s | μ, η at the end |",
              "|---|---:|---:|---:|---:|"]
     for d in result["drives"]:

@@ -252,7 +252,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     prov = provenance(argv, paths + ([args.dynamics] if args.dynamics else []))
     t0 = time.perf_counter()
     if args.dynamics is not None:  # a bad file is refused before any drive is rendered
-        from jaxcomp.dynamics import load_dynamics
+        from jaxcomp.data.gains import load_dynamics
 
         load_dynamics(args.dynamics)
     make_drives(args, drives, progress)
@@ -261,7 +261,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
               "stride": args.stride, "no_lpips": True, "grid_frames": 0}
     rows = variants(args)
     # Every variant is prepared (and so checked) before the first is run.
-    plans = [(name, evaluation.prepare(paths, evaluation.EvalConfig(**{**shared, **kw})))
+    plans = [(name, evaluation.prepare(paths, evaluation.EvalConfig.of(**{**shared, **kw})))
              for name, kw in rows]
     psnr: dict = {}
     table, configs = [], {}
@@ -329,7 +329,7 @@ def _f(v, fmt="{:+.2f}") -> str:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's tables: ours' PSNR per variant and delay; the split of the gap; the
+    """The docs' tables: ours' PSNR per variant and delay; the split of the gap; the
     attitude models' errors over the tau grid."""
     ks = [str(k) for k in result["spec"]["delays"]]
     by = {}

@@ -17,9 +17,9 @@ The best s is the one with the highest mean full-image PSNR over stages at t+1, 
 
     python eval/footprint.py                                # ~2 min on 2 CPU cores
     python eval/footprint.py --stages middle --seeds 0 --footprints 0.7,1.0 --out /tmp/fp.json
-    python eval/footprint.py --markdown eval/results/footprint.json   # the README's table
+    python eval/footprint.py --markdown eval/results/footprint.json   # the docs' table
 
-With no arguments it writes eval/results/footprint.json, the file the README's table is from.
+With no arguments it writes eval/results/footprint.json, the file the docs' table is from.
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def _label(setting: dict) -> str:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's table of a result: per setting, the mean over stages of the full-image
+    """The docs' table of a result: per setting, the mean over stages of the full-image
     PSNR at each k and over k >= 1; the last frame below. In each column of a moved view the
     best value among the settings at the first setting's gamma is bold."""
     ks = [str(k) for k in result["spec"]["ks"]]

@@ -21,7 +21,7 @@ Telea and push-pull on held-out drives (issue 13).
     python eval/inpaint_table.py --steps 600 --loss ms-ssim --out /tmp/ms.json   # a comparison
     python eval/inpaint_table.py --steps 5 --size 64x36 --train-seeds 1 --eval-seeds 100 \\
         --work /tmp/inp --out /tmp/inp.json                                      # a smoke run
-    python eval/inpaint_table.py --markdown eval/results/inpaint_table.json      # README table
+    python eval/inpaint_table.py --markdown eval/results/inpaint_table.json      # the docs' table
 
 Drives go under ``--work`` (default ``data/inpaint``; reused when their settings match).
 The JSON holds the settings, the training summary (steps, seconds, final loss, gamma, the
@@ -195,7 +195,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
 
 
 def markdown_table(result: dict) -> str:
-    """The README's Table II: per method, the all-stage means at each delay of the full-image
+    """The docs' Table II: per method, the all-stage means at each delay of the full-image
     PSNR, MS-SSIM and hole-only PSNR, and the fill's FPS; the best of each column bold."""
     table = result.get("table", result)
     rows = [r for r in table["results"] if r["stage"] == "all"]

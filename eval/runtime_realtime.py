@@ -58,8 +58,9 @@ def _keep(stats: dict) -> dict:
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> dict:
-    from jaxcomp.bench import BenchConfig, run_bench
-    from jaxcomp.runtime.replay import ReplayConfig, replay
+    from jaxcomp.apps.bench import BenchConfig, run_bench
+    from jaxcomp.apps.replay import ReplayConfig, replay
+    from jaxcomp.graph import GraphSpec
 
     prov = provenance(argv)
     seq = _drive(args)
@@ -82,10 +83,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
                 "runtime's display jit alone (the display stage's floor)"}
     with tempfile.TemporaryDirectory() as tmp:
         rt = replay(ReplayConfig(fps=args.fps, delay_ms=250.0, skip=5, realtime=True,
-                                 score=False, bag=False, inpaint=args.inpaint),
+                                 score=False, bag=False, graph=GraphSpec(inpaint=args.inpaint)),
                     seq, Path(tmp) / "rt", progress=not args.no_progress)
         sim = replay(ReplayConfig(fps=args.fps, delay_ms=250.0, skip=5, bag=False,
-                                  videos=False, inpaint=args.inpaint),
+                                  videos=False, graph=GraphSpec(inpaint=args.inpaint)),
                      seq, Path(tmp) / "sim", progress=not args.no_progress)
     st = rt["stream"]
     out["realtime"] = _keep(rt)

@@ -6,7 +6,7 @@ export_inpainter`: config.json + orbax variables, no optimizer state) and record
 config.json where it came from: the results file that trained and scored it, that file's
 command line and commit (which retrain the weights from scratch), and this script's own
 provenance. ``jaxcomp demo``, ``eval offline``, ``replay`` and ``bench`` use these weights when
-no ``--inpaint`` is given (:mod:`jaxcomp.fillers`).
+no ``--inpaint`` is given (:mod:`jaxcomp.graph`).
 
 ::
 

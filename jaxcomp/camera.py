@@ -1,6 +1,6 @@
 """Pinhole camera geometry and SE(3) helpers, in jnp: differentiable and batched.
 
-Conventions (see README):
+Conventions (see docs/api.md, "Conventions"):
 * camera axes follow OpenCV: x right, y down, z forward; the pixel (u, v) has its centre at
   integer coordinates, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5];
 * a pose is a 4x4 camera-to-world matrix; ``T_a_b`` maps points of frame b into frame a,

@@ -39,7 +39,7 @@ CHECKPOINTS_NAME = "checkpoints"
 STATE_ITEM = "state"
 
 
-def _reason(e: BaseException) -> str:
+def reason(e: BaseException) -> str:
     """An exception as one short line: its type and the first line of its message (orbax and
     tensorstore messages run over many lines)."""
     first = (str(e).strip().splitlines() or [""])[0]
@@ -152,11 +152,11 @@ def load_checkpoint(path: str | os.PathLike):
     Raises:
         CheckpointError: the path is neither layout, or orbax cannot read it.
     """
-    tree, cfg, workdir = _load_tree(path)
+    tree, cfg, workdir = load_tree(path)
     return (tree["params"] if workdir else tree), cfg
 
 
-def _load_tree(path: str | os.PathLike):
+def load_tree(path: str | os.PathLike):
     """(tree, config dict, is_workdir): a converted checkpoint's ``params`` tree, or a workdir's
     latest training state {"step", "params", "opt_state"[, "model_state"]} (then the config
     dict gains "step"). The layout, not the config, says which: a converted checkpoint's
@@ -174,7 +174,7 @@ def _load_tree(path: str | os.PathLike):
         try:
             params = _restore_tree((path / PARAMS_NAME).absolute())
         except Exception as e:  # orbax raises a variety of types on corrupt data
-            raise CheckpointError(f"{path / PARAMS_NAME}: cannot restore ({_reason(e)})") from e
+            raise CheckpointError(f"{path / PARAMS_NAME}: cannot restore ({reason(e)})") from e
         return params, cfg, False
     step = latest_step(path)
     if step is None:
@@ -186,156 +186,12 @@ def _load_tree(path: str | os.PathLike):
     try:
         state = _restore_tree(step_dir)
     except Exception as e:  # as above
-        raise CheckpointError(f"{step_dir}: cannot restore ({_reason(e)})") from e
+        raise CheckpointError(f"{step_dir}: cannot restore ({reason(e)})") from e
     if not isinstance(state, dict) or "params" not in state:
         raise CheckpointError(f"{step_dir}: no 'params' in the saved training state")
     cfg = dict(cfg)
     cfg["step"] = step
     return state, cfg, True
-
-
-def depth_param_problems(params, config) -> list[str]:
-    """Where a parameter tree lacks an array ``config``'s network needs, or has another shape.
-
-    Args:
-        params: a parameter tree {"encoder": ..., "head": ...} (arrays or shape structs).
-        config: the DepthConfig it should fit.
-
-    Returns:
-        One line per difference ("head/x missing", "head/y has shape (a,), expected (b,)"),
-        empty when the tree fits.
-    """
-    from jaxcomp.models.depth import DepthAnything
-
-    p = config.patch_size
-    x = jax.ShapeDtypeStruct((1, 2 * p, 2 * p, 3), np.float32)
-    want = jax.eval_shape(lambda x: DepthAnything(config).init(jax.random.key(0), x), x)["params"]
-    def name(path) -> str:
-        return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-
-    want = {name(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(want)}
-    got = {name(k): tuple(getattr(v, "shape", ()))
-           for k, v in jax.tree_util.tree_leaves_with_path(params)}  # fmt: skip
-    # Extra arrays are not a problem: the official tree carries refinenet4's first residual
-    # unit, which the network never uses (the deepest fusion block has no skip input).
-    problems = [f"{k} missing" for k in want if k not in got]
-    problems += [f"{k} has shape {got[k]}, expected {want[k]}"
-                 for k in want if k in got and got[k] != want[k]]  # fmt: skip
-    return problems
-
-
-def load_depth_checkpoint(path: str | os.PathLike):
-    """Loads a depth checkpoint (converted or workdir) and checks it against its model config.
-
-    Unlike :func:`load_depth_model` it accepts relative-depth weights under a metric head (an
-    initialisation for ``jaxcomp train depth --init``).
-
-    Args:
-        path: checkpoint directory or training workdir.
-
-    Returns:
-        (params, DepthConfig, the config.json dict).
-
-    Raises:
-        CheckpointError: not a depth checkpoint, its model config is invalid, or its parameters
-        are not those of that model (names or shapes).
-    """
-    from jaxcomp.models.depth import DepthConfig
-
-    params, cfg = load_checkpoint(path)
-    if cfg.get("kind") != "depth":
-        raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not a depth model")
-    try:
-        config = DepthConfig.from_dict(cfg["model"])
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise CheckpointError(
-            f"{path}/{CONFIG_NAME}: invalid depth model config ({_reason(e)})"
-        ) from None
-    if not isinstance(params, dict) or set(params) != {"encoder", "head"}:
-        raise CheckpointError(f"{path}: parameters lack the 'encoder'/'head' trees")
-    problems = depth_param_problems(params, config)
-    if problems:
-        raise CheckpointError(
-            f"{path}: parameters do not match its model config ({len(problems)} "
-            f"difference(s), e.g. {problems[0]})"
-        )
-    return params, config, cfg
-
-
-def load_depth_model(path: str | os.PathLike):
-    """Loads a depth checkpoint (converted or workdir) for inference.
-
-    Args:
-        path: checkpoint directory or training workdir.
-
-    Returns:
-        (params, DepthConfig).
-
-    Raises:
-        CheckpointError: see :func:`load_depth_checkpoint`; also relative-depth weights under a
-        metric head (not finetuned yet).
-    """
-    params, config, cfg = load_depth_checkpoint(path)
-    source = cfg.get("source") or {}
-    if config.head == "metric" and isinstance(source, dict) \
-            and source.get("trained_head") == "relative" and "step" not in cfg:
-        # Converted from the relative depth_anything_v2_<enc>.pth without --relative: an
-        # initialisation for finetuning (load_checkpoint reads it), never a metric model.
-        raise CheckpointError(
-            f"{path}: relative-depth weights with an untrained metric head; finetune them with "
-            "`jaxcomp train depth --init` or convert with --relative"
-        )
-    return params, config
-
-
-def load_inpaint_model(path: str | os.PathLike):
-    """Loads an inpaint checkpoint (converted or workdir) and checks it against its config.
-
-    A converted checkpoint's tree is the flax variables ``{"params", "batch_stats"}``; a
-    training workdir (``jaxcomp.training.fit`` with model state) holds the flax ``params`` as
-    its params and ``{"batch_stats": ...}`` as its model state (a joint ``train inpaint
-    --learn-gamma`` run's params are ``{"inpaint": flax params, "log_gamma"}``).
-
-    Args:
-        path: checkpoint directory or training workdir.
-
-    Returns:
-        (variables {"params", "batch_stats"}, InpaintConfig).
-
-    Raises:
-        CheckpointError: another kind of checkpoint (named), an invalid model config, or
-        variables that are not that model's (names or shapes); one line.
-    """
-    from jaxcomp.models.inpaint import InpaintConfig, variable_problems
-
-    tree, cfg, workdir = _load_tree(path)
-    if cfg.get("kind") != "inpaint":
-        raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not an inpaint model")
-    try:
-        config = InpaintConfig.from_dict(cfg["model"])
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise CheckpointError(
-            f"{path}/{CONFIG_NAME}: invalid inpaint model config ({_reason(e)})"
-        ) from None
-    if workdir:
-        state = tree.get("model_state") or {}
-        params = tree["params"]
-        # A joint run (train inpaint --learn-gamma) trains the renderer's log gamma beside it.
-        if isinstance(params, dict) and set(params) == {"inpaint", "log_gamma"}:
-            params = params["inpaint"]
-        tree = {"params": params, "batch_stats": state.get("batch_stats")}
-    if not isinstance(tree, dict) or not isinstance(tree.get("params"), dict) \
-            or not isinstance(tree.get("batch_stats"), dict):
-        raise CheckpointError(f"{path}: lacks the 'params'/'batch_stats' trees of an inpaint "
-                              "model")
-    variables = {"params": tree["params"], "batch_stats": tree["batch_stats"]}
-    problems = variable_problems(variables, config)
-    if problems:
-        raise CheckpointError(
-            f"{path}: variables do not match its model config ({len(problems)} "
-            f"difference(s), e.g. {problems[0]})"
-        )
-    return variables, config
 
 
 def read_torch_file(path: str | os.PathLike) -> Any:
@@ -387,3 +243,21 @@ def read_torch_file(path: str | os.PathLike) -> Any:
         else:
             why = "not a file written by torch.save"
         raise CheckpointError(f"{path}: not a torch checkpoint ({why})") from None
+
+
+# The model loaders moved to their models (jaxcomp.models.depth, jaxcomp.models.inpaint), so
+# that this I/O module imports no model; the old names keep working for one release.
+_MOVED = {"depth_param_problems": "jaxcomp.models.depth",
+          "load_depth_checkpoint": "jaxcomp.models.depth",
+          "load_depth_model": "jaxcomp.models.depth",
+          "load_inpaint_model": "jaxcomp.models.inpaint"}
+
+
+def __getattr__(name):
+    if name in _MOVED:
+        import importlib
+
+        warnings.warn(f"jaxcomp.checkpoint.{name} is deprecated: use {_MOVED[name]}.{name}",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module 'jaxcomp.checkpoint' has no attribute {name!r}")

@@ -12,26 +12,12 @@ Per-group parameters: ``params["dynamics"]["log_mu"]`` (and ``log_eta``, and ``l
 with ``--per-group gamma``) may be arrays of shape (G,), one entry per group (terrain, stage or
 sequence); each sample carries its group index and :func:`select_group` picks its scalars.
 
-``dynamics.json`` (format ``jaxcomp-dynamics/1``) holds the fitted values::
-
-    {"format": "jaxcomp-dynamics/1",
-     "groups": {"<group>": {"mu": float > 0, "eta": float > 0, "gamma": float > 0 | null,
-                            "loss": float | null, "steps": int, "sequences": [str, ...]},
-                ...,
-                "default": {...}},          # always present: fitted on all sequences pooled
-     "config": {"group_by": "sequence" | "stage" | "terrain", ...}}
-
-A sequence uses the group its ``group_by`` key names (its name, stage or ``terrain`` field of
-sequence.json), else ``default`` (:meth:`Dynamics.for_sequence`).
+The fitted values are written to ``dynamics.json``, whose format is
+:mod:`jaxcomp.data.gains` (its names here are deprecated aliases, removed in 0.3).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import os
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -39,208 +25,34 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import camera, pipeline
-from jaxcomp.errors import ConfigError
+from jaxcomp.data import gains as _gains
 
 Array = jnp.ndarray
 
-FORMAT = "jaxcomp-dynamics/1"
-DEFAULT_GROUP = "default"
-GROUP_BY = ("sequence", "stage", "terrain")
 CHARBONNIER_EPS = 1e-3  # robust L1: sqrt(d^2 + eps^2); eps below the 8-bit step (1/255)
 
 
-# ------------------------------------------------------------------------------- dynamics.json
-@dataclasses.dataclass(frozen=True)
-class GroupDynamics:
-    """The fitted values of one group.
-
-    Attributes:
-      mu, eta: slip gains of Eq. (1) (> 0).
-      gamma: blending temperature (> 0) if the fit learned or used one, else None.
-      loss: the final training loss of the group (None if unknown).
-      steps: optimizer steps of the fit.
-      sequences: names of the sequences the group was fitted on.
-    """
-
-    mu: float
-    eta: float
-    gamma: float | None = None
-    loss: float | None = None
-    steps: int = 0
-    sequences: tuple[str, ...] = ()
-
-    def to_json(self) -> dict:
-        return {"mu": float(self.mu), "eta": float(self.eta),
-                "gamma": None if self.gamma is None else float(self.gamma),
-                "loss": None if self.loss is None or not math.isfinite(self.loss)
-                else float(self.loss),
-                "steps": int(self.steps), "sequences": list(self.sequences)}
-
-
-@dataclasses.dataclass(frozen=True)
-class Dynamics:
-    """A loaded ``dynamics.json``.
-
-    Attributes:
-      groups: group name -> :class:`GroupDynamics` (always holds ``default``).
-      group_by: "sequence", "stage" or "terrain": what names a sequence's group.
-      config: the fit's settings as written.
-      path: the file it was read from (None if built in memory).
-    """
-
-    groups: dict[str, GroupDynamics]
-    group_by: str
-    config: dict = dataclasses.field(default_factory=dict)
-    path: str | None = None
-
-    def for_sequence(self, meta) -> tuple[str, GroupDynamics]:
-        """The group a sequence uses: the one its ``group_by`` key names, else ``default``.
-
-        Args:
-          meta: a :class:`jaxcomp.data.SequenceMeta` (name, stage, terrain).
-
-        Returns:
-          (group name, its values).
-        """
-        key = group_key(meta, self.group_by)
-        if key is not None and key in self.groups:
-            return key, self.groups[key]
-        return DEFAULT_GROUP, self.groups[DEFAULT_GROUP]
-
-    def check_matches(self, metas) -> None:
-        """Refuses a file none of whose groups (``default`` aside) names any of the sequences,
-        when it has such groups: the sequences were meant for another file.
-
-        Raises:
-          ConfigError: one line naming the file, its groups and the sequences' keys.
-        """
-        named = sorted(set(self.groups) - {DEFAULT_GROUP})
-        if not named:
-            return
-        keys = sorted({str(group_key(m, self.group_by)) for m in metas})
-        if not set(named) & set(keys):
-            raise ConfigError(
-                f"{self.path or 'dynamics'}: no group matches the sequences (groups by "
-                f"{self.group_by}: {', '.join(named)}; the sequences' {self.group_by}: "
-                f"{', '.join(keys)}); give the file fitted for these sequences")
-
-    def to_json(self) -> dict:
-        return {"format": FORMAT,
-                "groups": {k: g.to_json() for k, g in self.groups.items()},
-                "config": {**self.config, "group_by": self.group_by}}
-
-
-def group_key(meta, group_by: str) -> str | None:
-    """The group name a sequence belongs to under ``group_by`` (None: it names none, e.g. no
-    ``terrain`` field)."""
-    if group_by == "sequence":
-        return meta.name
-    if group_by == "stage":
-        return meta.stage
-    if group_by == "terrain":
-        return getattr(meta, "terrain", None)
-    raise ConfigError(f"unknown group_by {group_by!r}; one of {', '.join(GROUP_BY)}")
-
-
-def _positive(path, where: str, name: str, v, optional: bool = False) -> float | None:
-    if v is None and optional:
-        return None
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
-        raise ConfigError(f"{path}: {where}.{name} must be a finite number > 0, got {v!r}")
-    return float(v)
-
-
-def load_dynamics(path: str | os.PathLike) -> Dynamics:
-    """Reads and validates a ``dynamics.json`` (a file, or a training workdir holding one).
-
-    Raises:
-      ConfigError: unreadable, not JSON, another format, a group without positive mu and eta
-        (or with a non-positive gamma), no ``default`` group, an unknown ``group_by``; one
-        line naming the file.
-    """
-    path = Path(path)
-    if path.is_dir():
-        path = path / "dynamics.json"
-    try:
-        obj = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: dynamics file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read ({e})") from None
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{path}: invalid JSON ({e})") from None
-    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        got = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
-        raise ConfigError(f"{path}: not a {FORMAT} file (format {got!r})")
-    groups_obj = obj.get("groups")
-    if not isinstance(groups_obj, dict) or DEFAULT_GROUP not in groups_obj:
-        raise ConfigError(f"{path}: needs a \"groups\" object with a {DEFAULT_GROUP!r} group")
-    config = obj.get("config") or {}
-    group_by = config.get("group_by", "sequence") if isinstance(config, dict) else None
-    if group_by not in GROUP_BY:
-        raise ConfigError(f"{path}: config.group_by must be one of {', '.join(GROUP_BY)}, "
-                          f"got {group_by!r}")
-    groups = {}
-    for name, g in groups_obj.items():
-        where = f"groups.{name}"
-        if not isinstance(g, dict):
-            raise ConfigError(f"{path}: {where} must be an object")
-        loss = g.get("loss")
-        steps = g.get("steps", 0)
-        seqs = g.get("sequences", [])
-        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
-            raise ConfigError(f"{path}: {where}.steps must be an integer >= 0, got {steps!r}")
-        if not isinstance(seqs, list) or not all(isinstance(s, str) for s in seqs):
-            raise ConfigError(f"{path}: {where}.sequences must be a list of names")
-        if loss is not None and (isinstance(loss, bool) or not isinstance(loss, int | float)):
-            raise ConfigError(f"{path}: {where}.loss must be a number or null, got {loss!r}")
-        groups[name] = GroupDynamics(
-            mu=_positive(path, where, "mu", g.get("mu")),
-            eta=_positive(path, where, "eta", g.get("eta")),
-            gamma=_positive(path, where, "gamma", g.get("gamma"), optional=True),
-            loss=None if loss is None else float(loss), steps=steps, sequences=tuple(seqs))
-    return Dynamics(groups, group_by, dict(config), str(path))
-
-
-def write_dynamics(path: str | os.PathLike, dynamics: Dynamics) -> Path:
-    """Writes ``dynamics.json`` atomically (a killed run leaves the old file or none)."""
-    from jaxcomp._io import write_json
-
-    if DEFAULT_GROUP not in dynamics.groups:
-        raise ConfigError(f"dynamics: no {DEFAULT_GROUP!r} group")
-    return write_json(path, dynamics.to_json())
-
-
-def params_for(dynamics: Dynamics | None, meta, gamma: float | None = None, depth_params=None,
-               mu: float = 1.0, eta: float = 1.0,
+def params_for(dynamics: _gains.Dynamics | None, meta, gamma: float | None = None,
+               depth_params=None, mu: float = 1.0, eta: float = 1.0,
                gamma_from: str | None = None) -> tuple[dict, dict]:
-    """Pipeline params for a sequence, with its group's mu, eta (and gamma) from ``dynamics``.
-
-    Args:
-      dynamics: a loaded file, or None (then ``mu``, ``eta``).
-      meta: the sequence's meta.
-      gamma: gamma given explicitly (e.g. an inpainter checkpoint's, which wins over the
-        file's); None: the file's gamma if it has one, else the pipeline default.
-      depth_params: the depth network's weights, or None.
-      mu, eta: used without ``dynamics``.
-      gamma_from: where a given ``gamma`` came from, for ``used`` (default "given"; e.g.
-        "inpainter").
+    """Deprecated (removed in 0.3): :func:`jaxcomp.graph.resolve_gains` and
+    :func:`jaxcomp.graph.build` assemble the params.
 
     Returns:
-      (params, used): ``used`` says which values were taken and from where
-      ({"group", "mu", "eta", "gamma", "gamma_from"}).
+      (params, used): ``used`` is {"group", "mu", "eta", "gamma", "gamma_from"}.
     """
-    group = None
-    gamma_from = (gamma_from or "given") if gamma is not None else "default"
-    if dynamics is not None:
-        group, g = dynamics.for_sequence(meta)
-        mu, eta = g.mu, g.eta
-        if gamma is None and g.gamma is not None:
-            gamma, gamma_from = g.gamma, "dynamics"
-    gamma = pipeline.DEFAULT_GAMMA if gamma is None else gamma
-    used = {"group": group, "mu": float(mu), "eta": float(eta), "gamma": float(gamma),
-            "gamma_from": gamma_from}
-    return pipeline.default_params(gamma, depth_params, mu, eta), used
+    import warnings
+
+    from jaxcomp import graph
+
+    warnings.warn("jaxcomp.dynamics.params_for is deprecated: use jaxcomp.graph.build",
+                  DeprecationWarning, stacklevel=2)
+    spec = graph.GraphSpec(mu=mu, eta=eta) if dynamics is None else graph.GraphSpec()
+    used = graph.resolve_gains(spec.replace(gamma=gamma), dynamics, meta)
+    if gamma is not None:
+        used["gamma_from"] = gamma_from or "given"
+    used.pop("file", None)
+    return pipeline.default_params(used["gamma"], depth_params, used["mu"], used["eta"]), used
 
 
 # --------------------------------------------------------------------------------- the losses
@@ -440,3 +252,18 @@ def level_weights(progress: float, levels: int, coarse_fraction: float = 0.6) ->
     if lo + 1 < levels:
         w[lo + 1] = frac
     return w
+
+
+# The dynamics.json format moved to jaxcomp.data.gains (its job: a file format); the old names
+# keep working for one release.
+_MOVED = set(_gains.__all__)
+
+
+def __getattr__(name):
+    if name in _MOVED:
+        import warnings
+
+        warnings.warn(f"jaxcomp.dynamics.{name} is deprecated: use jaxcomp.data.gains.{name}",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(_gains, name)
+    raise AttributeError(f"module 'jaxcomp.dynamics' has no attribute {name!r}")

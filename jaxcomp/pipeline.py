@@ -332,12 +332,13 @@ class CompensatedInfo(NamedTuple):
     overflow: Array
 
 
-def default_params(gamma: float = DEFAULT_GAMMA, depth_params=None, mu: float = 1.0,
+def default_params(gamma: float | None = DEFAULT_GAMMA, depth_params=None, mu: float = 1.0,
                    eta: float = 1.0, inpaint_params=None) -> dict:
     """The pipeline's learnable parameters, as a plain dict pytree (see the module docstring).
 
     Args:
-      gamma: blending temperature (> 0).
+      gamma: blending temperature (> 0); None is :data:`DEFAULT_GAMMA`. Which gamma a graph
+        runs at (given, the filler's, a dynamics file's) is :func:`jaxcomp.graph.build`'s rule.
       depth_params: the depth network's weights, or None for sensor depth.
       mu, eta: slip gains of Eq. (1) (> 0); 1, 1 is the paper's Dubins car.
       inpaint_params: the inpainter's variables ``{"params", "batch_stats"}`` (for
@@ -351,6 +352,7 @@ def default_params(gamma: float = DEFAULT_GAMMA, depth_params=None, mu: float = 
     Raises:
       ValueError: gamma, mu or eta is not a finite positive number.
     """
+    gamma = DEFAULT_GAMMA if gamma is None else gamma
     for name, v in (("gamma", gamma), ("mu", mu), ("eta", eta)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {float(v)}")
@@ -768,7 +770,7 @@ def reproject(rgb, depth, K, T_src, T_dst, gamma=None, radius=None, return_info:
     T_dst = jnp.asarray(T_dst, jnp.float32)
     batched = T_dst.ndim == 3
     poses = T_dst if batched else T_dst[None]
-    params = default_params(DEFAULT_GAMMA if gamma is None else gamma)
+    params = default_params(gamma)
     res, info = compensate(params, config, rgb_j, jnp.asarray(depth, jnp.float32), K, T_src,
                            PoseTarget(poses), return_info=True)
     image = res.images if batched else res.images[0]

@@ -75,7 +75,7 @@ def _forbid(monkeypatch, *targets):
 OFFLINE_WORK = ("jaxcomp.evaluation.protocol:run_methods", "jaxcomp.pipeline:compensate",
                 "jaxcomp.baselines:crop_and_scale")
 DEPTH_WORK = ("jaxcomp.models.depth:predict_depth",)
-LOADING = ("jaxcomp.data:load_sequence", "jaxcomp.checkpoint:load_depth_model")
+LOADING = ("jaxcomp.data:load_sequence", "jaxcomp.models.depth:load_depth_model")
 
 
 def _snapshot(root: Path) -> dict[str, str]:
@@ -329,14 +329,14 @@ def test_sequence_without_commands_is_named(seqs, monkeypatch, capsys, tmp_path)
     _forbid(monkeypatch, *OFFLINE_WORK)
     monkeypatch.setattr(reader.Sequence, "commands",
                         lambda self: (np.zeros(0), np.zeros((0, 2))))
-    for cfg in (evaluation.EvalConfig(delays=(1,), methods=("last", "ours"), poses="kinematics"),
-                evaluation.EvalConfig(delays=(1,), methods=("cs",))):
+    for cfg in (evaluation.EvalConfig.of(delays=(1,), methods=("last", "ours"), poses="kinematics"),
+                evaluation.EvalConfig.of(delays=(1,), methods=("cs",))):
         with pytest.raises(SequenceError, match=f"{seqs / 'good'}: no commands"):
             evaluation.prepare([seqs / "good"], cfg)
     with pytest.raises(SequenceError, match="no commands"):
         evaluation.tune_cs([seqs / "good"], delays=(1,), progress=False)
     # Recorded poses and no command-driven method: the sequence serves.
-    plan = evaluation.prepare([seqs / "good"], evaluation.EvalConfig(
+    plan = evaluation.prepare([seqs / "good"], evaluation.EvalConfig.of(
         delays=(1,), methods=("last", "homography")))
     assert plan.frames == [list(range(7))]
     _refused(_offline(seqs, tmp_path, "--methods", "cs", "--delays", "1"), capsys, 1, "good",
@@ -357,7 +357,7 @@ def test_tune_cs_refuses_an_unusable_training_sequence_first(seqs, tmp_path, cap
 ])
 def test_depth_unusable_sequence_is_refused_before_the_checkpoint(
         seqs, tmp_path, capsys, monkeypatch, data, extra, names):
-    _forbid(monkeypatch, "jaxcomp.checkpoint:load_depth_model", *DEPTH_WORK)
+    _forbid(monkeypatch, "jaxcomp.models.depth:load_depth_model", *DEPTH_WORK)
     argv = ["eval", "depth", "--data", *(str(seqs / d) for d in data), "--ckpt",
             str(tmp_path / "ck"), "--out", str(tmp_path / "r.json"), "--no-progress", *extra]
     _refused(argv, capsys, 1, "jaxcomp: error:", *names)

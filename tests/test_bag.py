@@ -10,7 +10,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from bagtools import (
+
+from jaxcomp.cli import main
+from jaxcomp.data.bag import (
+    PRESETS,
+    TERRASENTIA_NODE_MATRIX,
+    terrasentia_T_base_camera,
+    write_bag,
+)
+from jaxcomp.data.sequence import SequenceMeta, SequenceWriter, load_sequence
+from tests.helpers.bagtools import (
     T_BASE_CAMERA,
     TOPICS,
     BagSpec,
@@ -22,15 +31,6 @@ from bagtools import (
     rgb_image,
     write_test_bag,
 )
-
-from jaxcomp.cli import main
-from jaxcomp.data.bag import (
-    PRESETS,
-    TERRASENTIA_NODE_MATRIX,
-    terrasentia_T_base_camera,
-    write_bag,
-)
-from jaxcomp.data.sequence import SequenceMeta, SequenceWriter, load_sequence
 
 POSE_TOL = 1e-4  # chord error of interpolating a 50 Hz circle linearly is ~2e-5 m
 

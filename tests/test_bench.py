@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from jaxcomp import camera
-from jaxcomp.bench import BenchConfig, ahead_poses, format_table, run_bench
+from jaxcomp.apps.bench import BenchConfig, ahead_poses, format_table, run_bench
 from jaxcomp.checkpoint import save_checkpoint
 from jaxcomp.cli import main
-from jaxcomp.fillers import shipped_inpainter_path
+from jaxcomp.graph import GraphSpec, shipped_inpainter_path
 from jaxcomp.models.depth import DepthConfig, init_depth_params
 
 # A one-layer depth network: the depth_net stage without DAv2-S's compile time.
@@ -86,7 +86,8 @@ def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
 
 
 def test_depth_checkpoint_stage_split_and_frames(depth_ckpt):
-    res = run_bench(BenchConfig(sizes=((48, 32),), depth=str(depth_ckpt), inpaint="none",
+    res = run_bench(BenchConfig(sizes=((48, 32),), graph=GraphSpec(depth=str(depth_ckpt),
+                                                                   inpaint="none"),
                                 frames=2, repeats=1), progress=False)
     (row,) = res["sizes"]
     _check_row(row, ["depth_net", "render", "inpaint"], 2)
@@ -119,7 +120,7 @@ def test_ahead_poses_move_forward_and_turn_left():
     (["--size", "4x36"], "--size: width must be an integer >= 8, got 4"),
     (["--repeats", "0"], "--repeats: must be an integer >= 1, got 0"),
     (["--frames", "0"], "--frames: must be an integer >= 1, got 0"),
-    (["--depth-short-side", "7"], "--depth-short-side: must be an integer >= 14, got 7"),
+    (["--depth-short-side", "7"], "--depth-short-side: must be an integer in [14, 4096], got 7"),
     (["--device", "tpu"], "--device: invalid choice: 'tpu'"),
 ])
 def test_bad_arguments_are_one_line(argv, words, capsys):
@@ -132,7 +133,7 @@ def test_bad_arguments_are_one_line(argv, words, capsys):
 
 def test_bad_inputs_are_refused_in_one_line_before_work(tmp_path, depth_ckpt, capsys,
                                                        monkeypatch):
-    import jaxcomp.bench as bench
+    import jaxcomp.apps.bench as bench
 
     def no_work(*a, **k):
         raise AssertionError("started benchmarking")

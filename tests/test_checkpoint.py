@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcomp.checkpoint import load_checkpoint, load_depth_model, save_checkpoint
+from jaxcomp.checkpoint import load_checkpoint, save_checkpoint
 from jaxcomp.errors import CheckpointError, JaxcompError
-from jaxcomp.models.depth import DepthConfig, init_depth_params
+from jaxcomp.models.depth import DepthConfig, init_depth_params, load_depth_model
 
 TREE = {"encoder": {"w": np.arange(6, dtype=np.float32).reshape(2, 3)},
         "head": {"b": np.ones(4, np.float32)}}  # fmt: skip

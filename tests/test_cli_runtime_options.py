@@ -11,9 +11,15 @@ import inspect
 import pytest
 
 from jaxcomp.cli import demo, main, replay, ros, runtime_options
-from jaxcomp.cli.runtime_options import GRAPH_OPTIONS, LINK_OPTIONS, TOPIC_OPTIONS, runtime_kwargs
+from jaxcomp.cli.runtime_options import (
+    GRAPH_OPTIONS,
+    LINK_OPTIONS,
+    TOPIC_OPTIONS,
+    graph_spec,
+    runtime_kwargs,
+)
+from jaxcomp.graph import GraphSpec
 
-SHARED = TOPIC_OPTIONS + LINK_OPTIONS + GRAPH_OPTIONS
 # Every shared option given, with values that differ from the defaults.
 GIVEN = ["--preset", "terrasentia", "--topics", "image=/cam", "odom=/odom", "--stage", "late",
          "--terrain", "row_1", "--fps", "15", "--delay-ms", "100", "--skip", "3",
@@ -41,12 +47,16 @@ def test_replay_and_ros_parse_the_graph_and_topic_options_alike(argv):
     for dest in TOPIC_OPTIONS + GRAPH_OPTIONS:
         assert getattr(a, dest) == getattr(b, dest), dest
     ka, kb = runtime_kwargs(a), runtime_kwargs(b)
-    assert set(ka) == set(kb) == set(SHARED)
+    # The topic and link fields, and the graph's as one GraphSpec (the configs embed it).
+    assert set(ka) == set(kb) == {*TOPIC_OPTIONS, *LINK_OPTIONS, "graph"}
+    assert ka["graph"] == kb["graph"] == graph_spec(a) == graph_spec(b)
     if argv:  # given values are the same for the link too; the defaults differ (next test)
         assert ka == kb
-        assert ka["topics"].image == "/cam" and ka["depth_short_side"] == 28
+        assert ka["topics"].image == "/cam" and ka["graph"].depth_short_side == 28
+        assert ka["graph"] == GraphSpec(depth="net", depth_short_side=28, inpaint="none",
+                                        gamma=0.5, mu=0.9, eta=0.8, adapt=True)
     else:
-        assert ka["mu"] == kb["mu"] == 1.0 and ka["eta"] == kb["eta"] == 1.0
+        assert ka["graph"] == GraphSpec()
 
 
 def test_link_defaults_and_help_are_the_commands_own(monkeypatch):
@@ -67,9 +77,10 @@ def test_demo_takes_the_link_and_graph_options_without_fps_or_depth_net():
     args = _parser(demo).parse_args(["--mu", "0.7", "--delay-ms", "100"])
     kwargs = runtime_kwargs(args)
     # Its own --stage is not the helpers' (no preset, topics or terrain either).
-    assert set(kwargs) == set(SHARED) - {*TOPIC_OPTIONS, "fps", "depth_short_side"}
-    assert (kwargs["mu"], kwargs["eta"], kwargs["delay_ms"], kwargs["skip"]) == (0.7, 1.0,
-                                                                               100.0, 5)
+    assert set(kwargs) == {*LINK_OPTIONS, "graph"} - {"fps"}
+    assert not hasattr(args, "depth_short_side")
+    g = kwargs["graph"]
+    assert (g.mu, g.eta, kwargs["delay_ms"], kwargs["skip"]) == (0.7, 1.0, 100.0, 5)
 
 
 def test_ranges_are_the_configs():

@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 
 from jaxcomp import camera, metrics, pipeline
+from jaxcomp.apps.demo import MS_SSIM_MIN_SIDE, DemoConfig, score_frames
 from jaxcomp.cli import main
 from jaxcomp.data.sequence import load_sequence
-from jaxcomp.demo import MS_SSIM_MIN_SIDE, DemoConfig, score_frames
+from jaxcomp.graph import GraphSpec
 
 W, H = 64, 36
 TINY = ["--seconds", "1", "--size", f"{W}x{H}", "--no-progress"]
@@ -70,8 +71,8 @@ def tiny_run(tmp_path_factory):
     (["--size", "20x20"], "--size: width must be an integer in [32, 4096], got 20"),
     (["--skip", "-1"], "--skip: must be an integer >= 0, got -1"),
     (["--seconds", "nan"], "--seconds: must be a finite number in (0, 3600], got nan"),
-    (["--gamma", "0"], "--gamma: must be a finite number > 0, got 0"),
-    (["--mu", "x"], "--mu: must be a finite number > 0, got 'x'"),
+    (["--gamma", "0"], "--gamma: must be a finite number in (0, 100], got 0"),
+    (["--mu", "x"], "--mu: must be a finite number in (0, 100], got 'x'"),
     (["--delay-ms", "-5"], "--delay-ms: must be a finite number in [0, 60000], got -5"),
     (["--jitter-ms", "inf"], "--jitter-ms: must be a finite number in [0, 60000], got inf"),
     (["--odom-delay-ms", "-1"], "--odom-delay-ms: must be a finite number in [0, 60000], got -1"),
@@ -83,8 +84,8 @@ def test_bad_arguments_are_one_line_usage_errors(argv, word, capsys, tmp_path):
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.count("\n") == 1 and word in err, err
     assert not (tmp_path / "o").exists()
-    with pytest.raises(ValueError, match="gamma must be a finite number > 0"):
-        DemoConfig(gamma=0.0)
+    with pytest.raises(ValueError, match="gamma must be a finite number in"):
+        DemoConfig(graph=GraphSpec(gamma=0.0))
 
 
 @pytest.mark.parametrize("argv, word, rc", [
@@ -104,7 +105,7 @@ def test_bad_inputs_are_refused_before_work(argv, word, rc, tmp_path, capsys, mo
 
 
 def test_a_link_that_delivers_nothing_is_refused_before_work(tmp_path, capsys, monkeypatch):
-    import jaxcomp.demo as demo_mod
+    import jaxcomp.apps.demo as demo_mod
     from jaxcomp.data import synth
 
     real = demo_mod.emulated_schedule
@@ -163,7 +164,7 @@ def test_tiny_run_outputs(tiny_run):
     assert st["horizon_ms"]["min"] == pytest.approx(8 / 30 * 1e3)
     assert st["odometry"]["delay_ms"] == 250.0 and st["future_frames_per_call"] == 1
     # The graph it says it used: sensor depth, the default filler, mu = eta = 1.
-    from jaxcomp.fillers import shipped_inpainter_path
+    from jaxcomp.graph import shipped_inpainter_path
 
     shipped = shipped_inpainter_path() is not None
     assert g["depth"]["source"] == "sensor" and (g["mu"], g["eta"]) == (1.0, 1.0)
@@ -205,7 +206,7 @@ def test_demo_is_replay_of_its_bag(tiny_run, tmp_path):
     # gives the demo's frames and scores.
     import dataclasses
 
-    from jaxcomp.runtime import replay
+    from jaxcomp.apps.replay import replay
 
     out, _ = tiny_run
     res = json.loads((out / "demo.json").read_text())
@@ -224,7 +225,7 @@ def test_demo_is_replay_of_its_bag(tiny_run, tmp_path):
 
 def test_cs_is_crop_and_scale_from_the_commands_known_at_the_tick(tiny_run):
     from jaxcomp import baselines
-    from jaxcomp.demo import _Ticks
+    from jaxcomp.apps.demo import _Ticks
     from jaxcomp.runtime.core import DisplayFrame
 
     out, _ = tiny_run
@@ -318,7 +319,7 @@ def test_interrupt_leaves_a_valid_incomplete_stream(tmp_path, capsys, monkeypatc
 def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     # One run with all three options: the file's gains start the adapter, odometry without
     # delay starts every rollout at the tick's own pose, and each new frame updates the gains.
-    from jaxcomp.dynamics import Dynamics, GroupDynamics, write_dynamics
+    from jaxcomp.data.gains import Dynamics, GroupDynamics, write_dynamics
 
     dyn = tmp_path / "dynamics.json"
     write_dynamics(dyn, Dynamics({"default": GroupDynamics(0.95, 0.85, 2e-5),

@@ -2,7 +2,7 @@
 
 The reference is transformers' DepthAnythingForDepthEstimation built offline with random
 weights (perturbed so the depth map varies). Official-format files are written through our
-inverse key mapping and held against the official tensor list in ../shared/fixtures.
+inverse key mapping and held against the official tensor list in tests/fixtures.
 """
 
 from __future__ import annotations
@@ -14,15 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax_cache import persistent_compilation_cache
-from torch_helpers import import_torch
 
-from jaxcomp.checkpoint import load_depth_model
 from jaxcomp.errors import CheckpointError
 from jaxcomp.models import convert_depth as cd
 from jaxcomp.models.depth import (
     DepthConfig,
     depth_forward,
+    load_depth_model,
     network_input_size,
     predict_depth,
     preprocess,
@@ -30,9 +28,11 @@ from jaxcomp.models.depth import (
 )
 from jaxcomp.models.dpt import resize_bilinear_align_corners
 from jaxcomp.models.vit import interpolate_pos_embed
+from tests.helpers.jax_cache import persistent_compilation_cache
+from tests.helpers.torch_helpers import import_torch
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-FIXTURE = SHARED / "fixtures" / "dav2_vits_official_tensors.json"
+# The official tensor list of DAv2 ViT-S (names and shapes; Apache-2.0): tests/fixtures/README.md.
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "dav2_vits_official_tensors.json"
 
 # The checks against torch (and bf16 against float32) run each graph once or twice on small
 # inputs: XLA's optimisation level 0 halves their compile time (mostly LLVM's per-fusion
@@ -145,8 +145,6 @@ def tiny(torch):
 
 def test_vits_official_names_and_parity(torch, tmp_path):
     """ViT-S: official-format file matches the official tensor list; both formats match torch."""
-    if not FIXTURE.exists():
-        pytest.skip(f"{FIXTURE} absent (needs the shared fixtures beside the repo)")
     model = _hf_model(torch, "vits")
     official = _official_state(torch, model)
     pth = tmp_path / "depth_anything_v2_metric_hypersim_vits.pth"

@@ -10,10 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax_cache import persistent_compilation_cache
 
 from jaxcomp import camera, dynamics, pipeline
+from jaxcomp.data import gains
 from jaxcomp.errors import ConfigError, SequenceError
+from tests.helpers.jax_cache import persistent_compilation_cache
 
 T_BC = np.asarray(camera.look_from_base(0.1, 0.0, 0.35, pitch_down=0.05))
 # The graphs this module's own jits compile run on 12x16 and 48x27 images: compiling them is
@@ -152,27 +153,34 @@ class _Meta:
 
 
 def _dyn(**groups):
-    g = {k: dynamics.GroupDynamics(*v) for k, v in groups.items()}
-    return dynamics.Dynamics(g, "terrain", {"steps": 3})
+    g = {k: gains.GroupDynamics(*v) for k, v in groups.items()}
+    return gains.Dynamics(g, "terrain", {"steps": 3})
 
 
 def test_dynamics_json_round_trip_and_groups(tmp_path):
     d = _dyn(soy=(0.8, 0.6, 2e-5, 0.01, 10, ("a", "b")), default=(0.9, 0.7))
-    path = dynamics.write_dynamics(tmp_path / "dynamics.json", d)
+    path = gains.write_dynamics(tmp_path / "dynamics.json", d)
     obj = json.loads(path.read_text())
     assert obj["format"] == "jaxcomp-dynamics/1"
     assert set(obj["groups"]["soy"]) == {"mu", "eta", "gamma", "loss", "steps", "sequences"}
     assert obj["config"]["group_by"] == "terrain"
-    back = dynamics.load_dynamics(tmp_path)  # a workdir holding one works too
+    back = gains.load_dynamics(tmp_path)  # a workdir holding one works too
     assert back.groups["soy"] == d.groups["soy"]
     assert back.for_sequence(_Meta(terrain="soy"))[0] == "soy"
     assert back.for_sequence(_Meta(terrain="corn")) == ("default", back.groups["default"])
     assert back.for_sequence(_Meta())[0] == "default"
-    params, used = dynamics.params_for(back, _Meta(terrain="soy"))
-    np.testing.assert_allclose(pipeline.slip_gains(params), (0.8, 0.6), rtol=1e-6)
+    from jaxcomp.graph import GraphSpec, resolve_gains
+
+    used = resolve_gains(GraphSpec(), back, _Meta(terrain="soy"))
+    assert (used["group"], used["mu"], used["eta"]) == ("soy", 0.8, 0.6)
     assert used["gamma_from"] == "dynamics" and used["gamma"] == pytest.approx(2e-5)
-    _, used = dynamics.params_for(back, _Meta(terrain="soy"), gamma=1e-4)  # given wins
+    used = resolve_gains(GraphSpec(gamma=1e-4), back, _Meta(terrain="soy"))  # given wins
     assert used["gamma_from"] == "given" and used["gamma"] == pytest.approx(1e-4)
+    with pytest.warns(DeprecationWarning, match="jaxcomp.graph.build"):  # the old path
+        params, old = dynamics.params_for(back, _Meta(terrain="soy"))
+    np.testing.assert_allclose(pipeline.slip_gains(params), (0.8, 0.6), rtol=1e-6)
+    assert old == {k: v for k, v in resolve_gains(GraphSpec(), back, _Meta(terrain="soy"))
+                   .items() if k != "file"}
     back.check_matches([_Meta(terrain="soy")])
     with pytest.raises(ConfigError, match="no group matches"):
         back.check_matches([_Meta(terrain="corn"), _Meta()])
@@ -180,7 +188,7 @@ def test_dynamics_json_round_trip_and_groups(tmp_path):
 
 def test_dynamics_write_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "dynamics.json"
-    dynamics.write_dynamics(path, _dyn(default=(0.9, 0.7)))
+    gains.write_dynamics(path, _dyn(default=(0.9, 0.7)))
     before = path.read_bytes()
 
     def boom(*a, **k):
@@ -188,7 +196,7 @@ def test_dynamics_write_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(OSError):
-        dynamics.write_dynamics(path, _dyn(default=(0.5, 0.5)))
+        gains.write_dynamics(path, _dyn(default=(0.5, 0.5)))
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["dynamics.json"]  # no temp file left
 
@@ -209,16 +217,16 @@ def test_bad_dynamics_json_is_one_line(tmp_path, obj, match):
     path = tmp_path / "d.json"
     path.write_text(json.dumps(obj))
     with pytest.raises(ConfigError, match=match) as e:
-        dynamics.load_dynamics(path)
+        gains.load_dynamics(path)
     assert "\n" not in str(e.value) and str(path) in str(e.value)
 
 
 def test_missing_and_invalid_json(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
-        dynamics.load_dynamics(tmp_path / "nope.json")
+        gains.load_dynamics(tmp_path / "nope.json")
     (tmp_path / "x.json").write_text("{")
     with pytest.raises(ConfigError, match="invalid JSON"):
-        dynamics.load_dynamics(tmp_path / "x.json")
+        gains.load_dynamics(tmp_path / "x.json")
 
 
 # ------------------------------------------------------------------------ train dynamics
@@ -247,28 +255,37 @@ def _config(drives, **kw):
     return DynamicsTrainConfig(**base)
 
 
+# The photometric fit of test_train_dynamics_recovers_mu_eta: 100 steps of 4 rows at lr 0.04.
+# The optimum on these drives is the truth (to ~1%); what the step count buys is averaging out
+# the batches. Adam moves log mu, log eta by about lr per step whatever the gradient's size, its
+# momentum carries them past the truth on the way down from 1, and 4-row batches disagree by a
+# few percent: 40 steps at lr 0.06 ended 5% and 8% low, 128x72 frames up to 10% off. 100 steps
+# at lr 0.04 ended within 1.2% of both gains for batch seeds 0, 1 and 2.
+FIT_STEPS, FIT_LR = 100, 0.04
+
+
 def test_train_dynamics_recovers_mu_eta(drives, tmp_path, capsys):
     # Learns a trivial task, through the command line: from mu = eta = 1 the photometric fit
-    # (no pose supervision) moves both gains most of the way to the drives' truth in 40 steps.
+    # (no pose supervision) recovers both gains of the drives to within 5%.
     from jaxcomp.cli import main
 
     out = tmp_path / "run"
     assert main(["train", "dynamics", "--data", str(drives), "--out", str(out), "--delays", "2",
-                 "5", "--steps", "40", "--batch", "4", "--lr", "0.06", "--ckpt-every", "20",
-                 "--log-every", "5", "--no-progress"]) == 0
+                 "5", "--steps", str(FIT_STEPS), "--batch", "4", "--lr", str(FIT_LR),
+                 "--ckpt-every", "50", "--log-every", "5", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "wrote dynamics.json" in printed and "loam: mu=" in printed
-    d = dynamics.load_dynamics(out / "dynamics.json")
+    d = gains.load_dynamics(out / "dynamics.json")
     assert set(d.groups) == {"loam", "default"} and d.group_by == "terrain"
     g = d.groups["loam"]
-    assert abs(g.mu - TRUE_MU) < 0.35 * (1 - TRUE_MU), g
-    assert abs(g.eta - TRUE_ETA) < 0.35 * (1 - TRUE_ETA), g
-    assert g.steps == 40 and g.gamma is None and sorted(g.sequences) == ["synth-middle-s1",
+    assert abs(g.mu / TRUE_MU - 1) < 0.05, g
+    assert abs(g.eta / TRUE_ETA - 1) < 0.05, g
+    assert g.steps == FIT_STEPS and g.gamma is None and sorted(g.sequences) == ["synth-middle-s1",
                                                                           "synth-middle-s2"]
     assert d.groups["default"].mu == g.mu  # one group holds every sequence: it is the default
     assert (out / "dynamics.png").stat().st_size > 1000
     logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in logged] == list(range(5, 41, 5))
+    assert [r["step"] for r in logged] == list(range(5, FIT_STEPS + 1, 5))
     assert {"mu/loam", "eta/loam", "gamma", "loss", "photo"} <= set(logged[0])
 
 
@@ -281,7 +298,9 @@ def test_per_group_parameters_have_one_entry_per_group(drives):
     assert samples.groups == ["synth-middle-s1", "synth-middle-s2", "default"]
     assert [len(p) for p in samples.pools[:2]] == [len(samples.pools[2]) // 2] * 2
     assert samples.turn[0] > task.ETA_MIN_TURN_RAD > samples.turn[1]  # s1 turns, s2 does not
-    p = task._init_params(cfg, len(samples.groups), None)
+    start = task.fit_graph(cfg, samples.height, samples.width)
+    assert start.provenance["gamma_from"] == "given" and start.config.hole_fill == "none"
+    p = task._init_params(cfg, len(samples.groups), start.params)
     assert p["log_gamma"].shape == (3,) and p["dynamics"]["log_mu"].shape == (3,)
     idx, gids = task._batch_rows(samples, step=4, batch=6, seed=0)
     assert sorted(gids.tolist()) == [0, 0, 1, 1, 2, 2]  # round robin over the groups
@@ -323,7 +342,7 @@ def test_killed_fit_resumes_with_the_same_command(drives, pose_fit, tmp_path, mo
 
     whole_dir, cache = pose_fit
     cfg = _pose_config(drives)
-    whole = dynamics.load_dynamics(whole_dir).groups["middle"]
+    whole = gains.load_dynamics(whole_dir).groups["middle"]
     killed = tmp_path / "killed"
     real = task.make_batch
     calls = {"n": 0}
@@ -341,7 +360,7 @@ def test_killed_fit_resumes_with_the_same_command(drives, pose_fit, tmp_path, mo
         assert not (killed / "dynamics.json").exists()
         monkeypatch.setattr(task, "make_batch", real)
         task.train_dynamics(cfg, killed, progress=False)
-    again = dynamics.load_dynamics(killed).groups["middle"]
+    again = gains.load_dynamics(killed).groups["middle"]
     assert again.mu == pytest.approx(whole.mu, rel=1e-5)
     assert again.eta == pytest.approx(whole.eta, rel=1e-5)
     rows = [json.loads(x)["step"] for x in (killed / "metrics.jsonl").read_text().splitlines()]
@@ -349,15 +368,14 @@ def test_killed_fit_resumes_with_the_same_command(drives, pose_fit, tmp_path, mo
 
 
 def test_fit_poses_reference_recovers_gains(pose_fit):
-    g = dynamics.load_dynamics(pose_fit[0]).groups["middle"]
+    g = gains.load_dynamics(pose_fit[0]).groups["middle"]
     assert g.mu == pytest.approx(TRUE_MU, rel=0.05) and g.eta == pytest.approx(TRUE_ETA,
                                                                                rel=0.05)
 
 
 def test_bad_training_input_is_one_line(drives, tmp_path):
-    from conftest import write_sequence
-
     from jaxcomp.tasks.dynamics import train_dynamics
+    from tests.helpers.sequences import write_sequence
 
     # Neither commands.csv nor v, omega in frames.csv: refused with the frame named.
     bare, _ = write_sequence(tmp_path / "bare", n=8, commands=False)
@@ -389,18 +407,18 @@ def test_cli_refuses_unknown_learnable(capsys, tmp_path):
 def test_learn_depth_end_to_end_gives_the_network_gradients(drives, tmp_path):
     # --learn mu,eta,gamma,depth: the depth network's weights get gradients from the same
     # future-frame loss as the gains (and only then: frozen, they get none).
-    from test_training import TINY
-
     from jaxcomp.models.depth import init_depth_params
     from jaxcomp.tasks import dynamics as task
+    from tests.helpers.training import TINY
 
     params0 = init_depth_params(TINY, 0)
     cfg = _config(drives, learn=("mu", "eta", "gamma", "depth"), depth="net", delays=(3,),
                   stride=12, size=(48, 27))
     samples = task.prepare_samples(_config(drives, delays=(3,), stride=12, size=(48, 27)),
                                    progress=False)
-    pcfg = task.pipeline_config(cfg, samples.height, samples.width, TINY)
-    params = task._init_params(cfg, len(samples.groups), params0)
+    start = task.fit_graph(cfg, samples.height, samples.width, TINY, params0)
+    pcfg = start.config
+    params = task._init_params(cfg, len(samples.groups), start.params)
     batch = task.make_batch(samples, samples.pools[0][:1], np.zeros(1, np.int32),
                             np.ones(1, np.float32))
     loss_fn = task.make_loss(cfg, pcfg, samples.groups)
@@ -420,10 +438,9 @@ def test_a_depth_checkpoint_that_records_its_step_loads_by_its_layout(tmp_path):
     # What a --learn ...,depth run writes as WORKDIR/depth: params/ plus a config that records
     # the step. The layout, not the step, makes it a converted checkpoint; the dynamics
     # workdir beside it is not a depth model.
-    from test_training import TINY
-
-    from jaxcomp.checkpoint import load_depth_model, save_checkpoint
-    from jaxcomp.models.depth import init_depth_params
+    from jaxcomp.checkpoint import save_checkpoint
+    from jaxcomp.models.depth import init_depth_params, load_depth_model
+    from tests.helpers.training import TINY
 
     params0 = init_depth_params(TINY, 0)
     save_checkpoint(tmp_path / "depth", params0, {"kind": "depth", "model": TINY.to_dict(),

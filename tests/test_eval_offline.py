@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 import pytest
-from jax_cache import persistent_compilation_cache
 
 from jaxcomp import evaluation, pipeline
 from jaxcomp.cli import main
 from jaxcomp.data.synth import SynthConfig, generate_sequence
 from jaxcomp.models import lpips as lpips_model
+from tests.helpers.jax_cache import persistent_compilation_cache
 
 ROW_KEYS = ["sequence", "stage", "method", "delay", "delay_ms", "psnr", "ms_ssim", "lpips",
             "psnr_covered", "coverage", "fps", "n"]
@@ -134,7 +134,7 @@ def test_report_files(gt_run):
 
 def test_kinematics_is_deterministic_and_cs_ignores_the_pose_source(data, gt_run):
     res_gt, _ = gt_run
-    cfg = evaluation.EvalConfig(delays=(1, 3), methods=("cs", "homography", "ours"),
+    cfg = evaluation.EvalConfig.of(delays=(1, 3), methods=("cs", "homography", "ours"),
                                 poses="kinematics", stride=3, mu=0.9, eta=0.8)
     a = evaluation.evaluate([data / "data"], cfg, progress=False).results
     b = evaluation.evaluate([data / "data"], cfg, progress=False).results
@@ -142,7 +142,7 @@ def test_kinematics_is_deterministic_and_cs_ignores_the_pose_source(data, gt_run
     assert strip(a) == strip(b)
     # cs predicts from the commands whatever the poses say; but its slip gains are mu, eta.
     cs_k = {(r["sequence"], r["delay"]): r["psnr"] for r in a["results"] if r["method"] == "cs"}
-    cfg_gt = evaluation.EvalConfig(delays=(1, 3), methods=("cs",), stride=3, mu=0.9, eta=0.8)
+    cfg_gt = evaluation.EvalConfig.of(delays=(1, 3), methods=("cs",), stride=3, mu=0.9, eta=0.8)
     c = evaluation.evaluate([data / "data"], cfg_gt, progress=False).results
     cs_g = {(r["sequence"], r["delay"]): r["psnr"] for r in c["results"] if r["method"] == "cs"}
     assert cs_k == cs_g
@@ -224,18 +224,19 @@ def test_eval_config_domains():
     from jaxcomp.evaluation import config as config_mod
 
     assert config_mod.MAX_MS_SSIM_SCALES == len(metrics.MS_SSIM_WEIGHTS)
-    from jaxcomp import kinematics
+    from jaxcomp import graph, kinematics
 
-    assert config_mod.ATTITUDES == kinematics.ATTITUDES
-    c = evaluation.EvalConfig(delays=[5, 1, 5], methods=["ours", "last"])
+    # The graph's attitude models: the pipeline's, and the evaluation's "recorded" oracle.
+    assert graph.ATTITUDES == (*kinematics.ATTITUDES, "recorded")
+    c = evaluation.EvalConfig.of(delays=[5, 1, 5], methods=["ours", "last"])
     assert c.delays == (1, 5) and c.methods == ("ours", "last")
     for kw, msg in (({"delays": (1, 0)}, "delays must be an integer >= 1, got 0"),
                     ({"delays": ()}, "delays must list at least one value"),
                     ({"methods": ("last", "magic")}, "methods must be one of last"),
                     ({"methods": ("last", "last")}, "lists last more than once"),
-                    ({"gamma": 0.0}, "gamma must be a finite number > 0, got 0"),
-                    ({"footprint": float("nan")}, "footprint must be a finite number > 0"),
-                    ({"mu": float("inf")}, "mu must be a finite number > 0, got inf"),
+                    ({"gamma": 0.0}, r"gamma must be a finite number in \(0, 100\], got 0"),
+                    ({"footprint": float("nan")}, "footprint must be a finite number in"),
+                    ({"mu": float("inf")}, r"mu must be a finite number in \(0, 100\], got inf"),
                     ({"ms_ssim_scales": 6}, r"ms_ssim_scales must be an integer in \[1, 5\]"),
                     ({"grid_frames": -1}, "grid_frames must be an integer >= 0"),
                     ({"poses": "odometry"}, "poses must be one of gt, kinematics"),
@@ -243,14 +244,14 @@ def test_eval_config_domains():
                     ({"odom_lead": -1, "poses": "kinematics"},
                      "odom_lead must be an integer >= 0"),
                     ({"attitude": "spin"}, "attitude must be one of hold, rate, damped, recorded"),
-                    ({"attitude_tau": 0.0}, "attitude_tau must be a finite number > 0"),
+                    ({"attitude_tau": 0.0}, "attitude_tau must be a finite number in"),
                     ({"dynamics": "d.json", "mu": 0.9}, "dynamics excludes mu and eta"),
                     ({"odom_lead": 1}, "odom_lead=1 needs poses=kinematics"),
                     ({"attitude": "rate"}, "attitude=rate needs poses=kinematics"),
                     ({"attitude_tau": 0.1, "poses": "kinematics"},
                      "attitude_tau is the time constant of attitude=damped")):
         with pytest.raises(ValueError, match=msg):
-            evaluation.EvalConfig(**kw)
+            evaluation.EvalConfig.of(**kw)
 
 
 def test_odometry_lead_starts_each_delay_from_its_own_odometry(data):
@@ -261,7 +262,7 @@ def test_odometry_lead_starts_each_delay_from_its_own_odometry(data):
     t = 2
 
     def poses(**kw):
-        cfg = evaluation.EvalConfig(delays=(1, 3), methods=("homography",),
+        cfg = evaluation.EvalConfig.of(delays=(1, 3), methods=("homography",),
                                     poses="kinematics", **kw)
         pred = Predictor(cfg, seq, None, 8)
         return pred._target_poses(pred.inputs(t))
@@ -290,7 +291,7 @@ def test_odometry_lead_starts_each_delay_from_its_own_odometry(data):
 
 def test_odometry_lead_and_attitude_run_end_to_end(data, gt_run):
     res_gt, _ = gt_run
-    cfg = evaluation.EvalConfig(delays=(1, 3), methods=("homography", "ours"),
+    cfg = evaluation.EvalConfig.of(delays=(1, 3), methods=("homography", "ours"),
                                 poses="kinematics", stride=3, mu=0.9, eta=0.8, odom_lead=1,
                                 attitude="damped")
     res = evaluation.evaluate([data / "data"], cfg, progress=False).results
@@ -331,9 +332,9 @@ def test_dynamics_file_gives_each_sequence_its_group(data, tmp_path):
         "data"]
     cfg = dict(delays=(1, 3), methods=("cs", "ours"), poses="kinematics", stride=3,
                no_lpips=True, inpaint="none")
-    explicit = evaluation.evaluate([data / "data" / "early"], evaluation.EvalConfig(
+    explicit = evaluation.evaluate([data / "data" / "early"], evaluation.EvalConfig.of(
         mu=0.7, eta=0.6, gamma=2e-5, **cfg), progress=False).results
-    unit = evaluation.evaluate([data / "data"], evaluation.EvalConfig(**cfg),
+    unit = evaluation.evaluate([data / "data"], evaluation.EvalConfig.of(**cfg),
                                progress=False).results
 
     def psnr(rs, seq):

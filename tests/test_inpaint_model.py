@@ -6,11 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from torch_helpers import import_torch
 
-from jaxcomp.checkpoint import load_inpaint_model, save_checkpoint
+from jaxcomp.checkpoint import save_checkpoint
 from jaxcomp.errors import CheckpointError
 from jaxcomp.models import inpaint as ip
+from jaxcomp.models.inpaint import load_inpaint_model
+from tests.helpers.torch_helpers import import_torch
 
 TINY = ip.variant_config("tiny")
 # XLA's optimisation level 0 halves the compile time of these small graphs, each run a few

@@ -7,10 +7,10 @@ import json
 import jax
 import numpy as np
 import pytest
-from jax_cache import persistent_compilation_cache
 
 from jaxcomp.cli import main
 from jaxcomp.errors import SequenceError
+from tests.helpers.jax_cache import persistent_compilation_cache
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def test_optimizer_skips_a_nan_step_and_freezes_the_encoder():
 def test_killed_fit_resumes_with_the_same_command(whole, trained):
     # The resumed run ends where the uninterrupted one does, each step logged once; the
     # workdir loads as an inpaint model with the graph settings it was trained with.
-    from jaxcomp.checkpoint import load_inpaint_model
+    from jaxcomp.models.inpaint import load_inpaint_model
     from jaxcomp.tasks import inpaint as task
 
     want, model = load_inpaint_model(whole)
@@ -149,7 +149,7 @@ def test_killed_fit_resumes_with_the_same_command(whole, trained):
 
 
 def test_learn_gamma_trains_the_renderers_gamma(drives, tmp_path):
-    from jaxcomp.checkpoint import load_inpaint_model
+    from jaxcomp.models.inpaint import load_inpaint_model
     from jaxcomp.tasks.inpaint import load_inpainter, train_inpaint
 
     out = tmp_path / "joint"
@@ -272,8 +272,15 @@ def test_the_filler_rule(trained, tmp_path):
 
     from jaxcomp import pipeline
     from jaxcomp.checkpoint import CheckpointError, save_checkpoint
-    from jaxcomp.dynamics import params_for
-    from jaxcomp.fillers import filler_gamma, resolve_inpainter, with_filler
+    from jaxcomp.graph import (
+        GraphSpec,
+        build,
+        check_filler_size,
+        resolve_gains,
+        resolve_gamma,
+        resolve_inpainter,
+        with_filler,
+    )
 
     assert resolve_inpainter("none") is None and resolve_inpainter("None") is None
     with pytest.raises(CheckpointError, match="no such checkpoint directory"):
@@ -293,15 +300,20 @@ def test_the_filler_rule(trained, tmp_path):
     assert with_filler(raw, {}, inp)[0] is raw  # the unfilled render stays unfilled
     # gamma: explicit, else the inpainter's, else the dynamics file's, else the default.
     odd = inp._replace(gamma=0.02)
-    assert filler_gamma(0.5, odd) == (0.5, "given")
-    assert filler_gamma(None, odd) == (0.02, "inpainter")
-    assert filler_gamma(None, None) == (None, None)
-    assert filler_gamma(None, inp._replace(gamma=None)) == (None, None)
-    _, used = params_for(None, None, *filler_gamma(None, odd)[:1],
-                         gamma_from=filler_gamma(None, odd)[1])
-    assert (used["gamma"], used["gamma_from"]) == (0.02, "inpainter")
+    assert resolve_gamma(0.5, odd, 3e-5) == (0.5, "given")
+    assert resolve_gamma(None, odd, 3e-5) == (0.02, "inpainter")
+    assert resolve_gamma(None, inp._replace(gamma=None), 3e-5) == (3e-5, "dynamics")
+    assert resolve_gamma(None, None, None) == (pipeline.DEFAULT_GAMMA, "default")
+    used = resolve_gains(GraphSpec(mu=0.9), None, None, odd)
+    assert (used["gamma"], used["gamma_from"], used["mu"]) == (0.02, "inpainter", 0.9)
+    # build: the checkpoint's network, rendered at its gamma.
+    g = build(GraphSpec(inpaint=str(trained)), 24, 32, warn=lambda m: None)
+    assert g.config.hole_fill == "net" and g.params["inpaint"] is not None
+    assert g.provenance["gamma_from"] == ("inpainter" if inp.gamma is not None else "default")
     warned = []
-    with_filler(cfg, {}, inp, size=(320, 180), warn=warned.append)
+    check_filler_size(inp, (320, 180), warn=warned.append)
     assert len(warned) == 1 and "trained at 32x24; running it at 320x180" in warned[0]
-    with_filler(cfg, {}, inp, size=(48, 30), warn=warned.append)
+    check_filler_size(inp, (48, 30), warn=warned.append)
     assert len(warned) == 1  # within 2x: no warning
+    build(GraphSpec(inpaint=str(trained)), 180, 320, warn=warned.append)
+    assert len(warned) == 2  # build warns through the same rule

@@ -13,13 +13,13 @@ import jax
 import numpy as np
 import pytest
 from jax.test_util import check_grads
-from torch_helpers import import_torch
 
 from jaxcomp import metrics as M
 from jaxcomp.cli import main as cli_main
 from jaxcomp.errors import CheckpointError
 from jaxcomp.models import lpips as lp
 from jaxcomp.models.convert_lpips import convert_lpips, default_lin_path, load_torch_state_dict
+from tests.helpers.torch_helpers import import_torch
 
 # One MS-SSIM size: > 160 px for 5 scales, odd sides so the padded avg-pool path runs
 # (177 -> 89 -> 45 -> 23 -> 12, 191 -> 96 -> 48 -> 24 -> 12).

@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
-from render_reference import reference_render, zbuffer_render
 
 from jaxcomp import camera
 from jaxcomp.render import RenderConfig, blend, rasterize, sphere_radii
+from tests.helpers.render_reference import reference_render, zbuffer_render
 
 H, W = 12, 16
 K_SMALL = np.array([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]], np.float32)

@@ -22,10 +22,12 @@ import xmlrpc.client
 import numpy as np
 import pytest
 
+from jaxcomp.apps.replay import ReplayConfig, replay
 from jaxcomp.data import synth
 from jaxcomp.data.bag import PRESETS, write_bag
 from jaxcomp.errors import ConfigError, JaxcompError
-from jaxcomp.runtime import ReplayConfig, SimClock, replay
+from jaxcomp.graph import GraphSpec
+from jaxcomp.runtime import SimClock
 
 W, H, N, RATE, T0 = 64, 36, 17, 4.0, 100.0
 FPS = 30.0
@@ -62,7 +64,7 @@ needs_roscore = pytest.mark.skipif(_NO_TOOLS is not None, reason=str(_NO_TOOLS))
 def ros():
     """import_ros()'s namespace, with sys.path as it was (Debian's dist-packages appended
     for the import only, so that the other tests of this worker do not see it)."""
-    from jaxcomp.runtime.ros import import_ros
+    from jaxcomp.apps.ros import import_ros
 
     saved = list(sys.path)
     try:
@@ -292,10 +294,11 @@ def _drive_node(node, clock, messages, ticks):
 def test_node_on_a_simulated_clock_publishes_replays_frames(drive, ros, tmp_path):
     # The same bag, link (250 ms, skip 2) and graph: the node's messages on a SimClock carry
     # exactly the frames jaxcomp replay computes, at the same display times.
-    from jaxcomp.runtime.ros import NodeConfig, RosNode
+    from jaxcomp.apps.ros import NodeConfig, RosNode
 
     _, bag = drive
-    settings = dict(preset="terrasentia", delay_ms=250.0, skip=2, inpaint="none", fps=FPS)
+    settings = dict(preset="terrasentia", delay_ms=250.0, skip=2, fps=FPS,
+                    graph=GraphSpec(inpaint="none"))
     want = {}
 
     def keep(df):
@@ -343,8 +346,8 @@ def test_node_on_a_simulated_clock_publishes_replays_frames(drive, ros, tmp_path
 
 def test_bad_settings_are_one_line_usage_errors(capsys):
     # No ROS needed: the settings are checked (replay's checks of the shared ones) before it.
+    from jaxcomp.apps.ros import NodeConfig
     from jaxcomp.cli import main
-    from jaxcomp.runtime.ros import NodeConfig
 
     with pytest.raises(ConfigError, match="no topic for image, camera_info, odom, cmd, depth"):
         NodeConfig()
@@ -362,13 +365,13 @@ def test_bad_settings_are_one_line_usage_errors(capsys):
 
 @needs_rospy
 def test_no_master_and_stamps_off_the_clock_are_one_line(drive, ros, capsys, monkeypatch):
+    from jaxcomp.apps.ros import NodeConfig, RosNode
     from jaxcomp.cli import main
-    from jaxcomp.runtime.ros import NodeConfig, RosNode
 
     messages = _bag_messages(drive[1], ros)
     clock = SimClock(messages[0][0] + 1000.0)  # a bag played without --clock
-    node = RosNode(NodeConfig(preset="terrasentia", inpaint="none"), lambda *_: None, clock,
-                   ros=ros)
+    node = RosNode(NodeConfig(preset="terrasentia", graph=GraphSpec(inpaint="none")),
+                   lambda *_: None, clock, ros=ros)
     try:
         with pytest.raises(JaxcompError, match=r"from ROS time: .*rosbag play --clock"):
             for _, role, msg in messages[:12]:
@@ -392,9 +395,9 @@ def test_messages_pairing_and_link_order(ros):
     # TwistStamped), depth pairing out of phase, skip, and the link's order at one instant.
     import cv2
 
+    from jaxcomp.apps.ros import _FRAME, _ODOM, NodeConfig, RosNode, _Plane
     from jaxcomp.data import rosbag_msgs as rm
     from jaxcomp.runtime.core import CameraModel
-    from jaxcomp.runtime.ros import _FRAME, _ODOM, NodeConfig, RosNode, _Plane
 
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)

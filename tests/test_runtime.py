@@ -23,12 +23,13 @@ import numpy as np
 import pytest
 
 from jaxcomp import pipeline
+from jaxcomp.apps.replay import ReplayConfig, replay
 from jaxcomp.cli import main
 from jaxcomp.data import synth
 from jaxcomp.data.bag import write_bag
 from jaxcomp.data.poses import interpolate_poses
 from jaxcomp.data.sequence import load_sequence
-from jaxcomp.runtime import ReplayConfig, replay
+from jaxcomp.graph import GraphSpec
 from jaxcomp.runtime import core as rcore
 from jaxcomp.runtime.link import ground_truth_ticks, load_latency_trace, trace_schedule
 from jaxcomp.runtime.outputs import BAG_TOPICS
@@ -52,7 +53,7 @@ def drive(tmp_path_factory):
 def seq_run(drive, tmp_path_factory):
     """The default replay of the sequence (250 ms, skip 5, simulated clock, push-pull)."""
     out = tmp_path_factory.mktemp("seq_run")
-    stats = replay(ReplayConfig(inpaint="none"), drive[0], out, progress=False)
+    stats = replay(ReplayConfig(graph=GraphSpec(inpaint="none")), drive[0], out, progress=False)
     return out, stats
 
 
@@ -114,15 +115,15 @@ def test_runtime_plan_is_plan_from_sequence(drive):
     # The runtime rolls out from the newest odometry with the commands it has been sent:
     # the plan a recorded sequence gives for the same frame, odometry and display time.
     seq = load_sequence(drive[0])
-    odo = rcore._Odometry(seq.meta.T_base_camera)
-    cmds = rcore._Commands()
+    odo = rcore.Odometry(seq.meta.T_base_camera)
+    cmds = rcore.Commands()
     ct, cv = seq.commands()
     for t, (v, w) in zip(ct, cv, strict=True):
         cmds.add(t, v, w)
     for i in range(8):
         odo.add(seq.timestamps[i], seq.poses[i], seq.timestamps[i])
     tau = seq.timestamps[7] + 0.21
-    got = rcore._plan(odo.newest(), tau, cmds.snapshot(), 16, seq.meta.T_base_camera)
+    got = rcore.plan_from_odometry(odo.newest(), tau, cmds.snapshot(), 16, seq.meta.T_base_camera)
     want = pipeline.plan_from_sequence(seq, 2, np.array([tau - seq.timestamps[2]]), window=16,
                                        commands=(ct, cv), odom_frame=7, t_known=tau)
     for a, b in zip(got, want, strict=True):
@@ -233,9 +234,10 @@ print(json.dumps([topics, first]))
 def test_simulated_clock_is_deterministic_and_a_bag_replays_like_its_sequence(
         drive, seq_run, tmp_path):
     _, a = seq_run
-    b = replay(ReplayConfig(inpaint="none"), drive[0], tmp_path / "again", progress=False)
+    b = replay(ReplayConfig(graph=GraphSpec(inpaint="none")), drive[0], tmp_path / "again",
+               progress=False)
     assert _strip(a) == _strip(b)
-    c = replay(ReplayConfig(inpaint="none", preset="terrasentia", stage="middle",
+    c = replay(ReplayConfig(graph=GraphSpec(inpaint="none"), preset="terrasentia", stage="middle",
                             terrain="synth-field", bag=False, videos=False),
                drive[1], tmp_path / "bag", progress=False)
     assert c["source"]["kind"] == "ros1 bag" and c["complete"]
@@ -262,8 +264,9 @@ def test_staleness_is_flagged_across_a_drop_out(drive, tmp_path):
     rows = ["send_time_s,delay_ms"] + [f"{k * 0.05:.2f},{'' if 7 <= k < 19 else 100}"
                                        for k in range(30)]
     trace.write_text("\n".join(rows) + "\n")
-    s = replay(ReplayConfig(inpaint="none", latency_trace=str(trace), skip=2, delay_ms=0.0,
-                            bag=False, videos=False), drive[0], tmp_path / "o", progress=False)
+    s = replay(ReplayConfig(graph=GraphSpec(inpaint="none"), latency_trace=str(trace), skip=2,
+                            delay_ms=0.0, bag=False, videos=False), drive[0], tmp_path / "o",
+               progress=False)
     rows = [r for r in s["per_tick"] if r["source_index"] is not None]
     limit = 1.5 * 3 / RATE * 1e3  # 1.5 x the expected 100 ms between arrivals
     assert s["stream"]["stale_after_ms"] == pytest.approx(limit)
@@ -292,7 +295,8 @@ def test_interrupt_leaves_valid_outputs_marked_incomplete(drive, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        replay(ReplayConfig(inpaint="none"), drive[0], out, progress=False, on_tick=hook)
+        replay(ReplayConfig(graph=GraphSpec(inpaint="none")), drive[0], out, progress=False,
+               on_tick=hook)
     s = json.loads((out / "stats.json").read_text())
     assert s["complete"] is False and s["interrupted"] is True
     assert s["stream"]["ticks_done"] == len(s["per_tick"]) == 15
@@ -306,8 +310,8 @@ def test_interrupt_leaves_valid_outputs_marked_incomplete(drive, tmp_path):
 
 def test_realtime_replay_to_a_ros2_bag(drive, tmp_path):
     out = tmp_path / "rt"
-    s = replay(ReplayConfig(inpaint="none", realtime=True, ros2=True, bag_images="jpeg",
-                            score=False), drive[0], out, progress=False)
+    s = replay(ReplayConfig(graph=GraphSpec(inpaint="none"), realtime=True, ros2=True,
+                            bag_images="jpeg", score=False), drive[0], out, progress=False)
     rows = s["per_tick"]
     assert s["clock"]["kind"] == "realtime" and s["complete"]
     assert len(rows) == TICKS == _video_frames(out / "compensated.mp4")
@@ -462,8 +466,8 @@ def test_bad_inputs_are_one_line_errors(drive, tmp_path, capsys):
 
 
 def test_odometry_channel_and_online_adaptation(drive, tmp_path):
-    s = replay(ReplayConfig(inpaint="none", odom_delay_ms=40.0, adapt=True, bag=False,
-                            videos=False), drive[0], tmp_path / "o", progress=False)
+    s = replay(ReplayConfig(graph=GraphSpec(inpaint="none", adapt=True), odom_delay_ms=40.0,
+                            bag=False, videos=False), drive[0], tmp_path / "o", progress=False)
     rows = [r for r in s["per_tick"] if r["source_index"] is not None]
     for r in rows:  # the newest pose that has arrived: 40 ms old, at most a frame more
         assert 0.04 - 1e-9 <= r["time_s"] - r["odom_stamp"] <= 0.04 + 1 / RATE + 1e-9
@@ -581,8 +585,10 @@ def test_wall_clock_runtimes_freeze_the_collector_while_they_run(drive):
 def test_odometry_keeps_a_bounded_window(monkeypatch):
     """A node running for hours holds minutes of odometry, not all of it, and still finds,
     interpolates and orders what it keeps."""
-    monkeypatch.setattr(rcore, "ODOMETRY_KEEP_S", 1.0)
-    odo = rcore._Odometry(np.eye(4))
+    from jaxcomp.runtime import buffers
+
+    monkeypatch.setattr(buffers, "ODOMETRY_KEEP_S", 1.0)
+    odo = rcore.Odometry(np.eye(4))
 
     def pose(t):
         T = np.eye(4)
@@ -628,26 +634,32 @@ def test_network_depth_in_the_receiver(drive, monkeypatch, tmp_path):
     finally:
         rt.close()
     # --depth net: DAv2-S (random weights) at the given short side.
-    from jaxcomp.runtime.replay import _depth_model
+    from jaxcomp import graph
+
+    def _depth_model(spec):
+        ld = graph.load(spec, filler=False)
+        return ld.depth_params, ld.depth_config, ld.depth_info
 
     monkeypatch.setattr(depth_model, "init_depth_params", lambda cfg, seed: {"for": cfg})
-    p, cfg, info = _depth_model(ReplayConfig(depth="net", depth_short_side=28))
+    p, cfg, info = _depth_model(GraphSpec(depth="net", depth_short_side=28))
     assert p == {"for": cfg} and cfg == depth_model.variant_config("vits", input_size=28)
     assert info["source"] == "net" and info["input_short_side"] == 28
-    assert _depth_model(ReplayConfig(depth="net"))[1].input_size == 518
+    assert _depth_model(GraphSpec(depth="net"))[1].input_size == 518
     # A checkpoint: its own short side, or the one given.
     from jaxcomp.checkpoint import save_checkpoint
 
     ck = save_checkpoint(tmp_path / "ck", dp, {"kind": "depth", "model": tiny.to_dict()})
-    assert _depth_model(ReplayConfig(depth=str(ck)))[1] == tiny
-    p, cfg, info = _depth_model(ReplayConfig(depth=str(ck), depth_short_side=42))
+    assert _depth_model(GraphSpec(depth=str(ck)))[1] == tiny
+    p, cfg, info = _depth_model(GraphSpec(depth=str(ck), depth_short_side=42))
     assert cfg == tiny.replace(input_size=42) and info["input_short_side"] == 42
     with pytest.raises(Exception, match="--depth checkpoint not found"):
-        _depth_model(ReplayConfig(depth=str(tmp_path / "nope")))
+        _depth_model(GraphSpec(depth=str(tmp_path / "nope")))
 
 
 def test_graph_from_a_dynamics_file_and_the_filler(drive, tmp_path):
-    from jaxcomp.runtime import SequenceSource, load_graph
+    from jaxcomp.apps.replay import load_graph
+    from jaxcomp.graph import build
+    from jaxcomp.runtime import SequenceSource
 
     dyn = tmp_path / "dynamics.json"
     dyn.write_text(json.dumps({
@@ -655,13 +667,20 @@ def test_graph_from_a_dynamics_file_and_the_filler(drive, tmp_path):
         "groups": {"default": {"mu": 1.0, "eta": 1.0},
                    "middle": {"mu": 0.8, "eta": 0.7, "gamma": 1e-4}}}))
     src = SequenceSource(drive[0])
-    g = load_graph(ReplayConfig(inpaint="none", dynamics=str(dyn)), src.meta, src.camera)
+    cam = src.camera
+    g = build(GraphSpec(inpaint="none", dynamics=str(dyn)), cam.height, cam.width, src.meta)
     assert g.gains == pytest.approx((0.8, 0.7)) and g.use_sensor_depth
-    assert g.info["dynamics"]["group"] == "middle" and g.info["gamma_from"] == "dynamics"
+    prov = g.provenance
+    assert prov["dynamics"]["group"] == "middle" and prov["gamma_from"] == "dynamics"
     assert float(pipeline.gamma_of(g.params)) == pytest.approx(1e-4)
-    assert g.pipeline_config.hole_fill == "push_pull" and "inpaint" not in g.params
-    assert g.info["hole_fill"]["filler"] == "push-pull"
-    g = load_graph(ReplayConfig(inpaint="none", gamma=3e-5, mu=1.2), src.meta, src.camera)
-    assert g.gains == (1.2, 1.0) and g.info["gamma_from"] == "given"
+    assert g.config.hole_fill == "push_pull" and "inpaint" not in g.params
+    assert prov["hole_fill"]["filler"] == "push-pull"
+    g = build(GraphSpec(inpaint="none", gamma=3e-5, mu=1.2), cam.height, cam.width, src.meta)
+    assert g.gains == (1.2, 1.0) and g.provenance["gamma_from"] == "given"
     with pytest.raises(Exception, match="dynamics excludes mu and eta"):
-        ReplayConfig(dynamics=str(dyn), mu=0.5)
+        GraphSpec(dynamics=str(dyn), mu=0.5)
+    # The old path still works for one release, with a warning.
+    with pytest.warns(DeprecationWarning, match="jaxcomp.graph.build"):
+        old = load_graph(ReplayConfig(graph=GraphSpec(inpaint="none", gamma=3e-5, mu=1.2)),
+                         src.meta, cam)
+    assert old.gains == g.gains and old.provenance == g.provenance

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from jaxcomp.fillers import SHIPPED_INPAINTER, resolve_inpainter, shipped_inpainter_path
+from jaxcomp.graph import SHIPPED_INPAINTER, resolve_inpainter, shipped_inpainter_path
 
 # Held out: the training seeds are 0-5 of each stage (eval/inpaint_table.py), Table II's
 # 100-105; these two are neither, one straight and one turning.

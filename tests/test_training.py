@@ -12,18 +12,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax_cache import persistent_compilation_cache
 
-from jaxcomp.checkpoint import latest_step, load_checkpoint, load_depth_model, save_checkpoint
-from jaxcomp.models.depth import DepthConfig, init_depth_params
+from jaxcomp.checkpoint import latest_step, load_checkpoint, save_checkpoint
+from jaxcomp.models.depth import init_depth_params, load_depth_model
 from jaxcomp.tasks.depth import make_depth_loss, make_depth_optimizer, silog_loss
 from jaxcomp.training import NonFiniteLossError, create_train_state, fit, make_train_step
+from tests.helpers.jax_cache import persistent_compilation_cache
+from tests.helpers.training import (
+    BN_TX_LR,
+    TINY,
+    depth_batch,
+    depth_tx,
+    inpaint_batch,
+    inpaint_loss,
+    write_depth_sequence,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = DepthConfig(
-    embed_dim=32, depth=1, num_heads=2, mlp_dim=64, pos_grid=2, intermediate_layers=(0, 0, 0, 0),
-    features=8, out_channels=(4, 8, 8, 8), head_hidden=4, input_size=28, max_depth=20.0,
-)  # fmt: skip
 
 
 # XLA CPU compiles a train step about twice as fast at optimisation level 0 (the time goes to
@@ -35,30 +40,17 @@ _TWO_DEVICE_FLAGS = ("--xla_force_host_platform_device_count=2 --xla_backend_opt
                      "--xla_llvm_disable_expensive_passes=true")
 # Every depth training step of this module, through fit or the command line, is the one of
 # train/configs/depth_synth_tiny.json (lr 3e-4, head lr x1) over a 2-step schedule, at TINY with
-# batch 2, so that it is compiled once (compile_once).
-STEPS, LR, HEAD_LR_MULT = 2, 3e-4, 1.0
-
-
-def _depth_tx():
-    return make_depth_optimizer(STEPS, lr=LR, head_lr_mult=HEAD_LR_MULT)
+# batch 2 (tests.helpers.training.depth_tx), so that it is compiled once (compile_once).
 
 
 @pytest.fixture(scope="module", autouse=True)
 def compile_once(tmp_path_factory):
     """The depth reference (``one_step``) and every command-line run of this module fit the
-    same step (``_depth_tx`` at TINY, batch 2), each fit with a jit of its own: a persistent
+    same step (``depth_tx`` at TINY, batch 2), each fit with a jit of its own: a persistent
     compilation cache, for this module only, lets each fit after the first load the step
     instead of compiling it again."""
     with persistent_compilation_cache(tmp_path_factory.mktemp("xla"), 1.0):
         yield
-
-
-def _depth_batch(n=2, seed=0):
-    r = np.random.RandomState(seed)
-    rgb = r.rand(n, 28, 28, 3).astype(np.float32)
-    depth = (1.0 + 8.0 * rgb[..., 0]).astype(np.float32)
-    depth[:, :3] = 0.0  # unknown
-    return {"rgb": rgb, "depth": depth}
 
 
 def test_silog_loss():
@@ -84,8 +76,8 @@ def one_step(tmp_path_factory):
     """Two depth-finetuning steps through fit on one device (shared by the 1-vs-2-device
     comparison): the state after the first, and the metrics rows of both."""
     wd = tmp_path_factory.mktemp("one_step")
-    kw = dict(init_params=init_depth_params(TINY, 0), tx=_depth_tx(),
-              loss_fn=make_depth_loss(TINY), get_batch=lambda step: _depth_batch(),
+    kw = dict(init_params=init_depth_params(TINY, 0), tx=depth_tx(),
+              loss_fn=make_depth_loss(TINY), get_batch=lambda step: depth_batch(),
               config={"kind": "depth", "model": TINY.to_dict()}, log_every=1, progress=False)
     s1, (m1,) = fit(wd, steps=1, **kw)
     s1 = jax.device_get(s1)
@@ -193,11 +185,11 @@ assert jax.device_count() == 2, jax.devices()
 from jaxcomp.tasks.depth import make_depth_loss
 from jaxcomp.models.depth import init_depth_params
 from jaxcomp.training import create_train_state, data_mesh, make_train_step, replicate, shard_batch
-from tests.test_training import TINY, _depth_batch, _depth_tx
-tx = _depth_tx()
+from tests.helpers.training import TINY, depth_batch, depth_tx
+tx = depth_tx()
 mesh = data_mesh()
 state = replicate(create_train_state(init_depth_params(TINY, 0), tx), mesh)
-batch = shard_batch(_depth_batch(), mesh)
+batch = shard_batch(depth_batch(), mesh)
 assert len(batch["rgb"].sharding.device_set) == 2
 assert batch["rgb"].addressable_shards[0].data.shape[0] == 1  # one row per device
 s, m = jax.jit(make_train_step(make_depth_loss(TINY), tx))(state, batch, jax.random.key(1))
@@ -210,7 +202,7 @@ np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
 def test_two_devices_match_one(one_step, tmp_path):
     # The flag must be set before jax is imported, hence the subprocess.
     env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
+               PYTHONPATH=str(REPO))
     out = tmp_path / "two.npz"
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
@@ -226,24 +218,10 @@ def test_two_devices_match_one(one_step, tmp_path):
     assert err < 5e-5, err
 
 
-def _write_sequence(path, n=3, seed=0):
-    from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
-
-    K = np.array([[20.0, 0, 13.5], [0, 20.0, 13.5], [0, 0, 1]])
-    meta = SequenceMeta(name=path.name, stage="early", rate_hz=10.0, width=28, height=28, K=K,
-                        depth_scale=1000.0, depth_range=(0.2, 20.0),
-                        T_base_camera=np.eye(4))  # fmt: skip
-    b = _depth_batch(n, seed)
-    with SequenceWriter(path, meta) as w:
-        for i in range(n):
-            rgb = (b["rgb"][i] * 255).astype(np.uint8)
-            w.add_frame(0.1 * i, rgb, b["depth"][i], np.eye(4), 0.5, 0.0)
-
-
 def test_cli_train_depth_and_resume(tmp_path):
     from jaxcomp.cli import main
 
-    _write_sequence(tmp_path / "seq")
+    write_depth_sequence(tmp_path / "seq")
     params = init_depth_params(TINY, jax.random.key(0))
     save_checkpoint(tmp_path / "init", params, {"kind": "depth", "model": TINY.to_dict(),
                                                  "source": {}})  # fmt: skip
@@ -351,7 +329,7 @@ def test_load_config_refuses_unknown_missing_and_bad_fields(tmp_path):
 @pytest.fixture
 def tiny_run(tmp_path):
     """A 3-frame 28x28 sequence and a TINY random-init depth checkpoint."""
-    _write_sequence(tmp_path / "seq")
+    write_depth_sequence(tmp_path / "seq")
     params = init_depth_params(TINY, jax.random.key(0))
     save_checkpoint(tmp_path / "init", params, {"kind": "depth", "model": TINY.to_dict(),
                                                  "source": {}})  # fmt: skip
@@ -455,29 +433,6 @@ def test_fit_refuses_non_positive_periods(tmp_path, kw):
 
 # ----------------------------------------------------- model state (BatchNorm statistics)
 
-_BN_TX_LR = 3e-3
-
-
-def _inpaint_batch(n=2, seed=0):
-    r = np.random.default_rng(seed)
-    frame = r.uniform(size=(n, 16, 16, 3)).astype(np.float32)
-    holes = np.zeros((n, 16, 16), bool)
-    holes[:, 4:10, 5:12] = True
-    render = np.where(holes[..., None], 0.0, np.roll(frame, 2, axis=2)).astype(np.float32)
-    return {"frame": frame, "render": render, "holes": holes, "target": frame}
-
-
-def _inpaint_loss(params, model_state, batch, rng):
-    """L1 of the tiny inpainter in train mode: BatchNorm updates its statistics."""
-    from jaxcomp.models.inpaint import apply_inpaint, variant_config
-
-    variables = {"params": params, **model_state}
-    out, aux = apply_inpaint(variables, variant_config("tiny"), batch["frame"], batch["render"],
-                             batch["holes"], train=True)  # fmt: skip
-    loss = jnp.mean(jnp.abs(out - batch["target"]))
-    return loss, ({"l1": loss}, {"batch_stats": aux["batch_stats"]})
-
-
 @pytest.fixture(scope="module")
 def bn_steps():
     """Two optimizer steps of the tiny inpainter on one fixed batch, one device."""
@@ -486,11 +441,11 @@ def bn_steps():
     from jaxcomp.models.inpaint import init_inpaint_params, variant_config
 
     v = init_inpaint_params(variant_config("tiny"), 0)
-    tx = optax.adam(_BN_TX_LR)
-    step = jax.jit(make_train_step(_inpaint_loss, tx, with_model_state=True),
+    tx = optax.adam(BN_TX_LR)
+    step = jax.jit(make_train_step(inpaint_loss, tx, with_model_state=True),
                    compiler_options=FAST_COMPILE)
     s0 = create_train_state(v["params"], tx, {"batch_stats": v["batch_stats"]})
-    batch = jax.tree.map(jnp.asarray, _inpaint_batch())
+    batch = jax.tree.map(jnp.asarray, inpaint_batch())
     s1, m1 = step(s0, batch, jax.random.key(1))
     s1 = jax.device_get(s1)
     _, m2 = step(jax.tree.map(jnp.asarray, s1), batch, jax.random.key(1))
@@ -549,14 +504,14 @@ import sys, jax, numpy as np, optax
 assert jax.device_count() == 2, jax.devices()
 from jaxcomp.models.inpaint import init_inpaint_params, variant_config
 from jaxcomp.training import create_train_state, data_mesh, make_train_step, replicate, shard_batch
-from tests.test_training import _BN_TX_LR, _inpaint_batch, _inpaint_loss
+from tests.helpers.training import BN_TX_LR, inpaint_batch, inpaint_loss
 v = init_inpaint_params(variant_config("tiny"), 0)
-tx = optax.adam(_BN_TX_LR)
+tx = optax.adam(BN_TX_LR)
 mesh = data_mesh()
 state = replicate(create_train_state(v["params"], tx, {"batch_stats": v["batch_stats"]}), mesh)
-batch = shard_batch(_inpaint_batch(), mesh)
+batch = shard_batch(inpaint_batch(), mesh)
 assert batch["frame"].addressable_shards[0].data.shape[0] == 1  # one row per device
-step = jax.jit(make_train_step(_inpaint_loss, tx, with_model_state=True))
+step = jax.jit(make_train_step(inpaint_loss, tx, with_model_state=True))
 s, m = step(state, batch, jax.random.key(1))
 s = jax.device_get(s)
 np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
@@ -569,7 +524,7 @@ def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
     # BatchNorm over a batch sharded one row per device: the statistics are the global batch's
     # (XLA all-reduces them), so the step is the one-device step.
     env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
+               PYTHONPATH=str(REPO))
     out = tmp_path / "two.npz"
     r = subprocess.run([sys.executable, "-c", _TWO_DEVICES_BN, str(out)], env=env, cwd=REPO,
                        capture_output=True, text=True, timeout=300)  # fmt: skip
@@ -592,13 +547,12 @@ def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
 def test_an_inpaint_workdir_loads_as_an_inpaint_model(tmp_path):
     import optax
 
-    from jaxcomp.checkpoint import load_inpaint_model
-    from jaxcomp.models.inpaint import init_inpaint_params, variant_config
+    from jaxcomp.models.inpaint import init_inpaint_params, load_inpaint_model, variant_config
 
     tiny = variant_config("tiny")
     v = init_inpaint_params(tiny, 0)
-    state, _ = fit(tmp_path, init_params=v["params"], tx=optax.adam(_BN_TX_LR),
-                   loss_fn=_inpaint_loss, get_batch=lambda step: _inpaint_batch(),
+    state, _ = fit(tmp_path, init_params=v["params"], tx=optax.adam(BN_TX_LR),
+                   loss_fn=inpaint_loss, get_batch=lambda step: inpaint_batch(),
                    steps=1, config={"kind": "inpaint", "model": tiny.to_dict()},
                    progress=False, init_model_state={"batch_stats": v["batch_stats"]})
     got, config = load_inpaint_model(tmp_path)

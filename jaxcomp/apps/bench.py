@@ -36,7 +36,7 @@ about the same unless that is set.
 
 Example::
 
-    from jaxcomp.bench import BenchConfig, format_table, run_bench
+    from jaxcomp.apps.bench import BenchConfig, format_table, run_bench
     result = run_bench(BenchConfig(sizes=((1280, 720),), repeats=10))
     print(format_table(result))
 """
@@ -55,6 +55,9 @@ import numpy as np
 
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
+from jaxcomp.graph import GraphSpec
+from jaxcomp.graph import build as build_graph
+from jaxcomp.graph import load as load_graph_files
 
 __all__ = ["BenchConfig", "DEFAULT_SIZES", "MIN_SIDE", "TARGET_RATIO", "run_bench", "format_table",
            "ahead_poses"]
@@ -65,7 +68,7 @@ DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
 # sensor depth, one future frame.
 TARGET_RATIO = 1.25
 TARGET_SIZE = (1280, 720)
-DAV2_SHORT_SIDE = 518
+DAV2_SHORT_SIDE = 518  # "net"'s input short side (jaxcomp.graph.DEPTH_NET_SHORT_SIDE)
 # Sensor drop-outs added to the ray-cast depth: this many rectangles of 1/40 of each side
 # (jaxcomp.data.synth.synth_frame), so that the fill policy meets interior holes beside the sky.
 DROPOUTS = 40
@@ -78,12 +81,12 @@ class BenchConfig:
 
     Attributes:
       sizes: (width, height) image sizes [px], each side >= MIN_SIDE (8).
-      depth: "sensor" (the synthetic sensor depth, filled by the default DepthFill policy),
-        "net" (DAv2-S with random weights) or a depth checkpoint directory.
-      depth_short_side: the depth network's input short side [px] (a multiple of the patch
-        size is not needed: DAv2 rounds); None: the model's own (518 for "net").
-      inpaint: the hole filler: None (the default filler: the shipped network when present,
-        else push-pull), "none" (push-pull) or an inpaint checkpoint directory.
+      graph: the graph timed (:class:`jaxcomp.graph.GraphSpec`): its depth ("sensor", the
+        synthetic sensor depth filled by the default DepthFill policy, "net", DAv2-S with
+        random weights, or a depth checkpoint directory; ``depth_short_side`` the network's
+        input short side) and hole filler (None the shipped network when present, else
+        push-pull; "none" push-pull; or an inpaint checkpoint directory), rendered at the
+        gamma :func:`jaxcomp.graph.build` picks (the filler's).
       frames: future frames per ``compensate`` call, F >= 1.
       repeats: timed calls of each function, after one warm-up, >= 1.
       device: "cpu" or "gpu" (refused when jax sees no GPU).
@@ -93,9 +96,7 @@ class BenchConfig:
     """
 
     sizes: tuple[tuple[int, int], ...] = DEFAULT_SIZES
-    depth: str = setting("sensor", kind="str")
-    depth_short_side: int | None = setting(None, kind="int", ge=14)
-    inpaint: str | None = setting(None, kind="str")
+    graph: GraphSpec = GraphSpec()
     frames: int = setting(1, ge=1)
     repeats: int = setting(10, ge=1)
     device: str = setting("cpu", choices=("cpu", "gpu"))
@@ -114,9 +115,9 @@ class BenchConfig:
                 raise ConfigError(f"sizes: each size must be two integers >= {MIN_SIDE} (WxH), "
                                   f"got {'x'.join(map(str, s))}")
         object.__setattr__(self, "sizes", tuple((int(w), int(h)) for w, h in sizes))
-        if not self.depth:
+        if not self.graph.depth:
             raise ConfigError("depth must be sensor, net or a checkpoint path, got ''")
-        if self.inpaint == "":
+        if self.graph.inpaint == "":
             raise ConfigError("inpaint must be none or a checkpoint path, got ''")
 
 
@@ -155,54 +156,26 @@ def _device(name: str):
     return devices[0]
 
 
-def _depth_model(config: BenchConfig) -> tuple[Any, Any, dict]:
-    """(DepthConfig or None, weights or None, the JSON's description of the depth source)."""
-    if config.depth == "sensor":
-        return None, None, {"source": "sensor", "fill": "DepthFill() defaults"}
-    from jaxcomp.models import fused_attention
-
-    if config.depth == "net":
-        from jaxcomp.models.depth import init_depth_params, variant_config
-
-        model = variant_config("vits", max_depth=20.0,
-                               input_size=config.depth_short_side or DAV2_SHORT_SIDE)
-        return model, init_depth_params(model, 0), {
-            "source": "network", "model": "Depth Anything V2 ViT-S (metric head)",
-            "weights": "random (seed 0): the timing does not depend on them",
-            "input_short_side": model.input_size, "attention": fused_attention.describe()}
-    from jaxcomp.checkpoint import load_depth_model
-
-    if not os.path.isdir(config.depth):
-        raise JaxcompError(f"--depth {config.depth}: neither sensor, net nor a checkpoint "
-                           "directory")
-    params, model = load_depth_model(config.depth)
-    if config.depth_short_side is not None:
-        model = model.replace(input_size=config.depth_short_side)
+def _depth_info(spec, loaded) -> dict:
+    """The JSON's description of the depth source."""
+    if loaded.depth_config is None:
+        return {"source": "sensor", "fill": "DepthFill() defaults"}
     from jaxcomp._io import repo_relative
+    from jaxcomp.models.vit import describe_attention
 
-    return model, params, {"source": "network", "checkpoint": repo_relative(config.depth),
-                           "weights": "the checkpoint's",
-                           "input_short_side": model.input_size,
-                           "attention": fused_attention.describe()}
+    info = {"source": "network", "input_short_side": loaded.depth_config.input_size,
+            "attention": describe_attention(loaded.depth_config)}
+    if spec.depth == "net":
+        return {**info, "model": "Depth Anything V2 ViT-S (metric head)",
+                "weights": "random (seed 0): the timing does not depend on them"}
+    return {**info, "checkpoint": repo_relative(spec.depth), "weights": "the checkpoint's"}
 
 
-def _filler(spec: str | None, pconfig, params) -> tuple[Any, dict, dict]:
-    """(PipelineConfig, params, the JSON's description) with the hole filler ``spec``
-    (:mod:`jaxcomp.fillers`' rule) and the gamma it was trained at, as every front end does."""
-    import jax.numpy as jnp
-
-    from jaxcomp import fillers
-
-    inpainter = fillers.resolve_inpainter(spec)
-    # No size: the training-size warning is about fill quality, not speed.
-    pconfig, params = fillers.with_filler(pconfig, params, inpainter)
-    gamma, source = fillers.filler_gamma(None, inpainter)
-    if gamma is not None:
-        params["log_gamma"] = jnp.log(jnp.asarray(gamma, jnp.float32))
-    info = fillers.describe(spec, inpainter)
-    info["render_gamma"] = {"value": gamma, "from": source} if gamma is not None else \
-        {"value": float(jnp.exp(params["log_gamma"])), "from": "default"}
-    return pconfig, params, info
+def _filler_info(graph) -> dict:
+    """The JSON's description of the filler and the gamma it renders at."""
+    prov = graph.provenance
+    return {**prov["hole_fill"], "render_gamma": {"value": prov["gamma"],
+                                                  "from": prov["gamma_from"]}}
 
 
 # --------------------------------------------------------------------------------- timing
@@ -382,25 +355,28 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
     """
     import jax
 
-    from jaxcomp import pipeline
 
     say = (lambda m: print(f"jaxcomp bench: {m}", file=sys.stderr, flush=True)) if progress \
         else (lambda _m: None)
     device = _device(config.device)
-    depth_model, depth_params, depth_info = _depth_model(config)
+    if config.graph.depth not in ("sensor", "net") and not os.path.isdir(config.graph.depth):
+        raise JaxcompError(f"--depth {config.graph.depth}: neither sensor, net nor a checkpoint "
+                           "directory")
+    loaded = load_graph_files(config.graph)
+    depth_model = loaded.depth_config
+    depth_info = _depth_info(config.graph, loaded)
     # The rasterizer's lowering follows PipelineConfig's default ("auto": scatter on the CPU,
     # tiled elsewhere), but "auto" reads jax's default backend: on a GPU machine benchmarked
     # with --device cpu, pin the CPU's lowering.
     lowering = "auto" if device.platform == jax.default_backend() else (
         "scatter" if device.platform == "cpu" else "tiled")
     w0, h0 = config.sizes[0]
-    pconfig = pipeline.PipelineConfig(height=h0, width=w0, depth_model=depth_model,
-                                      lowering=lowering)
-    params = pipeline.default_params(depth_params=depth_params)
-    pconfig, params, filler_info = _filler(config.inpaint, pconfig, params)
+    # No warning of the filler's training size: it is about fill quality, not speed.
+    g = build_graph(loaded, h0, w0, warn=lambda _m: None, lowering=lowering)
+    pconfig, params, filler_info = g.config, g.params, _filler_info(g)
     resolved = pconfig.render_config().resolved_lowering()
     result: dict[str, Any] = {
-        "config": dataclasses.asdict(config),
+        "config": {**dataclasses.asdict(config), "graph": config.graph.to_json()},
         "device": {"device": str(device), "platform": device.platform,
                    "kind": device.device_kind, "jax_devices": [str(d) for d in jax.devices()]},
         "lowering": resolved, "depth": depth_info, "filler": filler_info,

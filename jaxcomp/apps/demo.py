@@ -10,7 +10,7 @@
    error.
 2. Writes it as a ROS 1 bag with the TerraSentia topics (:func:`jaxcomp.data.bag.write_bag`,
    what ``jaxcomp bag`` writes): PNG CompressedImage, 32FC1 depth, odometry, the commands.
-3. Replays the bag with :func:`jaxcomp.runtime.replay.replay` on the simulated clock: the
+3. Replays the bag with :func:`jaxcomp.apps.replay.replay` on the simulated clock: the
    emulated link (``skip`` frames dropped, ``delay_ms`` latency, jitter) and the odometry
    channel (``odom_delay_ms``, default the video's delay; odometry is never skipped) feed the
    runtime's receiver thread, and its display ticks at ``display_hz`` from the first tick at
@@ -28,17 +28,18 @@
    side is >= 161 px (null below: 5-scale MS-SSIM is undefined there). A few ticks go into
    ``demo_grid.png`` (delayed | compensated | ground truth).
 
-Options (each off by default):
+Options of the graph (``DemoConfig.graph``, a :class:`jaxcomp.graph.GraphSpec`; each off by
+default):
 
 * ``dynamics``: a ``dynamics.json`` of ``jaxcomp train dynamics``; mu, eta (and gamma, unless
   one is given) are its group's for the demo drive (by its name, stage or terrain, else
-  ``default``: :func:`jaxcomp.dynamics.params_for`). demo.json's ``dynamics`` says which.
+  ``default``: :func:`jaxcomp.graph.resolve_gains`). demo.json's ``dynamics`` says which.
 * ``odom_delay_ms``: the odometry channel's latency (default: ``delay_ms``).
 * ``adapt``: the runtime's online adapter (:class:`jaxcomp.runtime.OnlineAdapter`): each
   arriving frame updates (mu, eta), its prediction made from the frame received before it;
   demo.json records mu and eta per tick and the time the gains take to come within 5% of the
   world's truth and stay there, and ``adapt.png`` plots them against time (the truth dashed).
-* ``inpaint``: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`: the shipped network
+* ``inpaint``: the hole filler (:func:`jaxcomp.graph.resolve_inpainter`: the shipped network
   by default, push-pull when none is shipped or with "none", or a checkpoint).
 * ``depth``: "sensor" (the drive's rendered depth) or a depth checkpoint (learned weights).
 
@@ -72,6 +73,8 @@ from jaxcomp._io import atomic_write_bytes, check_output, provenance, usual_mode
 from jaxcomp.data import network, synth
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
+from jaxcomp.graph import GraphSpec, describe_filler
+from jaxcomp.graph import load as load_graph_files
 from jaxcomp.runtime.core import TIE_S, DisplayFrame, window_size
 from jaxcomp.runtime.link import emulated_schedule, ground_truth_ticks
 from jaxcomp.runtime.panels import PANEL_LABELS, compose_panels
@@ -115,21 +118,12 @@ class DemoConfig:
       jitter_ms: latency jitter standard deviation [ms] (Gaussian; 0 = none).
       seed: seed of the world, the drive and the link (default :data:`DEFAULT_SEED`, a world
         the shipped inpainter was not trained on).
-      gamma: blending temperature of the renderer; None: the inpainter's (the gamma its
-        training renders used), else the ``dynamics`` file's, else the default.
-      mu, eta: slip gains of the kinematic plan (the predictor's model; with ``adapt``, where
-        the adapter starts).
+      graph: the compensation graph (:class:`jaxcomp.graph.GraphSpec`: depth "sensor" or a
+        depth checkpoint, the hole filler, gamma, mu and eta or a dynamics file, ``adapt``);
+        mu, eta are the predictor's model (with ``adapt``, where the adapter starts).
       true_mu, true_eta: slip gains of the simulated robot (the world's truth).
       grid_ticks: ticks shown in demo_grid.png.
-      dynamics: a dynamics.json (or a training workdir holding one) giving mu, eta (and gamma)
-        instead; excludes ``mu`` and ``eta``.
       odom_delay_ms: latency [ms] of the odometry channel; None: ``delay_ms``.
-      adapt: adapt (mu, eta) online from the arriving frames (:mod:`jaxcomp.adapt`).
-      inpaint: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`): None for the
-        network shipped in the package (push-pull when there is none), "none" for push-pull,
-        or an inpaint checkpoint.
-      depth: "sensor" (the drive's depth) or a depth checkpoint (a training workdir or its
-        export).
     """
 
     stage: str = setting("middle", choices=tuple(synth.STAGE_PARAMS))
@@ -141,29 +135,23 @@ class DemoConfig:
     skip: int = setting(5, ge=0)
     jitter_ms: float = setting(0.0, ge=0.0, le=60000.0)
     seed: int = setting(DEFAULT_SEED, ge=0)
-    gamma: float | None = setting(None, gt=0.0, optional=True)
-    mu: float = setting(1.0, gt=0.0)
-    eta: float = setting(1.0, gt=0.0)
     true_mu: float = setting(0.9, gt=0.0)
     true_eta: float = setting(0.8, gt=0.0)
     grid_ticks: int = setting(4, ge=1)
-    dynamics: str | None = setting(None, kind="str")
     odom_delay_ms: float | None = setting(None, ge=0.0, le=60000.0)
-    adapt: bool = False
-    inpaint: str | None = setting(None, kind="str")
-    depth: str = setting("sensor", kind="str")
+    graph: GraphSpec = GraphSpec()
 
     def __post_init__(self) -> None:
         check_fields(self, prefix="demo: ")
-        for name in ("inpaint", "dynamics", "depth"):
-            v = getattr(self, name)
-            if v is not None:
-                object.__setattr__(self, name, os.fspath(v))
-        if self.dynamics is not None and (self.mu, self.eta) != (1.0, 1.0):
-            raise ConfigError("demo: dynamics excludes mu and eta (the file gives them)")
-        if self.depth == "net":
+        if not isinstance(self.graph, GraphSpec):
+            raise ConfigError(f"demo: graph must be a jaxcomp.graph.GraphSpec, got "
+                              f"{type(self.graph).__name__}")
+        if self.graph.depth == "net":
             raise ConfigError("demo: depth 'net' has random weights (timing only: jaxcomp "
                               "bench or replay); give sensor or a depth checkpoint")
+        if self.graph.attitude == "recorded":
+            raise ConfigError("demo: attitude 'recorded' is the offline evaluation's oracle; "
+                              "a live feed has no recorded future")
         self.network()  # the link's own checks
 
     @property
@@ -184,20 +172,19 @@ class DemoConfig:
             odom_delay_ms=None if self.odom_delay_ms is None else float(self.odom_delay_ms))
 
     def replay_config(self, start_s: float):
-        """The :class:`jaxcomp.runtime.ReplayConfig` that replays the demo's bag: this link,
+        """The :class:`jaxcomp.apps.replay.ReplayConfig` that replays the demo's bag: this link,
         graph and gains, the display from ``start_s`` for ``seconds``, the videos; no output
         bag, and no scoring on the output thread (the demo's ``on_tick`` hook scores ours,
         last and cs in one place)."""
-        from jaxcomp.runtime.replay import ReplayConfig
+        from jaxcomp.apps.replay import ReplayConfig
 
         return ReplayConfig(
             preset="terrasentia", stage=self.stage, fps=float(self.display_hz),
             seconds=float(self.n_ticks / self.display_hz), start_s=float(start_s),
             delay_ms=float(self.delay_ms), skip=int(self.skip),
             jitter_ms=float(self.jitter_ms), seed=int(self.seed),
-            odom_delay_ms=self.odom_delay_ms, depth=self.depth, inpaint=self.inpaint,
-            gamma=self.gamma, mu=float(self.mu), eta=float(self.eta), dynamics=self.dynamics,
-            adapt=bool(self.adapt), bag=False, videos=True, score=False)
+            odom_delay_ms=self.odom_delay_ms, graph=self.graph, bag=False, videos=True,
+            score=False)
 
 
 def _drive_frames(config: DemoConfig) -> tuple[int, int]:
@@ -226,33 +213,26 @@ def _drive_frames(config: DemoConfig) -> tuple[int, int]:
 
 
 def _check_inputs(config: DemoConfig):
-    """Loads (and so checks) the dynamics file and the inpainter, and that a depth checkpoint
-    exists, before any work; returns the inpainter (None: push-pull)."""
-    from jaxcomp.fillers import resolve_inpainter
-
-    if config.dynamics is not None:
-        from jaxcomp.dynamics import load_dynamics
-
-        load_dynamics(config.dynamics)
-    inpainter = resolve_inpainter(config.inpaint)
-    if config.depth != "sensor" and not Path(config.depth).exists():
-        from jaxcomp.errors import CheckpointError
-
-        raise CheckpointError(f"{config.depth}: --depth checkpoint not found (or give sensor)")
-    return inpainter
+    """Loads (and so checks) the files the graph names (dynamics file, inpainter, depth
+    checkpoint) before any work; the replay builds its graph from them."""
+    return load_graph_files(config.graph)
 
 
 _OPTIONAL_SETTINGS = {"dynamics": None, "odom_delay_ms": None, "adapt": False,
                       "inpaint": None}
 
 
-def _settings(config: DemoConfig, inpainter=None) -> dict[str, Any]:
-    from jaxcomp.fillers import describe
-
-    # The options appear only when used: the default demo's demo.json keeps its layout.
-    d = {k: v for k, v in dataclasses.asdict(config).items()
+def _settings(config: DemoConfig, loaded=None) -> dict[str, Any]:
+    # demo.json's settings stay flat (the graph's fields beside the demo's own); the options
+    # appear only when used, so that the default demo's demo.json keeps its layout.
+    d = {k: v for k, v in dataclasses.asdict(config).items() if k != "graph"}
+    g = config.graph
+    d.update(gamma=g.gamma, mu=g.mu, eta=g.eta, dynamics=g.dynamics, adapt=g.adapt,
+             inpaint=g.inpaint, depth=g.depth)
+    d = {k: v for k, v in d.items()
          if k not in _OPTIONAL_SETTINGS or v != _OPTIONAL_SETTINGS[k]}
-    return {**d, "hole_fill": describe(config.inpaint, inpainter)}
+    inpainter = loaded.inpainter if loaded is not None else None
+    return {**d, "hole_fill": describe_filler(g.inpaint, inpainter)}
 
 
 # ---------------------------------------------------------------------------- the scores
@@ -395,7 +375,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         written, or the dynamics file, the inpainter or the depth checkpoint is bad (all
         checked before any work).
     """
-    from jaxcomp.runtime.replay import replay
+    from jaxcomp.apps.replay import replay
 
     t_start = time.perf_counter()
     say = log or (lambda _msg: None)
@@ -406,7 +386,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
     if sequence_dir is not None:
         check_output(seq_path, "dir", what="the sequence folder")
         check_output(bag_path, "file", what="the drive's bag")
-    inpainter = _check_inputs(config)
+    loaded = _check_inputs(config)
     n_frames, first = _drive_frames(config)
     rate = float(config.display_hz)
     start_s = first / rate
@@ -417,7 +397,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
     for name in _OUTPUTS:  # an earlier run's: the folder describes this run alone
         (out / name).unlink(missing_ok=True)
     result: dict[str, Any] = {"format": FORMAT, "complete": False, "interrupted": False,
-                              "settings": _settings(config, inpainter),
+                              "settings": _settings(config, loaded),
                               "provenance": provenance()}
     write_json(out / "demo.json", result)
     shutil.rmtree(scratch, ignore_errors=True)  # a killed run's leftover
@@ -446,7 +426,8 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
             f"{config.n_ticks} ticks, simulated clock")
         t0 = time.perf_counter()
         try:
-            stats = replay(rcfg, bag_path, out, progress=progress, on_tick=hook, log=say)
+            stats = replay(rcfg, bag_path, out, progress=progress, on_tick=hook, log=say,
+                           loaded=loaded)
         finally:
             times["replay_s"] = time.perf_counter() - t0
         result["complete"] = True
@@ -462,7 +443,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
             if stats is not None and hook is not None:
                 result.update(_summary(config, stats, hook, n_frames, start_s))
                 _write_grid(out / "demo_grid.png", hook.grid)
-                if config.adapt:
+                if config.graph.adapt:
                     _plot_adapt(out / "adapt.png", config, result["per_tick"])
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -566,7 +547,7 @@ def _summary(config: DemoConfig, stats: dict[str, Any], hook: _Ticks, n_frames: 
         res["dynamics"] = graph["dynamics"]
     files = {"compensated": "compensated.mp4", "side_by_side": "side_by_side.mp4",
              "grid": "demo_grid.png", "stats": "stats.json", "json": "demo.json"}
-    if config.adapt:
+    if config.graph.adapt:
         files["adapt_plot"] = "adapt.png"
         res["adapt"] = _adapt_summary(config, stats, per_tick)
     res["files"] = files

@@ -48,17 +48,18 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
-from jaxcomp import pipeline
 from jaxcomp._io import check_output, provenance, usual_mode, write_json
 from jaxcomp.data import network
 from jaxcomp.data.bag.config import PRESETS, Topics
 from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
+from jaxcomp.graph import DEPTH_NET_SHORT_SIDE, Graph, GraphSpec, Loaded
+from jaxcomp.graph import build as build_graph
 from jaxcomp.runtime.core import (
     TIE_S,
     DisplayFrame,
@@ -86,7 +87,6 @@ __all__ = ["ReplayConfig", "Graph", "load_graph", "replay", "summary_table", "FO
            "DEPTH_NET_SHORT_SIDE"]
 
 FORMAT = "jaxcomp-replay/1"
-DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,17 +110,8 @@ class ReplayConfig:
       latency_trace: a ``send_time_s,delay_ms`` CSV replacing the emulator's delay, jitter and
         bursts (:mod:`jaxcomp.runtime.link`).
       realtime: pace against the wall clock (default: simulated time).
-      depth: "sensor" (the source's depth, filled by the pipeline's policy), "net" (Depth
-        Anything V2 Small with random weights: for timing only) or a depth checkpoint.
-      depth_short_side: the depth network's input short side (None: 518 for "net", the
-        checkpoint's own otherwise).
-      inpaint: the hole filler (:func:`jaxcomp.fillers.resolve_inpainter`: None the shipped
-        network, "none" push-pull, or a checkpoint).
-      gamma: blending temperature (None: the inpainter's, the dynamics file's, the default).
-      mu, eta: slip gains of the rollout (excluded by ``dynamics``).
-      dynamics: a dynamics.json (or a workdir holding one): mu, eta (and gamma) of the
-        source's group.
-      adapt: adapt mu and eta online from the arriving frames.
+      graph: the compensation graph (:class:`jaxcomp.graph.GraphSpec`: depth, hole filler,
+        gamma, the slip gains or a dynamics file, online adaptation).
       ros2: write the bag as ROS 2 (``out_bag/``) instead of ROS 1 (``out.bag``).
       bag_images: "rgb8" Image or "jpeg" CompressedImage in the bag.
       bag: write the bag at all.
@@ -147,14 +138,7 @@ class ReplayConfig:
     odom_delay_ms: float | None = setting(None, ge=0.0, le=60000.0)
     latency_trace: str | None = setting(None, kind="str")
     realtime: bool = False
-    depth: str = setting("sensor", kind="str")
-    depth_short_side: int | None = setting(None, kind="int", ge=14, le=4096)
-    inpaint: str | None = setting(None, kind="str")
-    gamma: float | None = setting(None, gt=0.0)
-    mu: float = setting(1.0, gt=0.0)
-    eta: float = setting(1.0, gt=0.0)
-    dynamics: str | None = setting(None, kind="str")
-    adapt: bool = False
+    graph: GraphSpec = GraphSpec()
     ros2: bool = False
     bag_images: str = setting("rgb8", choices=("rgb8", "jpeg"))
     bag: bool = True
@@ -163,22 +147,15 @@ class ReplayConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, prefix="replay: ")
-        for name in ("latency_trace", "dynamics", "inpaint", "depth"):
-            v = getattr(self, name)
-            if v is not None:
-                object.__setattr__(self, name, os.fspath(v))
-        if self.dynamics is not None and (self.mu, self.eta) != (1.0, 1.0):
-            raise ConfigError("replay: dynamics excludes mu and eta (the file gives them)")
+        if self.latency_trace is not None:
+            object.__setattr__(self, "latency_trace", os.fspath(self.latency_trace))
+        if not isinstance(self.graph, GraphSpec):
+            raise ConfigError(f"replay: graph must be a jaxcomp.graph.GraphSpec, got "
+                              f"{type(self.graph).__name__}")
         if self.latency_trace is not None and (self.jitter_ms or self.burst_rate_hz
                                                or self.burst_mean_s):
             raise ConfigError("replay: a latency trace replaces jitter and bursts (drop "
                               "--jitter-ms / --burst-*)")
-        if self.depth_short_side is not None and self.depth == "sensor":
-            raise ConfigError("replay: depth_short_side is the depth network's (give --depth "
-                              "net or a checkpoint)")
-        if self.depth_short_side is not None and self.depth_short_side % 14:
-            raise ConfigError(f"replay: depth_short_side must be a multiple of 14 (the patch "
-                              f"size), got {self.depth_short_side}")
         self.network()  # the link's own checks
 
     def network(self) -> network.NetworkConfig:
@@ -198,33 +175,6 @@ def _percentiles(values) -> dict[str, float | None]:
     return {"n": int(v.size), "mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
             "p95": float(np.percentile(v, 95)), "p99": float(np.percentile(v, 99)),
             "max": float(v.max())}
-
-
-def _depth_model(config: ReplayConfig):
-    """(depth params or None, DepthConfig or None, a description)."""
-    if config.depth == "sensor":
-        return None, None, {"source": "sensor"}
-    from jaxcomp.models import fused_attention
-    from jaxcomp.models.depth import init_depth_params, variant_config
-
-    if config.depth == "net":
-        side = config.depth_short_side or DEPTH_NET_SHORT_SIDE
-        cfg = variant_config("vits", input_size=int(side))
-        return init_depth_params(cfg, 0), cfg, {
-            "source": "net", "model": "Depth Anything V2 Small, random weights (timing only)",
-            "input_short_side": int(side), "attention": fused_attention.describe()}
-    from jaxcomp.checkpoint import load_depth_model
-
-    if not Path(config.depth).exists():
-        from jaxcomp.errors import CheckpointError
-
-        raise CheckpointError(f"{config.depth}: --depth checkpoint not found (or give 'sensor' "
-                              "or 'net')")
-    params, cfg = load_depth_model(config.depth)
-    if config.depth_short_side is not None:
-        cfg = cfg.replace(input_size=int(config.depth_short_side))
-    return params, cfg, {"source": config.depth, "input_short_side": int(cfg.input_size),
-                         "attention": fused_attention.describe()}
 
 
 def _schedule(config: ReplayConfig, timestamps: np.ndarray) -> LinkSchedule:
@@ -262,82 +212,20 @@ def _window(source: ReplaySource, schedule: LinkSchedule, ticks: np.ndarray) -> 
     return window_size(need)
 
 
-class Graph(NamedTuple):
-    """The compensation graph a replay (or a live node) runs, resolved from its settings.
+def load_graph(config: ReplayConfig, meta, camera, log: Callable[[str], None] | None = None):
+    """Deprecated: :func:`jaxcomp.graph.build` of ``config.graph`` (removed in 0.3)."""
+    import warnings
 
-    Attributes:
-      pipeline_config: the static settings (size, depth network, hole filler).
-      params: the learnables (gamma, the slip gains, depth and inpainter weights).
-      gains: (mu, eta) the rollout starts with (where ``adapt`` starts from).
-      use_sensor_depth: lift frames with their sensor depth (else the network).
-      info: JSON-able: the depth source, the hole filler, gamma, the gains and where they
-        came from.
-    """
-
-    pipeline_config: pipeline.PipelineConfig
-    params: dict
-    gains: tuple[float, float]
-    use_sensor_depth: bool
-    info: dict[str, Any]
-
-
-def load_graph(config: ReplayConfig, meta, camera, log: Callable[[str], None] | None = None
-               ) -> Graph:
-    """Loads what the settings name (dynamics file, inpainter, depth network) and builds the
-    graph for a camera: one rule for replay and for a live node.
-
-    gamma is the explicit one, else the inpainter's, else the dynamics file's, else the
-    default (:mod:`jaxcomp.fillers`); mu and eta the dynamics file's group of ``meta`` (its
-    name, stage or terrain), else ``config.mu``, ``config.eta``.
-
-    Args:
-      config: the settings (depth, inpaint, gamma, mu, eta, dynamics, adapt).
-      meta: the stream's SequenceMeta (the dynamics group).
-      camera: its :class:`~jaxcomp.runtime.core.CameraModel`.
-      log: one-line notes (e.g. a filler far from its training size).
-
-    Raises:
-      JaxcompError: a dynamics file, inpaint or depth checkpoint that cannot be used.
-    """
-    from jaxcomp.fillers import describe, filler_gamma, resolve_inpainter, with_filler
-
-    dyn = None
-    if config.dynamics is not None:
-        from jaxcomp.dynamics import load_dynamics
-
-        dyn = load_dynamics(config.dynamics)
-    inpainter = resolve_inpainter(config.inpaint)
-    depth_params, depth_cfg, depth_info = _depth_model(config)
-    pcfg = pipeline.PipelineConfig(height=camera.height, width=camera.width,
-                                   depth_model=depth_cfg)
-    gamma, gamma_from = filler_gamma(config.gamma, inpainter)
-    used = None
-    if dyn is not None:
-        from jaxcomp.dynamics import params_for
-
-        params, used = params_for(dyn, meta, gamma=gamma, depth_params=depth_params,
-                                  gamma_from=gamma_from)
-        used = {"file": dyn.path, **used}
-        gains = (used["mu"], used["eta"])
-    else:
-        params = pipeline.default_params(pipeline.DEFAULT_GAMMA if gamma is None else gamma,
-                                         depth_params, config.mu, config.eta)
-        gains = (config.mu, config.eta)
-    pcfg, params = with_filler(pcfg, params, inpainter, size=(camera.width, camera.height),
-                               warn=log)
-    info = {"size": [camera.width, camera.height], "depth": depth_info,
-            "hole_fill": describe(config.inpaint, inpainter),
-            "gamma": float(pipeline.gamma_of(params)),
-            "gamma_from": used["gamma_from"] if used else (gamma_from or "default"),
-            "mu": float(gains[0]), "eta": float(gains[1]), "adapt": bool(config.adapt),
-            **({"dynamics": used} if used is not None else {})}
-    return Graph(pcfg, params, (float(gains[0]), float(gains[1])), config.depth == "sensor",
-                 info)
+    warnings.warn("jaxcomp.apps.replay.load_graph is deprecated: use jaxcomp.graph.build",
+                  DeprecationWarning, stacklevel=2)
+    return build_graph(config.graph, camera.height, camera.width, meta,
+                       warn=log or (lambda _m: None))
 
 
 def replay(config: ReplayConfig, src: str | os.PathLike, out_dir: str | os.PathLike,
            progress: bool = True, on_tick: Callable[[DisplayFrame], None] | None = None,
-           log: Callable[[str], None] | None = None) -> dict[str, Any]:
+           log: Callable[[str], None] | None = None, loaded: Loaded | None = None
+           ) -> dict[str, Any]:
     """Replays ``src`` through the link and the runtime; writes the outputs into ``out_dir``.
 
     Args:
@@ -349,6 +237,8 @@ def replay(config: ReplayConfig, src: str | os.PathLike, out_dir: str | os.PathL
         outputs (an exception from it stops the replay like Ctrl-C, with the outputs
         finalised).
       log: where one-line notes go (default: nowhere).
+      loaded: ``jaxcomp.graph.load(config.graph)`` done already (a caller that checked its
+        inputs before long work), else loaded here.
 
     Returns:
       The contents of stats.json.
@@ -367,10 +257,14 @@ def replay(config: ReplayConfig, src: str | os.PathLike, out_dir: str | os.PathL
     if config.latency_trace is not None:
         load_latency_trace(config.latency_trace)  # refused before the source is read
     source = open_source(src, preset=config.preset, topics=config.topics,
-                         use_depth=config.depth == "sensor", stage=config.stage,
+                         use_depth=config.graph.depth == "sensor", stage=config.stage,
                          terrain=config.terrain)
     try:
-        graph = load_graph(config, source.meta, source.camera, say)
+        cam = source.camera
+        if loaded is not None and loaded.spec != config.graph:
+            raise ValueError("replay: loaded was made from another GraphSpec than config.graph")
+        graph = build_graph(loaded or config.graph, cam.height, cam.width, source.meta,
+                            warn=say)
         return _run(config, source, graph, out, bag_name, progress, on_tick, say, t_start)
     finally:
         source.close()
@@ -387,7 +281,7 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
     where = str(source.path)
     if ts.size < 2:
         raise JaxcompError(f"{where}: {ts.size} frame(s): a replay needs at least 2")
-    if config.depth == "sensor" and not source.has_depth:
+    if graph.use_sensor_depth and not source.has_depth:
         raise JaxcompError(f"{where}: --depth sensor, but the source has no depth (give --depth "
                            "net or a depth checkpoint)")
     fps = float(config.fps)
@@ -427,15 +321,15 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
     stats: dict[str, Any] = {
         "format": FORMAT, "complete": False, "interrupted": False,
         "settings": _settings(config), "source": source.describe(), "link": schedule.model,
-        "graph": {**graph.info, "command_window": window},
+        "graph": {**graph.provenance, "command_window": window},
         "clock": _clock_note(config.realtime),
         "provenance": provenance(data=[str(source.path)]),
     }
     write_json(out / "stats.json", stats)
 
-    runtime = Runtime(cam, graph.pipeline_config, graph.params, rcfg,
+    runtime = Runtime(cam, graph.config, graph.params, rcfg,
                       use_sensor_depth=graph.use_sensor_depth,
-                      adapt_from=graph.gains if config.adapt else None, clock=clock)
+                      adapt_from=graph.gains if config.graph.adapt else None, clock=clock)
     cache = FrameCache(source.frames(), LinkPlayer.frame_needs(schedule, t_end, gt, ts.size)
                        + _first_need(schedule, t_end, ts.size))
     player = LinkPlayer(source, schedule, runtime, cache, t_end)
@@ -453,7 +347,8 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
     done = 0
     try:
         say(f"compiling the receiver and display stages ({cam.width}x{cam.height}, depth "
-            f"{graph.info['depth']['source']}, filler {graph.info['hole_fill']['source']})")
+            f"{graph.provenance['depth']['source']}, filler "
+            f"{graph.provenance['hole_fill']['source']})")
         first = int(np.flatnonzero(arrived)[np.argmin(schedule.frame_arrival[arrived])])
         compile_s = runtime.warmup(cache.get(first))
         writer = OutputWriter(out, cam, fps, gt_image, bag=make_bag if config.bag else None,

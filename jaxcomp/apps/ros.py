@@ -2,7 +2,7 @@
 
 The node turns ROS messages into the calls of one :class:`~jaxcomp.runtime.core.Runtime` and
 its display frames back into messages; everything that predicts lives in the runtime (the
-same graph as ``jaxcomp replay``, built by :func:`~jaxcomp.runtime.replay.load_graph`):
+same graph as ``jaxcomp replay``, built by :func:`~jaxcomp.apps.replay.load_graph`):
 
 * it subscribes to the preset's topics (or ``topics``): the colour image
   (``sensor_msgs/CompressedImage`` or ``Image``), sensor depth (``Image`` 32FC1 / 16UC1, only
@@ -61,6 +61,7 @@ import numpy as np
 
 from jaxcomp.data.bag.config import PRESETS, Topics
 from jaxcomp.errors import ConfigError, JaxcompError
+from jaxcomp.graph import GraphSpec
 from jaxcomp.runtime.core import (
     CameraModel,
     DisplayFrame,
@@ -240,7 +241,7 @@ class NodeConfig:
     """Settings of the node (the options of ``jaxcomp ros``).
 
     The graph's and the link's fields mean what they mean for ``jaxcomp replay``
-    (:class:`~jaxcomp.runtime.replay.ReplayConfig`, which checks them), except that the
+    (:class:`~jaxcomp.apps.replay.ReplayConfig`, which checks them), except that the
     emulated delay and skip default to none: a live link has its own.
 
     Attributes:
@@ -251,7 +252,8 @@ class NodeConfig:
       fps: display rate [Hz].
       delay_ms, skip, odom_delay_ms: the emulated link added to the real one (module
         docstring).
-      depth, depth_short_side, inpaint, gamma, mu, eta, dynamics, adapt: the graph.
+      graph: the compensation graph (:class:`jaxcomp.graph.GraphSpec`; built by
+        :func:`jaxcomp.graph.build` as replay's is).
       command_window: commands the rollout's window holds (one compile, before the first
         message with ``size``): 64 covers 3 s of horizon at 20 Hz; a longer horizon grows it
         (one more compile, on the display thread).
@@ -269,14 +271,7 @@ class NodeConfig:
     delay_ms: float = 0.0
     skip: int = 0
     odom_delay_ms: float | None = None
-    depth: str = "sensor"
-    depth_short_side: int | None = None
-    inpaint: str | None = None
-    gamma: float | None = None
-    mu: float = 1.0
-    eta: float = 1.0
-    dynamics: str | None = None
-    adapt: bool = False
+    graph: GraphSpec = GraphSpec()
     command_window: int = 64
     size: tuple[int, int] | None = None
     name: str = "jaxcomp_ros"
@@ -284,12 +279,15 @@ class NodeConfig:
 
     def __post_init__(self) -> None:
         try:
-            self.graph_settings()  # replay's checks of every shared field
+            self.link_settings()  # replay's checks of the topic and link fields
         except ConfigError as e:
             raise ConfigError(f"ros: {str(e).removeprefix('replay: ')}") from None
+        if self.graph.attitude == "recorded":
+            raise ConfigError("ros: attitude 'recorded' is the offline evaluation's oracle; a "
+                              "live feed has no recorded future")
         topics = self.resolved_topics()
-        need = ["image", "camera_info", "odom", "cmd"] + (["depth"] if self.depth == "sensor"
-                                                         else [])
+        need = ["image", "camera_info", "odom", "cmd"] + (
+            ["depth"] if self.graph.depth == "sensor" else [])
         missing = [r for r in need if getattr(topics, r) is None]
         if missing:
             raise ConfigError(f"ros: no topic for {', '.join(missing)}: give --preset or "
@@ -303,24 +301,22 @@ class NodeConfig:
             raise ConfigError(f"ros: node name must be letters, digits and _ starting with a "
                               f"letter, got {self.name!r}")
 
-    def graph_settings(self):
-        """The :class:`~jaxcomp.runtime.replay.ReplayConfig` of the shared fields (what
-        :func:`~jaxcomp.runtime.replay.load_graph` reads)."""
-        from jaxcomp.runtime.replay import ReplayConfig
+    def link_settings(self):
+        """The :class:`~jaxcomp.apps.replay.ReplayConfig` of the topic and link fields and
+        the graph (its checks of the fields the two commands share)."""
+        from jaxcomp.apps.replay import ReplayConfig
 
         return ReplayConfig(
             preset=self.preset, topics=self.topics, stage=self.stage, terrain=self.terrain,
             fps=self.fps, delay_ms=self.delay_ms, skip=self.skip,
-            odom_delay_ms=self.odom_delay_ms, depth=self.depth,
-            depth_short_side=self.depth_short_side, inpaint=self.inpaint, gamma=self.gamma,
-            mu=self.mu, eta=self.eta, dynamics=self.dynamics, adapt=self.adapt,
-            realtime=True, bag=False, videos=False, score=False)  # fmt: skip
+            odom_delay_ms=self.odom_delay_ms, graph=self.graph, realtime=True, bag=False,
+            videos=False, score=False)
 
     def resolved_topics(self) -> Topics:
         """The preset's topics with ``topics`` over them (no depth unless sensor depth)."""
         base = PRESETS[self.preset].topics if self.preset else Topics()
         t = base.merged(self.topics) if self.topics is not None else base
-        return t if self.depth == "sensor" else dataclasses.replace(t, depth=None)
+        return t if self.graph.depth == "sensor" else dataclasses.replace(t, depth=None)
 
     @property
     def delay_s(self) -> float:
@@ -588,15 +584,15 @@ class RosNode:
                             source={"ros": True}, terrain=self.config.terrain)
 
     def _build(self, camera: CameraModel) -> Runtime:
-        from jaxcomp.runtime.replay import load_graph
+        from jaxcomp.graph import build
 
-        cfg = self.config.graph_settings()
-        self.graph = load_graph(cfg, self._meta(camera), camera, self.log)
+        self.graph = build(self.config.graph, camera.height, camera.width, self._meta(camera),
+                           warn=self.log)
         rcfg = RuntimeConfig(fps=float(self.config.fps), sync=not self.realtime,
                              command_window=int(self.config.command_window))
-        return Runtime(camera, self.graph.pipeline_config, self.graph.params, rcfg,
+        return Runtime(camera, self.graph.config, self.graph.params, rcfg,
                        use_sensor_depth=self.graph.use_sensor_depth,
-                       adapt_from=self.graph.gains if self.config.adapt else None,
+                       adapt_from=self.graph.gains if self.config.graph.adapt else None,
                        clock=self.clock)
 
     def _warmup(self, runtime: Runtime) -> dict[str, float]:
@@ -811,12 +807,12 @@ class RosNode:
 
     def stats(self) -> dict[str, Any]:
         """A JSON-able summary: counts, latency percentiles, the graph."""
-        from jaxcomp.runtime.replay import _percentiles
+        from jaxcomp.apps.replay import _percentiles
 
         rec = [r.get("status") for r in self.runtime.receiver.records] if self.runtime else []
         return {
             "format": "jaxcomp-ros/1", "settings": _settings(self.config),
-            "graph": self.graph.info if self.graph is not None else None,
+            "graph": self.graph.provenance if self.graph is not None else None,
             "mount_from": self.mount_from, "anchor_s": self.anchor, "counts": dict(self.counts),
             "receiver": {s: rec.count(s) for s in sorted(set(rec), key=str)},
             "latency_ms": _percentiles(self.latency_ms), "compile_s": self.compile_s,

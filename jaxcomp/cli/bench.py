@@ -5,7 +5,7 @@ it and each stage (depth network or sensor-depth fill, with the sky's connectivi
 rasterizer alone, the hole filler) over ``--repeats`` interleaved calls: median, p95, FPS, each
 stage's share and the ratio of ``compensate`` to the rasterizer alone. Prints a table; ``--out``
 also writes the JSON with its provenance (commit, command line, CPU model and vector extensions,
-jax devices). See :mod:`jaxcomp.bench`.
+jax devices). See :mod:`jaxcomp.apps.bench`.
 
 Example::
 
@@ -23,8 +23,8 @@ from jaxcomp.cli.options import parse_size
 
 
 def _size(text: str) -> tuple[int, int]:
-    """``--size`` WxH, each side at least :data:`jaxcomp.bench.MIN_SIDE`."""
-    from jaxcomp.bench import MIN_SIDE
+    """``--size`` WxH, each side at least :data:`jaxcomp.apps.bench.MIN_SIDE`."""
+    from jaxcomp.apps.bench import MIN_SIDE
 
     w, h = parse_size(text)
     for side, value in (("width", w), ("height", h)):
@@ -35,9 +35,10 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Adds the ``bench`` arguments (ranges from :class:`jaxcomp.bench.BenchConfig`)."""
-    from jaxcomp.bench import DEFAULT_SIZES, BenchConfig
+    """Adds the ``bench`` arguments (ranges from :class:`jaxcomp.apps.bench.BenchConfig`)."""
+    from jaxcomp.apps.bench import DEFAULT_SIZES, BenchConfig
     from jaxcomp.domains import arg_type
+    from jaxcomp.graph import GraphSpec
 
     t = lambda name: arg_type(BenchConfig, name)  # noqa: E731
     sizes = " ".join(f"{w}x{h}" for w, h in DEFAULT_SIZES)
@@ -47,9 +48,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="depth source: the synthetic sensor depth and the default fill "
                         "policy (default), 'net' (Depth Anything V2 ViT-S with random weights) "
                         "or a depth checkpoint")
-    parser.add_argument("--depth-short-side", type=t("depth_short_side"), default=None,
-                        metavar="PX", help="the depth network's input short side (default: "
-                        "the model's own, 518 for 'net'; DAv2 resizes every input to it)")
+    parser.add_argument("--depth-short-side", type=arg_type(GraphSpec, "depth_short_side"),
+                        default=None, metavar="PX", help="the depth network's input short side, "
+                        "a multiple of 14 (default: the model's own, 518 for 'net'; DAv2 "
+                        "resizes every input to it)")
     parser.add_argument("--inpaint", default=None, metavar="none|CKPT",
                         help="hole filler: 'none' (push-pull) or an inpaint checkpoint "
                         "(default: the shipped network when present, else push-pull)")
@@ -66,16 +68,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Runs the benchmark; prints the table (and writes ``--out``)."""
     from jaxcomp._io import check_output, provenance, write_json
-    from jaxcomp.bench import DEFAULT_SIZES, BenchConfig, format_table, run_bench
+    from jaxcomp.apps.bench import DEFAULT_SIZES, BenchConfig, format_table, run_bench
+    from jaxcomp.errors import ConfigError, UsageError
+    from jaxcomp.graph import GraphSpec
 
     if args.out:  # refused before the minutes of work
         check_output(args.out, "file", suffixes=(".json",), what="--out")
     argv = getattr(args, "_argv", None) or ["jaxcomp", *sys.argv[1:]]
     prov = provenance(argv)  # at the start: the code that runs
-    config = BenchConfig(sizes=tuple(args.size) if args.size else DEFAULT_SIZES,
-                         depth=args.depth, depth_short_side=args.depth_short_side,
-                         inpaint=args.inpaint, frames=args.frames, repeats=args.repeats,
-                         device=args.device)
+    try:
+        spec = GraphSpec(depth=args.depth, depth_short_side=args.depth_short_side,
+                         inpaint=args.inpaint)
+    except ConfigError as e:  # options that do not fit together: a usage error (exit 2)
+        raise UsageError(str(e).removeprefix("graph: ")) from None
+    config = BenchConfig(sizes=tuple(args.size) if args.size else DEFAULT_SIZES, graph=spec,
+                         frames=args.frames, repeats=args.repeats, device=args.device)
     result = run_bench(config, progress=not args.no_progress)
     print(format_table(result))
     if args.out:

@@ -6,7 +6,7 @@ emulated slow link (``--skip`` frames dropped, ``--delay-ms`` latency), the rece
 display at 30 Hz. Writes compensated.mp4, side_by_side.mp4 (received (delayed) | compensated |
 ground truth), stats.json, demo_grid.png and demo.json into ``--out``, and prints a table of
 ours (compensated) against last (the delayed frame) and cs (crop-and-scale) on that drive. See
-:mod:`jaxcomp.demo`.
+:mod:`jaxcomp.apps.demo`.
 
 ``--dynamics FILE`` takes mu, eta (and gamma, unless ``--gamma`` is given) from a
 ``jaxcomp train dynamics`` result; ``--odom-delay-ms MS`` is the odometry channel's latency
@@ -28,11 +28,12 @@ from jaxcomp.cli.options import size_type
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Adds the ``demo`` arguments (types and ranges from :class:`jaxcomp.demo.DemoConfig`): the
-    link's and the graph's of :mod:`jaxcomp.cli.runtime_options` (no ``--fps``: the display
-    runs at 30 Hz; no ``--depth net``) and the demo's own."""
+    """Adds the ``demo`` arguments (types and ranges from
+    :class:`jaxcomp.apps.demo.DemoConfig`): the link's and the graph's of
+    :mod:`jaxcomp.cli.runtime_options` (no ``--fps``: the display runs at 30 Hz; no ``--depth
+    net``) and the demo's own."""
+    from jaxcomp.apps.demo import DEFAULT_SEED, DemoConfig
     from jaxcomp.cli.runtime_options import add_graph_options, add_link_options
-    from jaxcomp.demo import DEFAULT_SEED, DemoConfig
     from jaxcomp.domains import arg_type
 
     t = lambda name: arg_type(DemoConfig, name)  # noqa: E731
@@ -62,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
     """Runs the demo; prints the summary table."""
     from pathlib import Path
 
+    from jaxcomp.apps.demo import DemoConfig, run_demo, summary_table
     from jaxcomp.cli.runtime_options import runtime_kwargs
-    from jaxcomp.demo import DemoConfig, run_demo, summary_table
 
     shared = runtime_kwargs(args)  # --dynamics with --mu/--eta: refused before any work
     w, h = args.size

@@ -58,9 +58,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from jaxcomp.baselines import CS_ZREF_DEFAULT
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.evaluation import METHODS, EvalConfig
+    from jaxcomp.graph import GraphSpec
 
-    t = lambda name: arg_type(EvalConfig, name)  # noqa: E731
-    choices = lambda name: domain_of(EvalConfig, name).choices  # noqa: E731
+    # The graph's options take their domains from GraphSpec, the evaluation's from EvalConfig.
+    graph_fields = set(GraphSpec.__dataclass_fields__)
+    owner = lambda name: GraphSpec if name in graph_fields else EvalConfig  # noqa: E731
+    t = lambda name: arg_type(owner(name), name)  # noqa: E731
+    choices = lambda name: domain_of(owner(name), name).choices  # noqa: E731
     parser.add_argument("--data", nargs="+", metavar="SEQ",
                         help="sequence directories (or folders of them)")
     parser.add_argument("--delays", nargs="+", type=t("delays"), default=[1, 5, 10],
@@ -207,6 +211,7 @@ def run(args: argparse.Namespace) -> int:
 
     from jaxcomp import evaluation, fill
     from jaxcomp._io import repo_relative, write_json
+    from jaxcomp.graph import GraphSpec
 
     lpips_weights = _check_paths(args)
     depth_fill = None
@@ -214,25 +219,26 @@ def run(args: argparse.Namespace) -> int:
         base = fill.DepthFill()
         depth_fill = fill.DepthFill(sky=args.sky or base.sky,
                                     interior=args.interior or base.interior)
-    config = evaluation.EvalConfig(
-        delays=tuple(args.delays), methods=tuple(args.methods), depth=args.depth,
-        poses=args.poses, mu=1.0 if args.mu is None else args.mu,
+    graph = GraphSpec(
+        depth=args.depth, mu=1.0 if args.mu is None else args.mu,
         eta=1.0 if args.eta is None else args.eta, dynamics=args.dynamics,
-        attitude=args.attitude, attitude_tau=args.attitude_tau, odom_lead=args.odom_lead,
-        stride=args.stride, seed=args.seed,
-        cs_zref=args.cs_zref, ground=args.ground, gamma=args.gamma, inpaint=args.inpaint,
-        radius=args.radius,
-        footprint=args.footprint, depth_fill=depth_fill, ms_ssim_scales=args.ms_ssim_scales,
-        lpips_weights=lpips_weights, no_lpips=args.no_lpips, grid_frames=args.grid_frames,
+        attitude=args.attitude, attitude_tau=args.attitude_tau, gamma=args.gamma,
+        inpaint=args.inpaint, radius=args.radius, footprint=args.footprint,
+        depth_fill=depth_fill)  # fmt: skip
+    config = evaluation.EvalConfig(
+        delays=tuple(args.delays), methods=tuple(args.methods), poses=args.poses,
+        odom_lead=args.odom_lead, stride=args.stride, seed=args.seed, cs_zref=args.cs_zref,
+        ground=args.ground, ms_ssim_scales=args.ms_ssim_scales, lpips_weights=lpips_weights,
+        no_lpips=args.no_lpips, grid_frames=args.grid_frames, graph=graph,
     )  # fmt: skip
     # Every evaluation sequence, the LPIPS weights and the depth network before any work
     # (the cs search included).
     plan = evaluation.prepare(args.data, config) if args.data else None
     tuned = None
     if args.tune_cs:
-        mu, eta = config.mu, config.eta
+        mu, eta = config.graph.mu, config.graph.eta
         if args.dynamics is not None:
-            from jaxcomp.dynamics import load_dynamics
+            from jaxcomp.data.gains import load_dynamics
 
             # The training sequences are not grouped: the file's pooled fit.
             dyn = plan.dynamics if plan is not None else load_dynamics(args.dynamics)

@@ -24,11 +24,11 @@ from pathlib import Path
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``replay`` arguments (types and ranges from
-    :class:`jaxcomp.runtime.replay.ReplayConfig`): the topics', the link's and the graph's of
+    :class:`jaxcomp.apps.replay.ReplayConfig`): the topics', the link's and the graph's of
     :mod:`jaxcomp.cli.runtime_options`, the emulator's and the outputs'."""
+    from jaxcomp.apps.replay import ReplayConfig
     from jaxcomp.cli.runtime_options import add_graph_options, add_link_options, add_topic_options
     from jaxcomp.domains import arg_type
-    from jaxcomp.runtime.replay import ReplayConfig
 
     t = lambda name: arg_type(ReplayConfig, name)  # noqa: E731
     parser.add_argument("source", type=Path, metavar="SRC",
@@ -72,8 +72,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the replay; prints the summary."""
+    from jaxcomp.apps.replay import ReplayConfig, replay, summary_table
     from jaxcomp.cli.runtime_options import runtime_kwargs
-    from jaxcomp.runtime.replay import ReplayConfig, replay, summary_table
 
     config = ReplayConfig(
         **runtime_kwargs(args), seconds=args.seconds, jitter_ms=args.jitter_ms,

@@ -5,7 +5,7 @@ graph as ``jaxcomp replay`` and publishes ``/pred/out_img``, ``/pred/orig_img`` 
 rgb8) and ``/pred/odom`` (``Odometry``) at ``--fps`` on ROS time. It takes replay's options
 where they apply (the graph's, the topics', ``--fps`` and the emulated ``--delay-ms``,
 ``--skip`` and ``--odom-delay-ms``, which add to the live link's own delay and default to
-none). See :mod:`jaxcomp.runtime.ros`.
+none). See :mod:`jaxcomp.apps.ros`.
 
 ROS 1 is Debian's (``apt-get install ros-core python3-rospy python3-sensor-msgs
 python3-nav-msgs python3-geometry-msgs``), for the system Python 3; a virtual environment finds
@@ -38,12 +38,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``ros`` arguments: replay's where they apply (the topics', the link's, with no
     emulated delay by default, and the graph's of :mod:`jaxcomp.cli.runtime_options`), and the
     node's own."""
+    from jaxcomp.apps.replay import ReplayConfig
     from jaxcomp.cli.options import parse_size
     from jaxcomp.cli.runtime_options import add_graph_options, add_link_options, add_topic_options
-    from jaxcomp.runtime.replay import ReplayConfig
 
-    # NodeConfig checks its shared fields as ReplayConfig (NodeConfig.graph_settings), so the
-    # options parse with replay's types and ranges.
+    # NodeConfig checks its topic and link fields as ReplayConfig (NodeConfig.link_settings),
+    # so the options parse with replay's types and ranges.
     add_topic_options(parser, ReplayConfig, live=True)
     add_link_options(parser, ReplayConfig, delay_ms=0.0, skip=0, help_texts=_LINK_HELP)
     add_graph_options(parser, ReplayConfig)
@@ -61,9 +61,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs the node until Ctrl-C (or rosnode kill)."""
+    from jaxcomp.apps.ros import NodeConfig, run_node
     from jaxcomp.cli.runtime_options import runtime_kwargs
     from jaxcomp.errors import ConfigError, UsageError
-    from jaxcomp.runtime.ros import NodeConfig, run_node
 
     shared = runtime_kwargs(args)  # --dynamics with --mu/--eta: refused before anything else
     if args.stats is not None:

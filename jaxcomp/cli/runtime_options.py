@@ -11,9 +11,11 @@ that config):
   ``--mu``, ``--eta``, ``--dynamics``, ``--adapt``;
 
 and :func:`runtime_kwargs`, which turns the parsed namespace into the keyword arguments of the
-config (:class:`~jaxcomp.runtime.replay.ReplayConfig`, :class:`~jaxcomp.runtime.ros.NodeConfig`,
-:class:`~jaxcomp.demo.DemoConfig`) that those options give. A command adds its own options
-around them with ``parser.add_argument``.
+config (:class:`~jaxcomp.apps.replay.ReplayConfig`, :class:`~jaxcomp.apps.ros.NodeConfig`,
+:class:`~jaxcomp.apps.demo.DemoConfig`) that those options give: the topic and link fields, and
+``graph``, the :class:`jaxcomp.graph.GraphSpec` of the graph options (:func:`graph_spec`),
+which every such config embeds. A command adds its own options around them with
+``parser.add_argument``.
 
 Example::
 
@@ -51,7 +53,7 @@ def add_topic_options(parser: argparse.ArgumentParser, cls, *, live: bool = Fals
     Args:
       parser: the command's parser.
       cls: the config dataclass whose ``preset``, ``stage`` and ``terrain`` fields give the
-        types and ranges (:class:`~jaxcomp.runtime.replay.ReplayConfig`).
+        types and ranges (:class:`~jaxcomp.apps.replay.ReplayConfig`).
       live: the topics of a live drive (``jaxcomp ros``) rather than of a bag: the help speaks
         of "topics" and "the drive's" instead of "bag topics" and "a bag's".
     """
@@ -112,14 +114,15 @@ def add_link_options(parser: argparse.ArgumentParser, cls, *, fps: float | None 
 def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool = True,
                       help_texts: Mapping[str, str] | None = None) -> None:
     """Adds the options of the compensation graph: ``--depth``, ``--depth-short-side``,
-    ``--inpaint``, ``--gamma``, ``--mu``, ``--eta``, ``--dynamics`` and ``--adapt``.
+    ``--inpaint``, ``--gamma``, ``--mu``, ``--eta``, ``--dynamics`` and ``--adapt`` (types and
+    ranges from :class:`jaxcomp.graph.GraphSpec`).
 
     ``--mu`` and ``--eta`` default to None, so that :func:`runtime_kwargs` can tell them from
     their default 1 next to ``--dynamics``.
 
     Args:
       parser: the command's parser.
-      cls: the config dataclass whose fields of those names give the types and ranges.
+      cls: the command's config dataclass (it embeds a GraphSpec as ``graph``).
       depth_net: the command runs the depth network with random weights (``--depth net``, for
         timing) and takes ``--depth-short-side``; False: ``--depth`` is sensor or a checkpoint
         only, and there is no ``--depth-short-side``.
@@ -129,8 +132,10 @@ def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool =
       ValueError: ``help_texts`` names a dest that is not one of the group's (a typo).
     """
     from jaxcomp.domains import arg_type
-    from jaxcomp.pipeline import DEFAULT_GAMMA
+    from jaxcomp.graph import DEFAULT_GAMMA, DEPTH_NET_SHORT_SIDE, GraphSpec
 
+    del cls  # the graph's options are GraphSpec's, whichever command embeds it
+    cls = GraphSpec
     text = _help_texts(help_texts, GRAPH_OPTIONS)
     net = ", net (Depth Anything V2 Small with random weights, for timing)" if depth_net else ""
     parser.add_argument("--depth", default="sensor",
@@ -139,8 +144,6 @@ def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool =
                                   f"depth (default){net} or a depth checkpoint (jaxcomp train "
                                   f"depth)"))
     if depth_net:
-        from jaxcomp.runtime.replay import DEPTH_NET_SHORT_SIDE
-
         parser.add_argument("--depth-short-side", type=arg_type(cls, "depth_short_side"),
                             default=None, metavar="PX",
                             help=text("depth_short_side", f"the depth network's input short "
@@ -172,29 +175,51 @@ def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool =
 def runtime_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """The config keyword arguments of the options the ``add_*_options`` helpers added.
 
-    One entry per option the helpers added to the parser that parsed ``args`` (by dest, which
-    is the config field's name), as parsed, except that ``mu`` and ``eta`` not given are 1 (the
-    configs' default). A namespace that did not come from such a parser gives ``{}``.
+    One entry per topic or link option the helpers added to the parser that parsed ``args``
+    (by dest, which is the config field's name), as parsed, and ``graph``: the
+    :class:`~jaxcomp.graph.GraphSpec` of the graph options (:func:`graph_spec`) when they were
+    added. A namespace that did not come from such a parser gives ``{}``.
 
     Args:
       args: the parsed command line.
 
     Returns:
-      ``{field: value}``, e.g. ``{"preset": None, ..., "mu": 1.0, "eta": 1.0, ...}``.
+      ``{field: value}``, e.g. ``{"preset": None, ..., "graph": GraphSpec(...)}``.
 
     Raises:
       UsageError: ``--dynamics`` with ``--mu`` or ``--eta`` (the file gives them).
     """
-    from jaxcomp.errors import UsageError
+    added = getattr(args, _ADDED, ())
+    kwargs = {dest: getattr(args, dest) for dest in added if dest not in GRAPH_OPTIONS}
+    if any(dest in GRAPH_OPTIONS for dest in added):
+        kwargs["graph"] = graph_spec(args)
+    return kwargs
 
-    kwargs = {dest: getattr(args, dest) for dest in getattr(args, _ADDED, ())}
+
+def graph_spec(args: argparse.Namespace, **extra) -> Any:
+    """The :class:`~jaxcomp.graph.GraphSpec` of the graph options in ``args`` (those that
+    :func:`add_graph_options` added), with ``extra`` fields (a command's own graph options,
+    e.g. ``attitude``) over them; ``mu`` and ``eta`` not given are 1.
+
+    Raises:
+      UsageError: ``--dynamics`` with ``--mu`` or ``--eta`` (the file gives them), or options
+        that do not fit together (e.g. ``--depth-short-side`` with sensor depth).
+    """
+    from jaxcomp.errors import ConfigError, UsageError
+    from jaxcomp.graph import GraphSpec
+
+    added = getattr(args, _ADDED, ())
+    kwargs = {dest: getattr(args, dest) for dest in added if dest in GRAPH_OPTIONS}
     if kwargs.get("dynamics") is not None and (kwargs.get("mu") is not None
                                                or kwargs.get("eta") is not None):
         raise UsageError("--dynamics excludes --mu and --eta (the file gives them)")
     for gain in ("mu", "eta"):
         if gain in kwargs and kwargs[gain] is None:
             kwargs[gain] = 1.0
-    return kwargs
+    try:
+        return GraphSpec(**kwargs, **extra)
+    except ConfigError as e:  # options that do not fit together: a usage error (exit 2)
+        raise UsageError(str(e).removeprefix("graph: ")) from None
 
 
 def _record(parser: argparse.ArgumentParser, dests: Iterable[str]) -> None:

@@ -235,8 +235,8 @@ def depth_table(ckpt: str | os.PathLike, paths: SequenceT[str | os.PathLike], de
     from pathlib import Path
 
     from jaxcomp._io import provenance
-    from jaxcomp.checkpoint import load_depth_model
     from jaxcomp.errors import CheckpointError
+    from jaxcomp.models.depth import load_depth_model
 
     # The sequences first (cheap), then the checkpoint: every refusal before the first frame.
     jobs = depth_jobs(paths, delay, stride)

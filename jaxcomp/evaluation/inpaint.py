@@ -48,6 +48,7 @@ import numpy as np
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError, SequenceError
 from jaxcomp.evaluation.rows import FINITE, aggregate
+from jaxcomp.graph import resolve_gamma
 
 __all__ = ["InpaintEvalConfig", "INPAINT_METRICS", "BASELINES", "inpaint_jobs",
            "load_fillers", "evaluate_inpaint", "inpaint_table", "format_inpaint_table"]
@@ -145,7 +146,7 @@ def load_fillers(ckpts: SequenceT[str | os.PathLike], size: tuple[int, int],
         the size is too small for its reflect padding (one line each).
     """
     from jaxcomp.errors import CheckpointError
-    from jaxcomp.tasks.inpaint import load_inpainter
+    from jaxcomp.models.inpaint import load_inpainter
 
     out = []
     w, h = size
@@ -231,7 +232,7 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
     w, h = size
     scales = _scales(size)
     rcfg = render_config(h, w)
-    gamma0 = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
+    gamma0 = resolve_gamma(config.gamma)[0]
     pp_cfg = dataclasses.replace(rcfg, hole_fill="push_pull")
     push_pull = jax.jit(pipeline.fill_holes, static_argnums=0)
     net_fill = jax.jit(pipeline.net_fill, static_argnums=1)
@@ -319,7 +320,6 @@ def inpaint_table(paths: SequenceT[str | os.PathLike], ckpts: SequenceT[str | os
       SequenceError, CheckpointError, JaxcompError: see :func:`inpaint_jobs` and
         :func:`load_fillers`; all before the first frame.
     """
-    from jaxcomp import pipeline
     from jaxcomp._io import provenance, repo_relative
     from jaxcomp.evaluation.config import PSNR_CAP
     from jaxcomp.metrics import ms_ssim_max_scales
@@ -332,7 +332,7 @@ def inpaint_table(paths: SequenceT[str | os.PathLike], ckpts: SequenceT[str | os
     rows = aggregate(evaluate_inpaint(jobs, size, fillers, config, progress),
                      INPAINT_METRICS, keys=("method", "delay"))
 
-    gamma0 = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
+    gamma0 = resolve_gamma(config.gamma)[0]
     methods = [{"method": m, "ckpt": None, "model": None, "gamma": gamma0, "refine_band": None,
                 "trained_size": None, "step": None} for m in BASELINES]
     for (name, inp), ckpt in zip(fillers, ckpts, strict=True):

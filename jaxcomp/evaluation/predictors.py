@@ -3,7 +3,7 @@
 * ``last``, ``cs``, ``homography``: the baselines of :mod:`jaxcomp.baselines`. ``cs`` always
   predicts its window from the commands (that is the method), whatever ``poses`` says;
 * ``ours``: :func:`jaxcomp.pipeline.compensate` with the default hole filler: the learned
-  network (the shipped one, or ``inpaint``'s checkpoint; :mod:`jaxcomp.fillers`), push-pull
+  network (the shipped one, or ``inpaint``'s checkpoint; :mod:`jaxcomp.graph`), push-pull
   when there is none or ``inpaint="none"``;
 * ``ours-pushpull``: the same graph filled by push-pull;
 * ``ours-telea``: the same renders with holes left open, filled on the host by OpenCV's
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Any
 
 import numpy as np
 
@@ -129,21 +128,18 @@ class Predictor:
     Args:
       config: the evaluation settings.
       seq: the :class:`jaxcomp.data.Sequence`.
-      depth_model: (params, DepthConfig) of a depth network, or None for the sensor depth.
+      loaded: the files of ``config.graph`` (:func:`jaxcomp.graph.load`), or None (the
+        sensor depth, push-pull, no dynamics file: loaded here from ``config.graph``).
       window: static command-window size (one compilation for every frame).
-      dynamics: a loaded :class:`jaxcomp.dynamics.Dynamics` (``config.dynamics``), or None.
 
     Attributes:
       mu, eta: the slip gains the sequence is evaluated with.
-      used: the values taken and from where (:func:`jaxcomp.dynamics.params_for`), for
-        results.json.
+      used: the values taken and from where (:func:`jaxcomp.graph.resolve_gains`: group, mu,
+        eta, gamma, gamma_from), for results.json.
     """
 
-    def __init__(self, config: EvalConfig, seq, depth_model, window: int, dynamics=None,
-                 inpainter=None):
-        from jaxcomp import pipeline
-        from jaxcomp.dynamics import params_for
-        from jaxcomp.fillers import filler_gamma, with_filler
+    def __init__(self, config: EvalConfig, seq, loaded, window: int):
+        from jaxcomp import graph, pipeline
 
         self.config = config
         self.seq = seq
@@ -154,32 +150,26 @@ class Predictor:
         if config.uses_commands:
             require_commands(seq, (self.cmd_times, self.cmd_values))
         self.window = window
-        h, w = seq.meta.height, seq.meta.width
-        depth_params, depth_cfg = depth_model if depth_model is not None else (None, None)
-        # gamma: an explicit one, else the inpainter's (its training renders'), else the
-        # dynamics file's, else the default.
-        gamma, gamma_from = filler_gamma(config.gamma, inpainter)
-        self.params, self.used = params_for(dynamics, seq.meta, gamma, depth_params,
-                                            config.mu, config.eta, gamma_from=gamma_from)
-        self.mu, self.eta = self.used["mu"], self.used["eta"]
+        if loaded is None:
+            loaded = graph.load(config.graph, depth=False, filler=False)
+        # The one assembly (jaxcomp.graph.build): gamma, mu, eta by its precedence rules; the
+        # sizes were checked against the filler's training size once per size (protocol.run).
+        g = graph.build(loaded, seq.meta.height, seq.meta.width, seq.meta,
+                        warn=lambda _m: None)
+        self.params = g.params
+        self.used = {"group": g.provenance.get("dynamics", {}).get("group"),
+                     "mu": g.gains[0], "eta": g.gains[1], "gamma": g.provenance["gamma"],
+                     "gamma_from": g.provenance["gamma_from"]}
+        self.mu, self.eta = g.gains
         # The oracle rolls the attitude out held, then replaces it (with_recorded_attitude).
-        oracle = config.attitude == "recorded"
-        common: dict[str, Any] = {"height": h, "width": w, "radius_rule": config.radius,
-                                  "depth_model": depth_cfg,
-                                  "attitude": "hold" if oracle else config.attitude}
+        oracle = config.graph.attitude == "recorded"
         # The plan goes into the graph whole unless the poses are made outside it.
         self.in_graph = config.poses == "kinematics" and config.odom_lead == 0 and not oracle
-        if config.attitude_tau is not None:
-            common["attitude_tau"] = float(config.attitude_tau)
-        if config.footprint is not None:
-            common["footprint_px"] = float(config.footprint)
-        if config.depth_fill is not None:
-            common["depth_fill"] = config.depth_fill
-        self.cfg_pushpull = pipeline.PipelineConfig(hole_fill="push_pull", **common)
-        self.cfg_fill, self.params = with_filler(self.cfg_pushpull, self.params, inpainter)
-        self.cfg_raw = pipeline.PipelineConfig(hole_fill="none", bg_color=HOLE_COLOR, **common)
+        self.cfg_fill = g.config
+        self.cfg_pushpull = g.with_hole_fill("push_pull")
+        self.cfg_raw = g.with_hole_fill("none", bg_color=HOLE_COLOR)
         self.pipeline = pipeline
-        self.uses_sensor = depth_model is None
+        self.uses_sensor = g.use_sensor_depth
 
     # ---------------------------------------------------------------------------- inputs
     def inputs(self, t: int) -> dict:
@@ -233,7 +223,7 @@ class Predictor:
         else:
             poses = np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)),
                                np.float64)
-        if self.config.attitude == "recorded":
+        if self.config.graph.attitude == "recorded":
             poses = with_recorded_attitude(poses, inp["gt_poses"], self.T_bc)
         return poses
 

@@ -228,7 +228,7 @@ def write_report(report_dir: str | os.PathLike, output: EvalOutput) -> list[Path
 
 def script_main(argv, script: str, build_parser, run, markdown_table) -> int:
     """The ``main`` of a measurement script under ``eval/``: ``--markdown JSON`` prints the
-    README table of an earlier results file; otherwise ``run(args, command_line)``.
+    docs table of an earlier results file; otherwise ``run(args, command_line)``.
 
     Args:
       argv: the arguments (None: ``sys.argv[1:]``).
@@ -257,5 +257,5 @@ def add_output_arguments(parser, default_out: str) -> None:
     a measurement script's parser (see :func:`script_main`)."""
     parser.add_argument("--out", default=default_out)
     parser.add_argument("--markdown", metavar="JSON",
-                        help="print the README's table of an earlier run's JSON, and exit")
+                        help="print the docs' table of an earlier run's JSON, and exit")
     parser.add_argument("--no-progress", action="store_true")

@@ -328,7 +328,7 @@ def summary_tables(rows: Sequence[tuple[str, dict]], spec: EvalSpec) -> list[str
 def add_spec_arguments(parser, ks: str) -> None:
     """Adds the options that pick an :class:`EvalSpec` (stages, seeds, size, rate, source
     frames and offsets) to a measurement script's parser; ``ks`` is the offsets' default."""
-    from jaxcomp.cli.options import parse_ints, parse_size
+    from jaxcomp.domains import parse_ints, parse_size
 
     parser.add_argument("--stages", default="early,middle,late")
     parser.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")

@@ -45,9 +45,11 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
 
     from jaxcomp import pipeline
     from jaxcomp.data import load_sequence, resolve_sequences
+    from jaxcomp.graph import GraphSpec
 
-    for name, value in (("delays", delays), ("stride", stride), ("mu", mu), ("eta", eta)):
-        check_value(f"tune cs: {name}", domain_of(EvalConfig, name), value)
+    for cls, name, value in ((EvalConfig, "delays", delays), (EvalConfig, "stride", stride),
+                             (GraphSpec, "mu", mu), (GraphSpec, "eta", eta)):
+        check_value(f"tune cs: {name}", domain_of(cls, name), value)
     grid = tuple(grid)
     check_value("tune cs: grid", dataclasses.replace(domain_of(EvalConfig, "cs_zref"),
                                                      sequence=True), grid)

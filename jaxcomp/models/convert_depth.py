@@ -561,7 +561,8 @@ def convert_depth_weights(
         JaxcompError: ``out`` cannot be written or replaced.
         CheckpointError: ``src`` is missing, unreadable, or does not fit the model.
     """
-    from jaxcomp.checkpoint import check_checkpoint_output, depth_param_problems, save_checkpoint
+    from jaxcomp.checkpoint import check_checkpoint_output, save_checkpoint
+    from jaxcomp.models.depth import depth_param_problems
 
     settings = ConvertDepthConfig(
         max_depth=max_depth, relative=relative, num_heads=num_heads,

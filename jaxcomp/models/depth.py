@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Any
 
 import flax.linen as nn
@@ -31,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcomp.checkpoint import CONFIG_NAME, load_checkpoint, reason
+from jaxcomp.errors import CheckpointError
 from jaxcomp.models.dpt import DPTConfig, DPTHead, resize_bilinear_align_corners
 from jaxcomp.models.vit import ViT, ViTConfig, cubic_taps, resample_axis
 
@@ -296,3 +299,96 @@ def predict_depth(params, config: DepthConfig, rgb: jax.Array) -> jax.Array:
     out = depth_forward(params, config, preprocess(rgb, config))
     out = resize_bilinear_align_corners(out[..., None], (h, w))[..., 0]
     return out[0] if single else out
+
+
+# ----------------------------------------------------------------------------- checkpoints
+# The model's own loaders (big_vision's per-model ``load``): jaxcomp.checkpoint reads and
+# writes trees and config.json; what makes a tree a depth network is this module's.
+def depth_param_problems(params, config) -> list[str]:
+    """Where a parameter tree lacks an array ``config``'s network needs, or has another shape.
+
+    Args:
+        params: a parameter tree {"encoder": ..., "head": ...} (arrays or shape structs).
+        config: the DepthConfig it should fit.
+
+    Returns:
+        One line per difference ("head/x missing", "head/y has shape (a,), expected (b,)"),
+        empty when the tree fits.
+    """
+    p = config.patch_size
+    x = jax.ShapeDtypeStruct((1, 2 * p, 2 * p, 3), np.float32)
+    want = jax.eval_shape(lambda x: DepthAnything(config).init(jax.random.key(0), x), x)["params"]
+    def name(path) -> str:
+        return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+
+    want = {name(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(want)}
+    got = {name(k): tuple(getattr(v, "shape", ()))
+           for k, v in jax.tree_util.tree_leaves_with_path(params)}  # fmt: skip
+    # Extra arrays are not a problem: the official tree carries refinenet4's first residual
+    # unit, which the network never uses (the deepest fusion block has no skip input).
+    problems = [f"{k} missing" for k in want if k not in got]
+    problems += [f"{k} has shape {got[k]}, expected {want[k]}"
+                 for k in want if k in got and got[k] != want[k]]  # fmt: skip
+    return problems
+
+
+def load_depth_checkpoint(path: str | os.PathLike):
+    """Loads a depth checkpoint (converted or workdir) and checks it against its model config.
+
+    Unlike :func:`load_depth_model` it accepts relative-depth weights under a metric head (an
+    initialisation for ``jaxcomp train depth --init``).
+
+    Args:
+        path: checkpoint directory or training workdir.
+
+    Returns:
+        (params, DepthConfig, the config.json dict).
+
+    Raises:
+        CheckpointError: not a depth checkpoint, its model config is invalid, or its parameters
+        are not those of that model (names or shapes).
+    """
+    params, cfg = load_checkpoint(path)
+    if cfg.get("kind") != "depth":
+        raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not a depth model")
+    try:
+        config = DepthConfig.from_dict(cfg["model"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(
+            f"{path}/{CONFIG_NAME}: invalid depth model config ({reason(e)})"
+        ) from None
+    if not isinstance(params, dict) or set(params) != {"encoder", "head"}:
+        raise CheckpointError(f"{path}: parameters lack the 'encoder'/'head' trees")
+    problems = depth_param_problems(params, config)
+    if problems:
+        raise CheckpointError(
+            f"{path}: parameters do not match its model config ({len(problems)} "
+            f"difference(s), e.g. {problems[0]})"
+        )
+    return params, config, cfg
+
+
+def load_depth_model(path: str | os.PathLike):
+    """Loads a depth checkpoint (converted or workdir) for inference.
+
+    Args:
+        path: checkpoint directory or training workdir.
+
+    Returns:
+        (params, DepthConfig).
+
+    Raises:
+        CheckpointError: see :func:`load_depth_checkpoint`; also relative-depth weights under a
+        metric head (not finetuned yet).
+    """
+    params, config, cfg = load_depth_checkpoint(path)
+    source = cfg.get("source") or {}
+    if config.head == "metric" and isinstance(source, dict) \
+            and source.get("trained_head") == "relative" and "step" not in cfg:
+        # Converted from the relative depth_anything_v2_<enc>.pth without --relative: an
+        # initialisation for finetuning (load_checkpoint reads it), never a metric model.
+        raise CheckpointError(
+            f"{path}: relative-depth weights with an untrained metric head; finetune them with "
+            "`jaxcomp train depth --init` or convert with --relative"
+        )
+    return params, config

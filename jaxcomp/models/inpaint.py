@@ -53,13 +53,18 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+import json
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcomp.checkpoint import CONFIG_NAME, load_checkpoint, load_tree, reason
+from jaxcomp.errors import CheckpointError
 from jaxcomp.models.depth import IMAGENET_MEAN, IMAGENET_STD
 
 # Named configurations (fields of InpaintConfig).
@@ -632,3 +637,96 @@ def encode(variables, config: InpaintConfig, x: jax.Array):
          "batch_stats": variables["batch_stats"]["encoder"]}
     _, aux = ResNetEncoder(config).apply(v, x)
     return tuple(f.astype(jnp.float32) for f in aux["features"])
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def load_inpaint_model(path: str | os.PathLike):
+    """Loads an inpaint checkpoint (converted or workdir) and checks it against its config.
+
+    A converted checkpoint's tree is the flax variables ``{"params", "batch_stats"}``; a
+    training workdir (``jaxcomp.training.fit`` with model state) holds the flax ``params`` as
+    its params and ``{"batch_stats": ...}`` as its model state (a joint ``train inpaint
+    --learn-gamma`` run's params are ``{"inpaint": flax params, "log_gamma"}``).
+
+    Args:
+        path: checkpoint directory or training workdir.
+
+    Returns:
+        (variables {"params", "batch_stats"}, InpaintConfig).
+
+    Raises:
+        CheckpointError: another kind of checkpoint (named), an invalid model config, or
+        variables that are not that model's (names or shapes); one line.
+    """
+    tree, cfg, workdir = load_tree(path)
+    if cfg.get("kind") != "inpaint":
+        raise CheckpointError(f"{path}: a {cfg.get('kind')!r} checkpoint, not an inpaint model")
+    try:
+        config = InpaintConfig.from_dict(cfg["model"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(
+            f"{path}/{CONFIG_NAME}: invalid inpaint model config ({reason(e)})"
+        ) from None
+    if workdir:
+        state = tree.get("model_state") or {}
+        params = tree["params"]
+        # A joint run (train inpaint --learn-gamma) trains the renderer's log gamma beside it.
+        if isinstance(params, dict) and set(params) == {"inpaint", "log_gamma"}:
+            params = params["inpaint"]
+        tree = {"params": params, "batch_stats": state.get("batch_stats")}
+    if not isinstance(tree, dict) or not isinstance(tree.get("params"), dict) \
+            or not isinstance(tree.get("batch_stats"), dict):
+        raise CheckpointError(f"{path}: lacks the 'params'/'batch_stats' trees of an inpaint "
+                              "model")
+    variables = {"params": tree["params"], "batch_stats": tree["batch_stats"]}
+    problems = variable_problems(variables, config)
+    if problems:
+        raise CheckpointError(
+            f"{path}: variables do not match its model config ({len(problems)} "
+            f"difference(s), e.g. {problems[0]})"
+        )
+    return variables, config
+
+
+class Inpainter(NamedTuple):
+    """A loaded inpaint checkpoint and the graph settings it was trained with.
+
+    Attributes:
+      variables: ``{"params", "batch_stats"}``.
+      model: its InpaintConfig.
+      gamma: the gamma its training renders used (learned: the value reached), or None (not
+        recorded, e.g. a converted checkpoint: the graph's default).
+      refine_band: the composite's band [px] it was trained with (0 if not recorded).
+      image_size: (width, height) it was trained at, or None.
+      step: the training step of a workdir, or None.
+    """
+
+    variables: Any
+    model: Any
+    gamma: float | None
+    refine_band: int
+    image_size: tuple[int, int] | None
+    step: int | None
+
+
+def load_inpainter(path: str | os.PathLike) -> Inpainter:
+    """Loads an inpaint checkpoint (:func:`jaxcomp.models.inpaint.load_inpaint_model`) with its
+    ``pipeline`` settings; a joint (``learn_gamma``) workdir's gamma is read from its latest
+    state.
+
+    Raises:
+      CheckpointError: see :func:`~jaxcomp.models.inpaint.load_inpaint_model` (one line).
+    """
+    variables, model = load_inpaint_model(path)
+    cfg = json.loads((Path(path) / CONFIG_NAME).read_text())
+    pipe = cfg.get("pipeline") or {}
+    gamma = pipe.get("gamma")
+    step = None
+    if pipe.get("learn_gamma"):
+        params, c = load_checkpoint(path)
+        gamma = float(np.exp(np.asarray(params["log_gamma"])))
+        step = c.get("step")
+    size = pipe.get("image_size")
+    return Inpainter(variables, model, None if gamma is None else float(gamma),
+                     int(pipe.get("refine_band", 0)), tuple(size) if size else None,
+                     step if step is not None else pipe.get("step"))

@@ -15,7 +15,7 @@ __all__ = ["RenderConfig", "RenderOutput", "rasterize", "sphere_radii", "PAPER_R
            "DEFAULT_FOOTPRINT"]
 
 PAPER_R = 3e-3  # the paper's radius factor R at 1280 px
-DEFAULT_FOOTPRINT = 0.7  # s of the "pixel" rule; measured in eval/footprint.py (README)
+DEFAULT_FOOTPRINT = 0.7  # s of the "pixel" rule; measured in eval/footprint.py (docs/renderer.md)
 
 
 def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str = "pixel",

@@ -48,25 +48,33 @@ A clock is anything with ``now()`` (seconds on the stamps' clock), ``sleep_until
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
-import gc
 import math
-import os
-import queue
-import threading
 import time
-from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import adapt, camera, kinematics, pipeline
+from jaxcomp import adapt, pipeline
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import JaxcompError
+from jaxcomp.runtime.adapter import OnlineAdapter
+from jaxcomp.runtime.buffers import (
+    ODOMETRY_KEEP_S,
+    WINDOW_STEP,
+    Commands,
+    Odometry,
+    OdometrySample,
+    plan_from_odometry,
+    window_need,
+    window_size,
+)
+from jaxcomp.runtime.clocks import SimClock, WallClock
+from jaxcomp.runtime.frames import CameraModel, EncodedDepth, SourceFrame, decode_depth, decode_rgb
+from jaxcomp.runtime.receiver import Prepared, Receiver
+from jaxcomp.runtime.threads import BACKGROUND_NICE, background_thread, freeze_gc, thaw_gc
 
 __all__ = [
     "CameraModel",
@@ -86,155 +94,24 @@ __all__ = [
     "window_size",
     "background_thread",
     "STALE_FACTOR",
+    "TIE_S",
+    # The pieces now in modules of their own (frames, clocks, buffers, receiver, adapter,
+    # threads), re-exported: the runtime's parts are imported from here.
+    "ODOMETRY_KEEP_S",
+    "WINDOW_STEP",
+    "BACKGROUND_NICE",
+    "Commands",
+    "Odometry",
+    "plan_from_odometry",
+    "window_need",
+    "freeze_gc",
+    "thaw_gc",
 ]
 
 STALE_FACTOR = 1.5  # a frame is stale once its age exceeds this many expected intervals
-# Odometry older than this behind the newest message is dropped (once twice as much has
-# gathered), so that a node running for hours holds minutes of it, not all: frames, however
-# late, are seconds old. [s]
-ODOMETRY_KEEP_S = 600.0
-WINDOW_STEP = 16  # command windows grow in steps of this many commands (one compile each)
 # A frame arriving exactly at a display tick is shown at that tick; stamps are sums of float64
 # multiples of a period, so exact ties can come out a few ulps late.
 TIE_S = 1e-9
-# The receiver, the link and the output threads run this much nicer than the display, so that
-# on a small CPU decoding, scoring and video encoding wait for the display's tick, not it for
-# them (10: the kernel then gives them about a tenth of a contended core).
-BACKGROUND_NICE = 10
-
-
-def background_thread(nice: int = BACKGROUND_NICE) -> bool:
-    """Lowers the calling thread's CPU priority by ``nice`` (Linux: niceness is per thread,
-    and threads the caller starts afterwards, e.g. a video encoder's, inherit it).
-
-    The display thread is the one with a deadline every period; the others only need to keep
-    up on average. Lowering them needs no privilege, unlike raising the display.
-
-    Args:
-      nice: how much nicer, 0 to 19.
-
-    Returns:
-      Whether the priority was lowered (False where the platform has no per-thread niceness).
-    """
-    try:
-        tid = threading.get_native_id()
-        now = os.getpriority(os.PRIO_PROCESS, tid)
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, now + int(nice)))
-    except (AttributeError, OSError):  # no per-thread niceness (not Linux): keep going
-        return False
-    return True
-
-
-# A full (generation-2) collection walks every object the collector tracks. With jax, flax and
-# the graph loaded that took 45-72 ms on a 2-core VM, inside a display tick: one late and two
-# dropped ticks per 20 s at 320x180 (measured, gc.callbacks). What exists after warmup lives
-# as long as the run, so a wall-clock runtime freezes it out of the collector's walk
-# (gc.freeze); objects made afterwards are still collected, and close() thaws it.
-_GC_LOCK = threading.Lock()
-_GC_HOLDERS = [0]
-
-
-def _freeze_gc() -> None:
-    with _GC_LOCK:
-        if _GC_HOLDERS[0] == 0:
-            gc.collect()  # what is garbage now is freed, not frozen
-            gc.freeze()
-        _GC_HOLDERS[0] += 1
-
-
-def _thaw_gc() -> None:
-    with _GC_LOCK:
-        _GC_HOLDERS[0] -= 1
-        if _GC_HOLDERS[0] == 0:
-            gc.unfreeze()
-
-
-# ------------------------------------------------------------------------------ the inputs
-@dataclasses.dataclass(frozen=True, eq=False)
-class CameraModel:
-    """The robot's camera: image size, intrinsics and mount.
-
-    Attributes:
-      width, height: image size [px].
-      K: (3, 3) float64 pinhole intrinsics.
-      T_base_camera: (4, 4) float64 pose of the optical frame in the base frame.
-    """
-
-    width: int
-    height: int
-    K: np.ndarray
-    T_base_camera: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True)
-class EncodedDepth:
-    """A depth image as the robot sends it: a 16-bit PNG, metres = value / scale, 0 unknown.
-
-    Attributes:
-      data: the PNG file's bytes.
-      scale: units per metre (1000: millimetres).
-    """
-
-    data: bytes
-    scale: float
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class SourceFrame:
-    """One video frame as the robot captures and sends it.
-
-    Attributes:
-      index: frame number in the source stream.
-      stamp: capture time [s] (float64, the source's clock).
-      rgb: the image as sent: JPEG or PNG bytes (decoded by the receiver), or (H, W, 3) uint8
-        RGB.
-      depth: sensor depth: (H, W) float32 metres (0 = unknown), an :class:`EncodedDepth`, or
-        None.
-      T_world_camera: (4, 4) float64 camera pose at the stamp (the frame's odometry, which
-        travels with it), or None: the runtime takes the odometry's at the stamp
-        (:meth:`Runtime.on_frame`).
-    """
-
-    index: int
-    stamp: float
-    rgb: bytes | np.ndarray
-    depth: np.ndarray | EncodedDepth | None
-    T_world_camera: np.ndarray | None = None
-
-
-def decode_rgb(data: bytes | np.ndarray, where: str = "frame") -> np.ndarray:
-    """JPEG/PNG bytes (or an RGB array, returned as it is) -> (H, W, 3) uint8 RGB.
-
-    Raises:
-      JaxcompError: the bytes are not a decodable image (one line naming ``where``).
-    """
-    if isinstance(data, np.ndarray):
-        return data
-    from jaxcomp.data.sequence.reader import quiet_cv2
-
-    with quiet_cv2():
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise JaxcompError(f"{where}: cannot decode the image ({len(data)} bytes)")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def decode_depth(depth: np.ndarray | EncodedDepth | None, where: str = "frame"
-                 ) -> np.ndarray | None:
-    """Sensor depth as sent -> (H, W) float32 metres (0 = unknown), or None.
-
-    Raises:
-      JaxcompError: an encoded depth that is not a 16-bit single-channel PNG.
-    """
-    if depth is None or isinstance(depth, np.ndarray):
-        return depth
-    from jaxcomp.data.sequence.reader import quiet_cv2
-
-    with quiet_cv2():
-        img = cv2.imdecode(np.frombuffer(depth.data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None or img.dtype != np.uint16 or img.ndim != 2:
-        raise JaxcompError(f"{where}: depth is not a 16-bit single-channel PNG")
-    return img.astype(np.float32) / np.float32(depth.scale)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,418 +138,6 @@ class RuntimeConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, prefix="runtime: ")
-
-
-def window_size(n: int) -> int:
-    """A command window that holds ``n`` commands, rounded up to a multiple of 16."""
-    return int(WINDOW_STEP * math.ceil(max(n, 1) / WINDOW_STEP))
-
-
-# ----------------------------------------------------------------------------------- clocks
-class SimClock:
-    """Simulated time: it moves only when told (``sleep_until``), never by processing."""
-
-    realtime = False
-
-    def __init__(self, t0: float = 0.0) -> None:
-        self._t = float(t0)
-
-    def now(self) -> float:
-        return self._t
-
-    def sleep_until(self, t: float) -> None:
-        self._t = max(self._t, float(t))
-
-    def wall(self, t: float) -> float:  # noqa: ARG002 - no wall clock behind it
-        return math.nan
-
-
-class WallClock:
-    """The wall clock, mapped onto the stream's time: ``now() = t0 + (perf_counter() - w0)``.
-
-    Args:
-      t0: the stream time [s] that the moment of construction (or ``start``) maps to.
-    """
-
-    realtime = True
-
-    def __init__(self, t0: float = 0.0) -> None:
-        self.start(t0)
-
-    def start(self, t0: float) -> None:
-        """Restarts the mapping: now() is ``t0`` at this moment."""
-        self.t0 = float(t0)
-        self.w0 = time.perf_counter()
-
-    def now(self) -> float:
-        return self.t0 + (time.perf_counter() - self.w0)
-
-    def wall(self, t: float) -> float:
-        """The perf_counter() value at which stream time ``t`` comes."""
-        return self.w0 + (float(t) - self.t0)
-
-    def sleep_until(self, t: float) -> None:
-        while True:
-            dt = self.wall(t) - time.perf_counter()
-            if dt <= 0:
-                return
-            time.sleep(min(dt, 0.05))
-
-
-# ------------------------------------------------------------------------------- the buffers
-class OdometrySample(NamedTuple):
-    """One odometry pose, with what the rollout reads of it (computed once, on arrival).
-
-    Attributes:
-      stamp: its time [s].
-      T_world_camera: (4, 4) float64 camera pose.
-      state: (6,) float32 base state (x, y, theta, z, roll, pitch).
-      rates: (3,) float32 rates of (z, roll, pitch), the backward difference from the sample
-        before it (zeros for the first).
-      arrival: when it arrived [s].
-    """
-
-    stamp: float
-    T_world_camera: np.ndarray
-    state: np.ndarray
-    rates: np.ndarray
-    arrival: float
-
-
-class _Commands:
-    """Operator commands as they are sent, in a growing buffer (thread-safe)."""
-
-    def __init__(self) -> None:
-        self._t = np.zeros(256, np.float64)
-        self._v = np.zeros((256, 2), np.float64)
-        self._n = 0
-        self._lock = threading.Lock()
-
-    def add(self, stamp: float, v: float, omega: float) -> None:
-        with self._lock:
-            if self._n and stamp < self._t[self._n - 1]:
-                raise JaxcompError(f"command at {stamp:.6f} s is before the previous one "
-                                   f"({self._t[self._n - 1]:.6f} s)")
-            if self._n == len(self._t):
-                self._t = np.concatenate([self._t, np.zeros_like(self._t)])
-                self._v = np.concatenate([self._v, np.zeros_like(self._v)])
-            self._t[self._n] = stamp
-            self._v[self._n] = (v, omega)
-            self._n += 1
-
-    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        """(times (M,), values (M, 2)) of every command so far (views; appends do not move
-        what they show)."""
-        with self._lock:
-            return self._t[: self._n], self._v[: self._n]
-
-
-@jax.jit
-def _odom_terms(T_world_base, prev_state, dt):
-    """(6,) float32 base state of a base pose and (3,) attitude rates from the previous state
-    (zeros where ``dt`` is 0), as :func:`jaxcomp.pipeline.plan_from_sequence` computes them;
-    one jit, so that an odometry message costs one call, not a dozen eager ops."""
-    state = camera.planar_from_pose(T_world_base)
-    ok = dt > 0
-    rates = kinematics.attitude_rates(prev_state, state, jnp.where(ok, dt, 1.0))
-    return state, jnp.where(ok, rates, 0.0).astype(jnp.float32)
-
-
-def _terms(T_world_camera: np.ndarray, inv_bc: np.ndarray, prev: OdometrySample | None,
-           stamp: float) -> tuple[np.ndarray, np.ndarray]:
-    """(state, rates) float32 numpy of an odometry pose (rates zero without a previous
-    sample)."""
-    f32 = np.float32
-    # The product in float64 on the host, then float32, as plan_from_sequence does.
-    T_wb = np.asarray(np.asarray(T_world_camera, np.float64) @ inv_bc, f32)
-    prev_state = prev.state if prev is not None else np.zeros(6, f32)
-    dt = f32(stamp - prev.stamp) if prev is not None and stamp > prev.stamp else f32(0)
-    state, rates = _odom_terms(T_wb, prev_state, dt)
-    return np.asarray(state, f32), np.asarray(rates, f32)
-
-
-class _Odometry:
-    """Arrived odometry, sorted by stamp (thread-safe); the last ``ODOMETRY_KEEP_S`` (to
-    twice that) behind the newest message are kept."""
-
-    def __init__(self, T_base_camera: np.ndarray) -> None:
-        self.inv_bc = np.linalg.inv(np.asarray(T_base_camera, np.float64))
-        self._stamps: list[float] = []
-        self._samples: list[OdometrySample] = []
-        self._lock = threading.Lock()
-
-    def add(self, stamp: float, T_world_camera: np.ndarray, arrival: float) -> None:
-        with self._lock:
-            # bisect on the list: np.searchsorted would copy it into an array on every call
-            k = bisect.bisect_left(self._stamps, stamp)
-            if k < len(self._stamps) and self._stamps[k] == stamp:
-                return  # the same message twice
-            prev = self._samples[k - 1] if k > 0 else None
-            state, rates = _terms(T_world_camera, self.inv_bc, prev, stamp)
-            s = OdometrySample(float(stamp), np.asarray(T_world_camera, np.float64), state,
-                               rates, float(arrival))
-            self._stamps.insert(k, float(stamp))
-            self._samples.insert(k, s)
-            if k + 1 < len(self._samples):  # a late message: its successor's rate changes
-                nxt = self._samples[k + 1]
-                _, r = _terms(nxt.T_world_camera, self.inv_bc, s, nxt.stamp)
-                self._samples[k + 1] = nxt._replace(rates=r)
-            if self._stamps[-1] - self._stamps[0] > 2 * ODOMETRY_KEEP_S:
-                cut = bisect.bisect_left(self._stamps, self._stamps[-1] - ODOMETRY_KEEP_S)
-                del self._stamps[:cut], self._samples[:cut]
-
-    def newest(self) -> OdometrySample | None:
-        with self._lock:
-            return self._samples[-1] if self._samples else None
-
-    def pose_at(self, stamp: float) -> np.ndarray | None:
-        """(4, 4) camera pose at ``stamp``: interpolated between the arrived samples around it
-        (linear in translation, slerp in rotation), the nearest end outside them, None
-        without any."""
-        from jaxcomp.data.poses import interpolate_poses
-
-        with self._lock:
-            if not self._samples:
-                return None
-            k = bisect.bisect_left(self._stamps, stamp)
-            if k < len(self._stamps) and self._stamps[k] == stamp:
-                return self._samples[k].T_world_camera
-            if k == 0 or k == len(self._samples):
-                return self._samples[min(k, len(self._samples) - 1)].T_world_camera
-            a, b = self._samples[k - 1], self._samples[k]
-        return interpolate_poses(np.array([a.stamp, b.stamp]),
-                                 np.stack([a.T_world_camera, b.T_world_camera]),
-                                 np.array([stamp]))[0]
-
-    def at_frame(self, stamp: float, T_world_camera: np.ndarray, arrival: float
-                 ) -> OdometrySample:
-        """The pose a frame carries, as a sample (rates from the odometry before it)."""
-        with self._lock:
-            k = bisect.bisect_left(self._stamps, stamp)
-            prev = self._samples[k - 1] if k > 0 else None
-        state, rates = _terms(T_world_camera, self.inv_bc, prev, stamp)
-        return OdometrySample(float(stamp), np.asarray(T_world_camera, np.float64), state,
-                              rates, float(arrival))
-
-
-def _plan(odom: OdometrySample, t_end: float, commands: tuple[np.ndarray, np.ndarray],
-          window: int, T_base_camera: np.ndarray) -> pipeline.KinematicPlan:
-    """The rollout from ``odom`` to display time ``t_end`` (one future frame), as
-    :func:`jaxcomp.pipeline.plan_from_sequence` builds it from a recorded sequence."""
-    ct, cv = commands
-    if len(ct) == 0:
-        # Nothing sent yet: the robot is taken to stand still.
-        ct, cv = np.array([odom.stamp]), np.zeros((1, 2))
-    times, values = pipeline.command_window(ct, cv, odom.stamp, t_end, window)
-    f32 = np.float32
-    return pipeline.KinematicPlan(
-        state0=odom.state, command_times=times.astype(f32), commands=values.astype(f32),
-        display_times=np.array([max(t_end - odom.stamp, 0.0)], f32),
-        T_base_camera=np.asarray(T_base_camera, f32), rates0=odom.rates)
-
-
-def _window_need(commands: tuple[np.ndarray, np.ndarray], t0: float, t1: float) -> int:
-    ct = commands[0]
-    i0 = max(int(np.searchsorted(ct, t0, side="right")) - 1, 0)
-    i1 = max(int(np.searchsorted(ct, t1, side="right")), i0 + 1)
-    return i1 - i0
-
-
-# ------------------------------------------------------------------------------ the receiver
-@dataclasses.dataclass(eq=False)
-class Prepared:
-    """A received frame after the receiver stage.
-
-    Attributes:
-      index, stamp, arrival: the source frame's number, capture time and arrival time [s].
-      rgb: (H, W, 3) uint8 the decoded image (the delayed raw feed).
-      depth: (H, W) float32 sensor depth as received (None with network depth).
-      T_world_camera: (4, 4) float64 its pose.
-      cloud: the :class:`jaxcomp.pipeline.PreparedFrame` (device arrays).
-      decode_ms, prepare_ms: host decode time and receiver-stage time [ms].
-      ready_wall: perf_counter() when it was ready.
-    """
-
-    index: int
-    stamp: float
-    arrival: float
-    rgb: np.ndarray
-    depth: np.ndarray | None
-    T_world_camera: np.ndarray
-    cloud: Any
-    decode_ms: float
-    prepare_ms: float
-    ready_wall: float
-
-
-class Receiver:
-    """The receiver thread: decodes each arriving frame and runs the receiver stage.
-
-    Args:
-      prepare: SourceFrame -> Prepared (decode and :func:`jaxcomp.pipeline.prepare_frame`).
-      sync: see :class:`RuntimeConfig` (True: no frame is ever skipped).
-      after: called on the thread with (previous newest Prepared or None, new Prepared) once
-        each frame is the newest (the online adapter); what it returns is added to the
-        frame's record. With ``sync`` the frame counts as handled only after it.
-    """
-
-    def __init__(self, prepare: Callable[[SourceFrame, float], Prepared], sync: bool = True,
-                 after: Callable[[Prepared | None, Prepared], None] | None = None) -> None:
-        self._prepare, self._sync, self._after = prepare, sync, after
-        self._queue: queue.Queue = queue.Queue()
-        self._cond = threading.Condition()
-        self._submitted = 0
-        self._handled = 0
-        self._newest: Prepared | None = None
-        self._error: BaseException | None = None
-        self.records: list[dict[str, Any]] = []  # one per frame handed over
-        self._thread = threading.Thread(target=self._work, name="jaxcomp-receiver", daemon=True)
-        self._thread.start()
-
-    def submit(self, frame: SourceFrame, arrival: float) -> None:
-        """Hands over an arrived frame (returns at once)."""
-        self.check()
-        with self._cond:
-            self._submitted += 1
-        self._queue.put((frame, float(arrival)))
-
-    def _record(self, frame: SourceFrame, arrival: float, **kw) -> None:
-        self.records.append({"index": int(frame.index), "stamp": float(frame.stamp),
-                             "arrival": float(arrival), **kw})
-
-    def _work(self) -> None:
-        background_thread()
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            items = [item]
-            if not self._sync:  # the wall clock: skip to the newest waiting frame
-                while True:
-                    try:
-                        nxt = self._queue.get_nowait()
-                    except queue.Empty:
-                        break
-                    if nxt is None:
-                        self._queue.put(None)
-                        break
-                    items.append(nxt)
-            items.sort(key=lambda fa: fa[0].stamp)
-            for frame, arrival in items[:-1]:
-                self._record(frame, arrival, status="dropped")
-            frame, arrival = items[-1]
-            try:
-                newest = self._newest
-                if newest is not None and frame.stamp <= newest.stamp:
-                    # Overtaken on the link: a newer frame is already shown.
-                    self._record(frame, arrival, status="overtaken")
-                else:
-                    got = self._prepare(frame, arrival)
-                    with self._cond:  # shown from now on (on the wall clock)
-                        self._newest = got
-                    rec = {"status": "prepared", "decode_ms": got.decode_ms,
-                           "prepare_ms": got.prepare_ms}
-                    if self._after is not None:
-                        rec.update(self._after(newest, got) or {})
-                    self._record(frame, arrival, **rec)
-            except BaseException as e:  # re-raised on the caller's thread
-                with self._cond:
-                    self._error = e
-                    self._handled += len(items)
-                    self._cond.notify_all()
-                return
-            with self._cond:
-                self._handled += len(items)
-                self._cond.notify_all()
-
-    def check(self) -> None:
-        """Re-raises an error of the receiver thread on the caller's thread."""
-        if self._error is not None:
-            raise self._error
-
-    def newest(self, wait: bool) -> Prepared | None:
-        """The newest prepared frame; with ``wait``, once every frame handed over is done."""
-        with self._cond:
-            if wait:
-                while self._handled < self._submitted and self._error is None:
-                    self._cond.wait()
-            newest = self._newest
-        self.check()
-        return newest
-
-    def close(self) -> None:
-        """Stops the thread (after the frame it is preparing)."""
-        self._queue.put(None)
-        self._thread.join(timeout=600)
-
-
-# ------------------------------------------------------------------------ online adaptation
-class OnlineAdapter:
-    """(mu, eta) adapted from each prepared frame, predicted from the one before it
-    (:func:`jaxcomp.adapt.adapt_step`; see :mod:`jaxcomp.adapt`).
-
-    Args:
-      camera_model: the camera.
-      params: the pipeline params (gamma; the dynamics it starts from are ``start``).
-      start: (mu, eta) to start from.
-      commands: the runtime's command buffer.
-      odometry: the runtime's odometry buffer (the rates of the source pose).
-      window: static command window (None: grown in steps of 16).
-    """
-
-    def __init__(self, camera_model: CameraModel, params: dict, start: tuple[float, float],
-                 commands: _Commands, odometry: _Odometry, window: int | None = None) -> None:
-        self.camera = camera_model
-        self.config = adapt.AdaptConfig(height=camera_model.height, width=camera_model.width,
-                                        gamma=float(pipeline.gamma_of(params)))
-        self.start = (float(start[0]), float(start[1]))
-        self.state = adapt.init_state(self.config, *self.start)
-        self._commands, self._odometry = commands, odometry
-        self._window = window
-        self.updates: list[dict[str, Any]] = []
-
-    @property
-    def dynamics(self) -> dict:
-        """The current ``params["dynamics"]``."""
-        return self.state.params
-
-    @property
-    def gains(self) -> tuple[float, float]:
-        return adapt.gains(self.state)
-
-    def inputs(self, prev: Prepared, new: Prepared):
-        """(Observation, PredictionInputs) of ``new`` predicted from ``prev``."""
-        cmds = self._commands.snapshot()
-        need = window_size(_window_need(cmds, prev.stamp, new.stamp))
-        self._window = max(self._window or 0, need)
-        src = self._odometry.at_frame(prev.stamp, prev.T_world_camera, prev.arrival)
-        plan = _plan(src, new.stamp, cmds, self._window, self.camera.T_base_camera)
-        depth = prev.depth if prev.depth is not None else np.asarray(prev.cloud.depth)
-        f32 = np.float32
-        obs = adapt.Observation(new.rgb, np.asarray(new.T_world_camera, f32))
-        inp = adapt.PredictionInputs(prev.rgb, np.asarray(depth, f32),
-                                     np.asarray(self.camera.K, f32),
-                                     np.asarray(prev.T_world_camera, f32), plan)
-        return obs, inp
-
-    def __call__(self, prev: Prepared | None, new: Prepared) -> dict[str, Any]:
-        """Updates the gains with ``new`` (nothing for the first frame); returns what the
-        receiver records of it."""
-        if prev is None:
-            return {}
-        obs, inp = self.inputs(prev, new)
-        t0 = time.perf_counter()
-        state = adapt.adapt_step(self.config, self.state, obs, inp)
-        jax.block_until_ready(state.params)
-        ms = (time.perf_counter() - t0) * 1e3
-        self.state = state
-        mu, eta = self.gains
-        loss = float(state.loss)
-        rec = {"adapt_ms": ms, "mu": mu, "eta": eta,
-               "adapt_loss": loss if math.isfinite(loss) else None,
-               "adapt_verdict": adapt.VERDICTS[int(state.verdict)], "adapt_source": prev.index}
-        self.updates.append({"frame": new.index, **rec})
-        return rec
 
 
 # ------------------------------------------------------------------------------- the display
@@ -810,8 +275,8 @@ class Runtime:
 
             _malloc.tune()
         self._K = np.asarray(camera_model.K, np.float32)
-        self._commands = _Commands()
-        self._odometry = _Odometry(camera_model.T_base_camera)
+        self._commands = Commands()
+        self._odometry = Odometry(camera_model.T_base_camera)
         self._window = self.config.command_window or WINDOW_STEP
         self._arrivals: list[float] = []
         self.adapter = None
@@ -917,17 +382,18 @@ class Runtime:
         got = self._prepare(frame, frame.stamp)
         t1 = time.perf_counter()
         odom = self._odometry.at_frame(got.stamp, got.T_world_camera, got.stamp)
-        plan = _plan(odom, got.stamp + 1.0 / self.config.fps, self._commands.snapshot(),
-                     self._window, self.camera.T_base_camera)
+        plan = plan_from_odometry(odom, got.stamp + 1.0 / self.config.fps,
+                                  self._commands.snapshot(), self._window,
+                                  self.camera.T_base_camera)
         _display(self.display_params(), self.display_config, got.cloud, plan)
         t2 = time.perf_counter()
         out = {"receiver_s": t1 - t0, "display_s": t2 - t1}
         if self.adapter is not None:
             cmds = self._commands.snapshot()
-            win = self.adapter._window or window_size(_window_need(
+            win = self.adapter._window or window_size(window_need(
                 cmds, got.stamp, got.stamp + 1.0))
             self.adapter._window = win
-            plan = _plan(odom, got.stamp + 0.2, cmds, win, self.camera.T_base_camera)
+            plan = plan_from_odometry(odom, got.stamp + 0.2, cmds, win, self.camera.T_base_camera)
             obs = adapt.Observation(got.rgb, np.asarray(got.T_world_camera, np.float32))
             depth = got.depth if got.depth is not None else np.asarray(got.cloud.depth)
             inp = adapt.PredictionInputs(got.rgb, np.asarray(depth, np.float32), self._K,
@@ -936,7 +402,7 @@ class Runtime:
                                                    obs, inp).params)
             out["adapt_s"] = time.perf_counter() - t2
         if not self.config.sync and not self._gc_frozen:
-            _freeze_gc()  # on the wall clock from here on: no full collection inside a tick
+            freeze_gc()  # on the wall clock from here on: no full collection inside a tick
             self._gc_frozen = True
         return out
 
@@ -964,10 +430,10 @@ class Runtime:
             # The image's own pose travels with it: newer than any odometry that arrived.
             odom = self._odometry.at_frame(shown.stamp, shown.T_world_camera, shown.arrival)
         cmds = self._commands.snapshot()
-        need = window_size(_window_need(cmds, odom.stamp, t))
+        need = window_size(window_need(cmds, odom.stamp, t))
         if need > self._window:
             self._window = need  # a longer horizon than seen so far: one more compile
-        plan = _plan(odom, float(t), cmds, self._window, self.camera.T_base_camera)
+        plan = plan_from_odometry(odom, float(t), cmds, self._window, self.camera.T_base_camera)
         params = self.display_params()
         t1 = time.perf_counter()
         image, pose, holes = _display(params, self.display_config, shown.cloud, plan)
@@ -1016,7 +482,7 @@ class Runtime:
         self.receiver.close()
         if self._gc_frozen:
             self._gc_frozen = False
-            _thaw_gc()
+            thaw_gc()
 
     def __enter__(self) -> Runtime:
         return self

@@ -287,7 +287,7 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
 
     import jax
 
-    from jaxcomp.checkpoint import load_depth_checkpoint
+    from jaxcomp.models.depth import load_depth_checkpoint
     from jaxcomp.training import fit, maybe_initialize_distributed
 
     maybe_initialize_distributed()
@@ -547,8 +547,7 @@ def predict_depth_files(ckpt, inputs, out, *, overwrite: bool = False,
     import jax
     from tqdm import tqdm
 
-    from jaxcomp.checkpoint import load_depth_model
-    from jaxcomp.models.depth import predict_depth
+    from jaxcomp.models.depth import load_depth_model, predict_depth
 
     params, config = load_depth_model(ckpt)
     predict = jax.jit(predict_depth, static_argnums=1)

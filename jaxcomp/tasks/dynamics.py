@@ -19,7 +19,7 @@ would run instead: a least-squares fit of mu, eta to the recorded poses alone (n
   already points the right way; ``levels > 1`` adds a coarse-to-fine block-mean pyramid over
   the first ``coarse_fraction`` of the steps (:func:`jaxcomp.dynamics.level_weights`). On the
   synthetic drives the pyramid converged more slowly (block means wash out the texture that
-  forward motion shifts), so the default is ``levels=1``; README, "Learning mu and eta".
+  forward motion shifts), so the default is ``levels=1``; docs/learning.md.
   gamma is not annealed (it is learned throughout, when learned).
 * **Optimiser.** Adam with cosine decay (default): the batches are stochastic and the loss
   changes with the pyramid schedule, which L-BFGS's curvature pairs assume fixed;
@@ -46,8 +46,8 @@ from typing import Any
 import numpy as np
 
 from jaxcomp._io import check_output
+from jaxcomp.data.gains import DEFAULT_GROUP, GROUP_BY
 from jaxcomp.domains import check_fields, setting
-from jaxcomp.dynamics import DEFAULT_GROUP, GROUP_BY
 from jaxcomp.errors import ConfigError, JaxcompError, SequenceError
 
 __all__ = ["DynamicsTrainConfig", "LEARNABLE", "train_dynamics", "prepare_samples",
@@ -86,7 +86,7 @@ class DynamicsTrainConfig:
         recorded target frames' (an IMU's attitude and the height: no slip in them; mu, eta
         still come from the images alone, never from recorded x, y, theta), or
         PipelineConfig's "hold", "rate" or "damped". The terrain's unmodelled attitude is
-        what biases a fit that holds it (README, "Two terrains").
+        what biases a fit that holds it (docs/learning.md, "Two terrains").
       levels: pyramid levels of the coarse-to-fine loss (1, the default: full resolution
         only; measured faster to converge on the synthetic drives).
       coarse_fraction: part of the steps spent coarse-to-fine.
@@ -223,7 +223,7 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
 
     from jaxcomp import pipeline
     from jaxcomp.data import load_sequence, resolve_sequences
-    from jaxcomp.dynamics import group_key
+    from jaxcomp.data.gains import group_key
 
     paths = resolve_sequences(config.data)
     seqs = [load_sequence(p) for p in paths]
@@ -351,17 +351,33 @@ def _optimizer(config: DynamicsTrainConfig, params: dict):
     return optax.multi_transform({"gains": base, "depth": depth_tx}, labels)
 
 
-def _init_params(config: DynamicsTrainConfig, n_groups: int, depth_params) -> dict:
+def fit_graph(config: DynamicsTrainConfig, height: int, width: int, depth_model=None,
+              depth_params=None):
+    """The graph the fit trains, assembled by :func:`jaxcomp.graph.build` like every front
+    end's: the starting mu0, eta0, gamma0, holes left open (they are out of the loss), the
+    attitude model ("target" rolls out held; the target frames' attitude replaces it)."""
+    from jaxcomp import graph
+
+    spec = graph.GraphSpec(inpaint="none", gamma=config.gamma0, mu=config.mu0, eta=config.eta0,
+                           attitude="recorded" if config.attitude == "target"
+                           else config.attitude)
+    info = {"source": "sensor"} if depth_model is None else {
+        "source": config.depth, "input_short_side": int(depth_model.input_size)}
+    loaded = graph.Loaded(spec, depth_params=depth_params, depth_config=depth_model,
+                          depth_info=info)
+    return graph.build(loaded, height, width, hole_fill="none")
+
+
+def _init_params(config: DynamicsTrainConfig, n_groups: int, start: dict) -> dict:
+    """The fit's params: ``start`` (:func:`fit_graph`'s) with (G,) per-group gains."""
     import jax.numpy as jnp
 
-    from jaxcomp import pipeline
-
-    p = pipeline.default_params(config.gamma0, depth_params, config.mu0, config.eta0)
     full = lambda x: jnp.full((n_groups,), x, jnp.float32)  # noqa: E731
-    return {"log_gamma": full(p["log_gamma"]) if "gamma" in config.per_group else p["log_gamma"],
-            "dynamics": {"log_mu": full(p["dynamics"]["log_mu"]),
-                         "log_eta": full(p["dynamics"]["log_eta"])},
-            "depth": depth_params}
+    return {"log_gamma": full(start["log_gamma"]) if "gamma" in config.per_group
+            else start["log_gamma"],
+            "dynamics": {"log_mu": full(start["dynamics"]["log_mu"]),
+                         "log_eta": full(start["dynamics"]["log_eta"])},
+            "depth": start["depth"]}
 
 
 def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
@@ -417,12 +433,8 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
 
 
 def pipeline_config(config: DynamicsTrainConfig, height: int, width: int, depth_model=None):
-    """The static graph settings of the fit: holes left open (they are out of the loss)."""
-    from jaxcomp import pipeline
-
-    attitude = "hold" if config.attitude == "target" else config.attitude
-    return pipeline.PipelineConfig(height=height, width=width, hole_fill="none",
-                                   depth_model=depth_model, attitude=attitude)
+    """The static graph settings of the fit (:func:`fit_graph`'s)."""
+    return fit_graph(config, height, width, depth_model).config
 
 
 def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfig,
@@ -507,13 +519,14 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     import jax.numpy as jnp
 
     from jaxcomp import dynamics
+    from jaxcomp.data import gains
     from jaxcomp.training import fit
 
     out = Path(out)
     check_output(out, "dir", what="--out")
     depth_params = depth_model = None
     if config.depth != "sensor":
-        from jaxcomp.checkpoint import load_depth_model
+        from jaxcomp.models.depth import load_depth_model
 
         if not Path(config.depth).exists():
             raise JaxcompError(f"{config.depth}: --depth checkpoint not found (or 'sensor')")
@@ -527,8 +540,9 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
             print(f"warning: group {g!r}: mean |heading change| over a sample's horizon is "
                   f"{t:.3f} rad (< {ETA_MIN_TURN_RAD} rad); eta is not pinned down by these "
                   "drives (add turning drives)", file=sys.stderr)
-    pcfg = pipeline_config(config, samples.height, samples.width, depth_model)
-    params = _init_params(config, len(samples.groups), depth_params)
+    start = fit_graph(config, samples.height, samples.width, depth_model, depth_params)
+    pcfg = start.config
+    params = _init_params(config, len(samples.groups), start.params)
     loss_fn = make_loss(config, pcfg, samples.groups)
 
     def get_batch(step: int) -> dict:
@@ -558,7 +572,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     learned_gamma = "gamma" in config.learn
     groups = {}
     for g, name in enumerate(samples.groups):
-        groups[name] = dynamics.GroupDynamics(
+        groups[name] = gains.GroupDynamics(
             mu=float(mu[g]), eta=float(eta[g]),
             gamma=(float(gam[g]) if gam.ndim else float(gam)) if learned_gamma else None,
             loss=losses[g], steps=int(state.step), sequences=tuple(samples.sequences[g]))
@@ -567,8 +581,8 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     cfg_json = {k: v for k, v in run_config["train"].items() if k not in ("data",)}
     cfg_json.update(data=list(config.data), mu0=config.mu0, eta0=config.eta0,
                     turn_rad={g: t for g, t in zip(samples.groups, samples.turn, strict=True)})
-    dyn = dynamics.Dynamics(groups, config.group_by, cfg_json)
-    dynamics.write_dynamics(out / "dynamics.json", dyn)
+    dyn = gains.Dynamics(groups, config.group_by, cfg_json)
+    gains.write_dynamics(out / "dynamics.json", dyn)
     if "depth" in config.learn:
         # The finetuned network as a depth checkpoint of its own, for --depth elsewhere.
         from jaxcomp.checkpoint import save_checkpoint
@@ -586,7 +600,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
 
 def fit_summary(out: str | os.PathLike) -> str:
     """One line per group of ``out/dynamics.json``, for the command line."""
-    from jaxcomp.dynamics import load_dynamics
+    from jaxcomp.data.gains import load_dynamics
 
     d = load_dynamics(Path(out) / "dynamics.json")
     lines = []

@@ -45,7 +45,7 @@ with t + k inside the sequence. The network sees I_t and the raw render exactly 
   (:func:`jaxcomp.training.fit` ``init_model_state``); the loop is ``fit`` (checkpoints,
   resume, ``metrics.jsonl``, progress bar, data mesh).
 
-The workdir is an inpaint checkpoint (:func:`jaxcomp.checkpoint.load_inpaint_model`):
+The workdir is an inpaint checkpoint (:func:`jaxcomp.models.inpaint.load_inpaint_model`):
 ``config.json`` is ``{"kind": "inpaint", "model": InpaintConfig fields (float32),
 "pipeline": {"gamma", "learn_gamma", "refine_band", "image_size", "depth", "step"}, "source":
 {"init"}, "train": {...}}``, with ``pipeline.gamma`` the gamma the renders used (the learned
@@ -60,13 +60,16 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
 
 import numpy as np
 
 from jaxcomp._io import check_output
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError, SequenceError
+from jaxcomp.graph import resolve_gamma
+
+# The loaded filler is the model's (jaxcomp.models.inpaint); re-exported for training's users.
+from jaxcomp.models.inpaint import Inpainter, load_inpainter
 
 __all__ = ["InpaintTrainConfig", "Inpainter", "PairSet", "LOSSES", "REGIONS", "CONFIGS",
            "CURVE_NAME", "MAX_SKIPPED", "load_frames", "check_delays", "render_config",
@@ -347,7 +350,7 @@ def render_pairs(pairs: PairSet, gamma: float | None, depth_input: bool = False,
 
     from jaxcomp import pipeline
 
-    params = pipeline.default_params(pipeline.DEFAULT_GAMMA if gamma is None else gamma)
+    params = pipeline.default_params(resolve_gamma(gamma)[0])
     pcfg = render_config(pairs.height, pairs.width)
     n, h, w = len(pairs), pairs.height, pairs.width
     renders = np.empty((n, h, w, 3), np.float16)
@@ -552,54 +555,6 @@ def make_optimizer(config: InpaintTrainConfig, params):
 
 
 # ----------------------------------------------------------------------- the trained filler
-class Inpainter(NamedTuple):
-    """A loaded inpaint checkpoint and the graph settings it was trained with.
-
-    Attributes:
-      variables: ``{"params", "batch_stats"}``.
-      model: its InpaintConfig.
-      gamma: the gamma its training renders used (learned: the value reached), or None (not
-        recorded, e.g. a converted checkpoint: the graph's default).
-      refine_band: the composite's band [px] it was trained with (0 if not recorded).
-      image_size: (width, height) it was trained at, or None.
-      step: the training step of a workdir, or None.
-    """
-
-    variables: Any
-    model: Any
-    gamma: float | None
-    refine_band: int
-    image_size: tuple[int, int] | None
-    step: int | None
-
-
-def load_inpainter(path: str | os.PathLike) -> Inpainter:
-    """Loads an inpaint checkpoint (:func:`jaxcomp.checkpoint.load_inpaint_model`) with its
-    ``pipeline`` settings; a joint (``learn_gamma``) workdir's gamma is read from its latest
-    state.
-
-    Raises:
-      CheckpointError: see :func:`~jaxcomp.checkpoint.load_inpaint_model` (one line).
-    """
-    import json
-
-    from jaxcomp.checkpoint import CONFIG_NAME, load_checkpoint, load_inpaint_model
-
-    variables, model = load_inpaint_model(path)
-    cfg = json.loads((Path(path) / CONFIG_NAME).read_text())
-    pipe = cfg.get("pipeline") or {}
-    gamma = pipe.get("gamma")
-    step = None
-    if pipe.get("learn_gamma"):
-        params, c = load_checkpoint(path)
-        gamma = float(np.exp(np.asarray(params["log_gamma"])))
-        step = c.get("step")
-    size = pipe.get("image_size")
-    return Inpainter(variables, model, None if gamma is None else float(gamma),
-                     int(pipe.get("refine_band", 0)), tuple(size) if size else None,
-                     step if step is not None else pipe.get("step"))
-
-
 def export_inpainter(workdir: str | os.PathLike, out: str | os.PathLike,
                      source: dict | None = None) -> Path:
     """Writes a training workdir's latest state as a standalone inpaint checkpoint.
@@ -675,7 +630,7 @@ def _model_config(config: InpaintTrainConfig):
     if config.init is None:
         return variant_config(config.config or DEFAULT_CONFIG,
                               depth_input=config.depth_input), None
-    from jaxcomp.checkpoint import load_inpaint_model
+    from jaxcomp.models.inpaint import load_inpaint_model
 
     if not Path(config.init).exists():
         raise CheckpointError(f"{config.init}: --init checkpoint not found")
@@ -716,7 +671,6 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
 
     import jax
 
-    from jaxcomp import pipeline
     from jaxcomp._io import write_json
     from jaxcomp.checkpoint import CONFIG_NAME
     from jaxcomp.data import resolve_sequences
@@ -730,7 +684,7 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
     if config.batch % jax.device_count():
         raise JaxcompError(f"--batch {config.batch} does not divide over "
                            f"{jax.device_count()} devices")
-    gamma0 = pipeline.DEFAULT_GAMMA if config.gamma is None else config.gamma
+    gamma0 = resolve_gamma(config.gamma)[0]
     pairs = prepare_pairs(config, model.depth_input, cache=not config.learn_gamma,
                           progress=progress)
     variables = init if init is not None else init_inpaint_params(model, config.seed)
