@@ -25,9 +25,17 @@ import time
 
 import numpy as np
 
-from jaxcomp._io import provenance, write_json
-from jaxcomp.cli.options import parse_size
-from jaxcomp.evaluation.report import add_output_arguments, script_main
+from jaxcomp import _malloc
+
+if __name__ == "__main__":
+    # An entry point, as the console script: the host allocator is tuned before jax starts
+    # XLA's threads (later, their glibc arenas keep mmapping large blocks; JAXCOMP_MALLOC=system:
+    # glibc's defaults). Imported (the tests), the module leaves the allocator alone.
+    _malloc.tune()
+
+from jaxcomp._io import provenance, write_json  # noqa: E402
+from jaxcomp.cli.options import parse_size  # noqa: E402
+from jaxcomp.evaluation.report import add_output_arguments, script_main  # noqa: E402
 
 SIZES = ((320, 180), (640, 360), (1280, 720))
 CONFIGS = {"small": ((320, 180), (640, 360), (1280, 720)), "resnet18": SIZES}

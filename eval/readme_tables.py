@@ -59,7 +59,17 @@ def _source(d: dict, file: str) -> str:
     cmd = " ".join(shlex.quote(a) for a in p.get("command", [])) or "?"
     commit = (p.get("commit") or "?")[:10] + (" (dirty)" if p.get("dirty") else "")
     return (f"_Generated from `eval/results/{file}`, made by `{cmd}` at commit `{commit}` on "
-            f"{_machine_text(p.get('machine', {}))}._")
+            f"{_machine_text(p.get('machine', {}))}{_load_text(d)}._")
+
+
+def _load_text(d: dict) -> str:
+    """The run's 1-minute load average at its start and end, where the file records them (a
+    shared machine's other work shows in wall-clock times, not in page faults)."""
+    load = d.get("load_avg") or {}
+    if not (load.get("start") and load.get("end")):
+        return ""
+    return (f"; load average (1 min) {load['start'][0]:.1f} at the start, "
+            f"{load['end'][0]:.1f} at the end")
 
 
 def _script_markdown(script: str, file: str) -> str:
@@ -83,21 +93,62 @@ def _offline(file: str) -> Callable[[], str]:
     return make
 
 
+# What bench_render.json's "host_malloc" field (jaxcomp._malloc.tune()'s result, before the
+# script's imports) says about the allocator the run measured.
+HOST_MALLOC = {"tuned": "tuned (`eval/bench_render.py` calls `_malloc.tune()` before its imports)",
+               "system": "glibc's defaults (`JAXCOMP_MALLOC=system`)",
+               "unsupported": "not glibc (nothing tuned)"}
+
+
 def _host_memory() -> str:
+    """The 1280x720 pixel-rule rows at gamma 1e-5 of the tuned and the system-malloc runs: wall
+    time and its ratio to the numpy floor, and what the allocator changes whatever the load
+    (minor page faults, system and total CPU time per call), with each run's load averages."""
     files = ("bench_render.json", "bench_render_system_malloc.json")
-    lines = [f"_Generated from `eval/results/{files[0]}` and `eval/results/{files[1]}`._", "",
-             "| host allocator | forward ms | forward+backward ms | compile s (fwd / fwd+bwd) "
-             "| peak RSS of the benchmark |", "|---|---:|---:|---:|---:|"]
-    for file, label in zip(files, ("`import jaxcomp` default", "`JAXCOMP_MALLOC=system`"),
-                           strict=True):
-        d = _load(file)
+    runs = [_load(f) for f in files]
+    made = []
+    for f, d in zip(files, runs, strict=True):
+        p = _provenance(d)
+        cmd = " ".join(shlex.quote(x) for x in p.get("command", [])) or "?"
+        made.append(f"`eval/results/{f}` (made by `{cmd}` at commit "
+                    f"`{(p.get('commit') or '?')[:10]}`)")
+    made = " and ".join(made)
+    lines = [f"_Generated from {made}, on "
+             f"{_machine_text(_provenance(runs[0]).get('machine', {}))}._", "",
+             "| host allocator | pass | ms (median) | × floor | minor page faults per call "
+             "| system CPU ms per call | CPU ms per call | compile s | peak RSS of the benchmark "
+             "| load average (1 min), start → end |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for file, d in zip(files, runs, strict=True):
+        label = HOST_MALLOC.get(d.get("host_malloc"), f"`{d.get('host_malloc')}`")
         size = next(s for s in d["sizes"] if (s["width"], s["height"]) == (1280, 720))
         rows = {r["pass"]: r for r in size["settings"]
                 if r["radius"] == "pixel" and r["gamma"] == 1e-5}
-        lines.append(f"| {label} (`{file}`) | {rows['fwd']['ms']:.1f} | "
-                     f"{rows['fwd+bwd']['ms']:.1f} | {rows['fwd']['compile_s']:.1f} / "
-                     f"{rows['fwd+bwd']['compile_s']:.1f} | {d['max_rss_mib'] / 1024:.1f} GiB |")
+        load = d.get("load_avg", {})
+        load_text = (f"{load['start'][0]:.1f} → {load['end'][0]:.1f}"
+                     if load.get("start") and load.get("end") else "–")
+        rss = f"{d['max_rss_mib'] / 1024:.1f} GiB"
+        for i, (key, name) in enumerate((("fwd", "forward"), ("fwd+bwd", "forward+backward"))):
+            r = rows[key]
+            head = (f"{label}, `{file}`", rss, load_text) if i == 0 else ("", "", "")
+            lines.append(f"| {head[0]} | {name} | {r['ms']:.1f} | {r['ratio_to_floor']:.2f} | "
+                         f"{r['minflt_per_call']:,.0f} | {r['sys_ms_per_call']:.1f} | "
+                         f"{r['cpu_ms_per_call']:.0f} | {r['compile_s']:.1f} | {head[1]} | "
+                         f"{head[2]} |")
     return "\n".join(lines)
+
+
+def _bench_render() -> str:
+    """bench_render.py's own table, and the run's verdict on the CPU targets (its "target"
+    field: 1280x720, gamma 1e-5, the pixel rule; ratio of the medians to the numpy floor)."""
+    file = "bench_render.json"
+    d = _load(file)
+    t = d["target"]["ratio_to_floor"]
+    verdict = lambda ok: "met" if ok else "not met"  # noqa: E731
+    return (_source(d, file) + "\n\n" + _script_markdown("bench_render.py", file) + "\n\n"
+            f"Targets in this run (1280×720, γ = 1e-5, pixel rule, ratio of the medians): "
+            f"forward {t['fwd']:.2f}× the floor (≤ 3: {verdict(t['fwd_ok'])}), "
+            f"forward+backward {t['fwd_bwd']:.2f}× (≤ 6: {verdict(t['fwd_bwd_ok'])}).")
 
 
 def _compensate() -> str:
@@ -162,12 +213,14 @@ MACHINE_PAIRS = {"realtime": ("runtime_realtime.json", "runtime_realtime_xeon.js
 
 
 def _depth_ratio(d: dict, size: str, attention: str) -> str:
-    """torch (``attention``) over flax (fused) for the whole model at ``size``, as
-    eval/bench_depth.py records it in the torch row (``torch_over_flax_time``)."""
+    """torch (``attention``) over flax with XLA's einsums for the whole model at ``size``, as
+    eval/bench_depth.py records it in the torch row (``torch_over_flax_time``). The einsums
+    are what ``ViTConfig.attention="auto"`` takes on CPU now; both files were made when it
+    took the C++ fused kernel, removed since (dd0779c), whose ratio they record too."""
     row = next(r for r in d["rows"] if r["size"] == size and r["part"] == "all"
                and r["framework"] != "flax-jit" and r.get("attn_implementation") == attention
                and r.get("dtype", "float32") == "float32" and not r.get("variant"))
-    return f"{row['torch_over_flax_time']['flax-jit (fused)']:.2f}"
+    return f"{row['torch_over_flax_time']['flax-jit (einsum)']:.2f}"
 
 
 def _graph_ms(d: dict, w: int, h: int) -> float:
@@ -205,9 +258,9 @@ def _machines() -> str:
         lambda d: f"{d['target']['compensate_over_render']:.2f}")
     for size in ("518x924", "518x518"):
         label = size.replace("x", "×")
-        row(f"depth network {label}: torch sdpa / flax (goal ≥ 1)", "depth",
+        row(f"depth network {label}: torch sdpa / flax einsums (goal ≥ 1)", "depth",
             lambda d, size=size: _depth_ratio(d, size, "sdpa"))
-        row(f"depth network {label}: torch eager / flax", "depth",
+        row(f"depth network {label}: torch eager / flax einsums", "depth",
             lambda d, size=size: _depth_ratio(d, size, "eager"))
     return "\n".join(lines)
 
@@ -316,10 +369,11 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "footprint": _script_block("footprint.py", "footprint.json"),
     "depth_fill": _script_block("depth_fill.py", "depth_fill.json"),
     "bench_depth": _script_block("bench_depth.py", "bench_depth.json"),
+    "bench_depth_attention": _script_block("bench_depth.py", "bench_depth_attention.json"),
     "depth_learns": _script_block("depth_learns.py", "depth_learns.json"),
     "offline_synth": _offline("offline_synth.json"),
     "offline_synth_kinematics": _offline("offline_synth_kinematics.json"),
-    "bench_render": _script_block("bench_render.py", "bench_render.json"),
+    "bench_render": _bench_render,
     "host_memory": _host_memory,
     "compensate": _compensate,
     "demo": _demo,

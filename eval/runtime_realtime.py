@@ -22,9 +22,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-from jaxcomp._io import provenance, repo_relative, write_json
-from jaxcomp.cli.options import parse_size
-from jaxcomp.evaluation.report import add_output_arguments, script_main
+from jaxcomp import _malloc
+
+if __name__ == "__main__":
+    # An entry point, as the console script: the host allocator is tuned before jax starts
+    # XLA's threads (later, their glibc arenas keep mmapping large blocks; JAXCOMP_MALLOC=system:
+    # glibc's defaults). Imported (the tests), the module leaves the allocator alone.
+    _malloc.tune()
+
+from jaxcomp._io import provenance, repo_relative, write_json  # noqa: E402
+from jaxcomp.cli.options import parse_size  # noqa: E402
+from jaxcomp.evaluation.report import add_output_arguments, script_main  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:

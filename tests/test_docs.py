@@ -61,6 +61,7 @@ SLOW = {
     ("README.md", "jaxcomp synth --stage middle --frames 40"): "the five-minute tour",
     ("docs/api.md", "pipeline.KinematicPlan("): "compiles the graph and its gradient",
     ("docs/api.md", "init_depth_params"): "compiles the graph with a depth network",
+    ("docs/api.md", "graph.GraphSpec(inpaint="): "compiles compensate (push-pull, one frame)",
     ("docs/evaluation.md", "for stage in early late"): "renders drives, evaluates five methods",
     ("docs/learning.md", "jaxcomp train dynamics"): "fits the slip gains",
     ("docs/runtime.md", "jaxcomp demo --seconds 2"): "the demo and a replay",

@@ -139,6 +139,20 @@ def test_old_import_paths_warn_and_agree():
         dynamics.no_such_name  # noqa: B018
 
 
+@pytest.mark.parametrize("name, new", [("load_depth_model", "jaxcomp.models.depth"),
+                                       ("load_depth_checkpoint", "jaxcomp.models.depth"),
+                                       ("depth_param_problems", "jaxcomp.models.depth"),
+                                       ("load_inpaint_model", "jaxcomp.models.inpaint")])
+def test_the_model_loaders_old_names_in_checkpoint_warn(name, new):
+    import importlib
+
+    from jaxcomp import checkpoint
+
+    with pytest.warns(DeprecationWarning, match=f"use {new}.{name}"):
+        old = getattr(checkpoint, name)
+    assert old is getattr(importlib.import_module(new), name)
+
+
 @pytest.mark.parametrize("old, new", [("jaxcomp.demo", "jaxcomp.apps.demo"),
                                       ("jaxcomp.bench", "jaxcomp.apps.bench"),
                                       ("jaxcomp.runtime.replay", "jaxcomp.apps.replay"),

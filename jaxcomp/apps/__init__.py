@@ -7,9 +7,11 @@
   the live runtime;
 * :mod:`~jaxcomp.apps.ros`: ``jaxcomp ros``, the live ROS 1 node.
 
-Layering (each imports only from the layers below it): the graph's stages (``camera``,
-``kinematics``, ``render``, ``fill``, ``pipeline``) and its assembly (``graph``); the models,
-data formats and I/O (``models``, ``data``, ``checkpoint``); learning and evaluation
-(``tasks``, ``adapt``, ``evaluation``); the runtime (``runtime``); these applications; the
-command line (``cli``).
+Layering (each imports only from the layers below it; tests/test_layers.py checks it, and
+docs/architecture.md describes it): the base (errors, domains, file I/O); the graph's stages,
+checkpoints, the training loop and the data formats (``camera``, ``kinematics``, ``render``,
+``fill``, ``baselines``, ``checkpoint``, ``training``, ``data``); the networks (``models``);
+``metrics`` and ``pipeline``; the assembly (``graph``); learning and evaluation
+(``dynamics``, ``adapt``, ``tasks``, ``evaluation``); the runtime (``runtime``); these
+applications; the command line (``cli``).
 """
