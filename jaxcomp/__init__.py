@@ -7,6 +7,8 @@ allocator tuning of :mod:`jaxcomp._malloc` is applied by the entry points that w
 benchmark scripts), and ``JAXCOMP_MALLOC=system`` opts out there too.
 """
 
+import importlib
+
 __version__ = "0.1.0"
 
 _LAZY = {
@@ -23,7 +25,5 @@ __all__ = ["__version__", *_LAZY]
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'jaxcomp' has no attribute {name!r}")

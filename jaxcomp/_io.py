@@ -6,11 +6,13 @@ import contextlib
 import json
 import math
 import os
+import platform
 import shutil
 import subprocess
 import sys
 import tempfile
 from collections.abc import Iterator, Sequence
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -120,7 +122,6 @@ _VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_
 def machine() -> dict:
     """The CPU this process runs on: model, cores, memory and the vector extensions that
     decide how fast XLA and torch run (results differ between CPUs of the same kind)."""
-    import platform
 
     model, flags = platform.processor() or platform.machine(), set()
     try:
@@ -137,7 +138,6 @@ def machine() -> dict:
         mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     except (ValueError, OSError, AttributeError):
         mem_gib = None
-    from importlib import metadata
 
     versions = {}
     for pkg in ("jax", "jaxlib", "torch"):

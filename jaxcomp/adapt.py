@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import math
 from typing import Any, NamedTuple
 
@@ -83,6 +84,7 @@ import numpy as np
 import optax
 
 from jaxcomp import camera, dynamics, pipeline
+from jaxcomp._io import atomic_write_bytes
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
 
@@ -574,14 +576,11 @@ def plot_gains(path, runs: list[dict], truth: tuple[float, float] | None = None,
       tol: the band drawn around the truth.
       title: the figure's title.
     """
-    import io
-
+    # local: start-up time (matplotlib: the runtime imports this; only the demo plots)
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxcomp._io import atomic_write_bytes
+    import matplotlib.pyplot as plt  # local: start-up time (as matplotlib above)
 
     fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.4), sharex=True)
     for ax, key, k in ((axes[0], "mu", 0), (axes[1], "eta", 1)):

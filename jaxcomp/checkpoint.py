@@ -18,6 +18,7 @@ torch ``.pth`` files through :func:`read_torch_file` (tensors only, one-line err
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import pickle
@@ -29,6 +30,7 @@ from typing import Any
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
 from jaxcomp._io import check_output, staged_dir, write_json
 from jaxcomp.errors import CheckpointError
@@ -109,7 +111,6 @@ def save_checkpoint(path: str | os.PathLike, params, config: dict[str, Any]) -> 
     Raises:
         JaxcompError: see :func:`check_checkpoint_output`.
     """
-    import orbax.checkpoint as ocp
 
     path = check_checkpoint_output(Path(path).absolute())
     with staged_dir(path) as tmp:
@@ -131,8 +132,6 @@ def latest_step(workdir: str | os.PathLike) -> int | None:
 
 
 def _restore_tree(path: Path):
-    import orbax.checkpoint as ocp
-
     # Closed on the way out, also when the restore fails: an unclosed checkpointer's threads
     # print asyncio tracebacks at interpreter exit.
     with ocp.StandardCheckpointer() as ckptr:
@@ -215,6 +214,7 @@ def read_torch_file(path: str | os.PathLike) -> Any:
     if not path.is_file():
         raise CheckpointError(f"{path}: file not found")
     try:
+        # local: optional dependency (torch)
         import torch
     except ImportError:
         raise CheckpointError(
@@ -255,8 +255,6 @@ _MOVED = {"depth_param_problems": "jaxcomp.models.depth",
 
 def __getattr__(name):
     if name in _MOVED:
-        import importlib
-
         warnings.warn(f"jaxcomp.checkpoint.{name} is deprecated: use {_MOVED[name]}.{name}",
                       DeprecationWarning, stacklevel=2)
         return getattr(importlib.import_module(_MOVED[name]), name)

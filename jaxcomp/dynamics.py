@@ -18,13 +18,14 @@ The fitted values are written to ``dynamics.json``, whose format is
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import camera, pipeline
+from jaxcomp import camera, graph, kinematics, pipeline
 from jaxcomp.data import gains as _gains
 
 Array = jnp.ndarray
@@ -41,9 +42,6 @@ def params_for(dynamics: _gains.Dynamics | None, meta, gamma: float | None = Non
     Returns:
       (params, used): ``used`` is {"group", "mu", "eta", "gamma", "gamma_from"}.
     """
-    import warnings
-
-    from jaxcomp import graph
 
     warnings.warn("jaxcomp.dynamics.params_for is deprecated: use jaxcomp.graph.build",
                   DeprecationWarning, stacklevel=2)
@@ -161,7 +159,6 @@ def rollout_with_target_attitude(params: dict, config: pipeline.PipelineConfig,
     attitude (gravity direction from an IMU, height) carries no wheel slip, so the fit can
     take it and still learn mu and eta from the images alone.
     """
-    from jaxcomp import kinematics
 
     mu, eta = pipeline.slip_gains(params)
     T_bc = jnp.asarray(plan.T_base_camera, dtype)
@@ -261,8 +258,6 @@ _MOVED = set(_gains.__all__)
 
 def __getattr__(name):
     if name in _MOVED:
-        import warnings
-
         warnings.warn(f"jaxcomp.dynamics.{name} is deprecated: use jaxcomp.data.gains.{name}",
                       DeprecationWarning, stacklevel=2)
         return getattr(_gains, name)

@@ -27,6 +27,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jaxcomp import camera
+
 Array = jnp.ndarray
 
 INTERIOR_POLICIES = ("neighbors", "near", "far", "drop")
@@ -278,7 +280,6 @@ def _upsample2(x: Array, shape: tuple[int, int]) -> Array:
 
 def rays_up(K: Array, R_world_camera: Array, height: int, width: int) -> Array:
     """(H, W) bool: pixels whose viewing ray points above the world's horizontal plane (z up)."""
-    from jaxcomp import camera
 
     rays = camera.unproject(jnp.ones((height, width), R_world_camera.dtype), K)
     return jnp.einsum("j,hwj->hw", R_world_camera[2, :3], rays) > 0

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from jaxcomp._io import repo_relative
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import CheckpointError, ConfigError
 
@@ -136,7 +137,7 @@ def resolve_inpainter(spec: str | os.PathLike | None):
     Raises:
       CheckpointError: a missing path, or a checkpoint that is not an inpaint model (one line).
     """
-    # Local: the model (flax, jax) is imported only when a filler is resolved.
+    # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp.models.inpaint import load_inpainter
 
     if spec is not None and str(spec).lower() == "none":
@@ -157,6 +158,7 @@ def _filler_source(spec, inpainter) -> str:
 
 def _variant_name(model) -> str:
     """The named config ("small", "resnet18", "tiny") a model config is, else "custom"."""
+    # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp.models.inpaint import VARIANTS, variant_config
 
     for name in VARIANTS:
@@ -294,7 +296,7 @@ def _load_depth(spec: GraphSpec):
     """(params or None, DepthConfig or None, a description) of ``spec.depth``."""
     if spec.depth == "sensor":
         return None, None, {"source": "sensor"}
-    from jaxcomp._io import repo_relative
+    # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp.models.depth import init_depth_params, variant_config
     from jaxcomp.models.vit import describe_attention
 
@@ -304,6 +306,7 @@ def _load_depth(spec: GraphSpec):
         return init_depth_params(cfg, 0), cfg, {
             "source": "net", "model": "Depth Anything V2 Small, random weights (timing only)",
             "input_short_side": int(side), "attention": describe_attention(cfg)}
+    # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp.models.depth import load_depth_model
 
     if not Path(spec.depth).exists():
@@ -336,6 +339,7 @@ def load(spec: GraphSpec, *, depth: bool = True, filler: bool = True,
     """
     dyn = dynamics
     if dyn is None and spec.dynamics is not None:
+        # local: start-up time (the CLI's parsers import GraphSpec)
         from jaxcomp.data.gains import load_dynamics
 
         dyn = load_dynamics(spec.dynamics)
@@ -398,6 +402,7 @@ def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
     Raises:
       JaxcompError (one line): a file the settings name that cannot be used.
     """
+    # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp import pipeline
 
     loaded = spec if isinstance(spec, Loaded) else load(spec)

@@ -412,6 +412,7 @@ def source_depth(params, config: PipelineConfig, rgb: Array, depth: Array | None
     if config.depth_model is None or params.get("depth") is None:
         raise ValueError("no depth given and no depth network configured "
                          "(PipelineConfig.depth_model and params['depth'])")
+    # local: start-up time (flax: only a network depth or fill needs the models)
     from jaxcomp.models.depth import predict_depth
 
     d = predict_depth(params["depth"], config.depth_model, rgb)
@@ -570,6 +571,7 @@ def frame_features(params, config: PipelineConfig, rgb: Array) -> tuple[Array, .
     """
     if config.hole_fill != "net":
         return None
+    # local: start-up time (flax: only a network depth or fill needs the models)
     from jaxcomp.models.inpaint import encode_frame
 
     return encode_frame(_inpaint_variables(params), config.inpaint_model, rgb)
@@ -596,6 +598,7 @@ def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: A
     Returns:
       (F, H, W, 3) in ``images``' dtype.
     """
+    # local: start-up time (flax: only a network depth or fill needs the models)
     from jaxcomp.models.inpaint import composite, predict_inpaint
 
     variables = _inpaint_variables(params)

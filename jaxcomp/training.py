@@ -63,8 +63,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
 
 from jaxcomp._io import atomic_write_bytes, write_json
 from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM
@@ -215,8 +217,6 @@ def _check_config(workdir: Path, config: dict) -> None:
 
 
 def _manager(workdir: Path, max_to_keep: int):
-    import orbax.checkpoint as ocp
-
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
     return ocp.CheckpointManager(workdir / CHECKPOINTS_NAME, options=options)
 
@@ -232,7 +232,6 @@ def _restore_latest(workdir: Path, state: TrainState, max_to_keep: int):
     Raises:
       CheckpointError: no checkpoint is readable although some exist.
     """
-    import orbax.checkpoint as ocp
 
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), _state_dict(state))
@@ -332,8 +331,6 @@ def fit(
     Raises:
         NonFiniteLossError: naming the step whose loss was not finite.
     """
-    import orbax.checkpoint as ocp
-    from tqdm import tqdm
 
     for name, v in (("steps", steps), ("ckpt_every", ckpt_every), ("log_every", log_every),
                     ("max_to_keep", max_to_keep)):

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp._io import repo_relative
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
 from jaxcomp.graph import GraphSpec
@@ -141,6 +142,7 @@ def ahead_poses(T_world_src: np.ndarray, frames: int, forward_m: float,
 # ------------------------------------------------------------------- models, filler, device
 def _device(name: str):
     """The jax device to run on; a JaxcompError (one line) when ``gpu`` has none."""
+    # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
 
     if name == "cpu":
@@ -160,7 +162,7 @@ def _depth_info(spec, loaded) -> dict:
     """The JSON's description of the depth source."""
     if loaded.depth_config is None:
         return {"source": "sensor", "fill": "DepthFill() defaults"}
-    from jaxcomp._io import repo_relative
+    # local: start-up time (`jaxcomp bench --help` imports this module)
     from jaxcomp.models.vit import describe_attention
 
     info = {"source": "network", "input_short_side": loaded.depth_config.input_size,
@@ -181,6 +183,7 @@ def _filler_info(graph) -> dict:
 # --------------------------------------------------------------------------------- timing
 def _compile(fn: Callable, args: tuple) -> tuple[Callable, float]:
     """(compiled executable, seconds to lower and compile ``jax.jit(fn)`` for ``args``)."""
+    # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
 
     t0 = time.perf_counter()
@@ -197,6 +200,7 @@ def _summary(times_s: list[float]) -> dict:
 def _time_interleaved(calls: dict[str, tuple[Callable, tuple]], repeats: int) -> dict:
     """Seconds of each call, ``repeats`` rounds after one warm-up round; in each round every
     function runs once, so that all see the same background load."""
+    # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
 
     for fn, args in calls.values():
@@ -229,6 +233,7 @@ RUNTIME_WHAT = {
 def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height: int,
                 say: Callable[[str], None]) -> dict:
     """One size's row: compile times, compensate's timing and the stage split."""
+    # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
     import jax.numpy as jnp
 
@@ -353,6 +358,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
       JaxcompError: no GPU for ``device="gpu"``, a depth or inpaint checkpoint that cannot be
         read or is of another kind (one line); all checked before any timing.
     """
+    # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
 
 
@@ -385,6 +391,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
         "sizes": [], "target": None,
     }
     if depth_model is not None:
+        # local: start-up time (`jaxcomp bench --help` imports this module)
         from jaxcomp.models.depth import network_input_size
 
         depth_info["network_input_hw"] = {

@@ -70,7 +70,9 @@ import numpy as np
 
 from jaxcomp import adapt, baselines, metrics, pipeline
 from jaxcomp._io import atomic_write_bytes, check_output, provenance, usual_mode, write_json
+from jaxcomp.apps.replay import ReplayConfig, replay
 from jaxcomp.data import network, synth
+from jaxcomp.data.sequence import load_sequence
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
 from jaxcomp.graph import GraphSpec, describe_filler
@@ -176,7 +178,6 @@ class DemoConfig:
         graph and gains, the display from ``start_s`` for ``seconds``, the videos; no output
         bag, and no scoring on the output thread (the demo's ``on_tick`` hook scores ours,
         last and cs in one place)."""
-        from jaxcomp.apps.replay import ReplayConfig
 
         return ReplayConfig(
             preset="terrasentia", stage=self.stage, fps=float(self.display_hz),
@@ -375,7 +376,6 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         written, or the dynamics file, the inpainter or the depth checkpoint is bad (all
         checked before any work).
     """
-    from jaxcomp.apps.replay import replay
 
     t_start = time.perf_counter()
     say = log or (lambda _msg: None)
@@ -416,7 +416,6 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
         synth.generate_sequence(scfg, seq_path, bag=bag_path, progress=progress,
                                 overwrite=True)
         times["synth_s"] = time.perf_counter() - t0
-        from jaxcomp.data.sequence import load_sequence
 
         seq = load_sequence(seq_path)
         hook = _Ticks(seq, ticks, rate, config.grid_ticks)

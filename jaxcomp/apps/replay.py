@@ -46,11 +46,13 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from jaxcomp._io import check_output, provenance, usual_mode, write_json
 from jaxcomp.data import network
@@ -214,7 +216,6 @@ def _window(source: ReplaySource, schedule: LinkSchedule, ticks: np.ndarray) -> 
 
 def load_graph(config: ReplayConfig, meta, camera, log: Callable[[str], None] | None = None):
     """Deprecated: :func:`jaxcomp.graph.build` of ``config.graph`` (removed in 0.3)."""
-    import warnings
 
     warnings.warn("jaxcomp.apps.replay.load_graph is deprecated: use jaxcomp.graph.build",
                   DeprecationWarning, stacklevel=2)
@@ -275,8 +276,6 @@ _OUTPUTS = ("compensated.mp4", "side_by_side.mp4", "out.bag", "out_bag")
 
 def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, bag_name: str,
          progress: bool, on_tick, say, t_start: float) -> dict[str, Any]:
-    from tqdm import tqdm
-
     ts = source.timestamps
     where = str(source.path)
     if ts.size < 2:

@@ -59,9 +59,16 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp._io import write_json
+from jaxcomp.apps.replay import ReplayConfig, _percentiles
+from jaxcomp.data import rosbag_msgs as rm
+from jaxcomp.data.bag.calib import tf_chain
 from jaxcomp.data.bag.config import PRESETS, Topics
+from jaxcomp.data.poses import pose_from_tq, pose_to_tq
+from jaxcomp.data.sequence import SequenceMeta
+from jaxcomp.data.sequence.schema import K_problem
 from jaxcomp.errors import ConfigError, JaxcompError
-from jaxcomp.graph import GraphSpec
+from jaxcomp.graph import GraphSpec, build
 from jaxcomp.runtime.core import (
     CameraModel,
     DisplayFrame,
@@ -145,6 +152,7 @@ def import_ros() -> SimpleNamespace:
 
 
 def _import_ros() -> SimpleNamespace:
+    # local: optional dependency (ROS 1: rospy, genpy and the message packages)
     import genpy
     import rospy
     from geometry_msgs.msg import TransformStamped, Twist, TwistStamped
@@ -152,8 +160,10 @@ def _import_ros() -> SimpleNamespace:
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
     try:
+        # local: optional dependency (ROS 1: rospy, genpy and the message packages)
         from tf2_msgs.msg import TFMessage
     except ImportError:
+        # local: optional dependency (ROS 1: rospy, genpy and the message packages)
         import genpy.dynamic
 
         text = ("geometry_msgs/TransformStamped[] transforms\n" + "=" * 80
@@ -304,7 +314,6 @@ class NodeConfig:
     def link_settings(self):
         """The :class:`~jaxcomp.apps.replay.ReplayConfig` of the topic and link fields and
         the graph (its checks of the fields the two commands share)."""
-        from jaxcomp.apps.replay import ReplayConfig
 
         return ReplayConfig(
             preset=self.preset, topics=self.topics, stage=self.stage, terrain=self.terrain,
@@ -440,8 +449,6 @@ class RosNode:
                     self._camera_info = (msg, receive)
                 return
             if role == "tf_static":
-                from jaxcomp.data import rosbag_msgs as rm
-
                 self._tf.extend(rm.tf_edges(msg))
                 self._tf_topic_seen = True
                 return
@@ -461,9 +468,6 @@ class RosNode:
                 self._release(self.clock.now())
 
     def _process(self, role: str, msg, msgtype: str, receive: float, stamp) -> None:
-        from jaxcomp.data import rosbag_msgs as rm
-        from jaxcomp.data.poses import pose_from_tq
-
         if role == "cmd":
             v, w = rm.twist_values(msg, _TYPES[msgtype])
             try:
@@ -515,7 +519,6 @@ class RosNode:
 
     def _emit(self, stamp: float, msg, msgtype: str, depth_msg, receive: float) -> None:
         """A frame as the robot sends it: numbered, one in skip + 1 kept, decoded, delayed."""
-        from jaxcomp.data import rosbag_msgs as rm
 
         index = self._n_frames
         self._n_frames += 1
@@ -575,8 +578,6 @@ class RosNode:
         return self.compile_s
 
     def _meta(self, camera: CameraModel):
-        from jaxcomp.data.sequence import SequenceMeta
-
         return SequenceMeta(name=self.config.name, stage=self.config.stage or "unknown",
                             rate_hz=float(self.config.fps), width=camera.width,
                             height=camera.height, K=camera.K, depth_scale=1000.0,
@@ -584,8 +585,6 @@ class RosNode:
                             source={"ros": True}, terrain=self.config.terrain)
 
     def _build(self, camera: CameraModel) -> Runtime:
-        from jaxcomp.graph import build
-
         self.graph = build(self.config.graph, camera.height, camera.width, self._meta(camera),
                            warn=self.log)
         rcfg = RuntimeConfig(fps=float(self.config.fps), sync=not self.realtime,
@@ -607,7 +606,6 @@ class RosNode:
         """T_base_camera and where it came from, as the bag reader resolves it (/tf_static
         chained from the odometry's child frame to the camera's, else the preset's); None:
         wait (for odometry, or for /tf_static a while after camera_info)."""
-        from jaxcomp.data.bag.calib import tf_chain
 
         if not self._odom_seen:
             return None
@@ -629,9 +627,6 @@ class RosNode:
             "), and no preset gives one")
 
     def _camera(self, msg, T_bc: np.ndarray) -> CameraModel:
-        from jaxcomp.data import rosbag_msgs as rm
-        from jaxcomp.data.sequence.schema import K_problem
-
         ci = rm.camera_info_fields(msg)
         where = f"{self.topics.camera_info}"
         K = ci["K"]
@@ -728,8 +723,6 @@ class RosNode:
             self.latency_ms.append(float(df.latency_ms))
 
     def _publish(self, df: DisplayFrame) -> None:
-        from jaxcomp.data.poses import pose_to_tq
-
         R = self.R
         cam = self._frames["camera"]
         self.publish("out", self._image(_ros_time(R, df.time), cam, df.image))
@@ -807,7 +800,6 @@ class RosNode:
 
     def stats(self) -> dict[str, Any]:
         """A JSON-able summary: counts, latency percentiles, the graph."""
-        from jaxcomp.apps.replay import _percentiles
 
         rec = [r.get("status") for r in self.runtime.receiver.records] if self.runtime else []
         return {
@@ -844,6 +836,7 @@ def run_node(config: NodeConfig, log: Callable[[str], None] | None = None) -> di
     say = log or (lambda m: print(m, file=sys.stderr))
     R = import_ros()
     rospy = R.rospy
+    # local: optional dependency (ROS 1: rospy, genpy and the message packages)
     import rosgraph
 
     if not rosgraph.is_master_online():
@@ -881,8 +874,6 @@ def run_node(config: NodeConfig, log: Callable[[str], None] | None = None) -> di
         node.close()
         stats = node.stats()
         if config.stats is not None:
-            from jaxcomp._io import write_json
-
             write_json(config.stats, stats)
     c = stats["counts"]
     say(f"jaxcomp ros: {c['published']} frames published, {c['dropped_ticks']} dropped, "

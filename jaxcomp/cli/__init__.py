@@ -6,7 +6,10 @@ Each subcommand lives in its own module under ``jaxcomp.cli`` and exposes two fu
 * ``run(args: argparse.Namespace) -> int`` does the work and returns the exit status.
 
 Modules are imported lazily, only for the command that runs, so ``jaxcomp --help`` stays fast
-and a command never pays for another's heavy imports (torch, rosbags, ...).
+and a command never pays for another's heavy imports (torch, rosbags, ...). For the same
+reason (start-up time: ``jaxcomp --help`` and an argument error must not import jax or flax)
+the modules of this package import the library inside their functions, without the
+``# local:`` comment that such an import carries elsewhere in jaxcomp (tests/test_imports.py).
 """
 
 from __future__ import annotations

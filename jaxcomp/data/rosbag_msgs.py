@@ -20,8 +20,10 @@ from typing import Any
 
 import cv2
 import numpy as np
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from jaxcomp.data.poses import matrix_to_quat, pose_from_tq
+from jaxcomp.data.sequence.reader import quiet_cv2
 from jaxcomp.errors import BagError
 
 __all__ = [
@@ -81,7 +83,6 @@ def typestore(ros2: bool):
     rosbags' Noetic store lacks ``tf2_msgs``; its one-line definition is registered here (the
     generated ROS 1 md5sum is the official 94810edda583a504dfda3829e70d7eec).
     """
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     if ros2:
         return get_typestore(Stores.ROS2_HUMBLE)
@@ -179,8 +180,6 @@ def decode_color(msg: Any, msgtype: str, where: str) -> np.ndarray:
     """
     check_color_format(msg, msgtype, where)
     if msgtype == COMPRESSED_IMAGE:
-        from jaxcomp.data.sequence.reader import quiet_cv2
-
         buf = np.asarray(msg.data, dtype=np.uint8)
         with quiet_cv2():
             bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)

@@ -5,8 +5,10 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence as SequenceT
 
+import cv2
 import numpy as np
 
+from jaxcomp.data import load_sequence, resolve_sequences
 from jaxcomp.errors import JaxcompError
 
 __all__ = ["FrameSampler"]
@@ -39,7 +41,6 @@ class FrameSampler:
         Raises:
           JaxcompError: a path holds no sequence, a sequence lacks depth, or there is no frame.
         """
-        from jaxcomp.data import load_sequence, resolve_sequences
 
         self.seqs = [load_sequence(p) for p in resolve_sequences(paths)]
         self.frames = []
@@ -60,7 +61,6 @@ class FrameSampler:
         Returns:
           (rgb float32 (H, W, 3) in [0, 1], depth float32 (H, W) metres, 0 = unknown).
         """
-        import cv2
 
         if k in self._cache:
             return self._cache[k]

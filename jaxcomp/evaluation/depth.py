@@ -29,12 +29,20 @@ import dataclasses
 import os
 import time
 from collections.abc import Sequence as SequenceT
+from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
+from jaxcomp import data
+from jaxcomp._io import provenance
 from jaxcomp.domains import check_fields, setting
-from jaxcomp.errors import SequenceError
+from jaxcomp.errors import CheckpointError, SequenceError
 from jaxcomp.evaluation.rows import FINITE, aggregate
+from jaxcomp.metrics import psnr
+from jaxcomp.pipeline import reproject
 
 DEPTH_METRICS = {"absrel": FINITE, "delta1": FINITE, "psnr_t5": FINITE, "fps": FINITE}
 
@@ -92,12 +100,11 @@ def depth_jobs(paths: SequenceT[str | os.PathLike], delay: int, stride: int) -> 
       SequenceError: a path holds no sequence, or a sequence is invalid, lacks depth or is too
         short for the delay.
     """
-    from jaxcomp.data import load_sequence, resolve_sequences
 
     DepthEvalConfig(delay, stride)
     jobs = []
-    for p in resolve_sequences(paths):
-        s = load_sequence(p)
+    for p in data.resolve_sequences(paths):
+        s = data.load_sequence(p)
         frames = list(range(0, len(s) - delay, stride))
         if not frames:
             raise SequenceError(f"{s.path}: {len(s)} frames, too short for a delay of {delay} "
@@ -138,13 +145,8 @@ def evaluate_depth(paths, params, config, delay: int = 5, stride: int = 1,
     Raises:
         SequenceError / ConfigError: see :func:`depth_jobs`.
     """
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from jaxcomp.metrics import psnr
+    # local: start-up time (flax: the eval parsers import jaxcomp.evaluation)
     from jaxcomp.models.depth import predict_depth
-    from jaxcomp.pipeline import reproject
 
     jobs = depth_jobs(paths, delay, stride) if jobs is None else jobs
     predict = jax.jit(predict_depth, static_argnums=1)
@@ -232,10 +234,7 @@ def depth_table(ckpt: str | os.PathLike, paths: SequenceT[str | os.PathLike], de
         CheckpointError: the checkpoint cannot be loaded or predicts relative depth.
         SequenceError / ConfigError: see :func:`depth_jobs`.
     """
-    from pathlib import Path
-
-    from jaxcomp._io import provenance
-    from jaxcomp.errors import CheckpointError
+    # local: start-up time (flax: the eval parsers import jaxcomp.evaluation)
     from jaxcomp.models.depth import load_depth_model
 
     # The sequences first (cheap), then the checkpoint: every refusal before the first frame.
@@ -245,9 +244,9 @@ def depth_table(ckpt: str | os.PathLike, paths: SequenceT[str | os.PathLike], de
         raise CheckpointError(f"{ckpt}: a relative-depth model; Table I needs metric depth")
     rows = aggregate_depth(evaluate_depth(paths, params, config, delay, stride, progress,
                                           jobs=jobs))
-    data = [*(s.path for s, _ in jobs), ckpt]
+    inputs = [*(s.path for s, _ in jobs), ckpt]
     return {"kind": "depth_eval", "ckpt": str(Path(ckpt).resolve()), "delay": delay,
-            "stride": stride, "results": rows, "provenance": provenance(argv, data)}
+            "stride": stride, "results": rows, "provenance": provenance(argv, inputs)}
 
 
 def format_depth_table(rows: list[dict], delay: int) -> str:

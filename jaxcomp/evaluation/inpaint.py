@@ -43,12 +43,24 @@ import time
 from collections.abc import Sequence as SequenceT
 from pathlib import Path
 
+import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
+from jaxcomp import data, metrics, pipeline
+from jaxcomp._io import provenance, repo_relative
 from jaxcomp.domains import check_fields, setting
-from jaxcomp.errors import ConfigError, JaxcompError, SequenceError
+from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError, SequenceError
+from jaxcomp.evaluation.config import PSNR_CAP
+from jaxcomp.evaluation.predictors import telea
 from jaxcomp.evaluation.rows import FINITE, aggregate
+from jaxcomp.evaluation.scoring import score_predictions
 from jaxcomp.graph import resolve_gamma
+from jaxcomp.metrics import ms_ssim_max_scales
+from jaxcomp.models.inpaint import load_inpainter
+from jaxcomp.tasks.inpaint import check_delays, load_frames, render_config
 
 __all__ = ["InpaintEvalConfig", "INPAINT_METRICS", "BASELINES", "inpaint_jobs",
            "load_fillers", "evaluate_inpaint", "inpaint_table", "format_inpaint_table"]
@@ -98,12 +110,10 @@ def inpaint_jobs(paths: SequenceT[str | os.PathLike], config: InpaintEvalConfig
         evaluated frame (or its target) without depth... (one line); sequences of different
         sizes without ``size``.
     """
-    from jaxcomp.data import load_sequence, resolve_sequences
-    from jaxcomp.tasks.inpaint import check_delays
 
     jobs = []
-    for p in resolve_sequences(paths):
-        s = load_sequence(p)
+    for p in data.resolve_sequences(paths):
+        s = data.load_sequence(p)
         check_delays(s, config.delays)
         frames = list(range(0, len(s) - max(config.delays), config.stride))
         missing = [t for t in frames if s.depth_path(t) is None]
@@ -145,8 +155,6 @@ def load_fillers(ckpts: SequenceT[str | os.PathLike], size: tuple[int, int],
       JaxcompError: the model was trained at another size and ``size_given`` is false, or
         the size is too small for its reflect padding (one line each).
     """
-    from jaxcomp.errors import CheckpointError
-    from jaxcomp.models.inpaint import load_inpainter
 
     out = []
     w, h = size
@@ -170,8 +178,6 @@ def load_fillers(ckpts: SequenceT[str | os.PathLike], size: tuple[int, int],
 
 
 def _scales(size: tuple[int, int]) -> int:
-    from jaxcomp import metrics
-
     w, h = size
     fits = metrics.ms_ssim_max_scales(h, w)
     if fits < 1:
@@ -186,9 +192,6 @@ def _scales(size: tuple[int, int]) -> int:
 
 def _frame_scores(pred, gt, holes, scales: int) -> dict[str, np.ndarray]:
     """(F,) psnr, ms_ssim, psnr_holes (NaN without holes) and holes of F predictions."""
-    from jaxcomp import metrics
-    from jaxcomp.evaluation.config import PSNR_CAP
-    from jaxcomp.evaluation.scoring import score_predictions
 
     pred = np.clip(np.asarray(pred, np.float32), 0.0, 1.0)
     psnr, _, _ = score_predictions(pred, gt)
@@ -220,14 +223,6 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
     Returns:
       The per-sequence rows (see the module docstring), before :func:`aggregate`.
     """
-    import cv2
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from jaxcomp import pipeline
-    from jaxcomp.evaluation.predictors import telea
-    from jaxcomp.tasks.inpaint import load_frames, render_config
 
     w, h = size
     scales = _scales(size)
@@ -320,9 +315,6 @@ def inpaint_table(paths: SequenceT[str | os.PathLike], ckpts: SequenceT[str | os
       SequenceError, CheckpointError, JaxcompError: see :func:`inpaint_jobs` and
         :func:`load_fillers`; all before the first frame.
     """
-    from jaxcomp._io import provenance, repo_relative
-    from jaxcomp.evaluation.config import PSNR_CAP
-    from jaxcomp.metrics import ms_ssim_max_scales
 
     if not ckpts:
         raise JaxcompError("eval inpaint: give at least one --ckpt")
@@ -341,15 +333,15 @@ def inpaint_table(paths: SequenceT[str | os.PathLike], ckpts: SequenceT[str | os
                         "refine_band": inp.refine_band,
                         "trained_size": None if inp.image_size is None else list(inp.image_size),
                         "step": inp.step})
-    data = [str(s.path) for s, _ in jobs]
+    inputs = [str(s.path) for s, _ in jobs]
     return {"kind": "inpaint_eval",
             "config": {"delays": list(config.delays), "stride": config.stride,
                        "size": list(size), "gamma": gamma0,
                        "ms_ssim_scales": ms_ssim_max_scales(size[1], size[0]),
                        "psnr_cap_db": PSNR_CAP, "methods": methods,
-                       "data": [repo_relative(p) for p in data]},
+                       "data": [repo_relative(p) for p in inputs]},
             "results": rows,
-            "provenance": provenance(argv, [*data, *map(str, ckpts)])}
+            "provenance": provenance(argv, [*inputs, *map(str, ckpts)])}
 
 
 def format_inpaint_table(rows: list[dict]) -> str:

@@ -23,9 +23,11 @@ from __future__ import annotations
 import functools
 import time
 
+import cv2
+import jax
 import numpy as np
 
-from jaxcomp import baselines
+from jaxcomp import baselines, camera, graph, pipeline
 from jaxcomp.errors import SequenceError
 from jaxcomp.evaluation.config import HOLE_COLOR, TELEA_RADIUS, EvalConfig
 
@@ -40,7 +42,6 @@ def telea(images: np.ndarray, holes: np.ndarray) -> np.ndarray:
     Returns:
       (F, H, W, 3) float32 in [0, 1], the holes inpainted, every other pixel unchanged.
     """
-    import cv2
 
     out = np.empty_like(images)
     for i, (im, ho) in enumerate(zip(images, holes, strict=True)):
@@ -70,10 +71,6 @@ def require_commands(seq, commands: tuple[np.ndarray, np.ndarray]) -> None:
 
 @functools.cache
 def _jitted_target_poses():
-    import jax
-
-    from jaxcomp import pipeline
-
     return jax.jit(pipeline.target_poses, static_argnums=1)
 
 
@@ -84,10 +81,6 @@ def _rollout_poses(params, config, plan):
 
 @functools.cache
 def _jitted_each_plan():
-    import jax
-
-    from jaxcomp import pipeline
-
     def each(params, config, plans):
         return jax.vmap(lambda p: pipeline.target_poses(params, config, p))(plans)
 
@@ -106,7 +99,6 @@ def with_recorded_attitude(poses: np.ndarray, recorded: np.ndarray,
     Returns:
       (F, 4, 4) float64 T_world_camera.
     """
-    from jaxcomp import camera
 
     inv_bc = np.linalg.inv(T_base_camera)
     a = np.asarray(camera.planar_from_pose(np.asarray(poses, np.float64) @ inv_bc), np.float64)
@@ -139,8 +131,6 @@ class Predictor:
     """
 
     def __init__(self, config: EvalConfig, seq, loaded, window: int):
-        from jaxcomp import graph, pipeline
-
         self.config = config
         self.seq = seq
         self.meta = seq.meta

@@ -8,14 +8,20 @@ import sys
 from collections.abc import Sequence as SequenceT
 from typing import Any
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
-from jaxcomp import graph
+from jaxcomp import __version__, data, graph, metrics
+from jaxcomp._io import provenance, repo_relative
+from jaxcomp.data.gains import load_dynamics
 from jaxcomp.errors import JaxcompError, SequenceError
 from jaxcomp.evaluation.config import PSNR_CAP, EvalConfig
 from jaxcomp.evaluation.predictors import Predictor, require_commands, run_methods
 from jaxcomp.evaluation.rows import aggregate
 from jaxcomp.evaluation.scoring import as_float, score_predictions
+from jaxcomp.models.lpips import MIN_SIZE
+from jaxcomp.pipeline import command_window_size
 
 
 @dataclasses.dataclass
@@ -56,7 +62,6 @@ def evaluated_frames(n_frames: int, delays: SequenceT[int], stride: int) -> list
 
 def window_size(seq, frames: list[int], kmax: int) -> int:
     """The static command-window size that holds every evaluated frame's window."""
-    from jaxcomp.pipeline import command_window_size
 
     ts = seq.timestamps
     return command_window_size(seq.commands()[0], [(ts[t], ts[t + kmax]) for t in frames])
@@ -69,7 +74,6 @@ def pick_scales(config: EvalConfig, sizes: list[tuple[int, int]]) -> int:
     Raises:
       JaxcompError: the configured number does not fit, or the images are too small for SSIM.
     """
-    from jaxcomp import metrics
 
     fits = min(metrics.ms_ssim_max_scales(h, w) for h, w in sizes)
     smallest = min(sizes, key=min)
@@ -216,17 +220,12 @@ def prepare(paths: SequenceT[str | os.PathLike], config: EvalConfig,
       JaxcompError: the images are too small for MS-SSIM or the configured scales.
       CheckpointError: the depth checkpoint or LPIPS weights cannot be loaded.
     """
-    from jaxcomp import metrics
-    from jaxcomp.data import load_sequence, resolve_sequences
-    from jaxcomp.models.lpips import MIN_SIZE
 
     dynamics = None
     if config.graph.dynamics is not None:  # a bad file is refused before any sequence is read
-        from jaxcomp.data.gains import load_dynamics
-
         dynamics = load_dynamics(config.graph.dynamics)
-    seq_paths = resolve_sequences(paths)
-    seqs = [load_sequence(p) for p in seq_paths]
+    seq_paths = data.resolve_sequences(paths)
+    seqs = [data.load_sequence(p) for p in seq_paths]
     if dynamics is not None:
         dynamics.check_matches([s.meta for s in seqs])
     sensor_depth = depth_model is None and config.graph.depth == "sensor" and any(
@@ -269,10 +268,6 @@ def run(plan: EvalPlan, progress: bool = True,
     Raises:
       SequenceError: an image that cannot be decoded (read only when its frame is scored).
     """
-    from tqdm import tqdm
-
-    from jaxcomp import __version__, metrics
-    from jaxcomp._io import provenance, repo_relative
 
     config, frames, scales = plan.config, plan.frames, plan.scales
     lpips_metric = plan.lpips
@@ -329,12 +324,11 @@ def run(plan: EvalPlan, progress: bool = True,
                         "coverage": _frame_mean(s["coverage"], j),
                         "fps": float(fps), "n": len(fr),
                     })  # fmt: skip
-    import jax
 
-    data = list(plan.paths) + ([config.graph.depth] if config.uses_network else [])
-    data += [config.lpips_weights] if lpips_metric is not None else []
-    data += [plan.dynamics.path] if plan.dynamics is not None else []
-    data += [config.graph.inpaint] if plan.inpainter is not None and config.graph.inpaint \
+    inputs = list(plan.paths) + ([config.graph.depth] if config.uses_network else [])
+    inputs += [config.lpips_weights] if lpips_metric is not None else []
+    inputs += [plan.dynamics.path] if plan.dynamics is not None else []
+    inputs += [config.graph.inpaint] if plan.inpainter is not None and config.graph.inpaint \
         else []
     if lpips_metric is not None:
         lpips_note = lpips_metric.path
@@ -352,7 +346,7 @@ def run(plan: EvalPlan, progress: bool = True,
         "filler": graph.describe_filler(config.graph.inpaint, plan.inpainter),
         "jaxcomp_version": __version__, "jax_backend": jax.default_backend(),
         "device": str(jax.devices()[0]),
-        "provenance": provenance(argv, data),
+        "provenance": provenance(argv, inputs),
     })  # fmt: skip
     return EvalOutput({"config": cfg, "results": aggregate(rows)}, grids)
 

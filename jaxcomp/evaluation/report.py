@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import io
+import json
 import os
+import sys
 from collections.abc import Sequence as SequenceT
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from jaxcomp._io import atomic_write_bytes
+from jaxcomp._io import atomic_write_bytes, check_output, staged_dir
 from jaxcomp.errors import JaxcompError
 from jaxcomp.evaluation.protocol import EvalOutput, GridFrame
 
@@ -81,8 +85,6 @@ def format_table(results: dict) -> str:
 
 
 def _png_bytes(image: np.ndarray) -> bytes:
-    import cv2
-
     ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
         raise JaxcompError("eval: cannot encode a report image")
@@ -94,7 +96,6 @@ LABEL_HEIGHT = 16  # px of the caption band above each grid tile
 
 def _label(tile: np.ndarray, text: str) -> np.ndarray:
     """The tile under a black caption band with ``text`` in white."""
-    import cv2
 
     band = np.zeros((LABEL_HEIGHT, tile.shape[1], 3), np.uint8)
     scale = 0.4
@@ -127,12 +128,11 @@ def grid_image(frame: GridFrame, delays: SequenceT[int]) -> np.ndarray:
 
 
 def _plot(results: dict) -> bytes:
-    import io
-
+    # local: start-up time (matplotlib: the eval parsers import this; only a report plots)
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # local: start-up time (as matplotlib above)
 
     rows = [r for r in results["results"] if r["sequence"] == "*"]
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -185,7 +185,6 @@ def check_report_dir(report_dir: str | os.PathLike, keep: SequenceT[str] = ()) -
       JaxcompError: the path is a file, lies under a file or an unwritable folder, or is a
         folder holding anything else (a report would remove it).
     """
-    from jaxcomp._io import check_output
 
     d = check_output(report_dir, kind="dir", what="--report")
     if d.is_dir():
@@ -213,7 +212,6 @@ def write_report(report_dir: str | os.PathLike, output: EvalOutput) -> list[Path
     Returns:
       The files written (under ``report_dir``).
     """
-    from jaxcomp._io import staged_dir
 
     d = Path(report_dir)
     names = report_files(output)
@@ -240,8 +238,6 @@ def script_main(argv, script: str, build_parser, run, markdown_table) -> int:
     Returns:
       The exit status (0).
     """
-    import json
-    import sys
 
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxcomp import metrics
 from jaxcomp.evaluation.config import PSNR_CAP
 
 
@@ -30,7 +31,6 @@ def score_predictions(pred: np.ndarray, gt: np.ndarray, holes: np.ndarray | None
       pixels outside ``holes`` [dB] (NaN where every pixel is a hole); the fraction of pixels
       outside ``holes``. The last two are None when ``holes`` is None.
     """
-    from jaxcomp import metrics
 
     pred = np.clip(np.asarray(pred, np.float32), 0.0, 1.0)
     psnr = np.minimum(np.asarray(metrics.psnr(pred, gt), np.float64), PSNR_CAP)

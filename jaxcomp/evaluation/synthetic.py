@@ -34,9 +34,11 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from jaxcomp import baselines, fill, pipeline
 from jaxcomp.data import synth
+from jaxcomp.domains import parse_ints, parse_size
 from jaxcomp.evaluation.rows import FINITE, aggregate
 from jaxcomp.evaluation.scoring import as_float, score_predictions
 
@@ -110,7 +112,6 @@ def make_clips(spec: EvalSpec, progress: bool = True) -> list[Clip]:
     Returns:
       One Clip per (stage, seed), stages outermost.
     """
-    from tqdm import tqdm
 
     needed = sorted({t + k for t in spec.t_starts for k in (0, *spec.ks)})
     K = synth.synth_intrinsics(spec.width, spec.height)
@@ -328,7 +329,6 @@ def summary_tables(rows: Sequence[tuple[str, dict]], spec: EvalSpec) -> list[str
 def add_spec_arguments(parser, ks: str) -> None:
     """Adds the options that pick an :class:`EvalSpec` (stages, seeds, size, rate, source
     frames and offsets) to a measurement script's parser; ``ks`` is the offsets' default."""
-    from jaxcomp.domains import parse_ints, parse_size
 
     parser.add_argument("--stages", default="early,middle,late")
     parser.add_argument("--seeds", type=parse_ints, default="0,1", help="drive seeds per stage")

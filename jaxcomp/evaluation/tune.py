@@ -7,14 +7,16 @@ import os
 from collections.abc import Sequence as SequenceT
 
 import numpy as np
+from tqdm import tqdm
 
-from jaxcomp import baselines
+from jaxcomp import baselines, data, pipeline
 from jaxcomp.domains import check_value, domain_of
 from jaxcomp.errors import SequenceError
 from jaxcomp.evaluation.config import EvalConfig
 from jaxcomp.evaluation.predictors import require_commands
 from jaxcomp.evaluation.protocol import evaluated_frames, window_size
 from jaxcomp.evaluation.scoring import as_float, score_predictions
+from jaxcomp.graph import GraphSpec
 
 
 def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5, 10),
@@ -41,11 +43,6 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
       SequenceError: a sequence is invalid, too short for the delays or has no commands
         (every sequence is checked before the search starts).
     """
-    from tqdm import tqdm
-
-    from jaxcomp import pipeline
-    from jaxcomp.data import load_sequence, resolve_sequences
-    from jaxcomp.graph import GraphSpec
 
     for cls, name, value in ((EvalConfig, "delays", delays), (EvalConfig, "stride", stride),
                              (GraphSpec, "mu", mu), (GraphSpec, "eta", eta)):
@@ -54,7 +51,7 @@ def tune_cs(paths: SequenceT[str | os.PathLike], delays: SequenceT[int] = (1, 5,
     check_value("tune cs: grid", dataclasses.replace(domain_of(EvalConfig, "cs_zref"),
                                                      sequence=True), grid)
     delays = tuple(sorted({int(k) for k in delays}))
-    seqs = [load_sequence(p) for p in resolve_sequences(paths)]
+    seqs = [data.load_sequence(p) for p in data.resolve_sequences(paths)]
     frames = []
     for seq in seqs:
         f = evaluated_frames(len(seq), delays, stride)

@@ -397,6 +397,7 @@ def read_weights(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any
     Raises:
         CheckpointError: unreadable file or unknown layout (one line naming the file).
     """
+    # local: start-up time (the convert/train depth parsers import this module)
     from jaxcomp.checkpoint import read_torch_file
 
     path = Path(path)
@@ -407,6 +408,7 @@ def read_weights(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any
     hf_config = None
     wrapped = False
     if path.suffix == ".safetensors":
+        # local: optional dependency (safetensors)
         from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
@@ -463,6 +465,7 @@ def infer_depth_config(
     Raises:
         CheckpointError: a field cannot be determined, or the HF config holds invalid values.
     """
+    # local: start-up time (the convert/train depth parsers import this module)
     from jaxcomp.models.depth import VARIANTS, DepthConfig
 
     # None means "not given" (the converter passes every option through).
@@ -561,6 +564,7 @@ def convert_depth_weights(
         JaxcompError: ``out`` cannot be written or replaced.
         CheckpointError: ``src`` is missing, unreadable, or does not fit the model.
     """
+    # local: start-up time (the convert/train depth parsers import this module)
     from jaxcomp.checkpoint import check_checkpoint_output, save_checkpoint
     from jaxcomp.models.depth import depth_param_problems
 
@@ -633,6 +637,7 @@ def conversion_summary(ckpt: str | Path) -> tuple[str, str]:
     Raises:
         CheckpointError: no readable depth ``config.json``.
     """
+    # local: start-up time (the convert/train depth parsers import this module)
     from jaxcomp.checkpoint import CONFIG_NAME
     from jaxcomp.models.depth import DepthConfig
 

@@ -29,8 +29,15 @@ from typing import IO, Any
 import numpy as np
 
 from jaxcomp._io import check_output
+from jaxcomp.checkpoint import read_torch_file
 from jaxcomp.errors import CheckpointError
 from jaxcomp.models import lpips as lp
+
+# numpy 2 moved numpy.core to numpy._core (the old name still imports, with a warning).
+try:
+    from numpy._core import multiarray
+except ImportError:  # numpy < 2
+    from numpy.core import multiarray
 
 __all__ = [
     "default_lin_path",
@@ -85,7 +92,6 @@ def load_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     Raises:
       CheckpointError: the file is missing, not a torch file of tensors, or not a dict.
     """
-    from jaxcomp.checkpoint import read_torch_file
 
     path = Path(path)
     obj = read_torch_file(path)
@@ -147,12 +153,8 @@ def convert_lpips(
 
 
 def _numpy_names() -> dict[tuple[str, str], Any]:
-    # numpy 2 moved numpy.core to numpy._core (the old name still imports, with a warning);
-    # pickles name either, so both spellings map to the objects of the numpy in use.
-    try:
-        from numpy._core import multiarray
-    except ImportError:  # numpy < 2
-        from numpy.core import multiarray
+    # Pickles name numpy.core or numpy._core: both spellings map to the objects of the numpy
+    # in use.
     names: dict[tuple[str, str], Any] = {
         ("numpy", "ndarray"): np.ndarray,
         ("numpy", "dtype"): np.dtype,

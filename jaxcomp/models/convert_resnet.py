@@ -10,21 +10,26 @@ by :func:`jaxcomp.models.inpaint.init_inpaint_params`.
 
 Only configs whose encoder is ResNet-18's take the weights (``resnet18``, with or without the
 depth channel); ``.pth`` reading needs torch (the ``convert`` extra), imported only by
-:func:`jaxcomp.checkpoint.read_torch_file`. Importing this module does not import jax.
+:func:`jaxcomp.checkpoint.read_torch_file`.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from jaxcomp.checkpoint import check_checkpoint_output, read_torch_file, save_checkpoint
 from jaxcomp.errors import CheckpointError, ConfigError
-
-if TYPE_CHECKING:
-    from jaxcomp.models.inpaint import InpaintConfig
+from jaxcomp.models.inpaint import (
+    InpaintConfig,
+    init_inpaint_params,
+    variable_problems,
+    variable_shapes,
+    variant_config,
+)
 
 # The encoder a torchvision resnet18 state dict fits (InpaintConfig fields).
 RESNET18_ENCODER = {"stem_width": 64, "stem_kernel": 7, "widths": (64, 128, 256, 512),
@@ -106,7 +111,6 @@ def read_resnet_weights(path: str | os.PathLike) -> dict[str, np.ndarray]:
     Raises:
         CheckpointError: the file is missing, not a torch file of tensors, or holds no ResNet.
     """
-    from jaxcomp.checkpoint import read_torch_file
 
     path = Path(path)
     state = _strip(read_torch_file(path), path)
@@ -129,7 +133,6 @@ def state_to_encoder(state: dict[str, np.ndarray], config: InpaintConfig,
     Raises:
         CheckpointError: a tensor is missing or has another shape (one line, the first one).
     """
-    from jaxcomp.models.inpaint import variable_shapes
 
     shapes = variable_shapes(config)
     table = resnet_table(config)
@@ -185,8 +188,6 @@ def convert_resnet18(src: str | os.PathLike, out: str | os.PathLike, config: str
         CheckpointError: ``src`` is missing, unreadable or not a ResNet-18 state dict.
         JaxcompError: ``out`` cannot be written.
     """
-    from jaxcomp.checkpoint import check_checkpoint_output, save_checkpoint
-    from jaxcomp.models.inpaint import init_inpaint_params, variable_problems, variant_config
 
     try:
         cfg = variant_config(config, depth_input=bool(depth_input))

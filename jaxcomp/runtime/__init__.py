@@ -22,6 +22,9 @@ thread and :func:`jaxcomp.pipeline.display_frame` on the display thread, which t
 :func:`jaxcomp.pipeline.compensate`.
 """
 
+import importlib
+import warnings
+
 from jaxcomp.runtime.core import (
     CameraModel,
     DisplayFrame,
@@ -93,9 +96,6 @@ _MOVED = {"ReplayConfig", "Graph", "load_graph", "replay", "summary_table"}
 
 def __getattr__(name):
     if name in _MOVED:
-        import importlib
-        import warnings
-
         warnings.warn(f"jaxcomp.runtime.{name} is deprecated: use jaxcomp.apps.replay.{name}",
                       DeprecationWarning, stacklevel=2)
         return getattr(importlib.import_module("jaxcomp.apps.replay"), name)

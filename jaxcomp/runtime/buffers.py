@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import camera, kinematics, pipeline
+from jaxcomp.data.poses import interpolate_poses
 from jaxcomp.errors import JaxcompError
 
 # Odometry older than this behind the newest message is dropped (once twice as much has
@@ -137,7 +138,6 @@ class Odometry:
         """(4, 4) camera pose at ``stamp``: interpolated between the arrived samples around it
         (linear in translation, slerp in rotation), the nearest end outside them, None
         without any."""
-        from jaxcomp.data.poses import interpolate_poses
 
         with self._lock:
             if not self._samples:

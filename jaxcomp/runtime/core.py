@@ -57,7 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import adapt, pipeline
+from jaxcomp import _malloc, adapt, pipeline
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import JaxcompError
 from jaxcomp.runtime.adapter import OnlineAdapter
@@ -271,8 +271,6 @@ class Runtime:
             # On the wall clock every page fault of XLA's buffers is latency: keep them
             # resident (once per process; JAXCOMP_MALLOC=system opts out). Only fully
             # effective where the entry point tuned before jax started (jaxcomp._malloc).
-            from jaxcomp import _malloc
-
             _malloc.tune()
         self._K = np.asarray(camera_model.K, np.float32)
         self._commands = Commands()

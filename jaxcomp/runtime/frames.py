@@ -8,6 +8,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from jaxcomp.data.sequence.reader import quiet_cv2
 from jaxcomp.errors import JaxcompError
 
 
@@ -72,7 +73,6 @@ def decode_rgb(data: bytes | np.ndarray, where: str = "frame") -> np.ndarray:
     """
     if isinstance(data, np.ndarray):
         return data
-    from jaxcomp.data.sequence.reader import quiet_cv2
 
     with quiet_cv2():
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -90,7 +90,6 @@ def decode_depth(depth: np.ndarray | EncodedDepth | None, where: str = "frame"
     """
     if depth is None or isinstance(depth, np.ndarray):
         return depth
-    from jaxcomp.data.sequence.reader import quiet_cv2
 
     with quiet_cv2():
         img = cv2.imdecode(np.frombuffer(depth.data, np.uint8), cv2.IMREAD_UNCHANGED)

@@ -35,10 +35,14 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import Writer as Writer2
 
 from jaxcomp import metrics
 from jaxcomp._io import usual_mode
-from jaxcomp.errors import JaxcompError
+from jaxcomp.data import rosbag_msgs as rm
+from jaxcomp.data.bag.write import BAG_FRAMES
+from jaxcomp.errors import BagError, JaxcompError
 from jaxcomp.runtime.core import CameraModel, DisplayFrame, background_thread
 from jaxcomp.runtime.panels import PANEL_LABELS, compose_panels, label_height, overlay
 
@@ -106,12 +110,6 @@ class BagSink:
 
     def __init__(self, path: Path, camera: CameraModel, ros2: bool = False,
                  images: str = "rgb8") -> None:
-        from rosbags.rosbag1 import Writer as Writer1
-        from rosbags.rosbag2 import Writer as Writer2
-
-        from jaxcomp.data import rosbag_msgs as rm
-        from jaxcomp.data.bag.write import BAG_FRAMES
-
         if images not in ("rgb8", "jpeg"):
             raise JaxcompError(f"bag images must be rgb8 or jpeg, got {images!r}")
         self.path, self.ros2, self.images = Path(path), ros2, images
@@ -139,8 +137,6 @@ class BagSink:
         }
 
     def _ns(self, t: float) -> int:
-        from jaxcomp.errors import BagError
-
         if not 0 <= t < 2**31:
             raise BagError(f"{self.path}: time {t!r} s is outside ROS time [0, 2^31) s")
         return round(float(t) * 1e9)

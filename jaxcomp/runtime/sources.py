@@ -28,6 +28,12 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp.data import rosbag_msgs as rm
+from jaxcomp.data.bag.config import ExtractConfig, Topics
+from jaxcomp.data.bag.extract import bag_stem, pair_frames, plan_bag, select_topics
+from jaxcomp.data.bag.reader import Bag
+from jaxcomp.data.bag.scan import pass1
+from jaxcomp.data.sequence import SequenceMeta, load_sequence
 from jaxcomp.errors import BagError, JaxcompError, SequenceError
 from jaxcomp.runtime.core import CameraModel, EncodedDepth, SourceFrame
 
@@ -83,8 +89,6 @@ class SequenceSource(ReplaySource):
     kind = "sequence"
 
     def __init__(self, path: str | os.PathLike) -> None:
-        from jaxcomp.data.sequence import load_sequence
-
         self.path = Path(path)
         self.seq = load_sequence(self.path)
         self.meta = self.seq.meta
@@ -131,12 +135,6 @@ class BagSource(ReplaySource):
     def __init__(self, path: str | os.PathLike, preset: str | None = None, topics=None,
                  use_depth: bool = True, stage: str | None = None,
                  terrain: str | None = None) -> None:
-        from jaxcomp.data.bag.config import ExtractConfig, Topics
-        from jaxcomp.data.bag.extract import bag_stem, plan_bag, select_topics
-        from jaxcomp.data.bag.reader import Bag
-        from jaxcomp.data.bag.scan import pass1
-        from jaxcomp.data.sequence import SequenceMeta
-
         self.path = Path(path)
         config = ExtractConfig(preset=preset, topics=topics or Topics(), use_depth=use_depth,
                                stage=stage or "unknown", terrain=terrain)
@@ -185,8 +183,6 @@ class BagSource(ReplaySource):
                            "odometry to the end")
 
     def _first_size(self) -> tuple[int, int]:
-        from jaxcomp.data import rosbag_msgs as rm
-
         for topic, msgtype, _t, msg in self._bag.messages([self.topics.image]):
             img = rm.decode_color(msg, msgtype, f"{self.path}: topic {topic}")
             return img.shape[1], img.shape[0]
@@ -197,14 +193,11 @@ class BagSource(ReplaySource):
 
     def frames(self) -> Iterator[SourceFrame]:
         """Pass 2: each synced frame's image (and depth) in stamp order."""
-        from jaxcomp.data.bag.extract import pair_frames
 
         for i, rgb_item, depth_item in pair_frames(self._bag, self.topics, self._plan):
             yield self._frame(i, rgb_item, depth_item)
 
     def _frame(self, i: int, rgb_item, depth_item) -> SourceFrame:
-        from jaxcomp.data import rosbag_msgs as rm
-
         plan = self._plan
         ns = int(plan.image_ns[i])
         where = f"{self.path}: topic {self.topics.image}, frame {i} at stamp {rm.fmt_stamp(ns)} s"

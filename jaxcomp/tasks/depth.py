@@ -39,9 +39,13 @@ from dataclasses import dataclass
 from pathlib import Path, PurePath
 from typing import Any
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from jaxcomp._io import atomic_write_bytes, check_output, staged_dir
+from jaxcomp.data.sampler import FrameSampler
+from jaxcomp.data.sequence import load_sequence
 from jaxcomp.domains import check_fields, domain_of, setting
 from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError
 from jaxcomp.models.convert_depth import INPUT_SIZE
@@ -78,6 +82,7 @@ def silog_loss(pred, label, min_depth: float = 0.2, max_depth: float = 20.0, lam
     Returns:
         (loss scalar float32, number of valid pixels).
     """
+    # local: start-up time (`jaxcomp train depth` parses with this module)
     import jax.numpy as jnp
 
     label = jnp.nan_to_num(label.astype(jnp.float32))
@@ -111,6 +116,7 @@ def make_depth_optimizer(
     Returns:
         An optax GradientTransformation for {"encoder": ..., "head": ...} trees.
     """
+    # local: start-up time (`jaxcomp train depth` parses with this module)
     import optax
 
     def group(peak):
@@ -137,6 +143,7 @@ def make_depth_loss(config, min_depth=0.2, max_depth=20.0, freeze_encoder=False)
         ``loss_fn(params, batch, rng) -> (loss, {"valid_px": float32})`` with ``batch`` =
         {"rgb": float32 (B, H, W, 3) in [0, 1], "depth": float32 (B, H, W) metres}.
     """
+    # local: start-up time (`jaxcomp train depth` parses with this module)
     import jax
 
     from jaxcomp.models.depth import predict_depth
@@ -275,7 +282,6 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
             divide over the devices, ``init`` is not a depth checkpoint, a frame cannot be
             decoded, or the loss went non-finite.
     """
-    from jaxcomp.data.sampler import FrameSampler
 
     out = Path(out)
     check_output(out, "dir", what="--out")
@@ -285,6 +291,7 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
     # heavy is loaded; frames are decoded only when drawn.
     sampler = FrameSampler(config.data, config.batch, seed=config.seed)
 
+    # local: start-up time (`jaxcomp train depth` parses with this module)
     import jax
 
     from jaxcomp.models.depth import load_depth_checkpoint
@@ -349,6 +356,7 @@ def colourise(depth: np.ndarray, near_is_high: bool = False) -> np.ndarray:
     Returns:
         uint8 (H, W, 3) RGB.
     """
+    # local: start-up time (`jaxcomp train depth` parses with this module)
     from matplotlib import colormaps
 
     v = np.asarray(depth, np.float64)
@@ -363,8 +371,6 @@ def colourise(depth: np.ndarray, near_is_high: bool = False) -> np.ndarray:
 
 
 def _png_bytes(path: Path, img: np.ndarray) -> bytes:
-    import cv2
-
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise JaxcompError(f"{path}: cannot encode image")
@@ -380,7 +386,6 @@ def write_depth_outputs(out_dir: Path, name: str, depth: np.ndarray, relative: b
         depth: float (H, W) metres, or relative inverse depth if ``relative``.
         relative: the depth is not metric (no millimetre PNG; preview near = high).
     """
-    import cv2
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -397,8 +402,6 @@ def write_depth_outputs(out_dir: Path, name: str, depth: np.ndarray, relative: b
 
 
 def _read_image(path: Path) -> np.ndarray:
-    import cv2
-
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise JaxcompError(f"{path}: cannot decode image")
@@ -427,8 +430,6 @@ class DepthJob:
 
 
 def _image_problem(p: Path) -> str | None:
-    import cv2
-
     if p.suffix.lower() not in IMAGE_SUFFIXES:
         return f"not an image ({', '.join(sorted(IMAGE_SUFFIXES))})"
     if not cv2.haveImageReader(str(p)):  # reads the file's signature only
@@ -456,7 +457,6 @@ def plan_depth_jobs(inputs, out: str | os.PathLike = "OUT") -> list[DepthJob]:
         JaxcompError: an input is missing, not an image, undecodable by type, an invalid
             sequence, or two inputs would write the same output file (one line naming both).
     """
-    from jaxcomp.data.sequence import load_sequence
 
     paths = [Path(p) for p in inputs]
     if not paths:
@@ -544,8 +544,8 @@ def predict_depth_files(ckpt, inputs, out, *, overwrite: bool = False,
     if not Path(ckpt).exists():
         raise CheckpointError(f"{ckpt}: checkpoint not found")
 
+    # local: start-up time (`jaxcomp train depth` parses with this module)
     import jax
-    from tqdm import tqdm
 
     from jaxcomp.models.depth import load_depth_model, predict_depth
 

@@ -37,16 +37,22 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
+import json
 import math
 import os
 import sys
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
-from jaxcomp._io import check_output
-from jaxcomp.data.gains import DEFAULT_GROUP, GROUP_BY
+from jaxcomp import graph
+from jaxcomp._io import atomic_write_bytes, check_output
+from jaxcomp.data import gains, load_sequence, resolve_sequences
+from jaxcomp.data.gains import DEFAULT_GROUP, GROUP_BY, group_key, load_dynamics
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError, SequenceError
 
@@ -175,6 +181,7 @@ class SampleSet:
 
 
 def _resize(seq_meta, size):
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     from jaxcomp import camera
 
     h0, w0 = seq_meta.height, seq_meta.width
@@ -187,7 +194,6 @@ def _resize(seq_meta, size):
 
 def _frame(seq, new_size, cache: dict, hw: tuple[int, int], i: int, need_depth: bool):
     """(rgb, depth or None) of frame i at the training size, decoded once (``cache``)."""
-    import cv2
 
     if i not in cache:
         rgb = seq.rgb(i)
@@ -219,11 +225,8 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
       SequenceError: an invalid sequence (one without v, omega in frames.csv included),
         one without depth where the sensor depth is used, or too short for the delays.
     """
-    from tqdm import tqdm
-
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     from jaxcomp import pipeline
-    from jaxcomp.data import load_sequence, resolve_sequences
-    from jaxcomp.data.gains import group_key
 
     paths = resolve_sequences(config.data)
     seqs = [load_sequence(p) for p in paths]
@@ -295,6 +298,7 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
                 turn_sum[-1] += turn
             bar.update(1)
     bar.close()
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
 
     arrays = {k: (jax.tree.map(lambda *x: np.stack(x), *v) if k == "plan" else np.stack(v))
@@ -325,6 +329,7 @@ def _batch_rows(samples: SampleSet, step: int, batch: int, seed: int) -> tuple[n
 def make_batch(samples: SampleSet, idx: np.ndarray, gids: np.ndarray,
                weights: np.ndarray) -> dict:
     """The batch dict of rows ``idx`` fitted as groups ``gids`` with pyramid ``weights``."""
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
 
     a = samples.arrays
@@ -337,6 +342,7 @@ def make_batch(samples: SampleSet, idx: np.ndarray, gids: np.ndarray,
 
 # ------------------------------------------------------------------------------ the training
 def _optimizer(config: DynamicsTrainConfig, params: dict):
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import optax
 
     sched = optax.cosine_decay_schedule(config.lr, config.steps, alpha=0.05)
@@ -356,7 +362,6 @@ def fit_graph(config: DynamicsTrainConfig, height: int, width: int, depth_model=
     """The graph the fit trains, assembled by :func:`jaxcomp.graph.build` like every front
     end's: the starting mu0, eta0, gamma0, holes left open (they are out of the loss), the
     attitude model ("target" rolls out held; the target frames' attitude replaces it)."""
-    from jaxcomp import graph
 
     spec = graph.GraphSpec(inpaint="none", gamma=config.gamma0, mu=config.mu0, eta=config.eta0,
                            attitude="recorded" if config.attitude == "target"
@@ -370,6 +375,7 @@ def fit_graph(config: DynamicsTrainConfig, height: int, width: int, depth_model=
 
 def _init_params(config: DynamicsTrainConfig, n_groups: int, start: dict) -> dict:
     """The fit's params: ``start`` (:func:`fit_graph`'s) with (G,) per-group gains."""
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax.numpy as jnp
 
     full = lambda x: jnp.full((n_groups,), x, jnp.float32)  # noqa: E731
@@ -382,6 +388,7 @@ def _init_params(config: DynamicsTrainConfig, n_groups: int, start: dict) -> dic
 
 def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
     """``loss_fn(params, batch, rng) -> (loss, metrics)`` of the fit (mean over rows)."""
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
     import jax.numpy as jnp
 
@@ -440,6 +447,7 @@ def pipeline_config(config: DynamicsTrainConfig, height: int, width: int, depth_
 def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfig,
                  per_group: int = 16) -> list[float]:
     """Each group's loss at full resolution on up to ``per_group`` fixed samples of its pool."""
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
 
     jl = jax.jit(loss_fn)
@@ -460,15 +468,11 @@ def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfi
 def plot_fit(metrics_path: Path, groups: list[str], out_png: Path,
              truth: dict | None = None) -> None:
     """dynamics.png: mu, eta, gamma and the loss against step, one line per group."""
-    import io
-    import json
-
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxcomp._io import atomic_write_bytes
+    import matplotlib.pyplot as plt  # local: start-up time (as matplotlib above)
 
     rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
     steps = [r["step"] for r in rows]
@@ -515,17 +519,18 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     Raises:
       JaxcompError: a bad workdir, sequence or checkpoint (one line), or a non-finite loss.
     """
+    # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
     import jax.numpy as jnp
 
     from jaxcomp import dynamics
-    from jaxcomp.data import gains
     from jaxcomp.training import fit
 
     out = Path(out)
     check_output(out, "dir", what="--out")
     depth_params = depth_model = None
     if config.depth != "sensor":
+        # local: start-up time (`jaxcomp train dynamics` parses with this module)
         from jaxcomp.models.depth import load_depth_model
 
         if not Path(config.depth).exists():
@@ -585,6 +590,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     gains.write_dynamics(out / "dynamics.json", dyn)
     if "depth" in config.learn:
         # The finetuned network as a depth checkpoint of its own, for --depth elsewhere.
+        # local: start-up time (`jaxcomp train dynamics` parses with this module)
         from jaxcomp.checkpoint import save_checkpoint
 
         save_checkpoint(out / "depth", final["depth"], {
@@ -600,7 +606,6 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
 
 def fit_summary(out: str | os.PathLike) -> str:
     """One line per group of ``out/dynamics.json``, for the command line."""
-    from jaxcomp.data.gains import load_dynamics
 
     d = load_dynamics(Path(out) / "dynamics.json")
     lines = []

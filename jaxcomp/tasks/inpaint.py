@@ -58,18 +58,38 @@ gamma) against the step.
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
 import os
 from pathlib import Path
 
+import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+from tqdm import tqdm
 
-from jaxcomp._io import check_output
+from jaxcomp import camera, metrics, pipeline
+from jaxcomp._io import atomic_write_bytes, check_output, write_json
+from jaxcomp.checkpoint import CONFIG_NAME, save_checkpoint
+from jaxcomp.data import load_sequence, resolve_sequences
 from jaxcomp.domains import check_fields, setting
-from jaxcomp.errors import ConfigError, JaxcompError, SequenceError
+from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError, SequenceError
 from jaxcomp.graph import resolve_gamma
 
 # The loaded filler is the model's (jaxcomp.models.inpaint); re-exported for training's users.
-from jaxcomp.models.inpaint import Inpainter, load_inpainter
+from jaxcomp.models.inpaint import (
+    Inpainter,
+    apply_inpaint,
+    band_weights,
+    composite,
+    init_inpaint_params,
+    load_inpaint_model,
+    load_inpainter,
+    variant_config,
+)
+from jaxcomp.training import fit
 
 __all__ = ["InpaintTrainConfig", "Inpainter", "PairSet", "LOSSES", "REGIONS", "CONFIGS",
            "CURVE_NAME", "MAX_SKIPPED", "load_frames", "check_delays", "render_config",
@@ -192,9 +212,6 @@ def load_frames(seq, size: tuple[int, int] | None, need_depth: bool = True):
       SequenceError: a frame without a depth image (when ``need_depth``), or one that cannot
         be decoded.
     """
-    import cv2
-
-    from jaxcomp import camera
 
     h0, w0 = seq.meta.height, seq.meta.width
     w, h = size if size is not None else (w0, h0)
@@ -270,7 +287,6 @@ class PairSet:
 
 def render_config(height: int, width: int):
     """The graph's settings of a training render: the defaults, holes left open."""
-    from jaxcomp import pipeline
 
     return pipeline.PipelineConfig(height=height, width=width, hole_fill="none")
 
@@ -292,9 +308,6 @@ def prepare_pairs(config: InpaintTrainConfig, depth_input: bool = False,
       SequenceError: a path without sequences, a sequence too short for a delay, a frame
         without depth; sequences of different sizes without ``size``.
     """
-    from tqdm import tqdm
-
-    from jaxcomp.data import load_sequence, resolve_sequences
 
     seqs = [load_sequence(p) for p in resolve_sequences(config.data)]
     for s in seqs:  # every refusal before anything is decoded
@@ -345,10 +358,6 @@ def render_pairs(pairs: PairSet, gamma: float | None, depth_input: bool = False,
     All delays of a source frame go through one ``compensate`` call, padded to the most
     delays a frame has (the pose repeated) so that it compiles once.
     """
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from jaxcomp import pipeline
 
     params = pipeline.default_params(resolve_gamma(gamma)[0])
     pcfg = render_config(pairs.height, pairs.width)
@@ -406,7 +415,6 @@ def loss_scales(height: int, width: int) -> int:
     Raises:
       ConfigError: the images are too small for SSIM (a side < 11 px).
     """
-    from jaxcomp import metrics
 
     fits = metrics.ms_ssim_max_scales(height, width)
     if fits < 1:
@@ -428,9 +436,6 @@ def image_loss(pred, target, weight, loss: str, scales: int):
     Returns:
       (scalar loss, {"l1", "ms_ssim"}: the terms computed, batch means).
     """
-    import jax.numpy as jnp
-
-    from jaxcomp import metrics
 
     terms = {}
     total = 0.0
@@ -454,9 +459,6 @@ def image_loss(pred, target, weight, loss: str, scales: int):
 def _render_rows(log_gamma, pcfg, batch, depth_input: bool):
     """Renders a batch's rows in the step (``learn_gamma``): the raw render, holes and depth
     of each row's frame at its target pose, as a function of log gamma."""
-    import jax
-
-    from jaxcomp import pipeline
 
     params = {**pipeline.default_params(), "log_gamma": log_gamma}
 
@@ -487,10 +489,6 @@ def make_loss(config: InpaintTrainConfig, model, height: int, width: int):
       with ``learn_gamma``; ``model_state`` is ``{"batch_stats"}``; metrics: the loss terms,
       the batch's hole fraction, and gamma with ``learn_gamma``.
     """
-    import jax
-    import jax.numpy as jnp
-
-    from jaxcomp.models.inpaint import apply_inpaint, band_weights, composite
 
     scales = loss_scales(height, width) if "ms-ssim" in config.loss else 0
     pcfg = render_config(height, width)
@@ -539,7 +537,6 @@ def make_optimizer(config: InpaintTrainConfig, params):
     Returns:
       An optax GradientTransformation.
     """
-    import optax
 
     net_tx = optax.chain(optax.add_decayed_weights(config.weight_decay),
                          optax.adam(config.lr))
@@ -575,14 +572,11 @@ def export_inpainter(workdir: str | os.PathLike, out: str | os.PathLike,
     Raises:
       CheckpointError: ``workdir`` is not an inpaint workdir (one line).
     """
-    import dataclasses as dc
-
-    from jaxcomp.checkpoint import save_checkpoint
 
     inp = load_inpainter(workdir)
     pipe = {"gamma": inp.gamma, "learn_gamma": False, "refine_band": inp.refine_band,
             "image_size": list(inp.image_size) if inp.image_size else None, "step": inp.step}
-    model = dc.replace(inp.model, dtype="float32")  # stored and served in float32
+    model = dataclasses.replace(inp.model, dtype="float32")  # stored and served in float32
     return save_checkpoint(out, inp.variables, {
         "kind": "inpaint", "model": model.to_dict(), "pipeline": pipe,
         "source": {"workdir": os.fspath(workdir), **(source or {})}})
@@ -590,15 +584,11 @@ def export_inpainter(workdir: str | os.PathLike, out: str | os.PathLike,
 
 def plot_curve(metrics_path: Path, out_png: Path) -> None:
     """curve.png: the training loss against the step (and gamma, when it was learned)."""
-    import io
-    import json
-
+    # local: start-up time (matplotlib: `jaxcomp train inpaint --help` imports this)
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxcomp._io import atomic_write_bytes
+    import matplotlib.pyplot as plt  # local: start-up time (as matplotlib above)
 
     rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
     steps = [r["step"] for r in rows]
@@ -624,13 +614,10 @@ def plot_curve(metrics_path: Path, out_png: Path) -> None:
 
 def _model_config(config: InpaintTrainConfig):
     """(float32 InpaintConfig, init variables or None) of a run."""
-    from jaxcomp.errors import CheckpointError
-    from jaxcomp.models.inpaint import variant_config
 
     if config.init is None:
         return variant_config(config.config or DEFAULT_CONFIG,
                               depth_input=config.depth_input), None
-    from jaxcomp.models.inpaint import load_inpaint_model
 
     if not Path(config.init).exists():
         raise CheckpointError(f"{config.init}: --init checkpoint not found")
@@ -667,15 +654,6 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
       JaxcompError: a bad workdir, sequence or init checkpoint (one line, before any
         render), a batch that does not divide over the devices, or a non-finite loss.
     """
-    import json
-
-    import jax
-
-    from jaxcomp._io import write_json
-    from jaxcomp.checkpoint import CONFIG_NAME
-    from jaxcomp.data import resolve_sequences
-    from jaxcomp.models.inpaint import init_inpaint_params
-    from jaxcomp.training import fit
 
     out = Path(out)
     check_output(out, "dir", what="--out")

@@ -23,11 +23,14 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from jaxcomp._io import check_output
 from jaxcomp.data import rosbag_msgs as rm
@@ -36,6 +39,7 @@ from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics
 from jaxcomp.data.bag.reader import Bag, check_bag_input
 from jaxcomp.data.bag.scan import Pass1, pass1
 from jaxcomp.data.bag.sync import Plan, sync
+from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 from jaxcomp.errors import BagError, JaxcompError
 
 
@@ -284,7 +288,6 @@ def extract_bag(
         of order, missing camera_info, nothing to sync, or an existing output sequence (without
         ``config.overwrite``); nothing is left in ``out_dir`` then.
     """
-    from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 
     config = config or ExtractConfig()
     path = Path(bag_path)
@@ -359,8 +362,6 @@ def extract_bag(
 
 
 def _pass2(bag, topics, plan, T_wc, make_writer, state, progress, name) -> None:
-    from tqdm import tqdm
-
     bar = tqdm(total=plan.image_ns.size, desc=f"extract {name}", unit="frame",
                disable=not progress, leave=False)  # fmt: skip
     try:
@@ -413,10 +414,6 @@ def extract_bags(bags, out_dir, config: ExtractConfig, jobs: int | None = None,
     Returns:
       The error messages of the bags that failed (empty: all written).
     """
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
-
-    from tqdm import tqdm
 
     bags = list(bags)
     failures: list[str] = []

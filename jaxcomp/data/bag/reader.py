@@ -8,16 +8,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import ReaderError as Reader1Error
+from rosbags.rosbag2 import ReaderError as Reader2Error
+from rosbags.serde import SerdeError
+from ruamel.yaml import YAML
+from ruamel.yaml.error import MarkedYAMLError, YAMLError
+
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.errors import BagError
 
 
 def _reader_errors() -> tuple[type[BaseException], ...]:
-    from rosbags.highlevel import AnyReaderError
-    from rosbags.rosbag1 import ReaderError as Reader1Error
-    from rosbags.rosbag2 import ReaderError as Reader2Error
-    from rosbags.serde import SerdeError
-
     return (AnyReaderError, Reader1Error, Reader2Error, SerdeError, struct.error, EOFError,
             ValueError, KeyError, IndexError, AssertionError, OSError)  # fmt: skip
 
@@ -50,8 +52,6 @@ def check_bag_input(path: Path) -> None:
     meta = path / "metadata.yaml"
     if not meta.is_file():
         raise BagError(f"{path}: not a ROS 2 bag folder (no metadata.yaml) nor a ROS 1 bag file")
-    from ruamel.yaml import YAML
-    from ruamel.yaml.error import MarkedYAMLError, YAMLError
 
     try:
         doc = YAML(typ="safe", pure=True).load(meta.read_text())
@@ -88,8 +88,6 @@ class Bag:
     """
 
     def __init__(self, path: Path):
-        from rosbags.highlevel import AnyReader
-
         self.path = path
         self.errors = _reader_errors()
         check_bag_input(path)

@@ -8,10 +8,23 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
 
 from jaxcomp._io import check_output, usual_mode
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.config import PRESETS
+from jaxcomp.data.sequence import load_sequence
+from jaxcomp.data.sequence.reader import image_kind, read_image
 from jaxcomp.errors import BagError
 
 # Frame ids used by write_bag.
@@ -24,14 +37,6 @@ BAG_FRAMES = {
 
 def _latched_qos() -> list:
     """ROS 2's equivalent of a latched ROS 1 topic (transient-local durability), for /tf_static."""
-    from rosbags.interfaces import (
-        Qos,
-        QosDurability,
-        QosHistory,
-        QosLiveliness,
-        QosReliability,
-        QosTime,
-    )
 
     forever = QosTime(2147483647, 4294967295)
     return [Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
@@ -110,12 +115,6 @@ def write_bag(
         of the wrong size (naming the file and frame).
       JaxcompError: the output path is of the wrong kind or lies under a file.
     """
-    from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2 import Writer as Writer2
-
-    from jaxcomp.data.sequence import load_sequence
-    from jaxcomp.data.sequence.reader import image_kind, read_image
 
     seq_dir = Path(sequence_dir)
     out = Path(bag_path)

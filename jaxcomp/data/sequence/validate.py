@@ -6,6 +6,8 @@ import os
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from jaxcomp.data.sequence.parse import _load_meta, _parse_commands, _parse_frames
 from jaxcomp.data.sequence.reader import read_image
 from jaxcomp.data.sequence.schema import SequenceMeta
@@ -25,8 +27,6 @@ def _check_image(path: Path, kind: str, frame: int, meta: SequenceMeta, errors: 
 
 
 def _progress(total: int, desc: str, enabled: bool | None):
-    from tqdm import tqdm
-
     if enabled is None:
         enabled = total >= _PROGRESS_MIN_FRAMES and sys.stderr.isatty()
     return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, leave=False)

@@ -6,6 +6,8 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+from tqdm import tqdm
+
 from jaxcomp._io import check_output
 from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 from jaxcomp.data.synth.camera import synth_intrinsics, synth_T_base_camera
@@ -49,7 +51,6 @@ def generate_sequence(
       JaxcompError: an output path is of the wrong kind or name, lies under a file, or the bag
         lies inside ``out_dir``.
     """
-    from tqdm import tqdm
 
     out_dir = Path(out_dir)
     check_synth_outputs(out_dir, bag, overwrite)
@@ -86,6 +87,7 @@ def generate_sequence(
             w.add_command(t, v, om)
         finish = None
         if bag is not None:
+            # local: start-up time (rosbags: only --bag writes a bag; `jaxcomp synth` imports this)
             from jaxcomp.data.bag import write_bag
 
             def finish(staged: Path) -> None:
@@ -117,6 +119,7 @@ def check_synth_outputs(out_dir: str | os.PathLike, bag: str | os.PathLike | Non
     if out_dir.exists() and not overwrite:
         raise SequenceError(f"{out_dir}: {what[0]} exists already (use --overwrite)")
     if bag is not None:
+        # local: start-up time (rosbags: only --bag writes a bag; `jaxcomp synth` imports this)
         from jaxcomp.data.bag import check_bag_output
 
         bag = Path(bag)
