@@ -45,6 +45,7 @@ def same_tree(a, b) -> bool:
                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
+@pytest.mark.slow
 def test_adapts_towards_the_truth_from_one(seq):
     cfg = config()
     state = adapt.init_state(cfg)
@@ -60,6 +61,7 @@ def test_adapts_towards_the_truth_from_one(seq):
     assert float(state.loss_mean) > 0 and np.isfinite(float(state.loss_dev))
 
 
+@pytest.mark.slow
 def test_compiled_once_for_new_values(seq):
     # Autodiff gradients and two Adam steps a frame: the other path through the step.
     cfg = config(gradient="autodiff", optimizer="adam", learning_rate=0.05, steps=2)
@@ -137,6 +139,7 @@ def test_a_lasting_change_of_scene_is_accepted_again(seq):
     assert verdicts[0] == "outlier" and "accepted" in verdicts
 
 
+@pytest.mark.slow
 def test_each_step_is_clipped_and_kept_in_the_trust_range(seq):
     # A huge step size: the clip bounds every move to max_step, and the trust range [0.3, 0.7]
     # (the truth mu = 0.8 lies above it) holds mu at its edge.

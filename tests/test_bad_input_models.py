@@ -367,6 +367,7 @@ def test_a_damaged_checkpoint_is_one_line_in_a_real_process(world, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_depth_is_all_or_nothing_and_keeps_every_frame(world, tmp_path, capsys):
     """Two sequences with the same folder and frame names give distinct outputs for every
     frame; a failure part way (an image cut short, found only when decoded) leaves --out

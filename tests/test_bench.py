@@ -57,6 +57,7 @@ def _check_row(row: dict, stages: list[str], frames: int) -> None:
     assert len(row["overflow"]) == frames
 
 
+@pytest.mark.slow
 def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     out = tmp_path / "bench.json"
     argv = ["bench", "--size", "64x36", "--repeats", "2", "--out", str(out), "--no-progress"]
@@ -85,6 +86,7 @@ def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     assert printed.rstrip().endswith(f"wrote {out}")
 
 
+@pytest.mark.slow
 def test_depth_checkpoint_stage_split_and_frames(depth_ckpt):
     res = run_bench(BenchConfig(sizes=((48, 32),), graph=GraphSpec(depth=str(depth_ckpt),
                                                                    inpaint="none"),
@@ -176,3 +178,15 @@ def test_sky_fill_stays_exact_across_words(shape, seed):
     want = np.isin(lab, [v for v in np.unique(lab[0]) if v > 0]) & mask
     got = np.asarray(jax.jit(fill.connected_to_top)(jax.numpy.asarray(mask)))
     np.testing.assert_array_equal(got, want)
+
+
+def test_a_tiny_push_pull_bench_in_process():
+    # The fast subset's check of the benchmark: one small size, push-pull, one repeat.
+    res = run_bench(BenchConfig(sizes=((32, 24),), graph=GraphSpec(inpaint="none"), repeats=1),
+                    progress=False)
+    (row,) = res["sizes"]
+    _check_row(row, ["depth_fill", "sky_fill", "render", "inpaint"], 1)
+    assert res["filler"]["filler"] == "push-pull"
+    assert res["filler"]["render_gamma"] == {"value": 1e-5, "from": "default"}
+    assert res["config"]["graph"]["inpaint"] == "none"
+    assert "32x24" in format_table(res)

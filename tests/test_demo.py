@@ -141,6 +141,7 @@ def test_bad_dynamics_and_output_are_refused_before_work(tmp_path, capsys, monke
 
 
 # ------------------------------------------------------------------------------ the run
+@pytest.mark.slow
 def test_tiny_run_outputs(tiny_run):
     out, text = tiny_run
     names = {p.name for p in out.iterdir()}
@@ -247,6 +248,7 @@ def test_cs_is_crop_and_scale_from_the_commands_known_at_the_tick(tiny_run):
     assert np.abs(got.astype(int) - raw).mean() > 2
 
 
+@pytest.mark.slow
 def test_ms_ssim_from_161_px():
     rng = np.random.default_rng(0)
     truth = rng.integers(0, 256, (MS_SSIM_MIN_SIDE, 170, 3), np.uint8)
@@ -316,6 +318,7 @@ def test_interrupt_leaves_a_valid_incomplete_stream(tmp_path, capsys, monkeypatc
         "compensated.mp4", "demo.json", "demo_grid.png", "side_by_side.mp4", "stats.json"]
 
 
+@pytest.mark.slow
 def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     # One run with all three options: the file's gains start the adapter, odometry without
     # delay starts every rollout at the tick's own pose, and each new frame updates the gains.

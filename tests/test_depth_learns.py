@@ -7,6 +7,8 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 EVAL_DIR = Path(__file__).resolve().parents[1] / "eval"
 # 2 training drives of 8 frames, 1 held-out drive of 7 (2 evaluated frames at delay 5), 48x28,
 # a 1-block width-32 model at input size 28, 30 steps.
@@ -28,6 +30,7 @@ def _finite(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x)
 
 
+@pytest.mark.slow
 def test_depth_learns_main_writes_json(tmp_path, capsys):
     dl = _load("depth_learns")
     out = tmp_path / "res" / "depth_learns.json"

@@ -143,6 +143,7 @@ def tiny(torch):
     return _hf_model(torch, "tiny")
 
 
+@pytest.mark.slow
 def test_vits_official_names_and_parity(torch, tmp_path):
     """ViT-S: official-format file matches the official tensor list; both formats match torch."""
     model = _hf_model(torch, "vits")
@@ -170,6 +171,7 @@ def test_vits_official_names_and_parity(torch, tmp_path):
     _assert_parity(params, config, model, torch, [(98, 126)])
 
 
+@pytest.mark.slow
 def test_tiny_parity_all_formats(torch, tiny, tmp_path):
     """Official .pth, {'model': module.*} .pth, old- and new-name safetensors, two sizes."""
     from safetensors.numpy import save_file
@@ -322,6 +324,7 @@ def test_preprocessing_matches_official(torch):
     np.testing.assert_allclose(np.asarray(out)[0, ..., 0], ref.numpy()[0, 0], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_predict_depth_end_to_end(torch, tiny, tmp_path):
     """predict_depth equals the official infer_image pipeline around the torch network."""
     import cv2

@@ -57,6 +57,7 @@ def _sample(dtype, targets, group=0):
                                 group=np.int32(group))
 
 
+@pytest.mark.slow
 def test_check_grads_of_the_loss_in_mu_eta_gamma():
     from jax.test_util import check_vjp
 
@@ -95,6 +96,7 @@ def test_check_grads_of_the_loss_in_mu_eta_gamma():
         assert all(float(abs(v)) > 1e-6 for v in g[1:])  # the loss does see mu and eta
 
 
+@pytest.mark.slow
 def test_loss_is_zero_at_the_truth_and_grows_away_from_it():
     rgb, depth, K, cfg, pose = _scene(np.float32)
     truth = pipeline.default_params(1e-3, mu=0.9, eta=1.1)
@@ -264,6 +266,7 @@ def _config(drives, **kw):
 FIT_STEPS, FIT_LR = 100, 0.04
 
 
+@pytest.mark.slow
 def test_train_dynamics_recovers_mu_eta(drives, tmp_path, capsys):
     # Learns a trivial task, through the command line: from mu = eta = 1 the photometric fit
     # (no pose supervision) recovers both gains of the drives to within 5%.
@@ -404,6 +407,7 @@ def test_cli_refuses_unknown_learnable(capsys, tmp_path):
     assert "unknown name(s) zeta" in err and len(err.splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_learn_depth_end_to_end_gives_the_network_gradients(drives, tmp_path):
     # --learn mu,eta,gamma,depth: the depth network's weights get gradients from the same
     # future-frame loss as the gains (and only then: frozen, they get none).

@@ -57,6 +57,7 @@ def gt_run(data):
     return json.loads(out.read_text()), report
 
 
+@pytest.mark.slow
 def test_results_schema_and_aggregation(data, gt_run):
     res, _ = gt_run
     assert set(res) == {"config", "results"}
@@ -132,6 +133,7 @@ def test_report_files(gt_run):
     assert g.shape == (2 * (64 + evaluation.LABEL_HEIGHT), (2 + 6) * 96, 3)
 
 
+@pytest.mark.slow
 def test_kinematics_is_deterministic_and_cs_ignores_the_pose_source(data, gt_run):
     res_gt, _ = gt_run
     cfg = evaluation.EvalConfig.of(delays=(1, 3), methods=("cs", "homography", "ours"),
@@ -316,6 +318,7 @@ def _dynamics_file(path, gamma=2e-5):
     return path
 
 
+@pytest.mark.slow
 def test_dynamics_file_gives_each_sequence_its_group(data, tmp_path):
     dyn = _dynamics_file(tmp_path / "dynamics.json")
     base = ["eval", "offline", "--data", str(data / "data"), "--delays", "1", "3", "--methods",

@@ -31,6 +31,7 @@ def _finite(x) -> bool:
     return x is not None and math.isfinite(x)
 
 
+@pytest.mark.slow
 def test_footprint_main_writes_json(tmp_path):
     fp = _load("footprint")
     out = tmp_path / "fp.json"
@@ -70,6 +71,7 @@ def test_footprint_main_writes_json(tmp_path):
     assert f"| {small['mean_k']['psnr']['0']:.1f} |" in table[2]
 
 
+@pytest.mark.slow
 def test_depth_fill_main_writes_json(tmp_path):
     df = _load("depth_fill")
     out = tmp_path / "df.json"
@@ -115,6 +117,7 @@ def test_sensor_degradation():
     assert clip.depth[0] is depth and depth.min() < 0.5  # the clip is not modified
 
 
+@pytest.mark.slow
 def test_bench_render_main_writes_json(tmp_path):
     br = _load("bench_render")
     out = tmp_path / "bench.json"
@@ -187,3 +190,30 @@ def test_summaries_average_clips_then_stages():
     assert s["psnr_covered"]["late"]["1"] is None
     assert s["mean_k"]["psnr_covered"]["1"] is None and s["mean"]["psnr_covered"] is None
     assert s["overflow_max"] == 1 and s["overflow_frac_max"] == pytest.approx(0.25)
+
+
+def test_a_tiny_synthetic_measurement_end_to_end():
+    # The measurement library the footprint and depth-fill scripts share, on one small drive:
+    # clips, one setting, the last-frame baseline, the summary and its tables.
+    import argparse
+
+    from jaxcomp import pipeline
+    from jaxcomp.evaluation import synthetic as syn
+
+    parser = argparse.ArgumentParser()
+    syn.add_spec_arguments(parser, "0,1")
+    spec = syn.spec_from_args(parser.parse_args(["--stages", "middle", "--seeds", "3",
+                                                 "--size", "48x32", "--t-starts", "0"]))
+    assert (spec.width, spec.height, spec.ks, spec.n_frames) == (48, 32, (0, 1), 2)
+    clips = syn.make_clips(spec, progress=False)
+    assert len(clips) == 1 and sorted(clips[0].rgb) == [0, 1]
+    assert clips[0].rgb[1].shape == (32, 48, 3) and clips[0].depth[0].shape == (32, 48)
+    setting = syn.Setting("pixel", pipeline.PipelineConfig(32, 48), 1e-5)
+    records = syn.evaluate_setting(clips, spec, setting, {"exact": syn.exact_depth})
+    last = syn.evaluate_last(clips, spec)
+    assert len(records) == 2 and [r["k"] for r in last] == [1]  # last skips the source view
+    k0 = next(r for r in records if r["k"] == 0)
+    assert k0["psnr"] > 25.0  # the source view re-rendered from its own pose
+    rows = [("pixel", syn.summarize(records, spec)), ("last", syn.summarize(last, spec))]
+    tables = syn.summary_tables(rows, spec)
+    assert len(tables) == 3 and all("pixel" in t and "last" in t for t in tables)

@@ -97,6 +97,7 @@ def _scene():
     return rgb, depth, K, T_src, pipeline.PoseTarget(jnp.asarray(T_dst[None], jnp.float32))
 
 
+@pytest.mark.slow
 def test_display_reads_the_receivers_frame_features_and_does_less_work():
     model = ip.variant_config("tiny")
     cfg = pipeline.PipelineConfig(height=H, width=W, hole_fill="net", inpaint_model=model)

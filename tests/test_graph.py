@@ -153,6 +153,7 @@ def test_the_model_loaders_old_names_in_checkpoint_warn(name, new):
     assert old is getattr(importlib.import_module(new), name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("old, new", [("jaxcomp.demo", "jaxcomp.apps.demo"),
                                       ("jaxcomp.bench", "jaxcomp.apps.bench"),
                                       ("jaxcomp.runtime.replay", "jaxcomp.apps.replay"),
@@ -214,3 +215,19 @@ def test_only_the_assembly_layer_applies_the_precedence_rules():
         if "default_params(" in text and rel not in _ALLOWED_DEFAULT_PARAMS:
             offenders.append(f"{rel}: default_params outside the assembly layer")
     assert not offenders, offenders
+
+
+@pytest.mark.parametrize("shim, new", [("jaxcomp/demo.py", "jaxcomp.apps.demo"),
+                                       ("jaxcomp/bench.py", "jaxcomp.apps.bench"),
+                                       ("jaxcomp/runtime/replay.py", "jaxcomp.apps.replay"),
+                                       ("jaxcomp/runtime/ros.py", "jaxcomp.apps.ros")])
+def test_each_shim_warns_and_installs_the_new_module_in_process(shim, new):
+    # The shim's own code, run in this process under a scratch module name (the subprocess
+    # test above imports it for real).
+    import importlib
+    import runpy
+
+    with pytest.warns(DeprecationWarning, match=f"use {new}"):
+        g = runpy.run_path(str(ROOT / shim), run_name="_jaxcomp_shim_probe")
+    assert g["_moved"] is importlib.import_module(new)
+    assert "_jaxcomp_shim_probe" not in sys.modules  # runpy put back what was there

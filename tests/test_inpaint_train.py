@@ -89,6 +89,7 @@ def test_configs_are_the_models_variants():
     assert set(CONFIGS) == set(VARIANTS)
 
 
+@pytest.mark.slow
 def test_one_step_lowers_the_loss_on_a_fixed_batch(drives, tmp_path, monkeypatch, capsys):
     # Every step draws the same pairs: the loss logged at step 2 is that batch's loss after
     # one step (train-mode BatchNorm normalises with the batch's statistics, so the loss is
@@ -130,6 +131,7 @@ def test_optimizer_skips_a_nan_step_and_freezes_the_encoder():
     assert not any(np.any(np.asarray(x)) for x in jax.tree.leaves(up))
 
 
+@pytest.mark.slow
 def test_killed_fit_resumes_with_the_same_command(whole, trained):
     # The resumed run ends where the uninterrupted one does, each step logged once; the
     # workdir loads as an inpaint model with the graph settings it was trained with.
@@ -148,6 +150,7 @@ def test_killed_fit_resumes_with_the_same_command(whole, trained):
     assert inp.gamma == pytest.approx(1e-5) and inp.image_size == (32, 24) and inp.step == 6
 
 
+@pytest.mark.slow
 def test_learn_gamma_trains_the_renderers_gamma(drives, tmp_path):
     from jaxcomp.models.inpaint import load_inpaint_model
     from jaxcomp.tasks.inpaint import load_inpainter, train_inpaint
@@ -241,6 +244,7 @@ def test_export_keeps_the_filler(trained, tmp_path):
     assert not (out / "checkpoints").exists()  # no optimizer state
 
 
+@pytest.mark.slow
 def test_eval_offline_fills_ours_with_the_network(drives, trained, tmp_path, capsys):
     """``ours`` takes --inpaint's network (its gamma too); ``ours-pushpull`` stays push-pull;
     ``--inpaint none`` makes ``ours`` push-pull."""

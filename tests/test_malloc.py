@@ -51,6 +51,7 @@ print(_malloc.state())
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", [None, "tuned", "system"])
 def test_import_leaves_the_allocator_alone(mode):
     assert _run(IMPORT_SNIPPET, mode) == ["None"]
@@ -107,6 +108,7 @@ def test_console_script_tunes(mode):
     assert _run(CLI_SNIPPET, mode) == [want]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", [None, "system"])
 def test_wall_clock_runtime_tunes_simulated_time_does_not(mode):
     want = "system" if mode == "system" else ("tuned" if GLIBC else "unsupported")
@@ -232,6 +234,7 @@ print(_malloc.state(), min(rounds))
 PAGES = (64 << 20) // 4096
 
 
+@pytest.mark.slow
 @needs_glibc
 def test_tuned_allocator_keeps_xla_buffers_resident():
     state, tuned = _run(SNIPPET, "tuned")

@@ -124,6 +124,7 @@ def test_ssim_parity_random_small():
     np.testing.assert_allclose(M.ssim(x, x), 1.0, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["random", "natural"])
 def test_ssim_and_ms_ssim_parity(kind):
     torch = import_torch()
@@ -215,6 +216,7 @@ def lpips_ref(tmp_path_factory):
     return {"torch": torch, "model": model, "dir": d, "alexnet": alex_path, "npz": out}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", [(2, 64, 64, 3), (2, 48, 80, 3)])
 def test_lpips_parity_with_lpips_package(lpips_ref, shape):
     torch = lpips_ref["torch"]
@@ -303,6 +305,7 @@ def test_lpips_metric_without_weights_warns_once_and_is_none(lpips_ref, capsys):
         metric(x[:, :30], y[:, :30])
 
 
+@pytest.mark.slow
 def test_runtime_loads_and_runs_without_torch(lpips_ref):
     code = textwrap.dedent(
         f"""
@@ -324,6 +327,7 @@ def test_runtime_loads_and_runs_without_torch(lpips_ref):
 # -------------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow
 def test_gradients(lpips_ref):
     """Reverse-mode gradients (they serve as training losses) against central differences.
 

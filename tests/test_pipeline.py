@@ -43,6 +43,7 @@ def source_pose():
     return np.asarray(camera.pose_from_planar(0.5, -0.2, 0.1, 0.0, 0.01, -0.02)) @ T_BC
 
 
+@pytest.mark.slow
 def test_plan_equals_its_poses():
     rgb, depth = frame()
     cfg = PipelineConfig(H, W)
@@ -60,6 +61,7 @@ def test_plan_equals_its_poses():
     assert not np.allclose(a.images[0], a.images[2])
 
 
+@pytest.mark.slow
 def test_no_retrace_at_same_shapes():
     cfg = PipelineConfig(H, W)
     traced = chex.assert_max_traces(pipeline._compensate, n=1)
@@ -101,6 +103,7 @@ def _grad_scene(dtype):
     return rgb, depth, k, PipelineConfig(h, w, hole_fill="none", lowering="scatter")
 
 
+@pytest.mark.slow
 def test_check_grads_of_compensate_in_float64():
     # Reverse mode against central differences in float64, through the whole graph: the
     # rollout (mu, eta), the camera transform, the rasterizer and the blend (gamma).
@@ -124,6 +127,7 @@ def test_check_grads_of_compensate_in_float64():
         check_grads(f, x, order=1, modes=["rev"], eps=1e-5, atol=1e-4, rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_one_descent_step_moves_mu_toward_the_truth():
     # The target is the graph's own prediction with the true mu = 0.8: a photometric loss
     # from mu = 1 must give a gradient that lowers mu (and the loss).
@@ -159,6 +163,7 @@ def test_depth_none_needs_a_network():
                             source_pose(), plan())
 
 
+@pytest.mark.slow
 def test_reproject_types_and_dtypes():
     rgb, depth = frame()
     I4 = np.eye(4, dtype=np.float32)
@@ -178,6 +183,7 @@ def test_reproject_types_and_dtypes():
         jaxcomp.reproject(rgb, depth, K, I4, I4, radius="huge")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage", ["middle", "late"])
 def test_synth_reprojection_matches_next_frame(stage):
     # Issue 3's consistency check through jaxcomp's own renderer: frame t rendered at the exact
@@ -323,6 +329,7 @@ def test_composite_leaves_covered_pixels_untouched_outside_the_band():
     np.testing.assert_allclose(out[ring], want[ring], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_compensate_with_the_net_equals_render_then_model():
     from jaxcomp.models.inpaint import composite, predict_inpaint
 
@@ -350,6 +357,7 @@ def test_compensate_with_the_net_equals_render_then_model():
             PipelineConfig(H, W, **kw)
 
 
+@pytest.mark.slow
 def test_net_fill_compiles_once(monkeypatch):
     model, v, cfg = _net_setup(depth_input=False, band=0)
     # compensate's body looks _compensate up when it traces: wrapped, it fails on a retrace.

@@ -69,6 +69,7 @@ def test_lowerings_agree():
     np.testing.assert_array_equal(np.asarray(a.holes), np.asarray(b.holes))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lowering", LOWERINGS)
 def test_overflow_is_counted(lowering):
     centers, colors, radii, valid = random_scene(rpx=(2.0, 3.0))
@@ -160,6 +161,7 @@ def zbuffer_in_strips(centers, colors, radii, valid, K, height, width, rows=16):
     return tuple(np.concatenate(p, 0) for p in zip(*parts, strict=True))
 
 
+@pytest.mark.slow
 def test_small_gamma_is_a_zbuffer():
     # 48x64 px and 1500 spheres at random depths: exact depth ties (which may blend) are rare.
     h, w = 48, 64
@@ -215,6 +217,7 @@ def _grad_scene():
             jnp.asarray(radii, jnp.float64), jnp.asarray(valid))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lowering", LOWERINGS)
 def test_gradients_check(lowering):
     with jax.enable_x64(True):
@@ -295,6 +298,7 @@ def test_cpu_fusion_barrier_survives_compilation():
         assert " conditional(" in hlo
 
 
+@pytest.mark.slow
 def test_hand_written_pair_vjp_matches_autodiff():
     """blend.pair_logits_vjp is jax.vjp(pair_logits): centres, radii, intrinsics and gamma."""
     with jax.enable_x64(True):
@@ -335,6 +339,7 @@ def test_hand_written_pair_vjp_matches_autodiff():
             np.testing.assert_allclose(jnp.sum(mine.gamma), ref[3], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_scatter_vjp_matches_tiled_autodiff():
     """The scatter lowering's hand-written backward against autodiff of the tiled lowering,
     for every differentiable input: gamma, centres, colours, radii and the intrinsics."""

@@ -170,6 +170,7 @@ rospy.spin()
 
 
 # ----------------------------------------------------------------------------- the live node
+@pytest.mark.slow
 @needs_roscore
 def test_live_node_publishes_at_30_hz(drive, tmp_path):
     # roscore on loopback, the node on simulated time, `rosbag play --clock` of the drive,

@@ -91,6 +91,7 @@ def _bag_messages(path):
 
 
 # ---------------------------------------------------------------------------- the two stages
+@pytest.mark.slow
 def test_two_stages_equal_compensate(drive):
     # The runtime's stages, exactly as it calls them (one future frame, a 16-command window):
     # together they are compensate, bit for bit.
@@ -611,6 +612,7 @@ def test_odometry_keeps_a_bounded_window(monkeypatch):
     assert odo.at_frame(4.955, pose(4.955), 5.2).stamp == 4.955
 
 
+@pytest.mark.slow
 def test_network_depth_in_the_receiver(drive, monkeypatch, tmp_path):
     from jaxcomp.models import depth as depth_model
     from jaxcomp.models.depth import DepthConfig, init_depth_params, predict_depth

@@ -37,6 +37,7 @@ def held_out(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_shipped_weights_beat_push_pull_and_telea(held_out):
     from jaxcomp.evaluation.inpaint import InpaintEvalConfig, inpaint_table
 

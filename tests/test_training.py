@@ -85,6 +85,7 @@ def one_step(tmp_path_factory):
     return s1, m1, m2
 
 
+@pytest.mark.slow
 def test_one_step_lowers_loss(one_step):
     # metrics["loss"] is the loss at the step's input params, so the second step's is the loss
     # after the first update (the batch is the same).
@@ -199,6 +200,7 @@ np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
 """
 
 
+@pytest.mark.slow
 def test_two_devices_match_one(one_step, tmp_path):
     # The flag must be set before jax is imported, hence the subprocess.
     env = dict(os.environ, XLA_FLAGS=_TWO_DEVICE_FLAGS, JAX_PLATFORMS="cpu",
@@ -218,6 +220,7 @@ def test_two_devices_match_one(one_step, tmp_path):
     assert err < 5e-5, err
 
 
+@pytest.mark.slow
 def test_cli_train_depth_and_resume(tmp_path):
     from jaxcomp.cli import main
 
@@ -452,6 +455,7 @@ def bn_steps():
     return jax.device_get(s0), s1, jax.device_get(m1), jax.device_get(m2)
 
 
+@pytest.mark.slow
 def test_one_step_with_batch_norm_state_lowers_the_loss(bn_steps):
     s0, s1, m1, m2 = bn_steps
     assert float(m2["loss"]) < float(m1["loss"]), (m1["loss"], m2["loss"])
@@ -520,6 +524,7 @@ np.savez(sys.argv[1], loss=float(m["loss"]), grad_norm=float(m["grad_norm"]),
 """
 
 
+@pytest.mark.slow
 def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
     # BatchNorm over a batch sharded one row per device: the statistics are the global batch's
     # (XLA all-reduces them), so the step is the one-device step.
@@ -544,6 +549,7 @@ def test_two_devices_match_one_with_batch_norm(bn_steps, tmp_path):
     assert err < 1e-4, err
 
 
+@pytest.mark.slow
 def test_an_inpaint_workdir_loads_as_an_inpaint_model(tmp_path):
     import optax
 

@@ -58,6 +58,7 @@ def vit_params():
     return jax.jit(ViT(SMALL).init)(jax.random.PRNGKey(0), _image())
 
 
+@pytest.mark.slow
 def test_vit_dpa_equals_einsum(vit_params):
     x = _image()
     out = {a: jax.jit(ViT(dataclasses.replace(SMALL, attention=a)).apply)(vit_params, x)
