@@ -4,7 +4,7 @@ When frame j arrives over the link, the operator's station still holds an earlie
 frame i and every command sent since t_i. :func:`adapt_step` predicts I_j from frame i as the
 display did (:func:`jaxcomp.pipeline.compensate` with a :class:`~jaxcomp.pipeline.KinematicPlan`
 to t_j, ``F = 1``), compares it with the arrived I_j by the future-frame loss of
-:func:`jaxcomp.dynamics.future_frame_loss` (photometric, no pose term), and takes a fixed
+:func:`jaxcomp.losses.future_frame_loss` (photometric, no pose term), and takes a fixed
 number of optax steps on (log mu, log eta). The display ticks that follow use the new gains.
 
 Bounded cost per frame: fixed shapes and a fixed number of steps, one compilation per
@@ -83,7 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxcomp import camera, dynamics, pipeline
+from jaxcomp import camera, losses, pipeline
 from jaxcomp._io import atomic_write_bytes
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
@@ -134,7 +134,7 @@ class AdaptConfig:
       memory: forgetting factor of "newton"'s accumulated curvature (0: each step's own).
       max_step: each step's update is clipped to this, in log space.
       trust_low, trust_high: the gains are kept inside [trust_low, trust_high].
-      levels: pyramid weights of :func:`jaxcomp.dynamics.photometric_loss` (level l pools
+      levels: pyramid weights of :func:`jaxcomp.losses.photometric_loss` (level l pools
         2^l x 2^l blocks).
       attitude: "target": score the prediction at the arrived frame's (z, roll, pitch);
         "source": hold the source frame's (see the module docstring).
@@ -411,13 +411,13 @@ def _step(config: AdaptConfig, state: AdaptState, frame: Observation,
         plan = plan._replace(state0=jnp.concatenate([plan.state0[:3], zrp]))
     contrast_ok = ((_luma_std(tgt) >= config.min_contrast)
                    & (_luma_std(src) >= config.min_contrast))
-    sample = dynamics.FrameSample(src, depth, K, src_pose, plan, tgt[None], tgt_pose[None],
+    sample = losses.FrameSample(src, depth, K, src_pose, plan, tgt[None], tgt_pose[None],
                                   jnp.zeros((), jnp.int32))
     log_gamma = jnp.log(jnp.asarray(config.gamma, f32))
 
     def loss_fn(theta):
         params = {"log_gamma": log_gamma, "dynamics": theta, "depth": None}
-        return dynamics.future_frame_loss(params, pcfg, sample, lw)
+        return losses.future_frame_loss(params, pcfg, sample, lw)
 
     lo, hi = math.log(config.trust_low), math.log(config.trust_high)
     h = config.fd_step

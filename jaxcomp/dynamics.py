@@ -1,36 +1,28 @@
-"""Learning the slip gains (mu, eta) and gamma through the graph: losses and ``dynamics.json``.
-
-The future-frame loss (:func:`future_frame_loss`) predicts I_{t+k} from frame t with
-:func:`jaxcomp.pipeline.compensate`, its camera poses rolled out from the recorded commands with
-Eq. (1) of :mod:`jaxcomp.kinematics`, and compares it with the recorded I_{t+k} on the pixels
-the render covers. Gradients reach mu and eta only through the camera pose, the rasterizer and
-the rollout, and gamma directly; the loss is the same for the offline fit
-(:mod:`jaxcomp.tasks.dynamics`, ``jaxcomp train dynamics``) and the online adapter
-(:mod:`jaxcomp.adapt`).
-
-Per-group parameters: ``params["dynamics"]["log_mu"]`` (and ``log_eta``, and ``log_gamma``
-with ``--per-group gamma``) may be arrays of shape (G,), one entry per group (terrain, stage or
-sequence); each sample carries its group index and :func:`select_group` picks its scalars.
-
-The fitted values are written to ``dynamics.json``, whose format is
-:mod:`jaxcomp.data.gains` (its names here are deprecated aliases, removed in 0.3).
+"""Deprecated (removed in 0.3): the slip-gain fit's losses are :mod:`jaxcomp.losses`, the
+``dynamics.json`` format is :mod:`jaxcomp.data.gains`, and the graph's params are assembled by
+:func:`jaxcomp.graph.build`. Importing this module warns; its old names keep working.
 """
 
 from __future__ import annotations
 
 import warnings
-from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from jaxcomp import camera, graph, kinematics, pipeline
+from jaxcomp import graph, pipeline
 from jaxcomp.data import gains as _gains
+from jaxcomp.losses import (  # noqa: F401 (the old names)
+    CHARBONNIER_EPS,
+    FrameSample,
+    future_frame_loss,
+    level_weights,
+    photometric_loss,
+    pose_loss,
+    rollout_with_target_attitude,
+    select_group,
+)
 
-Array = jnp.ndarray
-
-CHARBONNIER_EPS = 1e-3  # robust L1: sqrt(d^2 + eps^2); eps below the 8-bit step (1/255)
+warnings.warn("jaxcomp.dynamics is deprecated: use jaxcomp.losses (the losses), "
+              "jaxcomp.data.gains (dynamics.json) and jaxcomp.graph (the params)",
+              DeprecationWarning, stacklevel=2)
 
 
 def params_for(dynamics: _gains.Dynamics | None, meta, gamma: float | None = None,
@@ -54,205 +46,8 @@ def params_for(dynamics: _gains.Dynamics | None, meta, gamma: float | None = Non
 
 
 # --------------------------------------------------------------------------------- the losses
-class FrameSample(NamedTuple):
-    """One training sample: a source frame, its future frames and how to roll out to them.
-
-    Attributes:
-      rgb: (H, W, 3) uint8 source frame I_t.
-      depth: (H, W) float32 sensor depth [m] (0 = unknown); zeros when the network is used.
-      K: (3, 3) float32 intrinsics.
-      pose: (4, 4) float32 T_world_camera of frame t.
-      plan: a :class:`jaxcomp.pipeline.KinematicPlan` to the F target times.
-      targets: (F, H, W, 3) uint8 recorded I_{t+k}.
-      target_poses: (F, 4, 4) float32 recorded T_world_camera of frames t + k (for the pose
-        term and the ``--fit poses`` reference only; the photometric loss never reads them).
-      group: () int32 group index into the (G,) per-group parameters.
-    """
-
-    rgb: Array
-    depth: Array
-    K: Array
-    pose: Array
-    plan: Any
-    targets: Array
-    target_poses: Array
-    group: Array
 
 
-def select_group(params: dict, group: Array) -> dict:
-    """The pipeline params of one group: (G,) leaves of ``dynamics`` (and a (G,) ``log_gamma``)
-    indexed at ``group``; scalar leaves are shared."""
-    def pick(x):
-        x = jnp.asarray(x)
-        return x[group] if x.ndim == 1 else x
-
-    return {**params, "log_gamma": pick(params["log_gamma"]),
-            "dynamics": jax.tree.map(pick, params["dynamics"])}
-
-
-def _pool(x: Array, s: int) -> Array:
-    """Sum-pools the two axes before the last of (..., H, W, C) by s (truncating the edge)."""
-    if s == 1:
-        return x
-    window = (1,) * (x.ndim - 3) + (s, s, 1)
-    return jax.lax.reduce_window(x, 0.0, jax.lax.add, window, window, "VALID")
-
-
-def photometric_loss(pred: Array, target: Array, covered: Array, level_weights: Array,
-                     eps: float = CHARBONNIER_EPS) -> tuple[Array, Array]:
-    """Charbonnier L1 on the covered pixels, over a coarse-to-fine pyramid.
-
-    Level l compares the mask-weighted 2^l x 2^l block means of the prediction and the target
-    (the target averaged over the same covered pixels, so that a block half in a hole compares
-    like with like). Coarse levels see shifts of several pixels, where the soft z-buffer's
-    gradient at level 0 is local to edges: that is what lets a fit start far from the truth.
-
-    Args:
-      pred: (..., H, W, 3) predicted frames in [0, 1].
-      target: (..., H, W, 3) recorded frames in [0, 1].
-      covered: (..., H, W) bool, pixels some sphere covered.
-      level_weights: (L,) weight of each level (2^l pooling), summing to 1.
-
-    Returns:
-      (loss, coverage): () the weighted loss and () the covered fraction at level 0.
-    """
-    m = covered.astype(pred.dtype)[..., None]
-    total = jnp.zeros((), pred.dtype)
-    for lev in range(level_weights.shape[0]):
-        s = 2 ** lev
-        w = _pool(m, s)
-        p = _pool(pred * m, s) / jnp.maximum(w, 1e-6)
-        t = _pool(target * m, s) / jnp.maximum(w, 1e-6)
-        keep = (w > 0.5 * s * s).astype(pred.dtype)  # blocks mostly covered
-        err = jnp.sqrt((p - t) ** 2 + eps**2) - eps
-        lv = jnp.sum(err * keep) / jnp.maximum(3.0 * jnp.sum(keep), 1.0)
-        total = total + level_weights[lev] * lv
-    return total, jnp.mean(m)
-
-
-def pose_loss(poses: Array, target_poses: Array, T_base_camera: Array,
-              heading_scale: float = 1.0) -> Array:
-    """Mean squared planar pose error of the base: dx^2 + dy^2 + (L dtheta)^2, L = 1 m.
-
-    Args:
-      poses: (F, 4, 4) predicted camera poses; target_poses: (F, 4, 4) recorded ones.
-      T_base_camera: (4, 4).
-
-    Returns:
-      () the loss [m^2].
-    """
-    inv_bc = camera.inverse(T_base_camera)
-    a = camera.planar_from_pose(poses @ inv_bc)
-    b = camera.planar_from_pose(target_poses @ inv_bc)
-    dth = jnp.angle(jnp.exp(1j * (a[..., 2] - b[..., 2])))  # wrapped to (-pi, pi]
-    return jnp.mean((a[..., 0] - b[..., 0]) ** 2 + (a[..., 1] - b[..., 1]) ** 2
-                    + (heading_scale * dth) ** 2)
-
-
-def rollout_with_target_attitude(params: dict, config: pipeline.PipelineConfig,
-                                 plan, target_poses: Array, dtype) -> Array:
-    """(F, 4, 4) camera poses: x, y, theta rolled out with the slip gains, z, roll, pitch of
-    the recorded target frames.
-
-    The terrain's roll, pitch and bob between frames are what no planar model predicts, and
-    what biases a photometric fit of mu and eta when they are held; a recorded target frame's
-    attitude (gravity direction from an IMU, height) carries no wheel slip, so the fit can
-    take it and still learn mu and eta from the images alone.
-    """
-
-    mu, eta = pipeline.slip_gains(params)
-    T_bc = jnp.asarray(plan.T_base_camera, dtype)
-    planar = kinematics.rollout_planar(
-        jnp.asarray(plan.state0, dtype)[:3], plan.command_times, plan.commands,
-        plan.display_times, mu, eta, config.substeps, config.integrator).astype(dtype)
-    zrp = camera.planar_from_pose(jnp.asarray(target_poses, dtype) @ camera.inverse(T_bc))[:, 3:]
-    T_wb = camera.pose_from_planar(planar[:, 0], planar[:, 1], planar[:, 2], zrp[:, 0],
-                                   zrp[:, 1], zrp[:, 2])
-    return camera.camera_pose(T_wb, T_bc)
-
-
-def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: FrameSample,
-                      level_weights: Array, photometric: bool = True,
-                      pose_weight: float = 0.0,
-                      target_attitude: bool = False) -> tuple[Array, dict]:
-    """The loss of one sample: photometric (and optionally a pose term).
-
-    Args:
-      params: pipeline params, possibly with (G,) per-group leaves (:func:`select_group`).
-      config: static settings; ``hole_fill="none"`` (holes are excluded from the loss, so no
-        fill is computed).
-      sample: a :class:`FrameSample` (unbatched).
-      level_weights: (L,) pyramid weights of :func:`photometric_loss`.
-      photometric: include the photometric term (False: the pose-only ``--fit poses``
-        reference, no rendering at all).
-      pose_weight: weight of :func:`pose_loss` (0: none; photometric only).
-      target_attitude: render at the rolled-out x, y, theta with the recorded target frames'
-        z, roll, pitch (:func:`rollout_with_target_attitude`) instead of the plan's attitude
-        model.
-
-    Returns:
-      (loss, aux) with aux {"photo", "pose", "coverage", "psnr_covered"} (zeros where not
-      computed).
-    """
-    p = select_group(params, sample.group)
-    zero = jnp.zeros((), pipeline.compute_dtype(p))
-    aux = {"photo": zero, "pose": zero, "coverage": zero, "psnr_covered": zero}
-    loss = zero
-    poses = None
-    if target_attitude:
-        poses = rollout_with_target_attitude(p, config, sample.plan, sample.target_poses,
-                                             zero.dtype)
-    if photometric:
-        depth = None if config.depth_model is not None else sample.depth
-        target = sample.plan if poses is None else pipeline.PoseTarget(poses)
-        out = pipeline.compensate(p, config, sample.rgb, depth, sample.K, sample.pose, target)
-        target = pipeline.as_float_image(sample.targets, out.images.dtype)
-        photo, cov = photometric_loss(out.images, target, ~out.holes, level_weights)
-        m = (~out.holes).astype(out.images.dtype)[..., None]
-        mse = jnp.sum(m * (out.images - target) ** 2) / jnp.maximum(3.0 * jnp.sum(m), 1.0)
-        aux.update(photo=photo, coverage=cov,
-                   psnr_covered=-10.0 * jnp.log10(jnp.maximum(mse, 1e-10)))
-        loss = loss + photo
-    if not photometric or pose_weight > 0:
-        if poses is None:
-            poses = pipeline.target_poses(p, config, sample.plan, zero.dtype)
-        pl = pose_loss(poses, jnp.asarray(sample.target_poses, zero.dtype),
-                       jnp.asarray(sample.plan.T_base_camera, zero.dtype))
-        aux["pose"] = pl
-        loss = loss + (pl if not photometric else pose_weight * pl)
-    return loss, aux
-
-
-def level_weights(progress: float, levels: int, coarse_fraction: float = 0.6) -> np.ndarray:
-    """Coarse-to-fine schedule of the pyramid weights at a point of the fit.
-
-    Over the first ``coarse_fraction`` of the steps the weight moves from the coarsest level
-    (2^(L-1) pooling) to the finest, one level at a time with a linear cross-fade; after it,
-    all weight is on level 0 (full resolution).
-
-    Args:
-      progress: step / total steps, in [0, 1].
-      levels: L >= 1.
-      coarse_fraction: the part of the fit spent coarse-to-fine, in [0, 1].
-
-    Returns:
-      (L,) float32 weights summing to 1.
-    """
-    w = np.zeros(levels, np.float32)
-    if levels == 1 or coarse_fraction <= 0 or progress >= coarse_fraction:
-        w[0] = 1.0
-        return w
-    pos = (levels - 1) * (1.0 - progress / coarse_fraction)  # L-1 at the start -> 0
-    lo = int(np.floor(pos))
-    frac = pos - lo
-    w[lo] = 1.0 - frac
-    if lo + 1 < levels:
-        w[lo + 1] = frac
-    return w
-
-
-# The dynamics.json format moved to jaxcomp.data.gains (its job: a file format); the old names
-# keep working for one release.
 _MOVED = set(_gains.__all__)
 
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcomp import camera, dynamics, pipeline
+from jaxcomp import camera, losses, pipeline
 from jaxcomp.data import gains
 from jaxcomp.errors import ConfigError, SequenceError
 from tests.helpers.jax_cache import persistent_compilation_cache
@@ -52,7 +52,7 @@ def _scene(dtype):
 
 def _sample(dtype, targets, group=0):
     rgb, depth, K, _, pose = _scene(dtype)
-    return dynamics.FrameSample(rgb=rgb, depth=depth, K=K, pose=pose, plan=_plan(dtype),
+    return losses.FrameSample(rgb=rgb, depth=depth, K=K, pose=pose, plan=_plan(dtype),
                                 targets=targets, target_poses=np.stack([pose, pose]),
                                 group=np.int32(group))
 
@@ -75,7 +75,7 @@ def test_check_grads_of_the_loss_in_mu_eta_gamma():
             params = {"log_gamma": log_gamma, "depth": None,
                       "dynamics": {"log_mu": jnp.stack([log_mu]),
                                    "log_eta": jnp.stack([log_eta])}}
-            return dynamics.future_frame_loss(params, cfg, sample, lw)[0]
+            return losses.future_frame_loss(params, cfg, sample, lw)[0]
 
         # check_grads(f, x, order=1, modes=["rev"]) is check_vjp(f, partial(jax.vjp, f), x):
         # reverse mode against central differences of f along a random direction. Here the
@@ -104,19 +104,19 @@ def test_loss_is_zero_at_the_truth_and_grows_away_from_it():
     targets = np.asarray(render(truth, cfg, rgb, depth, K, pose, _plan(jnp.float32)).images)
     sample = _sample(np.float32, targets)
     lw = jnp.asarray([1.0, 0.0, 0.0])
-    loss = jax.jit(dynamics.future_frame_loss, static_argnums=1, compiler_options=FAST_COMPILE)
-    losses = []
+    loss = jax.jit(losses.future_frame_loss, static_argnums=1, compiler_options=FAST_COMPILE)
+    values = []
     for mu in (0.9, 1.0, 1.2):
         p = pipeline.default_params(1e-3, mu=mu, eta=1.1)
         p["dynamics"] = jax.tree.map(lambda x: x[None], p["dynamics"])
-        losses.append(float(loss(p, cfg, sample, lw)[0]))
-    assert losses[0] < 1e-4 < losses[1] < losses[2]
+        values.append(float(loss(p, cfg, sample, lw)[0]))
+    assert values[0] < 1e-4 < values[1] < values[2]
 
 
 def test_select_group_indexes_per_group_leaves_only():
     p = {"log_gamma": jnp.asarray(0.5), "depth": None,
          "dynamics": {"log_mu": jnp.asarray([0.1, 0.2]), "log_eta": jnp.asarray([0.3, 0.4])}}
-    q = dynamics.select_group(p, jnp.int32(1))
+    q = losses.select_group(p, jnp.int32(1))
     assert float(q["dynamics"]["log_mu"]) == pytest.approx(0.2)
     assert float(q["dynamics"]["log_eta"]) == pytest.approx(0.4)
     assert float(q["log_gamma"]) == pytest.approx(0.5)
@@ -130,22 +130,22 @@ def test_photometric_loss_pyramid_sees_a_shift_that_level_0_does_not():
     img[:, 12:14] = 1.0
     cov = np.ones((32, 32), bool)
     shifts = [np.roll(img, s, axis=1) for s in (2, 3)]
-    fine = [float(dynamics.photometric_loss(x, img, cov, jnp.asarray([1.0, 0, 0]))[0])
+    fine = [float(losses.photometric_loss(x, img, cov, jnp.asarray([1.0, 0, 0]))[0])
             for x in shifts]
-    coarse = [float(dynamics.photometric_loss(x, img, cov, jnp.asarray([0, 0, 1.0]))[0])
+    coarse = [float(losses.photometric_loss(x, img, cov, jnp.asarray([0, 0, 1.0]))[0])
               for x in shifts]
     assert fine[1] == pytest.approx(fine[0], rel=1e-3)
     assert coarse[1] > coarse[0] * 1.05
-    zero = dynamics.photometric_loss(img, img, cov, jnp.asarray([0.5, 0.5]))[0]
+    zero = losses.photometric_loss(img, img, cov, jnp.asarray([0.5, 0.5]))[0]
     assert float(zero) == pytest.approx(0.0, abs=1e-7)
 
 
 def test_level_weights_schedule():
-    np.testing.assert_allclose(dynamics.level_weights(0.0, 4), [0, 0, 0, 1])
-    np.testing.assert_allclose(dynamics.level_weights(0.7, 4), [1, 0, 0, 0])
-    mid = dynamics.level_weights(0.3, 4)
+    np.testing.assert_allclose(losses.level_weights(0.0, 4), [0, 0, 0, 1])
+    np.testing.assert_allclose(losses.level_weights(0.7, 4), [1, 0, 0, 0])
+    mid = losses.level_weights(0.3, 4)
     assert mid.sum() == pytest.approx(1.0) and np.count_nonzero(mid) <= 2
-    np.testing.assert_allclose(dynamics.level_weights(0.3, 1), [1])
+    np.testing.assert_allclose(losses.level_weights(0.3, 1), [1])
 
 
 # ------------------------------------------------------------------------------- dynamics.json
@@ -179,6 +179,8 @@ def test_dynamics_json_round_trip_and_groups(tmp_path):
     used = resolve_gains(GraphSpec(gamma=1e-4), back, _Meta(terrain="soy"))  # given wins
     assert used["gamma_from"] == "given" and used["gamma"] == pytest.approx(1e-4)
     with pytest.warns(DeprecationWarning, match="jaxcomp.graph.build"):  # the old path
+        from jaxcomp import dynamics
+
         params, old = dynamics.params_for(back, _Meta(terrain="soy"))
     np.testing.assert_allclose(pipeline.slip_gains(params), (0.8, 0.6), rtol=1e-6)
     assert old == {k: v for k, v in resolve_gains(GraphSpec(), back, _Meta(terrain="soy"))
@@ -464,7 +466,7 @@ def test_target_attitude_rolls_out_planar_and_takes_the_recorded_attitude():
     plan = _plan(jnp.float32)
     held = pipeline.target_poses(params, cfg, plan)
     np.testing.assert_allclose(
-        dynamics.rollout_with_target_attitude(params, cfg, plan, held, jnp.float32), held,
+        losses.rollout_with_target_attitude(params, cfg, plan, held, jnp.float32), held,
         atol=1e-5)
     # Another attitude at the targets: the planar part stays the rollout's, z/roll/pitch move.
     inv_bc = np.linalg.inv(T_BC)
@@ -472,7 +474,7 @@ def test_target_attitude_rolls_out_planar_and_takes_the_recorded_attitude():
     tilted = base.copy()
     tilted[:, 3:] += [0.02, 0.03, -0.04]
     T = np.asarray(camera.pose_from_planar(*tilted.T)) @ T_BC
-    got = dynamics.rollout_with_target_attitude(params, cfg, plan, T, jnp.float32)
+    got = losses.rollout_with_target_attitude(params, cfg, plan, T, jnp.float32)
     got_b = np.asarray(camera.planar_from_pose(np.asarray(got) @ inv_bc))
     np.testing.assert_allclose(got_b[:, :3], base[:, :3], atol=1e-5)
     np.testing.assert_allclose(got_b[:, 3:], tilted[:, 3:], atol=1e-5)

@@ -17,14 +17,14 @@ LAYERS = [
     {"models"},  # the networks and their own checkpoint loaders
     {"metrics", "pipeline"},  # the scores; the graph's stages joined into one jit
     {"graph"},  # the one assembly layer: settings -> (PipelineConfig, params)
-    {"dynamics", "adapt", "tasks", "evaluation"},  # learning and evaluation
+    {"losses", "adapt", "tasks", "evaluation"},  # learning and evaluation
     {"runtime"},  # the live runtime
     {"apps"},  # demo, bench, replay, ros
     {"cli"},  # the command line
 ]
 # Deprecated aliases of moved modules (removed in 0.3): they import the new place by design.
 SHIMS = {"jaxcomp.fillers", "jaxcomp.demo", "jaxcomp.bench", "jaxcomp.runtime.replay",
-         "jaxcomp.runtime.ros"}
+         "jaxcomp.runtime.ros", "jaxcomp.dynamics"}
 LAYER = {g: i for i, gs in enumerate(LAYERS) for g in gs}
 
 

@@ -62,6 +62,7 @@ from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
 from jaxcomp.graph import DEPTH_NET_SHORT_SIDE, Graph, GraphSpec, Loaded
 from jaxcomp.graph import build as build_graph
+from jaxcomp.runtime import link
 from jaxcomp.runtime.core import (
     TIE_S,
     DisplayFrame,
@@ -73,15 +74,7 @@ from jaxcomp.runtime.core import (
     decode_rgb,
     window_size,
 )
-from jaxcomp.runtime.link import (
-    FrameCache,
-    LinkPlayer,
-    LinkSchedule,
-    emulated_schedule,
-    ground_truth_ticks,
-    load_latency_trace,
-    trace_schedule,
-)
+from jaxcomp.runtime.link import FrameCache, LinkPlayer, LinkSchedule, ground_truth_ticks
 from jaxcomp.runtime.outputs import BagSink, OutputWriter
 from jaxcomp.runtime.sources import ReplaySource, open_source
 
@@ -182,9 +175,9 @@ def _percentiles(values) -> dict[str, float | None]:
 def _schedule(config: ReplayConfig, timestamps: np.ndarray) -> LinkSchedule:
     net = config.network()
     if config.latency_trace is None:
-        return emulated_schedule(timestamps, net)
-    trace = load_latency_trace(config.latency_trace)
-    return trace_schedule(timestamps, trace, skip=config.skip, keep_order=not config.reorder,
+        return link.emulated_schedule(timestamps, net)
+    trace = link.load_latency_trace(config.latency_trace)
+    return link.trace_schedule(timestamps, trace, skip=config.skip, keep_order=not config.reorder,
                           odom=net if config.odom_delay_ms is not None else None)
 
 
@@ -256,7 +249,7 @@ def replay(config: ReplayConfig, src: str | os.PathLike, out_dir: str | os.PathL
     if config.bag:
         check_output(out / bag_name, "dir" if config.ros2 else "file", what="the bag")
     if config.latency_trace is not None:
-        load_latency_trace(config.latency_trace)  # refused before the source is read
+        link.load_latency_trace(config.latency_trace)  # refused before the source is read
     source = open_source(src, preset=config.preset, topics=config.topics,
                          use_depth=config.graph.depth == "sensor", stage=config.stage,
                          terrain=config.terrain)
@@ -577,10 +570,10 @@ def summary_table(stats: dict[str, Any]) -> str:
     def fmt(v, spec):
         return "n/a" if v is None else format(v, spec)
 
-    link = (f"trace {s['latency_trace']}" if s["latency_trace"] else
+    link_text = (f"trace {s['latency_trace']}" if s["latency_trace"] else
             f"delay {s['delay_ms']:g} ms, skip {s['skip']}, jitter {s['jitter_ms']:g} ms")
     lines = [
-        f"jaxcomp replay {stats['source']['path']}: {g['size'][0]}x{g['size'][1]}, {link}, "
+        f"jaxcomp replay {stats['source']['path']}: {g['size'][0]}x{g['size'][1]}, {link_text}, "
         f"{s['fps']:g} FPS ({stats['clock']['kind']} clock)",
         f"  depth {g['depth']['source']}, filler {g['hole_fill']['source']}, mu {g['mu']:.3g}, "
         f"eta {g['eta']:.3g}, gamma {g['gamma']:.3g}" + (", adapt" if g["adapt"] else ""),

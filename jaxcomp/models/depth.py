@@ -73,12 +73,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 @dataclasses.dataclass(frozen=True)
-class DepthConfig:
+class DepthConfig(ViTConfig):
     """All static hyper-parameters of a Depth Anything V2 model (hashable, JSON-able).
+
+    The encoder's fields are :class:`ViTConfig`'s, inherited (one definition; the checkpoint's
+    config.json keeps them flat beside the head's).
 
     Attributes:
         embed_dim, depth, num_heads, mlp_dim, patch_size, pos_grid, intermediate_layers,
-        interpolate_offset, layer_norm_eps: encoder fields, see ``ViTConfig``.
+        interpolate_offset, layer_norm_eps, attention: encoder fields, see ``ViTConfig``.
         features, out_channels, head_hidden: DPT head widths, see ``DPTConfig``.
         head: "metric" (metres, sigmoid x max_depth) or "relative" (relative inverse depth).
         max_depth: metric range in metres.
@@ -86,22 +89,12 @@ class DepthConfig:
         dtype: compute dtype ("float32" or "bfloat16").
     """
 
-    embed_dim: int = 384
-    depth: int = 12
-    num_heads: int = 6
-    mlp_dim: int = 1536
-    patch_size: int = 14
-    pos_grid: int = 37
-    intermediate_layers: tuple[int, ...] = (2, 5, 8, 11)
-    interpolate_offset: float = 0.1
-    layer_norm_eps: float = 1e-6
     features: int = 64
     out_channels: tuple[int, ...] = (48, 96, 192, 384)
     head_hidden: int = 32
     head: str = "metric"
     max_depth: float = 20.0
     input_size: int = 518
-    dtype: str = "float32"
 
     def __post_init__(self):
         if self.head not in ("metric", "relative"):
@@ -115,18 +108,9 @@ class DepthConfig:
 
     @property
     def vit(self) -> ViTConfig:
-        return ViTConfig(
-            embed_dim=self.embed_dim,
-            depth=self.depth,
-            num_heads=self.num_heads,
-            mlp_dim=self.mlp_dim,
-            patch_size=self.patch_size,
-            pos_grid=self.pos_grid,
-            intermediate_layers=tuple(self.intermediate_layers),
-            interpolate_offset=self.interpolate_offset,
-            layer_norm_eps=self.layer_norm_eps,
-            dtype=self.dtype,
-        )
+        """The encoder's config: the inherited fields, as a plain ViTConfig."""
+        enc = {f.name: getattr(self, f.name) for f in dataclasses.fields(ViTConfig)}
+        return ViTConfig(**{**enc, "intermediate_layers": tuple(self.intermediate_layers)})
 
     @property
     def dpt(self) -> DPTConfig:

@@ -5,7 +5,7 @@
 I_{t+k} with :func:`jaxcomp.pipeline.compensate` from the recorded commands (a
 :class:`~jaxcomp.pipeline.KinematicPlan` from :func:`~jaxcomp.pipeline.plan_from_sequence`,
 the same construction as ``eval offline --poses kinematics`` and the demo) and minimises
-:func:`jaxcomp.dynamics.future_frame_loss` against the recorded I_{t+k}. No pose supervision
+:func:`jaxcomp.losses.future_frame_loss` against the recorded I_{t+k}. No pose supervision
 is used unless ``pose_weight > 0``; ``fit="poses"`` is the reference a user with good odometry
 would run instead: a least-squares fit of mu, eta to the recorded poses alone (no rendering).
 
@@ -17,7 +17,7 @@ would run instead: a least-squares fit of mu, eta to the recorded poses alone (n
 * **Reaching from far off.** The loss's delays start at k = 1, whose frames are within a few
   pixels of the prediction even at mu = 1.4 against 0.6, so the full-resolution gradient
   already points the right way; ``levels > 1`` adds a coarse-to-fine block-mean pyramid over
-  the first ``coarse_fraction`` of the steps (:func:`jaxcomp.dynamics.level_weights`). On the
+  the first ``coarse_fraction`` of the steps (:func:`jaxcomp.losses.level_weights`). On the
   synthetic drives the pyramid converged more slowly (block means wash out the texture that
   forward motion shifts), so the default is ``levels=1``; docs/learning.md.
   gamma is not annealed (it is learned throughout, when learned).
@@ -25,7 +25,7 @@ would run instead: a least-squares fit of mu, eta to the recorded poses alone (n
   changes with the pyramid schedule, which L-BFGS's curvature pairs assume fixed;
   ``optimizer="lbfgs"`` (optax's L-BFGS scaling, no line search) is there to compare.
 * The loop is :func:`jaxcomp.training.fit` (checkpoints, resume, progress bar, data mesh); at
-  the end ``WORKDIR/dynamics.json`` (:mod:`jaxcomp.dynamics`) and ``WORKDIR/dynamics.png``
+  the end ``WORKDIR/dynamics.json`` (:mod:`jaxcomp.data.gains`) and ``WORKDIR/dynamics.png``
   (mu, eta, gamma and loss against step, per group) are written atomically.
 
 eta is only identifiable where the robot turns: a group whose mean heading change commanded
@@ -392,7 +392,7 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
     import jax
     import jax.numpy as jnp
 
-    from jaxcomp import dynamics, pipeline
+    from jaxcomp import losses, pipeline
 
     learn = set(config.learn)
     photometric = config.fit == "photometric"
@@ -411,18 +411,18 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
         del rng
         p = freeze(params)
         s = batch["sample"]
-        sample = dynamics.FrameSample(
+        sample = losses.FrameSample(
             rgb=s["rgb"], depth=s["depth"], K=s["K"], pose=s["pose"],
             plan=pipeline.KinematicPlan(*s["plan"]) if not isinstance(
                 s["plan"], pipeline.KinematicPlan) else s["plan"],
             targets=s["targets"], target_poses=s["target_poses"], group=s["group"])
 
         def one(smp, lw):
-            return dynamics.future_frame_loss(p, pcfg, smp, lw, photometric=photometric,
+            return losses.future_frame_loss(p, pcfg, smp, lw, photometric=photometric,
                                               pose_weight=config.pose_weight,
                                               target_attitude=config.attitude == "target")
 
-        losses, aux = jax.vmap(one)(sample, batch["level_weights"])
+        row_losses, aux = jax.vmap(one)(sample, batch["level_weights"])
         metrics = {k: jnp.mean(v) for k, v in aux.items() if k != "coverage" or photometric}
         mu = jnp.exp(params["dynamics"]["log_mu"])
         eta = jnp.exp(params["dynamics"]["log_eta"])
@@ -434,7 +434,7 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
                 metrics[f"gamma/{name}"] = gam[g]
         if not gam.ndim:
             metrics["gamma"] = gam
-        return jnp.mean(losses), metrics
+        return jnp.mean(row_losses), metrics
 
     return loss_fn
 
@@ -523,7 +523,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
     import jax
     import jax.numpy as jnp
 
-    from jaxcomp import dynamics
+    from jaxcomp import losses
     from jaxcomp.training import fit
 
     out = Path(out)
@@ -552,7 +552,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
 
     def get_batch(step: int) -> dict:
         idx, gids = _batch_rows(samples, step, config.batch, config.seed)
-        lw = dynamics.level_weights(step / config.steps, config.levels, config.coarse_fraction)
+        lw = losses.level_weights(step / config.steps, config.levels, config.coarse_fraction)
         return make_batch(samples, idx, gids, lw)
 
     run_config = {
@@ -569,7 +569,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
                       ckpt_every=config.ckpt_every, log_every=config.log_every,
                       seed=config.seed, progress=progress, desc="train dynamics")
     final = jax.device_get(state.params)
-    losses = final_losses(samples, state.params, loss_fn, config)
+    group_losses = final_losses(samples, state.params, loss_fn, config)
     mu = np.exp(np.asarray(final["dynamics"]["log_mu"]))
     eta = np.exp(np.asarray(final["dynamics"]["log_eta"]))
     lg = np.asarray(final["log_gamma"])
@@ -580,7 +580,7 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
         groups[name] = gains.GroupDynamics(
             mu=float(mu[g]), eta=float(eta[g]),
             gamma=(float(gam[g]) if gam.ndim else float(gam)) if learned_gamma else None,
-            loss=losses[g], steps=int(state.step), sequences=tuple(samples.sequences[g]))
+            loss=group_losses[g], steps=int(state.step), sequences=tuple(samples.sequences[g]))
     if DEFAULT_GROUP not in groups:
         groups[DEFAULT_GROUP] = dataclasses.replace(groups[samples.groups[0]])
     cfg_json = {k: v for k, v in run_config["train"].items() if k not in ("data",)}

@@ -643,12 +643,12 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
     ``curve.png``.
 
     Args:
-      config: the settings.
-      out: the workdir.
-      progress: show progress bars.
+      config: the training settings (:class:`InpaintTrainConfig`).
+      out: the workdir to write, or to resume when it holds a run.
+      progress: whether to show the rendering and training progress bars.
 
     Returns:
-      (final TrainState, the metrics rows this call logged).
+      (the final TrainState, the metrics rows logged by this call).
 
     Raises:
       JaxcompError: a bad workdir, sequence or init checkpoint (one line, before any
