@@ -18,13 +18,14 @@ marker appears. ``eval/reproduce.sh`` runs this last.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 import shlex
-import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "eval" / "results"
@@ -72,11 +73,21 @@ def _load_text(d: dict) -> str:
             f"{load['end'][0]:.1f} at the end")
 
 
+_SCRIPTS: dict[str, Any] = {}
+
+
 def _script_markdown(script: str, file: str) -> str:
-    out = subprocess.run([sys.executable, str(ROOT / "eval" / script), "--markdown",
-                          str(RESULTS / file)], check=True, capture_output=True, text=True,
-                         cwd=ROOT)
-    return out.stdout.rstrip("\n")
+    """``python eval/SCRIPT --markdown FILE``'s table, from the script's own
+    ``markdown_table`` run in this interpreter (each script is loaded once: a subprocess per
+    table imported jax each time). Importing a script has no side effects (its allocator tuning
+    is under ``__main__``)."""
+    if script not in _SCRIPTS:
+        spec = importlib.util.spec_from_file_location(f"_tables_{Path(script).stem}",
+                                                      ROOT / "eval" / script)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        _SCRIPTS[script] = module
+    return _SCRIPTS[script].markdown_table(_load(file)).rstrip("\n")
 
 
 def _script_block(script: str, file: str) -> Callable[[], str]:

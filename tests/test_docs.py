@@ -62,9 +62,9 @@ SLOW = {
     ("docs/api.md", "pipeline.KinematicPlan("): "compiles the graph and its gradient",
     ("docs/api.md", "init_depth_params"): "compiles the graph with a depth network",
     ("docs/api.md", "graph.GraphSpec(inpaint="): "compiles compensate (push-pull, one frame)",
-    ("docs/evaluation.md", "for stage in early late"): "renders drives, evaluates five methods",
+    ("docs/evaluation.md", "for stage in early late"): "renders drives, evaluates four methods",
     ("docs/learning.md", "jaxcomp train dynamics"): "fits the slip gains",
-    ("docs/runtime.md", "jaxcomp demo --seconds 2"): "the demo and a replay",
+    ("docs/runtime.md", "jaxcomp demo --seconds 1"): "the demo and a replay",
     ("docs/runtime.md", "jaxcomp replay run1.bag"): "three replays",
 }
 
@@ -265,9 +265,9 @@ def test_relative_links_and_anchors_resolve():
     assert not bad, "broken links:\n" + "\n".join(bad)
 
 
-@pytest.mark.slow  # runs the eval scripts that format their tables (a minute)
+@pytest.mark.slow  # formats every results table from its JSON (a few seconds)
 def test_results_blocks_are_up_to_date():
     files = [str(f.relative_to(ROOT)) for f in FILES]
-    out = subprocess.run([sys.executable, "eval/readme_tables.py", *files, "--check"], cwd=ROOT,
-                         capture_output=True, text=True, env=_env())
+    out = subprocess.run([sys.executable, str(ROOT / "eval" / "readme_tables.py"), *files,
+                          "--check"], cwd=ROOT, capture_output=True, text=True, env=_env())
     assert out.returncode == 0, out.stderr[-3000:]
