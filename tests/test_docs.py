@@ -51,8 +51,9 @@ SKIP = {
         "the published benchmark run: tens of minutes, rewrites eval/results/ (eval/reproduce.sh)",
     ("docs/learning.md", "python eval/inpaint_table.py --steps 1200"):
         "retrains the shipped inpainter (about an hour) and rewrites jaxcomp/weights/",
-    ("docs/runtime.md", "roscore &"): "needs ROS 1 and a live roscore (tests/test_ros.py runs the "
-                                      "node against one where Debian's ROS 1 is installed)",
+    ("docs/runtime.md", "roscore &"):
+        "needs ROS 1 and a live roscore (tests/apps/test_ros.py runs the node against one where "
+        "Debian's ROS 1 is installed)",
     ("docs/runtime.md", "sudo apt-get install"): "installs Debian packages as root",
 }
 

@@ -36,7 +36,7 @@ Driven by :class:`~jaxcomp.runtime.core.SimClock` instead (the caller hands mess
 :meth:`RosNode.handle` with their receive times and calls :meth:`RosNode.step` for each
 display time), the runtime is synchronised and delayed events are handed over only at the
 steps, in time order (odometry before frames at one instant): the node then publishes exactly
-the frames ``jaxcomp replay`` computes for the same bag and link (``tests/test_ros.py``).
+the frames ``jaxcomp replay`` computes for the same bag and link (``tests/apps/test_ros.py``).
 
 ROS 1 comes from Debian's packages for the system Python 3 (:func:`import_ros`); stamps must
 be on the node's ROS clock (play bags with ``--clock`` and ``/use_sim_time``).

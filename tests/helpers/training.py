@@ -1,7 +1,7 @@
 """The tiny depth and inpainting set-ups of the training tests, shared with other modules.
 
 ``TINY`` is a depth network small enough to compile in seconds; every depth training step of
-tests/test_training.py, through ``fit`` or the command line, is the one of
+tests/tasks/test_training.py, through ``fit`` or the command line, is the one of
 train/configs/depth_synth_tiny.json (lr 3e-4, head lr x1) over a 2-step schedule
 (:func:`depth_tx`) at ``TINY`` with batch 2, so that it is compiled once. The two-device
 subprocesses of that module import these too (the repository root on ``PYTHONPATH``).

@@ -10,7 +10,7 @@ robot's right), optical y (down) = (-0.05, 0, -0.9987) ~ base -z, and optical z 
 (p_base = M p_cam) the optical axis would point along base -y, sideways and level, which is
 not a forward-looking ZED 2. So ``T_base_camera = inv(M)``: the left camera sits 0.16 m ahead
 of, 0.06 m left of and 0.255 m above base_link (the 0.06 m is half the ZED 2's 12 cm
-baseline). ``tests/test_bag.py`` checks these axes.
+baseline). ``tests/data/test_bag.py`` checks these axes.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-_PATH = Path(__file__).resolve().parents[1] / "eval" / "bench_depth.py"
+_PATH = Path(__file__).resolve().parents[2] / "eval" / "bench_depth.py"
 
 
 @pytest.fixture(scope="module")

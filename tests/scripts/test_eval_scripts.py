@@ -13,7 +13,7 @@ import pytest
 
 from jaxcomp.evaluation.synthetic import Clip, EvalSpec, summarize
 
-EVAL_DIR = Path(__file__).resolve().parents[1] / "eval"
+EVAL_DIR = Path(__file__).resolve().parents[2] / "eval"
 # One stage, one seed, one source frame, 48x28: the scripts' own defaults are the measurement.
 TINY = ["--stages", "early", "--seeds", "0", "--size", "48x28", "--t-starts", "0",
         "--no-progress"]

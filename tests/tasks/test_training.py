@@ -28,7 +28,7 @@ from tests.helpers.training import (
     write_depth_sequence,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 # XLA CPU compiles a train step about twice as fast at optimisation level 0 (the time goes to

@@ -28,7 +28,7 @@ from jaxcomp.cli import main
 from jaxcomp.models.depth import init_depth_params
 from tests.helpers.training import TINY, write_depth_sequence
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _run(capsys, argv: list[str]) -> tuple[int, list[str]]:

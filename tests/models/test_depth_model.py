@@ -32,7 +32,7 @@ from tests.helpers.jax_cache import persistent_compilation_cache
 from tests.helpers.torch_helpers import import_torch
 
 # The official tensor list of DAv2 ViT-S (names and shapes; Apache-2.0): tests/fixtures/README.md.
-FIXTURE = Path(__file__).resolve().parent / "fixtures" / "dav2_vits_official_tensors.json"
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "dav2_vits_official_tensors.json"
 
 # The checks against torch (and bf16 against float32) run each graph once or twice on small
 # inputs: XLA's optimisation level 0 halves their compile time (mostly LLVM's per-fusion

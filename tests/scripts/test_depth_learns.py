@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-EVAL_DIR = Path(__file__).resolve().parents[1] / "eval"
+EVAL_DIR = Path(__file__).resolve().parents[2] / "eval"
 # 2 training drives of 8 frames, 1 held-out drive of 7 (2 evaluated frames at delay 5), 48x28,
 # a 1-block width-32 model at input size 28, 30 steps.
 TINY = ["--stages", "early", "--train-seeds", "0,1", "--test-seeds", "2", "--size", "48x28",
