@@ -403,6 +403,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "bench_graph_depthnet": _bench_graph("bench_graph_depthnet.json"),
     "bench_graph_depthnet280": _bench_graph("bench_graph_depthnet280.json"),
     "machines": _machines,
+    "test_times": _script_block("test_times.py", "test_times.json"),
 }
 
 _BLOCK = re.compile(

@@ -118,4 +118,5 @@ run footprint $PY eval/footprint.py --out $R/footprint.json
 run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json
 run depth_learns $PY eval/depth_learns.py --out $R/depth_learns.json
 
+run test_times $PY eval/test_times.py --out $R/test_times.json
 $PY eval/readme_tables.py  # README.md and every docs/*.md page
