@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-EVAL_DIR = Path(__file__).resolve().parents[2] / "eval"
+from tests.helpers.scripts import load_script
+
 # 2 training drives of 8 frames, 1 held-out drive of 7 (2 evaluated frames at delay 5), 48x28,
 # a 1-block width-32 model at input size 28, 30 steps.
 TINY = ["--stages", "early", "--train-seeds", "0,1", "--test-seeds", "2", "--size", "48x28",
@@ -18,21 +17,13 @@ TINY = ["--stages", "early", "--train-seeds", "0,1", "--test-seeds", "2", "--siz
         "--no-progress"]  # fmt: skip
 
 
-def _load(name: str):
-    """The script eval/<name>.py as a module (it is not on the import path)."""
-    spec = importlib.util.spec_from_file_location(f"eval_{name}", EVAL_DIR / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _finite(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x)
 
 
 @pytest.mark.slow
 def test_depth_learns_main_writes_json(tmp_path, capsys):
-    dl = _load("depth_learns")
+    dl = load_script("depth_learns")
     out = tmp_path / "res" / "depth_learns.json"
     work = tmp_path / "work"
     assert dl.main(TINY + ["--workdir", str(work), "--out", str(out)]) == 0

@@ -3,28 +3,18 @@ synthetic configs."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from jaxcomp.evaluation.synthetic import Clip, EvalSpec, summarize
+from tests.helpers.scripts import load_script
 
-EVAL_DIR = Path(__file__).resolve().parents[2] / "eval"
 # One stage, one seed, one source frame, 48x28: the scripts' own defaults are the measurement.
 TINY = ["--stages", "early", "--seeds", "0", "--size", "48x28", "--t-starts", "0",
         "--no-progress"]
-
-
-def _load(name: str):
-    """The script eval/<name>.py as a module (it is not on the import path)."""
-    spec = importlib.util.spec_from_file_location(f"eval_{name}", EVAL_DIR / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _finite(x) -> bool:
@@ -33,7 +23,7 @@ def _finite(x) -> bool:
 
 @pytest.mark.slow
 def test_footprint_main_writes_json(tmp_path):
-    fp = _load("footprint")
+    fp = load_script("footprint")
     out = tmp_path / "fp.json"
     rc = fp.main(TINY + ["--ks", "0,1,3", "--footprints", "0.5,1.5", "--no-paper-scaled",
                          "--out", str(out)])
@@ -73,7 +63,7 @@ def test_footprint_main_writes_json(tmp_path):
 
 @pytest.mark.slow
 def test_depth_fill_main_writes_json(tmp_path):
-    df = _load("depth_fill")
+    df = load_script("depth_fill")
     out = tmp_path / "df.json"
     rc = df.main(TINY + ["--ks", "1,3", "--min-ranges", "0.5", "--sky", "far",
                          "--interior", "neighbors,drop", "--no-horizon-rows",
@@ -104,7 +94,7 @@ def test_depth_fill_main_writes_json(tmp_path):
 
 
 def test_sensor_degradation():
-    df = _load("depth_fill")
+    df = load_script("depth_fill")
     m = df.dropout_mask((90, 160), 0.05, (0, 1))
     assert 0.05 <= m.mean() < 0.05 + math.pi * 7.5**2 / m.size  # overshoot: one disc at most
     assert np.array_equal(m, df.dropout_mask((90, 160), 0.05, (0, 1)))  # deterministic
@@ -119,7 +109,7 @@ def test_sensor_degradation():
 
 @pytest.mark.slow
 def test_bench_render_main_writes_json(tmp_path):
-    br = _load("bench_render")
+    br = load_script("bench_render")
     out = tmp_path / "bench.json"
     res = br.main(["--sizes", "64x36", "--repeats", "1", "--out", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))
@@ -145,7 +135,7 @@ def test_bench_render_main_writes_json(tmp_path):
 
 def test_bench_floor_is_a_zbuffer():
     """The benchmark's numpy floor against a per-point loop: nearest point per pixel wins."""
-    br = _load("bench_render")
+    br = load_script("bench_render")
     rng = np.random.default_rng(0)
     h, w, n = 12, 16, 600
     K = np.array([[10.0, 0, 7.5], [0, 10.0, 5.5], [0, 0, 1]], np.float32)
