@@ -44,6 +44,7 @@ be on the node's ROS clock (play bags with ``--clock`` and ``/use_sim_time``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import heapq
 import importlib
@@ -137,10 +138,8 @@ def import_ros() -> SimpleNamespace:
     Raises:
       JaxcompError: ROS 1 is not installed (one line saying how to install it).
     """
-    try:
+    with contextlib.suppress(ImportError):  # a venv without Debian's rospy: try it below
         return _import_ros()
-    except ImportError:
-        pass
     if DIST_PACKAGES not in sys.path:
         sys.path.append(DIST_PACKAGES)
     importlib.invalidate_caches()
