@@ -14,6 +14,14 @@ Telea and push-pull on held-out drives (issue 13).
 3. Runs Table II (:func:`jaxcomp.evaluation.inpaint.inpaint_table`, as ``jaxcomp eval
    inpaint``) on seeds 100-105 of each stage (odd seeds turning) at t+5 and t+10 with the
    recorded poses, for Telea, push-pull, the trained model and any ``--ckpt`` given beside it.
+4. With ``--real DIR``, the same table on real sequences (recorded poses, sensor depth, at
+   their native size, delays ``--real-delays``): the check that the fillers do no harm on
+   images none was trained on (issue 23). Never train on them.
+
+For a filler that generalises (issue 23): ``--refine`` trains the network that refines
+push-pull's fill with a confidence blend; ``--augment`` randomises each pair's appearance in
+the step; ``--rooms N`` adds N procedural room drives (:mod:`jaxcomp.data.procedural`: boxes
+and spheres of random textures seen by a hand-held camera, not crop rows) to the training set.
 
 ::
 
@@ -45,6 +53,7 @@ STAGES = ("early", "middle", "late")
 EVAL_SEEDS = tuple(range(100, 106))
 FRAMES = 48
 RATE_HZ = 16.0
+ROOM_FRAMES = 32
 DEFAULT_STEPS = 3000  # ~1 s a step of batch 16 at 320x180 on the 2-core CPU: about an hour
 
 
@@ -70,6 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inpaint checkpoint to start from (jaxcomp convert resnet18)")
     p.add_argument("--freeze-encoder", action="store_true", help="needs --init")
     p.add_argument("--bf16", action="store_true")
+    p.add_argument("--refine", action="store_true",
+                   help="the network refines push-pull's fill with a confidence blend")
+    p.add_argument("--augment", action="store_true",
+                   help="randomise each training pair's appearance (colour, blur, noise)")
+    p.add_argument("--rooms", type=int, default=0, metavar="N",
+                   help="add N procedural room drives (seeds 0..N-1) to the training set")
+    p.add_argument("--real", type=Path, nargs="*", default=[], metavar="DIR",
+                   help="real sequences (recorded poses, depth) scored beside Table II")
+    p.add_argument("--real-delays", type=int, nargs="+", default=[1, 3, 5])
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                    help=f"training steps (default {DEFAULT_STEPS}, about an hour)")
     p.add_argument("--batch", type=int, default=16)
@@ -103,6 +121,22 @@ def _drive(path: Path, stage: str, seed: int, size: tuple[int, int], frames: int
     return generate_sequence(cfg, path, progress=progress, overwrite=True)
 
 
+def _room(path: Path, seed: int, size: tuple[int, int], frames: int, progress: bool) -> Path:
+    """Renders one procedural room drive, or reuses the one at ``path`` made with these
+    settings."""
+    from jaxcomp.data.procedural import RoomConfig, generate_room
+
+    w, h = size
+    cfg = RoomConfig(width=w, height=h, n_frames=frames, rate_hz=RATE_HZ, seed=seed)
+    meta = path / "sequence.json"
+    if meta.is_file():
+        made = json.loads(meta.read_text()).get("source", {}).get("config", {})
+        want = json.loads(json.dumps(dataclasses.asdict(cfg)))
+        if made == want:
+            return path
+    return generate_room(cfg, path, progress=progress, overwrite=True)
+
+
 def run_name(args: argparse.Namespace) -> str:
     """The training run's directory name: every setting that changes the model."""
     w, h = args.size
@@ -119,6 +153,12 @@ def run_name(args: argparse.Namespace) -> str:
         parts.append("frozen")
     if args.bf16:
         parts.append("bf16")
+    if args.refine:
+        parts.append("refine")
+    if args.augment:
+        parts.append("aug")
+    if args.rooms:
+        parts.append(f"rooms{args.rooms}")
     return "-".join(parts)
 
 
@@ -143,7 +183,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
         data=(str(args.work / "train"),), delays=tuple(args.train_delays), config=args.config,
         loss=args.loss, loss_region=args.loss_region, gamma=args.gamma,
         learn_gamma=args.learn_gamma, init=args.init, freeze_encoder=args.freeze_encoder,
-        refine_band=args.refine_band, bf16=args.bf16, steps=args.steps, batch=args.batch,
+        refine_band=args.refine_band, bf16=args.bf16, refine=args.refine, augment=args.augment,
+        steps=args.steps, batch=args.batch,
         ckpt_every=args.ckpt_every, seed=args.seed)
     eval_cfg = InpaintEvalConfig(delays=tuple(args.delays), stride=args.stride)
     if args.train_seeds < 1 or any(s < args.train_seeds for s in args.eval_seeds):
@@ -153,6 +194,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     t0 = time.perf_counter()
     train = [_drive(args.work / "train" / f"{st}-s{s}", st, s, args.size, args.frames,
                     progress) for st in args.stages for s in range(args.train_seeds)]
+    train += [_room(args.work / "train-rooms" / f"room-s{s}", s, args.size, ROOM_FRAMES,
+                    progress) for s in range(args.rooms)]
     held = [_drive(args.work / "eval" / f"{st}-s{s}", st, s, args.size, args.frames, progress)
             for st in args.stages for s in args.eval_seeds]
     t_synth = time.perf_counter() - t0
@@ -168,8 +211,20 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
 
     t2 = time.perf_counter()
     table = inpaint_table(held, [workdir, *args.ckpt], eval_cfg, progress=progress, argv=argv)
-    t_eval = time.perf_counter() - t2
     print(format_inpaint_table([r for r in table["results"] if r["sequence"] == "*"]))
+    real = None
+    if args.real:
+        from jaxcomp.data import load_sequence
+
+        size = {(s.meta.width, s.meta.height) for s in map(load_sequence, args.real)}
+        if len(size) != 1:
+            raise SystemExit("inpaint_table.py: the --real sequences differ in size")
+        real = inpaint_table(args.real, [workdir, *args.ckpt], InpaintEvalConfig(
+            delays=tuple(args.real_delays), stride=1, size=size.pop()), progress=progress,
+            argv=argv)
+        print("real sequences:")
+        print(format_inpaint_table([r for r in real["results"] if r["sequence"] == "*"]))
+    t_eval = time.perf_counter() - t2
 
     out = {
         "script": "eval/inpaint_table.py",
@@ -185,9 +240,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
                   "gamma": pipe["gamma"], "learn_gamma": pipe["learn_gamma"],
                   "curve": repo_relative(workdir / "curve.png")},
         "table": table,
+        "real": real,
         "seconds": {"synth": t_synth, "train": t_train, "eval": t_eval,
                     "total": time.perf_counter() - t0},
-        "provenance": {**prov, "data": [repo_relative(p) for p in (*train, *held)]},
+        "provenance": {**prov, "data": [repo_relative(p) for p in (*train, *held, *args.real)]},
     }
     write_json(args.out, out)
     print(f"wrote {args.out}")

@@ -17,7 +17,9 @@ is in the sequence) frame t is lifted with its sensor depth and rendered by
 Scores per frame against the recorded frame t + k: ``psnr`` (whole image,
 :func:`jaxcomp.evaluation.scoring.score_predictions`), ``ms_ssim`` (5 scales, or the
 documented fallback for images under 161 px), ``psnr_holes`` (the render's hole pixels only;
-frames without a hole are left out) and ``holes`` (the hole fraction); every PSNR capped at
+frames without a hole are left out), ``holes`` (the hole fraction) and ``blend`` (a ``refine``
+network's mean confidence in the holes, the weight of its own image against push-pull's fill,
+so that a filler that switches itself off is seen; None for the others); every PSNR capped at
 :data:`~jaxcomp.evaluation.config.PSNR_CAP`. ``fps``: renders filled per second by the fill
 alone (all delays of a frame in one call, after an untimed warm-up per sequence; the render
 excluded) at the evaluated size. Per-sequence rows are the frame means, aggregated by
@@ -29,7 +31,7 @@ excluded) at the evaluated size. Per-sequence rows are the frame means, aggregat
                 "methods": [{"method", "ckpt", "model", "gamma", "refine_band",
                              "trained_size", "step"}, ...], "data"},
      "results": [{"sequence", "stage", "method", "delay", "psnr", "ms_ssim", "psnr_holes",
-                  "holes", "fps", "n"}, ...],
+                  "holes", "blend", "fps", "n"}, ...],
      "provenance": {"commit", "dirty", "command", "data", "machine"}}
 """
 
@@ -59,13 +61,13 @@ from jaxcomp.evaluation.rows import FINITE, aggregate
 from jaxcomp.evaluation.scoring import score_predictions
 from jaxcomp.graph import resolve_gamma
 from jaxcomp.metrics import ms_ssim_max_scales
-from jaxcomp.models.inpaint import load_inpainter
+from jaxcomp.models.inpaint import apply_inpaint, load_inpainter
 from jaxcomp.tasks.inpaint import check_delays, load_frames, render_config
 
 __all__ = ["InpaintEvalConfig", "INPAINT_METRICS", "BASELINES", "inpaint_jobs",
            "load_fillers", "evaluate_inpaint", "inpaint_table", "format_inpaint_table"]
 
-INPAINT_METRICS = {m: FINITE for m in ("psnr", "ms_ssim", "psnr_holes", "holes", "fps")}
+INPAINT_METRICS = {m: FINITE for m in ("psnr", "ms_ssim", "psnr_holes", "holes", "blend", "fps")}
 BASELINES = ("telea", "push-pull")
 
 
@@ -231,6 +233,16 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
     pp_cfg = dataclasses.replace(rcfg, hole_fill="push_pull")
     push_pull = jax.jit(pipeline.fill_holes, static_argnums=0)
     net_fill = jax.jit(pipeline.net_fill, static_argnums=1)
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def blend(variables, model, src, raw, holes, depth):
+        # A refine network's confidence a, meaned over the holes: how much of its own image
+        # the fill uses (0: push-pull's fill unchanged).
+        _, aux = apply_inpaint(variables, model, src[None], raw, holes, depth)
+        m = holes.astype(jnp.float32)
+        n = jnp.sum(m, axis=(1, 2))
+        return jnp.where(n > 0, jnp.sum(aux["blend"] * m, axis=(1, 2)) / jnp.maximum(n, 1),
+                         jnp.nan)
     nets = []
     for name, inp in fillers:
         cfg = dataclasses.replace(rcfg, hole_fill="net", inpaint_model=inp.model,
@@ -248,7 +260,8 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
     F = len(config.delays)
     for seq, frames in jobs:
         rgb, _, K = load_frames(seq, config.size, need_depth=False)
-        per = {m: {k: [] for k in ("psnr", "ms_ssim", "psnr_holes", "holes")} for m in methods}
+        per = {m: {k: [] for k in ("psnr", "ms_ssim", "psnr_holes", "holes", "blend")}
+               for m in methods}
         seconds = dict.fromkeys(methods, 0.0)
         for n_frame, t in enumerate(frames):
             d = seq.depth(t)
@@ -281,6 +294,13 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
                 seconds[name] += time.perf_counter() - t0
                 for k, v in _frame_scores(np.asarray(pred), gt, holes, scales).items():
                     per[name][k].append(v)
+                per[name]["blend"].append(np.full(F, np.nan))
+            for name, p, cfg, g in nets:
+                if cfg.inpaint_model.refine:
+                    raw_g, holes_g, depth_g = renders[g]
+                    per[name]["blend"][-1] = np.asarray(blend(
+                        p["inpaint"], cfg.inpaint_model, src, raw_g, holes_g,
+                        depth_g if cfg.inpaint_model.depth_input else None))
             bar.update(1)
         for name in methods:
             fps = F * len(frames) / max(seconds[name], 1e-9)

@@ -65,6 +65,7 @@ import numpy as np
 
 from jaxcomp.checkpoint import CONFIG_NAME, load_checkpoint, load_tree, reason
 from jaxcomp.errors import CheckpointError
+from jaxcomp.fill import push_pull
 from jaxcomp.models.depth import IMAGENET_MEAN, IMAGENET_STD
 
 # Named configurations (fields of InpaintConfig).
@@ -100,6 +101,11 @@ class InpaintConfig:
         decoder: widths of the decoder stages, deepest first; one per encoder level
             (``len(widths) + 1``: every layer, then the stem).
         depth_input: the render stream also takes its expected depth (a 5th channel).
+        refine: the network refines push-pull's fill instead of filling from nothing
+            (issue 23): the render stream's holes carry push-pull's fill (not the ImageNet
+            mean), and the head predicts, beside an image x, a per-pixel confidence
+            a = sigmoid(logit) in (0, 1); the output is pp + a (x - pp), so that where the
+            network is unsure it falls back to the classical fill.
         dtype: compute dtype, "float32" or "bfloat16" (parameters and statistics stay float32).
     """
 
@@ -110,6 +116,7 @@ class InpaintConfig:
     bottleneck: tuple[int, ...] = (512, 256)
     decoder: tuple[int, ...] = (256, 128, 64, 64, 32)
     depth_input: bool = False
+    refine: bool = False
     dtype: str = "float32"
 
     def __post_init__(self):
@@ -133,9 +140,10 @@ class InpaintConfig:
                              f"per layer and the stem), got {len(self.decoder)}")
         if not self.bottleneck:
             raise ValueError("InpaintConfig.bottleneck needs at least one width")
-        if not isinstance(self.depth_input, bool):
-            raise ValueError(f"InpaintConfig.depth_input must be true or false, got "
-                             f"{self.depth_input!r}")
+        for name in ("depth_input", "refine"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"InpaintConfig.{name} must be true or false, got "
+                                 f"{getattr(self, name)!r}")
         if self.dtype not in DTYPES:
             raise ValueError(f"InpaintConfig.dtype must be one of {', '.join(DTYPES)}, got "
                              f"{self.dtype!r}")
@@ -309,7 +317,8 @@ class InpaintNet(nn.Module):
     over the renders) or B, and ``render`` (B, H, W, 3 + E). ``frame_features``, the frame
     stream's encoder levels from :func:`encode_frame` (inference only), replace the frame's
     pass through the encoder (``frame`` is then unused). Returns ``(output, aux)``: output
-    float32 (B, H, W, 3) in [-1, 1] (tanh), ``aux["frame_features"]`` /
+    float32 (B, H, W, 3) in [-1, 1] (tanh) (``refine``: (B, H, W, 4), the 4th channel the
+    confidence's logit), ``aux["frame_features"]`` /
     ``aux["render_features"]`` the encoder levels of each stream.
     """
 
@@ -350,8 +359,9 @@ class InpaintNet(nn.Module):
         y = Decoder(c, self.train, name="decoder")(y, levels[::-1])
         # The last nearest x2 upsampling commutes with the 1x1 head and the tanh: done last,
         # on 3 channels instead of the decoder's width.
-        y = nn.Conv(3, (1, 1), dtype=dt, name="head")(y)
-        out = _upsample2(jnp.tanh(y.astype(jnp.float32)))
+        y = nn.Conv(3 + int(c.refine), (1, 1), dtype=dt, name="head")(y).astype(jnp.float32)
+        # refine: the 4th channel is the confidence's logit (no tanh).
+        out = _upsample2(jnp.concatenate([jnp.tanh(y[..., :3]), y[..., 3:]], axis=-1))
         return out, {"frame_features": tuple(f for f, _ in levels),
                      "render_features": tuple(r for _, r in levels)}
 
@@ -454,8 +464,23 @@ def _frame_input(config: InpaintConfig, frame: jax.Array) -> jax.Array:
     return _pad_to((jnp.asarray(frame, jnp.float32) - mean) / std, config.multiple)
 
 
+def classical_fill(render: jax.Array, holes: jax.Array) -> jax.Array:
+    """Push-pull's fill of a batch of renders: what a ``refine`` network starts from.
+
+    Args:
+        render: float (B, H, W, 3) RGB in [0, 1].
+        holes: bool (B, H, W).
+
+    Returns:
+        float32 (B, H, W, 3): the render where covered, push-pull's pyramid fill in the holes.
+    """
+    return jax.vmap(lambda r, h: push_pull(r, ~h))(jnp.asarray(render, jnp.float32),
+                                                   jnp.asarray(holes, bool))
+
+
 def preprocess(config: InpaintConfig, frame: jax.Array, render: jax.Array, holes: jax.Array,
-               depth: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+               depth: jax.Array | None = None, fill: jax.Array | None = None
+               ) -> tuple[jax.Array, jax.Array]:
     """The network's inputs: normalised, hole-masked, extra channels appended, padded.
 
     Args:
@@ -465,6 +490,8 @@ def preprocess(config: InpaintConfig, frame: jax.Array, render: jax.Array, holes
         holes: bool (B, H, W), pixels no point covered.
         depth: float (B, H, W) expected depth of the render [m] (0 in holes); required when
             ``config.depth_input``, else ignored.
+        fill: float (B, H, W, 3) :func:`classical_fill` of the render, the hole pixels'
+            input of a ``config.refine`` network (computed here when None); else ignored.
 
     Returns:
         (frame_in (Bf, H', W', 3), render_in (B, H', W', 3 + E)) float32, H' and W' the sides
@@ -475,8 +502,13 @@ def preprocess(config: InpaintConfig, frame: jax.Array, render: jax.Array, holes
                          "pass depth")
     mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
     std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    if config.refine and fill is None:
+        fill = classical_fill(render, holes)
     holes = jnp.asarray(holes, bool)[..., None]
-    r = (jnp.where(holes, mean, jnp.asarray(render, jnp.float32)) - mean) / std
+    # The holes' input: the ImageNet mean (0 once normalised: "nothing here"), or for a refine
+    # network push-pull's fill, the image it corrects.
+    hole_value = mean if not config.refine else jnp.asarray(fill, jnp.float32)
+    r = (jnp.where(holes, hole_value, jnp.asarray(render, jnp.float32)) - mean) / std
     extra = [holes.astype(jnp.float32)]
     if config.depth_input:
         d = jnp.asarray(depth, jnp.float32)[..., None]
@@ -504,10 +536,12 @@ def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: ja
         (image, aux): image float32 (B, H, W, 3) in [0, 1], the network's fill for every pixel
         (composite it with :func:`composite`); aux {"batch_stats": the updated statistics
         (``train``) or the given ones, "frame_features", "render_features": padded encoder
-        levels}.
+        levels, and for a ``refine`` network "blend": float32 (B, H, W) the confidence a,
+        the weight of the network's own image against push-pull's fill}.
     """
     h, w = render.shape[1], render.shape[2]
-    f, r = preprocess(config, frame, render, holes, depth)
+    fill = classical_fill(render, holes) if config.refine else None
+    f, r = preprocess(config, frame, render, holes, depth, fill)
     net = InpaintNet(config, train=train)
     v = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
     if train:
@@ -518,8 +552,13 @@ def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: ja
     else:
         out, aux = net.apply(v, f, r, frame_features)
         stats = v["batch_stats"]
-    image = (out[:, :h, :w] + 1.0) * 0.5
-    return image, {**aux, "batch_stats": stats}
+    image = (out[:, :h, :w, :3] + 1.0) * 0.5
+    if not config.refine:
+        return image, {**aux, "batch_stats": stats}
+    # pp + a (x - pp): a convex blend of two images in [0, 1], so in [0, 1] itself.
+    a = jax.nn.sigmoid(out[:, :h, :w, 3])
+    image = fill + a[..., None] * (image - fill)
+    return image, {**aux, "batch_stats": stats, "blend": a}
 
 
 def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: jax.Array,

@@ -117,6 +117,12 @@ class InpaintTrainConfig:
       config: the network, a named config of :mod:`jaxcomp.models.inpaint` ("small",
         "resnet18", "tiny"); None: ``init``'s, or "small" without ``init``.
       depth_input: the network also takes the render's expected depth (5th channel).
+      refine: the network refines push-pull's fill with a confidence blend
+        (:class:`jaxcomp.models.inpaint.InpaintConfig`'s ``refine``).
+      augment: randomise each pair's appearance in the step (:func:`augment_pairs`: colour,
+        brightness, contrast, gamma, white balance, saturation, channel order, blur and
+        sensor noise), the same draw on the frame, its render and the target, so that the
+        network learns to move pixels, not the training world's palette.
       loss: "l1", "ms-ssim" or "l1+ms-ssim".
       loss_region: "whole" (the raw output, every pixel) or "holes" (the composite: the pixels
         the network fills).
@@ -143,6 +149,8 @@ class InpaintTrainConfig:
     delays: tuple[int, ...] = setting((1, 3, 5, 7), ge=1, sequence=True)
     config: str | None = setting(None, choices=CONFIGS)
     depth_input: bool = False
+    refine: bool = False
+    augment: bool = False
     loss: str = setting("l1", choices=LOSSES)
     loss_region: str = setting("whole", choices=REGIONS)
     gamma: float | None = setting(None, gt=0.0)
@@ -170,7 +178,8 @@ class InpaintTrainConfig:
         if isinstance(self.init, os.PathLike):
             object.__setattr__(self, "init", os.fspath(self.init))
         check_fields(self, prefix="train inpaint: ")
-        for name in ("depth_input", "learn_gamma", "freeze_encoder", "bf16"):
+        for name in ("depth_input", "refine", "augment", "learn_gamma", "freeze_encoder",
+                     "bf16"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"train inpaint: {name} must be true or false, got "
                                   f"{getattr(self, name)!r}")
@@ -475,6 +484,72 @@ def _render_rows(log_gamma, pcfg, batch, depth_input: bool):
                          batch["target_pose"])
 
 
+def _blur(x: jax.Array, sigma: jax.Array) -> jax.Array:
+    """Separable 5-tap Gaussian blur of (H, W, C) with a traced sigma [px] (0: identity)."""
+    taps = jnp.arange(-2.0, 3.0)
+    k = jnp.exp(-0.5 * (taps / jnp.maximum(sigma, 1e-3)) ** 2)
+    k = jnp.where(sigma > 1e-3, k, (taps == 0).astype(k.dtype))
+    k = k / jnp.sum(k)
+    pad = jnp.pad(x, ((2, 2), (2, 2), (0, 0)), mode="edge")
+    y = sum(k[i] * pad[:, i:i + x.shape[1]] for i in range(5))
+    return sum(k[i] * y[i:i + x.shape[0]] for i in range(5))
+
+
+def augment_pairs(rng: jax.Array, frame: jax.Array, render: jax.Array, holes: jax.Array,
+                  target: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One random appearance per pair, applied alike to its frame, render and target.
+
+    Per row: brightness x [0.6, 1.5], contrast x [0.6, 1.4] about the image mean, gamma
+    exp(U(-0.4, 0.4)), white balance x [0.8, 1.25] per channel, saturation x [0.4, 1.5], the
+    channels permuted with probability 0.3 (no world keeps green plants), a Gaussian blur of
+    sigma U(0, 1.2) px with probability 0.5 (the render blurred within its covered pixels, by
+    normalised convolution, so that no hole colour leaks in), and Gaussian sensor noise of
+    sigma U(0, 0.03) drawn independently for each image. Colour maps are per pixel, so the
+    render of the changed frame is the changed render (exactly for the affine ones; gamma
+    and the clip commute with the blend up to the blend's own smoothing).
+
+    Args:
+      rng: a PRNG key.
+      frame, render, target: float32 (B, H, W, 3) in [0, 1].
+      holes: bool (B, H, W) the render's holes.
+
+    Returns:
+      (frame, render, target), float32 (B, H, W, 3) in [0, 1].
+    """
+    b = frame.shape[0]
+    ks = jax.random.split(rng, 12)
+    u = lambda k, lo, hi, shape=(b,): jax.random.uniform(k, shape, minval=lo, maxval=hi)  # noqa: E731
+    bright, contrast = u(ks[0], 0.6, 1.5), u(ks[1], 0.6, 1.4)
+    gamma = jnp.exp(u(ks[2], -0.4, 0.4))
+    wb = u(ks[3], 0.8, 1.25, (b, 3))
+    sat = u(ks[4], 0.4, 1.5)
+    perm = jax.vmap(lambda k: jax.random.permutation(k, 3))(jax.random.split(ks[5], b))
+    perm = jnp.where(u(ks[6], 0, 1)[:, None] < 0.3, perm, jnp.arange(3))
+    sigma = jnp.where(u(ks[7], 0, 1) < 0.5, u(ks[8], 0.0, 1.2), 0.0)
+    noise = u(ks[9], 0.0, 0.03)
+    valid = (~holes).astype(jnp.float32)[..., None]
+
+    def colour(x, i):
+        mean = jnp.mean(frame[i], axis=(0, 1))
+        x = jnp.take(x, perm[i], axis=-1) * wb[i]
+        grey = jnp.mean(x, axis=-1, keepdims=True)
+        x = grey + sat[i] * (x - grey)
+        x = jnp.take(mean, perm[i]) * wb[i] + contrast[i] * (x - jnp.take(mean, perm[i]) * wb[i])
+        return jnp.clip(bright[i] * x, 0.0, 1.0) ** gamma[i]
+
+    def one(i, k):
+        kf, kr, kt = jax.random.split(k, 3)
+        f = _blur(colour(frame[i], i), sigma[i])
+        t = _blur(colour(target[i], i), sigma[i])
+        v = valid[i]
+        r = colour(render[i], i) * v
+        r = jnp.where(v > 0, _blur(r, sigma[i]) / jnp.maximum(_blur(v, sigma[i]), 1e-3), r)
+        add = lambda x, kk: jnp.clip(x + noise[i] * jax.random.normal(kk, x.shape), 0.0, 1.0)  # noqa: E731
+        return add(f, kf), add(r, kr), add(t, kt)
+
+    return jax.vmap(one)(jnp.arange(b), jax.random.split(ks[10], b))
+
+
 def make_loss(config: InpaintTrainConfig, model, height: int, width: int):
     """``loss_fn(params, model_state, batch, rng) -> (loss, (metrics, new_state))`` for
     :func:`jaxcomp.training.fit` (the model-state form).
@@ -495,7 +570,6 @@ def make_loss(config: InpaintTrainConfig, model, height: int, width: int):
     band = config.refine_band
 
     def loss_fn(params, model_state, batch, rng):
-        del rng
         if config.learn_gamma:
             net = params["inpaint"]
             render, holes, rdepth = _render_rows(params["log_gamma"], pcfg, batch,
@@ -509,6 +583,8 @@ def make_loss(config: InpaintTrainConfig, model, height: int, width: int):
             net = {**net, "encoder": jax.lax.stop_gradient(net["encoder"])}
         frame = batch["frame"].astype(jnp.float32) / 255.0
         target = batch["target"].astype(jnp.float32) / 255.0
+        if config.augment:
+            frame, render, target = augment_pairs(rng, frame, render, holes, target)
         variables = {"params": net, "batch_stats": model_state["batch_stats"]}
         out, aux = apply_inpaint(variables, model, frame, render, holes, rdepth, train=True)
         if config.loss_region == "whole":
@@ -518,6 +594,9 @@ def make_loss(config: InpaintTrainConfig, model, height: int, width: int):
             touched = holes if band == 0 else band_weights(holes, band) > 0
             loss, terms = image_loss(shown, target, touched, config.loss, scales)
         metrics = {**terms, "holes": jnp.mean(holes.astype(jnp.float32))}
+        if model.refine:  # how much of the network's own image the holes take
+            m = holes.astype(jnp.float32)
+            metrics["blend"] = jnp.sum(aux["blend"] * m) / jnp.maximum(jnp.sum(m), 1.0)
         if config.learn_gamma:
             metrics["gamma"] = jnp.exp(params["log_gamma"])
         return loss, (metrics, {"batch_stats": aux["batch_stats"]})
@@ -616,18 +695,23 @@ def _model_config(config: InpaintTrainConfig):
     """(float32 InpaintConfig, init variables or None) of a run."""
 
     if config.init is None:
-        return variant_config(config.config or DEFAULT_CONFIG,
-                              depth_input=config.depth_input), None
+        return variant_config(config.config or DEFAULT_CONFIG, depth_input=config.depth_input,
+                              refine=config.refine), None
 
     if not Path(config.init).exists():
         raise CheckpointError(f"{config.init}: --init checkpoint not found")
     variables, model = load_inpaint_model(config.init)
     model = model.replace(dtype="float32")
     if config.config is not None:
-        named = variant_config(config.config, depth_input=model.depth_input)
+        named = variant_config(config.config, depth_input=model.depth_input,
+                               refine=model.refine)
         if named != model:
             raise ConfigError(f"train inpaint: --init {config.init} is not a {config.config} "
                               "model (leave --config out to train the init's)")
+    if config.refine != model.refine:
+        raise ConfigError(f"train inpaint: --init {config.init} is "
+                          f"{'a' if model.refine else 'not a'} refine model; "
+                          f"{'give' if model.refine else 'leave out'} --refine")
     if config.depth_input and not model.depth_input:
         raise ConfigError(f"train inpaint: --init {config.init} takes no depth input (convert "
                           "it with --depth-input)")
