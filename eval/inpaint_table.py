@@ -272,12 +272,20 @@ def markdown_table(result: dict) -> str:
         return f"**{text}**" if v == best[c] else text
 
     w, h = table["config"]["size"]
+    # A refine network's mean confidence in the holes: how much of its own image it uses.
+    blends = any(r.get("blend") is not None for r in rows)
     head = ["filler"] + [f"{label[c]} t+{k}" for k, c in cols] + [f"FPS ({w}x{h})"]
+    head += ["blend in holes " + " / ".join(f"t+{k}" for k in delays)] if blends else []
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for m in methods:
         fps = by[(m, delays[0])]["fps"]
+        extra = []
+        if blends:
+            b = [by.get((m, k), {}).get("blend") for k in delays]
+            extra = ["–" if all(v is None for v in b)
+                     else " / ".join("–" if v is None else f"{v:.2f}" for v in b)]
         lines.append("| " + " | ".join([m, *(cell(m, c) for c in cols),
-                                        "–" if fps is None else f"{fps:.0f}"]) + " |")
+                                        "–" if fps is None else f"{fps:.0f}", *extra]) + " |")
     return "\n".join(lines)
 
 

@@ -113,6 +113,25 @@ run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-cont --loss-region holes
 run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-frozen --loss-region holes \
     --init data/inpaint/runs/cmp-holes --freeze-encoder --out $R/inpaint_cmp_frozen.json
 
+# The filler on real images (issue 23). The real check's data: TUM RGB-D freiburg3_teddy
+# (CC BY 4.0; Computer Vision Group, TUM; Sturm et al., IROS 2012), imported as a sequence.
+# Two candidate designs trained alike (appearance augmentation, 10 procedural rooms beside the
+# rows; 600 steps of batch 16), then the selection: ranked on the held-out synthetic drives,
+# gated on teddy (never trained on), checked at 720p.
+run teddy $JAXCOMP extract --format tum ../shared/data/tum-rgbd-fr3-teddy --camera fr3 \
+    --rate 15 --out data/real
+F="--steps 600 --loss-region holes --augment --rooms 10 --no-progress"
+run filler_candidates $PY eval/inpaint_table.py $F --name cand-direct \
+    --out $R/filler_direct.json
+run filler_candidates $PY eval/inpaint_table.py $F --refine --name cand-refine \
+    --out $R/filler_refine.json
+run filler_select $PY eval/filler_select.py --candidates $R/filler_direct.json \
+    $R/filler_refine.json --real data/real/tum-rgbd-fr3-teddy --no-progress \
+    --out $R/filler_select.json
+run offline_teddy $PY eval/eval_offline.py --data data/real/tum-rgbd-fr3-teddy --delays 1 3 5 \
+    --methods last,ours,ours-pushpull,ours-telea --depth sensor --poses gt --stride 3 \
+    --out $R/offline_teddy.json
+
 # The measurements without timings last (their tables are PSNR, AbsRel and coverage only).
 run footprint $PY eval/footprint.py --out $R/footprint.json
 run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json

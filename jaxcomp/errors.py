@@ -13,6 +13,11 @@ class BagError(JaxcompError):
     """A rosbag cannot be read or lacks what extraction needs."""
 
 
+class DatasetError(JaxcompError):
+    """A dataset in another layout (a TUM RGB-D directory) cannot be read or lacks what the
+    import needs."""
+
+
 class CheckpointError(JaxcompError):
     """A checkpoint or weights file cannot be read or does not match the model."""
 

@@ -42,7 +42,7 @@ from jaxcomp.errors import CheckpointError, ConfigError
 __all__ = ["GraphSpec", "Loaded", "Graph", "load", "build", "resolve_gamma", "resolve_gains",
            "DEFAULT_GAMMA", "DEPTH_NET_SHORT_SIDE", "ATTITUDES", "SHIPPED_INPAINTER",
            "shipped_inpainter_path", "resolve_inpainter", "describe_filler",
-           "check_filler_size", "with_filler"]
+           "check_filler_size", "with_filler", "inpaint_scale_for"]
 
 DEFAULT_GAMMA = 1e-5  # the paper's value for depth comparison and the real-time node
 DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
@@ -50,6 +50,8 @@ DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
 # "recorded" oracle of the offline evaluation (the recorded z, roll and pitch at each target).
 ATTITUDES = ("hold", "rate", "damped", "recorded")
 RADII = ("pixel", "paper")
+# PipelineConfig.cover (jaxcomp.render.COVER_RULES; not imported here: start-up time).
+COVERS = ("neighbors", "none")
 SHIPPED_INPAINTER = Path(__file__).resolve().parent / "weights" / "inpaint_small"
 
 
@@ -75,6 +77,9 @@ class GraphSpec:
       attitude_tau: tau [s] of "damped" (> 0; None: the pipeline's).
       radius: the sphere-radius rule, "pixel" or "paper".
       footprint: the "pixel" rule's radius in source pixels (> 0; None: the pipeline's).
+      cover: "neighbors" (spheres grow at each display pose to cover their neighbours, the
+        default) or "none" (the source-view radius at every pose, the rule before issue 23);
+        see ``PipelineConfig.cover``.
       depth_fill: a :class:`jaxcomp.fill.DepthFill`, None for the pipeline's default.
       adapt: adapt mu and eta online from the arriving frames (:mod:`jaxcomp.adapt`).
     """
@@ -90,6 +95,7 @@ class GraphSpec:
     attitude_tau: float | None = setting(None, gt=0.0, le=1e6)
     radius: str = setting("pixel", choices=RADII)
     footprint: float | None = setting(None, gt=0.0, le=1e3)
+    cover: str = setting("neighbors", choices=COVERS)
     depth_fill: Any = None
     adapt: bool = False
 
@@ -188,7 +194,8 @@ def check_filler_size(inpainter, size: tuple[int, int],
     if inpainter is None or inpainter.image_size is None:
         return
     tw, th = inpainter.image_size
-    w, h = size
+    s = inpaint_scale_for(inpainter.image_size, *size)  # the size it runs at (with_filler)
+    w, h = -(-size[0] // s), -(-size[1] // s)
     ratio = max(w / tw, tw / w, h / th, th / h)
     if ratio > 2.0:
         (warn or (lambda m: print(m, file=sys.stderr)))(
@@ -197,8 +204,29 @@ def check_filler_size(inpainter, size: tuple[int, int],
             "inpaint --size)")
 
 
+def inpaint_scale_for(trained: tuple[int, int] | None, width: int, height: int) -> int:
+    """The factor a learned filler runs below the image size at (``PipelineConfig.
+    inpaint_scale``): the largest integer s with both sides / s at least the size it was
+    trained at, so that it sees holes at the scale it learned (its receptive field is in
+    pixels) and costs 1/s^2 (issue 23's 720p target). 1 when the size is unknown or smaller.
+
+    Args:
+      trained: (width, height) the network was trained at, or None.
+      width, height: the image size.
+
+    Returns:
+      s in 1..16.
+    """
+    if trained is None:
+        return 1
+    tw, th = trained
+    return int(max(1, min(16, width // tw, height // th)))
+
+
 def with_filler(config, params: dict, inpainter) -> tuple[Any, dict]:
     """The pipeline config and params that fill holes with ``inpainter`` (None: push-pull).
+
+    A network runs at :func:`inpaint_scale_for` its trained size and the config's.
 
     Args:
       config: a :class:`jaxcomp.pipeline.PipelineConfig` (its ``hole_fill`` is replaced;
@@ -215,10 +243,11 @@ def with_filler(config, params: dict, inpainter) -> tuple[Any, dict]:
     if inpainter is None:
         params.pop("inpaint", None)
         return dataclasses.replace(config, hole_fill="push_pull", inpaint_model=None,
-                                   refine_band=0), params
+                                   refine_band=0, inpaint_scale=1), params
     params["inpaint"] = inpainter.variables
+    scale = inpaint_scale_for(inpainter.image_size, config.width, config.height)
     return dataclasses.replace(config, hole_fill="net", inpaint_model=inpainter.model,
-                               refine_band=inpainter.refine_band), params
+                               refine_band=inpainter.refine_band, inpaint_scale=scale), params
 
 
 # --------------------------------------------------------------------- the precedence rules
@@ -381,7 +410,7 @@ class Graph(NamedTuple):
     def with_hole_fill(self, hole_fill: str, **changes):
         """The same PipelineConfig with another hole filler ("push_pull" or "none")."""
         return dataclasses.replace(self.config, hole_fill=hole_fill, inpaint_model=None,
-                                   refine_band=0, **changes)
+                                   refine_band=0, inpaint_scale=1, **changes)
 
 
 def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
@@ -415,6 +444,7 @@ def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
         settings["attitude_tau"] = float(spec.attitude_tau)
     if spec.footprint is not None:
         settings["footprint_px"] = float(spec.footprint)
+    settings["cover"] = spec.cover
     if spec.depth_fill is not None:
         settings["depth_fill"] = spec.depth_fill
     settings.update(pipeline_settings)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcomp import camera, fill, kinematics, render
+from jaxcomp.errors import SequenceError
 
 Array = jnp.ndarray
 
@@ -87,6 +88,14 @@ class PipelineConfig:
         :func:`jaxcomp.render.sphere_radii`.
       footprint_px: s, the "pixel" rule's radius in source pixels.
       paper_R: R of the "paper" rule.
+      cover: how the radii follow the display pose: "neighbors" (the default) grows each
+        sphere at each display pose until it covers the gaps to its source-grid neighbours on
+        the same surface, Eq. (F1) of :func:`jaxcomp.render.cover_radii` (the source view's
+        grid, stretched by the motion, otherwise opens into pinholes); "none" keeps the
+        source-view radius of ``radius_rule`` at every pose (the rule before issue 23).
+      cover_tol: the "neighbors" rule's same-surface test: neighbours whose source depths
+        differ by more than this fraction are an occlusion edge, whose gap stays a hole.
+      cover_max: the "neighbors" rule's largest growth factor.
       depth_fill: policy for unknown sensor depth.
       hole_fill: "push_pull" (pyramid fill of the render's holes), "net" (the learned
         inpainter, ``inpaint_model`` with weights ``params["inpaint"]``) or "none".
@@ -108,6 +117,12 @@ class PipelineConfig:
         blended towards the network's output too (weight falling linearly from 1 at the hole
         to 0 past the ring; see :func:`jaxcomp.models.inpaint.composite`); 0: only hole
         pixels change.
+      inpaint_scale: with ``hole_fill="net"``, the network runs at 1/s of the image's sides
+        (inputs area-averaged over s x s blocks, its output bilinearly upsampled and
+        composited into the full-size holes): a network trained at 320x180 sees a 1280x720
+        render at the scale it learned (its receptive field is in pixels) at 1/16 of the
+        cost (issue 23). 1: the full size. :func:`jaxcomp.graph.inpaint_scale_for` picks it
+        from the size the network was trained at.
     """
 
     height: int
@@ -115,6 +130,9 @@ class PipelineConfig:
     radius_rule: str = "pixel"
     footprint_px: float = render.DEFAULT_FOOTPRINT
     paper_R: float = render.PAPER_R
+    cover: str = "neighbors"
+    cover_tol: float = render.DEFAULT_COVER_TOL
+    cover_max: float = render.DEFAULT_COVER_MAX
     depth_fill: fill.DepthFill = fill.DepthFill()
     hole_fill: str = "push_pull"
     substeps: int = 8
@@ -131,6 +149,7 @@ class PipelineConfig:
     depth_model: Any = None
     inpaint_model: Any = None
     refine_band: int = 0
+    inpaint_scale: int = 1
 
     def __post_init__(self):
         # The far plane's corner rays are up to ~1.7x longer than its depth; past `far` the
@@ -141,6 +160,10 @@ class PipelineConfig:
         if self.hole_fill not in HOLE_FILLS:
             raise ValueError(f"unknown hole_fill {self.hole_fill!r}; one of "
                              f"{', '.join(HOLE_FILLS)}")
+        if isinstance(self.inpaint_scale, bool) or not isinstance(
+                self.inpaint_scale, int | np.integer) or not 1 <= self.inpaint_scale <= 16:
+            raise ValueError(f"PipelineConfig.inpaint_scale must be an integer in 1..16, got "
+                             f"{self.inpaint_scale!r}")
         if self.hole_fill == "net" and self.inpaint_model is None:
             raise ValueError("hole_fill='net' needs PipelineConfig.inpaint_model (an "
                              "InpaintConfig; its weights go in params['inpaint'])")
@@ -151,6 +174,15 @@ class PipelineConfig:
                              f"{self.refine_band!r}")
         if self.radius_rule not in ("pixel", "paper"):
             raise ValueError(f"unknown radius rule {self.radius_rule!r}")
+        if self.cover not in render.COVER_RULES:
+            raise ValueError(f"unknown cover rule {self.cover!r}; one of "
+                             f"{', '.join(render.COVER_RULES)}")
+        if not (math.isfinite(self.cover_tol) and self.cover_tol >= 0):
+            raise ValueError(f"PipelineConfig.cover_tol must be a finite number >= 0, got "
+                             f"{self.cover_tol}")
+        if not (math.isfinite(self.cover_max) and self.cover_max >= 1):
+            raise ValueError(f"PipelineConfig.cover_max must be a finite number >= 1, got "
+                             f"{self.cover_max}")
         if self.attitude not in kinematics.ATTITUDES:
             raise ValueError(f"unknown attitude model {self.attitude!r}; one of "
                              f"{', '.join(kinematics.ATTITUDES)}")
@@ -162,9 +194,16 @@ class PipelineConfig:
         """The rasterizer settings this pipeline uses."""
         window = self.window or default_window(self.radius_rule, self.footprint_px, self.paper_R,
                                                self.width)
-        # Wider tiers for the spheres the camera approaches (see rasterize_scatter).
-        tiers = ((window + 1, 16), (4 * window, 256)) if self.radius_rule == "pixel" else \
-            ((2 * window, 16), (4 * window, 256))
+        # Wider tiers for the spheres the camera approaches (see rasterize_scatter). Spheres
+        # that grow to cover their neighbours (F1) need more room: at 0.3 s of driving up to
+        # ~9% of the spheres of a synthetic drive need 3 px and ~3% more, at 0.6 s ~17% and
+        # ~3.5% (eval/pinholes.py); what overflows a tier spills into the wider ones.
+        if self.radius_rule == "pixel" and self.cover == "neighbors":
+            tiers = ((window + 1, 10), (2 * window + 1, 64), (5 * window, 512))
+        elif self.radius_rule == "pixel":
+            tiers = ((window + 1, 16), (4 * window, 256))
+        else:
+            tiers = ((2 * window, 16), (4 * window, 256))
         return render.RenderConfig(
             height=self.height, width=self.width, near=self.near, far=self.far,
             bg_color=self.bg_color, lowering=self.lowering, window=window, big_tiers=tiers,
@@ -270,7 +309,12 @@ def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
     Raises:
       ValueError: a display time before ``odom_frame``'s time, or ``odom_frame`` outside the
         sequence.
+      SequenceError: the sequence has no commands (sequence.json's ``"has_commands": false``).
     """
+    if not getattr(seq, "has_commands", True):
+        raise SequenceError(f"{seq.path}: the sequence has no commands (sequence.json: "
+                            "has_commands false); kinematic poses roll the robot forward with "
+                            "them")
     odom = frame if odom_frame is None else int(odom_frame)
     if not 0 <= odom < len(seq.timestamps):
         raise ValueError(f"odom_frame {odom} outside the sequence's {len(seq.timestamps)} "
@@ -479,6 +523,9 @@ def render_cloud(params, config: PipelineConfig, cloud: PreparedFrame, poses: Ar
                  with_depth: bool = False):
     """Renders a prepared cloud at each pose (vmapped over poses).
 
+    With ``config.cover = "neighbors"`` the radii follow each pose (Eq. (F1) of
+    :func:`jaxcomp.render.cover_radii`); with "none" they are the cloud's.
+
     Args:
       params: pipeline params (uses "log_gamma").
       config: static settings.
@@ -490,13 +537,20 @@ def render_cloud(params, config: PipelineConfig, cloud: PreparedFrame, poses: Ar
       A RenderOutput with a leading F axis.
     """
     rcfg = config.render_config(with_depth)
+    shape = cloud.depth.shape
 
     def one(T_world_dst):
         # X~ = [K|0] T_dst^-1 T_src Y, with the relative transform formed first so that large
         # world coordinates do not cost float32 precision.
         T = camera.relative_transform(cloud.T_world_camera, T_world_dst)
-        return render.rasterize(rcfg, gamma_of(params), camera.transform_points(T, cloud.points),
-                                cloud.colors, cloud.radii, cloud.valid, cloud.K)
+        pts = camera.transform_points(T, cloud.points)
+        radii = cloud.radii
+        if config.cover == "neighbors":
+            # The source grid as the display sees it: close its gaps (F1).
+            radii = render.cover_radii(pts, radii, cloud.valid, cloud.points[:, 2], shape,
+                                       config.cover_tol, config.cover_max)
+        return render.rasterize(rcfg, gamma_of(params), pts, cloud.colors, radii, cloud.valid,
+                                cloud.K)
 
     return jax.vmap(one)(poses)
 
@@ -574,7 +628,49 @@ def frame_features(params, config: PipelineConfig, rgb: Array) -> tuple[Array, .
     # local: start-up time (flax: only a network depth or fill needs the models)
     from jaxcomp.models.inpaint import encode_frame
 
-    return encode_frame(_inpaint_variables(params), config.inpaint_model, rgb)
+    return encode_frame(_inpaint_variables(params), config.inpaint_model,
+                        _area_down(rgb[None], config.inpaint_scale)[0])
+
+
+def _area_down(x: Array, s: int) -> Array:
+    """(B, H, W, C) -> (B, ceil(H/s), ceil(W/s), C): the mean of each s x s block (the last
+    blocks edge-padded); ``s`` static, 1 returns ``x``."""
+    if s == 1:
+        return x
+    b, h, w, c = x.shape
+    x = jnp.pad(x, ((0, 0), (0, -h % s), (0, -w % s), (0, 0)), mode="edge")
+    return x.reshape(b, x.shape[1] // s, s, x.shape[2] // s, s, c).mean((2, 4))
+
+
+def net_inputs(config: PipelineConfig, rgb: Array, images: Array, holes: Array,
+               depth: Array | None = None):
+    """What the learned filler sees, at 1/s of the size (s = ``config.inpaint_scale``).
+
+    Covered pixels' colours (and depths) are averaged over each s x s block (a
+    coverage-weighted box filter), and a block is a hole when more than half of it is.
+
+    Args:
+      config: static settings (``inpaint_scale``, ``inpaint_model``).
+      rgb: (H, W, 3) the source frame; images: (F, H, W, 3) renders; holes: (F, H, W) bool;
+      depth: (F, H, W) render depth or None (only kept for a model with ``depth_input``).
+
+    Returns:
+      (rgb (1, h, w, 3), images (F, h, w, 3), holes (F, h, w), depth (F, h, w) or None),
+      h = ceil(H / s), w = ceil(W / s).
+    """
+    s = config.inpaint_scale
+    if depth is not None and not (config.inpaint_model is not None
+                                  and config.inpaint_model.depth_input):
+        depth = None
+    if s == 1:
+        return rgb[None], images, holes, depth
+    cov = (~holes).astype(images.dtype)[..., None]
+    n = _area_down(cov, s)
+    img = _area_down(images * cov, s) / jnp.maximum(n, 1e-6)
+    ho = n[..., 0] < 0.5
+    if depth is not None:
+        depth = (_area_down(depth[..., None] * cov, s) / jnp.maximum(n, 1e-6))[..., 0]
+    return _area_down(rgb[None], s), img, ho, depth
 
 
 def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: Array,
@@ -603,8 +699,11 @@ def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: A
 
     variables = _inpaint_variables(params)
     model = config.inpaint_model
-    out = predict_inpaint(variables, model, rgb[None], images, holes,
-                          depth if model.depth_input else None, frame_features)
+    rgb_in, img_in, holes_in, depth_in = net_inputs(config, rgb, images, holes, depth)
+    out = predict_inpaint(variables, model, rgb_in, img_in, holes_in, depth_in,
+                          frame_features)
+    if config.inpaint_scale > 1:  # back to full size; only the holes (and the band) take it
+        out = jax.image.resize(out, (*images.shape[:3], 3), "linear")
     return composite(images, out, holes, config.refine_band)
 
 

@@ -40,6 +40,9 @@ TIMEOUT_S = 1200
 SKIP = {
     ("README.md", "bash .ci/run"):
         "installs everything into .venv from nothing and runs the whole suite (it is the CI)",
+    ("docs/data.md", "--format tum ../shared/data/tum-rgbd-fr3-teddy"):
+        "reads the shared TUM RGB-D excerpt beside the repository (not in a clone) and evaluates "
+        "its 640x480 frames for minutes; the block before it imports the vendored frames",
     ("docs/depth.md", "pip install -e '.[convert]'"):
         "installs the convert extra and converts Depth Anything V2 weights you download yourself",
     ("docs/evaluation.md", "python eval/eval_offline.py --synth data/synth --delays 1 5 10 \\\n"

@@ -13,7 +13,8 @@ PKG = ROOT / "jaxcomp"
 # Bottom to top. A module's group is its first name under jaxcomp (jaxcomp.apps.demo -> apps).
 LAYERS = [
     {"jaxcomp", "errors", "domains", "_io", "_malloc"},  # base: errors, settings, file I/O
-    {"camera", "kinematics", "render", "fill", "baselines", "checkpoint", "training", "data"},
+    {"camera", "kinematics", "ground", "render", "fill", "baselines", "checkpoint", "training",
+     "data"},
     {"models"},  # the networks and their own checkpoint loaders
     {"metrics", "pipeline"},  # the scores; the graph's stages joined into one jit
     {"graph"},  # the one assembly layer: settings -> (PipelineConfig, params)

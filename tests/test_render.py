@@ -13,7 +13,7 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxcomp import camera
-from jaxcomp.render import RenderConfig, blend, rasterize, sphere_radii
+from jaxcomp.render import RenderConfig, blend, cover_radii, rasterize, sphere_radii
 from tests.helpers.render_reference import reference_render, zbuffer_render
 
 H, W = 12, 16
@@ -364,3 +364,191 @@ def test_scatter_vjp_matches_tiled_autodiff():
             assert np.max(np.abs(b)) > 0, name
             np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-7 * np.max(np.abs(b)),
                                        err_msg=name)
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 23, "the render's own holes": spheres that cover the display's stretched source grid
+# (cover_radii, Eq. (F1)), tiers that spill upwards, clipped spheres that keep their middle.
+
+# A wide lens (77 degrees across), as the synthetic world's and the ZED's.
+K_WIDE = np.array([[30.0, 0, 23.5], [0, 30.0, 17.5], [0, 0, 1]], np.float32)
+
+
+def _tilted_plane(h, w, tilt_deg, K=K_WIDE):
+    """z-depth of the plane n.X = 1 with its normal tilted by ``tilt_deg`` about the x axis."""
+    a = np.deg2rad(tilt_deg)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    rx, ry = (uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1]
+    return (1.0 / (np.cos(a) - np.sin(a) * ry + 0.0 * rx)).astype(np.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "cover"))
+def _forward_render(cfg, depth, K, forward, cover):
+    """The one-sphere-per-pixel cloud of ``depth`` rendered from ``forward`` m ahead."""
+    h, w = depth.shape
+    pts = camera.unproject(depth, K).reshape(-1, 3)
+    radii = sphere_radii(pts, K, w)
+    valid = jnp.ones(h * w, bool)
+    dst = pts - jnp.asarray([0.0, 0.0, 1.0], pts.dtype) * forward
+    if cover:
+        radii = cover_radii(dst, radii, valid, pts[:, 2], (h, w))
+    return rasterize(cfg, jnp.float32(1e-5), dst, jnp.ones((h * w, 3)), radii, valid, K)
+
+
+@pytest.mark.parametrize("lowering", LOWERINGS)
+def test_magnified_plane_has_no_interior_holes(lowering):
+    # Driving forward, the display sees only points the source saw, so the whole image (but a
+    # 2 px border, where the source grid ends) must be covered. With the source-view radius
+    # (the rule before issue 23) the stretched grid opens into pinholes; with (F1) it does not.
+    h, w = 36, 48
+    cfg = RenderConfig(h, w, lowering=lowering, window=12, tile=8, capacity=512,
+                       tiles_per_axis=3)
+    K = jnp.asarray(K_WIDE)
+    today, covered = [], []
+    for tilt in (0.0, 60.0):
+        depth = jnp.asarray(_tilted_plane(h, w, tilt))
+        for forward in (0.2, 0.35, 0.5):  # magnification up to 2 (the plane is 1 m away)
+            for cover, got in ((False, today), (True, covered)):
+                out = _forward_render(cfg, depth, K, jnp.float32(forward), cover)
+                assert int(out.overflow) == 0
+                got.append(np.asarray(out.holes)[2:-2, 2:-2].sum())
+    assert sum(today) > 0, today  # the pinholes this fixes
+    assert sum(covered) == 0, covered
+
+
+def test_cover_keeps_the_source_view_exact():
+    # At the source pose no sphere reaches another's ray (the neighbour cap of (F1)): the
+    # re-render is the input, pixel for pixel, also across a depth step and in the corners.
+    h, w = 36, 48
+    depth = _tilted_plane(h, w, 50.0)
+    depth[:, 20:30] *= 0.5  # a nearer strip: two occlusion edges
+    rgb = np.random.default_rng(3).uniform(0, 1, (h, w, 3)).astype(np.float32)
+    pts, cols, radii, valid = cloud(depth, K_WIDE, rgb)
+    grown = cover_radii(pts, radii, valid, pts[:, 2], (h, w))
+    assert float(jnp.max(grown / radii)) > 1.3  # the corners' spheres grow
+    out = render(RenderConfig(h, w, window=4), 1e-5, pts, cols, grown, valid, K_WIDE)
+    assert not np.asarray(out.holes).any()
+    np.testing.assert_allclose(np.asarray(out.image), rgb, atol=1e-6)
+
+
+def test_cover_radii_by_hand():
+    # A fronto-parallel grid on the optical axis seen m times closer: every link is m source
+    # pixels long, the diagonals sqrt(2) m, so (F1) gives r' = (1 + margin)/2 |c| sqrt(2) m
+    # pixels of angle (the source-view radius was 0.7 of one). Across a depth step no sphere
+    # grows from the far side, and a sphere never shrinks.
+    h, w, f = 9, 9, 100.0
+    K = np.array([[f, 0, 4.0], [0, f, 4.0], [0, 0, 1]], np.float32)
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[:, 6:] = 4.0  # the far side of an occlusion edge
+    pts = camera.unproject(jnp.asarray(depth), jnp.asarray(K)).reshape(-1, 3)
+    radii = sphere_radii(pts, jnp.asarray(K), w)
+    valid = jnp.ones(h * w, bool)
+    m = 1.5
+    dst = pts / jnp.asarray([1.0, 1.0, m])  # z / m: a camera m times closer, same rays x m
+    grown = np.asarray(cover_radii(dst, radii, valid, pts[:, 2], (h, w))).reshape(h, w)
+    t = np.asarray(jnp.linalg.norm(dst, axis=-1)).reshape(h, w)
+    chord = np.linalg.norm(np.asarray(dst[4 * w + 4] / t[4, 4] - dst[5 * w + 5] / t[5, 5]))
+    np.testing.assert_allclose(grown[4, 4], 0.5 * (1 + blend_margin()) * t[4, 4] * chord,
+                               rtol=1e-5)
+    np.testing.assert_allclose(chord, np.sqrt(2) * m / f, rtol=2e-3)
+    r0 = np.asarray(radii).reshape(h, w)
+    assert np.all(grown >= r0 * (1 - 1e-6))
+    # The far side's first column has only far-side links to its right: it grows from those
+    # alone (not from the 2 m step to its left).
+    edge = grown[4, 6] / (t[4, 6] * np.sqrt(2) * m / f)
+    assert 0.5 <= edge <= 0.52, edge
+    # With the growth capped at 1 the radii are the source view's.
+    np.testing.assert_allclose(np.asarray(cover_radii(dst, radii, valid, pts[:, 2], (h, w),
+                                                      max_growth=1.0)), radii, rtol=1e-6)
+
+
+def blend_margin():
+    from jaxcomp.render import COVER_MARGIN
+
+    return COVER_MARGIN
+
+
+@pytest.mark.slow
+def test_cover_gradients_check():
+    # (F1) inside the graph: reverse mode through cover_radii and the rasterizer against
+    # central differences, in the display pose and the source depths.
+    with jax.enable_x64(True):
+        h, w = 6, 8
+        K = jnp.asarray([[10.0, 0, 3.5], [0, 10.0, 2.5], [0, 0, 1]], jnp.float64)
+        vv, uu = np.mgrid[0:h, 0:w]
+        depth = jnp.asarray(1.0 + 0.2 * np.sin(uu / 2.0) + vv / 20.0, jnp.float64)
+        colors = jnp.asarray(np.random.default_rng(4).uniform(0, 1, (h * w, 3)))
+        wimg = jnp.asarray(np.random.default_rng(5).normal(size=(h, w, 3)))
+        valid = jnp.ones(h * w, bool)
+        cfg = RenderConfig(h, w, lowering="scatter", window=6, big_tiers=(), tiny_rule=False)
+
+        def spheres(depth, twist):
+            pts = camera.unproject(depth, K).reshape(-1, 3)
+            radii = sphere_radii(pts, K, w)
+            T = camera.from_rotation_translation(camera.rot_y(twist[0]), twist[1:])
+            dst = camera.transform_points(T, pts)
+            return dst, radii, cover_radii(dst, radii, valid, pts[:, 2], (h, w))
+
+        @jax.jit
+        def loss(depth, twist):
+            dst, _, grown = spheres(depth, twist)
+            out = rasterize(cfg, jnp.float64(0.2), dst, colors, grown, valid, K)
+            return jnp.sum(out.image * wimg)
+
+        args = (depth, jnp.asarray([0.02, 0.01, -0.02, -0.3]))
+        _, radii, grown = spheres(*args)
+        assert float(jnp.max(grown / radii)) > 1.05  # the growth is active at this pose
+        check_grads(loss, args, order=1, modes=("rev",), atol=2e-3, rtol=2e-3, eps=1e-6)
+
+
+def test_full_tier_spills_into_wider_ones():
+    # Spheres that need 3 px where the 3 px tier holds one: before, the rest were clipped to
+    # 2 px blocks (the tiles' capacity as a cause of pinholes); now they take the 8 px tier's
+    # free slots, and the render is the brute force's.
+    centers, colors, radii, valid = random_scene(n=40, seed=11, rpx=(1.05, 1.3))
+    cfg = small_config("scatter", window=2, big_tiers=((3, 40), (8, 1)))
+    out = render(cfg, 1e-2, centers, colors, radii, valid, K_SMALL)
+    assert int(out.overflow) == 0
+    img, holes, _ = reference_render(centers, colors, radii, valid, K_SMALL, H, W, 1e-2,
+                                     bg=cfg.bg_color)
+    np.testing.assert_array_equal(np.asarray(out.holes), holes)
+    np.testing.assert_allclose(np.asarray(out.image), img, atol=1e-4)
+
+
+def test_clipped_sphere_keeps_its_middle():
+    # One sphere 4 px in radius in 2 px blocks and no wider tier: it is clipped (and counted),
+    # to the 2 x 2 pixels around its centre, not to the upper left corner of its footprint.
+    u, v, z = 7.3, 5.6, 2.0
+    centers = np.array([[(u - 7.5) / 20 * z, (v - 5.5) / 20 * z, z]], np.float32)
+    radii = np.array([4.0 * z / 20], np.float32)
+    out = render(small_config("scatter", window=2, big_tiers=()), 1e-2, centers,
+                 np.ones((1, 3), np.float32), radii, np.ones(1, bool), K_SMALL)
+    assert int(out.overflow) == 1
+    covered = np.argwhere(~np.asarray(out.holes))
+    np.testing.assert_array_equal(covered, [[5, 7], [5, 8], [6, 7], [6, 8]])
+
+
+def test_reach_bounds_the_coverage_per_axis():
+    # The per-axis reach of prepare() (the silhouette's exact extent) holds every pixel the
+    # brute force covers, for large spheres far off-axis, where it is much narrower across the
+    # radial line than along it.
+    from jaxcomp.render import raster
+
+    rng = np.random.default_rng(12)
+    n = 60
+    z = rng.uniform(0.5, 2.0, n)
+    u, v = rng.uniform(-4, 52, n), rng.uniform(-4, 40, n)
+    K = K_WIDE
+    centers = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    radii = rng.uniform(0.5, 6.0, n) * z / K[0, 0]
+    sph = raster.prepare(RenderConfig(36, 48), jnp.asarray(centers, jnp.float32),
+                         jnp.zeros((n, 3)), jnp.asarray(radii, jnp.float32), jnp.ones(n, bool),
+                         jnp.asarray(K))
+    ru, rv = (np.asarray(r) for r in sph.reach)
+    su, sv = (np.asarray(c) for c in sph.uv)
+    assert np.mean(np.abs(ru - rv) > 0.2) > 0.3  # the axes differ
+    for i in range(n):
+        _, holes, _ = reference_render(centers[i:i + 1], np.ones((1, 3)), radii[i:i + 1],
+                                       np.ones(1, bool), K, 36, 48, 1e-2)
+        vv, uu = np.nonzero(~holes)
+        assert np.all(np.abs(uu - su[i]) < ru[i]) and np.all(np.abs(vv - sv[i]) < rv[i]), i

@@ -56,18 +56,19 @@ import numpy as np
 from jaxcomp._io import repo_relative
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
-from jaxcomp.graph import GraphSpec
+from jaxcomp.graph import GraphSpec, inpaint_scale_for
 from jaxcomp.graph import build as build_graph
 from jaxcomp.graph import load as load_graph_files
 
-__all__ = ["BenchConfig", "DEFAULT_SIZES", "MIN_SIDE", "TARGET_RATIO", "run_bench", "format_table",
-           "ahead_poses"]
+__all__ = ["BenchConfig", "DEFAULT_SIZES", "MIN_SIDE", "TARGET_RATIO", "TARGET_RATIO_NET",
+           "run_bench", "format_table", "ahead_poses"]
 
 # 320x180, 640x360, the bags' 832x468 and 720p (width, height).
 DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
 # The runtime issue's target: compensate within 1.25x of the rasterizer alone at 1280x720,
-# sensor depth, one future frame.
+# sensor depth, one future frame; with a learned filler (issue 23), within 1.5x.
 TARGET_RATIO = 1.25
+TARGET_RATIO_NET = 1.5
 TARGET_SIZE = (1280, 720)
 DAV2_SHORT_SIDE = 518  # "net"'s input short side (jaxcomp.graph.DEPTH_NET_SHORT_SIDE)
 # Sensor drop-outs added to the ray-cast depth: this many rectangles of 1/40 of each side
@@ -231,8 +232,10 @@ RUNTIME_WHAT = {
 
 
 def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height: int,
-                say: Callable[[str], None]) -> dict:
-    """One size's row: compile times, compensate's timing and the stage split."""
+                say: Callable[[str], None], trained_size: tuple[int, int] | None = None
+                ) -> dict:
+    """One size's row: compile times, compensate's timing and the stage split; a learned
+    filler (trained at ``trained_size``) runs at the graph's scale for the size."""
     # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
     import jax.numpy as jnp
@@ -245,6 +248,9 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
     rgb, depth, K, T_src = frame.rgb, frame.depth, frame.K, frame.T_world_camera
     poses = ahead_poses(T_src, config.frames, config.forward_m, config.yaw_deg)
     pconfig = dataclasses.replace(pconfig, height=height, width=width)
+    if pconfig.hole_fill == "net":  # the learned filler at its trained scale for this size
+        pconfig = dataclasses.replace(pconfig, inpaint_scale=inpaint_scale_for(
+            trained_size, width, height))
     sensor = pconfig.depth_model is None
     put = lambda x: jax.device_put(x, device)  # noqa: E731
     params = put(params)
@@ -323,6 +329,7 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
     render_ms = next(s["median_ms"] for s in stages if s["name"] == "render")
     return {
         "width": width, "height": height, "frames": config.frames,
+        "inpaint_scale": pconfig.inpaint_scale if pconfig.hole_fill == "net" else None,
         "points": int(np.sum(np.asarray(keep) & (np.asarray(d_src) > 0))),
         "unknown_depth_fraction": None if not sensor else float(np.mean(depth <= 0)),
         "hole_fraction": float(np.asarray(result.holes).mean()),
@@ -400,7 +407,9 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
             for w, h in config.sizes}
     with jax.default_device(device):
         for w, h in config.sizes:
-            row = _bench_size(config, pconfig, params, device, w, h, say)
+            row = _bench_size(config, pconfig, params, device, w, h, say,
+                              None if loaded.inpainter is None
+                              else loaded.inpainter.image_size)
             result["sizes"].append(row)
             say(f"{w}x{h}: compensate {row['compensate']['median_ms']:.1f} ms, "
                 f"{row['compensate_over_render']:.2f}x the render")
@@ -408,10 +417,11 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
         if ((row["width"], row["height"]) == TARGET_SIZE and config.frames == 1
                 and depth_model is None):
             ratio = row["compensate_over_render"]
+            limit = TARGET_RATIO if pconfig.hole_fill != "net" else TARGET_RATIO_NET
             result["target"] = {"size": "1280x720", "depth": "sensor", "frames": 1,
                                 "filler": filler_info["filler"],
-                                "compensate_over_render": ratio, "limit": TARGET_RATIO,
-                                "met": bool(ratio <= TARGET_RATIO)}
+                                "compensate_over_render": ratio, "limit": limit,
+                                "met": bool(ratio <= limit)}
     return result
 
 

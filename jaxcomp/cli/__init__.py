@@ -27,7 +27,9 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     "bench": ("jaxcomp.cli.bench", "time the whole compensation graph and its stages"),
     "ros": ("jaxcomp.cli.ros", "the live ROS 1 node: compensated feed at a steady rate"),
     "check": ("jaxcomp.cli.check", "validate a jaxcomp-sequence/1 directory"),
-    "extract": ("jaxcomp.cli.extract", "extract ROS 1/2 bags into jaxcomp-sequence/1 directories"),
+    "extract": ("jaxcomp.cli.extract",
+                "extract ROS 1/2 bags (or TUM RGB-D directories) into jaxcomp-sequence/1 "
+                "directories"),
     "bag": ("jaxcomp.cli.bag", "write a sequence back out as a ROS 1 or ROS 2 bag"),
     "synth": ("jaxcomp.cli.synth", "generate synthetic crop-row sequences"),
     "depth": ("jaxcomp.cli.depth", "predict metric depth for images or sequences"),

@@ -1,7 +1,8 @@
 """``jaxcomp check SEQ...``: validate jaxcomp-sequence/1 directories.
 
 Prints ``OK <path>: N frames, WxH, depth yes/no, commands M`` for each valid sequence (M is the
-number of rows of commands.csv, 0 when it is absent) or one line per problem, and exits 1 if any
+number of rows of commands.csv, 0 when it is absent, ``none`` for a sequence whose
+sequence.json says ``"has_commands": false``) or one line per problem, and exits 1 if any
 sequence has a problem. A valid but unlikely value (a principal point outside the image, a
 depth_scale that cannot store part of depth_range) prints one ``jaxcomp: warning:`` line on
 stderr and does not change the exit status.
@@ -49,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         n_cmd = len(seq.commands()[0]) if seq.has_commands_file else 0
         print(
             f"OK {path}: {len(seq)} frames, {seq.meta.width}x{seq.meta.height}, "
-            f"depth {'yes' if seq.has_depth else 'no'}, commands {n_cmd}"
+            f"depth {'yes' if seq.has_depth else 'no'}, "
+            f"commands {n_cmd if seq.has_commands else 'none (has_commands false)'}"
         )
     return status

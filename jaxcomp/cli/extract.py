@@ -1,8 +1,12 @@
-"""``jaxcomp extract BAG... --out DIR``: ROS 1/2 bags to jaxcomp-sequence/1 directories.
+"""``jaxcomp extract BAG... --out DIR``: ROS 1/2 bags to jaxcomp-sequence/1 directories;
+``jaxcomp extract --format tum TUMDIR... --out DIR``: TUM RGB-D directories likewise.
 
 Each bag becomes ``DIR/<bag stem>``. Several bags are extracted in parallel (``--jobs``, one
 process per bag) under a progress bar; with one job the bar counts frames instead. See
-:mod:`jaxcomp.data.bag` for the sync rules, tolerances and the camera-mount precedence.
+:mod:`jaxcomp.data.bag` for the sync rules, tolerances and the camera-mount precedence, and
+:mod:`jaxcomp.data.tum` for the TUM RGB-D import (each directory becomes ``DIR/<its name>``;
+the options that mean the same, ``--sync-tolerance``, ``--odom-max-gap`` for the ground truth,
+``--rate``, ``--K``, are shared; the bag-only ones are refused with it).
 
 The options' allowed values come from :class:`jaxcomp.data.bag.ExtractConfig`'s fields (and
 its checks of K, the camera mount and the depth range), so that a bad value is refused while
@@ -22,6 +26,12 @@ from jaxcomp.domains import arg_type, domain_of, setting
 from jaxcomp.errors import JaxcompError
 
 _ROLES = ("image", "depth", "camera_info", "odom", "cmd", "tf_static")
+# Options that only bags have: dest -> flag (refused with --format tum).
+_BAG_ONLY = {"preset": "--preset", "topics": "--topics", "no_depth": "--no-depth",
+             "T_base_camera": "--T-base-camera", "ignore_distortion": "--ignore-distortion",
+             "jobs": "--jobs"}
+_SYNC_TOLERANCE = {"bag": 0.01, "tum": 0.02}  # the defaults of --sync-tolerance
+_DEPTH_RANGE = {"bag": (0.2, 20.0), "tum": (0.2, 10.0)}  # and of --depth-range
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,9 +71,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     def choices(name):
         return domain_of(ExtractConfig, name).choices
 
-    parser.add_argument("bags", nargs="+", type=Path, metavar="BAG",
-                        help="ROS 1 .bag files and/or ROS 2 bag directories (sqlite3 or mcap)")
+    from jaxcomp.data.tum import CAMERAS
+
+    parser.add_argument("bags", nargs="+", type=Path, metavar="INPUT",
+                        help="ROS 1 .bag files and/or ROS 2 bag directories (sqlite3 or mcap); "
+                        "with --format tum, TUM RGB-D directories")
     parser.add_argument("--out", required=True, type=Path, help="parent directory of the output")
+    parser.add_argument("--format", choices=("bag", "tum"), default="bag",
+                        help="bag (default) or tum: TUM RGB-D directories (rgb.txt, depth.txt, "
+                        "groundtruth.txt), written without commands")
+    parser.add_argument("--camera", choices=tuple(CAMERAS), default=None,
+                        help="--format tum: the benchmark camera's published calibration "
+                        "(fr1 and fr2 images are undistorted on import)")
     parser.add_argument("--preset", choices=choices("preset"), default=None,
                         help="robot preset: topic names and camera mount")
     parser.add_argument("--rate", type=t("rate_hz"), default=None, metavar="HZ",
@@ -74,24 +93,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-depth", action="store_true", help="ignore the depth topic")
     parser.add_argument("--K", nargs="+", default=None, metavar="N", action=_Checked,
                         parse=parse_K,
-                        help="intrinsics instead of camera_info: fx,fy,cx,cy or 9 numbers")
+                        help="intrinsics instead of camera_info (or --camera): fx,fy,cx,cy or "
+                        "9 numbers")
     parser.add_argument("--T-base-camera", dest="T_base_camera", nargs="+", default=None,
                         metavar="X", action=_Checked, parse=_T_words,
                         help="camera mount T_base_camera (p_base = T p_cam): a JSON "
                         "file holding a 4x4 list, or 16 numbers row-major; overrides /tf_static")
     parser.add_argument("--ignore-distortion", action="store_true",
                         help="accept a camera_info with non-zero distortion")
-    parser.add_argument("--sync-tolerance", type=t("sync_tolerance_s"), default=0.01,
+    parser.add_argument("--sync-tolerance", type=t("sync_tolerance_s"), default=None,
                         metavar="S",
-                        help="max image/depth stamp difference in seconds (default 0.01)")
+                        help="max image/depth stamp difference in seconds (default 0.01; 0.02 "
+                        "with --format tum)")
     parser.add_argument("--odom-max-gap", type=t("odom_max_gap_s"), default=0.2, metavar="S",
-                        help="max gap between odometry samples to interpolate across (0.2 s)")
+                        help="max gap between odometry (--format tum: ground-truth) samples to "
+                        "interpolate across (0.2 s)")
     parser.add_argument("--stage", default="unknown", choices=choices("stage"))
     parser.add_argument("--terrain", type=t("terrain"), default=None, metavar="NAME",
                         help="terrain name written to sequence.json (letters, digits, _ - .)")
-    parser.add_argument("--depth-range", type=t("depth_range"), nargs=2, default=(0.2, 20.0),
+    parser.add_argument("--depth-range", type=t("depth_range"), nargs=2, default=None,
                         metavar=("MIN", "MAX"), action=_Checked, parse=_depth_range,
-                        help="valid depth range in metres (0.2 20)")
+                        help="valid depth range in metres (0.2 20; 0.2 10 with --format tum)")
     parser.add_argument("--rgb-format", choices=choices("rgb_format"), default="auto",
                         help="auto: jpg for JPEG-compressed images, else png")
     parser.add_argument("--jpeg-quality", type=t("jpeg_quality"), default=95,
@@ -220,22 +242,71 @@ def config_from_args(args: argparse.Namespace):
         K=args.K,
         T_base_camera=parse_T(T) if isinstance(T, Path) else T,
         ignore_distortion=args.ignore_distortion,
-        sync_tolerance_s=args.sync_tolerance,
+        sync_tolerance_s=_or(args.sync_tolerance, _SYNC_TOLERANCE["bag"]),
         odom_max_gap_s=args.odom_max_gap,
         stage=args.stage,
         terrain=args.terrain,
-        depth_range=tuple(args.depth_range),
+        depth_range=tuple(_or(args.depth_range, _DEPTH_RANGE["bag"])),
         rgb_format=args.rgb_format,
         jpeg_quality=args.jpeg_quality,
         overwrite=args.overwrite,
     )
 
 
+def _or(value, default):
+    return default if value is None else value
+
+
+def tum_config_from_args(args: argparse.Namespace):
+    """The TumConfig the command line describes (``--format tum``).
+
+    Raises:
+      UsageError: a bag-only option, no ``--K`` or ``--camera``, or a bad ``--depth-range``.
+    """
+    from jaxcomp.data.tum import TumConfig
+    from jaxcomp.errors import ConfigError, UsageError
+
+    given = [flag for dest, flag in _BAG_ONLY.items() if getattr(args, dest) not in (None, False)]
+    if given:
+        raise UsageError(f"{', '.join(given)}: for bags only, not with --format tum")
+    try:
+        return TumConfig(
+            camera=args.camera, K=args.K, rate_hz=args.rate,
+            sync_tolerance_s=_or(args.sync_tolerance, _SYNC_TOLERANCE["tum"]),
+            gt_max_gap_s=args.odom_max_gap, stage=args.stage, terrain=args.terrain,
+            depth_range=tuple(_or(args.depth_range, _DEPTH_RANGE["tum"])),
+            rgb_format=args.rgb_format, jpeg_quality=args.jpeg_quality,
+            overwrite=args.overwrite,
+        )  # fmt: skip
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+
+
+def run_tum(args: argparse.Namespace) -> int:
+    """``--format tum``: imports every directory (all checked first); one line each."""
+    from jaxcomp.data.tum import check_tum_paths, extract_tum
+
+    config = tum_config_from_args(args)
+    outs = [check_tum_paths(d, args.out, config) for d in args.bags]
+    dup = sorted({o.name for o in outs if outs.count(o) > 1})
+    if dup:
+        raise JaxcompError(f"several directories would write the same sequence: {', '.join(dup)}")
+    for d in args.bags:
+        extract_tum(d, args.out, config, progress=not args.no_progress, report=print)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Extracts every bag; prints one line per output; exit 1 if any bag failed."""
     from jaxcomp._io import check_output
     from jaxcomp.data.bag import bag_stem, check_extract_paths, extract_bags
+    from jaxcomp.errors import UsageError
 
+    if args.format == "tum":
+        return run_tum(args)
+    if args.camera is not None:
+        raise UsageError("--camera: for --format tum only (a bag's intrinsics come from "
+                         "camera_info or --K)")
     config = config_from_args(args)
     # Every input and output is checked before the first bag is read.
     check_output(args.out, "dir", what="--out")

@@ -19,7 +19,10 @@ import re
 # SynthConfig field -> the option that sets it.
 _OPTION_OF = {"stage": "--stage", "width": "--size", "height": "--size", "n_frames": "--frames",
               "rate_hz": "--rate", "mu": "--mu", "eta": "--eta", "seed": "--seed",
-              "supersample": "--supersample"}  # fmt: skip
+              "supersample": "--supersample", "surface": "--surface", "relief_m": "--relief",
+              "wheelbase_m": "--wheelbase", "track_m": "--track",
+              "wheel_radius_m": "--wheel-radius", "odom_noise_m": "--odom-noise-m",
+              "odom_noise_deg": "--odom-noise-deg", "depth_noise": "--depth-noise"}  # fmt: skip
 
 
 def _supersample(text: str) -> int:
@@ -61,6 +64,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--terrain", type=t("terrain"), default=None, metavar="NAME",
                         help="terrain name written to sequence.json (letters, digits, _ - .), "
                         "the group per-terrain parameters are fitted and looked up by")
+    parser.add_argument("--surface", choices=domain_of(SynthConfig, "surface").choices,
+                        default="flat", help="the ground: flat (default, the worlds made before "
+                        "this option) or uneven (furrows and swells the robot's attitude "
+                        "follows)")
+    parser.add_argument("--relief", type=t("relief_m"), default=None, metavar="M",
+                        help="the uneven ground's RMS height in metres (default 0.03)")
+    parser.add_argument("--wheelbase", type=t("wheelbase_m"), default=0.29, metavar="M",
+                        help="the robot's wheelbase in metres (default 0.29, TerraSentia's)")
+    parser.add_argument("--track", type=t("track_m"), default=0.26, metavar="M",
+                        help="the robot's track in metres (default 0.26, TerraSentia's)")
+    parser.add_argument("--wheel-radius", type=t("wheel_radius_m"), default=0.086, metavar="M",
+                        help="the wheels' radius in metres (default 0.086, TerraSentia's)")
+    parser.add_argument("--odom-noise-m", type=t("odom_noise_m"), default=0.0, metavar="M",
+                        help="std of the recorded poses' x, y, z noise per frame (default 0; "
+                        "about 0.01 for a visual odometry)")
+    parser.add_argument("--odom-noise-deg", type=t("odom_noise_deg"), default=0.0,
+                        metavar="DEG", help="std of the recorded poses' roll, pitch, yaw noise "
+                        "per frame (default 0; about 0.2)")
+    parser.add_argument("--depth-noise", type=t("depth_noise"), default=0.0, metavar="FRAC",
+                        help="std of the depth's multiplicative noise, a fraction of the depth "
+                        "(default 0)")
     parser.add_argument("--out", required=True, help="sequence directory to write")
     parser.add_argument("--bag", default=None, help="also write a ROS 1 bag to this file")
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -73,11 +97,17 @@ def run(args: argparse.Namespace) -> int:
     from jaxcomp.errors import ConfigError, UsageError
 
     w, h = args.size
+    if args.relief is not None and args.surface != "uneven":
+        raise UsageError("--relief is the uneven ground's RMS height (give --surface uneven)")
+    relief = {} if args.relief is None else {"relief_m": args.relief}
     try:
         config = SynthConfig(
             stage=args.stage, width=w, height=h, n_frames=args.frames, rate_hz=args.rate,
             mu=args.mu, eta=args.eta, seed=args.seed, turning=args.turning,
             supersample=args.supersample, name=args.name, terrain=args.terrain,
+            surface=args.surface, wheelbase_m=args.wheelbase, track_m=args.track,
+            wheel_radius_m=args.wheel_radius, odom_noise_m=args.odom_noise_m,
+            odom_noise_deg=args.odom_noise_deg, depth_noise=args.depth_noise, **relief,
         )  # fmt: skip
     except ConfigError as e:
         # A check across fields names them; the user typed the options.
@@ -87,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     path = generate_sequence(
         config, args.out, bag=args.bag, progress=not args.no_progress, overwrite=args.overwrite
     )
-    print(f"wrote {path}: {config.n_frames} frames, {w}x{h}, stage {config.stage}"
+    print(f"wrote {path}: {config.n_frames} frames, {w}x{h}, stage {config.stage}, "
+          f"{config.surface} ground"
           + (f"; bag {args.bag}" if args.bag else ""))  # fmt: skip
     return 0

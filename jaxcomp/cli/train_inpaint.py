@@ -41,6 +41,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the network (default small, or --init's)")
     parser.add_argument("--depth-input", dest="depth_input", action="store_true",
                         default=None, help="the network also takes the render's depth")
+    parser.add_argument("--refine", action="store_true", default=None,
+                        help="refine push-pull's fill, blended back by a learned confidence")
+    parser.add_argument("--augment", action="store_true", default=None,
+                        help="randomise each pair's appearance (colour, blur, sensor noise)")
     parser.add_argument("--loss", choices=dom("loss").choices,
                         help=f"training loss (default {d['loss']})")
     parser.add_argument("--loss-region", dest="loss_region", choices=dom("loss_region").choices,
@@ -54,7 +58,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gamma-lr", dest="gamma_lr", type=t("gamma_lr"),
                         help=f"learning rate of log gamma (default {d['gamma_lr']:g})")
     parser.add_argument("--init", metavar="CKPT",
-                        help="inpaint checkpoint to start from (jaxcomp convert resnet18)")
+                        help="inpaint checkpoint to start from (jaxcomp convert resnet18), "
+                             "or 'shipped': finetune the package's own weights")
     parser.add_argument("--freeze-encoder", dest="freeze_encoder", action="store_true",
                         default=None, help="no updates to the encoder (needs --init)")
     parser.add_argument("--refine-band", dest="refine_band", type=t("refine_band"), metavar="PX",

@@ -1,4 +1,5 @@
-"""Robot data: the jaxcomp-sequence/1 format, rosbags, the synthetic world, network emulation.
+"""Robot data: the jaxcomp-sequence/1 format, rosbags, TUM RGB-D directories (``data.tum``),
+the synthetic world, network emulation.
 
 The sequence API is re-exported here: ``jaxcomp.data.load_sequence(path)`` and friends.
 """

@@ -59,7 +59,7 @@ from jaxcomp.evaluation.config import PSNR_CAP
 from jaxcomp.evaluation.predictors import telea
 from jaxcomp.evaluation.rows import FINITE, aggregate
 from jaxcomp.evaluation.scoring import score_predictions
-from jaxcomp.graph import resolve_gamma
+from jaxcomp.graph import inpaint_scale_for, resolve_gamma
 from jaxcomp.metrics import ms_ssim_max_scales
 from jaxcomp.models.inpaint import apply_inpaint, load_inpainter
 from jaxcomp.tasks.inpaint import check_delays, load_frames, render_config
@@ -82,12 +82,16 @@ class InpaintEvalConfig:
       gamma: the baselines' render temperature (None: the graph's default).
       size: (width, height) to evaluate at (frames, depth and K resized); None: the
         sequences'.
+      inpaint_scale: the networks run at 1/s of the size (``PipelineConfig.inpaint_scale``);
+        None: as the graph runs them (:func:`jaxcomp.graph.inpaint_scale_for` of the size
+        each was trained at).
     """
 
     delays: tuple[int, ...] = setting((5, 10), ge=1, sequence=True)
     stride: int = setting(1, ge=1)
     gamma: float | None = setting(None, gt=0.0)
     size: tuple[int, int] | None = None
+    inpaint_scale: int | None = setting(None, ge=1, le=16)
 
     def __post_init__(self):
         object.__setattr__(self, "delays", tuple(sorted({int(k) for k in self.delays})))
@@ -235,18 +239,22 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
     net_fill = jax.jit(pipeline.net_fill, static_argnums=1)
 
     @functools.partial(jax.jit, static_argnums=1)
-    def blend(variables, model, src, raw, holes, depth):
-        # A refine network's confidence a, meaned over the holes: how much of its own image
+    def blend(variables, cfg, src, raw, holes, depth):
+        # A refine network's confidence a, meaned over its holes: how much of its own image
         # the fill uses (0: push-pull's fill unchanged).
-        _, aux = apply_inpaint(variables, model, src[None], raw, holes, depth)
+        src, raw, holes, depth = pipeline.net_inputs(cfg, src, raw, holes, depth)
+        _, aux = apply_inpaint(variables, cfg.inpaint_model, src, raw, holes, depth)
         m = holes.astype(jnp.float32)
         n = jnp.sum(m, axis=(1, 2))
         return jnp.where(n > 0, jnp.sum(aux["blend"] * m, axis=(1, 2)) / jnp.maximum(n, 1),
                          jnp.nan)
     nets = []
     for name, inp in fillers:
+        # As the graph runs it (jaxcomp.graph.with_filler): at its trained scale.
         cfg = dataclasses.replace(rcfg, hole_fill="net", inpaint_model=inp.model,
-                                  refine_band=inp.refine_band)
+                                  refine_band=inp.refine_band,
+                                  inpaint_scale=config.inpaint_scale
+                                  or inpaint_scale_for(inp.image_size, w, h))
         nets.append((name, {"inpaint": jax.device_put(inp.variables)}, cfg,
                      gamma0 if inp.gamma is None else inp.gamma))
     gammas = sorted({gamma0, *(g for *_, g in nets)})
@@ -298,9 +306,8 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
             for name, p, cfg, g in nets:
                 if cfg.inpaint_model.refine:
                     raw_g, holes_g, depth_g = renders[g]
-                    per[name]["blend"][-1] = np.asarray(blend(
-                        p["inpaint"], cfg.inpaint_model, src, raw_g, holes_g,
-                        depth_g if cfg.inpaint_model.depth_input else None))
+                    per[name]["blend"][-1] = np.asarray(blend(p["inpaint"], cfg, src, raw_g,
+                                                              holes_g, depth_g))
             bar.update(1)
         for name in methods:
             fps = F * len(frames) / max(seconds[name], 1e-9)
@@ -348,7 +355,9 @@ def inpaint_table(paths: SequenceT[str | os.PathLike], ckpts: SequenceT[str | os
     methods = [{"method": m, "ckpt": None, "model": None, "gamma": gamma0, "refine_band": None,
                 "trained_size": None, "step": None} for m in BASELINES]
     for (name, inp), ckpt in zip(fillers, ckpts, strict=True):
+        scale = config.inpaint_scale or inpaint_scale_for(inp.image_size, *size)
         methods.append({"method": name, "ckpt": repo_relative(ckpt), "model": inp.model.to_dict(),
+                        "inpaint_scale": scale,
                         "gamma": gamma0 if inp.gamma is None else inp.gamma,
                         "refine_band": inp.refine_band,
                         "trained_size": None if inp.image_size is None else list(inp.image_size),

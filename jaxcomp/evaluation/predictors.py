@@ -62,8 +62,13 @@ def require_commands(seq, commands: tuple[np.ndarray, np.ndarray]) -> None:
       commands: its ``seq.commands()``: (M,) times and (M, 2) (v, omega).
 
     Raises:
-      SequenceError: M == 0.
+      SequenceError: the sequence records no commands (sequence.json's ``"has_commands":
+        false``), or M == 0.
     """
+    if not getattr(seq, "has_commands", True):
+        raise SequenceError(f"{seq.path}: the sequence has no commands (sequence.json: "
+                            "has_commands false); cs and --poses kinematics need them (use "
+                            "--poses gt without cs)")
     if len(commands[0]) == 0:
         raise SequenceError(f"{seq.path}: no commands to roll the robot forward with (cs and "
                             "--poses kinematics need commands.csv or per-frame commands)")

@@ -105,7 +105,7 @@ class Spheres(NamedTuple):
     uv: tuple[Array, Array]  # (N,) u, v of the projected centre [px]
     radius: Array  # (N,) world radius [m]
     radius_px: Array  # (N,) projected radius f r / z [px], as the tiny-sphere rule reads it
-    reach: Array  # (N,) screen-space half extent of the footprint [px]
+    reach: tuple[Array, Array]  # (N,) u and v half extents of the footprint [px]
     color: Array  # (N, 3)
     valid: Array  # (N,) bool
 
@@ -133,11 +133,23 @@ def prepare(config: RenderConfig, centers_cam: Array, colors: Array, radii: Arra
     v = K[1, 1] * y * inv_z + K[1, 2]
     f = jnp.maximum(K[0, 0], K[1, 1])
     radius_px = f * radii * inv_z
-    # Off the optical axis a sphere projects to an ellipse whose long (radial) semi-axis is
-    # f r t / z^2 = radius_px / cos(theta), theta its angle off-axis; the window must hold it
-    # (a 2% margin covers the second-order terms of small spheres).
-    t = jnp.sqrt(x * x + y * y + z * z)
-    reach = blend.reach_px(1.02 * radius_px * t * inv_z, config.tiny_rule)
+    # The sphere's silhouette, a conic, spans u_c +- fx r (sqrt(x^2 + z^2 - r^2) + |x| r / z)
+    # / (z^2 - r^2) about the projected centre u_c (the planes through the camera centre
+    # tangent to the sphere and parallel to the image's v axis), and likewise in v with y:
+    # exact, and per axis, so that an off-axis sphere, stretched along its radial line, is
+    # not given a square block as wide as its long axis in both directions. The blend's
+    # closeness (B1) covers a slightly smaller cone than the silhouette. A sphere that holds
+    # the camera plane (z <= r) has no bounded silhouette: its reach is a large number.
+    r2 = radii * radii
+    denom = z * z - r2
+    inv_d = 1.0 / jnp.where(denom > 0, denom, 1.0)
+
+    def half_extent(a, fa):
+        ext = fa * radii * (jnp.sqrt(jnp.maximum(a * a + denom, 0.0)) + jnp.abs(a) * radii
+                            * inv_z) * inv_d
+        return blend.reach_px(jnp.where(denom > 0, ext, 1e6), config.tiny_rule)
+
+    reach = (half_extent(x, K[0, 0]), half_extent(y, K[1, 1]))
     return Spheres((x, y, z), (u, v), radii, radius_px, reach, colors,
                    valid & in_front & (radii > 0))
 
@@ -423,6 +435,17 @@ def _inclusive_count(mask: Array, block: int = 32) -> Array:
     return count(mask.astype(jnp.float32)).astype(jnp.int32)
 
 
+def _clipped_corner(su: Array, sv: Array, u0: Array, v0: Array, need: Array, window: int
+                    ) -> tuple[Array, Array]:
+    """Block corners: the footprint's own, or, for a sphere that needs more than ``window``
+    pixels (clipped), a block centred on its projection, so that the clipped sphere keeps
+    its middle rather than its upper left corner."""
+    half = (window - 1) / 2.0
+    clipped = need > window
+    return (jnp.where(clipped, jnp.round(su - half), u0),
+            jnp.where(clipped, jnp.round(sv - half), v0))
+
+
 def rasterize_scatter(config: RenderConfig, gamma: Array, spheres: Spheres, intr: blend.Intrinsics
                       ) -> RenderOutput:
     """Scatter lowering: every sphere writes a block of pixels around its projection.
@@ -445,15 +468,15 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, spheres: Spheres, intr
     # transpose prepare() and the tier gathers for them.
     uv = jax.lax.stop_gradient(spheres.uv)
     radius_px = jax.lax.stop_gradient(spheres.radius_px)
-    reach = jax.lax.stop_gradient(spheres.reach)
+    ru, rv = jax.lax.stop_gradient(spheres.reach)
     su, sv = uv
     # The integer pixels strictly within `reach` of u run from floor(u - reach) + 1 to
     # ceil(u + reach) - 1; the block starts at the first of them.
-    u0 = jnp.floor(su - reach) + 1.0
-    v0 = jnp.floor(sv - reach) + 1.0
-    need = jnp.maximum(jnp.ceil(su + reach) - u0, jnp.ceil(sv + reach) - v0)
-    on_screen = ((su + reach > -0.5) & (su - reach < w - 0.5)
-                 & (sv + reach > -0.5) & (sv - reach < h - 0.5))
+    u0 = jnp.floor(su - ru) + 1.0
+    v0 = jnp.floor(sv - rv) + 1.0
+    need = jnp.maximum(jnp.ceil(su + ru) - u0, jnp.ceil(sv + rv) - v0)
+    on_screen = ((su + ru > -0.5) & (su - ru < w - 0.5)
+                 & (sv + rv > -0.5) & (sv - rv < h - 0.5))
     valid = spheres.valid & on_screen
 
     tiers, windows = [], [window]
@@ -466,21 +489,28 @@ def rasterize_scatter(config: RenderConfig, gamma: Array, spheres: Spheres, intr
         # The last tier also takes the spheres too big for it: clipped, but drawn.
         fits = need <= tier_window if i < len(big) - 1 else jnp.ones_like(valid)
         members = valid & (need > lower) & fits
-        rank = _inclusive_count(members) - 1
-        kept = members & (rank < capacity)
+        # Then the spheres that overflowed the narrower tiers, in the slots left: a full tier
+        # spills upwards instead of clipping its spheres into a grid of pinholes.
+        spill = valid & ~placed & (need > window) & (need <= lower)
+        n_members = jnp.sum(members.astype(jnp.int32))
+        rank = jnp.where(members, _inclusive_count(members) - 1,
+                         n_members + _inclusive_count(spill) - 1)
+        kept = (members | spill) & (rank < capacity)
         # Members fill slots 0.. in order; the rest write to a dump slot that is cut off.
         ids = jnp.zeros((capacity + 1,), jnp.int32).at[jnp.where(kept, rank, capacity)].set(
             jnp.arange(n, dtype=jnp.int32), mode="promise_in_bounds")[:capacity]
         filled = jnp.arange(capacity) < jnp.sum(kept)
         tiers.append(_Tier(tuple(c[ids] for c in spheres.center), tuple(c[ids] for c in uv),
-                           spheres.radius[ids], radius_px[ids],
-                           spheres.color[ids], filled & spheres.valid[ids], u0[ids], v0[ids]))
+                           spheres.radius[ids], radius_px[ids], spheres.color[ids],
+                           filled & spheres.valid[ids],
+                           *_clipped_corner(su[ids], sv[ids], u0[ids], v0[ids], need[ids],
+                                            tier_window)))
         windows.append(tier_window)
         placed = placed | kept
         rendered_window = jnp.where(kept, tier_window, rendered_window)
         lower = tier_window
     tiers.insert(0, _Tier(spheres.center, uv, spheres.radius, radius_px, spheres.color,
-                          valid & ~placed, u0, v0))
+                          valid & ~placed, *_clipped_corner(su, sv, u0, v0, need, window)))
     overflow = jnp.sum(valid & (need > rendered_window)).astype(jnp.int32)
 
     sum_w, sum_wc, sum_wz, m, covered = _accumulate(config, tuple(windows), gamma, intr,
@@ -501,17 +531,17 @@ def rasterize_tiled(config: RenderConfig, gamma: Array, spheres: Spheres, intr: 
     n_tiles_y, n_tiles_x = math.ceil(h / tile), math.ceil(w / tile)
     n_tiles = n_tiles_y * n_tiles_x
     n = spheres.radius.shape[0]
-    reach = jax.lax.stop_gradient(spheres.reach)
+    ru, rv = jax.lax.stop_gradient(spheres.reach)
     uv = jax.lax.stop_gradient(jnp.stack(spheres.uv, -1))
     # Tiles overlapped by the footprint's bounding box, clipped to the screen.
-    tx0 = jnp.floor((jnp.clip(uv[:, 0] - reach, -0.5, w - 0.5) + 0.5) / tile)
-    tx1 = jnp.floor((jnp.clip(uv[:, 0] + reach, -0.5, w - 0.5) + 0.5) / tile)
-    ty0 = jnp.floor((jnp.clip(uv[:, 1] - reach, -0.5, h - 0.5) + 0.5) / tile)
-    ty1 = jnp.floor((jnp.clip(uv[:, 1] + reach, -0.5, h - 0.5) + 0.5) / tile)
+    tx0 = jnp.floor((jnp.clip(uv[:, 0] - ru, -0.5, w - 0.5) + 0.5) / tile)
+    tx1 = jnp.floor((jnp.clip(uv[:, 0] + ru, -0.5, w - 0.5) + 0.5) / tile)
+    ty0 = jnp.floor((jnp.clip(uv[:, 1] - rv, -0.5, h - 0.5) + 0.5) / tile)
+    ty1 = jnp.floor((jnp.clip(uv[:, 1] + rv, -0.5, h - 0.5) + 0.5) / tile)
     tx1 = jnp.minimum(tx1, n_tiles_x - 1)
     ty1 = jnp.minimum(ty1, n_tiles_y - 1)
-    on_screen = ((uv[:, 0] + reach > -0.5) & (uv[:, 0] - reach < w - 0.5)
-                 & (uv[:, 1] + reach > -0.5) & (uv[:, 1] - reach < h - 0.5))
+    on_screen = ((uv[:, 0] + ru > -0.5) & (uv[:, 0] - ru < w - 0.5)
+                 & (uv[:, 1] + rv > -0.5) & (uv[:, 1] - rv < h - 0.5))
     valid = spheres.valid & on_screen
     offsets = jnp.arange(sphere_tiles_per_axis, dtype=uv.dtype)
     tx = tx0[:, None, None] + offsets[None, None, :]

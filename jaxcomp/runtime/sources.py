@@ -97,6 +97,10 @@ class SequenceSource(ReplaySource):
         self.poses = np.asarray(self.seq.poses, np.float64)
         self.commands = self.seq.commands()
         self.has_depth = bool(self.seq.has_depth)
+        if not self.seq.has_commands:
+            raise SequenceError(f"{self.path}: the sequence has no commands (sequence.json: "
+                                "has_commands false); a replay rolls the robot forward with "
+                                "them")
         if len(self.commands[0]) == 0:
             raise SequenceError(f"{self.path}: no commands to roll the robot forward with")
 

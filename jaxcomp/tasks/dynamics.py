@@ -222,8 +222,9 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
     """Loads, checks and preloads every sample of a fit (all before any compile).
 
     Raises:
-      SequenceError: an invalid sequence (one without v, omega in frames.csv included),
-        one without depth where the sensor depth is used, or too short for the delays.
+      SequenceError: an invalid sequence (one without v, omega in frames.csv included), one
+        without commands (has_commands false), one without depth where the sensor depth is
+        used, or too short for the delays.
     """
     # local: start-up time (`jaxcomp train dynamics` parses with this module)
     from jaxcomp import pipeline
@@ -232,9 +233,12 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
     seqs = [load_sequence(p) for p in paths]
     kmax = max(config.delays)
     frames, keys = [], []
-    # Every sequence has commands: frames.csv's v, omega are required by the format (the
-    # loader refuses a frame without them), commands.csv is optional.
+    # Every sequence has commands unless its sequence.json says has_commands false: then
+    # frames.csv's v, omega are empty and the fit, which rolls the commands out, refuses it.
     for s in seqs:
+        if not s.has_commands:
+            raise SequenceError(f"{s.path}: the sequence has no commands (sequence.json: "
+                                "has_commands false); the fit rolls the robot forward with them")
         fr = list(range(0, len(s) - kmax, config.stride))
         if not fr:
             raise SequenceError(f"{s.path}: {len(s)} frames, too short for a delay of {kmax} "

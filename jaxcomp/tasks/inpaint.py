@@ -76,7 +76,7 @@ from jaxcomp.checkpoint import CONFIG_NAME, save_checkpoint
 from jaxcomp.data import load_sequence, resolve_sequences
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError, SequenceError
-from jaxcomp.graph import resolve_gamma
+from jaxcomp.graph import resolve_gamma, shipped_inpainter_path
 
 # The loaded filler is the model's (jaxcomp.models.inpaint); re-exported for training's users.
 from jaxcomp.models.inpaint import (
@@ -131,7 +131,8 @@ class InpaintTrainConfig:
       learn_gamma: train the renderer's log gamma with the network, through the same loss
         (renders then made in each step).
       gamma_lr: Adam learning rate of log gamma.
-      init: an inpaint checkpoint to start from (``jaxcomp convert resnet18``'s, or a workdir).
+      init: an inpaint checkpoint to start from (``jaxcomp convert resnet18``'s, or a workdir),
+        or "shipped": the package's own weights, to finetune them on a user's sequences.
       freeze_encoder: the encoder gets no updates (needs ``init``).
       refine_band: the composite's blended ring around the holes [px] (the loss over
         ``holes`` sees it; recorded for the graph).
@@ -698,9 +699,15 @@ def _model_config(config: InpaintTrainConfig):
         return variant_config(config.config or DEFAULT_CONFIG, depth_input=config.depth_input,
                               refine=config.refine), None
 
-    if not Path(config.init).exists():
+    init = config.init
+    if init == "shipped":  # the package's own weights: finetune them on the user's data
+        init = shipped_inpainter_path()
+        if init is None:
+            raise CheckpointError("--init shipped: this installation ships no inpainter "
+                                  "(jaxcomp/weights/inpaint_small is missing)")
+    if not Path(init).exists():
         raise CheckpointError(f"{config.init}: --init checkpoint not found")
-    variables, model = load_inpaint_model(config.init)
+    variables, model = load_inpaint_model(init)
     model = model.replace(dtype="float32")
     if config.config is not None:
         named = variant_config(config.config, depth_input=model.depth_input,

@@ -25,20 +25,8 @@ from jaxcomp.data.bag.config import ExtractConfig, Topics
 from jaxcomp.data.bag.reader import Bag
 from jaxcomp.data.bag.scan import Pass1
 from jaxcomp.data.poses import interpolate_poses, pose_from_tq
+from jaxcomp.data.stamps import nearest_index, select_rate
 from jaxcomp.errors import BagError
-
-
-def _select_rate(stamps_s: np.ndarray, rate_hz: float) -> np.ndarray:
-    """Indices of the frames nearest each tick t0 + k / rate (each at most once), sorted."""
-    t0, t1 = stamps_s[0], stamps_s[-1]
-    ticks = t0 + np.arange(int(np.floor((t1 - t0) * rate_hz + 1e-9)) + 1) / rate_hz
-    j = np.clip(np.searchsorted(stamps_s, ticks), 1, max(len(stamps_s) - 1, 1))
-    if len(stamps_s) == 1:
-        return np.zeros(1, dtype=np.int64)
-    left = stamps_s[j - 1]
-    right = stamps_s[j]
-    nearest = np.where(ticks - left <= right - ticks, j - 1, j)
-    return np.unique(nearest)
 
 
 @dataclass
@@ -99,12 +87,7 @@ def sync(p: Pass1, config: ExtractConfig, bag: Bag, topics: Topics) -> Plan:
     depth_ns = None
     if topics.depth and p.depth_stamps:
         dep = np.asarray(p.depth_stamps, dtype=np.int64)
-        k = np.clip(np.searchsorted(dep, img), 1, max(dep.size - 1, 1))
-        if dep.size == 1:
-            nearest = np.zeros(img.size, dtype=np.int64)
-        else:
-            nearest = np.where(img - dep[k - 1] <= dep[k] - img, k - 1, k)
-        depth_ns = dep[nearest]
+        depth_ns = dep[nearest_index(dep, img)]
         ok = np.abs(depth_ns - img) <= config.sync_tolerance_s * 1e9
         dropped[f"no depth within {config.sync_tolerance_s} s"] = int(np.sum(keep & ~ok))
         keep &= ok
@@ -127,7 +110,7 @@ def sync(p: Pass1, config: ExtractConfig, bag: Bag, topics: Topics) -> Plan:
         )
     times = img[idx] / 1e9
     if config.rate_hz is not None:
-        sel = _select_rate(times, config.rate_hz)
+        sel = select_rate(times, config.rate_hz)
         idx, times = idx[sel], times[sel]
 
     odo_s = odo / 1e9

@@ -110,7 +110,8 @@ def write_bag(
       ``bag_path``.
 
     Raises:
-      BagError: the output exists (without ``overwrite``), or a timestamp is outside ROS time.
+      BagError: the output exists (without ``overwrite``), a timestamp is outside ROS time, or
+        the sequence has no commands (``has_commands`` false).
       SequenceError: the sequence is invalid, or an image is missing, undecodable, truncated or
         of the wrong size (naming the file and frame).
       JaxcompError: the output path is of the wrong kind or lies under a file.
@@ -122,6 +123,9 @@ def write_bag(
         raise BagError(f"{out}: unknown ROS 2 storage {storage!r} (sqlite3 or mcap)")
     check_bag_output(out, ros2, overwrite)
     seq = load_sequence(seq_dir)
+    if not seq.has_commands:
+        raise BagError(f"{seq_dir}: the sequence has no commands (sequence.json: has_commands "
+                       "false); a bag needs the command topic that extract and replay read")
     meta = seq.meta
     preset = PRESETS["terrasentia"].topics
     fac = rm.MessageFactory(ros2)

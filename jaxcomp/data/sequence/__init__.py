@@ -32,6 +32,7 @@ from jaxcomp.data.sequence.schema import (
     FORMAT,
     FRAMES_HEADER,
     STAGES,
+    RobotGeometry,
     SequenceMeta,
 )
 from jaxcomp.data.sequence.validate import validate_sequence
@@ -43,6 +44,7 @@ __all__ = [
     "FRAMES_HEADER",
     "COMMANDS_HEADER",
     "SequenceMeta",
+    "RobotGeometry",
     "Frame",
     "Sequence",
     "load_sequence",

@@ -32,7 +32,7 @@ class _Table:
     rgb: list[str]
     depth: list[str]
     tq: np.ndarray  # (N, 7) tx ty tz qx qy qz qw
-    commands: np.ndarray  # (N, 2)
+    commands: np.ndarray  # (N, 2); NaN in a sequence without commands
 
 
 def _q(text: str, limit: int = 40) -> str:
@@ -72,7 +72,9 @@ def _frame_rows(seq: Path, errors: list[str]) -> tuple[Path, list[list[str]] | N
     return path, [r for r in rows if r]  # tolerate blank lines (e.g. a trailing one)
 
 
-def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
+def _parse_frames(seq: Path, errors: list[str], has_commands: bool = True) -> _Table | None:
+    """frames.csv's columns, every problem reported; ``has_commands`` False (sequence.json's
+    ``"has_commands": false``) wants v and omega empty and reads them as NaN."""
     path, rows = _frame_rows(seq, errors)
     if rows is None:
         return None
@@ -104,6 +106,13 @@ def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
         except ValueError:
             errors.append(f"{path}: line {line}: index {_q(r[0])} is not an integer")
         for j, (name, s) in enumerate(zip(cols, [r[1], *r[4:]], strict=True)):
+            if j >= 8 and not has_commands:
+                if s.strip():
+                    errors.append(f"{path}: frame {row_no}: {name} {_q(s)} given, but "
+                                  "sequence.json says has_commands false (leave it empty)")
+                nums[row_no, j] = np.nan
+                unparsed[row_no, j] = True  # no value to check
+                continue
             try:
                 nums[row_no, j] = float(s)
             except ValueError:
@@ -146,11 +155,14 @@ def _parse_frames(seq: Path, errors: list[str]) -> _Table | None:
     return _Table(index, ts, rgb, depth, tq, cmd)
 
 
-def _parse_frames_unchecked(seq: Path, errors: list[str]) -> _Table | None:
+def _parse_frames_unchecked(seq: Path, errors: list[str],
+                            has_commands: bool = True) -> _Table | None:
     """Reads frames.csv with only the checks needed to build arrays (validate=False)."""
     path, rows = _frame_rows(seq, errors)
     if rows is None:
         return None
+    if not has_commands:  # v, omega are empty: NaN
+        rows = [[*r[:-2], "nan", "nan"] for r in rows]
     try:
         nums = np.array([[r[1], *r[4:]] for r in rows], dtype=np.float64).reshape(-1, 10)
         index = np.array([int(r[0]) for r in rows], dtype=np.int64)
@@ -167,10 +179,14 @@ def _parse_frames_unchecked(seq: Path, errors: list[str]) -> _Table | None:
     )
 
 
-def _parse_commands(seq: Path, errors: list[str]) -> np.ndarray | None:
-    """Returns (M, 3) float64 rows (timestamp, v, omega) of commands.csv, or None if absent."""
+def _parse_commands(seq: Path, errors: list[str], has_commands: bool = True) -> np.ndarray | None:
+    """Returns (M, 3) float64 rows (timestamp, v, omega) of commands.csv, or None if absent
+    (a sequence whose sequence.json says has_commands false must not have one)."""
     path = seq / "commands.csv"
     if not path.exists():
+        return None
+    if not has_commands:
+        errors.append(f"{path}: sequence.json says has_commands false, but the file exists")
         return None
     rows = _read_csv(path, COMMANDS_HEADER, errors)
     if rows is None:

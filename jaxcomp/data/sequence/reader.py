@@ -115,8 +115,8 @@ class Frame:
       rgb: (H, W, 3) uint8 image.
       depth: (H, W) float32 metres (0 = unknown), or None when the frame has no depth.
       pose: (4, 4) float64 T_world_camera.
-      v: forward-velocity command in effect [m/s].
-      omega: yaw-rate command in effect [rad/s].
+      v: forward-velocity command in effect [m/s] (NaN in a sequence without commands).
+      omega: yaw-rate command in effect [rad/s] (NaN in a sequence without commands).
     """
 
     index: int
@@ -139,8 +139,11 @@ class Sequence:
       meta: its SequenceMeta.
       timestamps: (N,) float64 seconds.
       poses: (N, 4, 4) float64 T_world_camera.
-      frame_commands: (N, 2) float64 (v, omega) in effect at each frame.
+      frame_commands: (N, 2) float64 (v, omega) in effect at each frame (NaN without
+        commands).
       has_depth: whether every frame has a depth image.
+      has_commands: False when sequence.json says ``"has_commands": false`` (the sequence
+        records no operator commands: :meth:`commands` is empty).
     """
 
     def __init__(
@@ -159,6 +162,7 @@ class Sequence:
         self._depth = table.depth
         self._commands = commands
         self.has_depth = all(self._depth)
+        self.has_commands = bool(meta.has_commands)
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -219,8 +223,11 @@ class Sequence:
         Returns:
           times: (M,) float64 seconds.
           values: (M, 2) float64 (v, omega). From commands.csv when present, otherwise the
-            per-frame commands at the frame timestamps.
+            per-frame commands at the frame timestamps; M = 0 in a sequence without commands
+            (``has_commands`` False).
         """
+        if not self.has_commands:
+            return np.zeros(0, np.float64), np.zeros((0, 2), np.float64)
         if self._commands is not None:
             return self._commands[:, 0].copy(), self._commands[:, 1:].copy()
         return self.timestamps.copy(), self.frame_commands.copy()
@@ -263,11 +270,12 @@ def load_sequence(path: str | os.PathLike, validate: bool = True) -> Sequence:
     if not seq.is_dir():
         raise SequenceError(f"{seq}: missing sequence directory")
     meta = _load_meta(seq, errors)
+    has_commands = meta is None or meta.has_commands
     if validate:
-        table = _parse_frames(seq, errors)
+        table = _parse_frames(seq, errors, has_commands)
     else:
-        table = _parse_frames_unchecked(seq, errors)
-    commands = _parse_commands(seq, errors)
+        table = _parse_frames_unchecked(seq, errors, has_commands)
+    commands = _parse_commands(seq, errors, has_commands)
     if errors or meta is None or table is None:
         raise SequenceError(_summarise(errors))
     return Sequence(seq, meta, table, commands)

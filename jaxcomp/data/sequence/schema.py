@@ -27,6 +27,31 @@ _QUAT_TOL = 1e-3  # | |q| - 1 | allowed in frames.csv
 TERRAIN_PATTERN = r"[A-Za-z0-9_.-]{1,64}"
 TERRAIN_RE = re.compile(TERRAIN_PATTERN)
 _ROT_TOL = 1e-4  # max |R^T R - I| allowed for T_base_camera and written poses
+ROBOT_KEYS = ("wheelbase_m", "track_m")
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """The robot's wheel geometry, ``sequence.json``'s optional ``"robot"`` object.
+
+    Attributes:
+      wheelbase_m: distance [m] between the front and rear axles, finite and > 0.
+      track_m: distance [m] between the left and right wheels' contacts, finite and > 0.
+    """
+
+    wheelbase_m: float
+    track_m: float
+
+    def __post_init__(self) -> None:
+        for k in ROBOT_KEYS:
+            v = getattr(self, k)
+            if not (_finite_number(v) and v > 0):
+                raise ValueError(f"RobotGeometry.{k} must be a finite number > 0, got {v!r}")
+            object.__setattr__(self, k, float(v))
+
+    def to_json(self) -> dict[str, float]:
+        """The ``"robot"`` object."""
+        return {"wheelbase_m": self.wheelbase_m, "track_m": self.track_m}
 
 
 @dataclass(frozen=True)
@@ -48,6 +73,13 @@ class SequenceMeta:
       terrain: optional terrain name (letters, digits, ``_``, ``-``, ``.``; at most 64), the
         group that per-terrain parameters (e.g. learned slip gains) are fitted and looked up
         by; None when unknown.
+      has_commands: False for a sequence without operator commands (e.g. one imported from a
+        handheld RGB-D dataset): frames.csv's v and omega are empty, there is no commands.csv,
+        and every method that rolls the robot forward refuses it. Written to sequence.json only
+        when False (``"has_commands": false``), so earlier sequences stay valid.
+      robot: the wheel geometry (:class:`RobotGeometry`; a ``{"wheelbase_m", "track_m"}``
+        mapping is converted), or None when unknown (absent from sequence.json, which keeps
+        earlier sequences valid).
     """
 
     name: str
@@ -61,8 +93,12 @@ class SequenceMeta:
     T_base_camera: np.ndarray
     source: dict | None = field(default=None)
     terrain: str | None = field(default=None)
+    has_commands: bool = field(default=True)
+    robot: RobotGeometry | None = field(default=None)
 
     def __post_init__(self) -> None:
+        if self.robot is not None and not isinstance(self.robot, RobotGeometry):
+            object.__setattr__(self, "robot", RobotGeometry(**dict(self.robot)))
         if self.terrain is not None and TERRAIN_RE.fullmatch(str(self.terrain)) is None:
             raise ValueError(f"SequenceMeta.terrain must match {TERRAIN_PATTERN}, "
                              f"got {self.terrain!r}")
@@ -110,6 +146,10 @@ class SequenceMeta:
             d["source"] = self.source
         if self.terrain is not None:
             d["terrain"] = self.terrain
+        if not self.has_commands:
+            d["has_commands"] = False
+        if self.robot is not None:
+            d["robot"] = self.robot.to_json()
         return d
 
     @classmethod
@@ -267,6 +307,10 @@ def _meta_from_json(d: Any, where: str, errors: list[str],
     if terrain is not None and not (isinstance(terrain, str) and TERRAIN_RE.fullmatch(terrain)):
         errors.append(f"{where}: 'terrain' must be a name matching {TERRAIN_PATTERN} or null, "
                       f"got {terrain!r}")
+    has_commands = d.get("has_commands", True)
+    if not isinstance(has_commands, bool):
+        errors.append(f"{where}: 'has_commands' must be true or false, got {has_commands!r}")
+    robot = _robot_from_json(d.get("robot"), where, errors)
     if len(errors) > n0:
         return None
     _plausibility(d, K, where, errors, warnings if warnings is not None else [])
@@ -276,4 +320,26 @@ def _meta_from_json(d: Any, where: str, errors: list[str],
         name=d["name"], stage=d["stage"], rate_hz=d["rate_hz"], width=d["width"],
         height=d["height"], K=K, depth_scale=d["depth_scale"],
         depth_range=tuple(d["depth_range"]), T_base_camera=T, source=src, terrain=terrain,
+        has_commands=has_commands, robot=robot,
     )  # fmt: skip
+
+
+def _robot_from_json(r: Any, where: str, errors: list[str]) -> RobotGeometry | None:
+    """sequence.json's optional ``"robot"`` object (None: absent or null), one error line when
+    it is malformed."""
+    if r is None:
+        return None
+    want = "{\"wheelbase_m\": L, \"track_m\": W} with L, W finite numbers > 0"
+    if not isinstance(r, dict):
+        errors.append(f"{where}: 'robot' must be {want}, got {type(r).__name__}")
+        return None
+    extra = sorted(set(r) - set(ROBOT_KEYS))
+    missing = [k for k in ROBOT_KEYS if k not in r]
+    bad = [f"{k} {r[k]!r}" for k in ROBOT_KEYS if k in r
+           and not (_finite_number(r[k]) and r[k] > 0)]
+    if extra or missing or bad:
+        why = "; ".join([*(f"unknown key {k!r}" for k in extra),
+                         *(f"missing {k!r}" for k in missing), *bad])
+        errors.append(f"{where}: 'robot' must be {want} ({why})")
+        return None
+    return RobotGeometry(r["wheelbase_m"], r["track_m"])

@@ -40,8 +40,9 @@ def validate_sequence(
 
     It checks everything the readers and the later stages rely on: the metadata, frames.csv
     (finite, strictly increasing timestamps, finite poses with unit quaternions, finite
-    commands, images inside the directory), commands.csv when present (at least one row,
-    finite values, sorted times) and, with ``check_images``, that every image decodes as a
+    commands, or empty ones where sequence.json says has_commands false, images inside the
+    directory), commands.csv when present (at least one row, finite values, sorted times; none
+    without commands) and, with ``check_images``, that every image decodes as a
     complete PNG (or JPEG, for colour) of the right type and size.
 
     Args:
@@ -60,8 +61,9 @@ def validate_sequence(
     if not seq.is_dir():
         return [f"{seq}: not a directory" if seq.exists() else f"{seq}: missing sequence directory"]
     meta = _load_meta(seq, errors, warnings)
-    table = _parse_frames(seq, errors)
-    _parse_commands(seq, errors)
+    has_commands = meta is None or meta.has_commands
+    table = _parse_frames(seq, errors, has_commands)
+    _parse_commands(seq, errors, has_commands)
     if check_images and meta is not None and table is not None:
         with _progress(len(table.rgb), f"check {seq.name}", progress) as bar:
             for i, (r, d) in enumerate(zip(table.rgb, table.depth, strict=True)):

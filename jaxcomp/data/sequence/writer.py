@@ -40,6 +40,9 @@ class SequenceWriter:
 
     Depth is stored as round(depth * depth_scale) in a 16-bit PNG; non-finite, non-positive and
     unrepresentable (> 65535 / depth_scale) depths are stored as 0 (unknown).
+
+    A sequence whose ``meta.has_commands`` is False has no commands: its frames are added with
+    ``v = omega = None`` (written as empty cells) and :meth:`add_command` refuses.
     """
 
     def __init__(
@@ -118,8 +121,8 @@ class SequenceWriter:
         rgb: np.ndarray,
         depth: np.ndarray | None,
         T_world_camera: np.ndarray,
-        v: float,
-        omega: float,
+        v: float | None,
+        omega: float | None,
     ) -> int:
         """Writes one frame's images and appends its row.
 
@@ -129,7 +132,8 @@ class SequenceWriter:
           depth: (H, W) float metres (0/NaN = unknown), or None.
           T_world_camera: (4, 4) float camera-to-world pose (rotation within 1e-4 of orthonormal,
             last row [0, 0, 0, 1]).
-          v: forward-velocity command in effect [m/s].
+          v: forward-velocity command in effect [m/s]; None (and ``omega`` None) exactly when
+            ``meta.has_commands`` is False.
           omega: yaw-rate command in effect [rad/s].
 
         Returns:
@@ -160,9 +164,19 @@ class SequenceWriter:
         why = rigid_problem(T)
         if why is not None:
             raise SequenceError(f"{where}: pose {why}")
-        v, omega = float(v), float(omega)
-        if not (math.isfinite(v) and math.isfinite(omega)):
-            raise SequenceError(f"{where}: command (v, omega) = ({v}, {omega}) is not finite")
+        if not self.meta.has_commands:
+            if v is not None or omega is not None:
+                raise SequenceError(f"{where}: command (v, omega) = ({v}, {omega}) given, but "
+                                    "the sequence has no commands (has_commands false)")
+            cmd = ["", ""]
+        else:
+            if v is None or omega is None:
+                raise SequenceError(f"{where}: no command (v, omega) given; a sequence without "
+                                    "commands has has_commands false in its metadata")
+            v, omega = float(v), float(omega)
+            if not (math.isfinite(v) and math.isfinite(omega)):
+                raise SequenceError(f"{where}: command (v, omega) = ({v}, {omega}) is not finite")
+            cmd = [_fmt(v), _fmt(omega)]
         rgb_rel = f"rgb/{i:06d}.{self.rgb_format}"
         bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
         params = [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality] if self.rgb_format == "jpg" else []
@@ -182,8 +196,7 @@ class SequenceWriter:
             self._any_depth = True
         t, quat = pose_to_tq(T)
         self._frames_csv.writerow(
-            [str(i), _fmt(ts), rgb_rel, depth_rel, *map(_fmt, t), *map(_fmt, quat),
-             _fmt(v), _fmt(omega)]
+            [str(i), _fmt(ts), rgb_rel, depth_rel, *map(_fmt, t), *map(_fmt, quat), *cmd]
         )  # fmt: skip
         self._last_t = ts
         self._n += 1
@@ -198,6 +211,8 @@ class SequenceWriter:
           omega: yaw rate [rad/s].
         """
         self._require_open()
+        if not self.meta.has_commands:
+            raise SequenceError(f"{self.path}: the sequence has no commands (has_commands false)")
         row = (float(timestamp), float(v), float(omega))
         if not all(map(math.isfinite, row)):
             raise SequenceError(f"{self.path}: command {row} is not finite")

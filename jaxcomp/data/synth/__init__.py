@@ -1,7 +1,9 @@
 """A synthetic crop-row world, rendered by exact analytic ray casting (the project's test world).
 
-* :mod:`~jaxcomp.data.synth.world`: the field (soil plane, plant rows, stalks and leaves as
+* :mod:`~jaxcomp.data.synth.world`: the field (soil, plant rows, stalks and leaves as
   analytic primitives) and the field laid out around a drive;
+* :mod:`~jaxcomp.data.synth.surface`: the ground, flat or an uneven height field (furrows and
+  swells), and the rigid four-wheeled robot settled on it;
 * :mod:`~jaxcomp.data.synth.textures`: colours of soil, plants and sky, each a pure function of
   the surface point or ray direction;
 * :mod:`~jaxcomp.data.synth.raycast`: ``render_view``, one exact ray per pixel centre;
@@ -20,7 +22,8 @@ T_world_camera = T_world_base @ T_base_camera.
 from jaxcomp.data.synth.camera import ZED_K, ZED_SIZE, synth_intrinsics, synth_T_base_camera
 from jaxcomp.data.synth.config import SynthConfig
 from jaxcomp.data.synth.frame import SynthFrame, synth_frame
-from jaxcomp.data.synth.raycast import render_view
+from jaxcomp.data.synth.raycast import render_view, surface_hit
+from jaxcomp.data.synth.surface import SURFACES, Surface, make_surface, settle
 from jaxcomp.data.synth.textures import sky_colour, soil_colour
 from jaxcomp.data.synth.trajectory import (
     CMD_RATE_HZ,
@@ -35,6 +38,7 @@ from jaxcomp.data.synth.world import (
     StageParams,
     World,
     make_world,
+    surface_for,
     world_for,
 )
 from jaxcomp.data.synth.writer import check_synth_outputs, generate_sequence
@@ -48,6 +52,12 @@ __all__ = [
     "Trajectory",
     "make_world",
     "render_view",
+    "surface_hit",
+    "SURFACES",
+    "Surface",
+    "make_surface",
+    "settle",
+    "surface_for",
     "synth_intrinsics",
     "synth_T_base_camera",
     "simulate_trajectory",

@@ -47,3 +47,26 @@ def synth_T_base_camera(
     T[:3, :3] = np.array([x_c, y_c, z_c]).T
     T[:3, 3] = [forward, 0.0, height]
     return T
+
+
+def noisy_depth(depth: np.ndarray, noise: float, depth_range: tuple[float, float], seed: int,
+                index: int) -> np.ndarray:
+    """The synthetic depth sensor's noise: D (1 + noise e), e ~ N(0, 1) per pixel.
+
+    Args:
+      depth: (H, W) float32 exact z-depth [m], 0 unknown (kept 0).
+      noise: the relative standard deviation (0: ``depth`` itself, unchanged).
+      depth_range: (min, max) [m]; a noisy depth that leaves it becomes 0, as the renderer
+        reports depth outside the range.
+      seed: the drive's seed; index: the frame's index (each frame its own draw, so that a
+        frame's noise does not depend on which others are rendered).
+
+    Returns:
+      (H, W) float32 depth.
+    """
+    if noise <= 0:
+        return depth
+    e = np.random.default_rng([int(seed), 5, int(index)]).standard_normal(depth.shape)
+    out = depth * (1.0 + noise * e)
+    lo, hi = depth_range
+    return np.where((depth > 0) & (out >= lo) & (out <= hi), out, 0.0).astype(np.float32)

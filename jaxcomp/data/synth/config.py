@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from jaxcomp.data.sequence.schema import TERRAIN_PATTERN
+from jaxcomp.data.synth.surface import SURFACES
 from jaxcomp.data.synth.world import STAGE_PARAMS
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
@@ -43,10 +44,23 @@ class SynthConfig:
       camera_pitch_deg: camera pitch below horizontal [deg], in (-90, 90).
       roll_deg: terrain roll amplitude [deg]; pitch_deg: terrain pitch amplitude [deg];
         bob_m: vertical bob amplitude [m]: smooth random motion no kinematic model predicts
-        (each >= 0).
+        (each >= 0), the flat surface's attitude (an uneven one's comes from its ground).
       supersample: odd anti-aliasing factor >= 1 (1 = exact, the default).
       name: sequence name (default synth-<stage>-s<seed>).
       terrain: terrain name written to sequence.json (None: none written).
+      surface: "flat" (the plane z = 0 and the smooth random attitude above, the default:
+        the same worlds as before the option existed) or "uneven" (furrows and swells, the
+        robot's z, roll and pitch settled on them; :mod:`jaxcomp.data.synth.surface`).
+      relief_m: the uneven ground's RMS height [m], in [0, 0.5].
+      wheelbase_m, track_m: the robot's wheel geometry [m] (> 0; TerraSentia's 0.29 and
+        0.26, REFERENCE.md), written to sequence.json's "robot".
+      wheel_radius_m: the wheels' radius [m] (> 0; TerraSentia's 0.086), for the uneven
+        ground's contact model.
+      odom_noise_m, odom_noise_deg: standard deviation of independent Gaussian noise added
+        per frame to the recorded base pose's x, y, z [m] and to its roll, pitch, yaw [deg]
+        (>= 0; 0: exact odometry). The images are rendered from the true pose.
+      depth_noise: standard deviation of the depth's multiplicative Gaussian noise, a
+        fraction of the depth (>= 0; 0: exact depth).
     """
 
     stage: str = setting("middle", choices=tuple(STAGE_PARAMS))
@@ -71,6 +85,14 @@ class SynthConfig:
     supersample: int = setting(1, ge=1)
     name: str | None = setting(None, kind="str")
     terrain: str | None = setting(None, pattern=TERRAIN_PATTERN)
+    surface: str = setting("flat", choices=SURFACES)
+    relief_m: float = setting(0.03, ge=0.0, le=0.5)
+    wheelbase_m: float = setting(0.29, gt=0.0, le=10.0)
+    track_m: float = setting(0.26, gt=0.0, le=10.0)
+    wheel_radius_m: float = setting(0.086, gt=0.0, le=2.0)
+    odom_noise_m: float = setting(0.0, ge=0.0, le=1.0)
+    odom_noise_deg: float = setting(0.0, ge=0.0, le=10.0)
+    depth_noise: float = setting(0.0, ge=0.0, le=0.5)
 
     def __post_init__(self) -> None:
         check_fields(self)

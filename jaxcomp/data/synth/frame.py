@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxcomp.data.synth.camera import synth_intrinsics, synth_T_base_camera
+from jaxcomp.data.synth.camera import noisy_depth, synth_intrinsics, synth_T_base_camera
 from jaxcomp.data.synth.config import SynthConfig
 from jaxcomp.data.synth.raycast import render_view
 from jaxcomp.data.synth.trajectory import simulate_trajectory
@@ -30,11 +30,13 @@ class SynthFrame:
     Attributes:
       rgb: (H, W, 3) uint8 colour image.
       depth: (H, W) float32 z-depth [m]; 0 = unknown (sky, outside ``config.depth_range``,
-        drop-outs).
+        drop-outs); with ``config.depth_noise``, the noisy depth a sequence records.
       K: (3, 3) float64 intrinsics (the ZED 2's, scaled to W x H).
       T_world_camera: (4, 4) float64 camera-to-world pose of the rendered frame.
       poses: (N, 4, 4) float64 T_world_camera of every frame of the drive (N =
-        ``config.n_frames``); ``poses[index]`` is ``T_world_camera``.
+        ``config.n_frames``); ``poses[index]`` is ``T_world_camera``. These are the true
+        poses the images are rendered from (a sequence records them with
+        ``config.odom_noise_*``).
     """
 
     rgb: np.ndarray
@@ -78,6 +80,7 @@ def synth_frame(config: SynthConfig, index: int = 0, dropouts: int = 0) -> Synth
     poses = np.stack([traj.T_world_base[i] @ T_bc for i in range(config.n_frames)])
     T = poses[index].copy()  # not a view: the two fields stay independent
     rgb, depth = render_view(world, K, T, w, h, config.depth_range, config.supersample)
+    depth = noisy_depth(depth, config.depth_noise, config.depth_range, config.seed, index)
     if dropouts:
         rng = np.random.default_rng(config.seed)
         bh, bw = max(1, h // DROPOUT_DIVISOR), max(1, w // DROPOUT_DIVISOR)

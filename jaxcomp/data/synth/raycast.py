@@ -1,7 +1,8 @@
 """Exact analytic ray casting of the synthetic world (vectorised numpy).
 
 ``render_view`` casts one ray per pixel centre (OpenCV camera axes, pixel centres at integer
-coordinates) and intersects it exactly with the plane, the cones and the ellipsoids. Depth is
+coordinates) and intersects it exactly with the ground (the plane z = 0, or the uneven
+surface's height field: :func:`surface_hit`), the cones and the ellipsoids. Depth is
 the z-depth along the optical axis; it is 0 for the sky and for anything outside
 ``depth_range`` (those pixels are still coloured). Primitives are culled by their bounding
 sphere against the frustum, sorted front to back and processed in chunks; each primitive is
@@ -13,12 +14,114 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxcomp.data.synth.textures import _prim_shading, sky_colour, soil_colour
+from jaxcomp.data.synth.surface import Surface
+from jaxcomp.data.synth.textures import _prim_shading, sky_colour, soil_colour, soil_relief_shade
 from jaxcomp.data.synth.world import World
 
 # Geometry nearer than this to the camera plane is not rendered (the clearance around the
 # robot's path keeps every primitive much further away).
 _NEAR = 0.01
+# Height-field rays: the hit is converged when the ray is this close above the ground [m];
+# hits beyond SURFACE_FAR (z-depth, past every storable depth: 65.535 m) take the mean plane
+# z = 0's, for their colour.
+SURFACE_TOL = 1e-9
+SURFACE_FAR = 70.0
+_SURFACE_ITERS = 100  # safe steps per ray before the remaining rays take a minimum step
+_MIN_STEP = 2e-4  # that minimum step, a fraction of the ray parameter (sub-pixel at any depth)
+
+
+def _safe_step(f: np.ndarray, fp: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """The smallest positive root t of f + f' t - C t^2 / 2 (f >= 0, C >= 0), inf if none.
+
+    Written without cancellation: t = 2 f / (sqrt(f'^2 + 2 C f) - f') for f' <= 0 (a Newton
+    step f / |f'| when C = 0), t = (f' + sqrt(f'^2 + 2 C f)) / C for f' > 0.
+    """
+    f = np.maximum(f, 0.0)
+    root = np.sqrt(fp * fp + 2.0 * C * f)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        down = 2.0 * f / (root - fp)
+        up = (fp + root) / C
+    return np.where(fp <= 0, np.where(root - fp > 0, down, 0.0), np.where(C > 0, up, np.inf))
+
+
+def surface_hit(surface: Surface, o: np.ndarray, d: np.ndarray, near: float = _NEAR,
+                far: float = SURFACE_FAR) -> np.ndarray:
+    """First intersection of rays o + s d with the height field z = h(x, y).
+
+    f(s) = o_z + s d_z - h(o_xy + s d_xy) is the ray's height above the ground. Its second
+    derivative is bounded, |f''| <= curv |d_xy|^2 = C (curv: the Hessian bound of h), so from
+    a point with f > 0 the ray stays above the ground for every step shorter than the smallest
+    positive root t of f + f' t - C t^2 / 2 (:func:`_safe_step`). Stepping by t never crosses
+    the first root, and near a transversal root it is a Newton step from above, converging
+    quadratically. The march starts where the ray enters the slab |z| <= h_max and ends where
+    it leaves it below (it has hit by then) or passes ``far``. A ray still above the ground
+    after ``_SURFACE_ITERS`` steps meets the ground at a grazing angle, where the safe step
+    shrinks to sqrt(2 f / C); it goes on with steps of at least ``_MIN_STEP`` s (which could
+    skip only a sliver of ground that the ray enters and leaves within 0.02% of its depth, far
+    below a pixel's footprint), and its crossing is bisected to the same tolerance.
+
+    Args:
+      surface: the height field.
+      o: (3,) ray origin (world).
+      d: (P, 3) float64 ray directions; s is the ray parameter (the z-depth when the
+        camera-frame direction has unit z).
+      near: the smallest s a hit may have.
+      far: a descending ray whose hit lies beyond this s takes the plane z = 0's hit
+        instead, at least ``far`` (for its colour; its depth is out of range anyway).
+
+    Returns:
+      (P,) float64 s of the first hit (within SURFACE_TOL / |f'| of it), inf where none.
+    """
+    hmax, curv = surface.h_max, surface.curvature
+    dz = d[:, 2]
+    dxy2 = d[:, 0] ** 2 + d[:, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_top = np.where(dz < 0, (hmax - o[2]) / dz, np.where(o[2] <= hmax, 0.0, np.inf))
+        s_end = np.minimum(np.where(dz < 0, (-hmax - o[2]) / dz, np.inf), far)
+    out = np.full(len(d), np.inf)
+    active = np.nonzero(np.maximum(s_top, near) < s_end)[0]
+    s = np.maximum(s_top, near)[active]
+
+    def probe(idx, s_):
+        p = o + s_[:, None] * d[idx]
+        hx, hy = surface.gradient(p[:, 0], p[:, 1])
+        f = p[:, 2] - surface.height(p[:, 0], p[:, 1])
+        return f, dz[idx] - hx * d[idx, 0] - hy * d[idx, 1]
+
+    lo = np.empty(0)  # the rays' last points above the ground
+    brackets = []  # (rays, last s above, first s below) of the grazing rays that crossed
+    for it in range(_SURFACE_ITERS + 100_000):  # the min step ends every ray well before
+        if not len(active):
+            break
+        f, fp = probe(active, s)
+        if it > _SURFACE_ITERS:  # a min step may have crossed the ground: bracket it
+            crossed = f <= 0
+            brackets.append((active[crossed], lo[crossed], s[crossed]))
+            keep = ~crossed
+            active, s, f, fp = active[keep], s[keep], f[keep], fp[keep]
+        done = f <= SURFACE_TOL
+        out[active[done]] = s[done]
+        step = _safe_step(f, fp, curv * dxy2[active])
+        lo = s
+        if it < _SURFACE_ITERS:  # safe steps never cross the first root
+            s = s + step
+            stop = done | (s >= s_end[active])
+        else:  # min steps may: each lands at most on s_end, where the next probe checks it
+            s = np.minimum(s + np.maximum(step, _MIN_STEP * s), s_end[active])
+            stop = done | (lo >= s_end[active])
+        active, s, lo = active[~stop], s[~stop], lo[~stop]
+    if brackets:
+        idx, a, b = (np.concatenate(x) for x in zip(*brackets, strict=True))
+        for _ in range(60):
+            mid = 0.5 * (a + b)
+            up = probe(idx, mid)[0] > 0
+            a, b = np.where(up, mid, a), np.where(up, b, mid)
+        out[idx] = b
+    # Past `far`: the mean plane's hit, for the colour (the depth is beyond every range).
+    beyond = ~np.isfinite(out) & (dz < 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out[beyond] = np.maximum(-o[2] / dz[beyond], far)
+    return out
 
 
 def _cone_hit(o: np.ndarray, d: np.ndarray, xy: np.ndarray, z: np.ndarray, r: np.ndarray):
@@ -188,12 +291,15 @@ def _render(world: World, K: np.ndarray, T: np.ndarray, W: int, H: int, pair_chu
     d = d_cam @ Rwc.T
     n_pix = W * H
 
-    # Ground plane z = 0.
+    # The ground: the plane z = 0, or the height field.
     zbuf = np.full(n_pix, np.inf)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s_g = -o[2] / d[:, 2]
-    ground = (d[:, 2] < 0) & (s_g > 0) & (o[2] > 0)
-    zbuf[ground] = s_g[ground]
+    if world.surface is None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_g = -o[2] / d[:, 2]
+        ground = (d[:, 2] < 0) & (s_g > 0) & (o[2] > 0)
+        zbuf[ground] = s_g[ground]
+    else:
+        zbuf = surface_hit(world.surface, o, d)
     prim_id = np.full(n_pix, -1, dtype=np.int64)  # -1: ground or sky
 
     # Cull bounding spheres against the frustum.
@@ -279,6 +385,8 @@ def _render(world: World, K: np.ndarray, T: np.ndarray, W: int, H: int, pair_chu
     if np.any(on_ground):
         p = o + zbuf[on_ground, None] * d[on_ground]
         col[on_ground] = soil_colour(p[:, 0], p[:, 1], world.soil_seed)
+        if world.surface is not None:  # relief made visible: Lambert on the field's normal
+            col[on_ground] *= soil_relief_shade(world.surface.normal(p[:, 0], p[:, 1]))[:, None]
     sky = ~np.isfinite(zbuf)
     if np.any(sky):
         col[sky] = sky_colour(d[sky], world.soil_seed)

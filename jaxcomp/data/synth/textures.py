@@ -1,6 +1,7 @@
 """Colours of the synthetic world, each a pure function of where a ray lands.
 
-* soil: hashed value noise in world coordinates (x, y), so it is the same from every viewpoint;
+* soil: hashed value noise in world coordinates (x, y), so it is the same from every viewpoint
+  (on uneven ground also shaded by the ground's normal, :func:`soil_relief_shade`);
 * plants: a function of the primitive's id and of the point on it (per-leaf shade, midrib and
   veins in the leaf's own coordinates, Lambert shading from a fixed sun on the surface normal);
 * sky: a function of the ray direction only (with clouds on the plane at infinity).
@@ -65,6 +66,17 @@ def soil_colour(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     straw = np.clip((_value_noise(x / 0.16, y / 0.09, seed + 3) - 0.86) * 5, 0, 1)[..., None]
     col = col * (1 - straw) + np.array([0.62, 0.55, 0.38]) * straw
     return np.clip(col, 0, 1)
+
+
+def soil_relief_shade(normal: np.ndarray) -> np.ndarray:
+    """Brightness factor of soil with upward unit normals (..., 3) under the fixed sun.
+
+    Lambert with an ambient term, relative to flat ground so that the uneven world's soil is
+    as bright on average as the flat one's: (0.35 + 0.65 max(n . sun, 0)) / (0.35 + 0.65 sun_z).
+    Slopes facing the sun brighten, those facing away darken: the relief shows in the image.
+    """
+    lam = 0.35 + 0.65 * np.maximum(normal @ _SUN, 0.0)
+    return lam / (0.35 + 0.65 * _SUN[2])
 
 
 def sky_colour(d: np.ndarray, seed: int = 0) -> np.ndarray:

@@ -4,8 +4,10 @@ The robot follows the skid-steer model (REFERENCE.md)
 x' = mu v cos(theta), y' = mu v sin(theta), theta' = eta omega, with the TRUE mu and eta of the
 config. Commands (v, omega) are piecewise constant at 20 Hz, chosen by a small row-keeping
 controller plus smooth random variation, and the state is integrated exactly (circular arcs).
-Terrain roll, pitch and a vertical bob (smooth random, that no kinematic model predicts) are
-added to the base pose.
+On the flat surface, terrain roll, pitch and a vertical bob (smooth random, that no kinematic
+model predicts) are added to the base pose; on the uneven one the rigid robot is settled on
+its four wheels on the ground instead (:func:`jaxcomp.data.synth.surface.settle`). Optional
+odometry noise perturbs the recorded poses, never the rendered ones.
 
 Deliberately independent of jaxcomp.kinematics and jaxcomp.camera: the tests compare the two.
 """
@@ -18,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxcomp.data.synth.config import SynthConfig
+from jaxcomp.data.synth.surface import settle
+from jaxcomp.data.synth.world import surface_for
 
 CMD_RATE_HZ = 20.0  # operator command rate (TerraSentia /motion_command)
 
@@ -32,10 +36,13 @@ class Trajectory:
       frame_times: (N,) float64 frame timestamps.
       frame_cmds: (N, 2) float64 command in effect at each frame.
       planar: (N, 3) float64 (x, y, theta) from the skid-steer model.
-      terrain: (N, 3) float64 (roll, pitch, z) added to the base pose.
-      T_world_base: (N, 4, 4) float64.
+      terrain: (N, 3) float64 (roll, pitch, z) of the base: the smooth random motion (flat
+        surface) or the robot settled on its ground (uneven).
+      T_world_base: (N, 4, 4) float64, the true poses (the images are rendered from them).
       path_xy: (P, 2) float64 densely sampled xy path (for clearing the world).
       x_row_end: end of the rows along x (turning) or None.
+      T_world_base_odom: (N, 4, 4) float64 the recorded (odometry) poses: T_world_base with
+        the config's odometry noise (equal to it without noise).
     """
 
     cmd_times: np.ndarray
@@ -47,6 +54,7 @@ class Trajectory:
     T_world_base: np.ndarray
     path_xy: np.ndarray
     x_row_end: float | None
+    T_world_base_odom: np.ndarray
 
 
 def _arc(state: np.ndarray, v: float, w: float, dt: float, mu: float, eta: float) -> np.ndarray:
@@ -172,14 +180,32 @@ def simulate_trajectory(config: SynthConfig) -> Trajectory:
         np.deg2rad(config.pitch_deg) * pitch_s(rel),
         config.bob_m * bob_s(rel),
     ], -1)  # fmt: skip
-    T_wb = np.zeros((config.n_frames, 4, 4))
-    T_wb[:, :3, :3] = _rpy_matrix(terrain[:, 0], terrain[:, 1], planar[:, 2])
-    T_wb[:, :3, 3] = np.stack([planar[:, 0], planar[:, 1], terrain[:, 2]], -1)
-    T_wb[:, 3, 3] = 1.0
+    surface = surface_for(config)
+    if surface is not None:  # the drawn motion is replaced by the ground's (same draws)
+        terrain = settle(surface, planar, config.wheelbase_m, config.track_m,
+                         config.wheel_radius_m)
+    T_wb = _base_poses(planar, terrain)
+    T_odom = T_wb
+    if config.odom_noise_m > 0 or config.odom_noise_deg > 0:
+        noise = np.random.default_rng([int(config.seed), 4]).normal(0.0, 1.0,
+                                                                     (config.n_frames, 6))
+        dxyz = config.odom_noise_m * noise[:, :3]
+        drpy = np.deg2rad(config.odom_noise_deg) * noise[:, 3:]
+        T_odom = _base_poses(planar + np.stack([dxyz[:, 0], dxyz[:, 1], drpy[:, 2]], -1),
+                             terrain + np.stack([drpy[:, 0], drpy[:, 1], dxyz[:, 2]], -1))
     dense_t = config.t0 + np.linspace(0, duration, max(2, int(duration * 20) + 2))
     path = integrate_skid_steer(state0, cmd_times, cmds, dense_t, config.mu, config.eta)[:, :2]
     x_end = None
     if config.turning:
         x_end = (x_turn if x_turn is not None else float(path[-1, 0])) + 0.1
     return Trajectory(cmd_times, cmds, frame_times, frame_cmds, planar, terrain, T_wb, path,
-                      x_end)  # fmt: skip
+                      x_end, T_odom)  # fmt: skip
+
+
+def _base_poses(planar: np.ndarray, terrain: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) T_world_base from (x, y, theta) and (roll, pitch, z)."""
+    T_wb = np.zeros((len(planar), 4, 4))
+    T_wb[:, :3, :3] = _rpy_matrix(terrain[:, 0], terrain[:, 1], planar[:, 2])
+    T_wb[:, :3, 3] = np.stack([planar[:, 0], planar[:, 1], terrain[:, 2]], -1)
+    T_wb[:, 3, 3] = 1.0
+    return T_wb

@@ -2,7 +2,9 @@
 
 The world (world z up, metres):
 
-* a flat soil plane z = 0;
+* a flat soil plane z = 0, or (``surface="uneven"``) the smooth height field of
+  :mod:`jaxcomp.data.synth.surface`, furrows along the rows plus swells, with every plant
+  standing on it (its stalk's base at the ground's height under the stalk);
 * plant rows along world +x at y = (k + 1/2) * 0.76 m, so the robot's row gap is centred on
   y = 0. Each plant is a vertical truncated cone (the stalk, with a top cap) and thin tilted
   ellipsoids (the leaves); their size and count grow with the crop stage. Every primitive also
@@ -19,6 +21,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from jaxcomp.data.synth.surface import Surface, make_surface
 
 if TYPE_CHECKING:
     from jaxcomp.data.synth.config import SynthConfig
@@ -79,6 +83,7 @@ class World:
       prim_corners: (S + L, 8, 3) float64 corners of each primitive's oriented bounding box.
       prim_shade: (S + L, 3) float64 base colour of each primitive.
       soil_seed: seed of the soil texture hash.
+      surface: the ground's height field, or None for the plane z = 0.
     """
 
     stage: str
@@ -94,6 +99,7 @@ class World:
     prim_corners: np.ndarray
     prim_shade: np.ndarray
     soil_seed: int
+    surface: Surface | None = None
 
     @property
     def n_stalks(self) -> int:
@@ -102,6 +108,11 @@ class World:
     @property
     def n_leaves(self) -> int:
         return len(self.leaf_center)
+
+
+def _up(z: np.ndarray) -> np.ndarray:
+    """(N, 3) vertical offsets (0, 0, z) for heights z (N,)."""
+    return np.stack([np.zeros_like(z), np.zeros_like(z), z], -1)
 
 
 def _segment_distance(p: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -125,6 +136,7 @@ def make_world(
     clearance: float = 0.22,
     clear_height: float = 0.75,
     headlands: tuple[tuple[float, float], ...] = (),
+    surface: Surface | None = None,
 ) -> World:
     """Builds a deterministic crop field.
 
@@ -140,6 +152,10 @@ def make_world(
       clearance: free half-width around the path [m].
       clear_height: height [m] above which leaves may reach over the path (late stage canopy).
       headlands: (x_min, x_max) intervals without plants (bare soil across all rows).
+      surface: the ground (None: the plane z = 0). Each plant is built on flat ground and
+        raised by the ground's height under its stalk; its leaves' tips are kept 2 cm above
+        the ground under them. It draws nothing from the world's random stream, so the plants
+        of a seed are the same on either ground.
 
     Returns:
       The World.
@@ -174,6 +190,8 @@ def make_world(
     stalk_r = np.stack([r0, 0.45 * r0], -1)
 
     # Leaves: alternate sides of the stalk (as in maize), attached between 0.12 h and 0.95 h.
+    # The ground under each stalk (the plants are built on flat ground, then raised by it).
+    h_plant = None if surface is None else surface.height(px, py)
     n_lv = rng.integers(sp.n_leaves[0], sp.n_leaves[1] + 1, n_pl)
     plant = np.repeat(np.arange(n_pl), n_lv)
     j = np.concatenate([np.arange(m) for m in n_lv])
@@ -201,13 +219,18 @@ def make_world(
         d = _segment_distance(pts[..., :2], clear_path)
         bad[:] = False
         bad[cand] = np.any(low & (d < clearance + width[cand, None] / 2), axis=1)
-        bad |= (att[:, 2] + length * axis[:, 2]) < 0.02
+        if surface is None:
+            bad |= (att[:, 2] + length * axis[:, 2]) < 0.02
+        else:  # the tip above the ground under it, the plant standing at h_plant
+            tip = att + length[:, None] * axis
+            bad |= tip[:, 2] + h_plant[plant] < surface.height(tip[:, 0], tip[:, 1]) + 0.02
         if not np.any(bad):
             break
         length = np.where(bad, length * 0.8, length)
     keep_leaf = ~bad & (length > width)  # drop leaves shortened to stubs
     att, axis, length, width, roll = att[keep_leaf], axis[keep_leaf], length[keep_leaf], \
         width[keep_leaf], roll[keep_leaf]  # fmt: skip
+    leaf_plant = plant[keep_leaf]
     n_leaf = len(att)
     # Leaf frame: e1 along the leaf, e2 across it (horizontal-ish, rolled), e3 its normal.
     e1 = axis
@@ -241,6 +264,13 @@ def make_world(
     leaf_col = np.stack(
         [0.12 + 0.18 * g + rng.uniform(0, 0.06, n_leaf), 0.38 + 0.22 * g, 0.08 + 0.1 * g], -1
     )
+    if surface is not None:  # stand every plant on the ground under its stalk
+        h_leaf = h_plant[leaf_plant]
+        stalk_z = stalk_z + h_plant[:, None]
+        center = center + _up(h_leaf)
+        s_center = s_center + _up(np.concatenate([h_plant, h_leaf]))
+        stalk_corners = stalk_corners + _up(h_plant)[:, None, :]
+        leaf_corners = leaf_corners + _up(h_leaf)[:, None, :]
     return World(
         stage=stage,
         seed=int(seed),
@@ -255,6 +285,7 @@ def make_world(
         prim_corners=np.concatenate([stalk_corners, leaf_corners], 0),
         prim_shade=np.concatenate([stalk_col, leaf_col], 0),
         soil_seed=int(rng.integers(0, 2**31 - 1)),
+        surface=surface,
     )
 
 
@@ -274,4 +305,10 @@ def world_for(config: SynthConfig, traj: Trajectory) -> World:
     else:
         headlands = ((traj.x_row_end, traj.x_row_end + HEADLAND_WIDTH),)
     return make_world(config.stage, config.seed, x_range=(x_lo, x_hi), clear_path=np.array(ext),
-                      headlands=headlands)  # fmt: skip
+                      headlands=headlands, surface=surface_for(config))  # fmt: skip
+
+
+def surface_for(config: SynthConfig) -> Surface | None:
+    """The ground of ``config``'s world: None (flat) or its seed's height field of RMS
+    ``config.relief_m`` (:func:`jaxcomp.data.synth.surface.make_surface`)."""
+    return make_surface(config.surface, config.relief_m, config.seed, ROW_SPACING)

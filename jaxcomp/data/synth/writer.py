@@ -9,8 +9,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from jaxcomp._io import check_output
-from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
-from jaxcomp.data.synth.camera import synth_intrinsics, synth_T_base_camera
+from jaxcomp.data.sequence import RobotGeometry, SequenceMeta, SequenceWriter
+from jaxcomp.data.synth.camera import noisy_depth, synth_intrinsics, synth_T_base_camera
 from jaxcomp.data.synth.config import SynthConfig
 from jaxcomp.data.synth.raycast import render_view
 from jaxcomp.data.synth.trajectory import simulate_trajectory
@@ -27,8 +27,11 @@ def generate_sequence(
 ) -> Path:
     """Renders a synthetic drive and writes it as a jaxcomp-sequence/1 (PNG, depth_scale 1000).
 
-    commands.csv holds the 20 Hz commands; frames.csv the command in effect at each frame.
-    ``sequence.json``'s ``source`` records the generator, the config and the true mu and eta.
+    commands.csv holds the 20 Hz commands; frames.csv the command in effect at each frame and
+    the recorded (odometry) poses, with the config's odometry noise; the images are rendered
+    from the true poses, the depth with the config's depth noise. ``sequence.json``'s
+    ``source`` records the generator, the config and the true mu and eta, its ``robot`` the
+    wheelbase and track.
 
     Both outputs are checked before anything is rendered, and written all-or-nothing: the bag
     is written from the complete sequence before the sequence is renamed into place, so a
@@ -75,6 +78,7 @@ def generate_sequence(
         source={"generator": "jaxcomp.data.synth", "mu": config.mu, "eta": config.eta,
                 "config": cfg},
         terrain=config.terrain,
+        robot=RobotGeometry(config.wheelbase_m, config.track_m),
     )  # fmt: skip
     with SequenceWriter(out_dir, meta, rgb_format="png", overwrite=overwrite) as w:
         for i in tqdm(range(config.n_frames), desc=f"synth {out_dir.name}", unit="frame",
@@ -82,7 +86,9 @@ def generate_sequence(
             T_wc = traj.T_world_base[i] @ T_bc
             rgb, depth = render_view(world, K, T_wc, config.width, config.height,
                                      config.depth_range, config.supersample)  # fmt: skip
-            w.add_frame(traj.frame_times[i], rgb, depth, T_wc, *traj.frame_cmds[i])
+            depth = noisy_depth(depth, config.depth_noise, config.depth_range, config.seed, i)
+            w.add_frame(traj.frame_times[i], rgb, depth, traj.T_world_base_odom[i] @ T_bc,
+                        *traj.frame_cmds[i])
         for t, (v, om) in zip(traj.cmd_times, traj.cmds, strict=True):
             w.add_command(t, v, om)
         finish = None
