@@ -12,6 +12,11 @@ poses of frames t + k (k = 0 re-renders the source view) and scores it against t
 * the best s again at gamma 0.1, to show what the temperature does;
 * ``last``: frame t shown as is.
 
+Every row runs with ``--cover`` (default: the pipeline's, "neighbors": the radii grow at each
+display pose to cover their neighbours, Eq. (F1) of :func:`jaxcomp.render.cover_radii`;
+"none": the source-view radius at every pose, the rule the docs' table was measured with before
+issue 23). The JSON records it per setting.
+
 The best s is the one with the highest mean full-image PSNR over stages at t+1, t+5 and t+10
 (holes filled by push-pull, the pipeline's default).
 
@@ -50,6 +55,7 @@ from jaxcomp.evaluation.synthetic import (
 )
 
 FOOTPRINTS = (0.5, 0.6, 0.7, 0.85, 1.0, 1.25, 1.5)
+COVER_DEFAULT = pipeline.PipelineConfig(height=1, width=1).cover
 PAPER_WIDTH = 1280  # the width the paper's R = 3e-3 was set at
 
 
@@ -68,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scatter window = the pipeline's default for the rule + this")
     p.add_argument("--window", type=int, default=0,
                    help="scatter window for every setting (0: default + --window-extra)")
+    p.add_argument("--cover", choices=render.COVER_RULES, default=COVER_DEFAULT,
+                   help="how the radii follow the display pose (PipelineConfig.cover; none: "
+                   "the source-view radius, the rule before issue 23)")
     add_output_arguments(p, "eval/results/footprint.json")
     return p
 
@@ -76,11 +85,12 @@ def _setting(name, spec, radius, footprint, paper_R, gamma, args, **meta) -> Set
     win = window_for(radius, footprint, paper_R, spec.width, args.window_extra, args.window)
     cfg = pipeline.PipelineConfig(height=spec.height, width=spec.width, radius_rule=radius,
                                   footprint_px=footprint, paper_R=paper_R,
-                                  depth_fill=EXACT_FILL, hole_fill="push_pull", window=win)
+                                  depth_fill=EXACT_FILL, hole_fill="push_pull", window=win,
+                                  cover=args.cover)
     return Setting(name, cfg, gamma, "exact",
                    tuple(dict(radius=radius, footprint=footprint if radius == "pixel" else None,
                               paper_R=paper_R if radius == "paper" else None, gamma=gamma,
-                              window=win, **meta).items()))
+                              window=win, cover=args.cover, **meta).items()))
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> dict:

@@ -16,7 +16,9 @@ Parts (each recorded in the JSON):
    across), fronto-parallel at 1 m, tilted 40 degrees, or the ground 0.5 m below the camera;
    the display drives d metres forward along the optical axis (magnification 1 / (1 - d) at
    1 m). It sees only points the source saw, so every pixel whose ray meets the plane where the
-   source kept it must be covered: the hole fraction there, and the clipped spheres (overflow).
+   source kept it must be covered: the hole fraction there, and the clipped spheres (overflow:
+   footprints beyond the scatter tiers, or (sphere, tile) pairs beyond the tiled lowering's
+   capacity, which the planes also run).
 2. **drives**: held-out synthetic drives (stages x ``--seeds``, 320x180 at 16 Hz, exact depth
    and the recorded poses), frame t rendered at the poses of t + k (``--ks``, default 5 and
    10): hole area; see-through area (covered pixels whose render depth is over 1.25x the true
@@ -28,7 +30,8 @@ Parts (each recorded in the JSON):
 3. **demo**: ``jaxcomp demo`` (its defaults: middle stage, seed 7, 250 ms, skip 5, the shipped
    filler) with ``cover`` none and neighbors, through the live runtime. Writes
    ``pinholes_demo.png`` (per grid tick: compensated before | after | ground truth) and
-   ``pinholes_demo_crop.png`` (the 96x72 px window where the two differ most, 3x, nearest),
+   ``pinholes_demo_crop.png`` (the 128x96 px window with the most isolated pixels that
+   differ between the two, 3x, nearest),
    beside the JSON.
 4. **bench**: the graph's render stage (:func:`jaxcomp.pipeline.render_frames`: lift, radii,
    rasterizer) of bench_render's frame and moved pose, forward and forward+backward (in gamma
@@ -69,6 +72,9 @@ RULES = (("none", {"cover": "none"}),
          ("none, unclipped", {"cover": "none", "window": 12}),
          ("neighbors", {"cover": "neighbors"}),
          ("neighbors, unclipped", {"cover": "neighbors", "window": 12}))
+# The planes also run the tiled lowering (the default off the CPU): its tiles' capacity.
+PLANE_RULES = RULES + (("none, tiled", {"cover": "none", "lowering": "tiled"}),
+                       ("neighbors, tiled", {"cover": "neighbors", "lowering": "tiled"}))
 PLANES = ("fronto 1 m", "tilted 40 deg", "ground 0.5 m")
 SEE_THROUGH = (1.25, 0.05)  # render depth > 1.25 x true depth + 5 cm
 RATE_HZ = 16.0
@@ -146,7 +152,7 @@ def plane_rows(forward: list[float]) -> dict:
             T[2, 3] = d
             poses.append(T)
         rows = {}
-        for name, rule in RULES:
+        for name, rule in PLANE_RULES:
             cfg = _config(h, w, **rule)
             res = pipeline.render_frames(params, cfg, jnp.asarray(rgb), jnp.asarray(depth),
                                          jnp.asarray(keep), jnp.asarray(K, jnp.float32),
@@ -268,15 +274,20 @@ def demo_grids(out_json: Path, progress: bool) -> dict:
         # Panels: received | compensated | ground truth; keep compensated before and after.
         comp_b = before[y0:y0 + band, w:2 * w].copy()
         comp_a = strip[:, w:2 * w].copy()
+        comp_b[:label], comp_a[:label] = 0, 0  # the panels' own label, replaced
         cv2.putText(comp_b, "before: cover none", (2, label - 3), cv2.FONT_HERSHEY_PLAIN, 0.9,
                     (255, 255, 255), 1, cv2.LINE_AA)
         cv2.putText(comp_a, "after: cover neighbors", (2, label - 3), cv2.FONT_HERSHEY_PLAIN,
                     0.9, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(np.concatenate([comp_b, comp_a, strip[:, 2 * w:3 * w]], 1))
-        diffs.append(np.abs(before[y0 + label:y0 + band, w:2 * w].astype(np.int32)
-                            - strip[label:, w:2 * w].astype(np.int32)).sum(-1))
-    # The 96 x 72 window (over all ticks) where before and after differ most.
-    cw, ch = 96, 72
+        d = np.abs(before[y0 + label:y0 + band, w:2 * w].astype(np.int32)
+                   - strip[label:, w:2 * w].astype(np.int32)).sum(-1) > 60
+        # Pinholes are isolated pixels: differences with at most two differing neighbours
+        # (not the fill's large blocks, which differ wherever the holes do).
+        near = cv2.boxFilter(d.astype(np.float32), -1, (3, 3), normalize=False)
+        diffs.append(d & (near <= 3))
+    # The 128 x 96 window (over all ticks) with the most isolated differences.
+    cw, ch = 128, 96
     best = (-1.0, 0, 0, 0)
     for i, d in enumerate(diffs):
         s = cv2.boxFilter(d.astype(np.float64), -1, (cw, ch), normalize=False,

@@ -330,6 +330,7 @@ def _glance() -> str:
     off, kin = _load("offline_synth.json"), _load("offline_synth_kinematics.json")
     inp, dyn, rt = (_load("inpaint_table.json"), _load("dynamics_terrains.json"),
                     _load("runtime_realtime.json"))
+    sel = _load("filler_select.json")
 
     def offline(d: dict, method: str, k: int) -> float:
         return next(r["psnr"] for r in d["results"] if r["stage"] == "all"
@@ -345,6 +346,18 @@ def _glance() -> str:
     def holes(method: str) -> str:
         return " / ".join(f"{rows_inp[(method, k)]['psnr_holes']:.2f}" for k in (5, 10))
 
+    real = {(r["method"], r["delay"]): r["psnr"] for r in sel["real"]["results"]
+            if r["stage"] == "all"}
+    real_delays = sorted({k for _, k in real})
+
+    def real_row(method: str) -> str:
+        return " / ".join(f"{real[(method, k)]:.2f}" for k in real_delays)
+
+    cands = " ".join(f"{c['real_name']} {real_row(c['real_name'])}," for c in sel["candidates"])
+    shipped_real = sel["shipped_before"]["real"]["method"]
+    default = sel["decision"]["default"]
+    fill = (off["config"].get("filler") or {}).get("source", "?")
+    fill = {"shipped": "the shipped network", "push-pull": "push-pull"}.get(fill, fill)
     fit = dyn["recovery"]["photometric+imu-b12"]
     gains = "; ".join(f"{name} {fit[name]['mu']:.3f} / {fit[name]['eta']:.3f} (truth "
                       f"{t['mu']:g} / {t['eta']:g})" for name, t in dyn["terrains"].items())
@@ -354,11 +367,13 @@ def _glance() -> str:
     machine = _provenance(rt).get("machine", {})
     lines = [
         "_Generated from `eval/results/offline_synth.json`, `offline_synth_kinematics.json`, "
-        "`inpaint_table.json`, `dynamics_terrains.json` and `runtime_realtime.json`; each "
-        "linked page names the command, commit and machine of its table._", "",
+        "`inpaint_table.json`, `filler_select.json`, `dynamics_terrains.json` and "
+        "`runtime_realtime.json`; each linked page names the command, commit and machine of "
+        "its table._", "",
         "| result | measured | details |", "|---|---|---|",
         f"| PSNR at t+5 / t+10 [dB], held-out synthetic drives, recorded poses (Table III) | "
-        f"ours {pair(off, 'ours')}, last frame {pair(off, 'last')}, crop-and-scale "
+        f"ours {pair(off, 'ours')} (holes filled by {fill}; by push-pull "
+        f"{pair(off, 'ours-pushpull')}), last frame {pair(off, 'last')}, crop-and-scale "
         f"{pair(off, 'cs')} | [evaluation](docs/evaluation.md#results-on-synthetic-data) |",
         f"| the same, poses rolled out from the commands with μ = η = 1 | ours "
         f"{pair(kin, 'ours')}, last frame {pair(kin, 'last')} | "
@@ -366,6 +381,11 @@ def _glance() -> str:
         f"| hole PSNR at t+5 / t+10 [dB] of the fillers (Table II) | shipped network "
         f"{holes(net)}, Telea {holes('telea')}, push-pull {holes('push-pull')} | "
         f"[learning](docs/learning.md#table-ii-on-held-out-synthetic-drives) |",
+        f"| PSNR at k = {' / '.join(map(str, real_delays))} frames [dB] of the fillers on real "
+        f"images none was trained on (TUM RGB-D teddy, CC BY 4.0) | push-pull "
+        f"{real_row('push-pull')}, Telea {real_row('telea')}, {cands} the network shipped "
+        f"before {real_row(shipped_real)}; default: **{default}** | "
+        f"[learning](docs/learning.md#on-real-images-a-filler-that-does-no-harm) |",
         f"| slip gains μ / η learned from future frames (`--attitude target --batch 12`) | "
         f"{gains} | [learning](docs/learning.md#two-terrains-held-out-drives) |",
         f"| live runtime, 320×180 at 30 Hz on the wall clock, 250 ms / skip 5 | {bad} of {ticks} "

@@ -116,11 +116,11 @@ run inpaint_cmp $PY eval/inpaint_table.py $C --name cmp-frozen --loss-region hol
 # The filler on real images (issue 23). The real check's data: TUM RGB-D freiburg3_teddy
 # (CC BY 4.0; Computer Vision Group, TUM; Sturm et al., IROS 2012), imported as a sequence.
 # Two candidate designs trained alike (appearance augmentation, 10 procedural rooms beside the
-# rows; 600 steps of batch 16), then the selection: ranked on the held-out synthetic drives,
+# rows; 800 steps of batch 16), then the selection: ranked on the held-out synthetic drives,
 # gated on teddy (never trained on), checked at 720p.
 run teddy $JAXCOMP extract --format tum ../shared/data/tum-rgbd-fr3-teddy --camera fr3 \
     --rate 15 --out data/real
-F="--steps 600 --loss-region holes --augment --rooms 10 --no-progress"
+F="--steps 800 --loss-region holes --augment --rooms 10 --no-progress"
 run filler_candidates $PY eval/inpaint_table.py $F --name cand-direct \
     --out $R/filler_direct.json
 run filler_candidates $PY eval/inpaint_table.py $F --refine --name cand-refine \

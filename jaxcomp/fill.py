@@ -232,17 +232,21 @@ def connected_to_top(mask: Array, max_rounds: int = 64) -> Array:
     return _unpack(out, w)
 
 
-def push_pull(values: Array, valid: Array, levels: int | None = None) -> Array:
+def push_pull(values: Array, valid: Array, levels: int | None = None,
+              smooth: bool = False) -> Array:
     """Fills invalid pixels from a pyramid of valid-weighted averages (push-pull).
 
     Push: average valid values over 2x2 blocks, level by level. Pull: from the coarsest level
-    down, each invalid pixel takes the (nearest-upsampled) value of the level above. Valid
-    pixels are returned unchanged.
+    down, each invalid pixel takes the upsampled value of the level above: nearest (each
+    coarse cell a constant square), or with ``smooth`` bilinear (half-pixel centres), so that a
+    wide hole shows a smooth gradient instead of the pyramid's square blocks (issue 23: the
+    blocks are what the eye sees in the demo grid). Valid pixels are returned unchanged.
 
     Args:
       values: (H, W, C) or (H, W) float.
       valid: (H, W) bool.
       levels: pyramid depth; default enough to reach 1 px.
+      smooth: bilinear pull (static).
 
     Returns:
       values with every pixel filled (0 where the image has no valid pixel at all).
@@ -266,16 +270,25 @@ def push_pull(values: Array, valid: Array, levels: int | None = None) -> Array:
     # Normalise every level to a weighted mean (weights still marking where data was). The
     # full-resolution level needs none: where it has data (valid) the output is v itself.
     means = [(sv / jnp.maximum(sw, 1e-12)[..., None], sw > 0) for sv, sw in pyr[1:]]
+    up = _upsample2_linear if smooth else _upsample2
     filled, _ = means[-1]
     for mv, ok in reversed(means[:-1]):
-        filled = jnp.where(ok[..., None], mv, _upsample2(filled, mv.shape[:2]))
-    out = jnp.where(valid[..., None], v, _upsample2(filled, (h, w)))
+        filled = jnp.where(ok[..., None], mv, up(filled, mv.shape[:2]))
+    out = jnp.where(valid[..., None], v, up(filled, (h, w)))
     return out[..., 0] if squeeze else out
 
 
 def _upsample2(x: Array, shape: tuple[int, int]) -> Array:
     """Nearest 2x upsampling of an (h, w, C) level, cropped to ``shape``."""
     return jnp.repeat(jnp.repeat(x, 2, 0), 2, 1)[: shape[0], : shape[1]]
+
+
+def _upsample2_linear(x: Array, shape: tuple[int, int]) -> Array:
+    """Bilinear 2x upsampling of an (h, w, C) level (half-pixel centres, edges clamped),
+    cropped to ``shape``."""
+    h, w = x.shape[:2]
+    up = jax.image.resize(x, (2 * h, 2 * w, x.shape[2]), "linear")
+    return up[: shape[0], : shape[1]]
 
 
 def rays_up(K: Array, R_world_camera: Array, height: int, width: int) -> Array:

@@ -9,10 +9,11 @@ and calls :func:`build`, so that they agree on one set of rules, written here on
   (Depth Anything V2 Small with random weights, for timing only) or a depth checkpoint
   (:func:`jaxcomp.models.depth.load_depth_model`); ``depth_short_side`` overrides the network's
   input short side (a multiple of 14).
-* **hole filler** (``inpaint``): None is the network shipped in the package
-  (``jaxcomp/weights/inpaint_small``) when it is installed, else push-pull; ``"none"`` is
-  push-pull (the graph's classical filler); a path is that inpaint checkpoint (one of another
-  kind is refused in one line).
+* **hole filler** (``inpaint``): None or ``"none"`` is push-pull (the graph's classical
+  filler, the default since issue 23: no learned filler measured yet does no harm on real
+  images); ``"shipped"`` is the network shipped in the package
+  (``jaxcomp/weights/inpaint_small``, trained on the synthetic rows); a path is that inpaint
+  checkpoint (one of another kind is refused in one line).
 * **gamma**, in order: an explicit ``gamma``; the inpainter's (the gamma its training renders
   used: the reference trained at 0.1 and ran at 1e-5, a mismatch this rule avoids); the
   ``dynamics`` file's group's; :data:`DEFAULT_GAMMA` (:func:`resolve_gamma`).
@@ -64,8 +65,10 @@ class GraphSpec:
       depth: "sensor", "net" (random weights, timing only) or a depth checkpoint's path.
       depth_short_side: the depth network's input short side, a multiple of 14 (None: 518
         for "net", the checkpoint's own otherwise); not with "sensor".
-      inpaint: the hole filler: None the shipped network (else push-pull), "none" push-pull,
-        or an inpaint checkpoint's path.
+      inpaint: the hole filler: None or "none" push-pull (the default since issue 23: no
+        learned filler yet does no harm on real images, see docs/learning.md), "shipped" the
+        network shipped in the package (trained on the synthetic rows), or an inpaint
+        checkpoint's path.
       gamma: blending temperature (> 0); None: the inpainter's, the dynamics file's, else
         :data:`DEFAULT_GAMMA`.
       mu, eta: slip gains of the rollout (> 0; excluded by ``dynamics``).
@@ -135,7 +138,8 @@ def resolve_inpainter(spec: str | os.PathLike | None):
     """Loads the filler an ``inpaint`` setting names.
 
     Args:
-      spec: None (the shipped network if installed), "none" (push-pull) or a checkpoint path.
+      spec: None or "none" (push-pull, the default), "shipped" (the package's network) or a
+        checkpoint path.
 
     Returns:
       A :class:`jaxcomp.models.inpaint.Inpainter`, or None for push-pull.
@@ -146,11 +150,15 @@ def resolve_inpainter(spec: str | os.PathLike | None):
     # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp.models.inpaint import load_inpainter
 
-    if spec is not None and str(spec).lower() == "none":
+    if spec is None or str(spec).lower() == "none":
         return None
-    path = shipped_inpainter_path() if spec is None else Path(spec)
-    if path is None:
-        return None
+    if str(spec).lower() == "shipped":
+        path = shipped_inpainter_path()
+        if path is None:
+            raise CheckpointError("--inpaint shipped: this installation ships no inpainter "
+                                  "(jaxcomp/weights/inpaint_small is missing)")
+    else:
+        path = Path(spec)
     if not path.exists():
         raise CheckpointError(f"--inpaint {spec}: no such checkpoint directory")
     return load_inpainter(path)
@@ -159,7 +167,7 @@ def resolve_inpainter(spec: str | os.PathLike | None):
 def _filler_source(spec, inpainter) -> str:
     if inpainter is None:
         return "push-pull"
-    return "shipped" if spec is None else str(spec)
+    return "shipped" if str(spec).lower() == "shipped" else str(spec)
 
 
 def _variant_name(model) -> str:

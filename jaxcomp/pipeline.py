@@ -708,8 +708,9 @@ def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: A
 
 
 def push_pull_rgb(image: Array, holes: Array) -> Array:
-    """Push-pull fill of an (H, W, 3) image's holes (H, W)."""
-    return fill.push_pull(image, ~holes)
+    """Push-pull fill of an (H, W, 3) image's holes (H, W), with the smooth (bilinear) pull:
+    the nearest pull's square blocks show in wide holes (issue 23)."""
+    return fill.push_pull(image, ~holes, smooth=True)
 
 
 def compute_dtype(params) -> jnp.dtype:

@@ -72,3 +72,25 @@ def test_bad_policy_names():
         fill.DepthFill(interior="magic")
     with pytest.raises(ValueError, match="sky"):
         fill.DepthFill(sky="up")
+
+
+def test_the_smooth_pull_keeps_valid_pixels_and_has_no_square_blocks():
+    # A wide hole between a red left and a blue right edge: the nearest pull fills it with
+    # constant squares of the coarse levels, the bilinear pull with a gradient.
+    h, w = 64, 96
+    img = np.zeros((h, w, 3), np.float32)
+    img[:, :8, 0] = 1.0
+    img[:, -8:, 2] = 1.0
+    valid = np.zeros((h, w), bool)
+    valid[:, :8] = valid[:, -8:] = True
+    blocky = np.asarray(fill.push_pull(jnp.asarray(img), jnp.asarray(valid)))
+    smooth = np.asarray(fill.push_pull(jnp.asarray(img), jnp.asarray(valid), smooth=True))
+    np.testing.assert_array_equal(smooth[valid], img[valid])
+    assert np.all(np.isfinite(smooth)) and smooth.min() >= 0.0 and smooth.max() <= 1.0
+    # Largest jump between horizontal neighbours inside the hole: the nearest pull's square
+    # edges are steps, the bilinear pull's gradient is gentle.
+    jump = lambda x: np.abs(np.diff(x[:, 8:-8], axis=1)).max()  # noqa: E731
+    assert jump(smooth) < 0.5 * jump(blocky), (jump(smooth), jump(blocky))
+    const = np.asarray(fill.push_pull(jnp.full((20, 30), 3.0), jnp.asarray(valid[:20, :30]),
+                                      smooth=True))
+    np.testing.assert_allclose(const, 3.0, rtol=1e-6)

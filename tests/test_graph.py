@@ -58,11 +58,14 @@ def test_precedence_of_gamma_mu_and_eta(tmp_path):
 
 
 def test_the_shipped_filler_gamma_wins_over_the_file(tmp_path):
-    shipped = graph.resolve_inpainter(None)
+    # The default filler is push-pull (issue 23); "shipped" names the package's network.
+    assert graph.resolve_inpainter(None) is None
+    shipped = graph.resolve_inpainter("shipped")
     if shipped is None:
         pytest.fail("the package ships no inpainter (jaxcomp/weights/inpaint_small)")
     dyn = str(_dynamics(tmp_path))
-    g = build(GraphSpec(dynamics=dyn), 36, 64, _Meta(), warn=lambda m: None)
+    assert build(GraphSpec(dynamics=dyn), 36, 64, _Meta()).config.hole_fill == "push_pull"
+    g = build(GraphSpec(dynamics=dyn, inpaint="shipped"), 36, 64, _Meta(), warn=lambda m: None)
     assert g.config.hole_fill == "net" and g.config.inpaint_model == shipped.model
     assert g.provenance["hole_fill"]["source"] == "shipped"
     assert g.gains == (0.8, 0.7)  # the file still gives mu and eta

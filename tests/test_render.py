@@ -552,3 +552,71 @@ def test_reach_bounds_the_coverage_per_axis():
                                        np.ones(1, bool), K, 36, 48, 1e-2)
         vv, uu = np.nonzero(~holes)
         assert np.all(np.abs(uu - su[i]) < ru[i]) and np.all(np.abs(vv - sv[i]) < rv[i]), i
+
+
+def _cover_reference(points, radii, valid, depth_src, shape, tol=0.1, max_growth=4.0,
+                     margin=0.02):
+    """(F1) written plainly (every neighbour by padding and slicing), for jax.vjp."""
+    h, w = shape
+    c = points.reshape(h, w, 3)
+    t = jnp.sqrt(jnp.sum(c * c, -1))
+    e = jnp.pad(c / t[..., None], ((1, 1), (1, 1), (0, 0)))
+    z = jnp.pad(depth_src.reshape(h, w), 1, constant_values=1.0)
+    ok = jnp.pad(valid.reshape(h, w), 1)
+    longest2, nearest2 = jnp.zeros((h, w)), jnp.full((h, w), 4.0)
+    for k, (dy, dx) in enumerate(((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1),
+                                  (-1, -1))):
+        ej = e[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        zj = z[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        both = ok[1:-1, 1:-1] & ok[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        a2 = jnp.sum((e[1:-1, 1:-1] - ej) ** 2, -1)
+        z0 = z[1:-1, 1:-1]
+        same = both & (jnp.abs(z0 - zj) <= tol * jnp.minimum(z0, zj))
+        longest2 = jnp.maximum(longest2, jnp.where(same, a2, 0.0))
+        if k < 4:
+            nearest2 = jnp.minimum(nearest2, jnp.where(both, a2, 4.0))
+    r = radii.reshape(h, w)
+    need = 0.5 * (1 + margin) * t * jnp.sqrt(jnp.maximum(longest2, 1e-30))
+    cap = jnp.minimum(max_growth * r, (1 - margin) * t * jnp.sqrt(jnp.maximum(nearest2, 1e-30)))
+    return jnp.maximum(r, jnp.minimum(need, cap)).reshape(-1)
+
+
+def test_cover_radii_vjp_matches_autodiff():
+    # The hand-written reverse mode of (F1) against autodiff of a plain implementation, in
+    # float64, on a slanted surface with an occlusion edge and an invalid patch, seen from a
+    # moved camera (every branch: kept, grown to need, capped by max_growth and by the link).
+    from jaxcomp.render import _cover_forward
+
+    with jax.enable_x64(True):
+        h, w = 10, 13
+        K = jnp.asarray([[12.0, 0, 6.0], [0, 12.0, 4.5], [0, 0, 1]], jnp.float64)
+        vv, uu = np.mgrid[0:h, 0:w]
+        depth = 1.0 + 0.3 * np.sin(uu / 2.5) + vv / 15.0
+        depth[:, 8:] += 1.5
+        valid = np.ones((h, w), bool)
+        valid[2:4, 2:4] = False
+        pts = camera.unproject(jnp.asarray(depth), K).reshape(-1, 3)
+        radii = sphere_radii(pts, K, w)
+        T = camera.from_rotation_translation(camera.rot_y(jnp.float64(0.1)),
+                                             jnp.asarray([0.05, 0.02, -0.4]))  # forward
+        dst = camera.transform_points(T, pts)
+        args = (dst, radii, jnp.asarray(valid).reshape(-1), pts[:, 2], (h, w))
+        for cap, branches in ((4.0, {0, 1, 3}), (1.02, {0, 1, 2}), (1.0, {0})):
+            branch = _cover_forward(*args, 0.1, cap, 0.02)[1][2]
+            assert set(np.unique(np.asarray(branch)).tolist()) == branches, cap
+        ref, vjp_ref = jax.vjp(lambda p, r: _cover_reference(p, r, *args[2:]), dst, radii)
+        got, vjp = jax.vjp(lambda p, r: cover_radii(p, r, *args[2:]), dst, radii)
+        np.testing.assert_allclose(got, ref, rtol=1e-12)
+        grown = np.asarray(got / radii)
+        assert (grown == 1).any() and (grown > 1).any()
+        cot = jnp.asarray(np.random.default_rng(6).normal(size=h * w))
+        for name, a, b in zip(("points", "radii"), vjp(cot), vjp_ref(cot), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=name)
+        for cap in (1.02, 1.0):  # the max_growth branch, and nothing grown
+            f = functools.partial(cover_radii, valid=args[2], depth_src=args[3], shape=(h, w),
+                                  max_growth=cap)
+            fr = functools.partial(_cover_reference, valid=args[2], depth_src=args[3],
+                                   shape=(h, w), max_growth=cap)
+            for a, b in zip(jax.vjp(f, dst, radii)[1](cot), jax.vjp(fr, dst, radii)[1](cot),
+                            strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)

@@ -86,8 +86,8 @@ class BenchConfig:
       graph: the graph timed (:class:`jaxcomp.graph.GraphSpec`): its depth ("sensor", the
         synthetic sensor depth filled by the default DepthFill policy, "net", DAv2-S with
         random weights, or a depth checkpoint directory; ``depth_short_side`` the network's
-        input short side) and hole filler (None the shipped network when present, else
-        push-pull; "none" push-pull; or an inpaint checkpoint directory), rendered at the
+        input short side) and hole filler (None or "none" push-pull, the default;
+        "shipped" the package's network; or an inpaint checkpoint directory), rendered at the
         gamma :func:`jaxcomp.graph.build` picks (the filler's).
       frames: future frames per ``compensate`` call, F >= 1.
       repeats: timed calls of each function, after one warm-up, >= 1.

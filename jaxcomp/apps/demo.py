@@ -39,8 +39,8 @@ default):
   arriving frame updates (mu, eta), its prediction made from the frame received before it;
   demo.json records mu and eta per tick and the time the gains take to come within 5% of the
   world's truth and stay there, and ``adapt.png`` plots them against time (the truth dashed).
-* ``inpaint``: the hole filler (:func:`jaxcomp.graph.resolve_inpainter`: the shipped network
-  by default, push-pull when none is shipped or with "none", or a checkpoint).
+* ``inpaint``: the hole filler (:func:`jaxcomp.graph.resolve_inpainter`: push-pull by default
+  or with "none", "shipped" the package's network, or a checkpoint).
 * ``depth``: "sensor" (the drive's rendered depth) or a depth checkpoint (learned weights).
 
 Outputs in ``out_dir`` (each written atomically: temp file, then rename): ``compensated.mp4``,
@@ -606,7 +606,7 @@ def summary_table(result: dict[str, Any]) -> str:
 
     fill = g.get("hole_fill") or s["hole_fill"]
     if fill["source"] == "push-pull":
-        fill_text = "push-pull" + (" (no network shipped)" if s.get("inpaint") is None else "")
+        fill_text = "push-pull"
     elif fill["source"] == "shipped":
         fill_text = f"the shipped {fill.get('model')} network"
     else:

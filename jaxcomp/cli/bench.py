@@ -52,9 +52,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         default=None, metavar="PX", help="the depth network's input short side, "
                         "a multiple of 14 (default: the model's own, 518 for 'net'; DAv2 "
                         "resizes every input to it)")
-    parser.add_argument("--inpaint", default=None, metavar="none|CKPT",
-                        help="hole filler: 'none' (push-pull) or an inpaint checkpoint "
-                        "(default: the shipped network when present, else push-pull)")
+    parser.add_argument("--inpaint", default=None, metavar="none|shipped|CKPT",
+                        help="hole filler: none for push-pull (the default), shipped for the "
+                        "package's network, or an inpaint checkpoint")
     parser.add_argument("--frames", type=t("frames"), default=1, metavar="F",
                         help="future frames per compensate call (default 1)")
     parser.add_argument("--repeats", type=t("repeats"), default=10, metavar="N",

@@ -116,10 +116,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="grid-search the cs reference depth on these training sequences")
     parser.add_argument("--ground", choices=choices("ground"), default="base",
                         help="homography plane: the robot base's z=0 (default) or the world's")
-    parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
-                        help="hole filler of ours: an inpaint checkpoint (jaxcomp train "
-                        "inpaint), or none for push-pull (default: the network shipped in the "
-                        "package)")
+    parser.add_argument("--inpaint", metavar="none|shipped|CKPT", default=None,
+                        help="hole filler of ours: none for push-pull (the default), shipped "
+                        "for the package's network, or an inpaint checkpoint (jaxcomp train "
+                        "inpaint)")
     parser.add_argument("--gamma", type=t("gamma"), default=None,
                         help="blending temperature of ours, > 0 (default: the inpainter's, "
                         "else the --dynamics file's, else the pipeline's)")

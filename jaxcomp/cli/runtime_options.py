@@ -149,10 +149,10 @@ def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool =
                             help=text("depth_short_side", f"the depth network's input short "
                                       f"side, a multiple of 14 (default {DEPTH_NET_SHORT_SIDE} "
                                       f"for net, the checkpoint's own)"))
-    parser.add_argument("--inpaint", metavar="CKPT|none", default=None,
-                        help=text("inpaint", "hole filler: an inpaint checkpoint (jaxcomp train "
-                                  "inpaint), or none for push-pull (default: the network "
-                                  "shipped in the package, else push-pull)"))
+    parser.add_argument("--inpaint", metavar="none|shipped|CKPT", default=None,
+                        help=text("inpaint", "hole filler: none for push-pull (the default), "
+                                  "shipped for the package's network, or an inpaint "
+                                  "checkpoint (jaxcomp train inpaint)"))
     parser.add_argument("--gamma", type=arg_type(cls, "gamma"), default=None,
                         help=text("gamma", f"renderer blending temperature (default: the "
                                   f"inpainter's, else the --dynamics file's, else "

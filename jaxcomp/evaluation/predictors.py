@@ -2,9 +2,9 @@
 
 * ``last``, ``cs``, ``homography``: the baselines of :mod:`jaxcomp.baselines`. ``cs`` always
   predicts its window from the commands (that is the method), whatever ``poses`` says;
-* ``ours``: :func:`jaxcomp.pipeline.compensate` with the default hole filler: the learned
-  network (the shipped one, or ``inpaint``'s checkpoint; :mod:`jaxcomp.graph`), push-pull
-  when there is none or ``inpaint="none"``;
+* ``ours``: :func:`jaxcomp.pipeline.compensate` with the graph's hole filler
+  (:mod:`jaxcomp.graph`): push-pull by default, the package's network with
+  ``inpaint="shipped"``, or ``inpaint``'s checkpoint;
 * ``ours-pushpull``: the same graph filled by push-pull;
 * ``ours-telea``: the same renders with holes left open, filled on the host by OpenCV's
   ``INPAINT_TELEA`` (radius 3) on the holes mask;

@@ -328,8 +328,10 @@ def run(plan: EvalPlan, progress: bool = True,
     inputs = list(plan.paths) + ([config.graph.depth] if config.uses_network else [])
     inputs += [config.lpips_weights] if lpips_metric is not None else []
     inputs += [plan.dynamics.path] if plan.dynamics is not None else []
-    inputs += [config.graph.inpaint] if plan.inpainter is not None and config.graph.inpaint \
-        else []
+    if plan.inpainter is not None and config.graph.inpaint:
+        inp = config.graph.inpaint
+        inputs.append(str(graph.shipped_inpainter_path()) if str(inp).lower() == "shipped"
+                      else inp)
     if lpips_metric is not None:
         lpips_note = lpips_metric.path
     else:

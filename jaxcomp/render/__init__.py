@@ -8,7 +8,12 @@
 
 from __future__ import annotations
 
+import functools
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxcomp.render.raster import RenderConfig, RenderOutput, rasterize
 
@@ -121,50 +126,190 @@ def cover_radii(points_dst: jnp.ndarray, radii: jnp.ndarray, valid: jnp.ndarray,
     Returns:
       (H W,) radii at the display pose [m].
     """
-    h, w = shape
-    dtype = points_dst.dtype
-    x, y, z = (points_dst[:, k].reshape(h, w) for k in range(3))
-    t = jnp.sqrt(x * x + y * y + z * z)
-    inv_t = 1.0 / jnp.where(t > 0, t, 1.0)
-    # Components as flat planes of the grid padded by one pixel (invalid), so that every
-    # neighbour is a contiguous slice at a fixed offset: elementwise work in one XLA loop.
-    wp = w + 2
+    return _cover(points_dst, radii, valid, depth_src, tuple(shape), float(tol),
+                  float(max_growth), float(margin))
 
-    def flat(a, value=0.0):
+
+class _Grid(NamedTuple):
+    """A (H, W) grid laid out flat with one pixel of padding all round, so that each of a
+    pixel's neighbours is a contiguous slice at a fixed offset. (F1) and its derivative work
+    on the span of those slices, the "n-domain" from the first real pixel to the last (the
+    padding columns between are carried along, neutral): each loop over the neighbours is one
+    elementwise XLA loop. (XLA CPU fuses a slice into its consumer, but not a slice that is
+    reshaped back to (H, W) first: that made the reverse pass 20x the forward; computing each
+    link once and reading it at both ends was 2.5x slower than computing it at both.)"""
+
+    h: int
+    w: int
+
+    @property
+    def start(self) -> int:  # flat index of the first real pixel
+        return self.w + 3
+
+    @property
+    def n(self) -> int:
+        return (self.h - 1) * (self.w + 2) + self.w
+
+    def pad(self, a: jnp.ndarray, value=0) -> jnp.ndarray:
+        """(H, W) -> flat padded, (H + 2) (W + 2)."""
         return jnp.pad(a, 1, constant_values=value).reshape(-1)
 
-    ex, ey, ez = (flat(a * inv_t) for a in (x, y, z))
-    zs = flat(depth_src.reshape(h, w).astype(dtype), 1.0)
-    ok = flat(valid.reshape(h, w), False)
-    n = (h - 1) * wp + w  # from the first pixel to the last, padding columns between
+    def at(self, a: jnp.ndarray, dy: int, dx: int) -> jnp.ndarray:
+        """A flat padded array read at every pixel's (dy, dx) neighbour: the n-domain."""
+        start = self.start + dy * (self.w + 2) + dx
+        return a[start:start + self.n]
 
-    def at(a, dy, dx):
-        start = (1 + dy) * wp + 1 + dx
-        return a[start:start + n]
+    def spread(self, a: jnp.ndarray, value=0) -> jnp.ndarray:
+        """n-domain -> flat padded (the padding columns must hold ``value`` already)."""
+        tail = (self.h + 2) * (self.w + 2) - self.start - self.n
+        return jnp.pad(a, (self.start, tail), constant_values=value)
 
-    # Each link is evaluated from both of its ends: recomputed, it fuses into one loop, where
-    # computing it once and reading it at two offsets was 2.5x slower on XLA CPU.
-    ex0, ey0, ez0, z0, ok0 = (at(a, 0, 0) for a in (ex, ey, ez, zs, ok))
-    zero = jnp.zeros((), dtype)
-    longest2 = jnp.zeros((n,), dtype)  # squared: one square root at the end
-    # 4 = the largest squared chord of unit vectors: finite, so no inf meets a gradient.
-    nearest2 = jnp.full((n,), 4.0, dtype)
+    def unpad(self, a: jnp.ndarray) -> jnp.ndarray:
+        """n-domain -> (H, W)."""
+        return jnp.pad(a, (0, 2)).reshape(self.h, self.w + 2)[:, :self.w]
+
+
+def _materialize(flag: jnp.ndarray, tree):
+    """``tree`` unchanged, as buffers that later XLA fusions read rather than recompute.
+
+    On the CPU the tree passes through a ``lax.cond`` on the run-time ``flag`` (any traced
+    boolean) whose branches both return it (the rasterizer's fusion barrier, see
+    ``raster._fusion_barrier``): XLA CPU otherwise fuses a producer into each of the eight
+    neighbours' slices that read it, recomputing it at each offset (50x slower backward).
+    """
+    if jax.default_backend() != "cpu":
+        return tree
+    return jax.lax.cond(flag, lambda x: x, lambda x: jax.tree_util.tree_map(
+        lambda a: a if a.dtype == jnp.bool_ else jnp.negative(jnp.negative(a)), x), tree)
+
+
+def _keyed(alpha2: jnp.ndarray, k: int) -> jnp.ndarray:
+    """An integer key of a squared chord and its neighbour k: the float's bits (monotonic for
+    floats >= 0) with k in the lowest three, so that one max (min) chain finds the longest
+    (nearest) link and which one it is (the value keeps 20 of float32's 23 mantissa bits:
+    only the choice of neighbour reads it)."""
+    itype = jnp.int32 if alpha2.dtype == jnp.float32 else jnp.int64
+    return (jax.lax.bitcast_convert_type(alpha2, itype) & ~7) | k
+
+
+def _cover_forward(points_dst, radii, valid, depth_src, shape, tol, max_growth, margin):
+    """(F1), and what its derivative needs (n-domain): the unit rays, ranges, the active
+    branch of each sphere, and the neighbour that sets it and its ray."""
+    h, w = shape
+    grid = _Grid(h, w)
+    dtype = points_dst.dtype
+    x, y, z = (grid.pad(points_dst[:, k].reshape(h, w)) for k in range(3))
+    t_pad = jnp.sqrt(x * x + y * y + z * z)
+    inv_t = 1.0 / jnp.where(t_pad > 0, t_pad, 1.0)
+    # The barrier's predicate from the radii, the source cloud's: unbatched where the poses
+    # are vmapped, so that it stays a conditional (a batched predicate makes it a select of
+    # both branches, which XLA fuses through). Concrete radii (constants of the caller's jit)
+    # would make it concrete, and JAX would drop it: then the points'.
+    flag = jnp.isfinite(radii[0] if isinstance(radii, jax.core.Tracer) else points_dst[0, 2])
+    # Flat padded, zero in the padding; materialised, not recomputed in every neighbour's read.
+    e = _materialize(flag, tuple(a * inv_t for a in (x, y, z)))
+    zs = grid.pad(depth_src.reshape(h, w).astype(dtype), 1.0)
+    ok = grid.pad(valid.reshape(h, w), False)
+    e0 = tuple(grid.at(a, 0, 0) for a in e)
+    z0, ok0, t = grid.at(zs, 0, 0), grid.at(ok, 0, 0), grid.at(t_pad, 0, 0)
+    r = grid.at(grid.pad(radii.reshape(h, w)), 0, 0)
+    itype = _keyed(jnp.zeros((), dtype), 0).dtype
+    none_long = jnp.full((grid.n,), -1, itype)  # below every key
+    none_near = jnp.full((grid.n,), jnp.iinfo(itype).max, itype)  # above every key
+    key_long, key_near = none_long, none_near
     for k, (dy, dx) in enumerate(_NEIGHBOURS):
-        zj = at(zs, dy, dx)
-        both = ok0 & at(ok, dy, dx)
-        alpha2 = ((ex0 - at(ex, dy, dx)) ** 2 + (ey0 - at(ey, dy, dx)) ** 2
-                  + (ez0 - at(ez, dy, dx)) ** 2)
+        zj = grid.at(zs, dy, dx)
+        both = ok0 & grid.at(ok, dy, dx)
+        alpha2 = sum((a0 - grid.at(a, dy, dx)) ** 2 for a0, a in zip(e0, e, strict=True))
         same = both & (jnp.abs(z0 - zj) <= tol * jnp.minimum(z0, zj))
-        longest2 = jnp.maximum(longest2, jnp.where(same, alpha2, zero))
+        key = _keyed(alpha2, k)
+        key_long = jnp.maximum(key_long, jnp.where(same, key, none_long))
         if k < 4:  # the four nearest neighbours
-            nearest2 = jnp.minimum(nearest2, jnp.where(both, alpha2, 4.0))
+            key_near = jnp.minimum(key_near, jnp.where(both, key, none_near))
+    key_long, key_near = _materialize(flag, (key_long, key_near))
 
-    def grid(a):  # back to (H, W): drop the padding columns
-        return jnp.pad(a, (0, wp - w)).reshape(h, wp)[:, :w]
+    def chord(key, none):  # the chord of a key (approximate), 0 or 2 without a link
+        bits = jax.lax.bitcast_convert_type(key & ~7, dtype)
+        return jnp.sqrt(jnp.maximum(jnp.where(key == none, 0.0, bits), 1e-30))
 
-    longest2, nearest2 = grid(longest2), grid(nearest2)
-    r = radii.reshape(h, w)
-    # Floored: the square root's derivative is infinite at 0 (coincident samples).
-    need = 0.5 * (1.0 + margin) * t * jnp.sqrt(jnp.maximum(longest2, 1e-30))
-    cap = jnp.minimum(max_growth * r, (1.0 - margin) * t * jnp.sqrt(jnp.maximum(nearest2, 1e-30)))
-    return jnp.maximum(r, jnp.minimum(need, cap)).reshape(-1)
+    linked_near = key_near != none_near
+    approx_long = chord(key_long, none_long)
+    approx_near = jnp.where(linked_near, chord(key_near, none_near), 2.0)
+    c_need, c_cap = 0.5 * (1.0 + margin), 1.0 - margin
+    need = c_need * t * approx_long
+    link_cap = c_cap * t * approx_near
+    cap = jnp.minimum(max_growth * r, link_cap)
+    # The branch that sets each radius: 0 its own r, 1 need (its longest link), 2
+    # max_growth r, 3 the nearest link; -1 in the padding columns.
+    branch = jnp.where(r >= jnp.minimum(need, cap), 0, jnp.where(
+        need <= cap, 1, jnp.where(max_growth * r <= link_cap, 2, 3)))
+    branch = jnp.where(ok0, branch, -1)
+    k_used = jnp.where(branch == 1, key_long & 7,
+                       jnp.where((branch == 3) & linked_near, key_near & 7, -1)).astype(jnp.int32)
+    # The exact chord of the link that sets the radius, from its partner's ray.
+    ej = [jnp.zeros_like(t) for _ in range(3)]
+    for k, (dy, dx) in enumerate(_NEIGHBOURS):
+        here = k_used == k
+        ej = [jnp.where(here, grid.at(e[c], dy, dx), ej[c]) for c in range(3)]
+    ej = _materialize(flag, ej)
+    dist = jnp.where(k_used >= 0, jnp.sqrt(sum((e0[c] - ej[c]) ** 2 for c in range(3))), 2.0)
+    coef = jnp.where(branch == 1, c_need, jnp.where(branch == 3, c_cap, 0.0)).astype(dtype)
+    out = jnp.where(branch == 0, r, jnp.where(branch == 2, max_growth * r, coef * t * dist))
+    res = _materialize(flag, (e, t, branch, k_used, ej, coef))
+    return grid.unpad(out).reshape(-1), (*res, flag)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7))
+def _cover(points_dst, radii, valid, depth_src, shape, tol, max_growth, margin):
+    return _cover_forward(points_dst, radii, valid, depth_src, shape, tol, max_growth,
+                          margin)[0]
+
+
+def _cover_fwd(points_dst, radii, valid, depth_src, shape, tol, max_growth, margin):
+    out, res = _cover_forward(points_dst, radii, valid, depth_src, shape, tol, max_growth,
+                              margin)
+    return out, (res, valid, depth_src)
+
+
+def _cover_bwd(shape, tol, max_growth, margin, res, g):
+    """Reverse mode of (F1), by hand (autodiff's was 20x the forward on XLA CPU).
+
+    A radius set by a link is r' = C |c_i| |e_i - e_j| (C = (1 + margin)/2 or 1 - margin),
+    e = c / |c|, so with D = e_i - e_j, d = |D|, u = D / d and de/dc = (1 - e e^T) / |c|:
+
+        dr'/dc_i = C (e_i d + (1 - e_i e_i^T) u),   dr'/dc_j = -C |c_i| / |c_j| (1 - e_j e_j^T) u;
+
+    r' = r passes g to the radius, r' = max_growth r passes max_growth g. The source depths
+    and validity only select (no gradient). Each pixel gathers the terms of the pixels whose
+    link ends at it (slices, as the forward), rather than scattering to its neighbours.
+    """
+    (e, t, branch, k_used, ej, coef, flag), valid, depth_src = res
+    h, w = shape
+    grid = _Grid(h, w)
+    g = grid.at(grid.pad(g.reshape(h, w).astype(t.dtype)), 0, 0)  # zero in the padding
+    e0 = tuple(grid.at(a, 0, 0) for a in e)
+    linked = k_used >= 0
+    dist = jnp.where(linked, jnp.sqrt(sum((e0[c] - ej[c]) ** 2 for c in range(3))), 2.0)
+    inv_d = jnp.where(linked & (dist > 0), 1.0 / jnp.where(dist > 0, dist, 1.0), 0.0)
+    u = [(e0[c] - ej[c]) * inv_d for c in range(3)]
+    a = g * coef
+    eu = sum(e0[c] * u[c] for c in range(3))
+    # The own part; a cap without a neighbour (d = 2, a constant) has only e_i d.
+    g_c = [a * (e0[c] * dist + u[c] - e0[c] * eu) for c in range(3)]
+    # The partner's part, gathered: pixel p receives from i = p - offset_k where k_used_i = k.
+    q, kp = _materialize(flag, ([grid.spread(a * t * u[c]) for c in range(3)],
+                                grid.spread(k_used, -1)))
+    v = [jnp.zeros_like(t) for _ in range(3)]
+    for k, (dy, dx) in enumerate(_NEIGHBOURS):
+        from_k = grid.at(kp, -dy, -dx) == k
+        v = [v[c] + jnp.where(from_k, grid.at(q[c], -dy, -dx), 0.0) for c in range(3)]
+    inv_t = 1.0 / jnp.where(t > 0, t, 1.0)
+    ev = sum(e0[c] * v[c] for c in range(3))
+    g_c = [g_c[c] - inv_t * (v[c] - e0[c] * ev) for c in range(3)]
+    g_points = jnp.stack([grid.unpad(gc).reshape(-1) for gc in g_c], -1)
+    g_radii = g * jnp.where(branch == 0, 1.0, jnp.where(branch == 2, max_growth, 0.0))
+    return (g_points.astype(t.dtype), grid.unpad(g_radii).reshape(-1).astype(t.dtype),
+            np.zeros(valid.shape, jax.dtypes.float0), jnp.zeros_like(depth_src))
+
+
+_cover.defvjp(_cover_fwd, _cover_bwd)

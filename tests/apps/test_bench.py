@@ -12,7 +12,7 @@ from jaxcomp import camera
 from jaxcomp.apps.bench import BenchConfig, ahead_poses, format_table, run_bench
 from jaxcomp.checkpoint import save_checkpoint
 from jaxcomp.cli import main
-from jaxcomp.graph import GraphSpec, shipped_inpainter_path
+from jaxcomp.graph import GraphSpec
 from jaxcomp.models.depth import DepthConfig, init_depth_params
 
 # A one-layer depth network: the depth_net stage without DAv2-S's compile time.
@@ -71,10 +71,9 @@ def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     assert len(row["compensate"]["times_ms"]) == 2
     assert 0 < row["unknown_depth_fraction"] < 1
     assert res["depth"]["source"] == "sensor"
-    # The default filler: the shipped network where the package has it, else push-pull.
-    shipped = shipped_inpainter_path() is not None
-    assert res["filler"]["filler"] == ("net" if shipped else "push-pull")
-    assert res["filler"]["source"] == ("shipped" if shipped else "push-pull")
+    # The default filler: push-pull (issue 23: no learned filler yet does no harm on real
+    # images; "shipped" names the package's network).
+    assert res["filler"]["filler"] == res["filler"]["source"] == "push-pull"
     assert res["lowering"] == "scatter" and res["target"] is None  # not the 1280x720 case
     assert res["device"]["platform"] == "cpu" and res["device"]["jax_devices"]
     prov = res["provenance"]

@@ -164,13 +164,9 @@ def test_tiny_run_outputs(tiny_run):
     assert all(r["frame_shown"] % 6 == 0 for r in rows) and st["received_frames_shown"] == 5
     assert st["horizon_ms"]["min"] == pytest.approx(8 / 30 * 1e3)
     assert st["odometry"]["delay_ms"] == 250.0 and st["future_frames_per_call"] == 1
-    # The graph it says it used: sensor depth, the default filler, mu = eta = 1.
-    from jaxcomp.graph import shipped_inpainter_path
-
-    shipped = shipped_inpainter_path() is not None
+    # The graph it says it used: sensor depth, the default filler (push-pull), mu = eta = 1.
     assert g["depth"]["source"] == "sensor" and (g["mu"], g["eta"]) == (1.0, 1.0)
-    assert g["hole_fill"]["source"] == s["hole_fill"]["source"] == (
-        "shipped" if shipped else "push-pull")
+    assert g["hole_fill"]["source"] == s["hole_fill"]["source"] == "push-pull"
     assert not {"dynamics", "odom_delay_ms", "adapt", "inpaint"} & set(s) and s["gamma"] is None
     assert not {"dynamics", "adapt"} & set(res) and not (out / "adapt.png").exists()
     # The table: ours, last and cs, PSNR and SSIM; MS-SSIM null below 161 px.
@@ -190,7 +186,7 @@ def test_tiny_run_outputs(tiny_run):
     assert set(table) == {"ours", "last", "cs"}, text
     for label, key in (("ours", "compensated"), ("last", "received"), ("cs", "cs")):
         assert table[label] == (round(m[key]["psnr"], 2), round(m[key]["ssim"], 4))
-    assert f"depth sensor; hole filler {'the shipped' if shipped else 'push-pull'}" in text
+    assert "depth sensor; hole filler push-pull" in text
     assert "dynamics mu 1, eta 1 (--mu/--eta)" in text
     t = res["timing"]
     assert t["compile_s"] > 0 and t["frame_ms"] > 0 and t["total_s"] >= t["replay_s"] > 0
