@@ -245,7 +245,7 @@ def markdown_table(result: dict) -> str:
     sb = result["shipped_before"]["real"]
     if sb:
         real = " / ".join(f"{v['psnr']:.2f} ({-v['behind']:+.2f})" for v in sb["delays"].values())
-        lines.append(f"| shipped before (issue 13) | – | – | {real} | – | real "
+        lines.append(f"| the shipped network (issue 13; opt-in) | – | – | {real} | – | real "
                      f"{'yes' if sb['met'] else 'no'} |")
     d = result["decision"]
     lines.append("")

@@ -378,13 +378,14 @@ def _glance() -> str:
         f"| the same, poses rolled out from the commands with μ = η = 1 | ours "
         f"{pair(kin, 'ours')}, last frame {pair(kin, 'last')} | "
         f"[evaluation](docs/evaluation.md#results-on-synthetic-data) |",
-        f"| hole PSNR at t+5 / t+10 [dB] of the fillers (Table II) | shipped network "
+        f"| hole PSNR at t+5 / t+10 [dB] of the fillers on held-out synthetic drives (Table II) "
+        f"| the shipped network (opt-in: `--inpaint shipped`) "
         f"{holes(net)}, Telea {holes('telea')}, push-pull {holes('push-pull')} | "
         f"[learning](docs/learning.md#table-ii-on-held-out-synthetic-drives) |",
         f"| PSNR at k = {' / '.join(map(str, real_delays))} frames [dB] of the fillers on real "
         f"images none was trained on (TUM RGB-D teddy, CC BY 4.0) | push-pull "
-        f"{real_row('push-pull')}, Telea {real_row('telea')}, {cands} the network shipped "
-        f"before {real_row(shipped_real)}; default: **{default}** | "
+        f"{real_row('push-pull')}, Telea {real_row('telea')}, {cands} the shipped network "
+        f"{real_row(shipped_real)}; default filler: **{default}** | "
         f"[learning](docs/learning.md#on-real-images-a-filler-that-does-no-harm) |",
         f"| slip gains μ / η learned from future frames (`--attitude target --batch 12`) | "
         f"{gains} | [learning](docs/learning.md#two-terrains-held-out-drives) |",
@@ -398,6 +399,7 @@ def _glance() -> str:
 BLOCKS: dict[str, Callable[[], str]] = {
     "glance": _glance,
     "footprint": _script_block("footprint.py", "footprint.json"),
+    "pinholes": _script_block("pinholes.py", "pinholes.json"),
     "depth_fill": _script_block("depth_fill.py", "depth_fill.json"),
     "bench_depth": _script_block("bench_depth.py", "bench_depth.json"),
     "bench_depth_attention": _script_block("bench_depth.py", "bench_depth_attention.json"),
