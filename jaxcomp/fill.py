@@ -285,10 +285,23 @@ def _upsample2(x: Array, shape: tuple[int, int]) -> Array:
 
 def _upsample2_linear(x: Array, shape: tuple[int, int]) -> Array:
     """Bilinear 2x upsampling of an (h, w, C) level (half-pixel centres, edges clamped),
-    cropped to ``shape``."""
-    h, w = x.shape[:2]
-    up = jax.image.resize(x, (2 * h, 2 * w, x.shape[2]), "linear")
-    return up[: shape[0], : shape[1]]
+    cropped to ``shape``.
+
+    Separable: along an axis, fine sample 2i is 3/4 x[i] + 1/4 x[i-1] and 2i+1 is
+    3/4 x[i] + 1/4 x[i+1] (the linear interpolation at half-pixel centres), two shifted adds
+    per axis instead of a general resize (the pull runs once per pyramid level)."""
+
+    def along(x, axis):
+        n = x.shape[axis]
+        prev = jnp.concatenate([jax.lax.slice_in_dim(x, 0, 1, axis=axis),
+                                jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)], axis=axis)
+        nxt = jnp.concatenate([jax.lax.slice_in_dim(x, 1, n, axis=axis),
+                               jax.lax.slice_in_dim(x, n - 1, n, axis=axis)], axis=axis)
+        even, odd = 0.75 * x + 0.25 * prev, 0.75 * x + 0.25 * nxt
+        out = jnp.stack([even, odd], axis=axis + 1)
+        return out.reshape(*x.shape[:axis], 2 * n, *x.shape[axis + 1:])
+
+    return along(along(x, 0), 1)[: shape[0], : shape[1]]
 
 
 def rays_up(K: Array, R_world_camera: Array, height: int, width: int) -> Array:
