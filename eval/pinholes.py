@@ -23,11 +23,13 @@ Parts (each recorded in the JSON):
    and the recorded poses), frame t rendered at the poses of t + k (``--ks``, default 5 and
    10): hole area; see-through area (covered pixels whose render depth is over 1.25x the true
    depth + 5 cm: a far surface showing through a gap in a near one, which the hole mask misses);
-   full-image PSNR with push-pull and with the shipped filler; hole PSNR (each row's own holes,
+   full-image PSNR with push-pull (the default filler) and with the shipped network (where the
+   package ships one); hole PSNR (each row's own holes,
    filled by each filler); PSNR on the ``none`` row's holes (the same pixels for every row:
    what the renders and the fillers make of them). Means over frames per stage, then over
-   stages; every PSNR capped at 100 dB.
-3. **demo**: ``jaxcomp demo`` (its defaults: middle stage, seed 7, 250 ms, skip 5, the shipped
+   stages; every PSNR capped at 100 dB. Writes ``pinholes_raw.png``: the raw renders (holes
+   magenta) of the frame where ``neighbors`` closes the most of ``none``'s holes.
+3. **demo**: ``jaxcomp demo`` (its defaults: middle stage, seed 7, 250 ms, skip 5, the default
    filler) with ``cover`` none and neighbors, through the live runtime. Writes
    ``pinholes_demo.png`` (per grid tick: compensated before | after | ground truth) and
    ``pinholes_demo_crop.png`` (the 128x96 px window with the most isolated pixels that
@@ -124,6 +126,9 @@ def _ray_hits(n, c, K, h, w, origin_z: float):
     return np.where(np.isfinite(s) & (s > 0), s, 0.0), rx, ry
 
 
+_render_frames = jax.jit(pipeline.render_frames, static_argnums=1)
+
+
 def plane_rows(forward: list[float]) -> dict:
     """Part 1: hole fraction in the region that must be covered, per plane, d and rule."""
     h, w = 180, 320
@@ -154,9 +159,9 @@ def plane_rows(forward: list[float]) -> dict:
         rows = {}
         for name, rule in PLANE_RULES:
             cfg = _config(h, w, **rule)
-            res = pipeline.render_frames(params, cfg, jnp.asarray(rgb), jnp.asarray(depth),
-                                         jnp.asarray(keep), jnp.asarray(K, jnp.float32),
-                                         jnp.eye(4), jnp.asarray(np.stack(poses)))
+            res = _render_frames(params, cfg, jnp.asarray(rgb), jnp.asarray(depth),
+                                 jnp.asarray(keep), jnp.asarray(K, jnp.float32), jnp.eye(4),
+                                 jnp.asarray(np.stack(poses)))
             holes = np.asarray(res.holes)
             rows[name] = {"holes_pct": [float(100 * holes[i][r].mean())
                                         for i, r in enumerate(regions)],
@@ -169,8 +174,11 @@ def plane_rows(forward: list[float]) -> dict:
 
 # ------------------------------------------------------------------------------------ drives
 def _fillers(no_net: bool):
-    inp = None if no_net else graph.resolve_inpainter(None)
-    return inp, (graph.describe_filler(None, inp) if inp is not None else None)
+    """The shipped network (None without one, or with ``--no-net``) and its description."""
+    if no_net or graph.shipped_inpainter_path() is None:
+        return None, None
+    inp = graph.resolve_inpainter("shipped")
+    return inp, graph.describe_filler("shipped", inp)
 
 
 def _psnr_in(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float | None:
@@ -203,6 +211,7 @@ def drive_rows(stages, seeds, t_starts, ks, no_net: bool, progress: bool) -> dic
     per: dict = {name: {st: {str(k): {key: [] for key in keys} for k in ks} for st in stages}
                  for name, _ in RULES}
     ks_arr = np.asarray(ks)
+    shown = {"extra_holes": -1}  # the render where (F1) closes the most holes, for the figure
     for clip in clips:
         for t in t_starts:
             gt = np.stack([clip.rgb[t + k] for k in ks]).astype(np.float32) / 255.0
@@ -210,6 +219,7 @@ def drive_rows(stages, seeds, t_starts, ks, no_net: bool, progress: bool) -> dic
                                             EXACT_FILL.far_depth) for k in ks])
             rgb_t = jnp.asarray(clip.rgb[t], jnp.float32) / 255.0
             ref_holes = None
+            raws = {}
             for name, rule in RULES:
                 res, info = pipeline.compensate(
                     params, _config(h, w, **rule), clip.rgb[t], clip.depth[t], clip.K,
@@ -222,6 +232,7 @@ def drive_rows(stages, seeds, t_starts, ks, no_net: bool, progress: bool) -> dic
                 if inp is not None:
                     filled["net"] = np.asarray(net_fill(net_cfg, res.images, res.holes,
                                                         net_params, rgb_t))
+                raws[name] = (np.asarray(res.images), holes)
                 a, b = SEE_THROUGH
                 see = ~holes & (depth > a * true_depth + b)
                 for j, k in enumerate(ks):
@@ -235,6 +246,13 @@ def drive_rows(stages, seeds, t_starts, ks, no_net: bool, progress: bool) -> dic
                         cell[f"psnr_{f}"].append(full)
                         cell[f"psnr_holes_{f}"].append(_psnr_in(img, gt[j], holes[j]))
                         cell[f"psnr_ref_holes_{f}"].append(_psnr_in(img, gt[j], ref_holes[j]))
+            extra = (raws["none"][1] & ~raws["neighbors"][1]).sum(axis=(1, 2))
+            j = int(np.argmax(extra))
+            if extra[j] > shown["extra_holes"]:
+                shown = {"extra_holes": int(extra[j]), "stage": clip.stage, "seed": clip.seed,
+                         "t": int(t), "k": int(ks[j]),
+                         "panels": [raws["none"][0][j], raws["none"][1][j],
+                                    raws["neighbors"][0][j], raws["neighbors"][1][j], gt[j]]}
     rows = {}
     for name, _ in RULES:
         stage_means = {st: {str(k): {key: _mean(v) for key, v in per[name][st][str(k)].items()}
@@ -246,7 +264,48 @@ def drive_rows(stages, seeds, t_starts, ks, no_net: bool, progress: bool) -> dic
         rows[name] = {"stages": stage_means, "mean": mean_k, "overflow_max": worst}
     return {"spec": spec.to_json(), "filler": filler, "fills": fills, "see_through": {
         "factor": SEE_THROUGH[0], "offset_m": SEE_THROUGH[1]}, "rows": rows,
-        "spheres_per_frame": h * w}
+        "spheres_per_frame": h * w}, shown
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise SystemExit(f"pinholes: cannot encode {path}")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def _densest_window(mask: np.ndarray, cw: int, ch: int) -> tuple[int, int, float]:
+    """(y, x, count) of the cw x ch window of ``mask`` with the most True pixels."""
+    h, w = mask.shape
+    s = cv2.boxFilter(mask.astype(np.float64), -1, (cw, ch), normalize=False, anchor=(0, 0),
+                      borderType=cv2.BORDER_CONSTANT)[:h - ch + 1, :w - cw + 1]
+    y, x = np.unravel_index(int(np.argmax(s)), s.shape)
+    return int(y), int(x), float(s[y, x])
+
+
+def raw_figure(shown: dict, path: Path) -> dict:
+    """The raw renders (holes magenta) of the drive frame where (F1) closes the most holes:
+    ``none`` | ``neighbors`` | the true frame, whole, and the 128 x 96 window with the most
+    closed holes at 2.5x (nearest)."""
+    none_img, none_holes, nb_img, nb_holes, gt = shown["panels"]
+
+    def paint(img, holes):
+        out = np.round(np.clip(img, 0.0, 1.0) * 255).astype(np.uint8)
+        out[holes] = (255, 0, 255)
+        return out
+
+    frames = [paint(none_img, none_holes), paint(nb_img, nb_holes),
+              np.round(gt * 255).astype(np.uint8)]
+    cw, ch = 128, 96
+    y, x, _ = _densest_window(none_holes & ~nb_holes, cw, ch)
+    crops = [cv2.resize(f[y:y + ch, x:x + cw], None, fx=2.5, fy=2.5,
+                        interpolation=cv2.INTER_NEAREST) for f in frames]
+    _write_png(path, np.concatenate([np.concatenate(frames, 1), np.concatenate(crops, 1)], 0))
+    return {"file": str(path), "stage": shown["stage"], "seed": shown["seed"], "t": shown["t"],
+            "k": shown["k"], "closed_holes_px": shown["extra_holes"],
+            "crop": {"x": x, "y": y, "width": cw, "height": ch},
+            "panels": "raw render, holes magenta: none | neighbors | true frame t+k; below, "
+                      "the window with the most holes (F1) closes, 2.5x"}
 
 
 # -------------------------------------------------------------------------------------- demo
@@ -290,12 +349,9 @@ def demo_grids(out_json: Path, progress: bool) -> dict:
     cw, ch = 128, 96
     best = (-1.0, 0, 0, 0)
     for i, d in enumerate(diffs):
-        s = cv2.boxFilter(d.astype(np.float64), -1, (cw, ch), normalize=False,
-                          anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
-        s = s[:h - ch + 1, :w - cw + 1]
-        y, x = np.unravel_index(int(np.argmax(s)), s.shape)
-        if s[y, x] > best[0]:
-            best = (float(s[y, x]), i, int(y), int(x))
+        y, x, count = _densest_window(d, cw, ch)
+        if count > best[0]:
+            best = (count, i, y, x)
     _, i, y, x = best
     y0 = i * band + label
     crop = np.concatenate([before[y0 + y:y0 + y + ch, w + x:w + x + cw],
@@ -305,10 +361,7 @@ def demo_grids(out_json: Path, progress: bool) -> dict:
     files = {"grid": out_json.with_name(out_json.stem + "_demo.png"),
              "crop": out_json.with_name(out_json.stem + "_demo_crop.png")}
     for key, img in (("grid", np.concatenate(rows, 0)), ("crop", crop)):
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise SystemExit(f"pinholes: cannot encode {files[key]}")
-        atomic_write_bytes(files[key], buf.tobytes())
+        _write_png(files[key], img)
     return {"summary": summary, "files": {k: str(v) for k, v in files.items()},
             "crop": {"tick": i, "x": x, "y": y, "width": cw, "height": ch,
                      "panels": "compensated before | after | ground truth"}}
@@ -408,8 +461,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     out["planes"] = plane_rows(args.forward)
     out["seconds"]["planes"] = time.perf_counter() - t
     t = time.perf_counter()
-    out["drives"] = drive_rows(args.stages.split(","), args.seeds, args.t_starts, args.ks,
-                               args.no_net, progress)
+    out["drives"], shown = drive_rows(args.stages.split(","), args.seeds, args.t_starts,
+                                      args.ks, args.no_net, progress)
+    out["drives"]["figure"] = raw_figure(shown, Path(args.out).with_name(
+        Path(args.out).stem + "_raw.png"))
     out["seconds"]["drives"] = time.perf_counter() - t
     if not args.no_demo:
         t = time.perf_counter()

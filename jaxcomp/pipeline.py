@@ -194,12 +194,14 @@ class PipelineConfig:
         """The rasterizer settings this pipeline uses."""
         window = self.window or default_window(self.radius_rule, self.footprint_px, self.paper_R,
                                                self.width)
-        # Wider tiers for the spheres the camera approaches (see rasterize_scatter). Spheres
-        # that grow to cover their neighbours (F1) need more room: at 0.3 s of driving up to
-        # ~9% of the spheres of a synthetic drive need 3 px and ~3% more, at 0.6 s ~17% and
-        # ~3.5% (eval/pinholes.py); what overflows a tier spills into the wider ones.
+        # Wider tiers for the spheres the camera approaches (see rasterize_scatter); what
+        # overflows a tier spills into the wider ones, and a sphere clipped to a block keeps
+        # its middle. Spheres that grow to cover their neighbours (F1) need more room, most
+        # of all those spaced over 2 px apart (a clipped 2 px block leaves gaps there), so the
+        # 3 px tier stays and two wider ones are added (docs/renderer.md: a larger 3 px tier
+        # gained ~0.5% of hole area at 0.6 s of driving for ~8% of the render's time).
         if self.radius_rule == "pixel" and self.cover == "neighbors":
-            tiers = ((window + 1, 10), (2 * window + 1, 64), (5 * window, 512))
+            tiers = ((window + 1, 16), (2 * window + 1, 64), (5 * window, 512))
         elif self.radius_rule == "pixel":
             tiers = ((window + 1, 16), (4 * window, 256))
         else:

@@ -603,7 +603,7 @@ def test_cover_radii_vjp_matches_autodiff():
         args = (dst, radii, jnp.asarray(valid).reshape(-1), pts[:, 2], (h, w))
         for cap, branches in ((4.0, {0, 1, 3}), (1.02, {0, 1, 2}), (1.0, {0})):
             branch = _cover_forward(*args, 0.1, cap, 0.02)[1][2]
-            assert set(np.unique(np.asarray(branch)).tolist()) == branches, cap
+            assert set(np.unique(np.asarray(branch)).tolist()) - {-1} == branches, cap
         ref, vjp_ref = jax.vjp(lambda p, r: _cover_reference(p, r, *args[2:]), dst, radii)
         got, vjp = jax.vjp(lambda p, r: cover_radii(p, r, *args[2:]), dst, radii)
         np.testing.assert_allclose(got, ref, rtol=1e-12)

@@ -34,11 +34,12 @@ def sphere_radii(points_cam: jnp.ndarray, K: jnp.ndarray, width: int, rule: str 
 
     Rules:
       * ``"pixel"``: r = s z^2 / (f ||p||), s times the world size of one source pixel at the
-        point, measured across its ray (a pixel spans z / f on a fronto-parallel plane, and
-        cos(theta) = z / ||p|| of that across an off-axis ray). Re-rendered from the source
-        view the sphere is s px in radius everywhere in the image, also in the corners of a
-        wide lens, and it grows as a camera approaches the point, as the surface it samples
-        does.
+        point along its radial line, measured across its ray (a pixel spans z / f on a
+        fronto-parallel plane, and cos(theta) = z / ||p|| of that across an off-axis ray).
+        Re-rendered from the source view the sphere is s px in radius along the radial line
+        everywhere in the image, and s cos(theta) across it (a wide lens' pixel is 1 /
+        cos(theta) wider across than along: the gaps :func:`cover_radii` closes), and it
+        grows as a camera approaches the point, as the surface it samples does.
       * ``"paper"``: r = R K_w ||P_src - p|| / (2 K_f) (paper, Sec. III-C), with Pulsar's sensor
         width K_w and focal length K_f; since f_px = K_f W / K_w this is R W ||p|| / (2 f_px):
         about R W / 2 px (2 px at 1280 px for R = 3e-3), scaling with the image width.
@@ -194,7 +195,7 @@ def _keyed(alpha2: jnp.ndarray, k: int) -> jnp.ndarray:
 
 def _cover_forward(points_dst, radii, valid, depth_src, shape, tol, max_growth, margin):
     """(F1), and what its derivative needs (n-domain): the unit rays, ranges, the active
-    branch of each sphere, and the neighbour that sets it and its ray."""
+    branch of each sphere and the neighbour that sets it."""
     h, w = shape
     grid = _Grid(h, w)
     dtype = points_dst.dtype
@@ -240,22 +241,18 @@ def _cover_forward(points_dst, radii, valid, depth_src, shape, tol, max_growth, 
     link_cap = c_cap * t * approx_near
     cap = jnp.minimum(max_growth * r, link_cap)
     # The branch that sets each radius: 0 its own r, 1 need (its longest link), 2
-    # max_growth r, 3 the nearest link; -1 in the padding columns.
+    # max_growth r, 3 the nearest link; -1 (its own r) for the invalid ones and the padding.
     branch = jnp.where(r >= jnp.minimum(need, cap), 0, jnp.where(
         need <= cap, 1, jnp.where(max_growth * r <= link_cap, 2, 3)))
     branch = jnp.where(ok0, branch, -1)
     k_used = jnp.where(branch == 1, key_long & 7,
                        jnp.where((branch == 3) & linked_near, key_near & 7, -1)).astype(jnp.int32)
-    # The exact chord of the link that sets the radius, from its partner's ray.
-    ej = [jnp.zeros_like(t) for _ in range(3)]
-    for k, (dy, dx) in enumerate(_NEIGHBOURS):
-        here = k_used == k
-        ej = [jnp.where(here, grid.at(e[c], dy, dx), ej[c]) for c in range(3)]
-    ej = _materialize(flag, ej)
-    dist = jnp.where(k_used >= 0, jnp.sqrt(sum((e0[c] - ej[c]) ** 2 for c in range(3))), 2.0)
     coef = jnp.where(branch == 1, c_need, jnp.where(branch == 3, c_cap, 0.0)).astype(dtype)
-    out = jnp.where(branch == 0, r, jnp.where(branch == 2, max_growth * r, coef * t * dist))
-    res = _materialize(flag, (e, t, branch, k_used, ej, coef))
+    # The keys' chords (a relative 2^-20 off in float32, 2^-49 in float64): the exact one of
+    # the link would take another pass over the eight neighbours (4x the forward on XLA CPU).
+    out = jnp.where(branch <= 0, r, jnp.where(branch == 2, max_growth * r, jnp.where(
+        branch == 1, need, link_cap)))
+    res = _materialize(flag, (e, t, branch, k_used, coef))
     return grid.unpad(out).reshape(-1), (*res, flag)
 
 
@@ -283,11 +280,17 @@ def _cover_bwd(shape, tol, max_growth, margin, res, g):
     and validity only select (no gradient). Each pixel gathers the terms of the pixels whose
     link ends at it (slices, as the forward), rather than scattering to its neighbours.
     """
-    (e, t, branch, k_used, ej, coef, flag), valid, depth_src = res
+    (e, t, branch, k_used, coef, flag), valid, depth_src = res
     h, w = shape
     grid = _Grid(h, w)
     g = grid.at(grid.pad(g.reshape(h, w).astype(t.dtype)), 0, 0)  # zero in the padding
     e0 = tuple(grid.at(a, 0, 0) for a in e)
+    # e_j of the link that sets each radius (zero where none).
+    ej = [jnp.zeros_like(t) for _ in range(3)]
+    for k, (dy, dx) in enumerate(_NEIGHBOURS):
+        here = k_used == k
+        ej = [jnp.where(here, grid.at(e[c], dy, dx), ej[c]) for c in range(3)]
+    ej = _materialize(flag, ej)
     linked = k_used >= 0
     dist = jnp.where(linked, jnp.sqrt(sum((e0[c] - ej[c]) ** 2 for c in range(3))), 2.0)
     inv_d = jnp.where(linked & (dist > 0), 1.0 / jnp.where(dist > 0, dist, 1.0), 0.0)
@@ -307,7 +310,7 @@ def _cover_bwd(shape, tol, max_growth, margin, res, g):
     ev = sum(e0[c] * v[c] for c in range(3))
     g_c = [g_c[c] - inv_t * (v[c] - e0[c] * ev) for c in range(3)]
     g_points = jnp.stack([grid.unpad(gc).reshape(-1) for gc in g_c], -1)
-    g_radii = g * jnp.where(branch == 0, 1.0, jnp.where(branch == 2, max_growth, 0.0))
+    g_radii = g * jnp.where(branch <= 0, 1.0, jnp.where(branch == 2, max_growth, 0.0))
     return (g_points.astype(t.dtype), grid.unpad(g_radii).reshape(-1).astype(t.dtype),
             np.zeros(valid.shape, jax.dtypes.float0), jnp.zeros_like(depth_src))
 

@@ -207,3 +207,27 @@ def test_a_tiny_synthetic_measurement_end_to_end():
     rows = [("pixel", syn.summarize(records, spec)), ("last", syn.summarize(last, spec))]
     tables = syn.summary_tables(rows, spec)
     assert len(tables) == 3 and all("pixel" in t and "last" in t for t in tables)
+
+
+@pytest.mark.slow
+def test_pinholes_main_writes_json(tmp_path):
+    # Issue 23's measurement on one drive and one forward distance, without the demo, the
+    # bench and the network: the planes and the drive, recorded and tabulated.
+    ph = load_script("pinholes")
+    out = tmp_path / "pinholes.json"
+    rc = ph.main(["--stages", "middle", "--seeds", "100", "--t-starts", "0", "--ks", "5",
+                  "--forward", "0.5", "--no-demo", "--no-bench", "--no-net", "--no-progress",
+                  "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["provenance"]["command"][0] == "eval/pinholes.py"
+    ground = res["planes"]["planes"]["ground 0.5 m"]["rows"]
+    # The ground before a camera that drives forward: the source-view radius leaves the
+    # stretched grid open, (F1) covers it.
+    assert ground["none, unclipped"]["holes_pct"][0] > 5.0
+    assert ground["neighbors, unclipped"]["holes_pct"][0] < 1.0
+    rows = res["drives"]["rows"]
+    assert rows["neighbors"]["mean"]["5"]["holes_pct"] < rows["none"]["mean"]["5"]["holes_pct"]
+    assert _finite(rows["neighbors"]["mean"]["5"]["psnr_push_pull"])
+    table = ph.markdown_table(res)
+    assert "| ground 0.5 m | neighbors |" in table and "| neighbors |" in table

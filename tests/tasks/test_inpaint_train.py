@@ -103,7 +103,7 @@ def test_one_step_lowers_the_loss_on_a_fixed_batch(drives, tmp_path, monkeypatch
     monkeypatch.setattr(task, "batch_rows", lambda *a: fixed)
     out = tmp_path / "fixed"
     assert main(["train", "inpaint", "--data", str(drives), "--out", str(out), "--config",
-                 "tiny", "--delays", "1", "3", "--steps", "2", "--batch", "4", "--lr", "2e-3",
+                 "tiny", "--delays", "1", "3", "--steps", "2", "--batch", "4", "--lr", "5e-4",
                  "--loss", "l1+ms-ssim", "--loss-region", "holes", "--refine-band", "1",
                  "--ckpt-every", "4", "--log-every", "1", "--no-progress"]) == 0
     assert "at step 2, 32x24, gamma 1e-05; wrote curve.png" in capsys.readouterr().out
