@@ -112,13 +112,19 @@ def _drive(path: Path, stage: str, seed: int, size: tuple[int, int], frames: int
     w, h = size
     cfg = SynthConfig(stage=stage, width=w, height=h, n_frames=frames, rate_hz=RATE_HZ,
                       seed=seed, turning=seed % 2 == 1)
-    meta = path / "sequence.json"
-    if meta.is_file():
-        made = json.loads(meta.read_text()).get("source", {}).get("config", {})
-        want = json.loads(json.dumps(dataclasses.asdict(cfg)))
-        if made == want:
-            return path
+    if made_with(path, cfg):
+        return path
     return generate_sequence(cfg, path, progress=progress, overwrite=True)
+
+
+def made_with(path: Path, cfg) -> bool:
+    """Whether the sequence at ``path`` was generated with the dataclass config ``cfg`` (its
+    sequence.json's ``source.config``), so that it can be reused."""
+    meta = path / "sequence.json"
+    if not meta.is_file():
+        return False
+    made = json.loads(meta.read_text()).get("source", {}).get("config", {})
+    return made == json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 def _room(path: Path, seed: int, size: tuple[int, int], frames: int, progress: bool) -> Path:
@@ -128,12 +134,8 @@ def _room(path: Path, seed: int, size: tuple[int, int], frames: int, progress: b
 
     w, h = size
     cfg = RoomConfig(width=w, height=h, n_frames=frames, rate_hz=RATE_HZ, seed=seed)
-    meta = path / "sequence.json"
-    if meta.is_file():
-        made = json.loads(meta.read_text()).get("source", {}).get("config", {})
-        want = json.loads(json.dumps(dataclasses.asdict(cfg)))
-        if made == want:
-            return path
+    if made_with(path, cfg):
+        return path
     return generate_room(cfg, path, progress=progress, overwrite=True)
 
 
