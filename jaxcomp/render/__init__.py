@@ -111,7 +111,10 @@ def cover_radii(points_dst: jnp.ndarray, radii: jnp.ndarray, valid: jnp.ndarray,
     bounds the growth (a cell stretched more than sqrt(3):1 cannot be covered by round
     spheres without it; what is left of such gaps stays open). It never shrinks a sphere.
 
-    Differentiable (almost everywhere) in the points; O(N), fixed shapes.
+    Differentiable (almost everywhere) in the points and the radii, with a hand-written
+    reverse mode (``_cover_bwd``; the source depths and validity only select); O(N), fixed
+    shapes. The longest and nearest links are found on integer keys that keep 20 of float32's
+    23 mantissa bits, so a radius set by a link is within 2^-20 (float64: 2^-49) of (F1).
 
     Args:
       points_dst: (H W, 3) sphere centres in the display camera frame, row-major over the
