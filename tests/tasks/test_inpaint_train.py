@@ -315,9 +315,13 @@ def test_the_filler_rule(trained, tmp_path):
     assert g.config.hole_fill == "net" and g.params["inpaint"] is not None
     assert g.provenance["gamma_from"] == ("inpainter" if inp.gamma is not None else "default")
     warned = []
+    # 320x180 runs the network at 1/7 (inpaint_scale_for): 46x26, within 2x, no warning; a
+    # 320x24 image cannot be scaled (its height is the trained one): 10x too wide.
     check_filler_size(inp, (320, 180), warn=warned.append)
-    assert len(warned) == 1 and "trained at 32x24; running it at 320x180" in warned[0]
+    assert not warned
+    check_filler_size(inp, (320, 24), warn=warned.append)
+    assert len(warned) == 1 and "trained at 32x24; running it at 320x24" in warned[0]
     check_filler_size(inp, (48, 30), warn=warned.append)
     assert len(warned) == 1  # within 2x: no warning
-    build(GraphSpec(inpaint=str(trained)), 180, 320, warn=warned.append)
+    build(GraphSpec(inpaint=str(trained)), 24, 320, warn=warned.append)
     assert len(warned) == 2  # build warns through the same rule
