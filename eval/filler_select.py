@@ -105,9 +105,7 @@ def real_check(real: dict, method: str) -> dict:
 
 
 def _hd_drives(args, progress: bool) -> list[Path]:
-    import dataclasses
-
-    from jaxcomp.data.synth import SynthConfig, generate_sequence
+    from jaxcomp.data.synth import SynthConfig, generate_sequence, generated_with
 
     out = []
     for seed in args.hd_seeds:
@@ -115,10 +113,7 @@ def _hd_drives(args, progress: bool) -> list[Path]:
         cfg = SynthConfig(stage=stage, width=HD_SIZE[0], height=HD_SIZE[1],
                           n_frames=args.hd_frames, rate_hz=16.0, seed=seed, turning=seed % 2 == 1)
         path = args.hd_work / f"{stage}-s{seed}"
-        meta = path / "sequence.json"
-        want = json.loads(json.dumps(dataclasses.asdict(cfg)))
-        if not (meta.is_file() and json.loads(meta.read_text()).get("source", {})
-                .get("config") == want):
+        if not generated_with(path, cfg):
             generate_sequence(cfg, path, progress=progress, overwrite=True)
         out.append(path)
     return out

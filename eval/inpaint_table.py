@@ -107,34 +107,25 @@ def build_parser() -> argparse.ArgumentParser:
 def _drive(path: Path, stage: str, seed: int, size: tuple[int, int], frames: int,
            progress: bool) -> Path:
     """Renders one drive, or reuses the one at ``path`` if it was made with these settings."""
-    from jaxcomp.data.synth import SynthConfig, generate_sequence
+    from jaxcomp.data.synth import SynthConfig, generate_sequence, generated_with
 
     w, h = size
     cfg = SynthConfig(stage=stage, width=w, height=h, n_frames=frames, rate_hz=RATE_HZ,
                       seed=seed, turning=seed % 2 == 1)
-    if made_with(path, cfg):
+    if generated_with(path, cfg):
         return path
     return generate_sequence(cfg, path, progress=progress, overwrite=True)
-
-
-def made_with(path: Path, cfg) -> bool:
-    """Whether the sequence at ``path`` was generated with the dataclass config ``cfg`` (its
-    sequence.json's ``source.config``), so that it can be reused."""
-    meta = path / "sequence.json"
-    if not meta.is_file():
-        return False
-    made = json.loads(meta.read_text()).get("source", {}).get("config", {})
-    return made == json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 def _room(path: Path, seed: int, size: tuple[int, int], frames: int, progress: bool) -> Path:
     """Renders one procedural room drive, or reuses the one at ``path`` made with these
     settings."""
     from jaxcomp.data.procedural import RoomConfig, generate_room
+    from jaxcomp.data.synth import generated_with
 
     w, h = size
     cfg = RoomConfig(width=w, height=h, n_frames=frames, rate_hz=RATE_HZ, seed=seed)
-    if made_with(path, cfg):
+    if generated_with(path, cfg):
         return path
     return generate_room(cfg, path, progress=progress, overwrite=True)
 

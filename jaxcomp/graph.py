@@ -43,7 +43,7 @@ from jaxcomp.errors import CheckpointError, ConfigError
 __all__ = ["GraphSpec", "Loaded", "Graph", "load", "build", "resolve_gamma", "resolve_gains",
            "DEFAULT_GAMMA", "DEPTH_NET_SHORT_SIDE", "ATTITUDES", "SHIPPED_INPAINTER",
            "shipped_inpainter_path", "resolve_inpainter", "describe_filler",
-           "check_filler_size", "with_filler", "inpaint_scale_for"]
+           "check_filler_size", "with_filler", "inpaint_scale_for", "inpainter_path"]
 
 DEFAULT_GAMMA = 1e-5  # the paper's value for depth comparison and the real-time node
 DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
@@ -134,6 +134,31 @@ def shipped_inpainter_path() -> Path | None:
     return SHIPPED_INPAINTER if (SHIPPED_INPAINTER / "config.json").is_file() else None
 
 
+def inpainter_path(spec: str | os.PathLike | None, what: str = "--inpaint") -> Path | None:
+    """The checkpoint directory an ``inpaint`` setting names (not checked to exist).
+
+    Args:
+      spec: None or "none" (push-pull: no checkpoint), "shipped" (the package's network) or a
+        checkpoint path.
+      what: the option named in the error.
+
+    Returns:
+      The directory, or None for push-pull.
+
+    Raises:
+      CheckpointError: "shipped" where the installation ships no inpainter (one line).
+    """
+    if spec is None or str(spec).lower() == "none":
+        return None
+    if str(spec).lower() != "shipped":
+        return Path(spec)
+    path = shipped_inpainter_path()
+    if path is None:
+        raise CheckpointError(f"{what} shipped: this installation ships no inpainter "
+                              "(jaxcomp/weights/inpaint_small is missing)")
+    return path
+
+
 def resolve_inpainter(spec: str | os.PathLike | None):
     """Loads the filler an ``inpaint`` setting names.
 
@@ -150,15 +175,9 @@ def resolve_inpainter(spec: str | os.PathLike | None):
     # local: start-up time (the CLI's parsers import GraphSpec)
     from jaxcomp.models.inpaint import load_inpainter
 
-    if spec is None or str(spec).lower() == "none":
+    path = inpainter_path(spec)
+    if path is None:
         return None
-    if str(spec).lower() == "shipped":
-        path = shipped_inpainter_path()
-        if path is None:
-            raise CheckpointError("--inpaint shipped: this installation ships no inpainter "
-                                  "(jaxcomp/weights/inpaint_small is missing)")
-    else:
-        path = Path(spec)
     if not path.exists():
         raise CheckpointError(f"--inpaint {spec}: no such checkpoint directory")
     return load_inpainter(path)

@@ -676,7 +676,7 @@ def net_inputs(config: PipelineConfig, rgb: Array, images: Array, holes: Array,
 
 
 def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: Array,
-             depth: Array | None = None, frame_features=None) -> Array:
+             depth: Array | None = None, frame_features=None, return_aux: bool = False):
     """The learned inpainter on F renders of one frame, composited into the renders.
 
     The network (inference mode: BatchNorm's running statistics) sees I_t once, broadcast
@@ -692,9 +692,12 @@ def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: A
       depth: (F, H, W) render depth, for a model with ``depth_input``.
       frame_features: the frame stream's encoder levels (:func:`frame_features` of ``rgb``),
         or None to encode ``rgb`` here.
+      return_aux: also return what the network saw and said, at its own size
+        (``inpaint_scale``): {"holes": (F, h, w) bool, "blend": (F, h, w) a refine network's
+        confidence, or None}.
 
     Returns:
-      (F, H, W, 3) in ``images``' dtype.
+      (F, H, W, 3) in ``images``' dtype; with ``return_aux``, (that, aux).
     """
     # local: start-up time (flax: only a network depth or fill needs the models)
     from jaxcomp.models.inpaint import composite, predict_inpaint
@@ -702,11 +705,14 @@ def net_fill(params, config: PipelineConfig, rgb: Array, images: Array, holes: A
     variables = _inpaint_variables(params)
     model = config.inpaint_model
     rgb_in, img_in, holes_in, depth_in = net_inputs(config, rgb, images, holes, depth)
-    out = predict_inpaint(variables, model, rgb_in, img_in, holes_in, depth_in,
-                          frame_features)
+    out, aux = predict_inpaint(variables, model, rgb_in, img_in, holes_in, depth_in,
+                               frame_features, return_aux=True)
     if config.inpaint_scale > 1:  # back to full size; only the holes (and the band) take it
         out = jax.image.resize(out, (*images.shape[:3], 3), "linear")
-    return composite(images, out, holes, config.refine_band)
+    filled = composite(images, out, holes, config.refine_band)
+    if not return_aux:
+        return filled
+    return filled, {"holes": holes_in, "blend": aux.get("blend")}
 
 
 def push_pull_rgb(image: Array, holes: Array) -> Array:

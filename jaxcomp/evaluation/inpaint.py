@@ -61,7 +61,7 @@ from jaxcomp.evaluation.rows import FINITE, aggregate
 from jaxcomp.evaluation.scoring import score_predictions
 from jaxcomp.graph import inpaint_scale_for, resolve_gamma
 from jaxcomp.metrics import ms_ssim_max_scales
-from jaxcomp.models.inpaint import apply_inpaint, load_inpainter
+from jaxcomp.models.inpaint import load_inpainter
 from jaxcomp.tasks.inpaint import check_delays, load_frames, render_config
 
 __all__ = ["InpaintEvalConfig", "INPAINT_METRICS", "BASELINES", "inpaint_jobs",
@@ -236,18 +236,18 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
     gamma0 = resolve_gamma(config.gamma)[0]
     pp_cfg = dataclasses.replace(rcfg, hole_fill="push_pull")
     push_pull = jax.jit(pipeline.fill_holes, static_argnums=0)
-    net_fill = jax.jit(pipeline.net_fill, static_argnums=1)
+    net_fill = jax.jit(functools.partial(pipeline.net_fill, return_aux=True),
+                       static_argnums=1)
 
-    @functools.partial(jax.jit, static_argnums=1)
-    def blend(variables, cfg, src, raw, holes, depth):
-        # A refine network's confidence a, meaned over its holes: how much of its own image
-        # the fill uses (0: push-pull's fill unchanged).
-        src, raw, holes, depth = pipeline.net_inputs(cfg, src, raw, holes, depth)
-        _, aux = apply_inpaint(variables, cfg.inpaint_model, src, raw, holes, depth)
-        m = holes.astype(jnp.float32)
-        n = jnp.sum(m, axis=(1, 2))
-        return jnp.where(n > 0, jnp.sum(aux["blend"] * m, axis=(1, 2)) / jnp.maximum(n, 1),
-                         jnp.nan)
+    def blend(aux) -> np.ndarray:
+        # A refine network's confidence a, meaned over the holes it saw, per render: how much
+        # of its own image the fill uses (0: push-pull's fill unchanged); NaN without one.
+        if aux is None or aux["blend"] is None:
+            return np.full(F, np.nan)
+        m = np.asarray(aux["holes"], np.float64)
+        n = m.sum(axis=(1, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(n > 0, (np.asarray(aux["blend"]) * m).sum(axis=(1, 2)) / n, np.nan)
     nets = []
     for name, inp in fillers:
         # As the graph runs it (jaxcomp.graph.with_filler): at its trained scale.
@@ -300,14 +300,10 @@ def evaluate_inpaint(jobs: list[tuple], size: tuple[int, int], fillers: list[tup
                 t0 = time.perf_counter()
                 pred = jax.block_until_ready(fn())
                 seconds[name] += time.perf_counter() - t0
+                pred, aux = pred if isinstance(pred, tuple) else (pred, None)
                 for k, v in _frame_scores(np.asarray(pred), gt, holes, scales).items():
                     per[name][k].append(v)
-                per[name]["blend"].append(np.full(F, np.nan))
-            for name, p, cfg, g in nets:
-                if cfg.inpaint_model.refine:
-                    raw_g, holes_g, depth_g = renders[g]
-                    per[name]["blend"][-1] = np.asarray(blend(p["inpaint"], cfg, src, raw_g,
-                                                              holes_g, depth_g))
+                per[name]["blend"].append(blend(aux))
             bar.update(1)
         for name in methods:
             fps = F * len(frames) / max(seconds[name], 1e-9)

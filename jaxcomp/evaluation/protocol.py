@@ -328,10 +328,8 @@ def run(plan: EvalPlan, progress: bool = True,
     inputs = list(plan.paths) + ([config.graph.depth] if config.uses_network else [])
     inputs += [config.lpips_weights] if lpips_metric is not None else []
     inputs += [plan.dynamics.path] if plan.dynamics is not None else []
-    if plan.inpainter is not None and config.graph.inpaint:
-        inp = config.graph.inpaint
-        inputs.append(str(graph.shipped_inpainter_path()) if str(inp).lower() == "shipped"
-                      else inp)
+    if plan.inpainter is not None:
+        inputs.append(str(graph.inpainter_path(config.graph.inpaint)))
     if lpips_metric is not None:
         lpips_note = lpips_metric.path
     else:

@@ -562,8 +562,8 @@ def apply_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: ja
 
 
 def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: jax.Array,
-                    holes: jax.Array, depth: jax.Array | None = None, frame_features=None
-                    ) -> jax.Array:
+                    holes: jax.Array, depth: jax.Array | None = None, frame_features=None,
+                    return_aux: bool = False):
     """Inference (running BatchNorm statistics) on one image or a batch.
 
     Args:
@@ -576,9 +576,12 @@ def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: 
         depth: float (H, W) or (B, H, W) render depth [m], for ``config.depth_input``.
         frame_features: :func:`encode_frame` of ``frame`` (optional; the same output, with
             the frame's encoder pass done beforehand).
+        return_aux: also return :func:`apply_inpaint`'s aux (batched), e.g. a refine
+            network's ``"blend"``.
 
     Returns:
-        float32 (H, W, 3) or (B, H, W, 3) in [0, 1], shaped like ``render``.
+        float32 (H, W, 3) or (B, H, W, 3) in [0, 1], shaped like ``render``; with
+        ``return_aux``, (that, aux).
     """
     single = render.ndim == 3
     if frame.ndim == 3:
@@ -586,9 +589,10 @@ def predict_inpaint(variables, config: InpaintConfig, frame: jax.Array, render: 
     if single:
         render, holes = render[None], holes[None]
         depth = None if depth is None else depth[None]
-    out, _ = apply_inpaint(variables, config, frame, render, holes, depth,
-                           frame_features=frame_features)
-    return out[0] if single else out
+    out, aux = apply_inpaint(variables, config, frame, render, holes, depth,
+                             frame_features=frame_features)
+    out = out[0] if single else out
+    return (out, aux) if return_aux else out
 
 
 def encode_frame(variables, config: InpaintConfig, frame: jax.Array) -> tuple[jax.Array, ...]:

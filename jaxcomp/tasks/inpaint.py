@@ -76,7 +76,7 @@ from jaxcomp.checkpoint import CONFIG_NAME, save_checkpoint
 from jaxcomp.data import load_sequence, resolve_sequences
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError, SequenceError
-from jaxcomp.graph import resolve_gamma, shipped_inpainter_path
+from jaxcomp.graph import inpainter_path, resolve_gamma
 
 # The loaded filler is the model's (jaxcomp.models.inpaint); re-exported for training's users.
 from jaxcomp.models.inpaint import (
@@ -699,13 +699,9 @@ def _model_config(config: InpaintTrainConfig):
         return variant_config(config.config or DEFAULT_CONFIG, depth_input=config.depth_input,
                               refine=config.refine), None
 
-    init = config.init
-    if init == "shipped":  # the package's own weights: finetune them on the user's data
-        init = shipped_inpainter_path()
-        if init is None:
-            raise CheckpointError("--init shipped: this installation ships no inpainter "
-                                  "(jaxcomp/weights/inpaint_small is missing)")
-    if not Path(init).exists():
+    # "shipped": the package's own weights, to finetune on the user's data.
+    init = inpainter_path(config.init, what="--init")
+    if init is None or not init.exists():
         raise CheckpointError(f"{config.init}: --init checkpoint not found")
     variables, model = load_inpaint_model(init)
     model = model.replace(dtype="float32")

@@ -74,3 +74,14 @@ def test_a_drive_is_a_valid_sequence_and_reproducible(tmp_path):
 def test_bad_settings_are_refused_in_one_line(kw, match):
     with pytest.raises((ConfigError, SequenceError), match=match):
         pr.RoomConfig(**kw)
+
+
+def test_a_script_can_tell_a_drive_made_with_its_settings(tmp_path):
+    from jaxcomp.data.synth import generated_with
+
+    cfg = pr.RoomConfig(width=32, height=24, n_frames=2, seed=5, objects=(1, 2))
+    path = pr.generate_room(cfg, tmp_path / "r", progress=False)
+    assert generated_with(path, cfg)
+    assert not generated_with(path, pr.RoomConfig(width=32, height=24, n_frames=2, seed=6,
+                                                  objects=(1, 2)))
+    assert not generated_with(tmp_path / "missing", cfg)

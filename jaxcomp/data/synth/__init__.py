@@ -41,7 +41,7 @@ from jaxcomp.data.synth.world import (
     surface_for,
     world_for,
 )
-from jaxcomp.data.synth.writer import check_synth_outputs, generate_sequence
+from jaxcomp.data.synth.writer import check_synth_outputs, generate_sequence, generated_with
 
 __all__ = [
     "ROW_SPACING",
@@ -66,6 +66,7 @@ __all__ = [
     "SynthFrame",
     "synth_frame",
     "generate_sequence",
+    "generated_with",
     "check_synth_outputs",
     "CMD_RATE_HZ",
     "HEADLAND_WIDTH",

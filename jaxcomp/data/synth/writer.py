@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -16,6 +17,25 @@ from jaxcomp.data.synth.raycast import render_view
 from jaxcomp.data.synth.trajectory import simulate_trajectory
 from jaxcomp.data.synth.world import world_for
 from jaxcomp.errors import JaxcompError, SequenceError
+
+
+def generated_with(path: str | os.PathLike, config) -> bool:
+    """Whether the sequence at ``path`` was generated with the dataclass ``config`` (its
+    sequence.json's ``source.config``, as :func:`generate_sequence` and
+    :func:`jaxcomp.data.procedural.generate_room` record it), so that a script can reuse it.
+
+    Args:
+      path: a sequence directory (it need not exist).
+      config: a SynthConfig, RoomConfig or another dataclass a generator records.
+
+    Returns:
+      True when it exists and its recorded config equals ``config``'s JSON form.
+    """
+    meta = Path(path) / "sequence.json"
+    if not meta.is_file():
+        return False
+    made = (json.loads(meta.read_text()).get("source") or {}).get("config")
+    return made == json.loads(json.dumps(asdict(config)))
 
 
 def generate_sequence(
