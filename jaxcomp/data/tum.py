@@ -51,7 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxcomp._io import check_output
-from jaxcomp.data.poses import pose_from_tq, slerp
+from jaxcomp.data.poses import interpolate_poses, pose_from_tq
 from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 from jaxcomp.data.sequence.reader import decode_image
 from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN, K_problem
@@ -302,16 +302,8 @@ def interpolate_groundtruth(stamps: np.ndarray, tq: np.ndarray, query: np.ndarra
     gap = np.where(inside, stamps[jc] - stamps[np.maximum(j - 1, 0)], np.inf)
     ok = exact | (inside & (gap <= max_gap_s + _SLACK_S))
     poses = np.repeat(np.eye(4)[None], query.size, axis=0)
-    if not ok.any():
-        return poses, ok
-    q = query[ok]
-    if n == 1:
-        poses[ok] = pose_from_tq(tq[:1, :3], tq[:1, 3:])
-        return poses, ok
-    i = np.clip(np.searchsorted(stamps, q, side="right") - 1, 0, n - 2)
-    alpha = (q - stamps[i]) / (stamps[i + 1] - stamps[i])
-    t = (1 - alpha)[:, None] * tq[i, :3] + alpha[:, None] * tq[i + 1, :3]
-    poses[ok] = pose_from_tq(t, slerp(tq[i, 3:], tq[i + 1, 3:], alpha))
+    if ok.any():  # every ok query lies within the samples' span
+        poses[ok] = interpolate_poses(stamps, pose_from_tq(tq[:, :3], tq[:, 3:]), query[ok])
     return poses, ok
 
 
