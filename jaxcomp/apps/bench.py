@@ -56,7 +56,7 @@ import numpy as np
 from jaxcomp._io import repo_relative
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
-from jaxcomp.graph import GraphSpec, inpaint_scale_for
+from jaxcomp.graph import GraphSpec
 from jaxcomp.graph import build as build_graph
 from jaxcomp.graph import load as load_graph_files
 
@@ -232,10 +232,9 @@ RUNTIME_WHAT = {
 
 
 def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height: int,
-                say: Callable[[str], None], trained_size: tuple[int, int] | None = None
-                ) -> dict:
-    """One size's row: compile times, compensate's timing and the stage split; a learned
-    filler (trained at ``trained_size``) runs at the graph's scale for the size."""
+                say: Callable[[str], None]) -> dict:
+    """One size's row: compile times, compensate's timing and the stage split of the graph
+    ``pconfig`` (built for this size: :func:`jaxcomp.graph.build`)."""
     # local: start-up time (`jaxcomp bench --help` imports this module)
     import jax
     import jax.numpy as jnp
@@ -247,10 +246,6 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
                                     seed=config.seed), dropouts=DROPOUTS)
     rgb, depth, K, T_src = frame.rgb, frame.depth, frame.K, frame.T_world_camera
     poses = ahead_poses(T_src, config.frames, config.forward_m, config.yaw_deg)
-    pconfig = dataclasses.replace(pconfig, height=height, width=width)
-    if pconfig.hole_fill == "net":  # the learned filler at its trained scale for this size
-        pconfig = dataclasses.replace(pconfig, inpaint_scale=inpaint_scale_for(
-            trained_size, width, height))
     sensor = pconfig.depth_model is None
     put = lambda x: jax.device_put(x, device)  # noqa: E731
     params = put(params)
@@ -383,10 +378,12 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
     # with --device cpu, pin the CPU's lowering.
     lowering = "auto" if device.platform == jax.default_backend() else (
         "scatter" if device.platform == "cpu" else "tiled")
-    w0, h0 = config.sizes[0]
-    # No warning of the filler's training size: it is about fill quality, not speed.
-    g = build_graph(loaded, h0, w0, warn=lambda _m: None, lowering=lowering)
-    pconfig, params, filler_info = g.config, g.params, _filler_info(g)
+    # The graph as each size runs it (a learned filler's scale follows the size). No warning
+    # of the filler's training size: it is about fill quality, not speed.
+    graphs = {(w, h): build_graph(loaded, h, w, warn=lambda _m: None, lowering=lowering)
+              for w, h in config.sizes}
+    g = graphs[config.sizes[0]]
+    pconfig, filler_info = g.config, _filler_info(g)
     resolved = pconfig.render_config().resolved_lowering()
     result: dict[str, Any] = {
         "config": {**dataclasses.asdict(config), "graph": config.graph.to_json()},
@@ -407,9 +404,8 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
             for w, h in config.sizes}
     with jax.default_device(device):
         for w, h in config.sizes:
-            row = _bench_size(config, pconfig, params, device, w, h, say,
-                              None if loaded.inpainter is None
-                              else loaded.inpainter.image_size)
+            gs = graphs[(w, h)]
+            row = _bench_size(config, gs.config, gs.params, device, w, h, say)
             result["sizes"].append(row)
             say(f"{w}x{h}: compensate {row['compensate']['median_ms']:.1f} ms, "
                 f"{row['compensate_over_render']:.2f}x the render")
