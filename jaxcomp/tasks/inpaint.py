@@ -530,20 +530,22 @@ def augment_pairs(rng: jax.Array, frame: jax.Array, render: jax.Array, holes: ja
     noise = u(ks[9], 0.0, 0.03)
     valid = (~holes).astype(jnp.float32)[..., None]
 
-    def colour(x, i):
-        mean = jnp.mean(frame[i], axis=(0, 1))
-        x = jnp.take(x, perm[i], axis=-1) * wb[i]
-        grey = jnp.mean(x, axis=-1, keepdims=True)
-        x = grey + sat[i] * (x - grey)
-        x = jnp.take(mean, perm[i]) * wb[i] + contrast[i] * (x - jnp.take(mean, perm[i]) * wb[i])
-        return jnp.clip(bright[i] * x, 0.0, 1.0) ** gamma[i]
-
     def one(i, k):
+        # The contrast pivot: the frame's mean colour, mapped like the pixels (one per pair).
+        pivot = jnp.take(jnp.mean(frame[i], axis=(0, 1)), perm[i]) * wb[i]
+
+        def colour(x):
+            x = jnp.take(x, perm[i], axis=-1) * wb[i]
+            grey = jnp.mean(x, axis=-1, keepdims=True)
+            x = grey + sat[i] * (x - grey)
+            x = pivot + contrast[i] * (x - pivot)
+            return jnp.clip(bright[i] * x, 0.0, 1.0) ** gamma[i]
+
         kf, kr, kt = jax.random.split(k, 3)
-        f = _blur(colour(frame[i], i), sigma[i])
-        t = _blur(colour(target[i], i), sigma[i])
+        f = _blur(colour(frame[i]), sigma[i])
+        t = _blur(colour(target[i]), sigma[i])
         v = valid[i]
-        r = colour(render[i], i) * v
+        r = colour(render[i]) * v
         r = jnp.where(v > 0, _blur(r, sigma[i]) / jnp.maximum(_blur(v, sigma[i]), 1e-3), r)
         add = lambda x, kk: jnp.clip(x + noise[i] * jax.random.normal(kk, x.shape), 0.0, 1.0)  # noqa: E731
         return add(f, kf), add(r, kr), add(t, kt)
