@@ -47,9 +47,11 @@ __all__ = ["GraphSpec", "Loaded", "Graph", "load", "build", "resolve_gamma", "re
 
 DEFAULT_GAMMA = 1e-5  # the paper's value for depth comparison and the real-time node
 DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
-# jaxcomp.kinematics.ATTITUDES (spelled out so that the spec imports without jax), and the
-# "recorded" oracle of the offline evaluation (the recorded z, roll and pitch at each target).
-ATTITUDES = ("hold", "rate", "damped", "recorded")
+# jaxcomp.pipeline.ATTITUDES (spelled out so that the spec imports without jax): the
+# extrapolations, the "recorded" oracle of the offline evaluation (the recorded z, roll and
+# pitch at each target) and "ground" (the base placed on the ground memory, issue 22).
+ATTITUDES = ("hold", "rate", "damped", "recorded", "ground")
+GROUND_FALLBACKS = ("hold", "damped")
 RADII = ("pixel", "paper")
 # PipelineConfig.cover (jaxcomp.render.COVER_RULES; not imported here: start-up time).
 COVERS = ("neighbors", "none")
@@ -74,10 +76,17 @@ class GraphSpec:
       mu, eta: slip gains of the rollout (> 0; excluded by ``dynamics``).
       dynamics: a dynamics.json (or a ``jaxcomp train dynamics`` workdir holding one): mu,
         eta (and gamma) of the stream's group.
-      attitude: how the rollout predicts (z, roll, pitch): "hold", "rate", "damped", or the
-        offline evaluation's "recorded" oracle (the graph then holds, and the recorded
-        attitude replaces it outside the rollout).
+      attitude: how the rollout predicts (z, roll, pitch): "hold", "rate", "damped", the
+        offline evaluation's "recorded" oracle (the plan carries the recorded attitude), or
+        "ground" (the base placed on a ground memory of the received frames; needs the
+        robot's wheelbase and track).
       attitude_tau: tau [s] of "damped" (> 0; None: the pipeline's).
+      wheelbase, track: the robot's wheel geometry [m] for ``attitude="ground"`` (None: the
+        stream's sequence.json ``robot`` block); given, they override it.
+      ground_fallback: what "ground" blends towards on unseen ground, "hold" or "damped".
+      ground_extent, ground_cell: the ground memory's side and cell [m] (None: the
+        :class:`jaxcomp.ground.GroundConfig` defaults, 4 m at 4 cm).
+      ground_tau: the memory's evidence decay time constant [s] (None: the default, 10 s).
       radius: the sphere-radius rule, "pixel" or "paper".
       footprint: the "pixel" rule's radius in source pixels (> 0; None: the pipeline's).
       cover: "neighbors" (spheres grow at each display pose to cover their neighbours, the
@@ -96,6 +105,12 @@ class GraphSpec:
     dynamics: str | None = setting(None, kind="str")
     attitude: str = setting("hold", choices=ATTITUDES)
     attitude_tau: float | None = setting(None, gt=0.0, le=1e6)
+    wheelbase: float | None = setting(None, gt=0.0, le=20.0)
+    track: float | None = setting(None, gt=0.0, le=20.0)
+    ground_fallback: str = setting("hold", choices=GROUND_FALLBACKS)
+    ground_extent: float | None = setting(None, gt=0.0, le=1000.0)
+    ground_cell: float | None = setting(None, gt=0.0, le=10.0)
+    ground_tau: float | None = setting(None, gt=0.0, le=1e6)
     radius: str = setting("pixel", choices=RADII)
     footprint: float | None = setting(None, gt=0.0, le=1e3)
     cover: str = setting("neighbors", choices=COVERS)
@@ -116,11 +131,44 @@ class GraphSpec:
         if self.depth_short_side is not None and self.depth_short_side % 14:
             raise ConfigError(f"graph: depth_short_side must be a multiple of 14 (the patch "
                               f"size), got {self.depth_short_side}")
-        if self.attitude_tau is not None and self.attitude != "damped":
+        if self.attitude_tau is not None and self.attitude != "damped" and not (
+                self.attitude == "ground" and self.ground_fallback == "damped"):
             raise ConfigError("graph: attitude_tau is the time constant of attitude=damped")
+        ground_only = [k for k in ("ground_extent", "ground_cell", "ground_tau")
+                       if getattr(self, k) is not None]
+        if self.ground_fallback != "hold":
+            ground_only.append("ground_fallback")
+        if ground_only and self.attitude != "ground":
+            raise ConfigError(f"graph: {', '.join(ground_only)} set the ground memory of "
+                              "attitude=ground")
+        if (self.wheelbase is None) != (self.track is None):
+            raise ConfigError("graph: give the robot's wheelbase and track together")
+        if self.attitude == "ground":
+            self.ground_config()  # its domain errors, in one line, at once
 
     def replace(self, **changes) -> GraphSpec:
         return dataclasses.replace(self, **changes)
+
+    def ground_config(self):
+        """The :class:`jaxcomp.ground.GroundConfig` of ``attitude="ground"``'s memory, or None."""
+        if self.attitude != "ground":
+            return None
+        from jaxcomp.ground import GroundConfig  # local: the spec imports without jax
+
+        given = {"extent_m": self.ground_extent, "cell_m": self.ground_cell,
+                 "tau_s": self.ground_tau}
+        return GroundConfig(**{k: float(v) for k, v in given.items() if v is not None})
+
+    def robot_for(self, meta=None):
+        """The :class:`jaxcomp.ground.Robot` of a stream: ``wheelbase``/``track`` when given,
+        else its sequence.json's ``robot`` block (``meta.robot``); None when neither has one.
+        """
+        from jaxcomp.ground import Robot  # local: the spec imports without jax
+
+        if self.wheelbase is not None:
+            return Robot(float(self.wheelbase), float(self.track))
+        r = getattr(meta, "robot", None)
+        return None if r is None else Robot(float(r.wheelbase_m), float(r.track_m))
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -425,6 +473,8 @@ class Graph(NamedTuple):
       gains: (mu, eta) the rollout starts with (where the online adapter starts from).
       use_sensor_depth: lift frames with their sensor depth (else the network).
       spec: the settings it was built from.
+      robot: the :class:`jaxcomp.ground.Robot` the base is placed with
+        (``attitude="ground"``), else None.
     """
 
     config: Any
@@ -433,6 +483,7 @@ class Graph(NamedTuple):
     gains: tuple[float, float]
     use_sensor_depth: bool
     spec: GraphSpec
+    robot: Any = None
 
     def with_hole_fill(self, hole_fill: str, **changes):
         """The same PipelineConfig with another hole filler ("push_pull" or "none")."""
@@ -465,8 +516,16 @@ def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
     spec = loaded.spec
     used = resolve_gains(spec, loaded.dynamics, meta, loaded.inpainter)
     settings: dict[str, Any] = {"radius_rule": spec.radius, "depth_model": loaded.depth_config,
-                                "attitude": "hold" if spec.attitude == "recorded"
-                                else spec.attitude}
+                                "attitude": spec.attitude}
+    robot = None
+    if spec.attitude == "ground":
+        robot = spec.robot_for(meta)
+        if robot is None:
+            where = getattr(meta, "name", None) or "the stream"
+            raise ConfigError(f"--attitude ground needs the robot's wheel geometry: {where} "
+                              "has no sequence.json robot block; give --wheelbase M --track M")
+        settings["ground"] = spec.ground_config()
+        settings["ground_fallback"] = spec.ground_fallback
     if spec.attitude_tau is not None:
         settings["attitude_tau"] = float(spec.attitude_tau)
     if spec.footprint is not None:
@@ -487,9 +546,15 @@ def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
                   "gamma": used["gamma"], "gamma_from": used["gamma_from"],
                   "mu": used["mu"], "eta": used["eta"], "attitude": spec.attitude,
                   "adapt": bool(spec.adapt)}
+    if robot is not None:
+        provenance["robot"] = {"wheelbase_m": robot.wheelbase, "track_m": robot.track,
+                               "from": "options" if spec.wheelbase is not None
+                               else "sequence.json"}
+        provenance["ground"] = dataclasses.asdict(settings["ground"]) | {
+            "fallback": spec.ground_fallback}
     if loaded.dynamics is not None:
         provenance["dynamics"] = {"file": used["file"], "group": used["group"],
                                   "mu": used["mu"], "eta": used["eta"],
                                   "gamma": used["gamma"], "gamma_from": used["gamma_from"]}
     return Graph(config, params, provenance, (used["mu"], used["eta"]),
-                 loaded.use_sensor_depth, spec)
+                 loaded.use_sensor_depth, spec, robot)

@@ -31,13 +31,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import camera, fill, kinematics, render
+from jaxcomp import camera, fill, ground, kinematics, render
 from jaxcomp.errors import SequenceError
 
 Array = jnp.ndarray
 
 DEFAULT_GAMMA = 1e-5  # the paper's value for depth comparison and the real-time node
 HOLE_FILLS = ("push_pull", "net", "none")
+# Every attitude model of the rollout: kinematics' extrapolations, the recorded oracle (the
+# plan's recorded_zrp) and the ground memory's placement (the plan's ground and robot). The one
+# vocabulary of every command (issue 22).
+ATTITUDES = kinematics.ATTITUDES + ("recorded", "ground")
+GROUND_FALLBACKS = ("hold", "damped")
 
 
 class PoseTarget(NamedTuple):
@@ -65,6 +70,14 @@ class KinematicPlan(NamedTuple):
         odometry (:func:`jaxcomp.kinematics.attitude_rates`; zeros where unknown); read by
         ``PipelineConfig.attitude`` "rate" and "damped".
 
+      recorded_zrp: (F, 3) the base's recorded (z, roll, pitch) at the display times, read
+        by ``attitude="recorded"`` (the offline oracle, and the recorded-attitude fit of
+        ``train dynamics``), else None.
+      ground: the :class:`jaxcomp.ground.GroundMemory` of the frames received up to the last
+        one (never later ones), read by ``attitude="ground"``, else None.
+      robot: the :class:`jaxcomp.ground.Robot` wheel geometry the base is placed with (for
+        ``attitude="ground"``), else None.
+
     "The last frame" is the odometry the rollout starts from: the image's frame, or a later
     one where odometry arrives ahead of the video (``plan_from_sequence(odom_frame=...)``).
     """
@@ -75,6 +88,9 @@ class KinematicPlan(NamedTuple):
     display_times: Array
     T_base_camera: Array
     rates0: Array
+    recorded_zrp: Array | None = None
+    ground: ground.GroundMemory | None = None
+    robot: ground.Robot | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,10 +117,18 @@ class PipelineConfig:
         inpainter, ``inpaint_model`` with weights ``params["inpaint"]``) or "none".
       substeps: integration steps per display interval of the kinematic rollout.
       integrator: "arc" (exact per step) or "euler".
-      attitude: how the rollout predicts (z, roll, pitch): "hold" the last odometry's (the
-        default), "rate" extrapolate its rates, "damped" a rate decaying with time constant
-        ``attitude_tau`` (see :func:`jaxcomp.kinematics.extrapolate_attitude`).
+      attitude: how the rollout predicts (z, roll, pitch), one of :data:`ATTITUDES`: "hold"
+        the last odometry's (the default), "rate" extrapolate its rates, "damped" a rate
+        decaying with time constant ``attitude_tau`` (see
+        :func:`jaxcomp.kinematics.extrapolate_attitude`), "recorded" the plan's recorded
+        attitude (an oracle), "ground" the base placed on the plan's ground memory
+        (:func:`ground_attitude`).
       attitude_tau: tau [s] of "damped", > 0.
+      ground: the :class:`jaxcomp.ground.GroundConfig` of the memory ``attitude="ground"``
+        reads and :func:`prepare_frame` fuses (None: the default one, set when the attitude
+        is "ground").
+      ground_fallback: what ``attitude="ground"`` blends towards where the memory has not
+        seen the ground under the wheels: "hold" or "damped".
       near, far: renderer depth normalisation [m] (far >= 1.8 depth_fill.far_depth).
       bg_color: colour of holes when ``hole_fill="none"``.
       lowering: rasterizer lowering ("auto", "scatter" or "tiled").
@@ -139,6 +163,8 @@ class PipelineConfig:
     integrator: str = "arc"
     attitude: str = "hold"
     attitude_tau: float = kinematics.DEFAULT_ATTITUDE_TAU
+    ground: Any = None
+    ground_fallback: str = "hold"
     near: float = 0.05
     far: float = 100.0
     bg_color: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -183,9 +209,17 @@ class PipelineConfig:
         if not (math.isfinite(self.cover_max) and self.cover_max >= 1):
             raise ValueError(f"PipelineConfig.cover_max must be a finite number >= 1, got "
                              f"{self.cover_max}")
-        if self.attitude not in kinematics.ATTITUDES:
+        if self.attitude not in ATTITUDES:
             raise ValueError(f"unknown attitude model {self.attitude!r}; one of "
-                             f"{', '.join(kinematics.ATTITUDES)}")
+                             f"{', '.join(ATTITUDES)}")
+        if self.attitude == "ground" and self.ground is None:
+            object.__setattr__(self, "ground", ground.GroundConfig())
+        if self.ground is not None and not isinstance(self.ground, ground.GroundConfig):
+            raise ValueError(f"PipelineConfig.ground must be a GroundConfig or None, got "
+                             f"{type(self.ground).__name__}")
+        if self.ground_fallback not in GROUND_FALLBACKS:
+            raise ValueError(f"unknown ground_fallback {self.ground_fallback!r}; one of "
+                             f"{', '.join(GROUND_FALLBACKS)}")
         if not (math.isfinite(self.attitude_tau) and self.attitude_tau > 0):
             raise ValueError(f"PipelineConfig.attitude_tau must be a finite number > 0, got "
                              f"{self.attitude_tau}")
@@ -283,7 +317,8 @@ def command_window_size(cmd_times: np.ndarray, spans) -> int:
 def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
                        t_known: float | None = None, window: int | None = None,
                        commands: tuple[np.ndarray, np.ndarray] | None = None,
-                       odom_frame: int | None = None) -> KinematicPlan:
+                       odom_frame: int | None = None, recorded_poses: np.ndarray | None = None,
+                       memory=None, robot=None) -> KinematicPlan:
     """The :class:`KinematicPlan` that rolls a recorded robot forward from one of its frames.
 
     The rollout starts from the odometry of ``odom_frame`` (default: ``frame``, the image's):
@@ -304,6 +339,11 @@ def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
       window: static command window size (None: no padding).
       commands: ``seq.commands()`` if already read, to avoid copying them per call.
       odom_frame: index of the odometry the rollout starts from (default ``frame``).
+      recorded_poses: (F, 4, 4) the recorded camera poses at the display times, for
+        ``attitude="recorded"`` (the plan's ``recorded_zrp``), or None.
+      memory: the :class:`jaxcomp.ground.GroundMemory` of the frames up to ``odom_frame``, for
+        ``attitude="ground"``, or None.
+      robot: the :class:`jaxcomp.ground.Robot` geometry (with ``memory``), or None.
 
     Returns:
       The plan, float32 numpy leaves; its times are relative to ``odom_frame``'s time.
@@ -342,9 +382,14 @@ def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
     state0 = state(odom)
     rates0 = np.zeros(3, f32) if odom == 0 else np.asarray(
         kinematics.attitude_rates(state(odom - 1), state0, f32(ts[odom] - ts[odom - 1])), f32)
+    zrp = None
+    if recorded_poses is not None:
+        T_wb = np.asarray(recorded_poses, np.float64) @ inv_bc
+        zrp = np.asarray(camera.planar_from_pose(np.asarray(T_wb, f32)), f32)[:, 3:]
     return KinematicPlan(state0=state0, command_times=ctimes.astype(f32),
                          commands=cvals.astype(f32), display_times=display_times.astype(f32),
-                         T_base_camera=T_bc.astype(f32), rates0=rates0)
+                         T_base_camera=T_bc.astype(f32), rates0=rates0, recorded_zrp=zrp,
+                         ground=memory, robot=robot)
 
 
 class Compensated(NamedTuple):
@@ -430,19 +475,91 @@ def as_float_image(rgb: Array, dtype=jnp.float32) -> Array:
     return rgb.astype(dtype)
 
 
+def ground_attitude(config: PipelineConfig, plan: KinematicPlan, planar: Array,
+                    fallback: Array) -> Array:
+    """(F, 3) (z, roll, pitch) of the base placed on the plan's ground memory.
+
+    The odometry's attitude at the last frame is measured; what the ground predicts is its
+    change. With P(s) = :func:`jaxcomp.ground.place` of the base at planar state s,
+
+        zrp(t) = zrp0 + c(t) (P(s(t)) - P(s0)) + (1 - c(t)) (fallback(t) - zrp0),     (G1)
+
+    c = c(s0) c(s(t)) per term (the confidences of both placements). On flat ground P is
+    constant and (G1) is ``hold``; on ground the memory has not seen, c = 0 and (G1) is the
+    fallback; in between it blends, finite and differentiable in s (so in mu and eta).
+
+    Args:
+      config: the pipeline's settings (``ground``: the memory's).
+      plan: the plan (its ``ground`` memory, ``robot`` geometry and state0).
+      planar: (F, 3) the rolled-out base (x, y, theta) at the display times.
+      fallback: (F, 3) the fallback model's (z, roll, pitch) at the display times.
+
+    Returns:
+      (F, 3) in ``planar``'s dtype.
+    """
+    if plan.ground is None or plan.robot is None:
+        raise ValueError("attitude='ground' needs the plan's ground memory and robot geometry "
+                         "(KinematicPlan.ground, KinematicPlan.robot)")
+    dtype = planar.dtype
+    mem = jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(
+        jnp.asarray(a).dtype, jnp.floating) else jnp.asarray(a), plan.ground)
+    robot = ground.Robot(*(jnp.asarray(v, dtype) for v in plan.robot))
+    s0 = jnp.asarray(plan.state0, dtype)
+    z0, r0, p0, c0 = ground.place(config.ground, mem, s0[:3], robot)
+    z, r, p, c = ground.place(config.ground, mem, planar, robot)
+    zrp0 = s0[3:]
+    delta = jnp.stack([z - z0, r - r0, p - p0], -1)
+    conf = c * c0
+    return zrp0 + conf * delta + (1.0 - conf) * (fallback - zrp0)
+
+
 def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> Array:
     """(F, 4, 4) camera poses of a :class:`PoseTarget` or of a :class:`KinematicPlan` rolled
-    out with the slip gains of ``params["dynamics"]``."""
+    out with the slip gains of ``params["dynamics"]``.
+
+    The one rollout of every front end (training, adaptation, evaluation, the live feed): the
+    base's (x, y, theta) by Eq. (1) of :mod:`jaxcomp.kinematics`, its (z, roll, pitch) by
+    ``config.attitude``: extrapolated from the plan's state0 and rates0 ("hold", "rate",
+    "damped"), the plan's ``recorded_zrp`` ("recorded"), or :func:`ground_attitude`
+    ("ground").
+    """
     if isinstance(target, PoseTarget):
         return jnp.asarray(target.T_world_camera, dtype)
-    if isinstance(target, KinematicPlan):
-        mu, eta = slip_gains(params)
-        return kinematics.rollout_cameras(
-            target.state0, target.command_times, target.commands, target.display_times,
-            target.T_base_camera, mu, eta, config.substeps, config.integrator,
-            rates0=target.rates0, attitude=config.attitude, tau=config.attitude_tau
-        ).astype(dtype)
-    raise TypeError(f"target must be a PoseTarget or KinematicPlan, got {type(target)}")
+    if not isinstance(target, KinematicPlan):
+        raise TypeError(f"target must be a PoseTarget or KinematicPlan, got {type(target)}")
+    mu, eta = slip_gains(params)
+    dtype_r = jnp.result_type(float)  # the rollout's float (float64 under x64), as before
+    state0 = jnp.asarray(target.state0, dtype_r)
+    times = jnp.asarray(target.display_times, dtype_r)
+    planar = kinematics.rollout_planar(state0[:3], target.command_times, target.commands,
+                                       times, mu, eta, config.substeps,
+                                       config.integrator).astype(dtype_r)
+    rates0 = jnp.asarray(target.rates0, dtype_r)
+    att = config.attitude
+    if att in kinematics.ATTITUDES:
+        zrp = kinematics.extrapolate_attitude(state0[3:], rates0, times, att,
+                                              config.attitude_tau)
+    elif att == "recorded":
+        if target.recorded_zrp is None:
+            raise ValueError("attitude='recorded' needs the plan's recorded_zrp (the recorded "
+                             "target frames' z, roll, pitch)")
+        zrp = jnp.asarray(target.recorded_zrp, dtype_r)
+    else:  # "ground"
+        fallback = kinematics.extrapolate_attitude(state0[3:], rates0, times,
+                                                   config.ground_fallback,
+                                                   config.attitude_tau)
+        zrp = ground_attitude(config, target, planar, fallback)
+    T_wb = camera.pose_from_planar(planar[:, 0], planar[:, 1], planar[:, 2], zrp[:, 0],
+                                   zrp[:, 1], zrp[:, 2])
+    return camera.camera_pose(T_wb, jnp.asarray(target.T_base_camera, T_wb.dtype)).astype(dtype)
+
+
+def recorded_attitude(poses: Array, T_base_camera: Array) -> Array:
+    """(..., 3) the base's (z, roll, pitch) of recorded camera poses (..., 4, 4): what
+    ``KinematicPlan.recorded_zrp`` holds for the "recorded" attitude."""
+    poses = jnp.asarray(poses)
+    T_bc = jnp.asarray(T_base_camera, poses.dtype)
+    return camera.planar_from_pose(poses @ camera.inverse(T_bc))[..., 3:]
 
 
 def source_depth(params, config: PipelineConfig, rgb: Array, depth: Array | None,
@@ -729,8 +846,8 @@ def compute_dtype(params) -> jnp.dtype:
     return jnp.result_type(jnp.float32, *[d for d in dtypes if jnp.issubdtype(d, jnp.floating)])
 
 
-def _prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
-                   ) -> PreparedFrame:
+def _prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t,
+                   memory=None, time=None):
     dtype = compute_dtype(params)
     rgb = as_float_image(jnp.asarray(rgb_t), dtype)
     K = jnp.asarray(K, dtype)
@@ -739,7 +856,54 @@ def _prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_ca
     cloud = lift_cloud(config, rgb, depth, keep, K, T_src)
     # The filler's frame stream depends on the source frame alone: in the receiver stage,
     # once per frame, not at every display tick.
-    return cloud._replace(frame_features=frame_features(params, config, rgb))
+    cloud = cloud._replace(frame_features=frame_features(params, config, rgb))
+    if memory is None:
+        return cloud
+    return cloud, _fuse(config, memory, ground_depth(config, depth_t, depth), K, T_src, time)
+
+
+def ground_depth(config: PipelineConfig, depth_t, lifted: Array) -> Array:
+    """(H, W) the depth a frame's ground observation is made of: the raw sensor depth (0 or
+    non-finite unknown; never the depth fill's invented sky or holes), else the network's,
+    less what it clipped to the far limit (the sky)."""
+    if depth_t is not None:
+        return jnp.asarray(depth_t, lifted.dtype)
+    return jnp.where(lifted < config.depth_fill.max_depth, lifted, 0.0)
+
+
+def _fuse(config: PipelineConfig, memory, depth, K, T_world_cam, time):
+    if config.ground is None:
+        raise ValueError("a ground memory needs PipelineConfig.ground (attitude='ground')")
+    return ground.update(config.ground, memory, depth, K, T_world_cam, time)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def fuse_ground(config: PipelineConfig, memory, depth, K, T_world_cam, time):
+    """Fuses one received frame's sensor depth into the ground memory, without the rest of
+    the receiver stage: the frames the display skips (dropped behind a newer one, or
+    overtaken on the link) still show the ground the wheels will reach.
+
+    Args:
+      config: the pipeline's settings (``config.ground`` the memory's).
+      memory: the :class:`jaxcomp.ground.GroundMemory`.
+      depth: (H, W) the frame's raw sensor depth [m], 0 or non-finite unknown.
+      K: (3, 3) intrinsics.
+      T_world_cam: (4, 4) the frame's own recorded pose.
+      time: () its time [s] on the memory's clock.
+
+    Returns:
+      The updated memory.
+    """
+    dtype = memory.height.dtype
+    return _fuse(config, memory, jnp.asarray(depth, dtype), jnp.asarray(K, dtype),
+                 jnp.asarray(T_world_cam, dtype), time)
+
+
+def init_ground(config: PipelineConfig, T_world_cam, time=0.0, dtype=jnp.float32):
+    """An empty ground memory for ``config.ground``, centred under the camera pose (4, 4)."""
+    if config.ground is None:
+        raise ValueError("a ground memory needs PipelineConfig.ground (attitude='ground')")
+    return ground.init(config.ground, jnp.asarray(T_world_cam, dtype)[:2, 3], time, dtype=dtype)
 
 
 def _display_frame(params, config: PipelineConfig, cloud: PreparedFrame, target,
@@ -766,8 +930,8 @@ def _compensate(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t
-                  ) -> PreparedFrame:
+def prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam_t,
+                  memory=None, time=None):
     """The receiver stage of :func:`compensate`, as its own jit: depth, fill, point cloud
     (and the learned filler's encoding of the frame).
 
@@ -784,11 +948,16 @@ def prepare_frame(params, config: PipelineConfig, rgb_t, depth_t, K, T_world_cam
       depth_t: (H, W) sensor depth [m] (0 = unknown), or None to run the depth network.
       K: (3, 3) intrinsics.
       T_world_cam_t: (4, 4) camera-to-world pose of the frame.
+      memory: a :class:`jaxcomp.ground.GroundMemory` to fuse the frame into
+        (``attitude="ground"``; :func:`init_ground` makes an empty one), or None.
+      time: () the frame's time [s] on the memory's clock (with ``memory``).
 
     Returns:
-      The :class:`PreparedFrame` (float32; float64 with float64 params).
+      The :class:`PreparedFrame` (float32; float64 with float64 params); with ``memory``,
+      ``(PreparedFrame, memory)``, the memory with this frame's ground fused
+      (:func:`ground_depth`: its raw sensor depth, or the network's).
     """
-    return _prepare_frame(params, config, rgb_t, depth_t, K, T_world_cam_t)
+    return _prepare_frame(params, config, rgb_t, depth_t, K, T_world_cam_t, memory, time)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "return_info"))

@@ -88,9 +88,27 @@ def test_spec_settings_reach_the_pipeline_config():
         24, 32, "damped", 0.2, "paper")
     assert (c.footprint_px, c.depth_fill, c.lowering, c.hole_fill) == (
         2.5, fill, "scatter", "push_pull")
-    # The offline oracle rolls out held; the recorded attitude replaces it outside the graph.
+    # The offline oracle is a mode of the one rollout: the plan carries the recorded attitude.
     assert build(GraphSpec(inpaint="none", attitude="recorded"), 24, 32).config.attitude == \
-        "hold"
+        "recorded"
+
+
+def test_ground_attitude_needs_the_robot_and_takes_its_settings():
+    from types import SimpleNamespace
+
+    from jaxcomp.data.sequence import RobotGeometry
+    from jaxcomp.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--attitude ground needs the robot's wheel geometry"):
+        build(GraphSpec(attitude="ground"), 24, 32)
+    meta = SimpleNamespace(name="s", robot=RobotGeometry(0.29, 0.26), terrain=None)
+    g = build(GraphSpec(attitude="ground", ground_cell=0.05, ground_extent=5.0), 24, 32, meta)
+    assert (g.robot.wheelbase, g.robot.track) == (0.29, 0.26)
+    assert (g.config.ground.cell_m, g.config.ground.extent_m) == (0.05, 5.0)
+    assert g.provenance["robot"]["from"] == "sequence.json"
+    g = build(GraphSpec(attitude="ground", wheelbase=0.5, track=0.4), 24, 32, meta)
+    assert (g.robot.wheelbase, g.robot.track, g.provenance["robot"]["from"]) == (
+        0.5, 0.4, "options")
 
 
 @pytest.mark.parametrize("kw, msg", [
@@ -98,6 +116,10 @@ def test_spec_settings_reach_the_pipeline_config():
     ({"depth_short_side": 28}, "depth_short_side is the depth network's"),
     ({"depth": "net", "depth_short_side": 30}, "must be a multiple of 14"),
     ({"attitude_tau": 0.1}, "attitude_tau is the time constant of attitude=damped"),
+    ({"ground_cell": 0.05}, "ground_cell set the ground memory of attitude=ground"),
+    ({"wheelbase": 0.3}, "give the robot's wheelbase and track together"),
+    ({"attitude": "ground", "ground_cell": 0.03}, "whole number of cells"),
+    ({"attitude": "ground", "ground_tau": -1.0}, "ground_tau"),
     ({"attitude": "spin"}, "attitude must be one of hold, rate, damped, recorded"),
     ({"mu": 1e30}, r"mu must be a finite number in \(0, 100\]"),
     ({"gamma": -1.0}, r"gamma must be a finite number in \(0, 100\]"),

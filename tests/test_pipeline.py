@@ -85,7 +85,8 @@ def test_learnables_live_in_params():
     np.testing.assert_allclose(pipeline.slip_gains(params), (0.8, 1.3), rtol=1e-6)
     # The plan is data: no field of it is a learnable.
     assert set(KinematicPlan._fields) == {"state0", "command_times", "commands",
-                                          "display_times", "T_base_camera", "rates0"}
+                                          "display_times", "T_base_camera", "rates0",
+                                          "recorded_zrp", "ground", "robot"}
     for bad in ({"gamma": 0.0}, {"mu": -1.0}, {"eta": float("nan")}):
         with pytest.raises(ValueError, match="must be a finite number > 0"):
             pipeline.default_params(**bad)
@@ -231,7 +232,8 @@ def test_plan_from_sequence_rates_and_odometry_lead():
     ts = seq.timestamps
     display = ts[[11, 14]] - ts[10]
     p0 = pipeline.plan_from_sequence(seq, 0, ts[[1]] - ts[0])
-    assert all(isinstance(f, np.ndarray) for f in p0) and p0.rates0.shape == (3,)
+    assert all(isinstance(f, np.ndarray) for f in p0[:6]) and p0.rates0.shape == (3,)
+    assert p0.recorded_zrp is None and p0.ground is None and p0.robot is None
     np.testing.assert_array_equal(p0.rates0, 0.0)  # no odometry before frame 0
     p = pipeline.plan_from_sequence(seq, 10, display)
     # (z, roll, pitch) rates: the backward difference of the recorded terrain motion.
