@@ -392,6 +392,57 @@ def plan_from_sequence(seq, frame: int, display_times: np.ndarray,
                          ground=memory, robot=robot)
 
 
+class SequenceGround:
+    """The ground memory of a recorded sequence, fused frame by frame in order: causal.
+
+    ``upto(t)`` is the memory of frames 0..t exactly (each frame's own recorded pose and raw
+    depth, its time relative to frame 0), whatever was asked before: later frames are never
+    read, so a prediction from frame t sees only what had been received by then. Calls with
+    a non-decreasing t fuse each frame once; an earlier t starts again from an empty memory.
+
+    Args:
+      config: a :class:`PipelineConfig` with ``ground`` set.
+      seq: a :class:`jaxcomp.data.Sequence` (timestamps, poses, meta.K, depth(i)).
+      depth: callable i -> (H, W) depth of frame i (default: ``seq.depth(i)``, the sensor's;
+        a network's depth for sequences without one).
+      dtype: the memory's float dtype.
+
+    Raises:
+      SequenceError: a frame has no depth.
+    """
+
+    def __init__(self, config: PipelineConfig, seq, depth=None, dtype=np.float32):
+        if config.ground is None:
+            raise ValueError("a ground memory needs PipelineConfig.ground (attitude='ground')")
+        self.config, self.seq, self.dtype = config, seq, dtype
+        self._depth = depth if depth is not None else seq.depth
+        self._ts = np.asarray(seq.timestamps, np.float64)
+        self._K = np.asarray(seq.meta.K, dtype)
+        self._next = 0
+        self._memory = None
+
+    def upto(self, t: int) -> ground.GroundMemory:
+        """The memory after fusing frames 0..t (device arrays)."""
+        t = int(t)
+        if not 0 <= t < len(self._ts):
+            raise ValueError(f"frame {t} outside the sequence's {len(self._ts)} frames")
+        if t < self._next - 1:
+            self._next, self._memory = 0, None
+        while self._next <= t:
+            i = self._next
+            T = np.asarray(self.seq.poses[i], self.dtype)
+            if self._memory is None:
+                self._memory = init_ground(self.config, T, 0.0, self.dtype)
+            d = self._depth(i)
+            if d is None:
+                raise SequenceError(f"{getattr(self.seq, 'path', 'the sequence')}: frame {i} "
+                                    "has no depth for the ground memory")
+            self._memory = fuse_ground(self.config, self._memory, np.asarray(d, self.dtype),
+                                       self._K, T, self.dtype(self._ts[i] - self._ts[0]))
+            self._next += 1
+        return self._memory
+
+
 class Compensated(NamedTuple):
     """Output of :func:`compensate` (F = number of future frames).
 
@@ -479,14 +530,21 @@ def ground_attitude(config: PipelineConfig, plan: KinematicPlan, planar: Array,
                     fallback: Array) -> Array:
     """(F, 3) (z, roll, pitch) of the base placed on the plan's ground memory.
 
-    The odometry's attitude at the last frame is measured; what the ground predicts is its
-    change. With P(s) = :func:`jaxcomp.ground.place` of the base at planar state s,
+    The odometry's attitude at the last frame is measured; what the ground predicts best is
+    its change. With P(s) = :func:`jaxcomp.ground.place` of the base at planar state s (its
+    z, roll, pitch and confidences c), s0 the last frame's and s(t) the rolled-out one,
 
-        zrp(t) = zrp0 + c(t) (P(s(t)) - P(s0)) + (1 - c(t)) (fallback(t) - zrp0),     (G1)
+        zrp(t) = c0 c1 (zrp0 + P(s(t)) - P(s0)) + c1 (1 - c0) a P(s(t))
+                 + (1 - c1 (c0 + (1 - c0) a)) fallback(t),                         (G1)
 
-    c = c(s0) c(s(t)) per term (the confidences of both placements). On flat ground P is
-    constant and (G1) is ``hold``; on ground the memory has not seen, c = 0 and (G1) is the
-    fallback; in between it blends, finite and differentiable in s (so in mu and eta).
+    per term, with a = 0 for z and 1 for roll and pitch. Where both placements are seen the
+    change is added to the measured attitude (flat ground: exactly ``hold``). Where the
+    ground under the present wheels has not been seen yet (the first metre of a drive: the
+    camera sees the ground from about 0.6 m ahead) but the ground under the future ones has,
+    roll and pitch are read from the memory absolutely (it is in the odometry's world frame,
+    registered by the frames' own poses, so its slopes are the world's); the height is not,
+    since the base origin's height over its contacts is the robot's own. Where neither is
+    seen, the fallback. Finite and differentiable in s (so in mu and eta) everywhere.
 
     Args:
       config: the pipeline's settings (``ground``: the memory's).
@@ -506,11 +564,14 @@ def ground_attitude(config: PipelineConfig, plan: KinematicPlan, planar: Array,
     robot = ground.Robot(*(jnp.asarray(v, dtype) for v in plan.robot))
     s0 = jnp.asarray(plan.state0, dtype)
     z0, r0, p0, c0 = ground.place(config.ground, mem, s0[:3], robot)
-    z, r, p, c = ground.place(config.ground, mem, planar, robot)
+    z1, r1, p1, c1 = ground.place(config.ground, mem, planar, robot)
     zrp0 = s0[3:]
-    delta = jnp.stack([z - z0, r - r0, p - p0], -1)
-    conf = c * c0
-    return zrp0 + conf * delta + (1.0 - conf) * (fallback - zrp0)
+    P1 = jnp.stack([z1, r1, p1], -1)
+    P0 = jnp.stack([z0, r0, p0])
+    a = jnp.asarray([0.0, 1.0, 1.0], dtype)  # roll and pitch may be read absolutely
+    w_delta = c1 * c0
+    w_abs = c1 * (1.0 - c0) * a
+    return w_delta * (zrp0 + P1 - P0) + w_abs * P1 + (1.0 - w_delta - w_abs) * fallback
 
 
 def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> Array:
