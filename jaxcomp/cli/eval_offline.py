@@ -87,11 +87,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "(and gamma) per sequence from its group; excludes --mu/--eta")
     parser.add_argument("--attitude", choices=choices("attitude"), default="hold",
                         help="--poses kinematics: hold the last odometry's z, roll, pitch "
-                        "(default), extrapolate their rates, a damped rate, or take the "
-                        "recorded ones (an oracle, to measure what attitude costs)")
+                        "(default), extrapolate their rates, a damped rate, take the "
+                        "recorded ones (an oracle, to measure what attitude costs), or place "
+                        "the robot on a ground memory of the frames up to t (ground: needs "
+                        "the robot's wheelbase and track)")
     parser.add_argument("--attitude-tau", type=t("attitude_tau"), default=None, metavar="S",
                         help="time constant [s] of --attitude damped, > 0 (default: the "
                         "pipeline's)")
+    parser.add_argument("--wheelbase", type=t("wheelbase"), default=None, metavar="M",
+                        help="--attitude ground: the robot's wheelbase [m] (default: "
+                        "sequence.json's robot block); with --track")
+    parser.add_argument("--track", type=t("track"), default=None, metavar="M",
+                        help="--attitude ground: the robot's track [m]; with --wheelbase")
+    parser.add_argument("--ground-fallback", choices=choices("ground_fallback"), default="hold",
+                        help="--attitude ground: what it blends towards where the memory has "
+                        "not seen the ground under the wheels (default hold)")
     parser.add_argument("--odom-lead", type=t("odom_lead"), default=0, metavar="K",
                         help="--poses kinematics: odometry K >= 0 frames fresher than the "
                         "image (default 0)")
@@ -180,8 +190,18 @@ def _check_paths(args: argparse.Namespace) -> str | None:
         verb = "needs" if len(rollout_only) == 1 else "need"
         raise UsageError(f"{', '.join(rollout_only)} {verb} --poses kinematics (the recorded "
                          "poses are not rolled out)")
-    if args.attitude_tau is not None and args.attitude != "damped":
+    if args.attitude_tau is not None and args.attitude != "damped" and not (
+            args.attitude == "ground" and args.ground_fallback == "damped"):
         raise UsageError("--attitude-tau is the time constant of --attitude damped")
+    ground_only = [o for o, given in (("--wheelbase", args.wheelbase is not None),
+                                      ("--track", args.track is not None),
+                                      ("--ground-fallback", args.ground_fallback != "hold"))
+                   if given]
+    if ground_only and args.attitude != "ground":
+        raise UsageError(f"{', '.join(ground_only)}: the robot's placement on the ground, "
+                         "for --attitude ground")
+    if (args.wheelbase is None) != (args.track is None):
+        raise UsageError("give --wheelbase and --track together")
     if args.data:
         out = check_output(args.out, kind="file", suffixes=(".json",), what="--out")
         if args.report:
@@ -223,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
         depth=args.depth, mu=1.0 if args.mu is None else args.mu,
         eta=1.0 if args.eta is None else args.eta, dynamics=args.dynamics,
         attitude=args.attitude, attitude_tau=args.attitude_tau, gamma=args.gamma,
+        wheelbase=args.wheelbase, track=args.track, ground_fallback=args.ground_fallback,
         inpaint=args.inpaint, radius=args.radius, footprint=args.footprint,
         depth_fill=depth_fill)  # fmt: skip
     config = evaluation.EvalConfig(

@@ -14,8 +14,10 @@
 With ``poses="kinematics"`` the target poses are one :class:`jaxcomp.pipeline.KinematicPlan`
 from frame t, rolled out inside the graph. With an odometry lead K > 0 each delay k starts
 from its own odometry frame t + min(K, k), so its poses are rolled out first (one vmapped,
-jitted call) and given as a :class:`jaxcomp.pipeline.PoseTarget`; so are the poses of the
-``attitude="recorded"`` oracle, whose z, roll and pitch are replaced by the recorded ones.
+jitted call) and given as a :class:`jaxcomp.pipeline.PoseTarget`. Every attitude model is a mode
+of the one rollout (:func:`jaxcomp.pipeline.target_poses`): the ``attitude="recorded"`` oracle's
+plan carries the recorded z, roll and pitch of frames t + k, and ``attitude="ground"``'s the
+ground memory of frames 0..t (:class:`jaxcomp.pipeline.SequenceGround`: never a later frame).
 """
 
 from __future__ import annotations
@@ -92,25 +94,9 @@ def _jitted_each_plan():
     return jax.jit(each, static_argnums=1)
 
 
-def with_recorded_attitude(poses: np.ndarray, recorded: np.ndarray,
-                           T_base_camera: np.ndarray) -> np.ndarray:
-    """Camera poses with the base's x, y, heading of ``poses`` and z, roll, pitch of
-    ``recorded``.
-
-    Args:
-      poses: (F, 4, 4) predicted T_world_camera; recorded: (F, 4, 4) recorded ones.
-      T_base_camera: (4, 4).
-
-    Returns:
-      (F, 4, 4) float64 T_world_camera.
-    """
-
-    inv_bc = np.linalg.inv(T_base_camera)
-    a = np.asarray(camera.planar_from_pose(np.asarray(poses, np.float64) @ inv_bc), np.float64)
-    b = np.asarray(camera.planar_from_pose(np.asarray(recorded, np.float64) @ inv_bc),
-                   np.float64)
-    s = np.concatenate([a[:, :3], b[:, 3:]], -1)
-    return np.asarray(camera.pose_from_planar(*s.T), np.float64) @ T_base_camera
+def _stack_plans(plans: list) -> pipeline.KinematicPlan:
+    """One KinematicPlan of stacked leaves from several (None fields stay None)."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *plans)
 
 
 def _rollout_each(params, config, plans) -> np.ndarray:
@@ -156,15 +142,27 @@ class Predictor:
                      "mu": g.gains[0], "eta": g.gains[1], "gamma": g.provenance["gamma"],
                      "gamma_from": g.provenance["gamma_from"]}
         self.mu, self.eta = g.gains
-        # The oracle rolls the attitude out held, then replaces it (with_recorded_attitude).
-        oracle = config.graph.attitude == "recorded"
+        self.robot = g.robot
+        self.ground = None
+        if config.poses == "kinematics" and g.config.attitude == "ground":
+            self.ground = pipeline.SequenceGround(g.config, seq, depth=self._ground_depth_fn(g))
         # The plan goes into the graph whole unless the poses are made outside it.
-        self.in_graph = config.poses == "kinematics" and config.odom_lead == 0 and not oracle
+        self.in_graph = config.poses == "kinematics" and config.odom_lead == 0
         self.cfg_fill = g.config
         self.cfg_pushpull = g.with_hole_fill("push_pull")
         self.cfg_raw = g.with_hole_fill("none", bg_color=HOLE_COLOR)
         self.pipeline = pipeline
         self.uses_sensor = g.use_sensor_depth
+
+    def _ground_depth_fn(self, g):
+        """Frame i -> the depth its ground observation is made of: the sensor's, or the depth
+        network's on its image (what the receiver would have computed for it)."""
+        if g.use_sensor_depth:
+            return self.seq.depth
+        net = jax.jit(lambda p, rgb: pipeline.ground_depth(
+            g.config, None, pipeline.source_depth(p, g.config, pipeline.as_float_image(rgb),
+                                                  None, self.K, np.eye(4, dtype=np.float32))[0]))
+        return lambda i: net(g.params, self.seq.rgb(i))
 
     # ---------------------------------------------------------------------------- inputs
     def inputs(self, t: int) -> dict:
@@ -187,19 +185,27 @@ class Predictor:
         display = ts[idx] - ts[t]
         # Built once per frame: homography, ours and the raw render all roll out the same plan.
         plan = lead_plans = None
+        gt_poses = self.seq.poses[idx]
+        extra = {}
+        if cfg.graph.attitude == "recorded":
+            extra["recorded_poses"] = gt_poses
+        if self.ground is not None:  # frames 0..t only: what had been received by then
+            extra.update(memory=self.ground.upto(t), robot=self.robot)
         if cfg.poses == "kinematics" and cfg.odom_lead == 0:
             plan = self.pipeline.plan_from_sequence(
                 self.seq, t, display, window=self.window,
-                commands=(self.cmd_times, self.cmd_values))
+                commands=(self.cmd_times, self.cmd_values), **extra)
         elif cfg.poses == "kinematics":
             # One start per plan: delay k rolls out from the odometry of t + min(K, k) alone.
             each = [self.pipeline.plan_from_sequence(
                 self.seq, t, display[j:j + 1], window=self.window,
-                commands=(self.cmd_times, self.cmd_values), odom_frame=t + min(cfg.odom_lead, k))
+                commands=(self.cmd_times, self.cmd_values), odom_frame=t + min(cfg.odom_lead, k),
+                **{**extra, **({"recorded_poses": gt_poses[j:j + 1]}
+                               if "recorded_poses" in extra else {})})
                 for j, k in enumerate(cfg.delays)]
-            lead_plans = type(each[0])(*(np.stack(f) for f in zip(*each, strict=True)))
+            lead_plans = _stack_plans(each)
         return {"t": t, "rgb": rgb, "depth": depth, "pose": self.seq.poses[t],
-                "gt_poses": self.seq.poses[idx], "cmd_times": ctimes, "cmd_values": cvals,
+                "gt_poses": gt_poses, "cmd_times": ctimes, "cmd_values": cvals,
                 "display": display, "plan": plan, "lead_plans": lead_plans}
 
     def _plan(self, inp: dict):
@@ -218,9 +224,16 @@ class Predictor:
         else:
             poses = np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)),
                                np.float64)
-        if self.config.graph.attitude == "recorded":
-            poses = with_recorded_attitude(poses, inp["gt_poses"], self.T_bc)
         return poses
+
+    def attitude_errors(self, inp: dict) -> np.ndarray:
+        """(F, 2, 3) the rollout's base (z, roll, pitch) at each delay ([:, 0]) and the
+        recorded one ([:, 1]), float64 (m, rad): what the attitude RMS of results.json and
+        the report's attitude plot are made of."""
+        inv_bc = np.linalg.inv(self.T_bc)
+        both = np.stack([self._target_poses(inp), inp["gt_poses"]], 1) @ inv_bc
+        return np.asarray(camera.planar_from_pose(np.asarray(both, np.float32)),
+                          np.float64)[..., 3:]
 
     # --------------------------------------------------------------------------- methods
     def last(self, inp: dict) -> np.ndarray:

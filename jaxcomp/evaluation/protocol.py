@@ -280,6 +280,11 @@ def run(plan: EvalPlan, progress: bool = True,
     methods = config.methods
     rows: list[dict] = []
     grids: list[GridFrame] = []
+    # The rollout's attitude against the recorded one (poses="kinematics" only).
+    attitude_rows: list[dict] = []
+    traces: dict[str, dict] = {}
+    rolls_out = config.poses == "kinematics" and any(
+        m == "homography" or m.startswith("ours") for m in methods)
     total = sum(len(f) for f in frames)
     with tqdm(total=total, desc="eval offline", unit="frame", disable=not progress) as bar:
         for seq, pred, name, fr in zip(plan.seqs, preds, plan.names, frames, strict=True):
@@ -289,9 +294,12 @@ def run(plan: EvalPlan, progress: bool = True,
             keys = ("psnr", "ms_ssim", "lpips", "psnr_covered", "coverage")
             scores = {m: {k: [] for k in keys} for m in methods}
             seconds = dict.fromkeys(methods, 0.0)
+            att: list[np.ndarray] = []
             for t in fr:
                 inp = pred.inputs(t)
                 images, holes, secs = run_methods(pred, inp, methods)
+                if rolls_out:
+                    att.append(pred.attitude_errors(inp))
                 gt = np.stack([as_float(seq.rgb(t + k)) for k in config.delays])
                 for m in methods:
                     seconds[m] += secs[m]
@@ -309,6 +317,9 @@ def run(plan: EvalPlan, progress: bool = True,
                 bar.update(1)
             ts = seq.timestamps
             fr_a = np.asarray(fr)
+            if att:
+                attitude_rows += attitude_summary(name, np.stack(att), config.delays)
+                traces[name] = attitude_trace(np.stack(att), fr, config.delays)
             for m in methods:
                 fps = len(fr) * len(config.delays) / max(seconds[m], 1e-12)
                 s = scores[m]
@@ -348,7 +359,39 @@ def run(plan: EvalPlan, progress: bool = True,
         "device": str(jax.devices()[0]),
         "provenance": provenance(argv, inputs),
     })  # fmt: skip
-    return EvalOutput({"config": cfg, "results": aggregate(rows)}, grids)
+    out = {"config": cfg, "results": aggregate(rows)}
+    if attitude_rows:
+        out["attitude"] = {"model": config.graph.attitude, "rms": attitude_rows,
+                           "trace": traces}
+    return EvalOutput(out, grids)
+
+
+def attitude_summary(name: str, att: np.ndarray, delays: SequenceT[int]) -> list[dict]:
+    """results.json's attitude error rows of one sequence: per delay, the RMS over frames of
+    the rollout's z [m], roll and pitch [deg] against the recorded ones.
+
+    Args:
+      name: the sequence's name in the results.
+      att: (T, F, 2, 3) per evaluated frame and delay, the predicted ([..., 0, :]) and
+        recorded ([..., 1, :]) base (z, roll, pitch) [m, rad].
+      delays: the F delays.
+    """
+    err = att[:, :, 0] - att[:, :, 1]
+    err[..., 1:] = np.angle(np.exp(1j * err[..., 1:]))  # wrapped
+    rms = np.sqrt(np.mean(err ** 2, axis=0))  # (F, 3)
+    return [{"sequence": name, "delay": int(k), "z_rms_m": float(rms[j, 0]),
+             "roll_rms_deg": float(np.degrees(rms[j, 1])),
+             "pitch_rms_deg": float(np.degrees(rms[j, 2])), "n": int(len(att))}
+            for j, k in enumerate(delays)]
+
+
+def attitude_trace(att: np.ndarray, frames: SequenceT[int], delays: SequenceT[int]) -> dict:
+    """The per-frame attitude of one sequence for the report's plot: for each delay k, the
+    predicted and recorded roll and pitch [deg] of frame t + k, rounded to 1e-3 deg."""
+    deg = np.round(np.degrees(att[..., 1:]), 3)
+    return {"t": [int(t) for t in frames], "delays": [int(k) for k in delays],
+            "predicted_roll_pitch_deg": deg[:, :, 0].tolist(),
+            "recorded_roll_pitch_deg": deg[:, :, 1].tolist()}
 
 
 def evaluate(paths: SequenceT[str | os.PathLike], config: EvalConfig, progress: bool = True,

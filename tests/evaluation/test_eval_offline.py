@@ -229,7 +229,7 @@ def test_eval_config_domains():
     from jaxcomp import graph, kinematics
 
     # The graph's attitude models: the pipeline's, and the evaluation's "recorded" oracle.
-    assert graph.ATTITUDES == (*kinematics.ATTITUDES, "recorded")
+    assert graph.ATTITUDES == (*kinematics.ATTITUDES, "recorded", "ground") == pipeline.ATTITUDES
     c = evaluation.EvalConfig.of(delays=[5, 1, 5], methods=["ours", "last"])
     assert c.delays == (1, 5) and c.methods == ("ours", "last")
     for kw, msg in (({"delays": (1, 0)}, "delays must be an integer >= 1, got 0"),
