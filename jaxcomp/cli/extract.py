@@ -29,7 +29,7 @@ _ROLES = ("image", "depth", "camera_info", "odom", "cmd", "tf_static")
 # Options that only bags have: dest -> flag (refused with --format tum).
 _BAG_ONLY = {"preset": "--preset", "topics": "--topics", "no_depth": "--no-depth",
              "T_base_camera": "--T-base-camera", "ignore_distortion": "--ignore-distortion",
-             "jobs": "--jobs"}
+             "jobs": "--jobs", "wheelbase": "--wheelbase", "track": "--track"}
 _SYNC_TOLERANCE = {"bag": 0.01, "tum": 0.02}  # the defaults of --sync-tolerance
 _DEPTH_RANGE = {"bag": (0.2, 20.0), "tum": (0.2, 10.0)}  # and of --depth-range
 
@@ -111,6 +111,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", default="unknown", choices=choices("stage"))
     parser.add_argument("--terrain", type=t("terrain"), default=None, metavar="NAME",
                         help="terrain name written to sequence.json (letters, digits, _ - .)")
+    parser.add_argument("--wheelbase", type=t("wheelbase_m"), default=None, metavar="M",
+                        help="the robot's wheelbase [m] for sequence.json's robot block (read "
+                        "by --attitude ground; default: the preset's, terrasentia 0.29); with "
+                        "--track")
+    parser.add_argument("--track", type=t("track_m"), default=None, metavar="M",
+                        help="the robot's track [m] (default: the preset's, terrasentia 0.26)")
     parser.add_argument("--depth-range", type=t("depth_range"), nargs=2, default=None,
                         metavar=("MIN", "MAX"), action=_Checked, parse=_depth_range,
                         help="valid depth range in metres (0.2 20; 0.2 10 with --format tum)")
@@ -246,6 +252,7 @@ def config_from_args(args: argparse.Namespace):
         odom_max_gap_s=args.odom_max_gap,
         stage=args.stage,
         terrain=args.terrain,
+        wheelbase_m=args.wheelbase, track_m=args.track,
         depth_range=tuple(_or(args.depth_range, _DEPTH_RANGE["bag"])),
         rgb_format=args.rgb_format,
         jpeg_quality=args.jpeg_quality,
@@ -307,6 +314,9 @@ def run(args: argparse.Namespace) -> int:
     if args.camera is not None:
         raise UsageError("--camera: for --format tum only (a bag's intrinsics come from "
                          "camera_info or --K)")
+    if (args.wheelbase is None) != (args.track is None):
+        raise UsageError("give the robot's wheelbase and track together (--wheelbase M "
+                         "--track M)")
     config = config_from_args(args)
     # Every input and output is checked before the first bag is read.
     check_output(args.out, "dir", what="--out")

@@ -400,3 +400,25 @@ def test_png_payload_in_bag_is_the_sequence_file(tmp_path):
         msg = r.deserialize(raw, conns[0].msgtype)
     rgb = cv2.imdecode(np.asarray(msg.data), cv2.IMREAD_COLOR)[:, :, ::-1]
     np.testing.assert_array_equal(rgb, load_sequence(src).rgb(0))
+
+
+def test_robot_geometry_from_the_preset_or_the_options(tmp_path, capsys):
+    """The TerraSentia preset writes its wheel geometry (sequence.json's robot block, read by
+    --attitude ground); --wheelbase/--track override it; one without the other is refused;
+    without a preset none is written."""
+    bag = tmp_path / "r.bag"
+    write_test_bag(bag, BagSpec(n=2, depth=None))
+    assert _extract(bag, tmp_path / "a") == 0
+    r = load_sequence(tmp_path / "a" / "r").meta.robot
+    assert (r.wheelbase_m, r.track_m) == (0.29, 0.26)
+    assert _extract(bag, tmp_path / "b", "--wheelbase", "0.5", "--track", "0.4") == 0
+    r = load_sequence(tmp_path / "b" / "r").meta.robot
+    assert (r.wheelbase_m, r.track_m) == (0.5, 0.4)
+    capsys.readouterr()
+    assert _extract(bag, tmp_path / "c", "--wheelbase", "0.5") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "wheelbase and track together" in err[0], err
+    assert main(["extract", str(bag), "--out", str(tmp_path / "d"), "--topics",
+                 *(f"{k}={getattr(TOPICS, k)}" for k in ("image", "camera_info", "odom",
+                                                         "cmd"))]) == 0
+    assert load_sequence(tmp_path / "d" / "r").meta.robot is None

@@ -11,6 +11,12 @@ robot's right), optical y (down) = (-0.05, 0, -0.9987) ~ base -z, and optical z 
 not a forward-looking ZED 2. So ``T_base_camera = inv(M)``: the left camera sits 0.16 m ahead
 of, 0.06 m left of and 0.255 m above base_link (the 0.06 m is half the ZED 2's 12 cm
 baseline). ``tests/data/test_bag.py`` checks these axes.
+
+**The TerraSentia preset's wheel geometry** (sequence.json's ``robot`` block, read by
+``--attitude ground``): wheelbase 0.29 m and track 0.26 m, the robot as the under-canopy
+dataset's documentation describes it (Cuaran et al. 2024, the TerraSentia data of
+``../shared/REFERENCE.md``: "wheel track 0.26 m, wheelbase 0.29 m, wheel radius 0.086 m").
+``--wheelbase`` and ``--track`` override it.
 """
 
 from __future__ import annotations
@@ -73,6 +79,7 @@ class Preset:
     name: str
     topics: Topics
     T_base_camera: tuple[tuple[float, ...], ...] | None = None
+    robot: tuple[float, float] | None = None  # (wheelbase_m, track_m)
 
 
 PRESETS: dict[str, Preset] = {
@@ -86,6 +93,7 @@ PRESETS: dict[str, Preset] = {
             cmd="/terrasentia/motion_command",
         ),
         T_base_camera=tuple(tuple(r) for r in terrasentia_T_base_camera().tolist()),
+        robot=(0.29, 0.26),
     ),
 }
 
@@ -168,6 +176,8 @@ class ExtractConfig:
       overwrite: replace an existing output sequence.
       name: sequence name (default: the bag's stem).
       terrain: terrain name written to sequence.json (None: none written).
+      wheelbase_m, track_m: the robot's wheel geometry written to sequence.json's ``robot``
+        block (given together; None: the preset's, else none written).
     """
 
     preset: str | None = setting(None, choices=tuple(PRESETS))
@@ -187,14 +197,31 @@ class ExtractConfig:
     overwrite: bool = False
     name: str | None = setting(None, kind="str")
     terrain: str | None = setting(None, pattern=TERRAIN_PATTERN)
+    wheelbase_m: float | None = setting(None, kind="float", gt=0.0, le=20.0)
+    track_m: float | None = setting(None, kind="float", gt=0.0, le=20.0)
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if (self.wheelbase_m is None) != (self.track_m is None):
+            raise ConfigError("give the robot's wheelbase and track together")
         if self.K is not None:
             intrinsics_matrix(self.K)
         if self.T_base_camera is not None:
             rigid_matrix(self.T_base_camera)
         check_depth_range(self.depth_range, self.depth_scale)
+
+
+def robot_geometry(config: ExtractConfig):
+    """The :class:`~jaxcomp.data.sequence.RobotGeometry` an extraction writes: the options',
+    else the preset's, else None."""
+    from jaxcomp.data.sequence.schema import RobotGeometry
+
+    if config.wheelbase_m is not None:
+        return RobotGeometry(config.wheelbase_m, config.track_m)
+    preset = PRESETS[config.preset] if config.preset else None
+    if preset is not None and preset.robot is not None:
+        return RobotGeometry(*preset.robot)
+    return None
 
 
 def check_depth_range(depth_range, depth_scale: float, what: str = "depth_range") -> None:

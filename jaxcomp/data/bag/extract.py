@@ -35,7 +35,7 @@ from tqdm import tqdm
 from jaxcomp._io import check_output
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.calib import resolve_K, resolve_T_base_camera
-from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics
+from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics, robot_geometry
 from jaxcomp.data.bag.reader import Bag, check_bag_input
 from jaxcomp.data.bag.scan import Pass1, pass1
 from jaxcomp.data.bag.sync import Plan, sync
@@ -333,7 +333,7 @@ def extract_bag(
                 name=name, stage=config.stage, rate_hz=bp.rate_hz, width=int(w), height=int(h),
                 K=K, depth_scale=float(config.depth_scale),
                 depth_range=tuple(config.depth_range), T_base_camera=T_bc, source=source,
-                terrain=config.terrain,
+                terrain=config.terrain, robot=robot_geometry(config),
             )  # fmt: skip
             state["meta"] = meta
             state["writer"] = SequenceWriter(out, meta, rgb_format=rgb_format,
