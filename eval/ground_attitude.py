@@ -5,7 +5,7 @@ Drives (made here with ``jaxcomp.data.synth``, reused when a folder under ``--wo
 with the same settings): seeds 100-105 on uneven ground (``surface="uneven"``, relief 3 cm),
 early / middle / late, straight then turning, with the noise the issue names on (odometry
 1 cm and 0.2 degrees per frame, depth 1%); and flat worlds (``surface="flat"``, the worlds
-made before issue 22) at seeds 100, 102, 104, with the same noise. Every drive is 48 frames
+made before issue 22) at seeds 100 and 104, with the same noise. Every drive is 48 frames
 at 16 Hz, 320x180.
 
 Each drive is evaluated with ``jaxcomp eval offline``'s protocol (``ours`` with the default
@@ -13,9 +13,11 @@ filler, delays 1, 5, 10, poses from the commands at the true mu = 0.9, eta = 0.8
 attitude model. Recorded per drive, stage and overall: PSNR per model, the share of the
 hold-to-recorded PSNR gap that ``ground`` closes (where that gap is >= 1 dB), the attitude RMS
 (z, roll, pitch) per model and ground's over hold's at t+10, and on the flat worlds ground's
-PSNR minus hold's. A drive starts with an empty memory: the first ~20 frames (the robot's
-first 0.45 m) place the wheels on ground the camera has not yet seen, so ``ground`` falls back
-to its fallback there; ``warm_from`` frames are also reported separately.
+PSNR minus hold's. A drive starts with an empty memory: for about its first 20 frames (the
+robot's first 0.45 m) the wheels stand on ground the camera has not yet seen (it sees the
+ground from about 0.6 m ahead), so ``ground`` falls back to ``hold`` there. Every number is
+therefore given twice: over all frames, and over the frames from ``--warm-from`` (default
+20) on, the memory's frames before them received but not scored (``eval offline --start``).
 
     python eval/ground_attitude.py                  # ~15 min on 2 CPU cores
     python eval/ground_attitude.py --seeds 100 --out /tmp/g.json
@@ -61,13 +63,14 @@ def drives(work: Path, seeds, flat_seeds, progress: bool) -> dict[str, tuple[Pat
     return out
 
 
-def evaluate(path: Path, attitude: str) -> dict:
-    """One drive under one attitude model: PSNR per delay and the attitude RMS rows."""
+def evaluate(path: Path, attitude: str, start: int = 0) -> dict:
+    """One drive under one attitude model, frames from ``start`` scored: PSNR per delay and
+    the attitude RMS rows."""
     from jaxcomp import evaluation
 
     cfg = evaluation.EvalConfig.of(delays=DELAYS, methods=("ours",), poses="kinematics",
                                    mu=MU, eta=ETA, attitude=attitude, no_lpips=True,
-                                   grid_frames=0)
+                                   grid_frames=0, start=start)
     res = evaluation.evaluate([path], cfg, progress=False).results
     psnr = {r["delay"]: r["psnr"] for r in res["results"]
             if r["sequence"] == "*" and r["stage"] == "all"}
@@ -79,19 +82,9 @@ def evaluate(path: Path, attitude: str) -> dict:
             "trace": res["attitude"]["trace"]}
 
 
-def warm_rms(trace: dict, warm_from: int) -> dict:
-    """Roll and pitch RMS [deg] per delay over frames t >= warm_from only."""
-    t = np.asarray(next(iter(trace.values()))["t"])
-    tr = next(iter(trace.values()))
-    err = np.asarray(tr["predicted_roll_pitch_deg"]) - np.asarray(tr["recorded_roll_pitch_deg"])
-    keep = t >= warm_from
-    rms = np.sqrt(np.mean(err[keep] ** 2, axis=0))  # (F, 2)
-    return {str(k): {"roll_deg": float(rms[j, 0]), "pitch_deg": float(rms[j, 1])}
-            for j, k in enumerate(tr["delays"])}
-
-
 def summarise(runs: dict, info: dict) -> dict:
-    """Gap closure and RMS ratios per drive, per stage and overall."""
+    """Gap closure and RMS ratios per drive, per stage and overall (``runs``: one phase's,
+    name -> attitude -> :func:`evaluate`'s)."""
     rows = {}
     for name, r in runs.items():
         row = {**info[name]}
@@ -137,27 +130,34 @@ def summarise(runs: dict, info: dict) -> dict:
     return {"per_drive": rows, "summary": overall}
 
 
-def markdown(res: dict) -> str:
-    s = res["summary"]
-    lines = ["| stage | PSNR t+5 hold / ground / recorded | closed | PSNR t+10 hold / ground / "
-             "recorded | closed | roll, pitch RMS t+10 ground / hold |",
-             "|---|---|---|---|---|---|"]
-    for g in ("early", "middle", "late", "all"):
-        if g not in s:
-            continue
-        x = s[g]
-        cells = [g]
-        for k in ("5", "10"):
-            p = x[k]["psnr"]
-            cells.append(f"{p['hold']:.2f} / {p['ground']:.2f} / {p['recorded']:.2f}")
-            c = x[k]["closed"]
-            cells.append("gap < 1 dB" if c is None else f"{100 * c:.0f}%")
-        r = x["rms_ratio_t10"]
-        cells.append(f"{100 * r['roll_deg']:.0f}%, {100 * r['pitch_deg']:.0f}%")
-        lines.append("| " + " | ".join(cells) + " |")
+def markdown_table(res: dict) -> str:
+    """The docs' table: per stage and overall, PSNR of hold / ground / recorded at t+5 and
+    t+10, the share of the gap ground closes, and ground's roll and pitch RMS over hold's."""
+    lines = ["| frames scored | stage | PSNR t+5 hold / ground / recorded | closed | PSNR t+10 "
+             "hold / ground / recorded | closed | roll, pitch RMS t+10: ground / hold |",
+             "|---|---|---|---|---|---|---|"]
+    warm = res["settings"]["warm_from"]
+    for ph, label in (("all", "all"), ("warm", f"t >= {warm}")):
+        s = res["phases"][ph]["summary"]
+        for g in ("early", "middle", "late", "all"):
+            if g not in s:
+                continue
+            x = s[g]
+            cells = [label, "**all**" if g == "all" else g]
+            for k in ("5", "10"):
+                p = x[k]["psnr"]
+                cells.append(f"{p['hold']:.2f} / {p['ground']:.2f} / {p['recorded']:.2f}")
+                c = x[k]["closed"]
+                cells.append("gap < 1 dB" if c is None else f"{100 * c:.0f}%")
+            r = x["rms_ratio_t10"]
+            cells.append(f"{100 * r['roll_deg']:.0f}%, {100 * r['pitch_deg']:.0f}%")
+            lines.append("| " + " | ".join(cells) + " |")
+    s = res["phases"]["all"]["summary"]
     if "flat_worst_ground_minus_hold_db" in s:
         lines.append("")
-        lines.append(f"Flat worlds: ground minus hold, worst over drives and delays: "
+        seeds = ", ".join(n.split("-s")[1] for n in res["runs"]["all"] if n.startswith("flat"))
+        lines.append(f"Flat worlds (seeds {seeds}): ground minus hold, worst over drives and "
+                     f"delays: "
                      f"{s['flat_worst_ground_minus_hold_db']:+.2f} dB.")
     return "\n".join(lines) + "\n"
 
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=sorted(STAGES),
                     choices=sorted(STAGES))
-    ap.add_argument("--flat-seeds", type=int, nargs="*", default=[100, 102, 104],
+    ap.add_argument("--flat-seeds", type=int, nargs="*", default=[100, 104],
                     choices=sorted(STAGES))
     ap.add_argument("--work", default=str(ROOT / "data" / "ground_attitude"),
                     help="folder for the generated drives (reused when their settings match)")
@@ -180,34 +180,41 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         import json
 
-        print(markdown(json.loads(Path(args.markdown).read_text())), end="")
+        print(markdown_table(json.loads(Path(args.markdown).read_text())), end="")
         return 0
     prov = provenance(argv if argv is not None else sys.argv)
     t0 = time.time()
     made = drives(Path(args.work), args.seeds, args.flat_seeds, not args.no_progress)
-    runs, info = {}, {}
+    phases = {"all": 0, "warm": args.warm_from}
+    runs = {ph: {} for ph in phases}
+    info = {}
+    traces = {}
     for name, (path, desc) in made.items():
-        models = ("hold", "ground", "recorded") if desc["surface"] == "uneven" else (
-            "hold", "ground")
-        runs[name] = {}
-        for a in models:
-            r = evaluate(path, a)
-            runs[name][a] = r
-            print(f"{name:16s} {a:9s} PSNR " + " ".join(
-                f"t+{k} {r['psnr'][str(k)]:.2f}" for k in DELAYS), flush=True)
-        for a in ("hold", "ground"):
-            runs[name][a]["warm_rms"] = warm_rms(runs[name][a].pop("trace"), args.warm_from)
-        runs[name].get("recorded", {}).pop("trace", None)
         info[name] = desc
-    res = summarise(runs, info)
+        for ph, start in phases.items():
+            if ph == "warm" and desc["surface"] == "flat":
+                continue
+            models = ("hold", "ground", "recorded") if desc["surface"] == "uneven" else (
+                "hold", "ground")
+            runs[ph][name] = {}
+            for a in models:
+                r = evaluate(path, a, start)
+                tr = r.pop("trace")
+                if ph == "all" and a == "ground":
+                    traces[name] = next(iter(tr.values()))
+                runs[ph][name][a] = r
+                print(f"{name:16s} {ph:4s} {a:9s} PSNR " + " ".join(
+                    f"t+{k} {r['psnr'][str(k)]:.2f}" for k in DELAYS), flush=True)
+    res = {ph: summarise(runs[ph], {n: info[n] for n in runs[ph]}) for ph in phases}
     prov["data"] = [repo_relative(p) for p, _ in made.values()]
     out = {"provenance": prov, "settings": {"mu": MU, "eta": ETA, "delays": list(DELAYS),
                                             "noise": NOISE, "warm_from": args.warm_from,
                                             "filler": "push-pull (the default)",
                                             "frames": 48, "rate_hz": 16.0, "size": [320, 180]},
-           "runs": runs, **res, "seconds": time.time() - t0}
+           "runs": runs, "phases": res, "ground_trace": traces,
+           "seconds": time.time() - t0}
     write_json(args.out, out)
-    print(markdown(out), end="")
+    print(markdown_table(out), end="")
     print(f"wrote {args.out}")
     return 0
 

@@ -107,6 +107,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "image (default 0)")
     parser.add_argument("--stride", type=t("stride"), default=1,
                         help="evaluate every S-th frame (S >= 1, default 1)")
+    parser.add_argument("--start", type=t("start"), default=0, metavar="T",
+                        help="the first frame scored, >= 0 (default 0; earlier frames are "
+                        "still received: --attitude ground's memory fuses them)")
     parser.add_argument("--seed", type=t("seed"), default=0,
                         help="picks the grid frames, >= 0 (every method is deterministic)")
     parser.add_argument("--out", metavar="FILE.json", help="results.json to write")
@@ -248,7 +251,8 @@ def run(args: argparse.Namespace) -> int:
         depth_fill=depth_fill)  # fmt: skip
     config = evaluation.EvalConfig(
         delays=tuple(args.delays), methods=tuple(args.methods), poses=args.poses,
-        odom_lead=args.odom_lead, stride=args.stride, seed=args.seed, cs_zref=args.cs_zref,
+        odom_lead=args.odom_lead, stride=args.stride, start=args.start, seed=args.seed,
+        cs_zref=args.cs_zref,
         ground=args.ground, ms_ssim_scales=args.ms_ssim_scales, lpips_weights=lpips_weights,
         no_lpips=args.no_lpips, grid_frames=args.grid_frames, graph=graph,
     )  # fmt: skip

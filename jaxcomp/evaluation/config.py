@@ -46,6 +46,8 @@ class EvalConfig:
       odom_lead: K >= 0, odometry K frames fresher than the image: for delay k the rollout
         starts from the recorded pose of frame t + min(K, k) (``poses="kinematics"``).
       stride: evaluate every ``stride``-th frame t (>= 1).
+      start: the first frame t evaluated (>= 0); earlier frames are still received (the
+        ground memory of ``attitude="ground"`` fuses them), only not scored.
       seed: picks the frames of the qualitative grids (>= 0; every method is deterministic).
       cs_zref: Z_ref [m] of crop-and-scale (> 0).
       ground: the homography's plane, "base" or "world" (:func:`jaxcomp.baselines.ground_plane`).
@@ -63,6 +65,7 @@ class EvalConfig:
     poses: str = setting("gt", choices=POSES)
     odom_lead: int = setting(0, ge=0)
     stride: int = setting(1, ge=1)
+    start: int = setting(0, ge=0, le=10**7)
     seed: int = setting(0, ge=0)
     cs_zref: float = setting(baselines.CS_ZREF_DEFAULT, gt=0.0)
     ground: str = setting("base", choices=GROUNDS)

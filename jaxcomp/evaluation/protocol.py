@@ -55,9 +55,11 @@ class EvalOutput:
     grids: list[GridFrame]
 
 
-def evaluated_frames(n_frames: int, delays: SequenceT[int], stride: int) -> list[int]:
-    """Frames t that are evaluated: every ``stride``-th one with t + max(delays) < n_frames."""
-    return list(range(0, n_frames - max(delays), stride))
+def evaluated_frames(n_frames: int, delays: SequenceT[int], stride: int,
+                     start: int = 0) -> list[int]:
+    """Frames t that are evaluated: every ``stride``-th one from ``start`` with
+    t + max(delays) < n_frames."""
+    return list(range(start, n_frames - max(delays), stride))
 
 
 def window_size(seq, frames: list[int], kmax: int) -> int:
@@ -177,10 +179,11 @@ def check_sequence(seq, config: EvalConfig, sensor_depth: bool) -> list[int]:
         the sensor depth is used, or no commands where a method rolls the robot forward.
     """
     kmax = max(config.delays)
-    frames = evaluated_frames(len(seq), config.delays, config.stride)
+    frames = evaluated_frames(len(seq), config.delays, config.stride, config.start)
     if not frames:
         raise SequenceError(f"{seq.path}: {len(seq)} frames, too short for a delay of "
-                            f"{kmax} frames (needs at least {kmax + 1})")
+                            f"{kmax} frames from frame {config.start} (needs at least "
+                            f"{config.start + kmax + 1})")
     if sensor_depth:
         missing = [t for t in frames if seq.depth_path(t) is None]
         if missing:
