@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--inpaint", default=None, metavar="CKPT|none")
+    p.add_argument("--attitude", default="hold", choices=("hold", "rate", "damped", "ground"),
+                   help="the display's attitude model (ground: the memory is fused from every "
+                   "arriving frame on the receiver thread; the drive's robot block gives the "
+                   "wheels)")
     add_output_arguments(p, "eval/results/runtime_realtime.json")
     return p
 
@@ -78,6 +82,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     # shared VM's speed varies), can make the display's budget at all.
     idle = run_bench(BenchConfig(sizes=(tuple(args.size),), inpaint=args.inpaint, repeats=20),
                      progress=False)["sizes"][0]
+    out["attitude"] = args.attitude
     rt_stages = {st["name"]: st for st in idle["runtime_stages"]}
     out["idle_graph_ms"] = {
         "compensate_median": idle["compensate"]["median_ms"],
@@ -91,10 +96,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
                 "runtime's display jit alone (the display stage's floor)"}
     with tempfile.TemporaryDirectory() as tmp:
         rt = replay(ReplayConfig(fps=args.fps, delay_ms=250.0, skip=5, realtime=True,
-                                 score=False, bag=False, graph=GraphSpec(inpaint=args.inpaint)),
+                                 score=False, bag=False,
+                                 graph=GraphSpec(inpaint=args.inpaint, attitude=args.attitude)),
                     seq, Path(tmp) / "rt", progress=not args.no_progress)
         sim = replay(ReplayConfig(fps=args.fps, delay_ms=250.0, skip=5, bag=False,
-                                  videos=False, graph=GraphSpec(inpaint=args.inpaint)),
+                                  videos=False,
+                                  graph=GraphSpec(inpaint=args.inpaint, attitude=args.attitude)),
                      seq, Path(tmp) / "sim", progress=not args.no_progress)
     st = rt["stream"]
     out["realtime"] = _keep(rt)

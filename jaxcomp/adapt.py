@@ -65,9 +65,12 @@ Attitude. No planar model predicts the terrain's roll, pitch and bob between fra
 attitude the loss's minimum on a 0.1 grid lay off the truth on 12 of 16 frame pairs, with the
 arrived frame's on 3, each in eta on the straight start). The arrived frame carries its
 odometry, whose attitude (an IMU's gravity direction, with no wheel slip in it) is known, so
-with ``attitude="target"`` (the default) the prediction the adapter scores uses the arrived
+with ``attitude="recorded"`` (the default) the prediction the adapter scores uses the arrived
 frame's (z, roll, pitch), and only (x, y, theta) are rolled out with mu and eta;
-``attitude="source"`` holds the source frame's, as the display does.
+``attitude="hold"`` holds the source frame's, as the display's ``hold`` does. Both are modes
+of :func:`jaxcomp.pipeline.target_poses`, the runtime's rollout (the plan's ``recorded_zrp``
+is the arrived frame's attitude). The spellings before issue 22, "target" and "source", are
+read as "recorded" and "hold".
 """
 
 from __future__ import annotations
@@ -113,7 +116,9 @@ VERDICTS = ("accepted", "corrupt", "low_coverage", "outlier", "non_finite")
 ACCEPTED, CORRUPT, LOW_COVERAGE, OUTLIER, NON_FINITE = range(len(VERDICTS))
 OPTIMIZERS = ("adam", "sign_sgd", "sgd", "newton")
 GRADIENTS = ("central", "autodiff")
-ATTITUDES = ("target", "source")
+# The pipeline's attitude models the adapter scores with (jaxcomp.pipeline.ATTITUDES' words).
+ATTITUDES = ("recorded", "hold")
+OLD_ATTITUDES = {"target": "recorded", "source": "hold"}  # before issue 22
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,8 +141,9 @@ class AdaptConfig:
       trust_low, trust_high: the gains are kept inside [trust_low, trust_high].
       levels: pyramid weights of :func:`jaxcomp.losses.photometric_loss` (level l pools
         2^l x 2^l blocks).
-      attitude: "target": score the prediction at the arrived frame's (z, roll, pitch);
-        "source": hold the source frame's (see the module docstring).
+      attitude: "recorded": score the prediction at the arrived frame's (z, roll, pitch);
+        "hold": hold the source frame's (see the module docstring). "target" and "source"
+        (the spellings before issue 22) are read as these.
       gamma: blending temperature of the renderer.
       warmup: accepted frames before the outlier test applies.
       outlier_k, outlier_rel: the outlier threshold, mean + k * max(dev, rel * mean).
@@ -162,7 +168,7 @@ class AdaptConfig:
     trust_low: float = setting(0.3, gt=0.0)
     trust_high: float = setting(3.0, gt=0.0)
     levels: tuple[float, ...] = setting((1.0,), ge=0.0, sequence=True)
-    attitude: str = setting("target", choices=ATTITUDES)
+    attitude: str = setting("recorded", choices=ATTITUDES)
     gamma: float = setting(pipeline.DEFAULT_GAMMA, gt=0.0)
     warmup: int = setting(3, ge=0)
     outlier_k: float = setting(3.0, gt=0.0)
@@ -173,6 +179,8 @@ class AdaptConfig:
     min_contrast: float = setting(0.02, ge=0.0)
 
     def __post_init__(self) -> None:
+        if self.attitude in OLD_ATTITUDES:
+            object.__setattr__(self, "attitude", OLD_ATTITUDES[self.attitude])
         check_fields(self, prefix="adapt: ")
         if self.trust_low >= self.trust_high:
             raise ConfigError(f"adapt: trust_low ({self.trust_low:g}) must be below trust_high "
@@ -193,9 +201,11 @@ class AdaptConfig:
 
     def pipeline_config(self) -> pipeline.PipelineConfig:
         """The compensation graph the adapter scores with: reduced size, no hole fill (holes
-        are excluded from the loss), the attitude held from the plan's state0."""
+        are excluded from the loss), the attitude model ``attitude`` ("recorded" reads the
+        arrived frame's, which :func:`adapt_step` puts in the plan's ``recorded_zrp``)."""
         h, w = self.size
-        return pipeline.PipelineConfig(height=h, width=w, hole_fill="none")
+        return pipeline.PipelineConfig(height=h, width=w, hole_fill="none",
+                                       attitude=self.attitude)
 
     def level_weights(self) -> np.ndarray:
         """(L,) float32 pyramid weights, normalised to sum 1."""
@@ -247,7 +257,7 @@ class Observation(NamedTuple):
     Attributes:
       rgb: (H, W, 3) uint8 (or float in [0, 1]) image.
       pose: (4, 4) float32 T_world_camera its odometry gives (its attitude is read with
-        ``attitude="target"``).
+        ``attitude="recorded"``).
     """
 
     rgb: Array
@@ -390,6 +400,9 @@ def _step(config: AdaptConfig, state: AdaptState, frame: Observation,
     if plan.display_times.shape != (1,):
         raise ValueError(f"adapt: the plan must predict one frame (display_times of shape (1,)),"
                          f" got {plan.display_times.shape}")
+    # Only what hold and recorded read: a plan that carries a ground memory (the runtime's,
+    # with attitude ground) or a recorded attitude gives the same jitted step.
+    plan = plan._replace(recorded_zrp=None, ground=None, robot=None)
     finite = _all_finite(frame.pose, inputs.K, inputs.pose, plan,
                          *(x for x in (frame.rgb, inputs.rgb)
                            if not jnp.issubdtype(jnp.asarray(x).dtype, jnp.integer)))
@@ -405,10 +418,9 @@ def _step(config: AdaptConfig, state: AdaptState, frame: Observation,
     tgt_pose = jnp.where(finite, jnp.asarray(frame.pose, f32), jnp.eye(4, dtype=f32))
     plan = jax.tree.map(lambda x: jnp.where(finite, jnp.asarray(x, f32), 0.0), plan)
     plan = plan._replace(T_base_camera=jnp.where(finite, plan.T_base_camera, jnp.eye(4)))
-    if config.attitude == "target":
-        T_wb = tgt_pose @ camera.inverse(plan.T_base_camera)
-        zrp = camera.planar_from_pose(T_wb)[3:]
-        plan = plan._replace(state0=jnp.concatenate([plan.state0[:3], zrp]))
+    if config.attitude == "recorded":
+        plan = plan._replace(recorded_zrp=pipeline.recorded_attitude(
+            tgt_pose[None], plan.T_base_camera))
     contrast_ok = ((_luma_std(tgt) >= config.min_contrast)
                    & (_luma_std(src) >= config.min_contrast))
     sample = losses.FrameSample(src, depth, K, src_pose, plan, tgt[None], tgt_pose[None],

@@ -16,7 +16,6 @@ from jaxcomp.losses import (  # noqa: F401 (the old names)
     level_weights,
     photometric_loss,
     pose_loss,
-    rollout_with_target_attitude,
     select_group,
 )
 

@@ -3,8 +3,12 @@
 The future-frame loss (:func:`future_frame_loss`) predicts I_{t+k} from frame t with
 :func:`jaxcomp.pipeline.compensate`, its camera poses rolled out from the recorded commands with
 Eq. (1) of :mod:`jaxcomp.kinematics`, and compares it with the recorded I_{t+k} on the pixels
-the render covers. Gradients reach mu and eta only through the camera pose, the rasterizer and
-the rollout, and gamma directly; the loss is the same for the offline fit
+the render covers. The poses are :func:`jaxcomp.pipeline.target_poses` of the sample's plan,
+the runtime's one rollout: their (z, roll, pitch) follow ``PipelineConfig.attitude`` (the
+recorded attitude reads the plan's ``recorded_zrp``, the ground placement its ground memory
+and robot), so what is fitted is the graph that is deployed. Gradients reach mu and eta only
+through the camera pose, the rasterizer and the rollout (and, with the ground placement, the
+contacts' heights), and gamma directly; the loss is the same for the offline fit
 (:mod:`jaxcomp.tasks.dynamics`, ``jaxcomp train dynamics``) and the online adapter
 (:mod:`jaxcomp.adapt`).
 
@@ -24,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import camera, kinematics, pipeline
+from jaxcomp import camera, pipeline
 
 Array = jnp.ndarray
 
@@ -42,7 +46,8 @@ class FrameSample(NamedTuple):
       plan: a :class:`jaxcomp.pipeline.KinematicPlan` to the F target times.
       targets: (F, H, W, 3) uint8 recorded I_{t+k}.
       target_poses: (F, 4, 4) float32 recorded T_world_camera of frames t + k (for the pose
-        term and the ``--fit poses`` reference only; the photometric loss never reads them).
+        term and the ``--fit poses`` reference only; the photometric loss never reads them:
+        a recorded attitude comes in the plan's ``recorded_zrp``).
       group: () int32 group index into the (G,) per-group parameters.
     """
 
@@ -126,46 +131,22 @@ def pose_loss(poses: Array, target_poses: Array, T_base_camera: Array,
                     + (heading_scale * dth) ** 2)
 
 
-def rollout_with_target_attitude(params: dict, config: pipeline.PipelineConfig,
-                                 plan, target_poses: Array, dtype) -> Array:
-    """(F, 4, 4) camera poses: x, y, theta rolled out with the slip gains, z, roll, pitch of
-    the recorded target frames.
-
-    The terrain's roll, pitch and bob between frames are what no planar model predicts, and
-    what biases a photometric fit of mu and eta when they are held; a recorded target frame's
-    attitude (gravity direction from an IMU, height) carries no wheel slip, so the fit can
-    take it and still learn mu and eta from the images alone.
-    """
-
-    mu, eta = pipeline.slip_gains(params)
-    T_bc = jnp.asarray(plan.T_base_camera, dtype)
-    planar = kinematics.rollout_planar(
-        jnp.asarray(plan.state0, dtype)[:3], plan.command_times, plan.commands,
-        plan.display_times, mu, eta, config.substeps, config.integrator).astype(dtype)
-    zrp = camera.planar_from_pose(jnp.asarray(target_poses, dtype) @ camera.inverse(T_bc))[:, 3:]
-    T_wb = camera.pose_from_planar(planar[:, 0], planar[:, 1], planar[:, 2], zrp[:, 0],
-                                   zrp[:, 1], zrp[:, 2])
-    return camera.camera_pose(T_wb, T_bc)
-
-
 def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: FrameSample,
                       level_weights: Array, photometric: bool = True,
-                      pose_weight: float = 0.0,
-                      target_attitude: bool = False) -> tuple[Array, dict]:
+                      pose_weight: float = 0.0) -> tuple[Array, dict]:
     """The loss of one sample: photometric (and optionally a pose term).
 
     Args:
       params: pipeline params, possibly with (G,) per-group leaves (:func:`select_group`).
       config: static settings; ``hole_fill="none"`` (holes are excluded from the loss, so no
-        fill is computed).
+        fill is computed). Its ``attitude`` is the rollout's
+        (:func:`jaxcomp.pipeline.target_poses`), which reads what the sample's plan carries
+        ("recorded": its ``recorded_zrp``; "ground": its ``ground`` memory and ``robot``).
       sample: a :class:`FrameSample` (unbatched).
       level_weights: (L,) pyramid weights of :func:`photometric_loss`.
       photometric: include the photometric term (False: the pose-only ``--fit poses``
         reference, no rendering at all).
       pose_weight: weight of :func:`pose_loss` (0: none; photometric only).
-      target_attitude: render at the rolled-out x, y, theta with the recorded target frames'
-        z, roll, pitch (:func:`rollout_with_target_attitude`) instead of the plan's attitude
-        model.
 
     Returns:
       (loss, aux) with aux {"photo", "pose", "coverage", "psnr_covered"} (zeros where not
@@ -176,13 +157,10 @@ def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: Fra
     aux = {"photo": zero, "pose": zero, "coverage": zero, "psnr_covered": zero}
     loss = zero
     poses = None
-    if target_attitude:
-        poses = rollout_with_target_attitude(p, config, sample.plan, sample.target_poses,
-                                             zero.dtype)
     if photometric:
         depth = None if config.depth_model is not None else sample.depth
-        target = sample.plan if poses is None else pipeline.PoseTarget(poses)
-        out = pipeline.compensate(p, config, sample.rgb, depth, sample.K, sample.pose, target)
+        out = pipeline.compensate(p, config, sample.rgb, depth, sample.K, sample.pose,
+                                  sample.plan)
         target = pipeline.as_float_image(sample.targets, out.images.dtype)
         photo, cov = photometric_loss(out.images, target, ~out.holes, level_weights)
         m = (~out.holes).astype(out.images.dtype)[..., None]
@@ -190,6 +168,7 @@ def future_frame_loss(params: dict, config: pipeline.PipelineConfig, sample: Fra
         aux.update(photo=photo, coverage=cov,
                    psnr_covered=-10.0 * jnp.log10(jnp.maximum(mse, 1e-10)))
         loss = loss + photo
+        poses = out.poses
     if not photometric or pose_weight > 0:
         if poses is None:
             poses = pipeline.target_poses(p, config, sample.plan, zero.dtype)

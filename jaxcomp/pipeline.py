@@ -534,17 +534,22 @@ def ground_attitude(config: PipelineConfig, plan: KinematicPlan, planar: Array,
     its change. With P(s) = :func:`jaxcomp.ground.place` of the base at planar state s (its
     z, roll, pitch and confidences c), s0 the last frame's and s(t) the rolled-out one,
 
-        zrp(t) = c0 c1 (zrp0 + P(s(t)) - P(s0)) + c1 (1 - c0) a P(s(t))
-                 + (1 - c1 (c0 + (1 - c0) a)) fallback(t),                         (G1)
+        zrp(t) = zrp0 + c (P(s(t)) - P(s0)) + (1 - c) (fallback(t) - zrp0),         (G1)
 
-    per term, with a = 0 for z and 1 for roll and pitch. Where both placements are seen the
-    change is added to the measured attitude (flat ground: exactly ``hold``). Where the
-    ground under the present wheels has not been seen yet (the first metre of a drive: the
-    camera sees the ground from about 0.6 m ahead) but the ground under the future ones has,
-    roll and pitch are read from the memory absolutely (it is in the odometry's world frame,
-    registered by the frames' own poses, so its slopes are the world's); the height is not,
-    since the base origin's height over its contacts is the robot's own. Where neither is
-    seen, the fallback. Finite and differentiable in s (so in mu and eta) everywhere.
+    c = c(s0) c(s(t)) per term. Where both placements are seen the change is added to the
+    measured attitude: on flat ground P is constant and (G1) is ``hold``, and on a world whose
+    attitude does not follow its ground (the flat synthetic world's random terrain motion) the
+    ground's change is still its own, so (G1) still holds what the odometry measured. Where
+    either is unseen (the first metre of a drive: the camera sees the ground from about 0.6 m
+    ahead, so the ground under the present wheels was seen a second before), the fallback.
+    Finite and differentiable in s (so in mu and eta) everywhere.
+
+    Tried and not used (issue 22): reading roll and pitch from the memory absolutely where
+    only the future contacts are seen (it helps at a drive's start on uneven ground and loses
+    to hold by decibels on a flat world whose attitude the ground does not set), and a trust
+    factor from how well the memory explained the recorded attitude changes of the last
+    frames (it moved the flat world only part of the way back to hold and cost uneven ground
+    much of its gain).
 
     Args:
       config: the pipeline's settings (``ground``: the memory's).
@@ -566,12 +571,9 @@ def ground_attitude(config: PipelineConfig, plan: KinematicPlan, planar: Array,
     z0, r0, p0, c0 = ground.place(config.ground, mem, s0[:3], robot)
     z1, r1, p1, c1 = ground.place(config.ground, mem, planar, robot)
     zrp0 = s0[3:]
-    P1 = jnp.stack([z1, r1, p1], -1)
-    P0 = jnp.stack([z0, r0, p0])
-    a = jnp.asarray([0.0, 1.0, 1.0], dtype)  # roll and pitch may be read absolutely
-    w_delta = c1 * c0
-    w_abs = c1 * (1.0 - c0) * a
-    return w_delta * (zrp0 + P1 - P0) + w_abs * P1 + (1.0 - w_delta - w_abs) * fallback
+    delta = jnp.stack([z1 - z0, r1 - r0, p1 - p0], -1)
+    conf = c1 * c0
+    return zrp0 + conf * delta + (1.0 - conf) * (fallback - zrp0)
 
 
 def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> Array:

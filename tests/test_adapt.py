@@ -202,3 +202,28 @@ def test_converged_at():
     assert adapt.converged_at(mu, eta, 0.8, 0.6) == 2
     assert adapt.converged_at(mu[:4], np.r_[eta[:3], 0.7], 0.8, 0.6) is None
     assert adapt.converged_at(mu, eta, 1.0, 1.0, tol=0.5) == 0
+
+
+def test_recorded_attitude_scores_at_the_arrived_frames_attitude(seq):
+    # attitude "recorded" (the old "target") is the pipeline's recorded mode: the same step as
+    # holding a source state whose (z, roll, pitch) are the arrived frame's, which is what
+    # the adapter did before the attitude was the plan's. "hold" (the old "source") differs.
+    from jaxcomp import camera
+
+    rec, held = config(), config(attitude="source")
+    assert rec.attitude == "recorded" and held.attitude == "hold"
+    obs, inp = pair(seq, 6)
+    zrp = np.asarray(camera.planar_from_pose(
+        obs.pose @ np.linalg.inv(inp.plan.T_base_camera)))[3:]
+    moved = inp._replace(plan=inp.plan._replace(
+        state0=np.concatenate([inp.plan.state0[:3], zrp]).astype(np.float32)))
+    state = adapt.init_state(rec)
+    a = adapt.adapt_step(rec, state, obs, inp)
+    b = adapt.adapt_step(held, adapt.init_state(held), obs, moved)
+    np.testing.assert_allclose(float(a.loss), float(b.loss), rtol=1e-5)
+    np.testing.assert_allclose(adapt.gains(a), adapt.gains(b), rtol=1e-5)
+    assert float(adapt.adapt_step(held, adapt.init_state(held), obs, inp).loss) != float(a.loss)
+    # Whatever else the plan carries (here a recorded attitude of its own) is not read.
+    carried = inp._replace(plan=inp.plan._replace(
+        recorded_zrp=np.zeros((1, 3), np.float32)))
+    assert float(adapt.adapt_step(rec, state, obs, carried).loss) == float(a.loss)

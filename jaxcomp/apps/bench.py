@@ -20,14 +20,25 @@ Then it compiles, each under its own ``jax.jit`` and ahead of time
   :func:`~jaxcomp.pipeline.prepare_frame`, once per arriving frame, and
   :func:`~jaxcomp.pipeline.display_frame`, once per display tick. ``rt display`` is the
   display loop's floor: the learned filler's encoding of the source frame runs in the
-  receiver's stage, so the display costs less than ``render`` plus ``inpaint``.
+  receiver's stage, so the display costs less than ``render`` plus ``inpaint``;
+* with ``ground`` (the default), the ground memory of ``attitude="ground"`` (issue 22; block
+  ``ground`` of each size): ``ground_update`` (:func:`~jaxcomp.pipeline.fuse_ground`, the
+  memory update each received frame costs, on the frame's sensor depth; with network depth
+  the same update runs inside the receiver stage on the network's), and the display stage
+  rolled out from a :class:`~jaxcomp.pipeline.KinematicPlan` (commands, the runtime's
+  target) with ``attitude="hold"`` (``display_hold``) and with ``"ground"``, the robot placed
+  on that memory (``display_ground``), whose ratio is judged in the same run. The memory is
+  the graph's default (4 m at 4 cm) and the robot TerraSentia's (the synthetic world's
+  wheelbase and track); the costs do not depend on what the memory holds (fixed shapes).
 
 It times every function ``repeats`` times after one warm-up call, interleaved round by round so
 that all of them see the same background load on a shared machine (a ratio of two of them, as
 ``compensate / render``, is judged within one run), and reports the median, 95th percentile and
 minimum in ms, the output frames per second, each stage's share of ``compensate`` and the ratio
 of ``compensate`` to the rasterizer alone (the runtime issue's target: within 1.25x at 1280x720
-with sensor depth and one future frame).
+with sensor depth and one future frame). The ground memory's targets (issue 22): its update
+within :data:`TARGET_GROUND_UPDATE_MS` (5 ms) per received frame at 320x180, and the display
+with ``attitude="ground"`` within :data:`TARGET_GROUND_DISPLAY_RATIO` (1.10x) of ``"hold"``.
 
 ``depth="net"`` builds Depth Anything V2 ViT-S with random weights (its speed does not depend on
 them; the results say so); a checkpoint path loads those weights. DAv2 resizes every input to
@@ -61,7 +72,8 @@ from jaxcomp.graph import build as build_graph
 from jaxcomp.graph import load as load_graph_files
 
 __all__ = ["BenchConfig", "DEFAULT_SIZES", "MIN_SIDE", "TARGET_RATIO", "TARGET_RATIO_NET",
-           "run_bench", "format_table", "ahead_poses"]
+           "TARGET_GROUND_UPDATE_MS", "TARGET_GROUND_DISPLAY_RATIO", "run_bench",
+           "format_table", "ahead_poses"]
 
 # 320x180, 640x360, the bags' 832x468 and 720p (width, height).
 DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
@@ -70,6 +82,11 @@ DEFAULT_SIZES = ((320, 180), (640, 360), (832, 468), (1280, 720))
 TARGET_RATIO = 1.25
 TARGET_RATIO_NET = 1.5
 TARGET_SIZE = (1280, 720)
+# Issue 22's: the ground memory's update per received frame at 320x180 [ms], and the display
+# stage with attitude="ground" over the same with "hold" (at every size).
+TARGET_GROUND_UPDATE_MS = 5.0
+TARGET_GROUND_SIZE = (320, 180)
+TARGET_GROUND_DISPLAY_RATIO = 1.10
 DAV2_SHORT_SIDE = 518  # "net"'s input short side (jaxcomp.graph.DEPTH_NET_SHORT_SIDE)
 # Sensor drop-outs added to the ray-cast depth: this many rectangles of 1/40 of each side
 # (jaxcomp.data.synth.synth_frame), so that the fill policy meets interior holes beside the sky.
@@ -95,6 +112,8 @@ class BenchConfig:
       forward_m: forward motion of the last future pose [m].
       yaw_deg: yaw to the left of the last future pose [deg].
       seed: seed of the synthetic world and the drop-outs.
+      ground: also time the ground memory (``attitude="ground"``: its update, and the
+        display with it against ``"hold"``); False: not (three compilations fewer a size).
     """
 
     sizes: tuple[tuple[int, int], ...] = DEFAULT_SIZES
@@ -105,6 +124,7 @@ class BenchConfig:
     forward_m: float = setting(0.3)
     yaw_deg: float = setting(5.0)
     seed: int = setting(0, ge=0)
+    ground: bool = True
 
     def __post_init__(self):
         check_fields(self)
@@ -229,6 +249,13 @@ RUNTIME_WHAT = {
                 "frame encoding (once per arriving frame)",
     "display": "display_frame: rollout, render and hole filler (once per display tick)",
 }
+# The ground memory's functions (attitude="ground"), timed in the same interleaved rounds.
+GROUND_WHAT = {
+    "ground_update": "fuse_ground: the ground memory's update by one received frame",
+    "display_hold": "display_frame from a KinematicPlan (commands), attitude hold",
+    "display_ground": "display_frame from the same plan, attitude ground: the robot placed on "
+                      "the memory",
+}
 
 
 def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height: int,
@@ -282,12 +309,13 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
         return pipeline.display_frame(p, pconfig, cloud, target)
 
     compile_s: dict[str, float] = {}
+    ground_compile_s: dict[str, float] = {}
     calls: dict[str, tuple[Callable, tuple]] = {}
 
-    def add(name: str, fn: Callable, args: tuple):
+    def add(name: str, fn: Callable, args: tuple, into: dict = compile_s):
         say(f"{width}x{height}: compiling {name}")
         compiled, seconds = _compile(fn, args)
-        compile_s[name] = seconds
+        into[name] = seconds
         calls[name] = (compiled, args)
         return compiled(*args)
 
@@ -300,8 +328,15 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
     add("inpaint", inp, (params, out.image, out.holes, rgb_f, out.depth))
     cloud = add("receiver", prep, (params, rgb_u8, depth_j, K_j, T_j))
     add("display", disp, (params, cloud, target))
+    memory_info = None
+    if config.ground:
+        memory_info = _add_ground(config, pconfig, params, cloud, frame, put,
+                                  lambda n, f, a: add(n, f, a, ground_compile_s))
     say(f"{width}x{height}: timing {len(calls)} functions x {config.repeats}")
     times = _time_interleaved(calls, config.repeats)
+    ground_row = None
+    if config.ground:
+        ground_row = _ground_row(times, ground_compile_s, memory_info, width, height)
     runtime = []
     for name in RUNTIME_WHAT:
         row = {"name": name, "what": RUNTIME_WHAT[name], **_summary(times.pop(name))}
@@ -336,6 +371,81 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
         "stages_sum_ms": stages_sum,
         "other_ms": comp_t["median_ms"] - stages_sum,
         "compensate_over_render": comp_t["median_ms"] / render_ms,
+        "ground": ground_row,
+    }
+
+
+def _add_ground(config: BenchConfig, pconfig, params, cloud, frame, put,
+                add: Callable[[str, Callable, tuple], Any]) -> dict:
+    """Compiles the ground memory's functions (:data:`GROUND_WHAT`) into the timed calls;
+    returns the memory's settings."""
+    # local: start-up time (`jaxcomp bench --help` imports this module)
+    import jax.numpy as jnp
+
+    from jaxcomp import camera, ground, pipeline
+    from jaxcomp.data.synth import SynthConfig, synth_T_base_camera
+
+    world = SynthConfig()
+    hold = dataclasses.replace(pconfig, attitude="hold")
+    placed = dataclasses.replace(pconfig, attitude="ground",
+                                 ground=pconfig.ground or ground.GroundConfig())
+    f32 = np.float32
+    T_bc = synth_T_base_camera(world.camera_height, world.camera_forward,
+                               world.camera_pitch_deg)
+    T_src = np.asarray(frame.T_world_camera, np.float64)
+    state0 = np.asarray(camera.planar_from_pose(
+        jnp.asarray(T_src @ np.linalg.inv(T_bc), jnp.float32)), f32)
+    # The commands that reach bench's pose ahead at the last display time, held constant.
+    horizon = 0.3  # s
+    v, omega = config.forward_m / horizon, math.radians(config.yaw_deg) / horizon
+    times, values = pipeline.command_window(np.array([0.0]), np.array([[v, omega]]), 0.0,
+                                            horizon, 16)
+    display_times = horizon * np.arange(1, config.frames + 1) / config.frames
+    plan = put(pipeline.KinematicPlan(
+        state0=state0, command_times=times.astype(f32), commands=values.astype(f32),
+        display_times=display_times.astype(f32), T_base_camera=T_bc.astype(f32),
+        rates0=np.zeros(3, f32)))
+    depth = put(jnp.asarray(frame.depth, jnp.float32))
+    K = put(jnp.asarray(frame.K, jnp.float32))
+    T = put(jnp.asarray(T_src, jnp.float32))
+    t = put(jnp.asarray(0.1, jnp.float32))
+    empty = put(pipeline.init_ground(placed, T_src))
+
+    def update(memory, d, K, T, t):
+        return pipeline.fuse_ground(placed, memory, d, K, T, t)
+
+    def show_hold(p, cloud, plan):
+        return pipeline.display_frame(p, hold, cloud, plan)
+
+    def show_ground(p, cloud, plan):
+        return pipeline.display_frame(p, placed, cloud, plan)
+
+    memory = add("ground_update", update, (empty, depth, K, T, t))
+    robot = ground.Robot(f32(world.wheelbase_m), f32(world.track_m))
+    add("display_hold", show_hold, (params, cloud, plan))
+    add("display_ground", show_ground,
+        (params, cloud, plan._replace(ground=memory, robot=put(robot))))
+    g = placed.ground
+    return {"extent_m": g.extent_m, "cell_m": g.cell_m, "cells": g.cells,
+            "fallback": placed.ground_fallback,
+            "robot": {"wheelbase_m": world.wheelbase_m, "track_m": world.track_m}}
+
+
+def _ground_row(times: dict, compile_s: dict, memory: dict, width: int, height: int) -> dict:
+    """The ``ground`` block of a size's row (its functions popped from ``times``)."""
+    stages = [{"name": name, "what": GROUND_WHAT[name], **_summary(times.pop(name))}
+              for name in GROUND_WHAT]
+    by = {s["name"]: s["median_ms"] for s in stages}
+    ratio = by["display_ground"] / by["display_hold"]
+    at_target = (width, height) == TARGET_GROUND_SIZE
+    return {
+        "memory": memory, "stages": stages, "compile_s": compile_s,
+        "update_ms": by["ground_update"],
+        "update_limit_ms": TARGET_GROUND_UPDATE_MS if at_target else None,
+        "update_met": bool(by["ground_update"] <= TARGET_GROUND_UPDATE_MS) if at_target
+        else None,
+        "display_ground_over_hold": ratio, "display_ratio_limit": TARGET_GROUND_DISPLAY_RATIO,
+        "display_ratio_met": bool(ratio <= TARGET_GROUND_DISPLAY_RATIO),
     }
 
 
@@ -353,8 +463,12 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
       "min_ms", "times_ms", "fps", "calls_per_s", "ms_per_frame"}, "stages" (name, what,
       part_of, median/p95/min ms, share_of_compensate), "runtime_stages" (the live runtime's
       "receiver" and "display" jits, the same fields but part_of), "stages_sum_ms", "other_ms",
-      "compensate_over_render", "hole_fraction", ...) and "target" (the 1280x720 ratio check,
-      None when that case was not run).
+      "compensate_over_render", "hole_fraction", ..., and "ground": the ground memory's
+      "stages" (ground_update, display_hold, display_ground, the same fields but
+      share_of_compensate), their "compile_s", "update_ms", "display_ground_over_hold" and
+      their limits and verdicts, None without ``config.ground``), "target" (the 1280x720 ratio
+      check, None when that case was not run) and "ground_target" (issue 22's checks at
+      320x180, None when that case was not run or ``config.ground`` is off).
 
     Raises:
       JaxcompError: no GPU for ``device="gpu"``, a depth or inpaint checkpoint that cannot be
@@ -392,7 +506,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
         "lowering": resolved, "depth": depth_info, "filler": filler_info,
         "pose": {"forward_m": config.forward_m, "yaw_deg": config.yaw_deg,
                  "frames": config.frames},
-        "sizes": [], "target": None,
+        "sizes": [], "target": None, "ground_target": None,
     }
     if depth_model is not None:
         # local: start-up time (`jaxcomp bench --help` imports this module)
@@ -418,6 +532,15 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
                                 "filler": filler_info["filler"],
                                 "compensate_over_render": ratio, "limit": limit,
                                 "met": bool(ratio <= limit)}
+        g = row.get("ground")
+        if g is not None and (row["width"], row["height"]) == TARGET_GROUND_SIZE:
+            result["ground_target"] = {
+                "size": "320x180", "update_ms": g["update_ms"],
+                "update_limit_ms": TARGET_GROUND_UPDATE_MS, "update_met": g["update_met"],
+                "display_ground_over_hold": g["display_ground_over_hold"],
+                "display_ratio_limit": TARGET_GROUND_DISPLAY_RATIO,
+                "display_ratio_met": g["display_ratio_met"],
+                "met": bool(g["update_met"] and g["display_ratio_met"])}
     return result
 
 
@@ -460,13 +583,28 @@ def format_table(result: dict) -> str:
             lines.append(f"{'':>9s}  {'rt ' + s['name']:12s} {s['median_ms']:9.1f} "
                          f"{s['p95_ms']:8.1f} {s['min_ms']:8.1f} "
                          f"{s['share_of_compensate']:6.0%} {row['compile_s'][s['name']]:9.2f}")
+        g = row.get("ground")
+        for s in (g or {}).get("stages", ()):
+            lines.append(f"{'':>9s}  {s['name']:14s} {s['median_ms']:7.1f} {s['p95_ms']:8.1f} "
+                         f"{s['min_ms']:8.1f} {'':>6s} {g['compile_s'][s['name']]:9.2f}")
         lines.append(f"{'':>9s}  {'=> ':12s}{c['fps']:.1f} FPS ({c['ms_per_frame']:.1f} ms per "
                      f"frame); compensate / render {row['compensate_over_render']:.2f}x; "
                      f"holes {row['hole_fraction']:.1%}")
+        if g:
+            lines.append(f"{'':>9s}  {'=> ':12s}ground memory update {g['update_ms']:.2f} ms "
+                         f"per received frame; display ground / hold "
+                         f"{g['display_ground_over_hold']:.3f}x")
     t = result.get("target")
     if t:
         lines += ["", f"target at 1280x720, sensor depth, one frame, {t['filler']} filler: "
                       f"compensate / render "
                       f"{t['compensate_over_render']:.2f}x (<= {t['limit']:g}: "
                       f"{'met' if t['met'] else 'not met'})"]
+    gt = result.get("ground_target")
+    if gt:
+        lines += [f"ground memory at 320x180: update {gt['update_ms']:.2f} ms (<= "
+                  f"{gt['update_limit_ms']:g}: {'met' if gt['update_met'] else 'not met'}); "
+                  f"display ground / hold {gt['display_ground_over_hold']:.3f}x (<= "
+                  f"{gt['display_ratio_limit']:g}: "
+                  f"{'met' if gt['display_ratio_met'] else 'not met'})"]
     return "\n".join(lines)

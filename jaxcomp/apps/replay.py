@@ -147,6 +147,9 @@ class ReplayConfig:
         if not isinstance(self.graph, GraphSpec):
             raise ConfigError(f"replay: graph must be a jaxcomp.graph.GraphSpec, got "
                               f"{type(self.graph).__name__}")
+        if self.graph.attitude == "recorded":
+            raise ConfigError("replay: attitude 'recorded' is the offline evaluation's oracle; "
+                              "a live feed has no recorded future (jaxcomp eval offline)")
         if self.latency_trace is not None and (self.jitter_ms or self.burst_rate_hz
                                                or self.burst_mean_s):
             raise ConfigError("replay: a latency trace replaces jitter and bursts (drop "
@@ -321,7 +324,8 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
 
     runtime = Runtime(cam, graph.config, graph.params, rcfg,
                       use_sensor_depth=graph.use_sensor_depth,
-                      adapt_from=graph.gains if config.graph.adapt else None, clock=clock)
+                      adapt_from=graph.gains if config.graph.adapt else None, clock=clock,
+                      robot=graph.robot)
     cache = FrameCache(source.frames(), LinkPlayer.frame_needs(schedule, t_end, gt, ts.size)
                        + _first_need(schedule, t_end, ts.size))
     player = LinkPlayer(source, schedule, runtime, cache, t_end)
@@ -538,11 +542,14 @@ def _results(runtime: Runtime, writer: OutputWriter | None, schedule: LinkSchedu
         "decode_ms": _percentiles(f.get("decode_ms") for f in frames),
         "prepare_ms": _percentiles(f.get("prepare_ms") for f in frames),
         "adapt_ms": _percentiles(f.get("adapt_ms") for f in frames),
+        "ground_ms": _percentiles(f.get("ground_ms") for f in frames),
         "total_s": time.perf_counter() - t_start,
         "note": "plan + display: the display thread per tick (display = rollout, render, fill "
                 "and the copy to the host); decode + prepare: the receiver thread per frame "
-                "(prepare = depth, fill, point cloud); output: scoring and encoding on the "
-                "output thread; latency: tick due to frame emitted (realtime only)",
+                "(prepare = depth, fill, point cloud, and with attitude ground the memory's "
+                "update); ground: a skipped frame's memory update alone; output: scoring "
+                "and encoding on the output thread; latency: tick due to frame emitted "
+                "(realtime only)",
     }
     files = {"stats": "stats.json"}
     if config.videos:
@@ -559,6 +566,15 @@ def _results(runtime: Runtime, writer: OutputWriter | None, schedule: LinkSchedu
                         "updates": len(runtime.adapter.updates),
                         "rejected": sum(u["adapt_verdict"] != "accepted"
                                         for u in runtime.adapter.updates)}
+    if runtime.ground_memory is not None:
+        fused = [f for f in frames if f.get("ground") == "fused"]
+        res["ground"] = {
+            "updates": runtime.ground_updates, "frames_fused": len(fused),
+            "skipped_frames_fused": sum(f.get("status") != "prepared" for f in fused),
+            "note": "every received frame is fused into the ground memory (the prepared ones "
+                    "in the receiver stage, the skipped ones from their sensor depth alone; "
+                    "with network depth only the prepared ones); the wheel geometry is the graph's "
+                    "robot"}
     return res
 
 
@@ -576,7 +592,8 @@ def summary_table(stats: dict[str, Any]) -> str:
         f"jaxcomp replay {stats['source']['path']}: {g['size'][0]}x{g['size'][1]}, {link_text}, "
         f"{s['fps']:g} FPS ({stats['clock']['kind']} clock)",
         f"  depth {g['depth']['source']}, filler {g['hole_fill']['source']}, mu {g['mu']:.3g}, "
-        f"eta {g['eta']:.3g}, gamma {g['gamma']:.3g}" + (", adapt" if g["adapt"] else ""),
+        f"eta {g['eta']:.3g}, gamma {g['gamma']:.3g}" + (", adapt" if g["adapt"] else "")
+        + (f", attitude {g['attitude']}" if g.get("attitude", "hold") != "hold" else ""),
         f"  {st['ticks_done']}/{st['ticks']} display frames, {st['ticks_with_frame']} with a "
         f"frame, {st['stale_ticks']} stale; {st['frames_arrived']} of {st['frames_in_source']} "
         f"frames arrived, {st['frames_prepared']} prepared",

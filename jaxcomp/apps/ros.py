@@ -294,6 +294,11 @@ class NodeConfig:
         if self.graph.attitude == "recorded":
             raise ConfigError("ros: attitude 'recorded' is the offline evaluation's oracle; a "
                               "live feed has no recorded future")
+        if self.graph.attitude == "ground" and self.graph.wheelbase is None:
+            # A live drive has no sequence.json: its geometry is given, or nothing is.
+            raise ConfigError("ros: --attitude ground needs the robot's wheel geometry (a live "
+                              "drive has no sequence.json robot block); give --wheelbase M "
+                              "--track M")
         topics = self.resolved_topics()
         need = ["image", "camera_info", "odom", "cmd"] + (
             ["depth"] if self.graph.depth == "sensor" else [])
@@ -591,7 +596,7 @@ class RosNode:
         return Runtime(camera, self.graph.config, self.graph.params, rcfg,
                        use_sensor_depth=self.graph.use_sensor_depth,
                        adapt_from=self.graph.gains if self.config.graph.adapt else None,
-                       clock=self.clock)
+                       clock=self.clock, robot=self.graph.robot)
 
     def _warmup(self, runtime: Runtime) -> dict[str, float]:
         cam = runtime.camera

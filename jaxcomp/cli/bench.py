@@ -2,7 +2,9 @@
 
 Compiles ``compensate`` once per size (ahead of time; the compile time is reported), then times
 it and each stage (depth network or sensor-depth fill, with the sky's connectivity fill, the
-rasterizer alone, the hole filler) over ``--repeats`` interleaved calls: median, p95, FPS, each
+rasterizer alone, the hole filler; and the ground memory of ``--attitude ground``: its update
+per received frame, and the display stage with it against ``hold``, unless ``--no-ground``)
+over ``--repeats`` interleaved calls: median, p95, FPS, each
 stage's share and the ratio of ``compensate`` to the rasterizer alone. Prints a table; ``--out``
 also writes the JSON with its provenance (commit, command line, CPU model and vector extensions,
 jax devices). See :mod:`jaxcomp.apps.bench`.
@@ -61,6 +63,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="timed calls of each function after one warm-up (default 10)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "gpu"),
                         help="where the arrays live (default cpu; gpu is refused without one)")
+    parser.add_argument("--no-ground", action="store_true",
+                        help="do not time the ground memory of --attitude ground (its update "
+                        "per received frame, and the display with it against hold)")
     parser.add_argument("--out", metavar="JSON", help="also write the results here")
     parser.add_argument("--no-progress", action="store_true", help="no progress lines")
 
@@ -82,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:  # options that do not fit together: a usage error (exit 2)
         raise UsageError(str(e).removeprefix("graph: ")) from None
     config = BenchConfig(sizes=tuple(args.size) if args.size else DEFAULT_SIZES, graph=spec,
-                         frames=args.frames, repeats=args.repeats, device=args.device)
+                         frames=args.frames, repeats=args.repeats, device=args.device,
+                         ground=not args.no_ground)
     result = run_bench(config, progress=not args.no_progress)
     print(format_table(result))
     if args.out:

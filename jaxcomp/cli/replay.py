@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     """Runs the replay; prints the summary."""
     from jaxcomp.apps.replay import ReplayConfig, replay, summary_table
     from jaxcomp.cli.runtime_options import runtime_kwargs
+    from jaxcomp.errors import ConfigError, UsageError
 
     config = ReplayConfig(
         **runtime_kwargs(args), seconds=args.seconds, jitter_ms=args.jitter_ms,
@@ -81,8 +82,13 @@ def run(args: argparse.Namespace) -> int:
         reorder=args.reorder, seed=args.seed, latency_trace=args.latency_trace,
         realtime=args.realtime, ros2=args.ros2, bag_images=args.bag_images, bag=not args.no_bag,
         videos=not args.no_videos, score=not args.no_score)  # fmt: skip
-    stats = replay(config, args.source, args.out, progress=not args.no_progress,
-                   log=lambda m: print(m, file=sys.stderr))
+    try:
+        stats = replay(config, args.source, args.out, progress=not args.no_progress,
+                       log=lambda m: print(m, file=sys.stderr))
+    except ConfigError as e:
+        # Settings that do not fit the stream, found once it is open (--attitude ground on a
+        # source without a robot block and no --wheelbase/--track): a usage error (exit 2).
+        raise UsageError(str(e).removeprefix("replay: ")) from None
     print(summary_table(stats))
     files = ", ".join(str(args.out / f) for f in stats["files"].values())
     print(f"wrote {files}")

@@ -8,7 +8,12 @@ that config):
 * :func:`add_topic_options`: ``--preset``, ``--topics``, ``--stage``, ``--terrain``;
 * :func:`add_link_options`: ``--fps``, ``--delay-ms``, ``--skip``, ``--odom-delay-ms``;
 * :func:`add_graph_options`: ``--depth``, ``--depth-short-side``, ``--inpaint``, ``--gamma``,
-  ``--mu``, ``--eta``, ``--dynamics``, ``--adapt``;
+  ``--mu``, ``--eta``, ``--dynamics``, ``--adapt``, and the rollout's attitude model:
+  ``--attitude`` (hold, rate, damped or ground; the offline oracle ``recorded`` is refused:
+  a live feed has no recorded future), ``--attitude-tau``, ``--wheelbase`` and ``--track``
+  (the robot's wheel geometry, over the stream's sequence.json ``robot`` block) and the
+  ground memory's ``--ground-fallback``, ``--ground-extent``, ``--ground-cell`` and
+  ``--ground-tau``;
 
 and :func:`runtime_kwargs`, which turns the parsed namespace into the keyword arguments of the
 config (:class:`~jaxcomp.apps.replay.ReplayConfig`, :class:`~jaxcomp.apps.ros.NodeConfig`,
@@ -33,6 +38,7 @@ This is not a command (it is not in :data:`jaxcomp.cli.COMMANDS`).
 from __future__ import annotations
 
 import argparse
+import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -40,7 +46,17 @@ from typing import Any
 TOPIC_OPTIONS = ("preset", "topics", "stage", "terrain")
 LINK_OPTIONS = ("fps", "delay_ms", "skip", "odom_delay_ms")
 GRAPH_OPTIONS = ("depth", "depth_short_side", "inpaint", "gamma", "mu", "eta", "dynamics",
-                 "adapt")
+                 "adapt", "attitude", "attitude_tau", "wheelbase", "track", "ground_fallback",
+                 "ground_extent", "ground_cell", "ground_tau")
+# The attitude models a live feed can run (jaxcomp.graph.ATTITUDES less the offline oracle).
+LIVE_ATTITUDES = ("hold", "rate", "damped", "ground")
+# The options of attitude=ground alone, by GraphSpec field.
+_GROUND_OPTIONS = {"wheelbase": "--wheelbase", "track": "--track",
+                   "ground_fallback": "--ground-fallback", "ground_extent": "--ground-extent",
+                   "ground_cell": "--ground-cell", "ground_tau": "--ground-tau"}
+# GroundConfig's field names in its domain errors, as the options that set them.
+_GROUND_FIELDS = {"extent_m": "--ground-extent", "cell_m": "--ground-cell",
+                  "tau_s": "--ground-tau"}
 
 # A hidden namespace entry (like the CLI's own ``_module``): the dests the helpers added to
 # this parser, so that runtime_kwargs takes exactly those and not a command's own options.
@@ -114,8 +130,10 @@ def add_link_options(parser: argparse.ArgumentParser, cls, *, fps: float | None 
 def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool = True,
                       help_texts: Mapping[str, str] | None = None) -> None:
     """Adds the options of the compensation graph: ``--depth``, ``--depth-short-side``,
-    ``--inpaint``, ``--gamma``, ``--mu``, ``--eta``, ``--dynamics`` and ``--adapt`` (types and
-    ranges from :class:`jaxcomp.graph.GraphSpec`).
+    ``--inpaint``, ``--gamma``, ``--mu``, ``--eta``, ``--dynamics``, ``--adapt``,
+    ``--attitude``, ``--attitude-tau``, ``--wheelbase``, ``--track``, ``--ground-fallback``,
+    ``--ground-extent``, ``--ground-cell`` and ``--ground-tau`` (types and ranges from
+    :class:`jaxcomp.graph.GraphSpec`).
 
     ``--mu`` and ``--eta`` default to None, so that :func:`runtime_kwargs` can tell them from
     their default 1 next to ``--dynamics``.
@@ -168,6 +186,40 @@ def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool =
     parser.add_argument("--adapt", action="store_true",
                         help=text("adapt", "adapt mu and eta online from the arriving frames "
                                   "(jaxcomp.adapt)"))
+    parser.add_argument("--attitude", type=_live_attitude, default="hold",
+                        metavar="|".join(LIVE_ATTITUDES),
+                        help=text("attitude", "how the rollout predicts z, roll and pitch: "
+                                  "hold the newest odometry's (default), extrapolate their "
+                                  "rates, a damped rate, or place the robot on a ground memory "
+                                  "of the received frames (ground: needs the robot's wheelbase "
+                                  "and track)"))
+    parser.add_argument("--attitude-tau", type=arg_type(cls, "attitude_tau"), default=None,
+                        metavar="S", help=text("attitude_tau", "time constant [s] of "
+                                               "--attitude damped (or --ground-fallback "
+                                               "damped), > 0 (default: the pipeline's)"))
+    parser.add_argument("--wheelbase", type=arg_type(cls, "wheelbase"), default=None,
+                        metavar="M", help=text("wheelbase", "--attitude ground: the robot's "
+                                               "wheelbase [m] (default: the sequence.json "
+                                               "robot block); with --track"))
+    parser.add_argument("--track", type=arg_type(cls, "track"), default=None, metavar="M",
+                        help=text("track", "--attitude ground: the robot's track [m]; with "
+                                  "--wheelbase"))
+    parser.add_argument("--ground-fallback", type=arg_type(cls, "ground_fallback"),
+                        default="hold", metavar="hold|damped",
+                        help=text("ground_fallback", "--attitude ground: what it blends "
+                                  "towards where the memory has not seen the ground under the "
+                                  "wheels (default hold)"))
+    parser.add_argument("--ground-extent", type=arg_type(cls, "ground_extent"), default=None,
+                        metavar="M", help=text("ground_extent", "--attitude ground: the ground "
+                                               "memory's side [m] (default 4)"))
+    parser.add_argument("--ground-cell", type=arg_type(cls, "ground_cell"), default=None,
+                        metavar="M", help=text("ground_cell", "--attitude ground: the ground "
+                                               "memory's cell [m] (default 0.04; the extent "
+                                               "must be a whole number of cells)"))
+    parser.add_argument("--ground-tau", type=arg_type(cls, "ground_tau"), default=None,
+                        metavar="S", help=text("ground_tau", "--attitude ground: the time "
+                                               "constant [s] of the memory's evidence decay "
+                                               "(default 10)"))
     _record(parser, GRAPH_OPTIONS if depth_net
             else tuple(d for d in GRAPH_OPTIONS if d != "depth_short_side"))
 
@@ -216,10 +268,52 @@ def graph_spec(args: argparse.Namespace, **extra) -> Any:
     for gain in ("mu", "eta"):
         if gain in kwargs and kwargs[gain] is None:
             kwargs[gain] = 1.0
+    _check_attitude_options({**kwargs, **extra})
     try:
         return GraphSpec(**kwargs, **extra)
     except ConfigError as e:  # options that do not fit together: a usage error (exit 2)
-        raise UsageError(str(e).removeprefix("graph: ")) from None
+        raise UsageError(_option_words(str(e).removeprefix("graph: "))) from None
+
+
+def _live_attitude(text: str) -> str:
+    """``--attitude``: one of :data:`LIVE_ATTITUDES`; ``recorded`` is refused in words."""
+    if text == "recorded":
+        raise argparse.ArgumentTypeError(
+            "recorded is the offline evaluation's oracle (jaxcomp eval offline): a live feed "
+            f"has no recorded future; choose from {', '.join(LIVE_ATTITUDES)}")
+    if text not in LIVE_ATTITUDES:
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from "
+                                         f"{', '.join(LIVE_ATTITUDES)})")
+    return text
+
+
+def _check_attitude_options(kwargs: Mapping[str, Any]) -> None:
+    """The attitude options that do not fit together, refused in the options' words (GraphSpec
+    would name its fields)."""
+    from jaxcomp.errors import UsageError
+
+    attitude = kwargs.get("attitude", "hold")
+    fallback = kwargs.get("ground_fallback", "hold")
+    if kwargs.get("attitude_tau") is not None and attitude != "damped" and not (
+            attitude == "ground" and fallback == "damped"):
+        raise UsageError("--attitude-tau is the time constant of --attitude damped (or of "
+                         "--ground-fallback damped)")
+    given = [opt for key, opt in _GROUND_OPTIONS.items()
+             if kwargs.get(key) is not None and (key != "ground_fallback" or fallback != "hold")]
+    if given and attitude != "ground":
+        raise UsageError(f"{', '.join(given)}: the robot's placement on the ground, for "
+                         "--attitude ground")
+    if (kwargs.get("wheelbase") is None) != (kwargs.get("track") is None):
+        raise UsageError("give --wheelbase and --track together")
+
+
+def _option_words(message: str) -> str:
+    """A GroundConfig domain error in the words of the options that set its fields."""
+    if not message.startswith("ground: "):
+        return message
+    for field, opt in _GROUND_FIELDS.items():
+        message = re.sub(rf"\b{field}\b", opt, message)
+    return message
 
 
 def _record(parser: argparse.ArgumentParser, dests: Iterable[str]) -> None:

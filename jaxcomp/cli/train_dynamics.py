@@ -84,9 +84,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-weight", dest="pose_weight", type=t("pose_weight"),
                         help="weight of an added pose term (default 0: none)")
     parser.add_argument("--attitude", choices=dom("attitude").choices,
-                        help="the rollout's z, roll, pitch during the fit: target (default: "
-                             "the recorded target frames', an IMU's, no slip in it), or hold, "
-                             "rate, damped (see eval offline --attitude)")  # fmt: skip
+                        help="the rollout's z, roll, pitch during the fit, the runtime's "
+                             "attitude models: recorded (default: the recorded target "
+                             "frames', an IMU's, no slip in it), hold, rate, damped (see eval "
+                             "offline --attitude), or ground (the base placed on the ground "
+                             "memory of the frames up to the source frame: no target-frame "
+                             "attitude; needs the robot's geometry)")  # fmt: skip
+    parser.add_argument("--wheelbase", type=t("wheelbase"), metavar="M",
+                        help="the robot's wheelbase [m] for --attitude ground (overrides "
+                             "sequence.json's robot block; with --track)")  # fmt: skip
+    parser.add_argument("--track", type=t("track"), metavar="M",
+                        help="the robot's track [m] for --attitude ground (with "
+                             "--wheelbase)")  # fmt: skip
     parser.add_argument("--levels", type=t("levels"),
                         help=f"coarse-to-fine pyramid levels, {dom('levels').describe()} "
                              f"(default {d['levels']})")  # fmt: skip

@@ -34,6 +34,20 @@ frames are usable once the receiver has prepared them on the wall clock: a slow 
 shows up as older frames, never as a stalled display. When frames arrive faster than the
 receiver prepares them it skips to the newest (the others are counted as dropped).
 
+**The ground memory** (``attitude="ground"``, issue 22): the runtime keeps a
+:class:`jaxcomp.ground.GroundMemory` as state across frames, in the odometry's world frame
+(the frames' own poses register it; the rollout starts from the odometry's newest pose in
+that same frame), its clock the seconds since the first fused frame's stamp (float32 cannot
+hold absolute ROS times). The receiver fuses every arriving frame into it, in the order it
+takes them (stamp order within what waits): a prepared frame inside the receiver stage
+(``prepare_frame(..., memory, time)``), and, with sensor depth, a frame it skips (dropped
+behind a newer one, or overtaken on the link) by :func:`jaxcomp.pipeline.fuse_ground` alone,
+so that the ground the wheels will reach is not lost with the frames the display never
+shows. With network depth only prepared frames are fused: the skipped ones have no depth
+until the network runs on them, which is what skipping saves. Each display tick's plan
+carries the newest memory and the robot's wheel geometry. The memory's shapes are fixed
+(one compilation of each stage).
+
 **Online adaptation** (:class:`OnlineAdapter`, ``--adapt``): on the receiver thread, each
 prepared frame j updates (mu, eta) by :func:`jaxcomp.adapt.adapt_step`, its prediction made
 from the frame prepared before it; the display ticks that follow use the new gains.
@@ -57,9 +71,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import _malloc, adapt, pipeline
+from jaxcomp import _malloc, adapt, ground, pipeline
 from jaxcomp.domains import check_fields, setting
-from jaxcomp.errors import JaxcompError
+from jaxcomp.errors import ConfigError, JaxcompError
 from jaxcomp.runtime.adapter import OnlineAdapter
 from jaxcomp.runtime.buffers import (
     ODOMETRY_KEEP_S,
@@ -244,14 +258,27 @@ class Runtime:
         None: the gains of ``params`` stay.
       clock: the clock ``on_*`` calls without an ``arrival`` read (default: a
         :class:`SimClock` with ``config.sync``, else a :class:`WallClock`).
+      robot: the :class:`jaxcomp.ground.Robot` wheel geometry the base is placed with on the
+        ground memory (``pipeline_config.attitude == "ground"``, where it is required;
+        :attr:`jaxcomp.graph.Graph.robot`); ignored by the other attitude models.
 
     Call :meth:`close` (or use it as a context manager) to stop the receiver thread.
+
+    Raises:
+      ConfigError: ``attitude="recorded"`` (the offline oracle: a live feed has no recorded
+        future), or ``attitude="ground"`` without ``robot`` (one line).
     """
 
     def __init__(self, camera_model: CameraModel, pipeline_config: pipeline.PipelineConfig,
                  params: dict, config: RuntimeConfig | None = None,
                  use_sensor_depth: bool = True, adapt_from: tuple[float, float] | None = None,
-                 clock=None) -> None:
+                 clock=None, robot: ground.Robot | None = None) -> None:
+        if pipeline_config.attitude == "recorded":
+            raise ConfigError("runtime: attitude 'recorded' is the offline evaluation's "
+                              "oracle; a live feed has no recorded future")
+        if pipeline_config.attitude == "ground" and robot is None:
+            raise ConfigError("runtime: attitude 'ground' needs the robot's wheel geometry "
+                              "(robot=jaxcomp.ground.Robot(wheelbase, track))")
         self.camera = camera_model
         self.config = config or RuntimeConfig()
         if (pipeline_config.height, pipeline_config.width) != (camera_model.height,
@@ -277,11 +304,21 @@ class Runtime:
         self._odometry = Odometry(camera_model.T_base_camera)
         self._window = self.config.command_window or WINDOW_STEP
         self._arrivals: list[float] = []
+        # The ground memory (attitude="ground"): written on the receiver thread only, read by
+        # the display as one reference (an immutable pytree), so no lock.
+        self._robot = None if pipeline_config.attitude != "ground" else ground.Robot(
+            np.float32(robot.wheelbase), np.float32(robot.track))
+        self._ground: ground.GroundMemory | None = None
+        self._ground_t0: float | None = None  # the memory's clock: s since this stamp
+        self.ground_updates = 0  # frames fused into the memory so far
         self.adapter = None
         if adapt_from is not None:
             self.adapter = OnlineAdapter(camera_model, params, adapt_from, self._commands,
                                          self._odometry, self.config.command_window)
-        self.receiver = Receiver(self._prepare, sync=self.config.sync, after=self.adapter)
+        # Skipped frames reach the memory only with sensor depth (the module docstring).
+        fuse = self._fuse_skipped if self._robot is not None and self.use_sensor_depth else None
+        self.receiver = Receiver(self._prepare, sync=self.config.sync, after=self.adapter,
+                                 fuse=fuse)
         self._tick = 0
         self._last: DisplayFrame | None = None
         self._gc_frozen = False
@@ -325,6 +362,13 @@ class Runtime:
 
     # ----------------------------------------------------------------------- the two stages
     def _prepare(self, frame: SourceFrame, arrival: float) -> Prepared:
+        """The receiver stage of an arrived frame (fused into the ground memory)."""
+        return self._prepare_with(frame, arrival, commit=True)[0]
+
+    def _prepare_with(self, frame: SourceFrame, arrival: float, commit: bool
+                      ) -> tuple[Prepared, ground.GroundMemory | None]:
+        """(Prepared, the memory with the frame fused or None): with ``commit`` the memory is
+        the runtime's, and the result becomes it; else (the warm-up) a fresh one."""
         where = f"frame {frame.index} (stamp {frame.stamp:.6f} s)"
         t0 = time.perf_counter()
         rgb = decode_rgb(frame.rgb, where)
@@ -335,19 +379,79 @@ class Runtime:
             raise JaxcompError(f"{where}: image is {rgb.shape[1]}x{rgb.shape[0]}, the camera "
                                f"{w}x{h}")
         if self.use_sensor_depth:
-            if depth is None:
-                raise JaxcompError(f"{where}: no sensor depth (use the depth network)")
-            if depth.shape != (h, w):
-                raise JaxcompError(f"{where}: depth is {depth.shape[1]}x{depth.shape[0]}, "
-                                   f"the camera {w}x{h}")
-        cloud = pipeline.prepare_frame(self.params, self.pipeline_config, rgb,
-                                       depth, self._K, np.asarray(frame.T_world_camera,
-                                                                  np.float32))
-        jax.block_until_ready(cloud)
+            self._check_depth(depth, where)
+        T = np.asarray(frame.T_world_camera, np.float32)
+        memory = notes = None
+        if self._robot is None:
+            cloud = pipeline.prepare_frame(self.params, self.pipeline_config, rgb, depth,
+                                           self._K, T)
+        else:
+            memory, t = self._ground_before(frame, commit)
+            cloud, memory = pipeline.prepare_frame(self.params, self.pipeline_config, rgb,
+                                                   depth, self._K, T, memory, t)
+            notes = {"ground": "fused"}
+        jax.block_until_ready((cloud, memory))
+        if commit and memory is not None:
+            self._commit_ground(memory)
         t2 = time.perf_counter()
         return Prepared(int(frame.index), float(frame.stamp), arrival, rgb, depth,
                         np.asarray(frame.T_world_camera, np.float64), cloud,
-                        (t1 - t0) * 1e3, (t2 - t1) * 1e3, t2)
+                        (t1 - t0) * 1e3, (t2 - t1) * 1e3, t2, notes), memory
+
+    def _check_depth(self, depth: np.ndarray | None, where: str) -> None:
+        h, w = self.camera.height, self.camera.width
+        if depth is None:
+            raise JaxcompError(f"{where}: no sensor depth (use the depth network)")
+        if depth.shape != (h, w):
+            raise JaxcompError(f"{where}: depth is {depth.shape[1]}x{depth.shape[0]}, "
+                               f"the camera {w}x{h}")
+
+    # ---------------------------------------------------------------------- the ground memory
+    def _ground_before(self, frame: SourceFrame, commit: bool
+                       ) -> tuple[ground.GroundMemory, np.float32]:
+        """(memory, the frame's time on its clock) to fuse ``frame`` into: the runtime's
+        (made at the first frame, centred under it, its clock starting at that stamp) with
+        ``commit``, else a fresh one at time 0."""
+        if not commit:
+            return pipeline.init_ground(self.pipeline_config, frame.T_world_camera), \
+                np.float32(0.0)
+        if self._ground is None:
+            self._ground_t0 = float(frame.stamp)
+            self._ground = pipeline.init_ground(self.pipeline_config, frame.T_world_camera)
+        # np.float32, not a Python float: one (strongly typed) signature, one compilation.
+        return self._ground, np.float32(float(frame.stamp) - self._ground_t0)
+
+    def _commit_ground(self, memory: ground.GroundMemory) -> None:
+        self._ground = memory  # one reference swap: the display reads the old or the new
+        self.ground_updates += 1
+
+    def _fuse_skipped(self, frame: SourceFrame, arrival: float) -> dict[str, Any]:
+        """Fuses a frame the receiver does not prepare (dropped or overtaken) into the ground
+        memory from its sensor depth alone (:func:`jaxcomp.pipeline.fuse_ground`); returns
+        what its record gains."""
+        where = f"frame {frame.index} (stamp {frame.stamp:.6f} s)"
+        t0 = time.perf_counter()
+        depth = decode_depth(frame.depth, where)
+        self._check_depth(depth, where)
+        memory, t = self._ground_before(frame, commit=True)
+        memory = pipeline.fuse_ground(self.pipeline_config, memory, depth, self._K,
+                                      np.asarray(frame.T_world_camera, np.float32), t)
+        jax.block_until_ready(memory)
+        self._commit_ground(memory)
+        return {"ground": "fused", "ground_ms": (time.perf_counter() - t0) * 1e3}
+
+    @property
+    def ground_memory(self) -> ground.GroundMemory | None:
+        """The newest ground memory (``attitude="ground"``; None before the first frame or
+        with another attitude model)."""
+        return self._ground
+
+    def _with_ground(self, plan: pipeline.KinematicPlan,
+                     memory: ground.GroundMemory | None) -> pipeline.KinematicPlan:
+        """The plan with the memory and the robot that ``attitude="ground"`` reads."""
+        if self._robot is None:
+            return plan
+        return plan._replace(ground=memory, robot=self._robot)
 
     def display_params(self) -> dict:
         """The params the display renders with: the adapter's gains when adapting, and no
@@ -377,13 +481,20 @@ class Runtime:
           {"receiver_s", "display_s"[, "adapt_s"]}: compile (first-call) times.
         """
         t0 = time.perf_counter()
-        got = self._prepare(frame, frame.stamp)
+        # The runtime's memory stays as it is: the frame is fused into a fresh one here (it
+        # will arrive, and be fused, in its turn).
+        got, memory = self._prepare_with(frame, frame.stamp, commit=False)
+        if memory is not None and self.use_sensor_depth:  # the skipped frames' fusion
+            jax.block_until_ready(pipeline.fuse_ground(
+                self.pipeline_config, memory, got.depth, self._K,
+                np.asarray(got.T_world_camera, np.float32), np.float32(0.0)))
         t1 = time.perf_counter()
         odom = self._odometry.at_frame(got.stamp, got.T_world_camera, got.stamp)
         plan = plan_from_odometry(odom, got.stamp + 1.0 / self.config.fps,
                                   self._commands.snapshot(), self._window,
                                   self.camera.T_base_camera)
-        _display(self.display_params(), self.display_config, got.cloud, plan)
+        _display(self.display_params(), self.display_config, got.cloud,
+                 self._with_ground(plan, memory))
         t2 = time.perf_counter()
         out = {"receiver_s": t1 - t0, "display_s": t2 - t1}
         if self.adapter is not None:
@@ -432,6 +543,9 @@ class Runtime:
         if need > self._window:
             self._window = need  # a longer horizon than seen so far: one more compile
         plan = plan_from_odometry(odom, float(t), cmds, self._window, self.camera.T_base_camera)
+        # The newest memory: every frame fused so far, the shown one and any received after
+        # it that the receiver skipped (all arrived by now, so nothing from the future).
+        plan = self._with_ground(plan, self._ground)
         params = self.display_params()
         t1 = time.perf_counter()
         image, pose, holes = _display(params, self.display_config, shown.cloud, plan)

@@ -1,5 +1,7 @@
 """The receiver thread: decodes each arriving frame and runs the receiver stage
-(:func:`jaxcomp.pipeline.prepare_frame`), newest first when it falls behind."""
+(:func:`jaxcomp.pipeline.prepare_frame`), newest first when it falls behind; the frames it
+does not prepare (skipped behind a newer one, or overtaken on the link) can still be handed
+to a ``fuse`` callback (the ground memory of ``attitude="ground"``)."""
 
 from __future__ import annotations
 
@@ -28,6 +30,8 @@ class Prepared:
       cloud: the :class:`jaxcomp.pipeline.PreparedFrame` (device arrays).
       decode_ms, prepare_ms: host decode time and receiver-stage time [ms].
       ready_wall: perf_counter() when it was ready.
+      notes: further entries of the frame's receiver record (e.g. ``{"ground": "fused"}``
+        when the receiver stage fused it into the ground memory).
     """
 
     index: int
@@ -40,6 +44,7 @@ class Prepared:
     decode_ms: float
     prepare_ms: float
     ready_wall: float
+    notes: dict[str, Any] | None = None
 
 
 class Receiver:
@@ -51,11 +56,16 @@ class Receiver:
       after: called on the thread with (previous newest Prepared or None, new Prepared) once
         each frame is the newest (the online adapter); what it returns is added to the
         frame's record. With ``sync`` the frame counts as handled only after it.
+      fuse: called on the thread with (SourceFrame, arrival) for each frame it does not
+        prepare ("dropped" behind a newer one, in stamp order before that one is prepared;
+        or "overtaken"), so that every arriving frame reaches the ground memory; what it
+        returns is added to the frame's record. None: such frames are only recorded.
     """
 
     def __init__(self, prepare: Callable[[SourceFrame, float], Prepared], sync: bool = True,
-                 after: Callable[[Prepared | None, Prepared], None] | None = None) -> None:
-        self._prepare, self._sync, self._after = prepare, sync, after
+                 after: Callable[[Prepared | None, Prepared], None] | None = None,
+                 fuse: Callable[[SourceFrame, float], dict | None] | None = None) -> None:
+        self._prepare, self._sync, self._after, self._fuse = prepare, sync, after, fuse
         self._queue: queue.Queue = queue.Queue()
         self._cond = threading.Condition()
         self._submitted = 0
@@ -95,20 +105,21 @@ class Receiver:
                         break
                     items.append(nxt)
             items.sort(key=lambda fa: fa[0].stamp)
-            for frame, arrival in items[:-1]:
-                self._record(frame, arrival, status="dropped")
-            frame, arrival = items[-1]
             try:
+                for frame, arrival in items[:-1]:
+                    self._record(frame, arrival, status="dropped", **self._fused(frame, arrival))
+                frame, arrival = items[-1]
                 newest = self._newest
                 if newest is not None and frame.stamp <= newest.stamp:
                     # Overtaken on the link: a newer frame is already shown.
-                    self._record(frame, arrival, status="overtaken")
+                    self._record(frame, arrival, status="overtaken",
+                                 **self._fused(frame, arrival))
                 else:
                     got = self._prepare(frame, arrival)
                     with self._cond:  # shown from now on (on the wall clock)
                         self._newest = got
                     rec = {"status": "prepared", "decode_ms": got.decode_ms,
-                           "prepare_ms": got.prepare_ms}
+                           "prepare_ms": got.prepare_ms, **(got.notes or {})}
                     if self._after is not None:
                         rec.update(self._after(newest, got) or {})
                     self._record(frame, arrival, **rec)
@@ -121,6 +132,12 @@ class Receiver:
             with self._cond:
                 self._handled += len(items)
                 self._cond.notify_all()
+
+    def _fused(self, frame: SourceFrame, arrival: float) -> dict[str, Any]:
+        """The ``fuse`` callback's record entries for a frame that is not prepared."""
+        if self._fuse is None:
+            return {}
+        return self._fuse(frame, arrival) or {}
 
     def check(self) -> None:
         """Re-raises an error of the receiver thread on the caller's thread."""

@@ -24,6 +24,14 @@ would run instead: a least-squares fit of mu, eta to the recorded poses alone (n
 * **Optimiser.** Adam with cosine decay (default): the batches are stochastic and the loss
   changes with the pyramid schedule, which L-BFGS's curvature pairs assume fixed;
   ``optimizer="lbfgs"`` (optax's L-BFGS scaling, no line search) is there to compare.
+* **Attitude.** The rollout is the runtime's, :func:`jaxcomp.pipeline.target_poses`, with
+  the fit's ``attitude`` as the graph's: every sample's plan carries what that model reads,
+  the recorded (z, roll, pitch) of its target frames for "recorded" (the default), or for
+  "ground" the ground memory of its sequence's frames up to the source frame (causal, as in
+  the live feed) and the robot's wheel geometry: then no target-frame attitude is read at
+  all. The memories are (n, n) grids per sample (100 x 100 at the defaults, 120 kB of
+  float32) preloaded with the rest; their int32 ``origin`` is batched and sharded like any
+  leaf, and fixed shapes keep the step one compilation.
 * The loop is :func:`jaxcomp.training.fit` (checkpoints, resume, progress bar, data mesh); at
   the end ``WORKDIR/dynamics.json`` (:mod:`jaxcomp.data.gains`) and ``WORKDIR/dynamics.png``
   (mu, eta, gamma and loss against step, per group) are written atomically.
@@ -62,6 +70,8 @@ __all__ = ["DynamicsTrainConfig", "LEARNABLE", "train_dynamics", "prepare_sample
 LEARNABLE = ("mu", "eta", "gamma", "depth")
 FITS = ("photometric", "poses")
 OPTIMIZERS = ("adam", "lbfgs")
+# Attitude spellings of earlier runs' configs, read as today's (issue 22: one vocabulary).
+OLD_ATTITUDES = {"target": "recorded"}
 # Mean |heading change| per sample horizon below which eta is not pinned down: row-keeping
 # synthetic drives measure ~0.01 rad, turning ones ~0.15 rad (a 5% eta error: ~1 px there).
 ETA_MIN_TURN_RAD = 0.03
@@ -88,11 +98,19 @@ class DynamicsTrainConfig:
       fit: "photometric" (the future-frame loss) or "poses" (least squares on the recorded
         odometry alone, the reference).
       pose_weight: weight of an added pose term in the photometric fit (0: none).
-      attitude: the rollout's z, roll and pitch during the fit: "target" (the default), the
-        recorded target frames' (an IMU's attitude and the height: no slip in them; mu, eta
-        still come from the images alone, never from recorded x, y, theta), or
-        PipelineConfig's "hold", "rate" or "damped". The terrain's unmodelled attitude is
-        what biases a fit that holds it (docs/learning.md, "Two terrains").
+      attitude: the rollout's z, roll and pitch during the fit, one of the pipeline's
+        attitude models (:data:`jaxcomp.graph.ATTITUDES`; the fit renders through
+        :func:`jaxcomp.pipeline.target_poses`, the runtime's rollout): "recorded" (the
+        default) the recorded target frames' (an IMU's attitude and the height: no slip in
+        them; mu, eta still come from the images alone, never from recorded x, y, theta),
+        "hold", "rate" or "damped" extrapolated from the source frame's odometry, or
+        "ground" the base placed on the ground memory of the frames up to the source frame
+        (no target-frame attitude at all; the past frames' recorded poses register the
+        memory). The terrain's unmodelled attitude is what biases a fit that holds it
+        (docs/learning.md, "Two terrains"). "target", the spelling before issue 22, is read
+        as "recorded" (experiment config files and settings written by earlier runs).
+      wheelbase, track: the robot's wheel geometry [m] for ``attitude="ground"`` (None: each
+        sequence's sequence.json ``robot`` block); given, they override it.
       levels: pyramid levels of the coarse-to-fine loss (1, the default: full resolution
         only; measured faster to converge on the synthetic drives).
       coarse_fraction: part of the steps spent coarse-to-fine.
@@ -115,7 +133,9 @@ class DynamicsTrainConfig:
     optimizer: str = setting("adam", choices=OPTIMIZERS)
     fit: str = setting("photometric", choices=FITS)
     pose_weight: float = setting(0.0, ge=0.0)
-    attitude: str = setting("target", choices=("hold", "rate", "damped", "target"))
+    attitude: str = setting("recorded", choices=graph.ATTITUDES)
+    wheelbase: float | None = setting(None, gt=0.0, le=20.0)
+    track: float | None = setting(None, gt=0.0, le=20.0)
     levels: int = setting(1, ge=1, le=6)
     coarse_fraction: float = setting(0.6, ge=0.0, le=1.0)
     mu0: float = setting(1.0, gt=0.0)
@@ -133,6 +153,8 @@ class DynamicsTrainConfig:
         object.__setattr__(self, "learn", tuple(self.learn))
         object.__setattr__(self, "per_group", tuple(self.per_group))
         object.__setattr__(self, "delays", tuple(sorted({int(k) for k in self.delays})))
+        if self.attitude in OLD_ATTITUDES:  # an earlier run's spelling (a file, not the CLI)
+            object.__setattr__(self, "attitude", OLD_ATTITUDES[self.attitude])
         check_fields(self, prefix="train dynamics: ")
         if not self.data:
             raise ConfigError("train dynamics: data must name at least one sequence")
@@ -155,6 +177,17 @@ class DynamicsTrainConfig:
                               f"{', '.join(bad)} (mu and eta are always per group)")
         if "gamma" in self.per_group and "gamma" not in self.learn:
             raise ConfigError("train dynamics: per_group gamma needs gamma in learn")
+        if (self.wheelbase is None) != (self.track is None):
+            raise ConfigError("train dynamics: give the robot's wheelbase and track together")
+        if self.wheelbase is not None and self.attitude != "ground":
+            raise ConfigError("train dynamics: wheelbase and track place the robot on the "
+                              "ground memory of attitude ground")
+
+    def graph_spec(self) -> graph.GraphSpec:
+        """The :class:`jaxcomp.graph.GraphSpec` of the fitted graph (:func:`fit_graph`)."""
+        return graph.GraphSpec(inpaint="none", gamma=self.gamma0, mu=self.mu0, eta=self.eta0,
+                               attitude=self.attitude, wheelbase=self.wheelbase,
+                               track=self.track)
 
 
 # ----------------------------------------------------------------------------------- the data
@@ -169,6 +202,7 @@ class SampleSet:
       sequences: per group, the sequence names it was fitted on.
       turn: per group, the mean integral of |omega| dt over a sample's horizon [rad].
       height, width: training image size.
+      metas: each sequence's SequenceMeta (the graph is built for the first one's).
     """
 
     groups: list[str]
@@ -178,6 +212,7 @@ class SampleSet:
     turn: list[float]
     height: int
     width: int
+    metas: list = dataclasses.field(default_factory=list)
 
 
 def _resize(seq_meta, size):
@@ -221,17 +256,38 @@ def _turn_integral(cmd_times, cmd_values, t0: float, t1: float) -> float:
 def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> SampleSet:
     """Loads, checks and preloads every sample of a fit (all before any compile).
 
+    Each sample's plan carries what its attitude model reads: with ``attitude="recorded"``
+    the recorded (z, roll, pitch) of its target frames (``recorded_zrp``), with "ground" the
+    causal ground memory of its sequence's frames 0..t (t the source frame; their sensor
+    depth at the sequence's own size, registered by their recorded poses) and the robot's
+    wheel geometry.
+
     Raises:
       SequenceError: an invalid sequence (one without v, omega in frames.csv included), one
         without commands (has_commands false), one without depth where the sensor depth is
-        used, or too short for the delays.
+        used (always for the ground memory), or too short for the delays.
+      ConfigError: ``attitude="ground"`` and a sequence without robot geometry (no
+        sequence.json ``robot`` block and no ``wheelbase``/``track``).
     """
     # local: start-up time (`jaxcomp train dynamics` parses with this module)
-    from jaxcomp import pipeline
+    import jax
+
+    from jaxcomp import ground, pipeline
 
     paths = resolve_sequences(config.data)
     seqs = [load_sequence(p) for p in paths]
     kmax = max(config.delays)
+    on_ground = config.attitude == "ground"
+    spec = config.graph_spec()
+    robots = []
+    for s in seqs:
+        r = spec.robot_for(s.meta) if on_ground else None
+        if on_ground and r is None:
+            raise ConfigError(f"train dynamics: --attitude ground needs the robot's wheel "
+                              f"geometry: {s.path} has no sequence.json robot block; give "
+                              "--wheelbase M --track M")
+        robots.append(None if r is None else ground.Robot(np.float32(r.wheelbase),
+                                                          np.float32(r.track)))
     frames, keys = [], []
     # Every sequence has commands unless its sequence.json says has_commands false: then
     # frames.csv's v, omega are empty and the fit, which rolls the commands out, refuses it.
@@ -248,6 +304,12 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
             if missing:
                 raise SequenceError(f"{s.path}: frame {missing[0]} has no depth image; give "
                                     "--depth CKPT for a depth network")
+        if on_ground:  # the memory fuses every frame up to the last source frame
+            missing = [t for t in range(fr[-1] + 1) if s.depth_path(t) is None]
+            if missing:
+                raise SequenceError(f"{s.path}: frame {missing[0]} has no depth image; "
+                                    "--attitude ground builds its ground memory from the "
+                                    "sensor depth")
         frames.append(fr)
         keys.append(group_key(s.meta, config.group_by))
     sizes = {(_resize(s.meta, config.size)[0] or (s.meta.width, s.meta.height)) for s in seqs}
@@ -269,6 +331,10 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
     seq_of_sample, pools = [], [[] for _ in groups]
     turn_sum = np.zeros(len(groups))
     n_total = sum(len(f) for f in frames)
+    # The memory's settings are the fitted graph's (config.ground); the rest of this
+    # PipelineConfig is unused by SequenceGround.
+    ground_cfg = pipeline.PipelineConfig(height, width, attitude="ground",
+                                         ground=spec.ground_config()) if on_ground else None
     bar = tqdm(total=n_total, desc="load samples", unit="frame", disable=not progress)
     for si, (s, fr, key) in enumerate(zip(seqs, frames, keys, strict=True)):
         new_size, K = _resize(s.meta, config.size)
@@ -277,6 +343,9 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
         gi = groups.index(key) if key in groups else len(groups) - 1
         cache: dict[int, tuple] = {}
         frame_data = functools.partial(_frame, s, new_size, cache, (height, width))
+        # Causal: upto(t) has fused frames 0..t only; the source frames ascend, so each frame
+        # is fused once.
+        memories = pipeline.SequenceGround(ground_cfg, s) if on_ground else None
 
         for t in fr:
             idx = [t + k for k in config.delays]
@@ -286,10 +355,21 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
             rows["depth"].append(d if d is not None else np.zeros((height, width), np.float32))
             rows["K"].append(K)
             rows["pose"].append(np.asarray(s.poses[t], np.float32))
-            rows["plan"].append(pipeline.plan_from_sequence(s, t, ts[idx] - ts[t], window=window,
-                                                            commands=cmds))
+            # numpy leaves (device_get), so that the rows stack on the host like the rest.
+            memory = None if memories is None else jax.device_get(memories.upto(t))
+            plan = pipeline.plan_from_sequence(s, t, ts[idx] - ts[t], window=window,
+                                               commands=cmds, memory=memory, robot=robots[si])
+            target_poses = np.asarray(s.poses[idx], np.float32)
+            if config.attitude == "recorded":
+                # From the float32 target poses, as the fit read them before the attitude
+                # was the plan's: the same bits (plan_from_sequence's float64 path differs by
+                # ~1e-8 rad, and the photometric gradient at gamma 1e-5 is not smooth at that
+                # scale: a coverage decision flips).
+                plan = plan._replace(recorded_zrp=np.asarray(
+                    pipeline.recorded_attitude(target_poses, plan.T_base_camera), np.float32))
+            rows["plan"].append(plan)
             rows["targets"].append(np.stack([frame_data(i, False)[0] for i in idx]))
-            rows["target_poses"].append(np.asarray(s.poses[idx], np.float32))
+            rows["target_poses"].append(target_poses)
             rows["group"].append(np.int32(gi))
             n = len(seq_of_sample)
             seq_of_sample.append(si)
@@ -302,9 +382,6 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
                 turn_sum[-1] += turn
             bar.update(1)
     bar.close()
-    # local: start-up time (`jaxcomp train dynamics` parses with this module)
-    import jax
-
     arrays = {k: (jax.tree.map(lambda *x: np.stack(x), *v) if k == "plan" else np.stack(v))
               for k, v in rows.items()}
     names = [s.meta.name for s in seqs]
@@ -316,7 +393,7 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
     if empty:  # only the default can be empty (then no sequence is left for it): drop it
         raise JaxcompError(f"train dynamics: group(s) {', '.join(empty)} hold no sample")
     return SampleSet(groups, [np.asarray(p) for p in pools], arrays, seq_lists, turn, height,
-                     width)
+                     width, [s.meta for s in seqs])
 
 
 def _batch_rows(samples: SampleSet, step: int, batch: int, seed: int) -> tuple[np.ndarray,
@@ -362,19 +439,19 @@ def _optimizer(config: DynamicsTrainConfig, params: dict):
 
 
 def fit_graph(config: DynamicsTrainConfig, height: int, width: int, depth_model=None,
-              depth_params=None):
+              depth_params=None, meta=None):
     """The graph the fit trains, assembled by :func:`jaxcomp.graph.build` like every front
-    end's: the starting mu0, eta0, gamma0, holes left open (they are out of the loss), the
-    attitude model ("target" rolls out held; the target frames' attitude replaces it)."""
+    end's: the starting mu0, eta0, gamma0, holes left open (they are out of the loss), and the
+    attitude model, the runtime's (:meth:`DynamicsTrainConfig.graph_spec`). ``meta`` is a
+    sequence's SequenceMeta, for ``attitude="ground"``'s robot check (each sample's plan
+    carries its own sequence's robot)."""
 
-    spec = graph.GraphSpec(inpaint="none", gamma=config.gamma0, mu=config.mu0, eta=config.eta0,
-                           attitude="recorded" if config.attitude == "target"
-                           else config.attitude)
+    spec = config.graph_spec()
     info = {"source": "sensor"} if depth_model is None else {
         "source": config.depth, "input_short_side": int(depth_model.input_size)}
     loaded = graph.Loaded(spec, depth_params=depth_params, depth_config=depth_model,
                           depth_info=info)
-    return graph.build(loaded, height, width, hole_fill="none")
+    return graph.build(loaded, height, width, meta=meta, hole_fill="none")
 
 
 def _init_params(config: DynamicsTrainConfig, n_groups: int, start: dict) -> dict:
@@ -423,8 +500,7 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
 
         def one(smp, lw):
             return losses.future_frame_loss(p, pcfg, smp, lw, photometric=photometric,
-                                              pose_weight=config.pose_weight,
-                                              target_attitude=config.attitude == "target")
+                                            pose_weight=config.pose_weight)
 
         row_losses, aux = jax.vmap(one)(sample, batch["level_weights"])
         metrics = {k: jnp.mean(v) for k, v in aux.items() if k != "coverage" or photometric}
@@ -443,9 +519,10 @@ def make_loss(config: DynamicsTrainConfig, pcfg, groups: list[str]):
     return loss_fn
 
 
-def pipeline_config(config: DynamicsTrainConfig, height: int, width: int, depth_model=None):
+def pipeline_config(config: DynamicsTrainConfig, height: int, width: int, depth_model=None,
+                    meta=None):
     """The static graph settings of the fit (:func:`fit_graph`'s)."""
-    return fit_graph(config, height, width, depth_model).config
+    return fit_graph(config, height, width, depth_model, meta=meta).config
 
 
 def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfig,
@@ -549,7 +626,8 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
             print(f"warning: group {g!r}: mean |heading change| over a sample's horizon is "
                   f"{t:.3f} rad (< {ETA_MIN_TURN_RAD} rad); eta is not pinned down by these "
                   "drives (add turning drives)", file=sys.stderr)
-    start = fit_graph(config, samples.height, samples.width, depth_model, depth_params)
+    start = fit_graph(config, samples.height, samples.width, depth_model, depth_params,
+                      samples.metas[0])
     pcfg = start.config
     params = _init_params(config, len(samples.groups), start.params)
     loss_fn = make_loss(config, pcfg, samples.groups)

@@ -68,6 +68,7 @@ def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     assert (row["width"], row["height"], row["frames"]) == (64, 36, 1)
     _check_row(row, ["depth_fill", "sky_fill", "render", "inpaint"], 1)
     assert row["stages"][1]["part_of"] == "depth_fill"
+    _check_ground(row)
     assert len(row["compensate"]["times_ms"]) == 2
     assert 0 < row["unknown_depth_fraction"] < 1
     assert res["depth"]["source"] == "sensor"
@@ -180,12 +181,48 @@ def test_sky_fill_stays_exact_across_words(shape, seed):
 
 
 def test_a_tiny_push_pull_bench_in_process():
-    # The fast subset's check of the benchmark: one small size, push-pull, one repeat.
-    res = run_bench(BenchConfig(sizes=((32, 24),), graph=GraphSpec(inpaint="none"), repeats=1),
-                    progress=False)
+    # The fast subset's check of the benchmark: one small size, push-pull, one repeat (the
+    # ground memory's rows: test_the_ground_memory_rows).
+    res = run_bench(BenchConfig(sizes=((32, 24),), graph=GraphSpec(inpaint="none"), repeats=1,
+                                ground=False), progress=False)
     (row,) = res["sizes"]
     _check_row(row, ["depth_fill", "sky_fill", "render", "inpaint"], 1)
+    assert row["ground"] is None and res["ground_target"] is None
     assert res["filler"]["filler"] == "push-pull"
     assert res["filler"]["render_gamma"] == {"value": 1e-5, "from": "default"}
     assert res["config"]["graph"]["inpaint"] == "none"
     assert "32x24" in format_table(res)
+
+
+def _check_ground(row: dict) -> None:
+    g = row["ground"]
+    names = ["ground_update", "display_hold", "display_ground"]
+    assert [s["name"] for s in g["stages"]] == names and set(g["compile_s"]) == set(names)
+    by = {s["name"]: s for s in g["stages"]}
+    for s in g["stages"]:
+        assert 0 < s["min_ms"] <= s["median_ms"] <= s["p95_ms"] and s["what"]
+    assert g["update_ms"] == by["ground_update"]["median_ms"]
+    np.testing.assert_allclose(g["display_ground_over_hold"],
+                               by["display_ground"]["median_ms"]
+                               / by["display_hold"]["median_ms"])
+    assert g["display_ratio_limit"] == 1.10
+    assert g["display_ratio_met"] == (g["display_ground_over_hold"] <= 1.10)
+    assert g["memory"]["cells"] == 100 and g["memory"]["robot"]["wheelbase_m"] == 0.29
+    # issue 22's update limit is judged at 320x180 only
+    at_target = (row["width"], row["height"]) == (320, 180)
+    assert (g["update_limit_ms"] is not None) == at_target
+
+
+@pytest.mark.slow
+def test_the_ground_memory_rows():
+    # Its update per received frame, and the display with attitude ground against hold from
+    # the same plan, timed in the same interleaved rounds as the rest (three compilations).
+    res = run_bench(BenchConfig(sizes=((32, 24),), graph=GraphSpec(inpaint="none"), repeats=2,
+                                frames=2), progress=False)
+    (row,) = res["sizes"]
+    _check_row(row, ["depth_fill", "sky_fill", "render", "inpaint"], 2)
+    _check_ground(row)
+    assert res["ground_target"] is None  # not the 320x180 case
+    table = format_table(res)
+    for word in ("ground_update", "display_hold", "display_ground", "display ground / hold"):
+        assert word in table

@@ -127,8 +127,11 @@ def test_runtime_plan_is_plan_from_sequence(drive):
     got = rcore.plan_from_odometry(odo.newest(), tau, cmds.snapshot(), 16, seq.meta.T_base_camera)
     want = pipeline.plan_from_sequence(seq, 2, np.array([tau - seq.timestamps[2]]), window=16,
                                        commands=(ct, cv), odom_frame=7, t_known=tau)
-    for a, b in zip(got, want, strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    for name, a, b in zip(got._fields, got, want, strict=True):
+        if a is None or b is None:  # the attitude models' optional inputs (none for hold)
+            assert a is b, name
+            continue
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6, err_msg=name)
 
 
 # ---------------------------------------------------------------------------------- replay

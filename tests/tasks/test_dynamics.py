@@ -458,23 +458,3 @@ def test_a_depth_checkpoint_that_records_its_step_loads_by_its_layout(tmp_path):
     assert cfg == TINY and set(tuned) == {"encoder", "head"}
     with pytest.raises(CheckpointError):
         load_depth_model(tmp_path)
-
-
-def test_target_attitude_rolls_out_planar_and_takes_the_recorded_attitude():
-    cfg = pipeline.PipelineConfig(16, 12)
-    params = pipeline.default_params(mu=0.9, eta=1.1)
-    plan = _plan(jnp.float32)
-    held = pipeline.target_poses(params, cfg, plan)
-    np.testing.assert_allclose(
-        losses.rollout_with_target_attitude(params, cfg, plan, held, jnp.float32), held,
-        atol=1e-5)
-    # Another attitude at the targets: the planar part stays the rollout's, z/roll/pitch move.
-    inv_bc = np.linalg.inv(T_BC)
-    base = np.asarray(camera.planar_from_pose(np.asarray(held) @ inv_bc))
-    tilted = base.copy()
-    tilted[:, 3:] += [0.02, 0.03, -0.04]
-    T = np.asarray(camera.pose_from_planar(*tilted.T)) @ T_BC
-    got = losses.rollout_with_target_attitude(params, cfg, plan, T, jnp.float32)
-    got_b = np.asarray(camera.planar_from_pose(np.asarray(got) @ inv_bc))
-    np.testing.assert_allclose(got_b[:, :3], base[:, :3], atol=1e-5)
-    np.testing.assert_allclose(got_b[:, 3:], tilted[:, 3:], atol=1e-5)

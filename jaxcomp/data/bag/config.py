@@ -26,7 +26,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jaxcomp.data.poses import orthonormalize
-from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN, K_problem, rigid_problem
+from jaxcomp.data.sequence.schema import (
+    STAGES,
+    TERRAIN_PATTERN,
+    K_problem,
+    RobotGeometry,
+    rigid_problem,
+)
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError
 
@@ -214,8 +220,6 @@ class ExtractConfig:
 def robot_geometry(config: ExtractConfig):
     """The :class:`~jaxcomp.data.sequence.RobotGeometry` an extraction writes: the options',
     else the preset's, else None."""
-    from jaxcomp.data.sequence.schema import RobotGeometry
-
     if config.wheelbase_m is not None:
         return RobotGeometry(config.wheelbase_m, config.track_m)
     preset = PRESETS[config.preset] if config.preset else None
