@@ -34,11 +34,12 @@ cm).
 
 **Registration.** Each frame's points are registered by that frame's own recorded pose, whose
 error (a visual odometry's centimetre in z, a fifth of a degree in roll and pitch) would write
-a different offset and tilt into the cells of every frame. Before fusing, the plane by which
-the frame's observation stands off the memory where both saw the ground is fitted (weighted
-least squares, held towards 0 by a prior) and removed (``align``), so that the memory stays
-consistent with itself; what a caller needs from it, the ground's change under the wheels, is
-unchanged by a common offset.
+a different offset and tilt into the cells of every frame. By default the fusion averages
+each cell over many frames (``frame_cap``), so that the errors, white from frame to frame,
+average out. With ``align`` (off by default; see :class:`GroundConfig`), the plane by which the
+frame's observation stands off the memory where both saw the ground is fitted before fusing
+(weighted least squares, held towards 0 by a prior) and removed; what a caller needs from the
+memory, the ground's change under the wheels, is unchanged by a common offset.
 
 **Fusion over frames.** Each cell keeps an evidence weight w (an effective count of accepted
 ground points, at most ``frame_cap`` per frame and ``max_weight`` in all) that decays as
@@ -117,14 +118,21 @@ class GroundConfig:
       radius_cells: the neighbourhood radius of that test, in cells (0: no test).
       gate_m: how far [m] a new observation may differ from the old estimate and be averaged
         with it (see the module docstring).
-      frame_cap: the most evidence weight one frame adds to a cell (in points).
+      frame_cap: the most evidence weight one frame adds to a cell (in points). The default
+        2 averages a cell over about max_weight / 2 = 32 frames: the frames' odometry errors
+        (white, a centimetre and a fifth of a degree per frame) average out instead of the
+        few nearest views of a cell deciding it.
       max_weight: the most evidence weight a cell holds (>= frame_cap): the estimate keeps
         following new frames within about max_weight / frame_cap of them.
       half_weight: the weight at which a cell's confidence is 1/2.
       align: before fusing a frame, remove the plane by which its observation stands off the
-        memory where both saw the ground (the frame's pose error in z, roll and pitch;
-        odometry that jitters by a centimetre per frame would otherwise write that jitter
-        into the cells); see ``_misalignment``.
+        memory where both saw the ground (the frame's pose error in z, roll and pitch); see
+        ``_misalignment``. Off by default: each frame's plane is fitted where it overlaps the
+        memory, mostly the far cells, and the fits' errors add up to a tilt across the
+        memory that the placement reads as the ground's (issue 22: on a flat world with
+        odometry noise it cost ``attitude="ground"`` its equality with ``hold``, while on
+        uneven training drives the pitch and roll errors were the same without it); the
+        averaging over frames (``frame_cap``) takes the noise instead.
       align_prior: the weight (in points) that holds that plane at 0 when the overlap is
         small.
     """
@@ -136,10 +144,10 @@ class GroundConfig:
     step_m: float = setting(0.06, gt=0.0, le=10.0)
     radius_cells: int = setting(4, ge=0, le=16)
     gate_m: float = setting(0.03, gt=0.0, le=10.0)
-    frame_cap: float = setting(4.0, gt=0.0, le=1e6)
+    frame_cap: float = setting(2.0, gt=0.0, le=1e6)
     max_weight: float = setting(64.0, gt=0.0, le=1e9)
     half_weight: float = setting(2.0, gt=0.0, le=1e9)
-    align: bool = True
+    align: bool = False
     align_prior: float = setting(8.0, gt=0.0, le=1e9)
 
     def __post_init__(self) -> None:

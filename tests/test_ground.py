@@ -381,7 +381,8 @@ def test_a_frame_registered_with_a_pose_error_is_aligned_to_the_memory():
             jnp.float32(1.0))
     _, count = ground.observe(CFG, mem, *args[:3])
     seen = np.asarray(count) > 0
-    aligned = _jitted_update()(mem, *args)
+    aligned = jax.jit(functools.partial(ground.update, dataclasses.replace(CFG, align=True)))(
+        mem, *args)
     naive = jax.jit(functools.partial(ground.update, dataclasses.replace(CFG, align=False)))(
         mem, *args)
     both = seen & (np.asarray(mem.weight) > 0)

@@ -32,7 +32,7 @@ def drives(tmp_path_factory):
 def _config(attitude: str, **kw) -> evaluation.EvalConfig:
     return evaluation.EvalConfig.of(delays=(1, 5), methods=("ours",), poses="kinematics",
                                     mu=MU, eta=ETA, attitude=attitude, no_lpips=True,
-                                    grid_frames=0, **kw)
+                                    grid_frames=0, **{"stride": 3, **kw})
 
 
 class _Poisoned:
