@@ -12,7 +12,8 @@ Two measurements, each a results file:
 * ``terrains``: two terrains, ``soft`` (mu, eta) = (0.8, 0.6) and ``firm`` (1.2, 0.9), trained
   on seeds 0-5 of each stage (odd seeds ``--turning``) with ``--group-by terrain``: the
   photometric fit (pose weight 0, started at mu = eta = 1, never from the pose fit) with the
-  attitude held and with ``--attitude target`` (the target frames' recorded z, roll, pitch),
+  attitude held and with ``--attitude recorded`` (the target frames' recorded z, roll, pitch;
+  spelled ``target`` before issue 22),
   the same with gamma learned, and the ``--fit poses`` reference (least squares on the odometry).
   Then ``eval offline --poses kinematics`` on the held-out seeds 100-105 of each stage (odd
   ones turning), never trained on, with ``ours`` at k = 1, 5, 10 for: the true gains, each
@@ -151,8 +152,8 @@ def run_terrains(args, command) -> dict:
                   levels=args.levels)
     fits = {}
     for key, kw in (("photometric", {"attitude": "hold"}),
-                    ("photometric+imu", {"attitude": "target"}),
-                    ("photometric+imu-b12", {"attitude": "target", "batch": 12}),
+                    ("photometric+imu", {"attitude": "recorded"}),
+                    ("photometric+imu-b12", {"attitude": "recorded", "batch": 12}),
                     ("photometric+gamma", {"learn": ("mu", "eta", "gamma"),
                                            "attitude": "hold"}),
                     ("poses", {"fit": "poses", "steps": 300})):
@@ -294,7 +295,7 @@ def markdown_table(result: dict) -> str:
              "|---|---|---:|---:|---:|---:|:---:|"]
     for n, t in terr.items():
         for key, label in (("photometric", "photometric, pose weight 0, attitude held"),
-                           ("photometric+imu", "photometric, pose weight 0, `--attitude target`"),
+                           ("photometric+imu", "photometric, pose weight 0, `--attitude recorded`"),
                            ("photometric+imu-b12", "the same, `--batch 12`"),
                            ("photometric+gamma", "photometric, γ learned too"),
                            ("poses", "`--fit poses` (odometry least squares)")):
@@ -308,7 +309,7 @@ def markdown_table(result: dict) -> str:
     lines += ["", f"Steps/s of the photometric fits ({result['settings']['steps']} steps, "
               "batch 6 or 12 source frames × 3 delays at 320×180; median over the logged "
               f"rows): {rates}.", "",
-              "| terrain | k | true μ, η | learned | learned, `--attitude target` | the same, "
+              "| terrain | k | true μ, η | learned | learned, `--attitude recorded` | the same, "
               "batch 12 | learned, γ too | `--fit poses` | μ = η = 1 |",
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, ev in result["eval_psnr"].items():

@@ -331,6 +331,12 @@ def _glance() -> str:
     inp, dyn, rt = (_load("inpaint_table.json"), _load("dynamics_terrains.json"),
                     _load("runtime_realtime.json"))
     sel = _load("filler_select.json")
+    grd = _load("ground_attitude.json")
+
+    def closed(phase: str) -> str:
+        x = grd["phases"][phase]["summary"]["all"]
+        return " / ".join("gap < 1 dB" if x[k]["closed"] is None else
+                          f"{100 * x[k]['closed']:.0f}%" for k in ("5", "10"))
 
     def offline(d: dict, method: str, k: int) -> float:
         return next(r["psnr"] for r in d["results"] if r["stage"] == "all"
@@ -367,9 +373,9 @@ def _glance() -> str:
     machine = _provenance(rt).get("machine", {})
     lines = [
         "_Generated from `eval/results/offline_synth.json`, `offline_synth_kinematics.json`, "
-        "`inpaint_table.json`, `filler_select.json`, `dynamics_terrains.json` and "
-        "`runtime_realtime.json`; each linked page names the command, commit and machine of "
-        "its table._", "",
+        "`inpaint_table.json`, `filler_select.json`, `dynamics_terrains.json`, "
+        "`ground_attitude.json` and `runtime_realtime.json`; each linked page names the "
+        "command, commit and machine of its table._", "",
         "| result | measured | details |", "|---|---|---|",
         f"| PSNR at t+5 / t+10 [dB], held-out synthetic drives, recorded poses (Table III) | "
         f"ours {pair(off, 'ours')} (holes filled by {fill}; by push-pull "
@@ -387,7 +393,14 @@ def _glance() -> str:
         f"{real_row('push-pull')}, Telea {real_row('telea')}, {cands} the shipped network "
         f"{real_row(shipped_real)}; default filler: **{default}** | "
         f"[learning](docs/learning.md#on-real-images-a-filler-that-does-no-harm) |",
-        f"| slip gains μ / η learned from future frames (`--attitude target --batch 12`) | "
+        f"| share of the PSNR gap between held and recorded attitude that `--attitude ground` "
+        f"closes at t+5 / t+10, held-out uneven synthetic drives, poses from the commands | all "
+        f"frames {closed('all')}; after the memory's first "
+        f"{grd['settings']['warm_from']} frames {closed('warm')}; flat worlds, ground − hold "
+        f"at worst {grd['phases']['all']['summary']['flat_worst_ground_minus_hold_db']:+.2f} "
+        f"dB (not the default) | "
+        f"[learning](docs/learning.md#the-ground-under-the-wheels---attitude-ground) |",
+        f"| slip gains μ / η learned from future frames (`--attitude recorded --batch 12`) | "
         f"{gains} | [learning](docs/learning.md#two-terrains-held-out-drives) |",
         f"| live runtime, 320×180 at 30 Hz on the wall clock, 250 ms / skip 5 | {bad} of {ticks} "
         f"ticks dropped or late, tick → frame p95 {rt['targets']['latency_p95_ms']:.1f} ms "
@@ -426,6 +439,9 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "bench_inpaint": _script_block("bench_inpaint.py", "bench_inpaint.json"),
     "runtime_realtime": _script_block("runtime_realtime.py", "runtime_realtime.json"),
     "bench_graph": _bench_graph("bench_graph.json"),
+    "bench_ground": _bench_graph("bench_ground.json"),
+    "runtime_realtime_ground": _script_block("runtime_realtime.py",
+                                             "runtime_realtime_ground.json"),
     "bench_graph_pushpull": _bench_graph("bench_graph_pushpull.json"),
     "bench_graph_depthnet": _bench_graph("bench_graph_depthnet.json"),
     "bench_graph_depthnet280": _bench_graph("bench_graph_depthnet280.json"),

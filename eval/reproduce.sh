@@ -79,6 +79,10 @@ run bench_inpaint $PY eval/bench_inpaint.py --out $R/bench_inpaint.json
 run runtime_realtime $PY eval/runtime_realtime.py --no-progress --out $R/runtime_realtime.json
 run runtime_realtime_640 $PY eval/runtime_realtime.py --size 640x360 --seconds 30 --no-progress \
     --out $R/runtime_realtime_640x360.json
+run bench_ground $JAXCOMP bench --size 320x180 1280x720 --repeats 10 --out $R/bench_ground.json \
+    --no-progress
+run runtime_realtime_ground $PY eval/runtime_realtime.py --attitude ground \
+    --out $R/runtime_realtime_ground.json --no-progress
 run demo $JAXCOMP demo --out $R/demo --no-progress
 if [ "$only" = all ] || [ "$only" = demo ]; then rm -f $R/demo/compensated.mp4 $R/demo/side_by_side.mp4; fi  # the grid and JSON stay
 # The slip-gain fits (steps/s and per-frame update costs are timed) and their evaluations.
@@ -136,6 +140,7 @@ run offline_teddy $PY eval/eval_offline.py --data data/real/tum-rgbd-fr3-teddy -
 run footprint $PY eval/footprint.py --out $R/footprint.json
 run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json
 run depth_learns $PY eval/depth_learns.py --out $R/depth_learns.json
+run ground_attitude $PY eval/ground_attitude.py --no-progress --out $R/ground_attitude.json
 
 run test_times $PY eval/test_times.py --out $R/test_times.json
 $PY eval/readme_tables.py  # README.md and every docs/*.md page

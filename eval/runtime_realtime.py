@@ -80,8 +80,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
            "size": list(args.size), "seconds": args.seconds, "fps": args.fps}
     # The graph alone on the idle machine, in the same run: whether this CPU, at this hour (a
     # shared VM's speed varies), can make the display's budget at all.
-    idle = run_bench(BenchConfig(sizes=(tuple(args.size),), inpaint=args.inpaint, repeats=20),
-                     progress=False)["sizes"][0]
+    idle = run_bench(BenchConfig(sizes=(tuple(args.size),), graph=GraphSpec(inpaint=args.inpaint),
+                                 repeats=20, ground=False), progress=False)["sizes"][0]
     out["attitude"] = args.attitude
     rt_stages = {st["name"]: st for st in idle["runtime_stages"]}
     out["idle_graph_ms"] = {

@@ -60,7 +60,10 @@ def _check_row(row: dict, stages: list[str], frames: int) -> None:
 @pytest.mark.slow
 def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    argv = ["bench", "--size", "64x36", "--repeats", "2", "--out", str(out), "--no-progress"]
+    # --no-ground: the ground rows have their own test (test_the_ground_memory_rows); here
+    # they would only add three compilations to the fast subset.
+    argv = ["bench", "--size", "64x36", "--repeats", "2", "--no-ground", "--out", str(out),
+            "--no-progress"]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     res = json.loads(out.read_text())
@@ -68,7 +71,7 @@ def test_cli_sensor_depth_json_and_table(tmp_path, capsys):
     assert (row["width"], row["height"], row["frames"]) == (64, 36, 1)
     _check_row(row, ["depth_fill", "sky_fill", "render", "inpaint"], 1)
     assert row["stages"][1]["part_of"] == "depth_fill"
-    _check_ground(row)
+    assert row["ground"] is None
     assert len(row["compensate"]["times_ms"]) == 2
     assert 0 < row["unknown_depth_fraction"] < 1
     assert res["depth"]["source"] == "sensor"
