@@ -414,6 +414,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "footprint": _script_block("footprint.py", "footprint.json"),
     "pinholes": _script_block("pinholes.py", "pinholes.json"),
     "ground_attitude": _script_block("ground_attitude.py", "ground_attitude.json"),
+    "ground_dynamics": _script_block("ground_dynamics.py", "ground_dynamics.json"),
     "depth_fill": _script_block("depth_fill.py", "depth_fill.json"),
     "bench_depth": _script_block("bench_depth.py", "bench_depth.json"),
     "bench_depth_attention": _script_block("bench_depth.py", "bench_depth_attention.json"),

@@ -141,6 +141,7 @@ run footprint $PY eval/footprint.py --out $R/footprint.json
 run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json
 run depth_learns $PY eval/depth_learns.py --out $R/depth_learns.json
 run ground_attitude $PY eval/ground_attitude.py --no-progress --out $R/ground_attitude.json
+run ground_dynamics $PY eval/ground_dynamics.py --no-progress --out $R/ground_dynamics.json
 
 run test_times $PY eval/test_times.py --out $R/test_times.json
 $PY eval/readme_tables.py  # README.md and every docs/*.md page

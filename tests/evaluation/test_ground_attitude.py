@@ -134,6 +134,7 @@ def test_target_poses_ground_gradients_in_mu_eta_and_the_start():
         params = jax.tree.map(lambda x: None if x is None else jnp.asarray(x, jnp.float64),
                               params)
 
+        @jax.jit  # check_grads evaluates it many times: one compilation, not eager ops
         def f(log_mu, log_eta, xyt):
             p = {**params, "dynamics": {"log_mu": log_mu, "log_eta": log_eta}}
             pl = plan._replace(state0=plan.state0.at[:3].set(xyt))
@@ -153,17 +154,18 @@ def test_compensate_with_ground_gradients_and_one_compilation():
     fixed cost under jit: new memories and plans do not retrace."""
     with jax.enable_x64(True):
         gcfg, mem = _tilted_memory(jnp.float64)
-        cfg = pipeline.PipelineConfig(height=12, width=16, attitude="ground", ground=gcfg,
+        cfg = pipeline.PipelineConfig(height=6, width=8, attitude="ground", ground=gcfg,
                                       hole_fill="none")
         plan = _plan(mem, jnp.float64)
         rng = np.random.default_rng(1)
-        rgb = jnp.asarray(rng.uniform(size=(12, 16, 3)), jnp.float64)
-        depth = jnp.full((12, 16), 2.0, jnp.float64)
-        K = jnp.asarray([[12.0, 0, 7.5], [0, 12.0, 5.5], [0, 0, 1]], jnp.float64)
+        rgb = jnp.asarray(rng.uniform(size=(6, 8, 3)), jnp.float64)
+        depth = jnp.full((6, 8), 2.0, jnp.float64)
+        K = jnp.asarray([[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]], jnp.float64)
         T = jnp.asarray(camera.look_from_base(0.1, 0.0, 0.35, 0.07), jnp.float64)
         base = jax.tree.map(lambda x: None if x is None else jnp.asarray(x, jnp.float64),
                             pipeline.default_params(1e-3, mu=0.9, eta=0.8))
 
+        @jax.jit
         def loss(log_mu, log_eta):
             p = {**base, "dynamics": {"log_mu": log_mu, "log_eta": log_eta}}
             out = pipeline.compensate(p, cfg, rgb, depth, K, T, plan)
