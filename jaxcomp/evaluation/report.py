@@ -157,9 +157,14 @@ def _plot(results: dict) -> bytes:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("PSNR [dB]")
     axes[0][-1].legend(fontsize=8)
+    return _figure_png(fig, plt, 110)
+
+
+def _figure_png(fig, plt, dpi: int) -> bytes:
+    """A matplotlib figure's PNG bytes (tight layout); the figure is closed."""
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     return buf.getvalue()
 
@@ -186,11 +191,7 @@ def _attitude_plot(attitude: dict) -> bytes:
             ax.set_ylabel(f"{what} [deg]")
             ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    return buf.getvalue()
+    return _figure_png(fig, plt, 100)
 
 
 def report_files(output: EvalOutput) -> list[str]:

@@ -77,11 +77,20 @@ def test_ground_is_causal(drives):
                            poisoned._target_poses(later), atol=1e-4)
 
 
-def test_ground_on_flat_ground_is_hold_and_runs_end_to_end(drives):
+def test_ground_on_flat_ground_is_hold_and_runs_end_to_end(drives, tmp_path):
     """Flat world: placements are level everywhere, so ground's poses are hold's (to float32
-    rounding of the memory's heights); the results carry the attitude rows."""
-    out = {a: evaluation.evaluate([drives["flat"]], _config(a), progress=False).results
-           for a in ("hold", "ground")}
+    rounding of the memory's heights); the results carry the attitude rows, and the report
+    its plot and table."""
+    from jaxcomp.evaluation.report import write_report
+
+    runs = {a: evaluation.evaluate([drives["flat"]], _config(a), progress=False)
+            for a in ("hold", "ground")}
+    out = {a: r.results for a, r in runs.items()}
+    names = {p.name for p in write_report(tmp_path / "report", runs["ground"])}
+    assert "attitude.png" in names
+    assert (tmp_path / "report" / "attitude.png").read_bytes()[:4] == b"\x89PNG"
+    assert "Attitude error of the rollout (--attitude ground)" in (
+        tmp_path / "report" / "table.md").read_text()
     psnr = {a: {r["delay"]: r["psnr"] for r in out[a]["results"] if r["sequence"] == "*"
                 and r["stage"] == "all"} for a in out}
     for k in (1, 5):
