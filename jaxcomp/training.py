@@ -66,9 +66,9 @@ import optax
 import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
-from tqdm import tqdm
 
 from jaxcomp._io import atomic_write_bytes, write_json
+from jaxcomp._progress import tqdm
 from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM
 from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError
 

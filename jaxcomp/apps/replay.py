@@ -52,9 +52,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp._io import check_output, provenance, usual_mode, write_json
+from jaxcomp._progress import tqdm
 from jaxcomp.data import network
 from jaxcomp.data.bag.config import PRESETS, Topics
 from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 
 # name -> (module, one-line help). Groups map to a dict of sub-commands.
@@ -140,8 +141,10 @@ def run_command(prog: str, fn, interrupted: str = "interrupted", name: str = "ja
 
     0 (or ``fn``'s own status) when it returns; 2 and ``PROG: error: ... (see 'PROG --help')``
     for a :class:`~jaxcomp.errors.UsageError`; 1 and ``NAME: error: ...`` for any other
-    :class:`~jaxcomp.errors.JaxcompError`; 130 and ``NAME: <interrupted>`` on Ctrl-C. Any
-    other exception is a bug and propagates with its traceback.
+    :class:`~jaxcomp.errors.JaxcompError`; 130 (143 for SIGTERM) and ``NAME: <interrupted>``
+    on an interrupt; 1 and ``NAME: error: PATH: REASON`` for an ``OSError`` (an output that
+    cannot be written: a full disk, no permission). Any other exception is a bug and
+    propagates with its traceback.
     """
     from jaxcomp.errors import JaxcompError, UsageError
 
@@ -153,9 +156,52 @@ def run_command(prog: str, fn, interrupted: str = "interrupted", name: str = "ja
     except JaxcompError as e:
         print(f"{name}: error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
+        from jaxcomp.interrupts import exit_status
+
         print(f"{name}: {interrupted}", file=sys.stderr)
-        return 130
+        return exit_status(e)
+    except OSError as e:
+        # Output that cannot be written (a full disk, a folder without write permission):
+        # one line naming the path and the reason. Input errors are JaxcompErrors already.
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"{name}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 1
+
+
+def console() -> None:
+    """The ``jaxcomp`` console script: :func:`main` under the interrupt discipline.
+
+    SIGINT and SIGTERM set a flag that the command acts on at its next safe point
+    (:mod:`jaxcomp.interrupts`); the command cleans up and returns 130 or 143. The process then
+    leaves through ``os._exit`` after flushing its streams, so that no exit status depends on
+    the teardown of XLA's threads (which can abort a process left mid-compile). Only here:
+    tests call :func:`main` in-process.
+    """
+    from jaxcomp import interrupts
+
+    interrupts.install()
+    try:
+        code = main()
+    except SystemExit as e:  # argparse's --help, --version and usage errors
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+    except BaseException:  # a bug: its traceback, as Python would print it
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    if code == 0 and interrupts.pending() is not None:
+        print("jaxcomp: the signal came after the work was complete; its outputs are complete",
+              file=sys.stderr)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(int(code))
+
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -28,8 +28,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
+from jaxcomp._progress import tqdm
 from jaxcomp.data.sequence.schema import SequenceMeta
 from jaxcomp.data.sequence.writer import SequenceWriter
 from jaxcomp.domains import check_fields, setting

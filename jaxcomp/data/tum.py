@@ -48,9 +48,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp._io import check_output
+from jaxcomp._progress import tqdm
 from jaxcomp.data.poses import interpolate_poses, pose_from_tq
 from jaxcomp.data.sequence import SequenceMeta, SequenceWriter
 from jaxcomp.data.sequence.reader import decode_image

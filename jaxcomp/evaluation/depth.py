@@ -34,10 +34,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp import data
 from jaxcomp._io import provenance
+from jaxcomp._progress import tqdm
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import CheckpointError, SequenceError
 from jaxcomp.evaluation.rows import FINITE, aggregate

@@ -49,10 +49,10 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp import data, metrics, pipeline
 from jaxcomp._io import provenance, repo_relative
+from jaxcomp._progress import tqdm
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError, SequenceError
 from jaxcomp.evaluation.config import PSNR_CAP

@@ -10,10 +10,10 @@ from typing import Any
 
 import jax
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp import __version__, data, graph, metrics
 from jaxcomp._io import provenance, repo_relative
+from jaxcomp._progress import tqdm
 from jaxcomp.data.gains import load_dynamics
 from jaxcomp.errors import JaxcompError, SequenceError
 from jaxcomp.evaluation.config import PSNR_CAP, EvalConfig

@@ -34,9 +34,9 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp import baselines, fill, pipeline
+from jaxcomp._progress import tqdm
 from jaxcomp.data import synth
 from jaxcomp.domains import parse_ints, parse_size
 from jaxcomp.evaluation.rows import FINITE, aggregate

@@ -7,9 +7,9 @@ import os
 from collections.abc import Sequence as SequenceT
 
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp import baselines, data, pipeline
+from jaxcomp._progress import tqdm
 from jaxcomp.domains import check_value, domain_of
 from jaxcomp.errors import SequenceError
 from jaxcomp.evaluation.config import EvalConfig

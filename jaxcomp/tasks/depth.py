@@ -41,9 +41,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp._io import atomic_write_bytes, check_output, staged_dir
+from jaxcomp._progress import tqdm
 from jaxcomp.data.sampler import FrameSampler
 from jaxcomp.data.sequence import load_sequence
 from jaxcomp.domains import check_fields, domain_of, setting

@@ -55,10 +55,10 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp import graph
 from jaxcomp._io import atomic_write_bytes, check_output
+from jaxcomp._progress import tqdm
 from jaxcomp.data import gains, load_sequence, resolve_sequences
 from jaxcomp.data.gains import DEFAULT_GROUP, GROUP_BY, group_key, load_dynamics
 from jaxcomp.domains import check_fields, setting

@@ -68,10 +68,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm import tqdm
 
 from jaxcomp import camera, metrics, pipeline
 from jaxcomp._io import atomic_write_bytes, check_output, write_json
+from jaxcomp._progress import tqdm
 from jaxcomp.checkpoint import CONFIG_NAME, save_checkpoint
 from jaxcomp.data import load_sequence, resolve_sequences
 from jaxcomp.domains import check_fields, setting

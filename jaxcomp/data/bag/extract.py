@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from jaxcomp._io import check_output
+from jaxcomp._progress import tqdm
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.calib import resolve_K, resolve_T_base_camera
 from jaxcomp.data.bag.config import PRESETS, ExtractConfig, Topics, robot_geometry

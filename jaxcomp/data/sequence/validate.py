@@ -6,8 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
+from jaxcomp._progress import tqdm
 from jaxcomp.data.sequence.parse import _load_meta, _parse_commands, _parse_frames
 from jaxcomp.data.sequence.reader import read_image
 from jaxcomp.data.sequence.schema import SequenceMeta

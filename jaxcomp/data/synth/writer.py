@@ -7,9 +7,8 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
-from tqdm import tqdm
-
 from jaxcomp._io import check_output
+from jaxcomp._progress import tqdm
 from jaxcomp.data.sequence import RobotGeometry, SequenceMeta, SequenceWriter
 from jaxcomp.data.synth.camera import noisy_depth, synth_intrinsics, synth_T_base_camera
 from jaxcomp.data.synth.config import SynthConfig
