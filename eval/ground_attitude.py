@@ -47,20 +47,27 @@ DELAYS = (1, 5, 10)
 
 def drives(work: Path, seeds, flat_seeds, progress: bool) -> dict[str, tuple[Path, dict]]:
     """Generates (or reuses) the drives; name -> (folder, description)."""
-    from jaxcomp.data import synth
-
     out = {}
     for surface, ss in (("uneven", seeds), ("flat", flat_seeds)):
         for s in ss:
             stage, turning = STAGES[s]
-            cfg = synth.SynthConfig(stage=stage, seed=s, turning=turning, surface=surface,
-                                    mu=MU, eta=ETA, **NOISE)
-            d = work / f"{surface}-s{s}"
-            if not synth.generated_with(d, cfg):
-                synth.generate_sequence(cfg, d, progress=progress, overwrite=True)
+            d = drive(work / f"{surface}-s{s}", surface, s, stage, turning, progress)
             out[f"{surface}-s{s}"] = (d, {"surface": surface, "seed": s, "stage": stage,
                                           "turning": turning})
     return out
+
+
+def drive(path: Path, surface: str, seed: int, stage: str, turning: bool,
+          progress: bool) -> Path:
+    """One drive of this study's world (true μ, η and noise), generated unless ``path``
+    already holds it."""
+    from jaxcomp.data import synth
+
+    cfg = synth.SynthConfig(stage=stage, seed=seed, turning=turning, surface=surface, mu=MU,
+                            eta=ETA, **NOISE)
+    if not synth.generated_with(path, cfg):
+        synth.generate_sequence(cfg, path, progress=progress, overwrite=True)
+    return path
 
 
 def evaluate(path: Path, attitude: str, start: int = 0) -> dict:

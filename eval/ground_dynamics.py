@@ -44,17 +44,8 @@ def _ground_attitude():
 
 
 def _train_drives(work: Path, ga, progress: bool) -> list[Path]:
-    from jaxcomp.data import synth
-
-    out = []
-    for s, (stage, turning) in TRAIN.items():
-        cfg = synth.SynthConfig(stage=stage, seed=s, turning=turning, surface="uneven",
-                                mu=ga.MU, eta=ga.ETA, **ga.NOISE)
-        d = work / f"train-uneven-s{s}"
-        if not synth.generated_with(d, cfg):
-            synth.generate_sequence(cfg, d, progress=progress, overwrite=True)
-        out.append(d)
-    return out
+    return [ga.drive(work / f"train-uneven-s{s}", "uneven", s, stage, turning, progress)
+            for s, (stage, turning) in TRAIN.items()]
 
 
 def _psnr(paths: list[Path], ga, **graph) -> dict:
