@@ -94,6 +94,18 @@ def _script_block(script: str, file: str) -> Callable[[], str]:
     return lambda: _source(_load(file), file) + "\n\n" + _script_markdown(script, file)
 
 
+def _pending_block(script: str, file: str, entry: str) -> Callable[[], str]:
+    """:func:`_script_block`, or a one-line note while the results file is not yet made (a
+    study added after the last full run: ``bash eval/reproduce.sh ENTRY`` makes it)."""
+    def make() -> str:
+        if not (RESULTS / file).is_file():
+            return (f"_Not measured yet: `eval/results/{file}` is made by `bash "
+                    f"eval/reproduce.sh {entry}`._")
+        return _script_block(script, file)()
+
+    return make
+
+
 def _offline(file: str) -> Callable[[], str]:
     def make() -> str:
         from jaxcomp.evaluation import format_table
@@ -415,6 +427,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "pinholes": _script_block("pinholes.py", "pinholes.json"),
     "ground_attitude": _script_block("ground_attitude.py", "ground_attitude.json"),
     "ground_dynamics": _script_block("ground_dynamics.py", "ground_dynamics.json"),
+    "decomp_node": _pending_block("decomp_node.py", "decomp_node.json", "decomp_node"),
     "depth_fill": _script_block("depth_fill.py", "depth_fill.json"),
     "bench_depth": _script_block("bench_depth.py", "bench_depth.json"),
     "bench_depth_attention": _script_block("bench_depth.py", "bench_depth_attention.json"),

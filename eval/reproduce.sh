@@ -142,6 +142,9 @@ run depth_fill $PY eval/depth_fill.py --out $R/depth_fill.json
 run depth_learns $PY eval/depth_learns.py --out $R/depth_learns.json
 run ground_attitude $PY eval/ground_attitude.py --no-progress --out $R/ground_attitude.json
 run ground_dynamics $PY eval/ground_dynamics.py --no-progress --out $R/ground_dynamics.json
+# The reference node's hand-tuned kinematics against mu = eta = 1, the learned and the true
+# gains (issue 24; reuses the flat drives under data/ground_attitude).
+run decomp_node $PY eval/decomp_node.py --no-progress --out $R/decomp_node.json
 
 run test_times $PY eval/test_times.py --out $R/test_times.json
 $PY eval/readme_tables.py  # README.md and every docs/*.md page

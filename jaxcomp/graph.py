@@ -37,11 +37,11 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from jaxcomp._io import repo_relative
-from jaxcomp.domains import check_fields, setting
+from jaxcomp.domains import GAIN, check_fields, setting
 from jaxcomp.errors import CheckpointError, ConfigError
 
 __all__ = ["GraphSpec", "Loaded", "Graph", "load", "build", "resolve_gamma", "resolve_gains",
-           "DEFAULT_GAMMA", "DEPTH_NET_SHORT_SIDE", "ATTITUDES", "SHIPPED_INPAINTER",
+           "DEFAULT_GAMMA", "DEPTH_NET_SHORT_SIDE", "ATTITUDES", "KINEMATICS", "SHIPPED_INPAINTER",
            "shipped_inpainter_path", "resolve_inpainter", "describe_filler",
            "check_filler_size", "with_filler", "inpaint_scale_for", "inpainter_path"]
 
@@ -51,6 +51,9 @@ DEPTH_NET_SHORT_SIDE = 518  # DAv2 resizes every input to this short side
 # extrapolations, the "recorded" oracle of the offline evaluation (the recorded z, roll and
 # pitch at each target) and "ground" (the base placed on the ground memory, issue 22).
 ATTITUDES = ("hold", "rate", "damped", "recorded", "ground")
+# jaxcomp.kinematics.KINEMATICS (spelled out likewise): Eq. (1) with the slip gains, or the
+# reference node's hand-tuned rollout (a baseline; issue 24).
+KINEMATICS = ("skid-steer", "decomp-node")
 GROUND_FALLBACKS = ("hold", "damped")
 RADII = ("pixel", "paper")
 # PipelineConfig.cover (jaxcomp.render.COVER_RULES; not imported here: start-up time).
@@ -81,6 +84,12 @@ class GraphSpec:
         "ground" (the base placed on a ground memory of the received frames; needs the
         robot's wheelbase and track).
       attitude_tau: tau [s] of "damped" (> 0; None: the pipeline's).
+      kinematics: the planar rollout: "skid-steer" (Eq. (1) with mu and eta, the default) or
+        "decomp-node" (the reference node's hand-tuned Euler scheme, a baseline: v x 2.5,
+        omega sign-flipped and ramped by a gain, :func:`jaxcomp.kinematics.
+        rollout_decomp_node`). "decomp-node" reads no slip gains (mu, eta and a dynamics
+        file's gains are those of ``cs`` alone) and holds z, roll and pitch as the node does:
+        it needs ``attitude="hold"`` and excludes ``adapt`` (nothing to adapt).
       wheelbase, track: the robot's wheel geometry [m] for ``attitude="ground"`` (None: the
         stream's sequence.json ``robot`` block); given, they override it.
       ground_fallback: what "ground" blends towards on unseen ground, "hold" or "damped".
@@ -100,11 +109,12 @@ class GraphSpec:
     depth_short_side: int | None = setting(None, kind="int", ge=14, le=4096)
     inpaint: str | None = setting(None, kind="str")
     gamma: float | None = setting(None, gt=0.0, le=100.0)
-    mu: float = setting(1.0, gt=0.0, le=100.0)
-    eta: float = setting(1.0, gt=0.0, le=100.0)
+    mu: float = setting(1.0, **GAIN)
+    eta: float = setting(1.0, **GAIN)
     dynamics: str | None = setting(None, kind="str")
     attitude: str = setting("hold", choices=ATTITUDES)
     attitude_tau: float | None = setting(None, gt=0.0, le=1e6)
+    kinematics: str = setting("skid-steer", choices=KINEMATICS)
     wheelbase: float | None = setting(None, gt=0.0, le=20.0)
     track: float | None = setting(None, gt=0.0, le=20.0)
     ground_fallback: str = setting("hold", choices=GROUND_FALLBACKS)
@@ -131,6 +141,13 @@ class GraphSpec:
         if self.depth_short_side is not None and self.depth_short_side % 14:
             raise ConfigError(f"graph: depth_short_side must be a multiple of 14 (the patch "
                               f"size), got {self.depth_short_side}")
+        if self.kinematics == "decomp-node" and self.attitude != "hold":
+            raise ConfigError(f"graph: kinematics=decomp-node holds z, roll and pitch (the "
+                              f"reference node's rollout); attitude={self.attitude} needs "
+                              "kinematics=skid-steer")
+        if self.kinematics == "decomp-node" and self.adapt:
+            raise ConfigError("graph: adapt learns mu and eta, which kinematics=decomp-node "
+                              "does not read")
         if self.attitude_tau is not None and self.attitude != "damped" and not (
                 self.attitude == "ground" and self.ground_fallback == "damped"):
             raise ConfigError("graph: attitude_tau is the time constant of attitude=damped")
@@ -516,7 +533,7 @@ def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
     spec = loaded.spec
     used = resolve_gains(spec, loaded.dynamics, meta, loaded.inpainter)
     settings: dict[str, Any] = {"radius_rule": spec.radius, "depth_model": loaded.depth_config,
-                                "attitude": spec.attitude}
+                                "attitude": spec.attitude, "kinematics": spec.kinematics}
     robot = None
     if spec.attitude == "ground":
         robot = spec.robot_for(meta)
@@ -545,6 +562,7 @@ def build(spec: GraphSpec | Loaded, height: int, width: int, meta=None,
                   if config.hole_fill != "none" else {"filler": "none", "source": "none"},
                   "gamma": used["gamma"], "gamma_from": used["gamma_from"],
                   "mu": used["mu"], "eta": used["eta"], "attitude": spec.attitude,
+                  "kinematics": spec.kinematics,
                   "adapt": bool(spec.adapt)}
     if robot is not None:
         provenance["robot"] = {"wheelbase_m": robot.wheelbase, "track_m": robot.track,

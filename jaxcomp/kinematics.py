@@ -14,7 +14,9 @@ extrapolates them with their rates at that odometry (:func:`attitude_rates`, a b
 difference), ``attitude="damped"`` with a rate that decays with time constant tau
 (:func:`extrapolate_attitude`).
 
-Every function is pure jnp and differentiable in mu, eta and the command values.
+Every function is pure jnp and differentiable in mu, eta and the command values, except
+:func:`rollout_decomp_node` (the reference node's hand-tuned rollout, a baseline: it has no
+gains to learn, and its loop runs forward-mode only).
 """
 
 from __future__ import annotations
@@ -33,6 +35,16 @@ ATTITUDES = ("hold", "rate", "damped")
 # rate: 2.1). The terrain's motion (0.3-2 Hz) turns within a few frames, so a rate is worth
 # extrapolating for about one frame only. ``eval/dynamics_split.py`` reports the tau grid.
 DEFAULT_ATTITUDE_TAU = 0.04
+# The planar rollouts of ``PipelineConfig.kinematics``: Eq. (1) with the slip gains, or the
+# reference node's hand-tuned scheme (:func:`rollout_decomp_node`).
+KINEMATICS = ("skid-steer", "decomp-node")
+# The reference node's constants (DeCompTeleop decomp_render.py; ../shared/REFERENCE.md):
+# forward Euler steps of 0.01 s, three to a 0.03 s render tick, v x 2.5, and omega
+# sign-flipped and scaled by min(0.5, 0.1 * 1.1**n) over the n-th tick since the frame.
+DECOMP_NODE_DT = 0.01
+DECOMP_NODE_TICK_STEPS = 3
+DECOMP_NODE_V_SCALE = 2.5
+DECOMP_NODE_GAIN = (0.1, 1.1, 0.5)  # (first tick's gain, growth per tick, ceiling)
 
 
 def zoh(command_times: Array, commands: Array, t: Array) -> Array:
@@ -219,3 +231,73 @@ def rollout_cameras(state0: Array, command_times: Array, commands: Array, query_
     T_wb = rollout(state0, command_times, commands, query_times, mu, eta, substeps, method,
                    rates0, attitude, tau)
     return camera.camera_pose(T_wb, jnp.asarray(T_base_camera, T_wb.dtype))
+
+
+def decomp_node_gain(step: Array) -> Array:
+    """The reference node's omega gain over Euler step ``step`` (0, 1, ...) since the frame:
+    g = min(0.5, 0.1 * 1.1**n) with n = step // 3, the step's 0.03 s render tick."""
+    g0, growth, g_max = DECOMP_NODE_GAIN
+    n = jnp.floor_divide(jnp.asarray(step), DECOMP_NODE_TICK_STEPS)
+    return jnp.minimum(g_max, g0 * jnp.power(growth, n.astype(jnp.result_type(float))))
+
+
+def rollout_decomp_node(xy_theta0: Array, command_times: Array, commands: Array,
+                        query_times: Array) -> Array:
+    """The reference node's planar rollout (DeCompTeleop ``decomp_render.py``), a baseline.
+
+    The node (``../shared/REFERENCE.md``, "Kinematics" and "The reference node") renders on a
+    timer and moves its predicted pose by forward Euler steps of dt = 0.01 s, three to each
+    0.03 s render tick, with the hand-tuned rule
+
+        x += 2.5 v cos(theta) dt,   y += 2.5 v sin(theta) dt,   theta += -g_n omega dt,
+
+    g_n = min(0.5, 0.1 * 1.1**n) over the n-th tick since the last frame (n = 0 for the first;
+    a new frame restarts the ramp, so n counts from the frame's time, time 0 here). The gain
+    scales omega only; v is scaled by 2.5 and omega's sign is flipped, as the node does for
+    its robot's command convention (jaxcomp's is theta' = +eta omega, so on its data this
+    rollout turns the other way, as measured). No slip gains are read: mu and eta play no
+    part. Each step holds the command in effect at its start (zero-order hold). Between step
+    multiples the last step is a partial Euler step of the remaining time (the node shows its
+    last render instead, at most 0.01 s of motion behind), so the pose is continuous in t and
+    exactly the node's at multiples of 0.01 s.
+
+    Pure and jit-able (a ``lax.while_loop`` over the steps up to the last query, so it
+    vmaps, and differentiates in forward mode only).
+
+    Args:
+      xy_theta0: (3,) planar state (x, y, theta) at time 0 (the last frame).
+      command_times: (M,) command send times [s] relative to the last frame, sorted.
+      commands: (M, 2) (v [m/s], omega [rad/s]).
+      query_times: (Q,) display times [s] relative to the last frame, >= 0.
+
+    Returns:
+      (Q, 3) planar states at the query times.
+    """
+    dtype = jnp.result_type(float)
+    dt = jnp.asarray(DECOMP_NODE_DT, dtype)
+    query_times = jnp.maximum(jnp.asarray(query_times, dtype), 0.0)
+    command_times = jnp.asarray(command_times, dtype)
+    commands = jnp.asarray(commands, dtype)
+    # Full steps before each query (a time a rounding error short of a multiple is on it)
+    # and the remaining partial step.
+    ks = jnp.floor(query_times / dt + 1e-6).astype(jnp.int32)
+    rem = jnp.clip(query_times - ks.astype(dtype) * dt, 0.0, dt)
+    one = jnp.asarray(1.0, dtype)
+
+    def step(state, k, h):
+        vw = zoh(command_times, commands, k.astype(dtype) * dt)
+        w = -decomp_node_gain(k).astype(dtype) * vw[..., 1]
+        return _euler_step(state, DECOMP_NODE_V_SCALE * vw[..., 0], w, h, one, one)
+
+    def body(carry):
+        k, state, out = carry
+        here = ks == k
+        partial = step(jnp.broadcast_to(state, out.shape), jnp.full(ks.shape, k), rem)
+        out = jnp.where(here[:, None], partial, out)
+        return k + 1, step(state, k, dt), out
+
+    state0 = jnp.asarray(xy_theta0, dtype)
+    out0 = jnp.broadcast_to(state0, query_times.shape + (3,))
+    carry = (jnp.asarray(0, jnp.int32), state0, out0)
+    _, _, out = jax.lax.while_loop(lambda c: c[0] <= jnp.max(ks, initial=0), body, carry)
+    return out

@@ -117,6 +117,12 @@ class PipelineConfig:
         inpainter, ``inpaint_model`` with weights ``params["inpaint"]``) or "none".
       substeps: integration steps per display interval of the kinematic rollout.
       integrator: "arc" (exact per step) or "euler".
+      kinematics: the planar rollout, one of :data:`jaxcomp.kinematics.KINEMATICS`:
+        "skid-steer" (Eq. (1) with the slip gains of ``params["dynamics"]``, the default) or
+        "decomp-node" (the reference node's hand-tuned Euler scheme,
+        :func:`jaxcomp.kinematics.rollout_decomp_node`, a baseline: it reads no slip gains,
+        ``substeps`` nor ``integrator``, and holds z, roll and pitch as the node does, so it
+        needs ``attitude="hold"``).
       attitude: how the rollout predicts (z, roll, pitch), one of :data:`ATTITUDES`: "hold"
         the last odometry's (the default), "rate" extrapolate its rates, "damped" a rate
         decaying with time constant ``attitude_tau`` (see
@@ -163,6 +169,9 @@ class PipelineConfig:
     integrator: str = "arc"
     attitude: str = "hold"
     attitude_tau: float = kinematics.DEFAULT_ATTITUDE_TAU
+    # After every default that reads the kinematics module: in the class body this name is
+    # the field's from here on.
+    kinematics: str = "skid-steer"
     ground: Any = None
     ground_fallback: str = "hold"
     near: float = 0.05
@@ -212,6 +221,12 @@ class PipelineConfig:
         if self.attitude not in ATTITUDES:
             raise ValueError(f"unknown attitude model {self.attitude!r}; one of "
                              f"{', '.join(ATTITUDES)}")
+        if self.kinematics not in kinematics.KINEMATICS:
+            raise ValueError(f"unknown kinematics {self.kinematics!r}; one of "
+                             f"{', '.join(kinematics.KINEMATICS)}")
+        if self.kinematics == "decomp-node" and self.attitude != "hold":
+            raise ValueError(f"kinematics='decomp-node' holds z, roll and pitch (the reference "
+                             f"node's rollout); attitude must be 'hold', got {self.attitude!r}")
         if self.attitude == "ground" and self.ground is None:
             object.__setattr__(self, "ground", ground.GroundConfig())
         if self.ground is not None and not isinstance(self.ground, ground.GroundConfig):
@@ -584,7 +599,9 @@ def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> A
     base's (x, y, theta) by Eq. (1) of :mod:`jaxcomp.kinematics`, its (z, roll, pitch) by
     ``config.attitude``: extrapolated from the plan's state0 and rates0 ("hold", "rate",
     "damped"), the plan's ``recorded_zrp`` ("recorded"), or :func:`ground_attitude`
-    ("ground").
+    ("ground"). With ``config.kinematics="decomp-node"`` the (x, y, theta) are the reference
+    node's hand-tuned rollout instead (:func:`jaxcomp.kinematics.rollout_decomp_node`; the
+    slip gains are not read) and the attitude is held.
     """
     if isinstance(target, PoseTarget):
         return jnp.asarray(target.T_world_camera, dtype)
@@ -594,9 +611,13 @@ def target_poses(params, config: PipelineConfig, target, dtype=jnp.float32) -> A
     dtype_r = jnp.result_type(float)  # the rollout's float (float64 under x64), as before
     state0 = jnp.asarray(target.state0, dtype_r)
     times = jnp.asarray(target.display_times, dtype_r)
-    planar = kinematics.rollout_planar(state0[:3], target.command_times, target.commands,
-                                       times, mu, eta, config.substeps,
-                                       config.integrator).astype(dtype_r)
+    if config.kinematics == "decomp-node":
+        planar = kinematics.rollout_decomp_node(state0[:3], target.command_times,
+                                                target.commands, times).astype(dtype_r)
+    else:
+        planar = kinematics.rollout_planar(state0[:3], target.command_times, target.commands,
+                                           times, mu, eta, config.substeps,
+                                           config.integrator).astype(dtype_r)
     rates0 = jnp.asarray(target.rates0, dtype_r)
     att = config.attitude
     if att in kinematics.ATTITUDES:

@@ -145,3 +145,56 @@ def test_rollout_extrapolates_attitude_and_stays_differentiable():
         x = (jnp.asarray(state0, jnp.float64), jnp.asarray(rates0, jnp.float64), 0.2)
         assert f(*x).dtype == jnp.float64
         check_grads(f, x, order=1, modes=("rev", "fwd"), atol=1e-5, rtol=1e-5)
+
+
+def _decomp_node_loop(state, command_times, commands, t):
+    """The reference node's scheme as a plain Python loop: Euler steps of 0.01 s (the last one
+    partial), v x 2.5, omega x -min(0.5, 0.1 * 1.1**(step // 3))."""
+    x, y, th = (float(s) for s in state)
+    k, done = 0, 0.0
+    while done < t - 1e-9:
+        h = min(0.01, t - done)
+        i = max(0, int(np.searchsorted(command_times, k * 0.01, side="right")) - 1)
+        v, w = commands[i]
+        g = min(0.5, 0.1 * 1.1 ** (k // 3))
+        x, y, th = (x + 2.5 * v * np.cos(th) * h, y + 2.5 * v * np.sin(th) * h,
+                    th - g * w * h)
+        k, done = k + 1, (k + 1) * 0.01
+    return np.array([x, y, th])
+
+
+def test_decomp_node_matches_a_python_loop_of_the_same_scheme():
+    with jax.enable_x64(True):
+        times, cmds = switching_commands()
+        q = np.asarray([0.0, 0.01, 0.03, 0.0625, 0.1875, 0.3125, 0.625, 0.95])
+        state0 = np.asarray([0.3, -0.2, 0.4])
+        got = jax.jit(kinematics.rollout_decomp_node)(state0, times, cmds, q)
+        want = np.stack([_decomp_node_loop(state0, np.asarray(times), np.asarray(cmds), t)
+                         for t in q])
+        np.testing.assert_allclose(got, want, atol=1e-10)
+        # vmapped over plans, as the evaluation's odometry lead runs it
+        both = jax.vmap(kinematics.rollout_decomp_node, (0, None, None, None))(
+            np.stack([state0, state0 + 1.0]), times, cmds, q)
+        np.testing.assert_allclose(both[0], got, atol=1e-12)
+
+
+def test_decomp_node_straight_line_and_gain_schedule():
+    # Straight: x = 2.5 v t exactly at the step multiples (and in between: the last step is a
+    # partial one); no slip gain enters.
+    q = jnp.asarray([0.01, 0.03, 0.0625, 0.5])
+    st = kinematics.rollout_decomp_node(jnp.asarray([1.0, 2.0, 0.0]), jnp.asarray([0.0]),
+                                        jnp.asarray([[0.4, 0.0]]), q)
+    np.testing.assert_allclose(st[:, 0], 1.0 + 2.5 * 0.4 * np.asarray(q), rtol=1e-6)
+    np.testing.assert_allclose(st[:, 1:], np.broadcast_to([2.0, 0.0], (4, 2)), atol=1e-7)
+    # Turning on the spot at omega = 1: theta = -sum over steps of g 0.01, the gain
+    # 0.1, 0.11, 0.121 over the first three ticks (three steps each), 0.5 from tick 17 on
+    # (0.1 * 1.1**17 = 0.505 > 0.5); the sign flipped.
+    turn = kinematics.rollout_decomp_node(jnp.zeros(3), jnp.asarray([0.0]),
+                                          jnp.asarray([[0.0, 1.0]]),
+                                          jnp.asarray([0.03, 0.09, 1.8]))
+    ramp = sum(0.1 * 1.1**n for n in range(17))
+    want = [-0.1 * 0.03, -(0.1 + 0.11 + 0.121) * 0.03, -(ramp + 43 * 0.5) * 0.03]
+    np.testing.assert_allclose(turn[:, 2], want, rtol=1e-5)
+    np.testing.assert_allclose(turn[:, :2], 0.0, atol=1e-7)
+    np.testing.assert_allclose(kinematics.decomp_node_gain(jnp.arange(0, 60, 3)),
+                               np.minimum(0.5, 0.1 * 1.1 ** np.arange(20)), rtol=1e-6)

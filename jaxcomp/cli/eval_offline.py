@@ -10,7 +10,8 @@ For every evaluated frame t (every ``--stride`` frames) and delay k, each method
 I_{t+k} from frame t alone, its pose, the commands and the timestamps. ``--poses gt`` renders
 at the recorded pose of frame t + k; ``--poses kinematics`` rolls the skid-steer model forward
 from the commands (``--mu``, ``--eta``, or per sequence from a ``--dynamics`` file of
-``jaxcomp train dynamics``), its attitude held or extrapolated (``--attitude``), and with
+``jaxcomp train dynamics``), or with the reference node's hand-tuned scheme (``--kinematics
+decomp-node``, a baseline), its attitude held or extrapolated (``--attitude``), and with
 ``--odom-lead K`` from odometry K frames fresher than the image (delay k starts from the
 recorded pose of frame t + min(K, k)). ``cs`` (crop-and-scale) always predicts its window from
 the commands, whatever ``--poses`` says, since that is the method. ``ours`` fills the render's
@@ -56,6 +57,7 @@ _methods.__name__ = "methods"  # what argparse names in "invalid methods value"
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``eval offline`` arguments."""
     from jaxcomp.baselines import CS_ZREF_DEFAULT
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.evaluation import METHODS, EvalConfig
     from jaxcomp.graph import GraphSpec
@@ -86,6 +88,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="dynamics.json (or a `jaxcomp train dynamics` workdir): mu, eta "
                         "(and gamma) per sequence from its group; excludes --mu/--eta")
     parser.add_argument("--attitude", choices=choices("attitude"), default="hold",
+                        metavar="|".join(choices("attitude")),
                         help="--poses kinematics: hold the last odometry's z, roll, pitch "
                         "(default), extrapolate their rates, a damped rate, take the "
                         "recorded ones (an oracle, to measure what attitude costs), or place "
@@ -94,24 +97,33 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--attitude-tau", type=t("attitude_tau"), default=None, metavar="S",
                         help="time constant [s] of --attitude damped, > 0 (default: the "
                         "pipeline's)")
+    parser.add_argument("--kinematics", choices=choices("kinematics"), default="skid-steer",
+                        metavar="|".join(choices("kinematics")),
+                        help="--poses kinematics: the planar rollout, the skid-steer model "
+                        "with --mu/--eta or --dynamics (default skid-steer), or the reference "
+                        "node's hand-tuned Euler scheme (decomp-node: v x 2.5, omega "
+                        "sign-flipped times a gain ramping 0.1 to 0.5; reads no slip gains, "
+                        "holds the attitude)")
     parser.add_argument("--wheelbase", type=t("wheelbase"), default=None, metavar="M",
                         help="--attitude ground: the robot's wheelbase [m] (default: "
                         "sequence.json's robot block); with --track")
     parser.add_argument("--track", type=t("track"), default=None, metavar="M",
                         help="--attitude ground: the robot's track [m]; with --wheelbase")
     parser.add_argument("--ground-fallback", choices=choices("ground_fallback"), default="hold",
+                        metavar="|".join(choices("ground_fallback")),
                         help="--attitude ground: what it blends towards where the memory has "
                         "not seen the ground under the wheels (default hold)")
     parser.add_argument("--odom-lead", type=t("odom_lead"), default=0, metavar="K",
                         help="--poses kinematics: odometry K >= 0 frames fresher than the "
                         "image (default 0)")
-    parser.add_argument("--stride", type=t("stride"), default=1,
+    parser.add_argument("--stride", type=t("stride"), default=1, metavar="S",
                         help="evaluate every S-th frame (S >= 1, default 1)")
     parser.add_argument("--start", type=t("start"), default=0, metavar="T",
                         help="the first frame scored, >= 0 (default 0; earlier frames are "
                         "still received: --attitude ground's memory fuses them)")
-    parser.add_argument("--seed", type=t("seed"), default=0,
-                        help="picks the grid frames, >= 0 (every method is deterministic)")
+    parser.add_argument("--seed", type=t("seed"), default=0, metavar="N",
+                        help="picks the grid frames, >= 0 (default 0; every method is "
+                        "deterministic)")
     parser.add_argument("--out", metavar="FILE.json", help="results.json to write")
     parser.add_argument("--report", metavar="DIR",
                         help="write table.md, psnr_vs_delay.png and grid_*.png here (a new "
@@ -149,7 +161,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "allow)")
     parser.add_argument("--grid-frames", type=t("grid_frames"), default=1,
                         help="frames per sequence in the qualitative grids, >= 0 (default 1)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
 
 
 def _print_table(results: dict) -> None:
@@ -188,6 +200,7 @@ def _check_paths(args: argparse.Namespace) -> str | None:
                          "sequence)")
     rollout_only = [o for o, given in (("--attitude", args.attitude != "hold"),
                                        ("--attitude-tau", args.attitude_tau is not None),
+                                       ("--kinematics", args.kinematics != "skid-steer"),
                                        ("--odom-lead", args.odom_lead != 0)) if given]
     if rollout_only and args.poses != "kinematics":
         verb = "needs" if len(rollout_only) == 1 else "need"
@@ -196,6 +209,10 @@ def _check_paths(args: argparse.Namespace) -> str | None:
     if args.attitude_tau is not None and args.attitude != "damped" and not (
             args.attitude == "ground" and args.ground_fallback == "damped"):
         raise UsageError("--attitude-tau is the time constant of --attitude damped")
+    if args.kinematics == "decomp-node" and args.attitude != "hold":
+        raise UsageError(f"--kinematics decomp-node holds z, roll and pitch (the reference "
+                         f"node's rollout); --attitude {args.attitude} needs --kinematics "
+                         "skid-steer")
     ground_only = [o for o, given in (("--wheelbase", args.wheelbase is not None),
                                       ("--track", args.track is not None),
                                       ("--ground-fallback", args.ground_fallback != "hold"))
@@ -213,6 +230,7 @@ def _check_paths(args: argparse.Namespace) -> str | None:
                 raise UsageError("--out and --report name the same path")
             inside = out.absolute().parent == report.absolute()
             check_report_dir(report, keep=(out.name,) if inside else ())
+            check_output(report / "table.md", kind="file", what="--report")
         resolve_sequences(args.data)
     if args.tune_cs:
         resolve_sequences(args.tune_cs)
@@ -228,12 +246,42 @@ def _check_paths(args: argparse.Namespace) -> str | None:
     return str(default) if default.is_file() else None
 
 
+def _finalise(out_path, report, out) -> list:
+    """Writes results.json and the report all-or-nothing (see :func:`run`).
+
+    Returns:
+      The report's files ([] without --report).
+    """
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from jaxcomp import evaluation, interrupts
+    from jaxcomp._io import atomic_write_bytes, json_text, partial_prefix
+
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=partial_prefix(out_path), dir=out_path.parent)
+    os.close(fd)
+    try:
+        atomic_write_bytes(tmp, json_text(out.results).encode())
+        with interrupts.deferred(final=True):  # the report and --out, both or neither
+            interrupts.point("finalise")
+            files = evaluation.write_report(report, out) if report else []
+            os.replace(tmp, out_path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return files
+
+
 def run(args: argparse.Namespace) -> int:
     """Runs the evaluation; writes --out (and --report) together at the end."""
     import dataclasses
 
     from jaxcomp import evaluation, fill
-    from jaxcomp._io import repo_relative, write_json
+    from jaxcomp._io import repo_relative
     from jaxcomp.graph import GraphSpec
 
     lpips_weights = _check_paths(args)
@@ -245,7 +293,8 @@ def run(args: argparse.Namespace) -> int:
     graph = GraphSpec(
         depth=args.depth, mu=1.0 if args.mu is None else args.mu,
         eta=1.0 if args.eta is None else args.eta, dynamics=args.dynamics,
-        attitude=args.attitude, attitude_tau=args.attitude_tau, gamma=args.gamma,
+        attitude=args.attitude, attitude_tau=args.attitude_tau, kinematics=args.kinematics,
+        gamma=args.gamma,
         wheelbase=args.wheelbase, track=args.track, ground_fallback=args.ground_fallback,
         inpaint=args.inpaint, radius=args.radius, footprint=args.footprint,
         depth_fill=depth_fill)  # fmt: skip
@@ -280,11 +329,10 @@ def run(args: argparse.Namespace) -> int:
     if tuned is not None:
         out.results["config"]["cs_zref_tuning"] = tuned
         out.results["config"]["provenance"]["data"] += [repo_relative(p) for p in args.tune_cs]
-    # All or nothing: the report is staged and moved into place first; results.json follows
-    # only once it is there, so a failure leaves neither new file.
-    if args.report:
-        files = evaluation.write_report(args.report, out)
-    write_json(args.out, out.results)
+    # All or nothing: results.json is written under a hidden name first, the report is staged
+    # and moved into place, then results.json is renamed to --out; a failure (a full disk, a
+    # Ctrl-C) before the rename leaves no new --out, and the hidden file is removed.
+    files = _finalise(args.out, args.report, out)
     print(f"wrote {args.out}", file=sys.stderr)
     if args.report:
         print(f"wrote {len(files)} report files to {args.report}", file=sys.stderr)

@@ -18,8 +18,8 @@ HOLE_COLOR = (0.0, 1.0, 0.0)  # the paper's hole colour, for ours-holes
 TELEA_RADIUS = 3
 POSES = ("gt", "kinematics")
 # The graph's fields that results.json's config records (flat, beside the evaluation's own).
-GRAPH_FIELDS = ("depth", "mu", "eta", "dynamics", "attitude", "attitude_tau", "inpaint",
-                "gamma", "radius", "footprint", "depth_fill")
+GRAPH_FIELDS = ("depth", "mu", "eta", "dynamics", "attitude", "attitude_tau", "kinematics",
+                "inpaint", "gamma", "radius", "footprint", "depth_fill")
 GROUNDS = ("base", "world")
 MAX_MS_SSIM_SCALES = 5  # len(jaxcomp.metrics.MS_SSIM_WEIGHTS), without importing the metrics
 
@@ -41,7 +41,9 @@ class EvalConfig:
         kinematic ``homography``) or a dynamics file (each sequence takes its group's), the
         attitude model of ``poses="kinematics"`` (or its "recorded" oracle: the rollout's x, y
         and heading with the recorded z, roll and pitch of frame t + k, which splits the gap
-        to ``poses="gt"`` into its attitude part and the rest), the sphere-radius rule and
+        to ``poses="gt"`` into its attitude part and the rest), the planar rollout of
+        ``poses="kinematics"`` ("skid-steer", or the reference node's "decomp-node"
+        baseline, whose rollout reads no slip gains), the sphere-radius rule and
         the depth fill. ``adapt`` is the live runtime's, not the evaluation's.
       odom_lead: K >= 0, odometry K frames fresher than the image: for delay k the rollout
         starts from the recorded pose of frame t + min(K, k) (``poses="kinematics"``).
@@ -97,6 +99,7 @@ class EvalConfig:
                               "or a depth checkpoint")
         if self.poses != "kinematics":
             given = [f"{k}={v}" for k, v, d in (("attitude", g.attitude, "hold"),
+                                                ("kinematics", g.kinematics, "skid-steer"),
                                                 ("odom_lead", self.odom_lead, 0))
                      if v != d] + (["attitude_tau"] if g.attitude_tau is not None else [])
             if given:

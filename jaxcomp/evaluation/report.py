@@ -66,11 +66,14 @@ def format_table(results: dict) -> str:
     cfg = results.get("config", {})
     ms = {k: np.mean([r["delay_ms"] for r in rows if r["stage"] == "all" and r["delay"] == k])
           for k in delays}
+    poses = str(cfg.get("poses", "?"))
+    if poses == "kinematics" and "kinematics" in cfg:  # which planar rollout (since issue 24)
+        poses += f" ({cfg['kinematics']})"
     notes = [
         "",
         "Delays t+k are k frames at each sequence's rate (median delay: "
         + ", ".join(f"t+{k} = {ms[k]:.0f} ms" for k in delays) + ").",
-        f"Poses: {cfg.get('poses', '?')}; depth: {cfg.get('depth', '?')}; stride "
+        f"Poses: {poses}; depth: {cfg.get('depth', '?')}; stride "
         f"{cfg.get('stride', '?')}; MS-SSIM with {cfg.get('ms_ssim_scales', '?')} scales; "
         f"FPS measured on {cfg.get('device', '?')} (predictions per second, compile excluded).",
     ]
