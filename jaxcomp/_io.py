@@ -37,20 +37,56 @@ def usual_mode(path: str | os.PathLike, directory: bool = False) -> None:
     os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
 
 
+def partial_prefix(path: str | os.PathLike) -> str:
+    """The name prefix of an output's temporary file or folder beside it:
+    ``.NAME.partial-`` (hidden; :func:`remove_stale_partials` knows it)."""
+    return f".{Path(path).name}.partial-"
+
+
+def remove_stale_partials(path: str | os.PathLike) -> list[Path]:
+    """Removes what an earlier run killed outright (a second Ctrl-C, SIGKILL, a power cut)
+    left of ``path``: the ``.NAME.partial-*`` files and folders beside it.
+
+    Called when a command checks its output (:func:`check_output`), before it writes; two runs
+    writing the same output at once are not supported anyway.
+
+    Returns:
+      The paths removed.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    gone = []
+    for left in path.parent.glob(f"{glob_escape(partial_prefix(path))}*"):
+        if left.is_dir() and not left.is_symlink():
+            shutil.rmtree(left, ignore_errors=True)
+        else:
+            left.unlink(missing_ok=True)
+        gone.append(left)
+    return gone
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob's special characters taken literally."""
+    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Writes ``data`` to ``path`` through a temp file in the same folder and a rename, so that
     a killed run never leaves a partial file (the folder is created if needed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=partial_prefix(path), dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         usual_mode(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and not e.filename:  # a full disk: name the file
+            e.filename = str(path)
         raise
     return path
 
@@ -193,7 +229,8 @@ def check_output(path: str | os.PathLike, kind: str = "file", suffixes: Sequence
 
     Raises:
       JaxcompError: the path is of the wrong kind, has the wrong ending, exists when it may
-        not, or lies under a file or a folder that cannot be written.
+        not, or lies under a file or a folder that cannot be written (tried: a file is created
+        there and removed).
     """
     path = Path(path)
     if suffixes and not any(path.name.endswith(s) for s in suffixes):
@@ -210,6 +247,15 @@ def check_output(path: str | os.PathLike, kind: str = "file", suffixes: Sequence
         raise JaxcompError(f"{path}: {what} lies under {parent}, which is a file")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise JaxcompError(f"{path}: {what} cannot be written ({parent} is not writable)")
+    # os.access says yes to root even on /proc or a read-only mount: create and remove a file.
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxcomp-probe-", dir=parent)
+    except OSError as e:
+        raise JaxcompError(f"{path}: {what} cannot be written ({parent}: "
+                           f"{e.strerror or e})") from None
+    os.close(fd)
+    os.unlink(probe)
+    remove_stale_partials(path)
     return path
 
 
@@ -229,7 +275,7 @@ def staged_dir(path: str | os.PathLike, replace: bool = True) -> Iterator[Path]:
     path = Path(path).absolute()
     check_output(path, "dir", replace=replace)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=partial_prefix(path), dir=path.parent))
     usual_mode(tmp, directory=True)
     try:
         yield tmp

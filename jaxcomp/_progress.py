@@ -14,7 +14,7 @@ import sys
 
 from tqdm import tqdm as _tqdm
 
-__all__ = ["tqdm"]
+__all__ = ["tqdm", "close_all"]
 
 
 def _interval() -> float:
@@ -67,3 +67,13 @@ class tqdm(_tqdm):  # noqa: N801 (tqdm's own name, a drop-in)
             kwargs["ascii"] = True
             kwargs["leave"] = True  # a log keeps its last line
         super().__init__(*args, **kwargs)
+
+
+def close_all() -> None:
+    """Closes every bar still open (one a failed or interrupted command left behind), so
+    that the command's last line, its error or ``jaxcomp: interrupted``, comes after them."""
+    for bar in list(getattr(_tqdm, "_instances", ())):
+        try:
+            bar.close()
+        except Exception:  # noqa: BLE001 (a bar that cannot close must not hide the error)
+            pass

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import re
 from collections.abc import Callable
 from typing import Any
@@ -29,9 +30,26 @@ from typing import Any
 from jaxcomp.errors import ConfigError
 
 __all__ = ["Domain", "setting", "domain_of", "check_value", "check_fields", "arg_type",
-           "parse_size", "size_type", "parse_ints", "parse_floats"]
+           "parse_size", "size_type", "parse_ints", "parse_floats", "GAIN", "GAIN_MAX",
+           "RATE_HZ", "MAX_SIDE", "SIDE", "MAX_FRAMES", "available_memory", "format_bytes",
+           "check_memory"]
 
 _META_KEY = "jaxcomp.domain"
+
+# ------------------------------------------------ upper bounds that physics or memory sets
+# Slip gains mu, eta (effective / commanded speed and turn rate): a wheeled robot's lie near 1;
+# beyond 10 a rollout leaves any scene within a frame, so such a value is a typo or a diverged
+# fit, never a measurement.
+GAIN_MAX = 10.0
+GAIN = {"gt": 0.0, "le": GAIN_MAX}
+# Frame and command rates [Hz]: a camera, a link or a replay between one frame a minute and a
+# kilohertz.
+RATE_HZ = {"ge": 0.01, "le": 1000.0}
+# An image side [px]: 8192 (8K); a float32 RGB frame of 8192 x 8192 is already 768 MiB.
+MAX_SIDE = 8192
+SIDE = {"ge": 2, "le": MAX_SIDE}
+# Frames of one synthetic or recorded drive (at 16 Hz, 1 h 44 min).
+MAX_FRAMES = 100_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,3 +312,50 @@ def parse_floats(text: str) -> tuple[float, ...]:
       argparse.ArgumentTypeError: an item is not a number.
     """
     return _parse_list(text, float, "number")
+
+
+# ----------------------------------------------------------------- memory before allocating
+def available_memory() -> int | None:
+    """Bytes of memory a new allocation can take now: /proc/meminfo's MemAvailable, else
+    the free physical pages (``os.sysconf``); None where neither is known."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):  # no /proc (not Linux): sysconf below
+        pass
+    for pages in ("SC_AVPHYS_PAGES", "SC_PHYS_PAGES"):
+        try:
+            return int(os.sysconf(pages)) * int(os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):  # this name is unknown here: the next
+            continue
+    return None
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes in words: '512 B', '3.2 MiB', '105 GiB'."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if abs(n) < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" or abs(n) >= 100 else f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"  # not reached
+
+
+def check_memory(need: float, what: str, hint: str = "") -> None:
+    """Refuses, before it is allocated, work that cannot fit in the memory available.
+
+    Args:
+      need: an estimate of the work's peak memory [bytes].
+      what: the work, as the message names it (e.g. "synth: 4 frames of 320x180").
+      hint: what to change, appended after a semicolon (e.g. "shorten the drive").
+
+    Raises:
+      ConfigError: one line, 'WHAT needs about N GiB of memory, more than the M GiB
+        available[; HINT]'.
+    """
+    avail = available_memory()
+    if avail is None or need <= avail:
+        return
+    raise ConfigError(f"{what} needs about {format_bytes(need)} of memory, more than the "
+                      f"{format_bytes(avail)} available" + (f"; {hint}" if hint else ""))

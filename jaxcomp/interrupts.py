@@ -148,12 +148,18 @@ def checkpoint(name: str = "work") -> None:
 
 
 @contextlib.contextmanager
-def deferred() -> Iterator[list[int]]:
+def deferred(final: bool = False) -> Iterator[list[int]]:
     """Holds SIGINT and SIGTERM back across the block and raises :class:`Interrupted` at its
     end (unless an exception is on its way already).
 
     With the handlers installed the flag does this by itself; without them (library use) the
     block swaps in a recorder for its duration (main thread only).
+
+    Args:
+        final: the block completes the run's outputs (the last rename into place): once it
+            has, the run *is* complete, so a signal held across it is not raised; it stays
+            pending, and the console script says that it came after the work was complete
+            (exit 0). An interrupt must not leave complete outputs behind a 130.
 
     Yields:
         A list that is non-empty once a signal was held.
@@ -164,7 +170,7 @@ def deferred() -> Iterator[list[int]]:
         yield held
         if _pending is not None:
             held.append(_pending)
-            if sys.exc_info()[0] is None:
+            if sys.exc_info()[0] is None and not final:
                 raise Interrupted(_pending)
         return
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -175,5 +181,5 @@ def deferred() -> Iterator[list[int]]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    if held and sys.exc_info()[0] is None:
+    if held and sys.exc_info()[0] is None and not final:
         raise Interrupted(held[0])

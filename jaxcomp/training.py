@@ -12,10 +12,11 @@ mu/eta learning. A task supplies
 ``fit`` then runs ``train_step`` (one jit, state donated) from the workdir's latest checkpoint
 (or ``init_params``) to ``steps``:
 
-* ``WORKDIR/config.json``: the task's config (written atomically; a resume must match its
-  ``kind`` and ``model``);
+* ``WORKDIR/config.json``: the task's config (written atomically) and its ``history``;
+  a resume must match it (:func:`check_resume`, "Resuming" below);
 * ``WORKDIR/checkpoints/<step>/state``: orbax ``CheckpointManager`` saves of the TrainState
-  every ``ckpt_every`` steps, at the end and on KeyboardInterrupt;
+  every ``ckpt_every`` steps, at the end and on an interrupt (Ctrl-C, SIGTERM: the state of the
+  last finished step; see "Interrupts" below);
 * ``WORKDIR/metrics.jsonl``: one JSON line per ``log_every`` steps; a tqdm bar shows the loss;
 * a non-finite loss stops the run (``NonFiniteLossError`` naming the step) without saving the
   bad state, so the last good checkpoint stays the latest;
@@ -33,6 +34,26 @@ as ``model_state`` beside ``params`` and restored on resume. Without ``init_mode
 ``model_state`` is ``{}``, the loss function keeps its 3-argument form and checkpoints hold
 exactly {"step", "params", "opt_state"}, as before.
 
+Resuming: a workdir that holds a checkpoint resumes only a run of the same settings. The
+whole config the task passes (``kind``, ``model``, the ``train`` settings, ``data_sha256``,
+the content of every sequence (:func:`data_digests`), ...) is compared with ``config.json``
+key by key; a difference in any key outside :data:`RESUME_MAY_DIFFER` is refused in one line
+naming the differing fields (start again with ``--force-new``, :func:`start_afresh`, or a
+fresh ``--out``). The keys that may differ (a larger ``steps``, ``ckpt_every``, ``log_every``,
+the device count, and the data's paths when their content is the same) are recorded in
+``config.json``'s ``history``: one entry per start, resume and interrupt, with the time, the
+command line, the step and each changed field as ``[old, new]``. A ``steps`` below the step
+already reached is refused. A key that only one side records (a workdir written before it
+existed) is not compared. A finished run re-invoked with the same settings trains no step and
+leaves ``config.json`` as it is.
+
+Interrupts (:mod:`jaxcomp.interrupts`): the loop reports ``compile`` before its first step
+and is a safe point (``work``) after each finished step, so that a signal lands between steps
+with the state of the last one alive (not donated to a step in flight); that state is saved
+unless it is on disk already (never the same step twice), the pending writes are waited for
+and the interrupt goes on up (exit 130). A save runs in :func:`jaxcomp.interrupts.deferred`:
+a signal during it (point ``checkpoint``) lets it finish and then stops the run.
+
 Data parallelism: ``jax.make_mesh((n,), ("data",))`` over all devices, the batch sharded
 ``NamedSharding(mesh, P("data"))``, parameters and optimizer state replicated (``P()``); XLA
 inserts the gradient all-reduce.
@@ -49,13 +70,15 @@ workdir must be on a filesystem all hosts share.
 
 from __future__ import annotations
 
+import datetime
+import hashlib
 import json
 import math
 import os
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -67,12 +90,21 @@ import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxcomp._io import atomic_write_bytes, write_json
+from jaxcomp import interrupts
+from jaxcomp._io import atomic_write_bytes, jsonable, write_json
 from jaxcomp._progress import tqdm
-from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM
+from jaxcomp.checkpoint import CHECKPOINTS_NAME, CONFIG_NAME, STATE_ITEM, latest_step
 from jaxcomp.errors import CheckpointError, ConfigError, JaxcompError
 
 METRICS_NAME = "metrics.jsonl"
+CORRUPT_NAME = "corrupt"
+HISTORY_KEY = "history"
+# The config keys (dotted paths into config.json) a resumed run may change: they do not change
+# what the steps compute, or (steps) only how many there are. "train.data", the sequences'
+# paths, only while "data_sha256" (their content) is recorded on both sides and equal.
+RESUME_MAY_DIFFER = ("train.steps", "train.ckpt_every", "train.log_every", "train.devices",
+                     "train.data")
+DATA_KEY = "data_sha256"
 
 
 class NonFiniteLossError(JaxcompError):
@@ -200,20 +232,198 @@ def _state_dict(state: TrainState) -> dict:
     return d
 
 
-def _check_config(workdir: Path, config: dict) -> None:
+def sequence_digest(path: str | os.PathLike) -> str:
+    """The sha256 of what a sequence's training reads: ``sequence.json``, ``frames.csv`` (the
+    timestamps, poses, per-frame commands and image names), ``commands.csv`` if present, and
+    the bytes of every colour and depth image frames.csv names, in its order.
+
+    Reading is the cost (about a second per GB from the page cache); the tasks decode the same
+    files afterwards anyway. Files the sequence does not use (previews, notes) are not read.
+
+    Raises:
+        SequenceError: the folder is not a readable sequence (as :func:`load_sequence`).
+    """
+    # local: start-up time (the command line parses without the data modules)
+    from jaxcomp.data import load_sequence
+
+    seq = load_sequence(path)  # validated: a bad sequence gets the loaders' own message
+    h = hashlib.sha256()
+
+    def add(label: str, p: Path | None) -> None:
+        h.update(f"{label}\0".encode())
+        if p is None:
+            return
+        with open(p, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        h.update(b"\0")
+
+    root = Path(path)
+    add("sequence.json", root / "sequence.json")
+    add("frames.csv", root / "frames.csv")
+    add("commands.csv", root / "commands.csv" if (root / "commands.csv").is_file() else None)
+    for i in range(len(seq)):
+        add(f"rgb {i}", seq.rgb_path(i))
+        add(f"depth {i}", seq.depth_path(i))
+    return h.hexdigest()
+
+
+def data_digests(paths: Sequence[str | os.PathLike]) -> list[str]:
+    """:func:`sequence_digest` of each sequence folder, in the given order (the order is part
+    of the run: it decides the batches). Recorded as config.json's ``data_sha256``."""
+    return [sequence_digest(p) for p in paths]
+
+
+def _read_workdir_config(workdir: Path) -> dict | None:
     path = workdir / CONFIG_NAME
     if not path.exists():
-        return
+        return None
     try:
         old = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{path}: invalid JSON ({e})") from None
-    for key in ("kind", "model"):
-        if key in config and old.get(key) != json.loads(json.dumps(config[key])):
-            raise CheckpointError(
-                f"{path}: the workdir holds a different {key} than this run; "
-                "use a new --out or the same model"
-            )
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read ({e.strerror or e})") from None
+    if not isinstance(old, dict):
+        raise CheckpointError(f"{path}: not a JSON object")
+    return old
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _field_name(key: str) -> str:
+    if key == DATA_KEY:
+        return "data (the sequences' content)"
+    return key.removeprefix("train.")
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def check_resume(workdir: str | os.PathLike, config: dict, *,
+                 may_differ: Collection[str] = RESUME_MAY_DIFFER,
+                 ignore: Collection[str] = (),
+                 aliases: Mapping[str, Mapping] | None = None) -> dict[str, list] | None:
+    """Compares a run's config with the one of the workdir it would resume.
+
+    Every key (dotted path: ``train.lr``, ``model.groups``) present on both sides is compared;
+    a key only one side records is not (a workdir written before the key existed). Tasks call
+    this early, with the part of the config they know before loading their data, to refuse
+    before any heavy work; :func:`fit` calls it again with the whole config.
+
+    Args:
+        workdir: the run directory.
+        config: the run's config (JSON-able; may be partial).
+        may_differ: keys that may change on resume (:data:`RESUME_MAY_DIFFER`).
+        ignore: keys not compared at all (what the task itself updates after training, such
+            as a learned value).
+        aliases: ``{key: {old spelling: new spelling}}``: values an earlier version wrote
+            for what is now spelled otherwise (``train.attitude``: "target" is "recorded"),
+            read as their new spelling before the comparison.
+
+    Returns:
+        None when the workdir holds no run to resume (no config.json or no checkpoint yet),
+        else the changed keys allowed to differ, ``{key: [old, new]}``.
+
+    Raises:
+        CheckpointError: one line naming the differing fields, and how to start again.
+    """
+    workdir = Path(workdir)
+    old = _read_workdir_config(workdir)
+    if old is None or latest_step(workdir) is None:
+        return None
+    flat_old = _flatten({k: v for k, v in old.items() if k != HISTORY_KEY})
+    for key, spelling in (aliases or {}).items():
+        v = flat_old.get(key)
+        if isinstance(v, str | int | float | bool) and v in spelling:
+            flat_old[key] = spelling[v]
+    flat_new = _flatten({k: v for k, v in jsonable(config).items() if k != HISTORY_KEY})
+    allowed = set(may_differ)
+    if DATA_KEY not in flat_old or DATA_KEY not in flat_new:
+        allowed.discard("train.data")  # the paths are all there is to compare
+    refused, changed = [], {}
+    for key in flat_new:
+        if key not in flat_old or key in ignore or flat_old[key] == flat_new[key]:
+            continue
+        if key in allowed:
+            changed[key] = [flat_old[key], flat_new[key]]
+        else:
+            refused.append(key)
+    if refused:
+        shown = []
+        for k in refused:
+            if k == DATA_KEY and "train.data" in changed:  # other sequences: show the paths
+                old_paths, new_paths = changed.pop("train.data")
+                gone = [x for x in old_paths if x not in new_paths] or ["..."]
+                added = [x for x in new_paths if x not in old_paths] or ["..."]
+                shown.append(f"data ({' '.join(gone)} -> {' '.join(added)})")
+            elif k == DATA_KEY:
+                shown.append("data (the sequences' content changed)")
+            else:
+                shown.append(f"{_field_name(k)} ({_short(flat_old[k])} -> {_short(flat_new[k])})")
+        raise CheckpointError(
+            f"{workdir}: holds a run with other settings: {', '.join(shown)}; resume it with "
+            "its own settings, or start again with --force-new or a fresh --out")
+    return changed
+
+
+def start_afresh(workdir: str | os.PathLike, outputs: Sequence[str] = ()) -> bool:
+    """Removes a workdir's previous run (``--force-new``): config.json, checkpoints/,
+    metrics.jsonl, corrupt/ and the task's ``outputs`` (names inside the workdir). Other files
+    are left alone. Runs as one uninterruptible block.
+
+    Returns:
+        Whether there was a run to remove (then a line says so on stderr).
+    """
+    workdir = Path(workdir)
+    names = (CONFIG_NAME, CHECKPOINTS_NAME, METRICS_NAME, CORRUPT_NAME, *outputs)
+    present = [workdir / n for n in names if (workdir / n).exists() or (workdir / n).is_symlink()]
+    if not present:
+        return False
+    step = latest_step(workdir)
+    with interrupts.deferred():
+        for p in present:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+    at = "" if step is None else f" (at step {step})"
+    print(f"--force-new: removed the previous run in {workdir}{at}; starting afresh",
+          file=sys.stderr)
+    return True
+
+
+def _history_entry(event: str, step: int, argv: Sequence[str] | None,
+                   changed: dict | None = None) -> dict:
+    entry = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+             "event": event, "step": int(step),
+             "argv": list(sys.argv if argv is None else argv)}
+    if changed:
+        entry["changed"] = {_field_name(k): v for k, v in changed.items()}
+    return entry
+
+
+def _append_history(workdir: Path, entry: dict) -> None:
+    """Adds an entry to config.json's history (best effort: the run's outcome stands)."""
+    try:
+        cfg = _read_workdir_config(workdir)
+        if cfg is None:
+            return
+        cfg[HISTORY_KEY] = [*cfg.get(HISTORY_KEY, []), entry]
+        write_json(workdir / CONFIG_NAME, cfg)
+    except (OSError, JaxcompError) as e:
+        print(f"warning: {workdir / CONFIG_NAME}: history not updated ({e})", file=sys.stderr)
 
 
 def _manager(workdir: Path, max_to_keep: int):
@@ -303,6 +513,9 @@ def fit(
     progress: bool = True,
     desc: str = "train",
     init_model_state=None,
+    resume_ignore: Collection[str] = (),
+    resume_aliases: Mapping[str, Mapping] | None = None,
+    argv: Sequence[str] | None = None,
 ) -> tuple[TrainState, list[dict]]:
     """Trains to ``steps``, resuming from the workdir's latest checkpoint.
 
@@ -324,12 +537,19 @@ def fit(
         desc: bar label.
         init_model_state: starting model state for a fresh run (also the restore template),
             e.g. ``{"batch_stats": ...}``; None: the task has none (see the module docstring).
+        resume_ignore: config keys not compared on resume (:func:`check_resume`).
+        resume_aliases: earlier spellings of config values (:func:`check_resume`).
+        argv: the command line for config.json's history (default ``sys.argv``).
 
     Returns:
         (final state, list of the metrics rows logged by this call).
 
     Raises:
         NonFiniteLossError: naming the step whose loss was not finite.
+        CheckpointError: the workdir holds a run of other settings (:func:`check_resume`), or
+            one already past ``steps``.
+        KeyboardInterrupt: (:class:`jaxcomp.interrupts.Interrupted` at a safe point) after
+            the state of the last finished step was saved.
     """
 
     for name, v in (("steps", steps), ("ckpt_every", ckpt_every), ("log_every", log_every),
@@ -338,10 +558,8 @@ def fit(
             raise ConfigError(f"fit: {name} must be an integer >= 1, got {v}")
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    _check_config(workdir, config)
+    changed = check_resume(workdir, config, ignore=resume_ignore, aliases=resume_aliases)
     lead = jax.process_index() == 0
-    if lead:
-        write_json(workdir / CONFIG_NAME, config)
     mesh = mesh or data_mesh()
     rep = NamedSharding(mesh, P())
 
@@ -349,7 +567,21 @@ def fit(
     state = replicate(create_train_state(init_params, tx, init_model_state), mesh)
     state, mgr = _restore_latest(workdir, state, max_to_keep)
     start = int(jax.device_get(state.step))
+    resumed = mgr.latest_step() is not None
+    if resumed and start > steps:
+        mgr.close()
+        raise CheckpointError(f"{workdir}: the run is at step {start}, past --steps {steps}; "
+                              f"give --steps {start} or more, or start again with --force-new "
+                              "or a fresh --out")
     if lead:
+        # A finished run asked again with the same settings trains nothing: its config.json
+        # (and its provenance) stays as it is.
+        if not resumed or changed or start < steps:
+            old = _read_workdir_config(workdir) if resumed else None
+            history = list(old.get(HISTORY_KEY, [])) if old else []
+            history.append(_history_entry("resume" if resumed else "start", start, argv,
+                                          changed))
+            write_json(workdir / CONFIG_NAME, {**config, HISTORY_KEY: history})
         _truncate_metrics(workdir / METRICS_NAME, start)
 
     step_fn = jax.jit(
@@ -359,18 +591,23 @@ def fit(
     )
     key = jax.random.key(seed)
     rows: list[dict] = []
-    last_saved = start if mgr.latest_step() is not None else None
+    last_saved = start if resumed else None
 
     def save(st: TrainState) -> None:
+        # Never the same step twice (orbax refuses it: StepAlreadyExistsError), and never cut:
+        # a signal during the save lets it finish, then stops the run (deferred).
         nonlocal last_saved
         s = int(jax.device_get(st.step))
-        if s == last_saved:
+        if s == last_saved or (s == start and not resumed) or s in mgr.all_steps():
             return
-        mgr.save(
-            s, args=ocp.args.Composite(**{STATE_ITEM: ocp.args.StandardSave(_state_dict(st))}),
-            force=True,
-        )
-        last_saved = s
+        with interrupts.deferred():
+            interrupts.point("checkpoint")
+            mgr.save(
+                s, args=ocp.args.Composite(
+                    **{STATE_ITEM: ocp.args.StandardSave(_state_dict(st))}),
+                force=True,
+            )
+            last_saved = s
 
     metrics_file = open(workdir / METRICS_NAME, "a") if lead else None  # noqa: SIM115
     bar = tqdm(total=steps, initial=start, desc=desc, disable=not (progress and lead))
@@ -378,6 +615,8 @@ def fit(
     try:
         for step in range(start, steps):
             batch = shard_batch(get_batch(step), mesh)
+            if step == start:
+                interrupts.point("compile")
             new_state, metrics = step_fn(state, batch, jax.random.fold_in(key, step))
             state = new_state
             loss = float(jax.device_get(metrics["loss"]))
@@ -401,11 +640,17 @@ def fit(
                     metrics_file.flush()
             if done % ckpt_every == 0 or done == steps:
                 save(state)
+            interrupts.checkpoint("work")  # between steps: ``state`` is alive, not donated
     except KeyboardInterrupt:
-        # Keep what was trained: the state after the last finished step (unless donated away
-        # by a step that was interrupted mid-call).
+        # Keep what was trained: the state after the last finished step. With the console
+        # script's handlers the interrupt comes at a safe point, where the state is alive;
+        # without them (library use) a KeyboardInterrupt inside a step may have donated it.
         if not any(x.is_deleted() for x in jax.tree.leaves(state) if hasattr(x, "is_deleted")):
             save(state)
+        if lead:
+            mgr.wait_until_finished()
+            _append_history(workdir, _history_entry(
+                "interrupted", last_saved if last_saved is not None else start, argv))
         raise
     finally:
         bar.close()

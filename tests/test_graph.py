@@ -121,7 +121,7 @@ def test_ground_attitude_needs_the_robot_and_takes_its_settings():
     ({"attitude": "ground", "ground_cell": 0.03}, "whole number of cells"),
     ({"attitude": "ground", "ground_tau": -1.0}, "ground_tau"),
     ({"attitude": "spin"}, "attitude must be one of hold, rate, damped, recorded"),
-    ({"mu": 1e30}, r"mu must be a finite number in \(0, 100\]"),
+    ({"mu": 1e30}, r"mu must be a finite number in \(0, 10\]"),
     ({"gamma": -1.0}, r"gamma must be a finite number in \(0, 100\]"),
 ])
 def test_bad_specs_are_refused_in_one_line(kw, msg):

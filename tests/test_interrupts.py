@@ -137,3 +137,27 @@ def test_progress_off_a_terminal_is_plain_lines():
     assert "\r" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert 2 <= len(lines) <= 20 and lines[-1].startswith("t: 100%"), lines
+
+
+def test_a_final_block_completes_the_run_and_keeps_the_signal_pending():
+    r = _py("""
+        import os, signal
+        from jaxcomp import interrupts
+        interrupts.install()
+        with interrupts.deferred(final=True) as held:
+            os.kill(os.getpid(), signal.SIGINT)
+        print("complete", bool(held), interrupts.pending())
+    """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "complete True 2"
+
+
+def test_checking_an_output_sweeps_what_a_killed_run_left(tmp_path):
+    from jaxcomp import _io
+
+    (tmp_path / ".r.json.partial-abc").write_text("{")
+    (tmp_path / ".r.json.partial-dir").mkdir()
+    (tmp_path / ".r.json.partial-dir" / "x").write_text("")
+    (tmp_path / ".other.json.partial-abc").write_text("{")  # another output's: kept
+    _io.check_output(tmp_path / "r.json", "file")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.json.partial-abc"]

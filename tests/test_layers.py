@@ -12,7 +12,7 @@ PKG = ROOT / "jaxcomp"
 
 # Bottom to top. A module's group is its first name under jaxcomp (jaxcomp.apps.demo -> apps).
 LAYERS = [
-    {"jaxcomp", "errors", "domains", "_io", "_malloc"},  # base: errors, settings, file I/O
+    {"jaxcomp", "errors", "domains", "_io", "_malloc", "_progress", "interrupts"},  # base
     {"camera", "kinematics", "ground", "render", "fill", "baselines", "checkpoint", "training",
      "data"},
     {"models"},  # the networks and their own checkpoint loaders

@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp import domains, interrupts
 from jaxcomp._io import repo_relative
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
@@ -92,6 +93,12 @@ DAV2_SHORT_SIDE = 518  # "net"'s input short side (jaxcomp.graph.DEPTH_NET_SHORT
 # (jaxcomp.data.synth.synth_frame), so that the fill policy meets interior holes beside the sky.
 DROPOUTS = 40
 MIN_SIDE = 8  # px, the smallest image side benchmarked
+MAX_SIDE = domains.MAX_SIDE  # px, the largest (8192)
+MAX_BENCH_FRAMES = 64  # future frames per compensate call
+# Peak memory of one size's benchmark per pixel and per (future frame + 1): the frames, the
+# point cloud, the rasterizer's buffers and the stages' outputs (measured: about 400 B a pixel
+# at F = 1 with sensor depth), for the check before the frame is made.
+BENCH_PIXEL_BYTES = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +125,8 @@ class BenchConfig:
 
     sizes: tuple[tuple[int, int], ...] = DEFAULT_SIZES
     graph: GraphSpec = GraphSpec()
-    frames: int = setting(1, ge=1)
-    repeats: int = setting(10, ge=1)
+    frames: int = setting(1, ge=1, le=MAX_BENCH_FRAMES)
+    repeats: int = setting(10, ge=1, le=100_000)
     device: str = setting("cpu", choices=("cpu", "gpu"))
     forward_m: float = setting(0.3)
     yaw_deg: float = setting(5.0)
@@ -133,9 +140,9 @@ class BenchConfig:
             raise ConfigError("sizes must list at least one WxH")
         for s in sizes:
             if len(s) != 2 or any(isinstance(v, bool) or not isinstance(v, int | np.integer)
-                                  for v in s) or min(s) < MIN_SIDE:
-                raise ConfigError(f"sizes: each size must be two integers >= {MIN_SIDE} (WxH), "
-                                  f"got {'x'.join(map(str, s))}")
+                                  for v in s) or min(s) < MIN_SIDE or max(s) > MAX_SIDE:
+                raise ConfigError(f"sizes: each size must be two integers in [{MIN_SIDE}, "
+                                  f"{MAX_SIDE}] (WxH), got {'x'.join(map(str, s))}")
         object.__setattr__(self, "sizes", tuple((int(w), int(h)) for w, h in sizes))
         if not self.graph.depth:
             raise ConfigError("depth must be sensor, net or a checkpoint path, got ''")
@@ -228,6 +235,7 @@ def _time_interleaved(calls: dict[str, tuple[Callable, tuple]], repeats: int) ->
         jax.block_until_ready(fn(*args))
     times: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(repeats):
+        interrupts.checkpoint("work")  # a round
         for name, (fn, args) in calls.items():
             t0 = time.perf_counter()
             jax.block_until_ready(fn(*args))
@@ -314,7 +322,9 @@ def _bench_size(config: BenchConfig, pconfig, params, device, width: int, height
 
     def add(name: str, fn: Callable, args: tuple, into: dict = compile_s):
         say(f"{width}x{height}: compiling {name}")
+        interrupts.point("compile")
         compiled, seconds = _compile(fn, args)
+        interrupts.checkpoint("work")
         into[name] = seconds
         calls[name] = (compiled, args)
         return compiled(*args)
@@ -449,6 +459,19 @@ def _ground_row(times: dict, compile_s: dict, memory: dict, width: int, height: 
     }
 
 
+def check_bench_memory(config: BenchConfig) -> None:
+    """Refuses, before any frame is made, sizes whose benchmark cannot fit in the memory
+    available (one line naming the size and what it would need).
+
+    Raises:
+      ConfigError: the largest size's estimate exceeds the available memory.
+    """
+    w, h = max(config.sizes, key=lambda s: s[0] * s[1])
+    need = BENCH_PIXEL_BYTES * w * h * (config.frames + 1)
+    frames = f", {config.frames} future frames" if config.frames > 1 else ""
+    domains.check_memory(need, f"bench at {w}x{h}{frames}", "a smaller --size or --frames")
+
+
 def run_bench(config: BenchConfig, progress: bool = True) -> dict:
     """Runs the benchmark (see the module docstring).
 
@@ -480,6 +503,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict:
 
     say = (lambda m: print(f"jaxcomp bench: {m}", file=sys.stderr, flush=True)) if progress \
         else (lambda _m: None)
+    check_bench_memory(config)
     device = _device(config.device)
     if config.graph.depth not in ("sensor", "net") and not os.path.isdir(config.graph.depth):
         raise JaxcompError(f"--depth {config.graph.depth}: neither sensor, net nor a checkpoint "

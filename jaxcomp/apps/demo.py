@@ -25,8 +25,10 @@
    :func:`jaxcomp.baselines.crop_and_scale`, of that same raw frame by the motion
    :func:`jaxcomp.baselines.predicted_motion` rolls out from the commands known at the tick,
    with the predictor's mu and eta at the tick). PSNR and SSIM, and MS-SSIM when the short
-   side is >= 161 px (null below: 5-scale MS-SSIM is undefined there). A few ticks go into
-   ``demo_grid.png`` (delayed | compensated | ground truth).
+   side is >= 161 px (null below: 5-scale MS-SSIM is undefined there). The PSNR and SSIM of
+   ours and last in demo.json are the replay's own (its output thread scores them into
+   stats.json), so that the two files agree. A few ticks go into ``demo_grid.png`` (delayed |
+   compensated | ground truth).
 
 Options of the graph (``DemoConfig.graph``, a :class:`jaxcomp.graph.GraphSpec`; each off by
 default):
@@ -68,7 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcomp import adapt, baselines, metrics, pipeline
+from jaxcomp import adapt, baselines, interrupts, metrics, pipeline
 from jaxcomp._io import atomic_write_bytes, check_output, provenance, usual_mode, write_json
 from jaxcomp.apps.replay import ReplayConfig, replay
 from jaxcomp.data import network, synth
@@ -175,9 +177,9 @@ class DemoConfig:
 
     def replay_config(self, start_s: float):
         """The :class:`jaxcomp.apps.replay.ReplayConfig` that replays the demo's bag: this link,
-        graph and gains, the display from ``start_s`` for ``seconds``, the videos; no output
-        bag, and no scoring on the output thread (the demo's ``on_tick`` hook scores ours,
-        last and cs in one place)."""
+        graph and gains, the display from ``start_s`` for ``seconds``, the videos and the
+        replay's scores of ours and last (stats.json's, which demo.json repeats); no output
+        bag."""
 
         return ReplayConfig(
             preset="terrasentia", stage=self.stage, fps=float(self.display_hz),
@@ -185,7 +187,7 @@ class DemoConfig:
             delay_ms=float(self.delay_ms), skip=int(self.skip),
             jitter_ms=float(self.jitter_ms), seed=int(self.seed),
             odom_delay_ms=self.odom_delay_ms, graph=self.graph, bag=False, videos=True,
-            score=False)
+            score=True)
 
 
 def _drive_frames(config: DemoConfig) -> tuple[int, int]:
@@ -436,20 +438,26 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike, progress: bool = Tr
             result["error"] = str(e) or type(e).__name__
         raise
     finally:
-        try:
-            if stats is None:
-                stats = _read_stats(out / "stats.json")  # what an interrupted replay wrote
-            if stats is not None and hook is not None:
-                result.update(_summary(config, stats, hook, n_frames, start_s))
-                _write_grid(out / "demo_grid.png", hook.grid)
-                if config.graph.adapt:
-                    _plot_adapt(out / "adapt.png", config, result["per_tick"])
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
-            if "timing" in result:
-                result["timing"].update(times)
-                result["timing"]["total_s"] = time.perf_counter() - t_start
-            write_json(out / "demo.json", result)
+        # A signal while the results are written is held until they are (demo.json then
+        # says it was interrupted).
+        with interrupts.deferred() as held:
+            interrupts.point("finalise")
+            try:
+                if stats is None:
+                    stats = _read_stats(out / "stats.json")  # what an interrupted replay wrote
+                if stats is not None and hook is not None:
+                    result.update(_summary(config, stats, hook, n_frames, start_s))
+                    _write_grid(out / "demo_grid.png", hook.grid)
+                    if config.graph.adapt:
+                        _plot_adapt(out / "adapt.png", config, result["per_tick"])
+            finally:
+                shutil.rmtree(scratch, ignore_errors=True)
+                if "timing" in result:
+                    result["timing"].update(times)
+                    result["timing"]["total_s"] = time.perf_counter() - t_start
+                if held or interrupts.pending() is not None:
+                    result["complete"], result["interrupted"] = False, True
+                write_json(out / "demo.json", result)
     return result
 
 
@@ -488,6 +496,11 @@ def _summary(config: DemoConfig, stats: dict[str, Any], hook: _Ticks, n_frames: 
         row.update(hook.scores.get(r["tick"], {f"{k}_{n}": None for k in
                                                ("psnr", "ssim", "ms_ssim")
                                                for n, _, _ in METHODS}))
+        # Ours and last as the replay scored them (stats.json): one number in both files.
+        for name, theirs in (("compensated", "compensated"), ("received", "raw")):
+            for k in ("psnr", "ssim"):
+                if f"{k}_{theirs}" in r:
+                    row[f"{k}_{name}"] = r[f"{k}_{theirs}"]
         per_tick.append(row)
     # Scored: SSIM is always finite; PSNR is infinite (null) where a frame equals its ground
     # truth exactly (a frame shown at its own capture time), and left out of the PSNR means.

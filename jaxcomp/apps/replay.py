@@ -25,10 +25,16 @@ due is dropped (the previous frame is repeated in the videos), one emitted more 
 late is late, and the latency from tick to emitted frame is measured. Scoring and encoding
 run on the output thread either way.
 
-**Interrupts.** The outputs are a stream: stats.json is written first with ``"complete":
-false``; on Ctrl-C (or any error) the videos and the bag are finalised, valid up to the last
-frame handed over, and stats.json keeps ``"complete": false`` (``"interrupted": true``) with
-the ticks done; a finished run rewrites it with ``"complete": true``.
+**Interrupts and errors.** The outputs are a stream: stats.json is written first with
+``"complete": false``; on Ctrl-C (or any error, a full disk among them) the videos and the bag
+are finalised, valid up to the last frame handed over, and stats.json keeps ``"complete":
+false`` (``"interrupted": true``, or the ``"error"``) with the ticks done; a finished run
+rewrites it with ``"complete": true``. A run stopped before its first display tick (during
+the compilation or while the writers open) leaves no video and no bag, only that stats.json.
+A signal is acted on at the run's safe points (:mod:`jaxcomp.interrupts`: after the
+compilation, each display tick); while the outputs are closed it is held until they are. An
+earlier run's outputs, and the temporary files a killed one left, are removed when a run
+starts.
 
 A display tick's ground truth is the source frame within half a display period of it (the
 nearest), else none; ticks without one, and ticks before the first frame arrives, are not
@@ -37,12 +43,10 @@ scored.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import os
 import shutil
-import signal
 import sys
 import threading
 import time
@@ -53,15 +57,18 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp import interrupts
 from jaxcomp._io import check_output, provenance, usual_mode, write_json
 from jaxcomp._progress import tqdm
 from jaxcomp.data import network
 from jaxcomp.data.bag.config import PRESETS, Topics
+from jaxcomp.data.gains import DEFAULT_GROUP
 from jaxcomp.data.sequence.schema import STAGES, TERRAIN_PATTERN
 from jaxcomp.domains import check_fields, setting
 from jaxcomp.errors import ConfigError, JaxcompError
 from jaxcomp.graph import DEPTH_NET_SHORT_SIDE, Graph, GraphSpec, Loaded
 from jaxcomp.graph import build as build_graph
+from jaxcomp.graph import load as load_graph_files
 from jaxcomp.runtime import link
 from jaxcomp.runtime.core import (
     TIE_S,
@@ -75,7 +82,7 @@ from jaxcomp.runtime.core import (
     window_size,
 )
 from jaxcomp.runtime.link import FrameCache, LinkPlayer, LinkSchedule, ground_truth_ticks
-from jaxcomp.runtime.outputs import BagSink, OutputWriter
+from jaxcomp.runtime.outputs import BagSink, OutputWriter, remove_partials
 from jaxcomp.runtime.sources import ReplaySource, open_source
 
 __all__ = ["ReplayConfig", "Graph", "load_graph", "replay", "summary_table", "FORMAT",
@@ -175,11 +182,28 @@ def _percentiles(values) -> dict[str, float | None]:
             "max": float(v.max())}
 
 
-def _schedule(config: ReplayConfig, timestamps: np.ndarray) -> LinkSchedule:
+def _schedule(config: ReplayConfig, timestamps: np.ndarray, t_end: float) -> LinkSchedule:
+    """The link over the source; a latency trace must cover the frames sent by ``t_end``.
+
+    Raises:
+      JaxcompError: a trace that ends before the replayed part of the source (its last delay
+        would be held over the rest, a link nobody recorded).
+    """
     net = config.network()
     if config.latency_trace is None:
         return link.emulated_schedule(timestamps, net)
     trace = link.load_latency_trace(config.latency_trace)
+    ts = np.asarray(timestamps, np.float64)
+    span = float(ts[ts <= t_end + TIE_S][-1] - ts[0])
+    rows = trace.send_time
+    # The last row stands for the packets until the next one would have been sent.
+    step = float(np.median(np.diff(rows))) if rows.size > 1 else 0.0
+    covered = float(rows[-1]) + max(step, float(np.median(np.diff(ts))))
+    if covered + 1e-9 < span:
+        raise JaxcompError(
+            f"{trace.path}: the latency trace covers {covered:.3f} s, less than the "
+            f"{span:.3f} s of source replayed; record a longer trace or replay less of the "
+            "source")
     return link.trace_schedule(timestamps, trace, skip=config.skip, keep_order=not config.reorder,
                           odom=net if config.odom_delay_ms is not None else None)
 
@@ -260,11 +284,42 @@ def replay(config: ReplayConfig, src: str | os.PathLike, out_dir: str | os.PathL
         cam = source.camera
         if loaded is not None and loaded.spec != config.graph:
             raise ValueError("replay: loaded was made from another GraphSpec than config.graph")
-        graph = build_graph(loaded or config.graph, cam.height, cam.width, source.meta,
-                            warn=say)
+        loaded = loaded or load_graph_files(config.graph)
+        _check_group(config, loaded.dynamics)
+        graph = build_graph(loaded, cam.height, cam.width, source.meta, warn=say)
+        if "dynamics" in graph.provenance:
+            say(dynamics_line(graph.provenance["dynamics"]))
         return _run(config, source, graph, out, bag_name, progress, on_tick, say, t_start)
     finally:
         source.close()
+
+
+def dynamics_line(d: dict[str, Any]) -> str:
+    """The one line a run with a dynamics file prints: the file, its group and the values
+    used (``Graph.provenance["dynamics"]``)."""
+    return (f"dynamics {d['file']}: group {d['group']}: mu {d['mu']:.4g}, eta {d['eta']:.4g}, "
+            f"gamma {d['gamma']:.3g} (gamma {d['gamma_from']})")
+
+
+def _check_group(config, dynamics) -> None:
+    """Refuses a ``terrain`` given for a bag (``config.terrain``) that the dynamics file,
+    grouped by terrain, has no group for: the run would fall back to the ``default`` group
+    unsaid. (A stage is no such choice: every stage falls back to ``default`` by design, and
+    ``jaxcomp demo`` names its own.)
+
+    Raises:
+      JaxcompError: one line naming the file and its groups.
+    """
+    if dynamics is None or dynamics.group_by != "terrain":
+        return
+    key = config.terrain
+    named = sorted(set(dynamics.groups) - {DEFAULT_GROUP})
+    if key is None or not named or key in dynamics.groups:
+        return
+    raise JaxcompError(
+        f"--terrain {key}: {dynamics.path or 'the dynamics file'} has no such group (it "
+        f"groups by terrain: {', '.join(named)}, and {DEFAULT_GROUP}); give one of them, or "
+        f"leave --terrain out for {DEFAULT_GROUP}")
 
 
 _OUTPUTS = ("compensated.mp4", "side_by_side.mp4", "out.bag", "out_bag")
@@ -292,8 +347,8 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
         raise JaxcompError(f"{where}: {duration:.3f} s of source is less than one display "
                            f"period at {fps:g} FPS")
     ticks = t_first + np.arange(n_ticks, dtype=np.float64) / fps
-    schedule = _schedule(config, ts)
     t_end = float(ticks[-1])
+    schedule = _schedule(config, ts, t_end)
     arrived = np.isfinite(schedule.frame_arrival) & (schedule.frame_arrival <= t_end + TIE_S)
     if not arrived.any():
         raise JaxcompError(f"{where}: no frame arrives within the {duration:.3f} s replayed "
@@ -313,6 +368,7 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
             shutil.rmtree(p)
         else:
             p.unlink(missing_ok=True)
+    remove_partials(out, _OUTPUTS)  # what an interrupted or killed run left
     stats: dict[str, Any] = {
         "format": FORMAT, "complete": False, "interrupted": False,
         "settings": _settings(config), "source": source.describe(), "link": schedule.model,
@@ -346,7 +402,11 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
             f"{graph.provenance['depth']['source']}, filler "
             f"{graph.provenance['hole_fill']['source']})")
         first = int(np.flatnonzero(arrived)[np.argmin(schedule.frame_arrival[arrived])])
+        interrupts.point("compile")
         compile_s = runtime.warmup(cache.get(first))
+        _safe_point()  # a signal during the compilation stops the run here
+        # Constructed inside the guarded region: an interrupt while the files open removes
+        # them (the constructor does, before writer is set).
         writer = OutputWriter(out, cam, fps, gt_image, bag=make_bag if config.bag else None,
                               videos=config.videos, score=config.score)
         bar = tqdm(total=n_ticks, desc="replay", unit="frame", disable=not progress)
@@ -357,6 +417,8 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
                 feeder.start()
             period = 1.0 / fps
             for k, tau in enumerate(ticks):
+                # The main thread polls: the feeder and the output thread never see signals.
+                interrupts.checkpoint("work")
                 if config.realtime:
                     feeder.check()
                     due = clock.wall(tau)
@@ -378,49 +440,52 @@ def _run(config: ReplayConfig, source: ReplaySource, graph: Graph, out: Path, ba
             bar.close()
     except BaseException as e:
         stats["interrupted"] = isinstance(e, KeyboardInterrupt)
-        stats["error"] = None if stats["interrupted"] else (str(e) or type(e).__name__)
+        stats["error"] = None if stats["interrupted"] else _error_text(e)
         raise
     finally:
-        # Ctrl-C while the outputs are finalised is held back until they are: a video or a
+        # A signal while the outputs are finalised is held back until they are: a video or a
         # bag cut off there would not be valid, and threads still inside XLA at exit abort.
-        with _held_interrupts() as held:
+        stopped = sys.exc_info()[1] is not None
+        with interrupts.deferred() as held:
+            interrupts.point("finalise")
             if feeder is not None:
                 feeder.stop()
             runtime.close()
             try:
-                if writer is not None:
-                    counts = writer.close()
+                if writer is not None and stopped and done == 0:
+                    writer.discard()  # stopped before the first tick: no empty files
+                    writer = None
+                elif writer is not None:
+                    try:
+                        counts = writer.close()
+                    except BaseException as e:  # the output thread's error (a full disk)
+                        stopped = True
+                        counts = dict(writer.counts)  # what was closed all the same
+                        stats["error"] = _error_text(e)
+                        raise
             finally:
                 stats.update(_results(runtime, writer, schedule, n_ticks, done, compile_s,
                                       counts, config, bag_name, t_start, t_end))
-                if held:
+                if held or interrupts.pending() is not None:
                     stats["interrupted"] = True
+                if not stopped and not stats["interrupted"]:
+                    stats["complete"] = True
                 write_json(out / "stats.json", stats)
-    stats["complete"] = True
-    write_json(out / "stats.json", stats)
     return stats
 
 
-@contextlib.contextmanager
-def _held_interrupts():
-    """SIGINT is noted instead of raised inside the block (main thread only); raised as
-    KeyboardInterrupt when the block ends, unless an exception is on its way already.
+def _error_text(e: BaseException) -> str:
+    """One line for stats.json: ``PATH: REASON`` for an OSError (as the CLI prints it)."""
+    if isinstance(e, OSError) and e.filename:
+        return f"{e.filename}: {e.strerror or e}"
+    return str(e) or type(e).__name__
 
-    Yields:
-      A list that is non-empty once an interrupt was held.
-    """
-    held: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield held
-        return
-    old = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, lambda *_: held.append(1))
-    try:
-        yield held
-    finally:
-        signal.signal(signal.SIGINT, old)
-    if held and sys.exc_info()[0] is None:
-        raise KeyboardInterrupt
+
+def _safe_point() -> None:
+    """Raises :class:`jaxcomp.interrupts.Interrupted` if a signal is pending (a safe point
+    that the test hook does not count)."""
+    if interrupts.pending() is not None:
+        raise interrupts.Interrupted(interrupts.pending())
 
 
 def _first_need(schedule: LinkSchedule, t_end: float, n: int) -> np.ndarray:
@@ -493,9 +558,11 @@ def _results(runtime: Runtime, writer: OutputWriter | None, schedule: LinkSchedu
     rows = writer.rows if writer is not None else []
     frames = list(runtime.receiver.records)
     shown = [r for r in rows if r["source_index"] is not None]
-    scored = [r for r in rows if r["psnr_compensated"] is not None
-              and r["psnr_raw"] is not None]
-    gains = [r["psnr_compensated"] - r["psnr_raw"] for r in scored]
+    # Scored: the ticks with scores (SSIM is always finite; PSNR is infinite, null, where a
+    # frame equals its ground truth exactly, and left out of the PSNR means and gains).
+    scored = [r for r in rows if r["ssim_compensated"] is not None]
+    gains = [r["psnr_compensated"] - r["psnr_raw"] for r in scored
+             if r["psnr_compensated"] is not None and r["psnr_raw"] is not None]
     status = [f.get("status") for f in frames]
     stream = {
         "ticks": n_ticks, "ticks_done": len(rows), "ticks_handed_over": done,
@@ -531,7 +598,8 @@ def _results(runtime: Runtime, writer: OutputWriter | None, schedule: LinkSchedu
         "ticks": len(scored),
         "note": ("means over the ticks that show a frame and have a ground-truth frame within "
                  "half a display period, on the displayed uint8 frames; raw is the delayed "
-                 "frame shown as it arrived") if config.score else "not scored (score off)",
+                 "frame shown as it arrived; PSNR leaves out ticks where the frame equals its "
+                 "ground truth (infinite PSNR)") if config.score else "not scored (score off)",
     }
     timing = {
         "compile_s": compile_s,

@@ -60,8 +60,15 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp import interrupts
 from jaxcomp._io import write_json
-from jaxcomp.apps.replay import ReplayConfig, _percentiles
+from jaxcomp.apps.replay import (
+    ReplayConfig,
+    _check_group,
+    _percentiles,
+    _safe_point,
+    dynamics_line,
+)
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.calib import tf_chain
 from jaxcomp.data.bag.config import PRESETS, Topics
@@ -200,23 +207,35 @@ class RosClock:
         return time.perf_counter() + (float(t) - now) if math.isfinite(now) else math.nan
 
     def sleep_until(self, t: float) -> None:
-        """Returns once ROS time reaches ``t`` or the node shuts down.
+        """Returns once ROS time reaches ``t``, the node shuts down or a signal is pending
+        (the display loop acts on it).
+
+        Never in ``rospy.sleep``: under simulated time that waits for ``/clock`` until ROS
+        shuts down, and with rospy's signal handling off (:func:`run_node`) a Ctrl-C after
+        the bag ended would never be seen. It waits on rospy's clock condition (woken by each
+        ``/clock`` message) or the wall clock, 50 ms at a time.
 
         Raises:
           JaxcompError: ROS time moved backwards (a bag played again).
         """
         rospy = self._rospy
+        rostime = rospy.rostime
+        start = self.now()
         while not rospy.is_shutdown():
+            if interrupts.pending() is not None:
+                return
             now = self.now()
             if math.isfinite(now) and now >= t:
                 return
-            try:
-                rospy.sleep(min(t - now, 0.05) if math.isfinite(now) else 0.01)
-            except rospy.exceptions.ROSTimeMovedBackwardsException:
+            if math.isfinite(start) and math.isfinite(now) and now < start:
                 raise JaxcompError("ROS time moved backwards (a bag played again?): restart "
-                                   "the node") from None
-            except rospy.exceptions.ROSInterruptException:
-                return
+                                   "the node")
+            if rostime.is_wallclock():
+                time.sleep(min(t - now, 0.05) if math.isfinite(now) else 0.01)
+            else:
+                cond = rostime.get_rostime_cond()
+                with cond:
+                    cond.wait(0.05)
 
 
 def _stamp_s(stamp) -> float:
@@ -591,6 +610,9 @@ class RosNode:
     def _build(self, camera: CameraModel) -> Runtime:
         self.graph = build(self.config.graph, camera.height, camera.width, self._meta(camera),
                            warn=self.log)
+        if "dynamics" in self.graph.provenance and "dynamics" not in self._warned:
+            self._warned.add("dynamics")  # one line, also when the graph is built again
+            self.log(dynamics_line(self.graph.provenance["dynamics"]))
         rcfg = RuntimeConfig(fps=float(self.config.fps), sync=not self.realtime,
                              command_window=int(self.config.command_window))
         return Runtime(camera, self.graph.config, self.graph.params, rcfg,
@@ -756,11 +778,17 @@ class RosNode:
     def spin(self, is_shutdown: Callable[[], bool]) -> None:
         """The live display loop on the node's clock, until ``is_shutdown()``: each tick of
         ``anchor + k / fps`` from the first one to come, dropped when reached more than a
-        period late."""
+        period late.
+
+        Raises:
+          jaxcomp.interrupts.Interrupted: a SIGINT or SIGTERM came (checked each pass: the
+            main thread polls; rospy's threads never see the signals).
+        """
         period = 1.0 / float(self.config.fps)
         k = None
         started = time.monotonic()
         while not is_shutdown():
+            interrupts.checkpoint("work")
             self.check()
             if not self.try_start() or self.anchor is None:
                 if time.monotonic() - started > WAIT_NOTE_S:
@@ -778,6 +806,7 @@ class RosNode:
             self.clock.sleep_until(tau)
             if is_shutdown():
                 break
+            _safe_point()  # a signal during the wait: not this tick
             due = self.clock.wall(tau)
             if self.clock.now() > tau + period:
                 self.dropped(tau, due)
@@ -843,16 +872,25 @@ def run_node(config: NodeConfig, log: Callable[[str], None] | None = None) -> di
     # local: optional dependency (ROS 1: rospy, genpy and the message packages)
     import rosgraph
 
+    if config.graph.dynamics is not None:  # its group for --terrain, before ROS starts
+        # local: only with --dynamics (the data layer's loader)
+        from jaxcomp.data.gains import load_dynamics
+
+        _check_group(config, load_dynamics(config.graph.dynamics))
     if not rosgraph.is_master_online():
         raise JaxcompError(f"no ROS master at {rosgraph.get_master_uri()}: start roscore (or "
                            "set ROS_MASTER_URI)")
-    rospy.init_node(config.name, argv=[sys.argv[0]], anonymous=False)
+    # rospy's own SIGINT handling off: Ctrl-C (and SIGTERM) go through jaxcomp.interrupts (or,
+    # without its handlers, Python's KeyboardInterrupt), the display loop stops at its next
+    # pass, the node closes and the command exits 130 (143), not 0.
+    rospy.init_node(config.name, argv=[sys.argv[0]], anonymous=False, disable_signals=True)
     clock = RosClock(rospy)
     pubs = {"out": rospy.Publisher(BAG_TOPICS["out"], R.Image, queue_size=4),
             "orig": rospy.Publisher(BAG_TOPICS["orig"], R.Image, queue_size=4),
             "odom": rospy.Publisher(BAG_TOPICS["odom"], R.Odometry, queue_size=16)}
     node = RosNode(config, lambda key, msg: pubs[key].publish(msg), clock, say, R)
     subs = []
+    interrupted = False
     try:
         if config.size is not None:
             t0 = time.perf_counter()
@@ -872,13 +910,18 @@ def run_node(config: NodeConfig, log: Callable[[str], None] | None = None) -> di
             f"{', '.join(s.name for s in subs)}; publishing {', '.join(BAG_TOPICS.values())} "
             f"at {config.fps:g} FPS")
         node.spin(rospy.is_shutdown)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
     finally:
         for s in subs:
             s.unregister()
         node.close()
         stats = node.stats()
+        stats["interrupted"] = interrupted
         if config.stats is not None:
             write_json(config.stats, stats)
+        rospy.signal_shutdown("jaxcomp ros: stopped")
     c = stats["counts"]
     say(f"jaxcomp ros: {c['published']} frames published, {c['dropped_ticks']} dropped, "
         f"{c['late_ticks']} late of {c['ticks']} ticks; {c['frames_sent']} of {c['frames']} "

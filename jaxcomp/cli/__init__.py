@@ -151,22 +151,34 @@ def run_command(prog: str, fn, interrupted: str = "interrupted", name: str = "ja
     try:
         return int(fn() or 0)
     except UsageError as e:
+        _close_bars()
         print(f"{prog}: error: {e} (see '{prog} --help')", file=sys.stderr)
         return 2
     except JaxcompError as e:
+        _close_bars()
         print(f"{name}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:
         from jaxcomp.interrupts import exit_status
 
+        _close_bars()
         print(f"{name}: {interrupted}", file=sys.stderr)
         return exit_status(e)
     except OSError as e:
-        # Output that cannot be written (a full disk, a folder without write permission):
-        # one line naming the path and the reason. Input errors are JaxcompErrors already.
+        # Output that cannot be written (a full disk, a folder without write permission): one
+        # line naming the path and the reason. Input errors are JaxcompErrors already.
+        _close_bars()
         where = f"{e.filename}: " if getattr(e, "filename", None) else ""
         print(f"{name}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 1
+
+
+def _close_bars() -> None:
+    """The progress bars a failed run left open close first, so that its last line is the
+    error's (:func:`jaxcomp._progress.close_all`; not imported if no bar was made)."""
+    progress = sys.modules.get("jaxcomp._progress")
+    if progress is not None:
+        progress.close_all()
 
 
 def console() -> None:

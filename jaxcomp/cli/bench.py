@@ -26,19 +26,20 @@ from jaxcomp.cli.options import parse_size
 
 def _size(text: str) -> tuple[int, int]:
     """``--size`` WxH, each side at least :data:`jaxcomp.apps.bench.MIN_SIDE`."""
-    from jaxcomp.apps.bench import MIN_SIDE
+    from jaxcomp.apps.bench import MAX_SIDE, MIN_SIDE
 
     w, h = parse_size(text)
     for side, value in (("width", w), ("height", h)):
-        if value < MIN_SIDE:
-            raise argparse.ArgumentTypeError(f"{side} must be an integer >= {MIN_SIDE}, got "
-                                             f"{value}")
+        if not MIN_SIDE <= value <= MAX_SIDE:
+            raise argparse.ArgumentTypeError(f"{side} must be an integer in [{MIN_SIDE}, "
+                                             f"{MAX_SIDE}], got {value}")
     return w, h
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``bench`` arguments (ranges from :class:`jaxcomp.apps.bench.BenchConfig`)."""
     from jaxcomp.apps.bench import DEFAULT_SIZES, BenchConfig
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.domains import arg_type
     from jaxcomp.graph import GraphSpec
 
@@ -57,7 +58,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inpaint", default=None, metavar="none|shipped|CKPT",
                         help="hole filler: none for push-pull (the default), shipped for the "
                         "package's network, or an inpaint checkpoint")
-    parser.add_argument("--frames", type=t("frames"), default=1, metavar="F",
+    parser.add_argument("--frames", type=t("frames"), default=1, metavar="N",
                         help="future frames per compensate call (default 1)")
     parser.add_argument("--repeats", type=t("repeats"), default=10, metavar="N",
                         help="timed calls of each function after one warm-up (default 10)")
@@ -66,8 +67,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-ground", action="store_true",
                         help="do not time the ground memory of --attitude ground (its update "
                         "per received frame, and the display with it against hold)")
-    parser.add_argument("--out", metavar="JSON", help="also write the results here")
-    parser.add_argument("--no-progress", action="store_true", help="no progress lines")
+    parser.add_argument("--out", metavar="FILE.json", help="also write the results here")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

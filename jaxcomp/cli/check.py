@@ -16,15 +16,15 @@ import sys
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``check`` arguments."""
+    from jaxcomp.cli.options import add_progress
+
     parser.add_argument("sequences", nargs="+", metavar="SEQ", help="sequence directories")
     parser.add_argument(
         "--no-images",
         action="store_true",
         help="skip decoding images (file existence is still checked)",
     )
-    parser.add_argument(
-        "--no-progress", action="store_true", help="no progress bar, even for long sequences"
-    )
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -35,11 +35,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t = lambda name: arg_type(ConvertDepthConfig, name)  # noqa: E731
     dom = lambda name: domain_of(ConvertDepthConfig, name).describe()  # noqa: E731
     parser.add_argument(
-        "src",
+        "src", metavar="SRC",
         help="official/DeCompTeleop .pth, transformers model.safetensors, or an HF model dir",
     )
     parser.add_argument(
-        "--out", required=True,
+        "--out", required=True, metavar="CKPT",
         help="checkpoint directory to write; an existing checkpoint there is replaced once the "
              "new one is complete (a folder of other files is refused)")  # fmt: skip
     parser.add_argument(

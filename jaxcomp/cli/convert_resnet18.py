@@ -26,7 +26,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("src", metavar="PTH",
                         help="torchvision resnet18 state dict (e.g. resnet18-f37072fd.pth)")
     parser.add_argument(
-        "--out", required=True,
+        "--out", required=True, metavar="CKPT",
         help="checkpoint directory to write; an existing checkpoint there is replaced once the "
              "new one is complete (a folder of other files is refused)")  # fmt: skip
     parser.add_argument("--config", default="resnet18", metavar="NAME",
@@ -34,7 +34,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "weights: resnet18 (the default)")  # fmt: skip
     parser.add_argument("--depth-input", action="store_true",
                         help="the render stream also takes the render's depth (5th channel)")
-    parser.add_argument("--seed", type=_seed, default=0,
+    parser.add_argument("--seed", type=_seed, default=0, metavar="N",
                         help="seed of the random initialisation of the decoder (default 0)")
 
 

@@ -33,30 +33,33 @@ def configure(parser: argparse.ArgumentParser) -> None:
     :mod:`jaxcomp.cli.runtime_options` (no ``--fps``: the display runs at 30 Hz; no ``--depth
     net``) and the demo's own."""
     from jaxcomp.apps.demo import DEFAULT_SEED, DemoConfig
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.cli.runtime_options import add_graph_options, add_link_options
     from jaxcomp.domains import arg_type
 
     t = lambda name: arg_type(DemoConfig, name)  # noqa: E731
     parser.add_argument("--stage", default="middle", choices=("early", "middle", "late"),
-                        help="crop stage of the synthetic world (default middle)")
-    parser.add_argument("--seconds", type=t("seconds"), default=4.0,
+                        metavar="STAGE", help="crop stage of the synthetic world: early, "
+                        "middle (default) or late")
+    parser.add_argument("--seconds", type=t("seconds"), default=4.0, metavar="S",
                         help="display time to show, in seconds (default 4)")
-    parser.add_argument("--size", type=size_type(DemoConfig), default=(320, 180),
-                        help="WxH (default 320x180; MS-SSIM needs a short side >= 161)")
+    parser.add_argument("--size", type=size_type(DemoConfig), default=(320, 180), metavar="WxH",
+                        help="image size (default 320x180; MS-SSIM needs a short side >= 161)")
     add_link_options(parser, DemoConfig, fps=None, help_texts={
         "skip": "frames skipped between sent frames of the 30 Hz stream (default 5)"})
-    parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0,
+    parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0, metavar="MS",
                         help="Gaussian latency jitter, standard deviation in ms (default 0)")
-    parser.add_argument("--seed", type=t("seed"), default=DEFAULT_SEED,
+    parser.add_argument("--seed", type=t("seed"), default=DEFAULT_SEED, metavar="N",
                         help=f"seed of world, drive and link (default {DEFAULT_SEED})")
     add_graph_options(parser, DemoConfig, depth_net=False, help_texts={
         "adapt": "adapt mu, eta online from the arriving frames (jaxcomp.adapt); writes "
                  "adapt.png"})
-    parser.add_argument("--out", default="demo_out", help="output directory (default demo_out/)")
+    parser.add_argument("--out", default="demo_out", metavar="DIR",
+                        help="output directory (default demo_out/)")
     parser.add_argument("--keep-sequence", action="store_true",
                         help="keep the synthetic sequence in OUT/sequence and its bag as "
                         "OUT/demo-STAGE-sSEED.bag")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,16 +13,19 @@ from pathlib import Path
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from jaxcomp.cli.options import add_progress
+
     parser.add_argument("inputs", nargs="+", metavar="IMAGE_OR_SEQ",
                         help="images or sequence directories; outputs mirror their layout "
                              "(OUT/<image stem>.*, OUT/<sequence>/<frame>.*)")  # fmt: skip
-    parser.add_argument("--ckpt", required=True, help="converted checkpoint or training workdir")
-    parser.add_argument("--out", required=True,
+    parser.add_argument("--ckpt", required=True, metavar="CKPT",
+                        help="converted checkpoint or training workdir")
+    parser.add_argument("--out", required=True, metavar="DIR",
                         help="output directory, written whole or not at all; it must be new or "
                              "empty unless --overwrite")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a non-empty --out (only once the new one is complete)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -27,25 +27,41 @@ class _OneDelay(argparse.Action):
         setattr(namespace, self.dest, values[0])
 
 
+class _Formatter(argparse.HelpFormatter):
+    """Shows ``--delays K`` as taking one value (it does: :class:`_OneDelay`), not ``K [K ...]``.
+
+    The option reads a list, as every other command's ``--delays`` does, only so that a second
+    value is refused in words (Table I has one horizon) rather than as an unrecognised argument.
+    """
+
+    def _format_args(self, action, default_metavar):
+        if isinstance(action, _OneDelay):
+            return self._metavar_formatter(action, default_metavar)(1)[0]
+        return super()._format_args(action, default_metavar)
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``eval depth`` arguments."""
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.domains import arg_type
     from jaxcomp.evaluation.depth import DepthEvalConfig
 
     t = lambda name: arg_type(DepthEvalConfig, name)  # noqa: E731
+    parser.formatter_class = _Formatter
     parser.add_argument("--data", nargs="+", required=True, metavar="SEQ",
                         help="sequence directories (or folders of them)")  # fmt: skip
-    parser.add_argument("--ckpt", required=True, help="converted checkpoint or training workdir")
+    parser.add_argument("--ckpt", required=True, metavar="CKPT",
+                        help="converted checkpoint or training workdir")
     parser.add_argument("--out", metavar="FILE.json", help="results.json to write")
     parser.add_argument("--delays", dest="delay", nargs="+", type=t("delay"), action=_OneDelay,
                         default=5, metavar="K",
-                        help="frames ahead for the reprojection PSNR, one integer >= 1 "
-                        "(default 5; the old spelling --delay K still works)")
+                        help="frames ahead for the reprojection PSNR: one integer >= 1, Table "
+                        "I's one horizon (default 5; the old spelling --delay K still works)")
     # The old spelling, kept so that earlier command lines run unchanged.
     parser.add_argument("--delay", dest="delay", type=t("delay"), help=argparse.SUPPRESS)
-    parser.add_argument("--stride", type=t("stride"), default=1,
+    parser.add_argument("--stride", type=t("stride"), default=1, metavar="S",
                         help="evaluate every S-th frame (S >= 1, default 1)")
-    parser.add_argument("--no-progress", action="store_true")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

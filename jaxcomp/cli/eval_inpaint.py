@@ -16,26 +16,26 @@ import sys
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``eval inpaint`` arguments."""
-    from jaxcomp.cli.options import parse_size
+    from jaxcomp.cli.options import add_progress, parse_size
     from jaxcomp.domains import arg_type
     from jaxcomp.evaluation.inpaint import InpaintEvalConfig
 
     t = lambda name: arg_type(InpaintEvalConfig, name)  # noqa: E731
     parser.add_argument("--data", nargs="+", required=True, metavar="SEQ",
                         help="held-out sequence directories (or folders of them), with depth")
-    parser.add_argument("--ckpt", nargs="+", required=True, metavar="WORKDIR",
+    parser.add_argument("--ckpt", nargs="+", required=True, metavar="CKPT",
                         help="inpaint checkpoints or training workdirs (one row each)")
     parser.add_argument("--delays", nargs="+", type=t("delays"), default=[5, 10], metavar="K",
-                        help="frames ahead, >= 1 (default 5 10)")
-    parser.add_argument("--stride", type=t("stride"), default=1,
-                        help="evaluate every S-th frame (default 1)")
+                        help="frames ahead, integers >= 1 (default 5 10)")
+    parser.add_argument("--stride", type=t("stride"), default=1, metavar="S",
+                        help="evaluate every S-th frame (S >= 1, default 1)")
     parser.add_argument("--gamma", type=t("gamma"),
                         help="render temperature of the baselines (default: the graph's, 1e-5; "
                              "each model renders at the gamma it was trained with)")
-    parser.add_argument("--size", type=parse_size,
+    parser.add_argument("--size", type=parse_size, metavar="WxH",
                         help="evaluate at WxH (frames resized; default: the sequences' size)")
     parser.add_argument("--out", metavar="FILE.json", help="results.json to write")
-    parser.add_argument("--no-progress", action="store_true")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

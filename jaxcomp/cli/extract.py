@@ -71,20 +71,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     def choices(name):
         return domain_of(ExtractConfig, name).choices
 
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.data.tum import CAMERAS
 
     parser.add_argument("bags", nargs="+", type=Path, metavar="INPUT",
                         help="ROS 1 .bag files and/or ROS 2 bag directories (sqlite3 or mcap); "
                         "with --format tum, TUM RGB-D directories")
-    parser.add_argument("--out", required=True, type=Path, help="parent directory of the output")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR",
+                        help="parent directory of the output")
     parser.add_argument("--format", choices=("bag", "tum"), default="bag",
                         help="bag (default) or tum: TUM RGB-D directories (rgb.txt, depth.txt, "
                         "groundtruth.txt), written without commands")
     parser.add_argument("--camera", choices=tuple(CAMERAS), default=None,
                         help="--format tum: the benchmark camera's published calibration "
                         "(fr1 and fr2 images are undistorted on import)")
-    parser.add_argument("--preset", choices=choices("preset"), default=None,
-                        help="robot preset: topic names and camera mount")
+    parser.add_argument("--preset", choices=choices("preset"), default=None, metavar="NAME",
+                        help=f"robot preset: topic names and camera mount "
+                        f"({', '.join(choices('preset'))})")
     parser.add_argument("--rate", type=t("rate_hz"), default=None, metavar="HZ",
                         help="keep the frame nearest each tick of an HZ clock (default: all)")
     parser.add_argument("--topics", nargs="+", default=None, metavar="ROLE=TOPIC",
@@ -107,8 +110,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "with --format tum)")
     parser.add_argument("--odom-max-gap", type=t("odom_max_gap_s"), default=0.2, metavar="S",
                         help="max gap between odometry (--format tum: ground-truth) samples to "
-                        "interpolate across (0.2 s)")
-    parser.add_argument("--stage", default="unknown", choices=choices("stage"))
+                        "interpolate across (default 0.2)")
+    parser.add_argument("--stage", default="unknown", choices=choices("stage"), metavar="STAGE",
+                        help=f"crop stage written to sequence.json, "
+                        f"{', '.join(choices('stage'))} (default unknown)")
     parser.add_argument("--terrain", type=t("terrain"), default=None, metavar="NAME",
                         help="terrain name written to sequence.json (letters, digits, _ - .)")
     parser.add_argument("--wheelbase", type=t("wheelbase_m"), default=None, metavar="M",
@@ -121,13 +126,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         metavar=("MIN", "MAX"), action=_Checked, parse=_depth_range,
                         help="valid depth range in metres (0.2 20; 0.2 10 with --format tum)")
     parser.add_argument("--rgb-format", choices=choices("rgb_format"), default="auto",
-                        help="auto: jpg for JPEG-compressed images, else png")
+                        help="format of the colour images written: auto (the default: jpg "
+                        "for JPEG-compressed images, else png), png or jpg")
     parser.add_argument("--jpeg-quality", type=t("jpeg_quality"), default=95,
                         help="JPEG quality 0..100 (default 95)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing sequences")
     parser.add_argument("--jobs", type=arg_type(RunOptions, "jobs"), default=None,
                         help="bags extracted in parallel (default: min(bags, CPUs))")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_progress(parser)
 
 
 def _numbers(words: list[str]) -> list[float]:

@@ -27,6 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     :class:`jaxcomp.apps.replay.ReplayConfig`): the topics', the link's and the graph's of
     :mod:`jaxcomp.cli.runtime_options`, the emulator's and the outputs'."""
     from jaxcomp.apps.replay import ReplayConfig
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.cli.runtime_options import add_graph_options, add_link_options, add_topic_options
     from jaxcomp.domains import arg_type
 
@@ -40,7 +41,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=t("seconds"), default=None, metavar="S",
                         help="replay only the first S seconds of the source")
     add_link_options(parser, ReplayConfig)
-    parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0,
+    parser.add_argument("--jitter-ms", type=t("jitter_ms"), default=0.0, metavar="MS",
                         help="latency jitter, standard deviation in ms (default 0)")
     parser.add_argument("--jitter", type=t("jitter"), default="gaussian",
                         help="jitter distribution: gaussian (default) or uniform")
@@ -50,7 +51,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="mean drop-out length in seconds (exponential)")
     parser.add_argument("--reorder", action="store_true",
                         help="let frames overtake each other on the link (default: in order)")
-    parser.add_argument("--seed", type=t("seed"), default=0, help="seed of the link")
+    parser.add_argument("--seed", type=t("seed"), default=0, metavar="N",
+                        help="seed of the link (default 0)")
     parser.add_argument("--latency-trace", metavar="CSV", default=None,
                         help="a recorded link: send_time_s,delay_ms rows (empty delay: lost), "
                         "replacing the emulated delay, jitter and bursts")
@@ -67,7 +69,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-score", action="store_true",
                         help="do not score the frames against the ground truth (for --realtime "
                         "timing on a small CPU: scoring competes with the display)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,12 +78,17 @@ def run(args: argparse.Namespace) -> int:
     from jaxcomp.cli.runtime_options import runtime_kwargs
     from jaxcomp.errors import ConfigError, UsageError
 
-    config = ReplayConfig(
-        **runtime_kwargs(args), seconds=args.seconds, jitter_ms=args.jitter_ms,
-        jitter=args.jitter, burst_rate_hz=args.burst_rate_hz, burst_mean_s=args.burst_mean_s,
-        reorder=args.reorder, seed=args.seed, latency_trace=args.latency_trace,
-        realtime=args.realtime, ros2=args.ros2, bag_images=args.bag_images, bag=not args.no_bag,
-        videos=not args.no_videos, score=not args.no_score)  # fmt: skip
+    try:
+        config = ReplayConfig(
+            **runtime_kwargs(args), seconds=args.seconds, jitter_ms=args.jitter_ms,
+            jitter=args.jitter, burst_rate_hz=args.burst_rate_hz,
+            burst_mean_s=args.burst_mean_s, reorder=args.reorder, seed=args.seed,
+            latency_trace=args.latency_trace, realtime=args.realtime, ros2=args.ros2,
+            bag_images=args.bag_images, bag=not args.no_bag, videos=not args.no_videos,
+            score=not args.no_score)  # fmt: skip
+    except ConfigError as e:  # options that do not fit together (each is checked on its own
+        # by its parser): a usage error (exit 2)
+        raise UsageError(str(e).removeprefix("replay: ")) from None
     try:
         stats = replay(config, args.source, args.out, progress=not args.no_progress,
                        log=lambda m: print(m, file=sys.stderr))

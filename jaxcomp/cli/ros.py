@@ -55,7 +55,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "(default 64: 3 s of horizon at 20 Hz; longer horizons compile again)")
     parser.add_argument("--name", default="jaxcomp_ros",
                         help="the ROS node name (default jaxcomp_ros)")
-    parser.add_argument("--stats", type=Path, default=None, metavar="JSON",
+    parser.add_argument("--stats", type=Path, default=None, metavar="FILE.json",
                         help="write a summary (counts, latency, graph) here when the node stops")
 
 

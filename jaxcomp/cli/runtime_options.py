@@ -77,14 +77,16 @@ def add_topic_options(parser: argparse.ArgumentParser, cls, *, live: bool = Fals
     from jaxcomp.domains import arg_type, domain_of
 
     bag, source = ("", "the drive's") if live else ("bag ", "a bag's")
-    parser.add_argument("--preset", type=arg_type(cls, "preset"), default=None,
+    parser.add_argument("--preset", type=arg_type(cls, "preset"), default=None, metavar="NAME",
                         help=f"{bag}topics and camera mount of a robot "
                         f"({', '.join(domain_of(cls, 'preset').choices)})")
     parser.add_argument("--topics", nargs="+", default=None, metavar="ROLE=TOPIC",
                         action=_Checked, parse=parse_topics,
                         help=f"{bag}topics overriding the preset's; roles: {', '.join(_ROLES)}")
-    parser.add_argument("--stage", type=arg_type(cls, "stage"), default=None,
-                        help=f"{source} crop stage (its --dynamics group; default unknown)")
+    parser.add_argument("--stage", type=arg_type(cls, "stage"), default=None, metavar="STAGE",
+                        help=f"{source} crop stage, "
+                        f"{', '.join(domain_of(cls, 'stage').choices)} (its --dynamics group; "
+                        f"default unknown)")
     parser.add_argument("--terrain", type=arg_type(cls, "terrain"), default=None,
                         metavar="NAME", help=f"{source} terrain name (its --dynamics group)")
     _record(parser, TOPIC_OPTIONS)
@@ -115,9 +117,9 @@ def add_link_options(parser: argparse.ArgumentParser, cls, *, fps: float | None 
         parser.add_argument("--fps", type=arg_type(cls, "fps"), default=fps,
                             help=text("fps", f"display rate in Hz (default {fps:g})"))
     parser.add_argument("--delay-ms", type=arg_type(cls, "delay_ms"), default=delay_ms,
-                        help=text("delay_ms",
+                        metavar="MS", help=text("delay_ms",
                                   f"one-way delay of the video in ms (default {delay_ms:g})"))
-    parser.add_argument("--skip", type=arg_type(cls, "skip"), default=skip,
+    parser.add_argument("--skip", type=arg_type(cls, "skip"), default=skip, metavar="N",
                         help=text("skip", f"frames skipped between sent frames (default {skip})"))
     parser.add_argument("--odom-delay-ms", type=arg_type(cls, "odom_delay_ms"), default=None,
                         metavar="MS",
@@ -179,7 +181,7 @@ def add_graph_options(parser: argparse.ArgumentParser, cls, *, depth_net: bool =
         parser.add_argument(f"--{gain}", type=arg_type(cls, gain), default=None,
                             help=text(gain, f"slip gain {gain} of the rollout's kinematic model "
                                       f"(default 1)"))
-    parser.add_argument("--dynamics", metavar="JSON", default=None,
+    parser.add_argument("--dynamics", metavar="FILE", default=None,
                         help=text("dynamics", "dynamics.json (or a `jaxcomp train dynamics` "
                                   "workdir): mu, eta (and gamma) of the source's group, else "
                                   "of the file's default group; excludes --mu/--eta"))
@@ -269,6 +271,7 @@ def graph_spec(args: argparse.Namespace, **extra) -> Any:
         if gain in kwargs and kwargs[gain] is None:
             kwargs[gain] = 1.0
     _check_attitude_options({**kwargs, **extra})
+    _check_depth_options({**kwargs, **extra})
     try:
         return GraphSpec(**kwargs, **extra)
     except ConfigError as e:  # options that do not fit together: a usage error (exit 2)
@@ -305,6 +308,21 @@ def _check_attitude_options(kwargs: Mapping[str, Any]) -> None:
                          "--attitude ground")
     if (kwargs.get("wheelbase") is None) != (kwargs.get("track") is None):
         raise UsageError("give --wheelbase and --track together")
+
+
+def _check_depth_options(kwargs: Mapping[str, Any]) -> None:
+    """``--depth-short-side`` with what it does not fit, refused in the options' words."""
+    from jaxcomp.errors import UsageError
+
+    side = kwargs.get("depth_short_side")
+    if side is None:
+        return
+    if kwargs.get("depth", "sensor") == "sensor":
+        raise UsageError("--depth-short-side is the depth network's input size (give --depth "
+                         "net or a depth checkpoint)")
+    if side % 14:
+        raise UsageError(f"--depth-short-side must be a multiple of 14 (the patch size), got "
+                         f"{side}")
 
 
 def _option_words(message: str) -> str:

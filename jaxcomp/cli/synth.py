@@ -38,25 +38,27 @@ def _supersample(text: str) -> int:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``synth`` arguments."""
-    from jaxcomp.cli.options import size_type
+    from jaxcomp.cli.options import add_progress, size_type
     from jaxcomp.data.synth import SynthConfig
     from jaxcomp.domains import arg_type, domain_of
 
     def t(name):
         return arg_type(SynthConfig, name)
 
-    parser.add_argument("--stage", required=True, choices=domain_of(SynthConfig, "stage").choices)
-    parser.add_argument("--frames", type=t("n_frames"), default=48,
+    stages = domain_of(SynthConfig, "stage").choices
+    parser.add_argument("--stage", required=True, choices=stages, metavar="STAGE",
+                        help=f"crop stage of the synthetic world, {', '.join(stages)}")
+    parser.add_argument("--frames", type=t("n_frames"), default=48, metavar="N",
                         help="number of frames (default 48)")  # fmt: skip
-    parser.add_argument("--size", type=size_type(SynthConfig), default=(320, 180),
-                        help="WxH (default 320x180)")
-    parser.add_argument("--rate", type=t("rate_hz"), default=16.0,
+    parser.add_argument("--size", type=size_type(SynthConfig), default=(320, 180), metavar="WxH",
+                        help="image size (default 320x180)")
+    parser.add_argument("--rate", type=t("rate_hz"), default=16.0, metavar="HZ",
                         help="frame rate in Hz (default 16)")  # fmt: skip
     parser.add_argument("--mu", type=t("mu"), default=0.9, help="true skid-steer mu (default 0.9)")
     parser.add_argument("--eta", type=t("eta"), default=0.8,
                         help="true skid-steer eta (default 0.8)")  # fmt: skip
-    parser.add_argument("--seed", type=t("seed"), default=0,
-                        help="seed of world, commands, terrain (>= 0)")  # fmt: skip
+    parser.add_argument("--seed", type=t("seed"), default=0, metavar="N",
+                        help="seed of world, commands, terrain, >= 0 (default 0)")  # fmt: skip
     parser.add_argument("--turning", action="store_true", help="turn into the headland")
     parser.add_argument("--supersample", type=_supersample, default=1,
                         help="odd anti-aliasing factor (default 1: exact, no AA)")  # fmt: skip
@@ -85,10 +87,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-noise", type=t("depth_noise"), default=0.0, metavar="FRAC",
                         help="std of the depth's multiplicative noise, a fraction of the depth "
                         "(default 0)")
-    parser.add_argument("--out", required=True, help="sequence directory to write")
-    parser.add_argument("--bag", default=None, help="also write a ROS 1 bag to this file")
+    parser.add_argument("--out", required=True, metavar="SEQ", help="sequence directory to write")
+    parser.add_argument("--bag", default=None, metavar="BAG",
+                        help="also write a ROS 1 bag to this file")
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ def _defaults() -> dict:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from jaxcomp.cli.options import add_progress
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.tasks.depth import DepthTrainConfig
 
@@ -36,10 +37,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", metavar="SEQ",
                         help="sequence directories (or folders of them); required without "
                              "--config")  # fmt: skip
-    parser.add_argument("--init", help="checkpoint or workdir to start from; required without "
-                                       "--config")  # fmt: skip
-    parser.add_argument("--out", required=True,
+    parser.add_argument("--init", metavar="CKPT", help="checkpoint or workdir to start from; "
+                                                       "required without --config")  # fmt: skip
+    parser.add_argument("--out", required=True, metavar="WORKDIR",
                         help="training workdir, a folder (resumed if it holds a run)")
+    parser.add_argument("--force-new", dest="force_new", action="store_true",
+                        help="start afresh: delete the --out workdir's previous run "
+                             "(config.json, checkpoints/, metrics.jsonl) "
+                             "instead of resuming it (needed when the settings or the "
+                             "data differ from that run's)")
     parser.add_argument("--steps", type=t("steps"),
                         help=f"optimizer steps, {dom('steps')} (default {d['steps']})")
     parser.add_argument("--batch", type=t("batch"),
@@ -69,9 +75,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"checkpoint period, {dom('ckpt_every')} (default {d['ckpt_every']})")
     parser.add_argument("--log-every", type=t("log_every"),
                         help=f"metrics period, {dom('log_every')} (default {d['log_every']})")
-    parser.add_argument("--seed", type=t("seed"),
+    parser.add_argument("--seed", type=t("seed"), metavar="N",
                         help=f"batch and PRNG seed, {dom('seed')} (default {d['seed']})")
-    parser.add_argument("--no-progress", action="store_true")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"the following arguments are required: {', '.join(missing)} "
                              "(or --config FILE.json)")  # fmt: skip
         config = DepthTrainConfig(**given)
-    state, rows = train_depth(config, args.out, progress=not args.no_progress)
+    state, rows = train_depth(config, args.out, progress=not args.no_progress,
+                              force_new=args.force_new, argv=getattr(args, "_argv", None))
     last = f", last loss {rows[-1]['loss']:.4f}" if rows else ""
     print(f"{args.out}: at step {int(state.step)}{last}")
     return 0

@@ -44,7 +44,7 @@ def _names(field: str):
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from jaxcomp.cli.options import parse_size
+    from jaxcomp.cli.options import add_progress, parse_size
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.tasks.dynamics import DynamicsTrainConfig
 
@@ -57,7 +57,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", metavar="SEQ",
                         help="sequence directories (or folders of them); required without "
                              "--config")  # fmt: skip
-    parser.add_argument("--out", required=True, help="training workdir (resumed if it holds a run)")
+    parser.add_argument("--out", required=True, metavar="WORKDIR",
+                        help="training workdir (resumed if it holds a run)")
+    parser.add_argument("--force-new", dest="force_new", action="store_true",
+                        help="start afresh: delete the --out workdir's previous run "
+                             "(config.json, checkpoints/, metrics.jsonl, dynamics.json, "
+                             "dynamics.png, depth/) "
+                             "instead of resuming it (needed when the settings or the "
+                             "data differ from that run's)")
     parser.add_argument("--learn", type=_names("learn"),
                         help=f"comma-separated, from {','.join(dom('learn').choices)} "
                              "(default mu,eta)")  # fmt: skip
@@ -70,7 +77,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="future-frame offsets of the loss, frames >= 1 (default 1 3 5)")
     parser.add_argument("--depth", metavar="sensor|CKPT",
                         help="'sensor' (default) or a depth checkpoint")
-    parser.add_argument("--size", type=parse_size,
+    parser.add_argument("--size", type=parse_size, metavar="WxH",
                         help="train at WxH (default: the sequences' size)")
     parser.add_argument("--steps", type=t("steps"), help=f"optimizer steps (default {d['steps']})")
     parser.add_argument("--batch", type=t("batch"),
@@ -84,6 +91,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-weight", dest="pose_weight", type=t("pose_weight"),
                         help="weight of an added pose term (default 0: none)")
     parser.add_argument("--attitude", choices=dom("attitude").choices,
+                        metavar="|".join(dom("attitude").choices),
                         help="the rollout's z, roll, pitch during the fit, the runtime's "
                              "attitude models: recorded (default: the recorded target "
                              "frames', an IMU's, no slip in it), hold, rate, damped (see eval "
@@ -102,13 +110,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mu0", type=t("mu0"), help="starting mu (default 1)")
     parser.add_argument("--eta0", type=t("eta0"), help="starting eta (default 1)")
     parser.add_argument("--gamma0", type=t("gamma0"), help="starting gamma (default 1e-5)")
-    parser.add_argument("--stride", type=t("stride"), help="every S-th source frame (default 1)")
+    parser.add_argument("--stride", type=t("stride"), metavar="S",
+                        help="every S-th source frame (default 1)")
     parser.add_argument("--ckpt-every", dest="ckpt_every", type=t("ckpt_every"),
                         help=f"checkpoint period (default {d['ckpt_every']})")
     parser.add_argument("--log-every", dest="log_every", type=t("log_every"),
                         help=f"metrics period (default {d['log_every']})")
-    parser.add_argument("--seed", type=t("seed"), help="batch seed (default 0)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--seed", type=t("seed"), metavar="N", help="batch seed (default 0)")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -123,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("the following arguments are required: --data (or --config "
                              "FILE.json)")  # fmt: skip
         config = DynamicsTrainConfig(**given)
-    state, _ = train_dynamics(config, args.out, progress=not args.no_progress)
+    state, _ = train_dynamics(config, args.out, progress=not args.no_progress,
+                              force_new=args.force_new, argv=getattr(args, "_argv", None))
     print(f"{args.out}: at step {int(state.step)}; wrote dynamics.json")
     print(fit_summary(args.out))
     return 0

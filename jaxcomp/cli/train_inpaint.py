@@ -24,7 +24,7 @@ def _defaults() -> dict:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``train inpaint`` arguments."""
-    from jaxcomp.cli.options import parse_size
+    from jaxcomp.cli.options import add_progress, parse_size
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.tasks.inpaint import InpaintTrainConfig
 
@@ -34,11 +34,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--data", nargs="+", required=True, metavar="SEQ",
                         help="sequence directories (or folders of them), with depth")
-    parser.add_argument("--out", required=True, help="training workdir (resumed if it holds a run)")
+    parser.add_argument("--out", required=True, metavar="WORKDIR",
+                        help="training workdir (resumed if it holds a run)")
+    parser.add_argument("--force-new", dest="force_new", action="store_true",
+                        help="start afresh: delete the --out workdir's previous run "
+                             "(config.json, checkpoints/, metrics.jsonl, curve.png) "
+                             "instead of resuming it (needed when the settings or the "
+                             "data differ from that run's)")
     parser.add_argument("--delays", nargs="+", type=t("delays"), metavar="K",
                         help="frame offsets of the training pairs, >= 1 (default 1 3 5 7)")
-    parser.add_argument("--config", choices=dom("config").choices,
-                        help="the network (default small, or --init's)")
+    parser.add_argument("--config", choices=dom("config").choices, metavar="NAME",
+                        help=f"the network, {', '.join(dom('config').choices)} (default small, "
+                             "or --init's)")
     parser.add_argument("--depth-input", dest="depth_input", action="store_true",
                         default=None, help="the network also takes the render's depth")
     parser.add_argument("--refine", action="store_true", default=None,
@@ -57,16 +64,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "each step)")  # fmt: skip
     parser.add_argument("--gamma-lr", dest="gamma_lr", type=t("gamma_lr"),
                         help=f"learning rate of log gamma (default {d['gamma_lr']:g})")
-    parser.add_argument("--init", metavar="CKPT",
+    parser.add_argument("--init", metavar="shipped|CKPT",
                         help="inpaint checkpoint to start from (jaxcomp convert resnet18), "
                              "or 'shipped': finetune the package's own weights")
-    parser.add_argument("--freeze-encoder", dest="freeze_encoder", action="store_true",
-                        default=None, help="no updates to the encoder (needs --init)")
+    parser.add_argument("--freeze-encoder", dest="freeze_encoder",
+                        action=argparse.BooleanOptionalAction,
+                        help="no updates to the encoder (needs --init; default: not frozen)")
     parser.add_argument("--refine-band", dest="refine_band", type=t("refine_band"), metavar="PX",
                         help="blend a ring of PX pixels around the holes too (default 0)")
-    parser.add_argument("--bf16", action="store_true", default=None,
-                        help="bfloat16 compute (parameters stay float32)")
-    parser.add_argument("--size", type=parse_size,
+    parser.add_argument("--bf16", action=argparse.BooleanOptionalAction,
+                        help="bfloat16 compute (parameters stay float32; default: float32)")
+    parser.add_argument("--size", type=parse_size, metavar="WxH",
                         help="train at WxH (default: the sequences' size)")
     parser.add_argument("--steps", type=t("steps"), help=f"optimizer steps (default {d['steps']})")
     parser.add_argument("--batch", type=t("batch"),
@@ -74,14 +82,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=t("lr"), help=f"learning rate (default {d['lr']:g})")
     parser.add_argument("--weight-decay", dest="weight_decay", type=t("weight_decay"),
                         help=f"L2 weight decay (default {d['weight_decay']:g})")
-    parser.add_argument("--stride", type=t("stride"), help="every S-th source frame (default 1)")
+    parser.add_argument("--stride", type=t("stride"), metavar="S",
+                        help="every S-th source frame (default 1)")
     parser.add_argument("--ckpt-every", dest="ckpt_every", type=t("ckpt_every"),
                         help=f"checkpoint period (default {d['ckpt_every']})")
     parser.add_argument("--log-every", dest="log_every", type=t("log_every"),
                         help=f"metrics period (default {d['log_every']})")
-    parser.add_argument("--seed", type=t("seed"), help="batch and initialisation seed "
-                                                       "(default 0)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--seed", type=t("seed"), metavar="N",
+                        help="batch and initialisation seed (default 0)")
+    add_progress(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         # The domains were checked while parsing: what is left is a combination of flags.
         raise UsageError(str(e).removeprefix("train inpaint: ")) from None
-    state, _ = train_inpaint(config, args.out, progress=not args.no_progress)
+    state, _ = train_inpaint(config, args.out, progress=not args.no_progress,
+                             force_new=args.force_new, argv=getattr(args, "_argv", None))
     pipe = json.loads((Path(args.out) / CONFIG_NAME).read_text())["pipeline"]
     w, h = pipe["image_size"]
     learned = " (learned)" if pipe["learn_gamma"] else ""

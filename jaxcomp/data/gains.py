@@ -24,6 +24,7 @@ import os
 from pathlib import Path
 
 from jaxcomp._io import write_json
+from jaxcomp.domains import GAIN_MAX
 from jaxcomp.errors import ConfigError
 
 __all__ = ["FORMAT", "DEFAULT_GROUP", "GROUP_BY", "GroupDynamics", "Dynamics", "group_key",
@@ -126,11 +127,15 @@ def group_key(meta, group_by: str) -> str | None:
     raise ConfigError(f"unknown group_by {group_by!r}; one of {', '.join(GROUP_BY)}")
 
 
-def _positive(path, where: str, name: str, v, optional: bool = False) -> float | None:
+def _positive(path, where: str, name: str, v, optional: bool = False,
+              hi: float | None = None) -> float | None:
     if v is None and optional:
         return None
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
         raise ConfigError(f"{path}: {where}.{name} must be a finite number > 0, got {v!r}")
+    if hi is not None and v > hi:
+        raise ConfigError(f"{path}: {where}.{name} must be a finite number in (0, {hi:g}] "
+                          f"(a slip gain; a larger one is a diverged fit), got {v:g}")
     return float(v)
 
 
@@ -179,8 +184,8 @@ def load_dynamics(path: str | os.PathLike) -> Dynamics:
         if loss is not None and (isinstance(loss, bool) or not isinstance(loss, int | float)):
             raise ConfigError(f"{path}: {where}.loss must be a number or null, got {loss!r}")
         groups[name] = GroupDynamics(
-            mu=_positive(path, where, "mu", g.get("mu")),
-            eta=_positive(path, where, "eta", g.get("eta")),
+            mu=_positive(path, where, "mu", g.get("mu"), hi=GAIN_MAX),
+            eta=_positive(path, where, "eta", g.get("eta"), hi=GAIN_MAX),
             gamma=_positive(path, where, "gamma", g.get("gamma"), optional=True),
             loss=None if loss is None else float(loss), steps=steps, sequences=tuple(seqs))
     return Dynamics(groups, group_by, dict(config), str(path))

@@ -23,7 +23,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from jaxcomp.data.poses import matrix_to_quat, pose_from_tq
-from jaxcomp.data.sequence.reader import quiet_cv2
+from jaxcomp.data.sequence.reader import imdecode
 from jaxcomp.errors import BagError
 
 __all__ = [
@@ -181,8 +181,7 @@ def decode_color(msg: Any, msgtype: str, where: str) -> np.ndarray:
     check_color_format(msg, msgtype, where)
     if msgtype == COMPRESSED_IMAGE:
         buf = np.asarray(msg.data, dtype=np.uint8)
-        with quiet_cv2():
-            bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        bgr = imdecode(buf, cv2.IMREAD_COLOR)
         if bgr is None:
             raise BagError(f"{where}: cannot decode the {_compressed_kind(msg, where)} payload")
         return np.ascontiguousarray(bgr[:, :, ::-1])

@@ -49,6 +49,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from jaxcomp import interrupts
 from jaxcomp._io import check_output
 from jaxcomp._progress import tqdm
 from jaxcomp.data.poses import interpolate_poses, pose_from_tq
@@ -520,6 +521,7 @@ def extract_tum(src: str | os.PathLike, out_dir: str | os.PathLike, config: TumC
         with SequenceWriter(out, meta, rgb_format=fmt, jpeg_quality=config.jpeg_quality,
                             overwrite=config.overwrite) as writer:
             for n, i in enumerate(idx):
+                interrupts.checkpoint("work")
                 cpath, dpath = src / rgb.files[i], src / dep.files[d_idx[i]]
                 colour = first if n == 0 else _colour(cpath)
                 depth = _depth(dpath)

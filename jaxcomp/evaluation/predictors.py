@@ -167,7 +167,8 @@ class Predictor:
     # ---------------------------------------------------------------------------- inputs
     def inputs(self, t: int) -> dict:
         """What every method may use at frame t: its image, depth and pose, the command window
-        and the display times of the delays (relative to t)."""
+        and the display times of the delays (relative to t). The methods add ``"rollout"``, the
+        (F, 4, 4) float64 poses of the rollout, the first time one of them rolls out."""
         cfg = self.config
         ts = self.seq.timestamps
         idx = [t + k for k in cfg.delays]
@@ -219,11 +220,14 @@ class Predictor:
     def _target_poses(self, inp: dict) -> np.ndarray:
         if self.config.poses == "gt":
             return inp["gt_poses"]
+        if "rollout" in inp:  # rolled out once per frame (by the first method that needed it)
+            return inp["rollout"]
         if inp["lead_plans"] is not None:
             poses = _rollout_each(self.params, self.cfg_raw, inp["lead_plans"])
         else:
             poses = np.asarray(_rollout_poses(self.params, self.cfg_raw, self._plan(inp)),
                                np.float64)
+        inp["rollout"] = poses
         return poses
 
     def attitude_errors(self, inp: dict) -> np.ndarray:
@@ -252,6 +256,8 @@ class Predictor:
     def _compensate(self, inp: dict, cfg) -> tuple[np.ndarray, np.ndarray]:
         out = self.pipeline.compensate(self.params, cfg, inp["rgb"], inp["depth"], self.K,
                                        np.asarray(inp["pose"], np.float32), self._target(inp))
+        if self.in_graph and "rollout" not in inp:  # the graph's rollout: not done twice
+            inp["rollout"] = np.asarray(out.poses, np.float64)
         return np.asarray(out.images), np.asarray(out.holes)
 
     def ours(self, inp: dict) -> tuple[np.ndarray, np.ndarray]:

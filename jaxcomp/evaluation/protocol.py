@@ -11,7 +11,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxcomp import __version__, data, graph, metrics
+from jaxcomp import __version__, data, graph, interrupts, metrics
 from jaxcomp._io import provenance, repo_relative
 from jaxcomp._progress import tqdm
 from jaxcomp.data.gains import load_dynamics
@@ -279,6 +279,8 @@ def run(plan: EvalPlan, progress: bool = True,
         for w, h in sorted({(s.meta.width, s.meta.height) for s in plan.seqs}):
             graph.check_filler_size(plan.inpainter, (w, h))
     preds = [Predictor(config, s, plan.loaded, plan.window) for s in plan.seqs]
+    if plan.dynamics is not None:
+        print(gains_line(plan.names, preds), file=sys.stderr)
     rng = np.random.default_rng(config.seed)
     methods = config.methods
     rows: list[dict] = []
@@ -293,12 +295,14 @@ def run(plan: EvalPlan, progress: bool = True,
         for seq, pred, name, fr in zip(plan.seqs, preds, plan.names, frames, strict=True):
             n_grid = min(config.grid_frames, len(fr))
             grid_ts = set(rng.choice(fr, size=n_grid, replace=False).tolist()) if n_grid else set()
+            interrupts.point("compile")
             run_methods(pred, pred.inputs(fr[0]), methods)  # warm-up: compile, untimed
             keys = ("psnr", "ms_ssim", "lpips", "psnr_covered", "coverage")
             scores = {m: {k: [] for k in keys} for m in methods}
             seconds = dict.fromkeys(methods, 0.0)
             att: list[np.ndarray] = []
             for t in fr:
+                interrupts.checkpoint("work")
                 inp = pred.inputs(t)
                 images, holes, secs = run_methods(pred, inp, methods)
                 if rolls_out:
@@ -367,6 +371,18 @@ def run(plan: EvalPlan, progress: bool = True,
         out["attitude"] = {"model": config.graph.attitude, "rms": attitude_rows,
                            "trace": traces}
     return EvalOutput(out, grids)
+
+
+def gains_line(names: SequenceT[str], preds: SequenceT[Predictor]) -> str:
+    """One line naming the mu, eta (and the dynamics group) each sequence runs with, e.g.
+    'dynamics: A: group default, mu 0.912, eta 0.803; B: ...' (sequences with the same
+    values are listed together)."""
+    by: dict[tuple, list[str]] = {}
+    for name, p in zip(names, preds, strict=True):
+        by.setdefault((p.used["group"], p.used["mu"], p.used["eta"]), []).append(name)
+    parts = [f"{', '.join(ns)}: group {g}, mu {mu:.4g}, eta {eta:.4g}"
+             for (g, mu, eta), ns in by.items()]
+    return "dynamics: " + "; ".join(parts)
 
 
 def attitude_summary(name: str, att: np.ndarray, delays: SequenceT[int]) -> list[dict]:

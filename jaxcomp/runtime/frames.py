@@ -8,7 +8,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from jaxcomp.data.sequence.reader import quiet_cv2
+from jaxcomp.data.sequence.reader import imdecode
 from jaxcomp.errors import JaxcompError
 
 
@@ -74,8 +74,7 @@ def decode_rgb(data: bytes | np.ndarray, where: str = "frame") -> np.ndarray:
     if isinstance(data, np.ndarray):
         return data
 
-    with quiet_cv2():
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    bgr = imdecode(data, cv2.IMREAD_COLOR)
     if bgr is None:
         raise JaxcompError(f"{where}: cannot decode the image ({len(data)} bytes)")
     return np.ascontiguousarray(bgr[:, :, ::-1])
@@ -91,8 +90,7 @@ def decode_depth(depth: np.ndarray | EncodedDepth | None, where: str = "frame"
     if depth is None or isinstance(depth, np.ndarray):
         return depth
 
-    with quiet_cv2():
-        img = cv2.imdecode(np.frombuffer(depth.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = imdecode(depth.data, cv2.IMREAD_UNCHANGED)
     if img is None or img.dtype != np.uint16 or img.ndim != 2:
         raise JaxcompError(f"{where}: depth is not a 16-bit single-channel PNG")
     return img.astype(np.float32) / np.float32(depth.scale)

@@ -11,7 +11,9 @@ and one row per measured packet: its send time [s] and its one-way delay [ms]; a
 ``nan`` or ``inf`` delay is a lost packet. Times are relative to the trace's first row, which
 is aligned with the source's first frame. A frame sent at relative time s takes the delay of
 the last row sent at or before s (the first row's before it, the last row's after the end):
-a lost row loses the frames sent until the next row. ``skip`` still drops frames at the sender,
+a lost row loses the frames sent until the next row. ``jaxcomp replay`` refuses a trace that
+ends (its last row and one row interval) before the frames it replays, rather than hold the
+last delay over a link nobody recorded. ``skip`` still drops frames at the sender,
 and frames still arrive in order unless reordering is allowed. Odometry follows the same trace
 with its lost rows bridged by the last delay before them (it is never lost), unless it has its
 own fixed delay (``--odom-delay-ms``).

@@ -15,11 +15,21 @@ display thread only hands it over) and
 
 Every file is written under a hidden temporary name and renamed when it is closed, also when
 the run is interrupted, so that a video or a bag is valid up to its last frame; a killed run
-leaves only the temporary names.
+leaves only the temporary names (:func:`remove_partials` clears them before the next run). A
+writer interrupted while it opens its files removes them (:meth:`OutputWriter.discard`).
+
+**A full disk.** OpenCV's video writer reports no write errors and writes the mp4's index when
+it is released, so a video that filled the disk would be left without one (unplayable).
+Before each frame the sinks ask the output folder's filesystem for its free space
+(:func:`free_bytes`, ``os.statvfs``) and stop with ``OSError(ENOSPC)`` while there is still
+room for the frame, every file's index and :data:`RESERVE_BYTES` more, so that closing the
+videos and the bag still succeeds; a video that cannot be read back after it is closed is
+removed.
 """
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import queue
@@ -38,7 +48,7 @@ import numpy as np
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
 
-from jaxcomp import metrics
+from jaxcomp import interrupts, metrics
 from jaxcomp._io import usual_mode
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.write import BAG_FRAMES
@@ -46,15 +56,75 @@ from jaxcomp.errors import BagError, JaxcompError
 from jaxcomp.runtime.core import CameraModel, DisplayFrame, background_thread
 from jaxcomp.runtime.panels import PANEL_LABELS, compose_panels, label_height, overlay
 
-__all__ = ["VideoSink", "BagSink", "OutputWriter", "BAG_TOPICS", "PANEL_LABELS", "overlay"]
+__all__ = ["VideoSink", "BagSink", "OutputWriter", "BAG_TOPICS", "PANEL_LABELS", "overlay",
+           "free_bytes", "remove_partials", "RESERVE_BYTES", "FREE_BYTES_ENV"]
 
 BAG_TOPICS = {"out": "/pred/out_img", "orig": "/pred/orig_img", "odom": "/pred/odom"}
 _RED, _WHITE = (255, 64, 64), (255, 255, 255)
+
+# Room always left free on the outputs' filesystem while they are written: what closing them
+# needs beyond the per-file estimates (the mp4s' indexes, the bag's last chunk and index, the
+# final stats.json), with a margin.
+RESERVE_BYTES = 4 << 20
+_INDEX_BYTES_PER_FRAME = 32  # an mp4's index entries per frame (stsz, stts, stco, stss)
+_INDEX_BYTES_PER_MESSAGE = 64  # a ROS 1 bag's index entry per message, a ROS 2 row's
+# For tests: the outputs' filesystem has this many bytes, less what the output folder holds.
+FREE_BYTES_ENV = "JAXCOMP_TEST_FREE_BYTES"
 
 
 def _partial(path: Path) -> Path:
     """A hidden temp name beside ``path`` that keeps its extension (cv2 picks by it)."""
     return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
+def _folder_bytes(folder: Path) -> int:
+    total = 0
+    for root, _dirs, files in os.walk(folder):
+        for f in files:
+            try:
+                total += os.lstat(os.path.join(root, f)).st_size
+            except OSError:
+                pass
+    return total
+
+
+def free_bytes(folder: str | os.PathLike) -> int:
+    """The bytes this process may still write on the filesystem of ``folder`` (``statvfs``).
+
+    With ``JAXCOMP_TEST_FREE_BYTES=N`` set (tests): ``N`` less what ``folder`` holds, a disk
+    of N bytes that fills as the outputs grow.
+    """
+    test = os.environ.get(FREE_BYTES_ENV)
+    if test:
+        return int(float(test)) - _folder_bytes(Path(folder))
+    st = os.statvfs(folder)
+    return int(st.f_bavail) * int(st.f_frsize)
+
+
+def _check_room(folder: Path, need: int, path: Path) -> None:
+    """Raises ENOSPC naming ``path`` unless ``need`` bytes and :data:`RESERVE_BYTES` are
+    free where ``folder`` lies."""
+    free = free_bytes(folder)
+    if free < need + RESERVE_BYTES:
+        raise OSError(errno.ENOSPC, f"no space left on device ({max(free, 0) / 2**20:.2f} MiB "
+                      f"free, {(need + RESERVE_BYTES) / 2**20:.2f} MiB needed to write on and "
+                      f"close the outputs); stopped while they can still be closed",
+                      str(path))
+
+
+def remove_partials(folder: str | os.PathLike, names: tuple[str, ...]) -> None:
+    """Removes the temporary files of outputs ``names`` (file or folder names in ``folder``)
+    that an earlier run, killed or interrupted, left: ``.NAME.partial.EXT`` and the bag's
+    ``.NAME.partial-*`` folders."""
+    folder = Path(folder)
+    for name in names:
+        p = Path(name)
+        for left in (*folder.glob(f".{p.stem}.partial{p.suffix}"),
+                     *folder.glob(f".{name}.partial-*")):
+            if left.is_dir() and not left.is_symlink():
+                shutil.rmtree(left, ignore_errors=True)
+            else:
+                left.unlink(missing_ok=True)
 
 
 class VideoSink:
@@ -74,22 +144,54 @@ class VideoSink:
         self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"),
                                       float(fps), size)
         if not self.writer.isOpened():
+            self.tmp.unlink(missing_ok=True)
             raise JaxcompError(f"{self.tmp}: cannot open an mp4v video writer")
 
     def write(self, rgb: np.ndarray) -> None:
-        """Appends one (H, W, 3) uint8 RGB frame."""
+        """Appends one (H, W, 3) uint8 RGB frame.
+
+        Raises:
+          OSError: ENOSPC, the filesystem has no room for the frame (at most its raw size)
+            and the index beside :data:`RESERVE_BYTES` (nothing is written then).
+        """
+        _check_room(self.path.parent, rgb.nbytes + _INDEX_BYTES_PER_FRAME * (self.frames + 1),
+                    self.path)
         self.writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         self.frames += 1
 
     def close(self) -> int:
-        """Finalises the file; returns the number of frames (no file when there are none)."""
+        """Finalises the file; returns the number of frames (no file when there are none).
+
+        Raises:
+          OSError: the closed file cannot be read back as a video (its index could not be
+            written: a full disk); it is removed.
+        """
         self.writer.release()
         if self.frames and self.tmp.exists() and self.tmp.stat().st_size > 0:
+            if not _readable_video(self.tmp):
+                self.tmp.unlink(missing_ok=True)
+                raise OSError(errno.EIO, "the closed video cannot be read back (no room for "
+                              "its index?); removed", str(self.path))
             usual_mode(self.tmp)
             os.replace(self.tmp, self.path)
         else:
             self.tmp.unlink(missing_ok=True)
         return self.frames
+
+    def discard(self) -> None:
+        """Closes and removes the file (a run stopped before its first frame)."""
+        self.writer.release()
+        self.tmp.unlink(missing_ok=True)
+
+
+def _readable_video(path: Path) -> bool:
+    """Whether OpenCV opens ``path`` and finds frames in it (an mp4 without its index has
+    none)."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        return bool(cap.isOpened()) and cap.get(cv2.CAP_PROP_FRAME_COUNT) > 0
+    finally:
+        cap.release()
 
 
 class BagSink:
@@ -121,20 +223,28 @@ class BagSink:
         self.tmp_parent = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-",
                                                 dir=self.path.parent))
         self.tmp = self.tmp_parent / self.path.name
-        self.writer = Writer2(self.tmp, version=Writer2.VERSION_LATEST) if ros2 else \
-            Writer1(self.tmp)
-        self.writer.open()
-        img_type = rm.COMPRESSED_IMAGE if images == "jpeg" else rm.IMAGE
-        suffix = "/compressed" if images == "jpeg" else ""
-        self.topics = {"out": BAG_TOPICS["out"] + suffix, "orig": BAG_TOPICS["orig"] + suffix,
-                       "odom": BAG_TOPICS["odom"]}
-        self.conns = {
-            "out": self.writer.add_connection(self.topics["out"], img_type, typestore=self.fac.ts),
-            "orig": self.writer.add_connection(self.topics["orig"], img_type,
-                                               typestore=self.fac.ts),
-            "odom": self.writer.add_connection(self.topics["odom"], rm.ODOMETRY,
-                                               typestore=self.fac.ts),
-        }
+        self._pending = 0  # bytes a ROS 1 writer holds in its chunk (written when it closes)
+        self._opened = False
+        try:
+            self.writer = Writer2(self.tmp, version=Writer2.VERSION_LATEST) if ros2 else \
+                Writer1(self.tmp)
+            self.writer.open()
+            self._opened = True
+            img_type = rm.COMPRESSED_IMAGE if images == "jpeg" else rm.IMAGE
+            suffix = "/compressed" if images == "jpeg" else ""
+            self.topics = {"out": BAG_TOPICS["out"] + suffix,
+                           "orig": BAG_TOPICS["orig"] + suffix, "odom": BAG_TOPICS["odom"]}
+            self.conns = {
+                "out": self.writer.add_connection(self.topics["out"], img_type,
+                                                  typestore=self.fac.ts),
+                "orig": self.writer.add_connection(self.topics["orig"], img_type,
+                                                   typestore=self.fac.ts),
+                "odom": self.writer.add_connection(self.topics["odom"], rm.ODOMETRY,
+                                                   typestore=self.fac.ts),
+            }
+        except BaseException:
+            self.discard()
+            raise
 
     def _ns(self, t: float) -> int:
         if not 0 <= t < 2**31:
@@ -157,18 +267,30 @@ class BagSink:
         if df.source_stamp is None or df.dropped or df.raw is None:
             return
         ns = self._ns(df.time)
-        put = self.writer.write
-        put(self.conns["out"], ns, self.fac.serialize(self._image(ns, df.image)))
-        put(self.conns["orig"], ns, self.fac.serialize(self._image(self._ns(df.source_stamp),
-                                                                   df.raw)))
         T_wb = np.asarray(df.T_world_camera, np.float64) @ self.inv_bc
-        put(self.conns["odom"], ns, self.fac.serialize(self.fac.odometry(
-            ns, self.frames["odom"], self.frames["base"], T_wb)))
+        msgs = ((self.conns["out"], self.fac.serialize(self._image(ns, df.image))),
+                (self.conns["orig"], self.fac.serialize(self._image(self._ns(df.source_stamp),
+                                                                    df.raw))),
+                (self.conns["odom"], self.fac.serialize(self.fac.odometry(
+                    ns, self.frames["odom"], self.frames["base"], T_wb))))
+        size = sum(len(m) for _, m in msgs)
+        # Room for these messages, the chunk the writer still holds (ROS 1: written at the
+        # latest when it closes) and the index, beside the reserve.
+        _check_room(self.path.parent, size + self._pending
+                    + _INDEX_BYTES_PER_MESSAGE * (self.messages + 3), self.path)
+        for conn, m in msgs:
+            self.writer.write(conn, ns, m)
         self.messages += 3
+        if not self.ros2:
+            chunks = getattr(self.writer, "chunks", None)
+            self._pending = chunks[-1].data.tell() if chunks else 0
 
     def close(self) -> int:
         """Closes the bag (valid up to its last message) and renames it into place; returns
-        the number of messages."""
+        the number of messages (no bag when there are none)."""
+        if not self.messages:
+            self.discard()
+            return 0
         try:
             self.writer.close()
             if self.tmp.is_dir():
@@ -186,6 +308,18 @@ class BagSink:
         finally:
             shutil.rmtree(self.tmp_parent, ignore_errors=True)
         return self.messages
+
+    def discard(self) -> None:
+        """Closes the writer if it opened and removes the temporary bag (a run stopped before
+        its first message)."""
+        try:
+            if self._opened:
+                self.writer.close()
+        except Exception:  # the bag goes anyway
+            pass
+        finally:
+            self._opened = False
+            shutil.rmtree(self.tmp_parent, ignore_errors=True)
 
 
 @jax.jit
@@ -216,6 +350,8 @@ class OutputWriter:
 
     Raises:
       JaxcompError: an output that cannot be opened.
+      KeyboardInterrupt: an interrupt while the files open; they are removed
+        (:meth:`discard`) before it goes on.
     """
 
     def __init__(self, out_dir: Path, camera: CameraModel, fps: float,
@@ -236,14 +372,17 @@ class OutputWriter:
         self._error: BaseException | None = None
         self._recent: list[float] = []
         self.counts: dict[str, int] = {}
+        self._discarding = False
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._work, name="jaxcomp-outputs", daemon=True)
         self._thread.start()
-        self._ready.wait()
-        if self._error is not None:
-            self._thread.join()
-            self._close_videos()
+        try:
+            self._ready.wait()
             self.check()
+            interrupts.point("writer")  # the temporary files are open
+        except BaseException:  # an output that cannot be opened, or Ctrl-C: nothing is left
+            self.discard()
+            raise
 
     def put(self, df: DisplayFrame, gt_index: int) -> None:
         """Hands one tick over (returns at once); ``gt_index`` -1: no ground truth."""
@@ -268,6 +407,9 @@ class OutputWriter:
                 jax.block_until_ready(_score(z, z))
         except BaseException as e:
             self._error = e
+            if self.bag is not None:
+                self.bag.discard()
+                self.bag = None
             return
         finally:
             self._ready.set()
@@ -283,15 +425,21 @@ class OutputWriter:
                 except BaseException as e:
                     self._error = e
         finally:
-            if self.bag is not None:
+            if self.bag is not None and self._discarding:
+                self.bag.discard()
+            elif self.bag is not None:
                 try:
                     self.counts["bag_messages"] = self.bag.close()
                 except BaseException as e:
                     self._error = self._error or e
 
     def _close_videos(self) -> None:
-        for name, sink in self.videos.items():
-            self.counts[f"{name}.mp4"] = sink.close()
+        videos, self.videos = self.videos, {}
+        for name, sink in videos.items():
+            try:
+                self.counts[f"{name}.mp4"] = sink.close()
+            except BaseException as e:  # the other files are still closed
+                self._error = self._error or e
 
     def _fps(self, df: DisplayFrame) -> float:
         # The display's rate over the last second: emitted frames on the wall clock, ticks on
@@ -364,3 +512,14 @@ class OutputWriter:
         self._close_videos()
         self.check()
         return dict(self.counts)
+
+    def discard(self) -> None:
+        """Stops the thread and removes every file it opened, finalising none (a run stopped
+        before its first tick was handed over). Errors of the thread are dropped."""
+        self._discarding = True
+        self._ready.wait()
+        self._queue.put(None)
+        self._thread.join()  # the thread removes the bag
+        videos, self.videos = self.videos, {}
+        for sink in videos.values():
+            sink.discard()

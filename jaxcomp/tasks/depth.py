@@ -42,6 +42,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from jaxcomp import interrupts
 from jaxcomp._io import atomic_write_bytes, check_output, staged_dir
 from jaxcomp._progress import tqdm
 from jaxcomp.data.sampler import FrameSampler
@@ -259,8 +260,10 @@ def _number_kinds(cls) -> dict[str, str]:
 _NUMBER_KINDS = _number_kinds(DepthTrainConfig)
 
 
-def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: bool = True):
-    """Finetunes a depth checkpoint on sequences' depth; resumes ``out`` if it holds a run.
+def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: bool = True,
+                force_new: bool = False, argv=None):
+    """Finetunes a depth checkpoint on sequences' depth; resumes ``out`` if it holds a run of
+    the same settings (:func:`jaxcomp.training.check_resume`: the data compared by content).
 
     Loads ``config.init`` (its model config, with a metric head and float32 parameters;
     ``input_size`` replaced if set), draws batches with :class:`FrameSampler`, and trains with
@@ -272,6 +275,9 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
         config: the run's settings.
         out: training workdir (``config.json``, ``checkpoints/<step>/``, ``metrics.jsonl``).
         progress: show a tqdm bar.
+        force_new: remove the workdir's previous run (:func:`jaxcomp.training.start_afresh`)
+            and start afresh instead of resuming it.
+        argv: the command line recorded in config.json's history.
 
     Returns:
         (final TrainState, the metrics rows this call logged).
@@ -294,9 +300,27 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
     # local: start-up time (`jaxcomp train depth` parses with this module)
     import jax
 
+    from jaxcomp.data import resolve_sequences
     from jaxcomp.models.depth import load_depth_checkpoint
-    from jaxcomp.training import fit, maybe_initialize_distributed
+    from jaxcomp.training import (
+        check_resume,
+        data_digests,
+        fit,
+        maybe_initialize_distributed,
+        start_afresh,
+    )
 
+    digests = data_digests(resolve_sequences(config.data))
+    train = {
+        k: getattr(config, k)
+        for k in ("steps", "batch", "lr", "head_lr_mult", "weight_decay", "bf16",
+                  "freeze_encoder", "min_depth", "max_depth", "seed")  # fmt: skip
+    }
+    source_init = str(Path(config.init).resolve())
+    if not force_new:  # refused before the checkpoint loads; fit compares the whole again
+        check_resume(out, {"kind": "depth", "source": {"init": source_init},
+                           "train": {"data": list(config.data), **train},
+                           "data_sha256": digests})
     maybe_initialize_distributed()
     if config.batch % jax.device_count():
         raise JaxcompError(
@@ -310,19 +334,16 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
     tx = make_depth_optimizer(config.steps, config.lr, config.head_lr_mult, config.weight_decay,
                               config.freeze_encoder)  # fmt: skip
     loss_fn = make_depth_loss(compute, config.min_depth, config.max_depth, config.freeze_encoder)
-    train = {
-        k: getattr(config, k)
-        for k in ("steps", "batch", "lr", "head_lr_mult", "weight_decay", "bf16",
-                  "freeze_encoder", "min_depth", "max_depth", "seed")  # fmt: skip
-    }
     run_config = {
         "kind": "depth",
         "model": model.to_dict(),
-        "source": {"init": str(Path(config.init).resolve()),
-                   "init_source": init_cfg.get("source")},  # fmt: skip
+        "source": {"init": source_init, "init_source": init_cfg.get("source")},  # fmt: skip
         "train": {"data": list(config.data), **train}
         | {"image_size": list(sampler.size), "devices": jax.device_count()},
+        "data_sha256": digests,
     }
+    if force_new:
+        start_afresh(out)
     get_batch = sampler
     if jax.process_count() > 1:  # each host feeds its rows of the global batch
         pi, pc = jax.process_index(), jax.process_count()
@@ -340,6 +361,7 @@ def train_depth(config: DepthTrainConfig, out: str | os.PathLike, *, progress: b
         seed=config.seed,
         progress=progress,
         desc="train depth",
+        argv=argv,
     )
 
 
@@ -554,7 +576,12 @@ def predict_depth_files(ckpt, inputs, out, *, overwrite: bool = False,
     params = jax.device_put(params)
     relative = config.head == "relative"
     with staged_dir(out) as tmp:
-        for job in tqdm(jobs, desc="depth", unit="img", disable=not progress):
+        for j, job in enumerate(tqdm(jobs, desc="depth", unit="img", disable=not progress)):
+            # A safe point per image: Ctrl-C stops here and the staged folder is removed.
+            if j == 0:
+                interrupts.point("compile")
+            else:
+                interrupts.checkpoint("work")
             rgb = job.load().astype(np.float32) / 255.0
             depth = np.asarray(predict(params, config, rgb))
             write_depth_outputs(tmp / job.rel_dir, job.name, depth, relative)

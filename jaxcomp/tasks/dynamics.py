@@ -34,7 +34,14 @@ would run instead: a least-squares fit of mu, eta to the recorded poses alone (n
   leaf, and fixed shapes keep the step one compilation.
 * The loop is :func:`jaxcomp.training.fit` (checkpoints, resume, progress bar, data mesh); at
   the end ``WORKDIR/dynamics.json`` (:mod:`jaxcomp.data.gains`) and ``WORKDIR/dynamics.png``
-  (mu, eta, gamma and loss against step, per group) are written atomically.
+  (mu, eta, gamma and loss against step, per group) are written atomically. A group's
+  ``sequences`` there are the sequence folders as given (``--data A B``: ``A``, ``B``; a folder
+  of sequences: ``FOLDER/NAME``); files written before named them by sequence.json's ``name``
+  and still load. Each group's final loss is evaluated after the last step (a compile of the
+  loss alone, a few seconds to half a minute on a CPU: a line on stderr says so).
+* Resuming (:func:`jaxcomp.training.check_resume`): the workdir's config.json is compared
+  with this run's, the data by content (``data_sha256``), before any sample is loaded; a
+  difference is refused in one line (``force_new`` starts again).
 
 eta is only identifiable where the robot turns: a group whose mean heading change commanded
 over a sample's horizon, mean over samples of the integral of |omega| dt from t to t + k_max,
@@ -56,7 +63,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from jaxcomp import graph
+from jaxcomp import graph, interrupts
 from jaxcomp._io import atomic_write_bytes, check_output
 from jaxcomp._progress import tqdm
 from jaxcomp.data import gains, load_sequence, resolve_sequences
@@ -72,6 +79,8 @@ FITS = ("photometric", "poses")
 OPTIMIZERS = ("adam", "lbfgs")
 # Attitude spellings of earlier runs' configs, read as today's (issue 22: one vocabulary).
 OLD_ATTITUDES = {"target": "recorded"}
+# A workdir's config.json from before issue 22 says "target": the same run, resumed.
+RESUME_ALIASES = {"train.attitude": OLD_ATTITUDES}
 # Mean |heading change| per sample horizon below which eta is not pinned down: row-keeping
 # synthetic drives measure ~0.01 rad, turning ones ~0.15 rad (a 5% eta error: ~1 px there).
 ETA_MIN_TURN_RAD = 0.03
@@ -199,7 +208,9 @@ class SampleSet:
       groups: the fitted group names, ``default`` last.
       pools: per group, the indices of its samples.
       arrays: numpy FrameSample fields stacked over samples (group = the sample's own group).
-      sequences: per group, the sequence names it was fitted on.
+      sequences: per group, the sequence folders it was fitted on (as resolved from the
+        given ``data``: a folder named on the command line, or FOLDER/NAME inside a folder of
+        sequences).
       turn: per group, the mean integral of |omega| dt over a sample's horizon [rad].
       height, width: training image size.
       metas: each sequence's SequenceMeta (the graph is built for the first one's).
@@ -348,6 +359,7 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
         memories = pipeline.SequenceGround(ground_cfg, s) if on_ground else None
 
         for t in fr:
+            interrupts.checkpoint("work")  # Ctrl-C while loading: stop here (nothing written)
             idx = [t + k for k in config.delays]
             need_depth = config.depth == "sensor" and config.fit == "photometric"
             rgb, d = frame_data(t, need_depth)
@@ -384,7 +396,7 @@ def prepare_samples(config: DynamicsTrainConfig, progress: bool = True) -> Sampl
     bar.close()
     arrays = {k: (jax.tree.map(lambda *x: np.stack(x), *v) if k == "plan" else np.stack(v))
               for k, v in rows.items()}
-    names = [s.meta.name for s in seqs]
+    names = [os.fspath(p) for p in paths]  # the folders, not sequence.json's names
     seq_lists = []
     for pool in pools:
         seq_lists.append(sorted({names[seq_of_sample[n]] for n in pool}))
@@ -527,7 +539,8 @@ def pipeline_config(config: DynamicsTrainConfig, height: int, width: int, depth_
 
 def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfig,
                  per_group: int = 16) -> list[float]:
-    """Each group's loss at full resolution on up to ``per_group`` fixed samples of its pool."""
+    """Each group's loss at full resolution on ``per_group`` (rounded to a multiple of the
+    batch) fixed samples spread over its pool."""
     # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
 
@@ -535,13 +548,17 @@ def final_losses(samples: SampleSet, params, loss_fn, config: DynamicsTrainConfi
     out = []
     w = np.zeros(config.levels, np.float32)
     w[0] = 1.0
+    # Chunks of one size, so one compile (not one per chunk size): the count rounded to a
+    # multiple of the batch, spread evenly over the pool (repeating samples of a small pool).
+    n = max(config.batch, per_group - per_group % config.batch)
     for g, pool in enumerate(samples.pools):
-        idx = pool[np.linspace(0, len(pool) - 1, min(per_group, len(pool))).round().astype(int)]
+        idx = pool[np.linspace(0, len(pool) - 1, n).round().astype(int)]
         vals = []
         for i in range(0, len(idx), config.batch):
             chunk = idx[i:i + config.batch]
             b = make_batch(samples, chunk, np.full(len(chunk), g, np.int32), w)
             vals.append(float(jl(params, b, None)[0]) * len(chunk))
+            interrupts.checkpoint("work")
         out.append(sum(vals) / len(idx))
     return out
 
@@ -581,9 +598,13 @@ def plot_fit(metrics_path: Path, groups: list[str], out_png: Path,
     atomic_write_bytes(out_png, buf.getvalue())
 
 
+OUTPUTS = ("dynamics.json", "dynamics.png", "depth")  # what a run adds to its workdir
+
+
 def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
-                   progress: bool = True):
-    """Fits mu, eta (gamma, depth) per group; resumes ``out`` if it holds a run.
+                   progress: bool = True, force_new: bool = False, argv=None):
+    """Fits mu, eta (gamma, depth) per group; resumes ``out`` if it holds a run of the same
+    settings (:func:`jaxcomp.training.check_resume`: the data compared by content).
 
     Writes ``out/config.json``, ``checkpoints/``, ``metrics.jsonl`` (through
     :func:`jaxcomp.training.fit`), then ``dynamics.json`` and ``dynamics.png``; with depth in
@@ -593,22 +614,33 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
       config: the settings.
       out: the workdir.
       progress: show progress bars.
+      force_new: remove the workdir's previous run (:func:`jaxcomp.training.start_afresh`,
+        once the data has loaded) and start afresh instead of resuming it.
+      argv: the command line recorded in config.json's history.
 
     Returns:
       (final TrainState, the metrics rows this call logged).
 
     Raises:
-      JaxcompError: a bad workdir, sequence or checkpoint (one line), or a non-finite loss.
+      JaxcompError: a bad workdir, sequence or checkpoint (one line), a workdir holding a run
+        of other settings, or a non-finite loss.
     """
     # local: start-up time (`jaxcomp train dynamics` parses with this module)
     import jax
     import jax.numpy as jnp
 
     from jaxcomp import losses
-    from jaxcomp.training import fit
+    from jaxcomp.training import check_resume, data_digests, fit, start_afresh
 
     out = Path(out)
     check_output(out, "dir", what="--out")
+    digests = data_digests(resolve_sequences(config.data))
+    train_cfg = {**dataclasses.asdict(config), "data": list(config.data)}
+    model_cfg = {"learn": list(config.learn), "per_group": list(config.per_group),
+                 "group_by": config.group_by, "fit": config.fit, "depth": config.depth}
+    if not force_new:  # refused before anything is loaded; fit compares the whole again
+        check_resume(out, {"kind": "dynamics", "model": model_cfg, "train": train_cfg,
+                           "data_sha256": digests}, aliases=RESUME_ALIASES)
     depth_params = depth_model = None
     if config.depth != "sensor":
         # local: start-up time (`jaxcomp train dynamics` parses with this module)
@@ -639,18 +671,22 @@ def train_dynamics(config: DynamicsTrainConfig, out: str | os.PathLike, *,
 
     run_config = {
         "kind": "dynamics",
-        "model": {"groups": samples.groups, "learn": list(config.learn),
-                  "per_group": list(config.per_group), "group_by": config.group_by,
-                  "fit": config.fit, "depth": config.depth},
-        "train": {**dataclasses.asdict(config), "data": list(config.data),
-                  "image_size": [samples.width, samples.height],
+        "model": {"groups": samples.groups, **model_cfg},
+        "train": {**train_cfg, "image_size": [samples.width, samples.height],
                   "devices": jax.device_count()},
+        "data_sha256": digests,
     }
+    if force_new:
+        start_afresh(out, OUTPUTS)
     state, rows = fit(out, init_params=params, tx=_optimizer(config, params), loss_fn=loss_fn,
                       get_batch=get_batch, steps=config.steps, config=run_config,
                       ckpt_every=config.ckpt_every, log_every=config.log_every,
-                      seed=config.seed, progress=progress, desc="train dynamics")
+                      seed=config.seed, progress=progress, desc="train dynamics", argv=argv,
+                      resume_aliases=RESUME_ALIASES)
     final = jax.device_get(state.params)
+    if progress:  # the loss's compile takes a while after the bar's 100%: say what runs
+        print(f"train dynamics: evaluating the final loss of {len(samples.groups)} group(s) "
+              "(compiles the loss once), then writing dynamics.json", file=sys.stderr)
     group_losses = final_losses(samples, state.params, loss_fn, config)
     mu = np.exp(np.asarray(final["dynamics"]["log_mu"]))
     eta = np.exp(np.asarray(final["dynamics"]["log_eta"]))

@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxcomp import camera, metrics, pipeline
+from jaxcomp import camera, interrupts, metrics, pipeline
 from jaxcomp._io import atomic_write_bytes, check_output, write_json
 from jaxcomp._progress import tqdm
 from jaxcomp.checkpoint import CONFIG_NAME, save_checkpoint
@@ -89,7 +89,7 @@ from jaxcomp.models.inpaint import (
     load_inpainter,
     variant_config,
 )
-from jaxcomp.training import fit
+from jaxcomp.training import check_resume, data_digests, fit, start_afresh
 
 __all__ = ["InpaintTrainConfig", "Inpainter", "PairSet", "LOSSES", "REGIONS", "CONFIGS",
            "CURVE_NAME", "MAX_SKIPPED", "load_frames", "check_delays", "render_config",
@@ -231,6 +231,7 @@ def load_frames(seq, size: tuple[int, int] | None, need_depth: bool = True):
     rgb = np.empty((len(seq), h, w, 3), np.uint8)
     depth = np.empty((len(seq), h, w), np.float32) if need_depth else None
     for i in range(len(seq)):
+        interrupts.checkpoint("work")  # Ctrl-C while loading: stop here (nothing written)
         im = seq.rgb(i)
         rgb[i] = im if (w, h) == (w0, h0) else cv2.resize(im, (w, h),
                                                            interpolation=cv2.INTER_AREA)
@@ -378,7 +379,12 @@ def render_pairs(pairs: PairSet, gamma: float | None, depth_input: bool = False,
     order = np.argsort(pairs.src, kind="stable")
     groups = np.split(order, np.flatnonzero(np.diff(pairs.src[order])) + 1)
     width_f = max(len(g) for g in groups)
-    for g in tqdm(groups, desc="render pairs", unit="frame", disable=not progress):
+    for j, g in enumerate(tqdm(groups, desc="render pairs", unit="frame",
+                               disable=not progress)):
+        if j == 0:
+            interrupts.point("compile")  # the first render compiles compensate
+        else:
+            interrupts.checkpoint("work")
         t = int(pairs.src[g[0]])
         target = pairs.poses[pairs.dst[np.concatenate([g, np.repeat(g[-1:], width_f - len(g))])]]
         out, info = pipeline.compensate(params, pcfg, pairs.rgb[t], pairs.depth[t],
@@ -723,9 +729,23 @@ def _model_config(config: InpaintTrainConfig):
     return model, variables
 
 
+OUTPUTS = (CURVE_NAME,)  # what a run adds to its workdir besides fit's
+# Keys of config.json the run itself updates after training (not compared on resume).
+RESUME_IGNORE = ("pipeline.gamma", "pipeline.step")
+
+
+def _init_source(init: str | None) -> str | None:
+    """config.json's ``source.init``: the init checkpoint's absolute path ("shipped": the
+    package's, wherever the command runs)."""
+    path = inpainter_path(init, what="--init") if init is not None else None
+    return None if path is None else str(Path(path).resolve())
+
+
 def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
-                  progress: bool = True):
-    """Trains the inpainter on the sequences' renders; resumes ``out`` if it holds a run.
+                  progress: bool = True, force_new: bool = False, argv=None):
+    """Trains the inpainter on the sequences' renders; resumes ``out`` if it holds a run of
+    the same settings (:func:`jaxcomp.training.check_resume`: the data compared by content,
+    before any render).
 
     Writes ``out/config.json``, ``checkpoints/``, ``metrics.jsonl`` (through
     :func:`jaxcomp.training.fit`), then the final ``pipeline.gamma`` into config.json and
@@ -735,6 +755,9 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
       config: the training settings (:class:`InpaintTrainConfig`).
       out: the workdir to write, or to resume when it holds a run.
       progress: whether to show the rendering and training progress bars.
+      force_new: remove the workdir's previous run (:func:`jaxcomp.training.start_afresh`,
+        once the pairs are rendered) and start afresh instead of resuming it.
+      argv: the command line recorded in config.json's history.
 
     Returns:
       (the final TrainState, the metrics rows logged by this call).
@@ -746,8 +769,14 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
 
     out = Path(out)
     check_output(out, "dir", what="--out")
-    resolve_sequences(config.data)
+    digests = data_digests(resolve_sequences(config.data))
     model, init = _model_config(config)
+    train_cfg = {**dataclasses.asdict(config), "data": list(config.data),
+                 "delays": list(config.delays)}
+    source = {"init": _init_source(config.init)}
+    if not force_new:  # refused before any render; fit compares the whole config again
+        check_resume(out, {"kind": "inpaint", "model": model.to_dict(), "source": source,
+                           "train": train_cfg, "data_sha256": digests}, ignore=RESUME_IGNORE)
     if config.batch % jax.device_count():
         raise JaxcompError(f"--batch {config.batch} does not divide over "
                            f"{jax.device_count()} devices")
@@ -771,19 +800,22 @@ def train_inpaint(config: InpaintTrainConfig, out: str | os.PathLike, *,
         "pipeline": {"gamma": float(gamma0), "learn_gamma": config.learn_gamma,
                      "refine_band": config.refine_band, "image_size": image_size,
                      "depth": "sensor", "step": None},
-        "source": {"init": None if config.init is None else str(Path(config.init).resolve())},
-        "train": {**dataclasses.asdict(config), "data": list(config.data),
-                  "delays": list(config.delays), "image_size": image_size,
+        "source": source,
+        "train": {**train_cfg, "image_size": image_size,
                   "pairs": len(pairs), "sequences": pairs.names,
                   "renders": "in the step" if config.learn_gamma else "cached",
                   "devices": jax.device_count()},
+        "data_sha256": digests,
     }
+    if force_new:
+        start_afresh(out, OUTPUTS)
     state, rows = fit(out, init_params=params, tx=make_optimizer(config, params),
                       loss_fn=loss_fn, get_batch=get_batch, steps=config.steps,
                       config=run_config, ckpt_every=config.ckpt_every,
                       log_every=config.log_every, seed=config.seed, progress=progress,
                       desc="train inpaint", init_model_state={"batch_stats":
-                                                              variables["batch_stats"]})
+                                                              variables["batch_stats"]},
+                      resume_ignore=RESUME_IGNORE, argv=argv)
     step = int(jax.device_get(state.step))
     final = json.loads((out / CONFIG_NAME).read_text())
     if config.learn_gamma:

@@ -122,9 +122,12 @@ def test_ahead_poses_move_forward_and_turn_left():
 
 @pytest.mark.parametrize("argv, words", [
     (["--size", "0x0"], "--size: size must be positive, got '0x0'"),
-    (["--size", "4x36"], "--size: width must be an integer >= 8, got 4"),
-    (["--repeats", "0"], "--repeats: must be an integer >= 1, got 0"),
-    (["--frames", "0"], "--frames: must be an integer >= 1, got 0"),
+    (["--size", "4x36"], "--size: width must be an integer in [8, 8192], got 4"),
+    (["--size", "100000x100000"], "--size: width must be an integer in [8, 8192], got 100000"),
+    (["--size", "320x9000"], "--size: height must be an integer in [8, 8192], got 9000"),
+    (["--repeats", "0"], "--repeats: must be an integer in [1, 100000], got 0"),
+    (["--frames", "0"], "--frames: must be an integer in [1, 64], got 0"),
+    (["--frames", "1000"], "--frames: must be an integer in [1, 64], got 1000"),
     (["--depth-short-side", "7"], "--depth-short-side: must be an integer in [14, 4096], got 7"),
     (["--device", "tpu"], "--device: invalid choice: 'tpu'"),
 ])

@@ -72,7 +72,7 @@ def tiny_run(tmp_path_factory):
     (["--skip", "-1"], "--skip: must be an integer >= 0, got -1"),
     (["--seconds", "nan"], "--seconds: must be a finite number in (0, 3600], got nan"),
     (["--gamma", "0"], "--gamma: must be a finite number in (0, 100], got 0"),
-    (["--mu", "x"], "--mu: must be a finite number in (0, 100], got 'x'"),
+    (["--mu", "x"], "--mu: must be a finite number in (0, 10], got 'x'"),
     (["--delay-ms", "-5"], "--delay-ms: must be a finite number in [0, 60000], got -5"),
     (["--jitter-ms", "inf"], "--jitter-ms: must be a finite number in [0, 60000], got inf"),
     (["--odom-delay-ms", "-1"], "--odom-delay-ms: must be a finite number in [0, 60000], got -1"),
@@ -101,6 +101,21 @@ def test_bad_inputs_are_refused_before_work(argv, word, rc, tmp_path, capsys, mo
     assert main(["demo", *argv, "--out", str(tmp_path / "o"), "--no-progress"]) == rc
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and word in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_checkpoint_of_another_kind_as_depth_is_refused_before_work(tmp_path, capsys,
+                                                                     monkeypatch):
+    from jaxcomp.checkpoint import save_checkpoint
+    from jaxcomp.data import synth
+
+    ckpt = save_checkpoint(tmp_path / "inpaint", {"x": np.zeros(2, np.float32)},
+                           {"kind": "inpaint"})
+    monkeypatch.setattr(synth, "generate_sequence", lambda *a, **k: pytest.fail("rendered"))
+    assert main(["demo", "--depth", str(ckpt), "--out", str(tmp_path / "o"),
+                 "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a 'inpaint' checkpoint, not a depth model" in err, err
     assert not (tmp_path / "o").exists()
 
 
@@ -220,6 +235,20 @@ def test_demo_is_replay_of_its_bag(tiny_run, tmp_path):
         assert a["ssim_compensated"] == pytest.approx(b["ssim_compensated"], abs=1e-5)
 
 
+def test_stats_json_and_demo_json_agree_on_the_scores(tiny_run):
+    # The replay scores ours and last into stats.json and demo.json repeats those numbers.
+    out, _ = tiny_run
+    res = json.loads((out / "demo.json").read_text())
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["stream"]["ticks_scored"] == res["stream"]["ticks_scored"] == 30
+    for ours, theirs in (("compensated", "compensated"), ("received", "raw")):
+        assert stats["metrics"][theirs]["psnr"] == res["metrics"][ours]["psnr"] is not None
+        assert stats["metrics"][theirs]["ssim"] == res["metrics"][ours]["ssim"] is not None
+    for a, b in zip(res["per_tick"], stats["per_tick"], strict=True):
+        assert (a["psnr_compensated"], a["ssim_received"]) == (b["psnr_compensated"],
+                                                               b["ssim_raw"])
+
+
 def test_cs_is_crop_and_scale_from_the_commands_known_at_the_tick(tiny_run):
     from jaxcomp import baselines
     from jaxcomp.apps.demo import _Ticks
@@ -328,8 +357,13 @@ def test_dynamics_odometry_and_adapt(tiny_run, tmp_path, capsys):
     rc = main(["demo", *TINY, "--out", str(out), "--dynamics", str(dyn), "--odom-delay-ms", "0",
                "--adapt", "--inpaint", "none"])
     assert rc == 0
-    text = capsys.readouterr().out
+    cap = capsys.readouterr()
+    text = cap.out
     assert "group default: mu 0.95, eta 0.85, gamma 2e-05 (gamma dynamics)" in text
+    # The gains used, said once on stderr before the run.
+    err = cap.err
+    assert err.count(f"dynamics {dyn}: group default: mu 0.95, eta 0.85, gamma 2e-05 "
+                     "(gamma dynamics)\n") == 1, err
     assert "adapt: mu 0.950 -> " in text and "adapt.png" in text
     res = json.loads((out / "demo.json").read_text())
     assert res["complete"] is True

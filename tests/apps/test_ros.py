@@ -204,7 +204,9 @@ def test_live_node_publishes_at_30_hz(drive, tmp_path):
 
         _wait_for("roscore", master_up, [core], [logs["roscore"]], 30)
         master.setParam("/test_ros", "/use_sim_time", True)
-        node = start("node", [sys.executable, "-c", CLI, "ros", "--preset", "terrasentia",
+        # The console script (its interrupt handlers): Ctrl-C stops the node with 130.
+        node = start("node", [sys.executable, "-m", "jaxcomp.cli", "ros", "--preset",
+                              "terrasentia",
                               "--size", f"{W}x{H}", "--inpaint", "none", "--fps", f"{FPS:g}",
                               "--delay-ms", "250", "--skip", "1", "--stats", str(stats_path)])
         # The listener connects while the node compiles.
@@ -222,7 +224,8 @@ def test_live_node_publishes_at_30_hz(drive, tmp_path):
             os.killpg(p.pid, signal.SIGINT)
         for p in (listener, node):
             _stop(p, interrupt=False)
-        assert node.returncode == 0, _tail(logs["node"])
+        assert node.returncode == 130, _tail(logs["node"])
+        assert "Traceback" not in _tail(logs["node"], 10**6), _tail(logs["node"])
     finally:
         for p in reversed(procs):
             _stop(p)
@@ -261,6 +264,7 @@ def test_live_node_publishes_at_30_hz(drive, tmp_path):
     c = stats["counts"]
     assert c["frames"] == N and c["frames_sent"] == (N + 1) // 2 and c["published"] >= len(out)
     assert stats["mount_from"].startswith("/tf_static")
+    assert stats["interrupted"] is True
 
 
 # ----------------------------------------------------------------- deterministic: = replay
@@ -388,6 +392,50 @@ def test_no_master_and_stamps_off_the_clock_are_one_line(drive, ros, capsys, mon
         sys.path[:] = saved
     err = capsys.readouterr().err.strip()
     assert err.startswith("jaxcomp: error: no ROS master at") and len(err.splitlines()) == 1
+
+
+@needs_rospy
+def test_the_display_loop_stops_on_a_signal(ros, monkeypatch):
+    # rospy's own handling is off (the node would stop and exit 0): the loop polls the flag
+    # the console script's handlers set and raises Interrupted, so the command exits 130.
+    from jaxcomp import interrupts
+    from jaxcomp.apps.ros import NodeConfig, RosNode
+
+    node = RosNode(NodeConfig(preset="terrasentia", graph=GraphSpec(inpaint="none")),
+                   lambda *_: None, SimClock(0.0), ros=ros)
+    passes = []
+
+    def is_shutdown():  # a bounded loop without the fix
+        passes.append(1)
+        return len(passes) > 20
+
+    monkeypatch.setattr(interrupts, "_pending", int(signal.SIGINT))
+    try:
+        with pytest.raises(interrupts.Interrupted) as e:
+            node.spin(is_shutdown)
+    finally:
+        node.close()
+    assert e.value.exit_status == 130 and len(passes) == 1
+
+
+@needs_rospy
+def test_an_unknown_terrain_is_refused_before_ros(tmp_path, capsys, monkeypatch):
+    from jaxcomp.cli import main
+    from jaxcomp.data.gains import Dynamics, GroupDynamics, write_dynamics
+
+    dyn = write_dynamics(tmp_path / "d.json", Dynamics(
+        {"default": GroupDynamics(1.0, 1.0), "loam": GroupDynamics(0.9, 0.9)}, "terrain"))
+    monkeypatch.setenv("ROS_MASTER_URI", f"http://127.0.0.1:{_free_port()}")
+    saved = list(sys.path)
+    try:
+        assert main(["ros", "--preset", "terrasentia", "--terrain", "clay", "--dynamics",
+                     str(dyn)]) == 1
+    finally:
+        sys.path[:] = saved
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"jaxcomp: error: --terrain clay: {dyn} has no such group (it groups by "
+                   "terrain: loam, and default); give one of them, or leave --terrain out for "
+                   "default"]
 
 
 @needs_rospy

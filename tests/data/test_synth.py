@@ -250,9 +250,9 @@ def test_cli_synth_and_check(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("kw, msg", [
-    ({"n_frames": 0}, "n_frames must be an integer >= 1, got 0"),
-    ({"rate_hz": float("nan")}, "rate_hz must be a finite number > 0, got nan"),
-    ({"mu": np.float64(-0.1)}, "mu must be a finite number > 0, got -0.1$"),
+    ({"n_frames": 0}, r"n_frames must be an integer in \[1, 100000\], got 0"),
+    ({"rate_hz": float("nan")}, r"rate_hz must be a finite number in \[0.01, 1000\], got nan"),
+    ({"mu": np.float64(-0.1)}, r"mu must be a finite number in \(0, 10\], got -0.1$"),
     ({"seed": -1}, "seed must be an integer >= 0"),
     ({"supersample": 4}, "supersample must be odd, got 4"),
     ({"depth_range": (5.0, 1.0)}, "depth_range must have min < max, got 5, 1"),

@@ -238,7 +238,7 @@ def test_eval_config_domains():
                     ({"methods": ("last", "last")}, "lists last more than once"),
                     ({"gamma": 0.0}, r"gamma must be a finite number in \(0, 100\], got 0"),
                     ({"footprint": float("nan")}, "footprint must be a finite number in"),
-                    ({"mu": float("inf")}, r"mu must be a finite number in \(0, 100\], got inf"),
+                    ({"mu": float("inf")}, r"mu must be a finite number in \(0, 10\], got inf"),
                     ({"ms_ssim_scales": 6}, r"ms_ssim_scales must be an integer in \[1, 5\]"),
                     ({"grid_frames": -1}, "grid_frames must be an integer >= 0"),
                     ({"poses": "odometry"}, "poses must be one of gt, kinematics"),

@@ -285,8 +285,9 @@ def test_train_dynamics_recovers_mu_eta(drives, tmp_path, capsys):
     g = d.groups["loam"]
     assert abs(g.mu / TRUE_MU - 1) < 0.05, g
     assert abs(g.eta / TRUE_ETA - 1) < 0.05, g
-    assert g.steps == FIT_STEPS and g.gamma is None and sorted(g.sequences) == ["synth-middle-s1",
-                                                                          "synth-middle-s2"]
+    # The sequences by their folders (issue 26), not sequence.json's names.
+    assert g.steps == FIT_STEPS and g.gamma is None and sorted(g.sequences) == [
+        str(drives / "s1"), str(drives / "s2")]
     assert d.groups["default"].mu == g.mu  # one group holds every sequence: it is the default
     assert (out / "dynamics.png").stat().st_size > 1000
     logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]

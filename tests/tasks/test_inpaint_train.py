@@ -150,6 +150,30 @@ def test_killed_fit_resumes_with_the_same_command(whole, trained):
     assert inp.gamma == pytest.approx(1e-5) and inp.image_size == (32, 24) and inp.step == 6
 
 
+def test_a_finished_run_refuses_other_settings_before_rendering(drives, whole, tmp_path,
+                                                                capsys, monkeypatch):
+    # Issue 26: --lr or other data on a finished workdir is refused in one line naming the
+    # field, before any render, and config.json is left as it was.
+    import shutil
+
+    from jaxcomp.tasks import inpaint as task
+
+    out = tmp_path / "w"
+    shutil.copytree(whole, out)
+    before = (out / "config.json").read_bytes()
+    monkeypatch.setattr(task, "render_pairs", lambda *a, **k: pytest.fail("rendered"))
+    base = ["train", "inpaint", "--out", str(out), "--delays", "1", "3", "--config", "tiny",
+            "--steps", "6", "--batch", "4", "--ckpt-every", "4", "--log-every", "1",
+            "--loss", "l1+ms-ssim", "--loss-region", "holes", "--refine-band", "1",
+            "--no-progress"]
+    assert main([*base, "--data", str(drives), "--lr", "0.01"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "lr (0.002 -> 0.01)" in err[0] and "--force-new" in err[0], err
+    assert main([*base, "--data", str(drives / "early"), "--lr", "2e-3"]) == 1
+    assert "other settings: data (" in capsys.readouterr().err
+    assert (out / "config.json").read_bytes() == before
+
+
 @pytest.mark.slow
 def test_learn_gamma_trains_the_renderers_gamma(drives, tmp_path):
     from jaxcomp.models.inpaint import load_inpaint_model

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from jaxcomp.checkpoint import latest_step, load_checkpoint, save_checkpoint
+from jaxcomp.errors import CheckpointError
 from jaxcomp.models.depth import init_depth_params, load_depth_model
 from jaxcomp.tasks.depth import make_depth_loss, make_depth_optimizer, silog_loss
 from jaxcomp.training import NonFiniteLossError, create_train_state, fit, make_train_step
@@ -138,7 +139,7 @@ def test_resume_matches_uninterrupted(tmp_path):
     np.testing.assert_allclose(params["encoder"]["w"], full.params["encoder"]["w"], rtol=1e-6)
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(s)["step"] for s in lines] == [3, 4, 5, 6]
-    with pytest.raises(Exception, match="different model"):
+    with pytest.raises(CheckpointError, match=r"settings: model\.n \(3 -> 4\); .*--force-new"):
         fit(tmp_path / "b", init_params=_toy()[0], tx=make_depth_optimizer(6), loss_fn=_toy()[1],
             get_batch=_toy()[2], steps=7, config={"kind": "toy", "model": {"n": 4}},
             progress=False)  # fmt: skip

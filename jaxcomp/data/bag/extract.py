@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxcomp import interrupts
 from jaxcomp._io import check_output
 from jaxcomp._progress import tqdm
 from jaxcomp.data import rosbag_msgs as rm
@@ -366,6 +367,7 @@ def _pass2(bag, topics, plan, T_wc, make_writer, state, progress, name) -> None:
                disable=not progress, leave=False)  # fmt: skip
     try:
         for i, rgb_item, depth_item in pair_frames(bag, topics, plan):
+            interrupts.checkpoint("work")
             _write_frame(bag, topics, plan, T_wc, i, rgb_item, depth_item, make_writer, state)
             bar.update(1)
     finally:

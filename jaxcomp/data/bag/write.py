@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sqlite3
 import tempfile
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from jaxcomp._io import check_output, usual_mode
+from jaxcomp._io import check_output, partial_prefix, usual_mode
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.config import PRESETS
 from jaxcomp.data.sequence import load_sequence
@@ -144,7 +145,7 @@ def write_bag(
     cmd_ns = [to_ns(t, f"command {i}") for i, t in enumerate(cmd_t)]
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_parent = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    tmp_parent = Path(tempfile.mkdtemp(prefix=partial_prefix(out), dir=out.parent))
     tmp = tmp_parent / out.name
     try:
         if ros2:
@@ -200,6 +201,8 @@ def write_bag(
             # Moved aside, not deleted, until the new bag is in place.
             os.replace(out, tmp_parent / f"{out.name}.old")
         os.replace(tmp, out)
+    except sqlite3.Error as e:  # ROS 2's sqlite3 storage: "database or disk is full", ...
+        raise BagError(f"{out}: cannot write the bag ({e})") from None
     finally:
         shutil.rmtree(tmp_parent, ignore_errors=True)
     return out

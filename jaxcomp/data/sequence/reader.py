@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,42 @@ def quiet_cv2():
         cv2.utils.logging.setLogLevel(old)
 
 
+def png_intact(data) -> bool:
+    """Whether PNG bytes are whole: every chunk present up to IEND, and each chunk's CRC right.
+
+    libpng reports a damaged chunk with ``fprintf`` to the process's stderr (``libpng error:
+    IDAT: incorrect data check``), past OpenCV's logging, beside the one line jaxcomp prints;
+    a damaged file is told here first and never handed to it. (Redirecting file descriptor 2
+    around the decode instead loses what other threads write meanwhile, and concurrent
+    decodes can leave it pointing at /dev/null.) A stream damaged under correct CRCs, which
+    a copy or a transfer does not make, can still make libpng print.
+    """
+    mv = memoryview(data).cast("B")
+    n, off = len(mv), len(_PNG_MAGIC)
+    while off + 12 <= n:
+        length = int.from_bytes(mv[off:off + 4], "big")
+        end = off + 8 + length
+        if end + 4 > n:
+            return False
+        if zlib.crc32(mv[off + 4:end]) != int.from_bytes(mv[end:end + 4], "big"):
+            return False
+        if bytes(mv[off + 4:off + 8]) == b"IEND":
+            return True
+        off = end + 4
+    return False
+
+
+def imdecode(data, flags: int) -> np.ndarray | None:
+    """``cv2.imdecode`` of PNG or JPEG bytes (or a uint8 array of them), quietly: None for
+    bytes that are not an image or are damaged, with nothing printed by OpenCV or libpng."""
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, bytes | bytearray | memoryview) \
+        else np.asarray(data, np.uint8)
+    if bytes(buf[:8]) == _PNG_MAGIC and not png_intact(buf):
+        return None
+    with quiet_cv2():
+        return cv2.imdecode(buf, flags)
+
+
 def decode_image(data: bytes) -> np.ndarray | None:
     """Decodes PNG or JPEG bytes as stored (cv2.IMREAD_UNCHANGED: BGR order, 8 or 16 bits).
 
@@ -56,8 +93,7 @@ def decode_image(data: bytes) -> np.ndarray | None:
     """
     if image_kind(data) is None:
         return None
-    with quiet_cv2():
-        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    return imdecode(data, cv2.IMREAD_UNCHANGED)
 
 
 def image_problem(img: np.ndarray, kind: str, meta: SequenceMeta) -> str | None:

@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from jaxcomp import interrupts
 from jaxcomp._io import staged_dir, write_json
 from jaxcomp.data.poses import pose_to_tq
 from jaxcomp.data.sequence.schema import (
@@ -91,6 +92,7 @@ class SequenceWriter:
             self._frames = open(self._tmp / "frames.csv", "w", newline="")  # noqa: SIM115
             self._frames_csv = csv.writer(self._frames, lineterminator="\n")
             self._frames_csv.writerow(FRAMES_HEADER)
+            interrupts.point("writer")
         except BaseException:
             self.abort()
             raise
@@ -268,7 +270,10 @@ class SequenceWriter:
             return
         self._closed = True
         if self._frames is not None and not self._frames.closed:
-            self._frames.close()
+            try:
+                self._frames.close()
+            except OSError:  # its last rows cannot be flushed (a full disk): removed below
+                pass
         # staged_dir removes its folder when the block ends with an exception.
         why = SequenceError(f"{self.path}: writing aborted")
         self._stage.__exit__(type(why), why, None)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from jaxcomp.data.sequence.schema import TERRAIN_PATTERN
 from jaxcomp.data.synth.surface import SURFACES
 from jaxcomp.data.synth.world import STAGE_PARAMS
-from jaxcomp.domains import check_fields, setting
+from jaxcomp.domains import GAIN, MAX_FRAMES, RATE_HZ, SIDE, check_fields, setting
 from jaxcomp.errors import ConfigError
 
 # Longest drive (n_frames - 1) / rate_hz [s]: the 20 Hz commands and the dense path are
@@ -26,13 +26,13 @@ class SynthConfig:
 
     Attributes:
       stage: "early", "middle" or "late".
-      width: image width [px], >= 2.
-      height: image height [px], >= 2.
-      n_frames: number of frames, >= 1.
-      rate_hz: frame rate [Hz] (timestamps t0 + i / rate_hz), > 0; the drive,
+      width: image width [px], in [2, 8192].
+      height: image height [px], in [2, 8192].
+      n_frames: number of frames, in [1, 100000].
+      rate_hz: frame rate [Hz] (timestamps t0 + i / rate_hz), in [0.01, 1000]; the drive,
         (n_frames - 1) / rate_hz, lasts at most MAX_DURATION_S.
-      mu: TRUE skid-steer linear slip factor (x' = mu v cos theta), > 0.
-      eta: TRUE skid-steer angular factor (theta' = eta omega), > 0.
+      mu: TRUE skid-steer linear slip factor (x' = mu v cos theta), in (0, 10].
+      eta: TRUE skid-steer angular factor (theta' = eta omega), in (0, 10].
       seed: seed of the world, the commands and the terrain, >= 0.
       depth_range: (min, max) metres of valid depth, 0 <= min < max <= MAX_DEPTH_M.
       turning: from 30% of the drive the robot turns (towards +-90 deg) into a headland: the
@@ -64,12 +64,12 @@ class SynthConfig:
     """
 
     stage: str = setting("middle", choices=tuple(STAGE_PARAMS))
-    width: int = setting(320, ge=2)
-    height: int = setting(180, ge=2)
-    n_frames: int = setting(48, ge=1)
-    rate_hz: float = setting(16.0, gt=0.0)
-    mu: float = setting(0.9, gt=0.0)
-    eta: float = setting(0.8, gt=0.0)
+    width: int = setting(320, **SIDE)
+    height: int = setting(180, **SIDE)
+    n_frames: int = setting(48, ge=1, le=MAX_FRAMES)
+    rate_hz: float = setting(16.0, **RATE_HZ)
+    mu: float = setting(0.9, **GAIN)
+    eta: float = setting(0.8, **GAIN)
     seed: int = setting(0, ge=0)
     depth_range: tuple[float, float] = setting((0.2, 20.0), ge=0.0, le=MAX_DEPTH_M,
                                                sequence=True)  # fmt: skip

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxcomp.data.synth.surface import Surface, make_surface
+from jaxcomp.domains import check_memory
 
 if TYPE_CHECKING:
     from jaxcomp.data.synth.config import SynthConfig
@@ -115,6 +116,22 @@ def _up(z: np.ndarray) -> np.ndarray:
     return np.stack([np.zeros_like(z), np.zeros_like(z), z], -1)
 
 
+# Peak bytes of _segment_distance per (point, segment) pair (its float64 temporaries, measured
+# with tracemalloc), for the memory check before a world is built.
+_PAIR_BYTES = 72
+
+
+def _check_pairs(n_points: int, path: np.ndarray, x_range: tuple[float, float]) -> None:
+    """Refuses (one line) a distance computation that cannot fit in the memory available.
+
+    Raises:
+      ConfigError: n_points x segments x _PAIR_BYTES exceeds the available memory.
+    """
+    need = float(n_points) * max(len(path) - 1, 1) * _PAIR_BYTES
+    check_memory(need, f"the synthetic world along a {x_range[1] - x_range[0]:.0f} m drive",
+                 "shorten the drive (fewer frames or a higher frame rate)")
+
+
 def _segment_distance(p: np.ndarray, path: np.ndarray) -> np.ndarray:
     """Distance in xy from points p (..., 2) to the polyline path (P, 2)."""
     if len(path) == 1:
@@ -178,6 +195,8 @@ def make_world(
         xs.append(x)
         ys.append(y_row + rng.normal(0, 0.012, n))
     px, py = np.concatenate(xs), np.concatenate(ys)
+    # The plants' distances, then their leaves' (at most n_leaves[1] a plant).
+    _check_pairs(len(px) * max(1, sp.n_leaves[1]), clear_path, (x0, x1))
     keep = _segment_distance(np.stack([px, py], -1), clear_path) > clearance + 0.08
     for h0, h1 in headlands:
         keep &= (px < h0) | (px > h1)
@@ -214,6 +233,7 @@ def make_world(
     bad = np.zeros(len(att), bool)
     for _ in range(12):
         cand = np.nonzero(near_path)[0]
+        _check_pairs(len(cand) * len(s), clear_path, (x0, x1))
         pts = att[cand, None, :] + (length[cand, None, None] * s[None, :, None]) * axis[cand, None]
         low = pts[..., 2] < clear_height
         d = _segment_distance(pts[..., :2], clear_path)

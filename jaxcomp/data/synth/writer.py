@@ -7,6 +7,7 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+from jaxcomp import interrupts
 from jaxcomp._io import check_output
 from jaxcomp._progress import tqdm
 from jaxcomp.data.sequence import RobotGeometry, SequenceMeta, SequenceWriter
@@ -15,6 +16,7 @@ from jaxcomp.data.synth.config import SynthConfig
 from jaxcomp.data.synth.raycast import render_view
 from jaxcomp.data.synth.trajectory import simulate_trajectory
 from jaxcomp.data.synth.world import world_for
+from jaxcomp.domains import check_memory
 from jaxcomp.errors import JaxcompError, SequenceError
 
 
@@ -76,6 +78,7 @@ def generate_sequence(
 
     out_dir = Path(out_dir)
     check_synth_outputs(out_dir, bag, overwrite)
+    check_render_memory(config)
     traj = simulate_trajectory(config)
     world = world_for(config, traj)
     K = synth_intrinsics(config.width, config.height)
@@ -102,6 +105,7 @@ def generate_sequence(
     with SequenceWriter(out_dir, meta, rgb_format="png", overwrite=overwrite) as w:
         for i in tqdm(range(config.n_frames), desc=f"synth {out_dir.name}", unit="frame",
                       disable=not progress):  # fmt: skip
+            interrupts.checkpoint("work")
             T_wc = traj.T_world_base[i] @ T_bc
             rgb, depth = render_view(world, K, T_wc, config.width, config.height,
                                      config.depth_range, config.supersample)  # fmt: skip
@@ -120,6 +124,27 @@ def generate_sequence(
 
         w.close(finish)
     return out_dir
+
+
+# Peak memory of rendering one frame (render_view, measured with tracemalloc): a fixed part
+# (its batches of primitive-pixel tests) and a part per ray (supersample^2 rays a pixel).
+_RENDER_FIXED_BYTES = 32 * 2**20
+_RENDER_RAY_BYTES = 320
+
+
+def check_render_memory(config: SynthConfig) -> None:
+    """Refuses, before anything is simulated, a frame too large to render in the memory
+    available (one line naming what it would need).
+
+    Raises:
+      ConfigError: the estimate exceeds the available memory.
+    """
+    rays = config.width * config.height * config.supersample**2
+    what = f"rendering a {config.width}x{config.height} frame"
+    if config.supersample > 1:
+        what += f" at supersample {config.supersample}"
+    check_memory(_RENDER_FIXED_BYTES + _RENDER_RAY_BYTES * rays, what,
+                 "a smaller size or supersample")
 
 
 def check_synth_outputs(out_dir: str | os.PathLike, bag: str | os.PathLike | None = None,
