@@ -70,11 +70,13 @@ workdir must be on a filesystem all hosts share.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -600,7 +602,7 @@ def fit(
         s = int(jax.device_get(st.step))
         if s == last_saved or (s == start and not resumed) or s in mgr.all_steps():
             return
-        with interrupts.deferred():
+        with interrupts.deferred(), _writing_checkpoint(workdir, s):
             interrupts.point("checkpoint")
             mgr.save(
                 s, args=ocp.args.Composite(
@@ -608,6 +610,10 @@ def fit(
                 force=True,
             )
             last_saved = s
+
+    def wait() -> None:
+        with _writing_checkpoint(workdir, last_saved):
+            mgr.wait_until_finished()
 
     metrics_file = open(workdir / METRICS_NAME, "a") if lead else None  # noqa: SIM115
     bar = tqdm(total=steps, initial=start, desc=desc, disable=not (progress and lead))
@@ -648,14 +654,50 @@ def fit(
         if not any(x.is_deleted() for x in jax.tree.leaves(state) if hasattr(x, "is_deleted")):
             save(state)
         if lead:
-            mgr.wait_until_finished()
+            wait()
             _append_history(workdir, _history_entry(
                 "interrupted", last_saved if last_saved is not None else start, argv))
         raise
     finally:
         bar.close()
-        mgr.wait_until_finished()
-        mgr.close()
-        if metrics_file is not None:
-            metrics_file.close()
+        try:
+            wait()
+        finally:
+            mgr.close()
+            if metrics_file is not None:
+                metrics_file.close()
     return state, rows
+
+
+@contextlib.contextmanager
+def _writing_checkpoint(workdir: Path, step: int | None):
+    """Turns a checkpoint write that fails (a full disk, a quota) into one line, and removes
+    what orbax left of it (its ``*.orbax-checkpoint-tmp*`` folders): the previous checkpoint
+    stays the latest.
+
+    Orbax reports a failed write as whatever its storage raised: an ``OSError``, or
+    tensorstore's ``ValueError`` ("Failed to write ... [os_error_code='28']").
+
+    Raises:
+      CheckpointError: naming the checkpoint and the reason.
+    """
+    try:
+        yield
+    except (OSError, ValueError) as e:
+        text = str(e)
+        code = re.search(r"os_error_code='?(\d+)", text)
+        if isinstance(e, OSError) and e.strerror:
+            reason = e.strerror
+        elif code:
+            reason = os.strerror(int(code.group(1)))
+        elif isinstance(e, ValueError) and "writ" not in text.lower():
+            raise  # not a write: a bug, with its traceback
+        else:
+            reason = text.splitlines()[0][:200] if text else type(e).__name__
+        folder = workdir / CHECKPOINTS_NAME
+        for left in folder.glob("*.orbax-checkpoint-tmp*"):
+            shutil.rmtree(left, ignore_errors=True)
+        # Orbax writes in the background: the step that failed may be an earlier one than
+        # ``step``, the latest asked for.
+        raise CheckpointError(f"{folder}: cannot write a checkpoint (step {step} or before: "
+                              f"{reason}); the complete ones there are kept") from None

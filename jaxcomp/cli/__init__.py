@@ -173,6 +173,30 @@ def run_command(prog: str, fn, interrupted: str = "interrupted", name: str = "ja
         return 1
 
 
+def _quiet_foreign_loop_errors(hook):
+    """``sys.unraisablehook`` less the known echoes of a checkpoint write that failed (a full
+    disk), which the one line of :func:`run_command` has reported already: tensorstore's
+    threads then call back into orbax's asyncio loop that the failure has closed, and report
+    ``RuntimeError: Event loop is closed`` as unraisable, with a traceback, for each pending
+    write; orbax's writer threads log the failure with its traceback (absl logger, ERROR).
+    Both are dropped (of the absl log, the records that carry a traceback: orbax logs each
+    failure of its threads so, and the save re-raises it in the main thread); everything
+    else goes to ``hook`` and the log as before."""
+    import logging
+
+    def unraisablehook(unraisable):
+        if unraisable.exc_type is RuntimeError and \
+                str(unraisable.exc_value) == "Event loop is closed":
+            return
+        hook(unraisable)
+
+    def echo(record: logging.LogRecord) -> bool:  # orbax's logged tracebacks
+        return not record.exc_info
+
+    logging.getLogger("absl").addFilter(echo)
+    return unraisablehook
+
+
 def _close_bars() -> None:
     """The progress bars a failed run left open close first, so that its last line is the
     error's (:func:`jaxcomp._progress.close_all`; not imported if no bar was made)."""
@@ -193,6 +217,7 @@ def console() -> None:
     from jaxcomp import interrupts
 
     interrupts.install()
+    sys.unraisablehook = _quiet_foreign_loop_errors(sys.unraisablehook)
     try:
         code = main()
     except SystemExit as e:  # argparse's --help, --version and usage errors
