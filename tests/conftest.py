@@ -30,6 +30,19 @@ if _OWN_CACHE:
 from tests.helpers.sequences import small_meta, write_sequence  # noqa: E402 (after the env)
 
 
+@pytest.fixture(autouse=True)
+def python_sigint():
+    """Every test sees Python's own SIGINT handling (a KeyboardInterrupt), as a program that
+    imports jaxcomp does: xdist's workers ignore SIGINT, and the in-process interrupt tests
+    (the test hook of jaxcomp.interrupts sends a real SIGINT) would then see nothing."""
+    import signal
+
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
 @pytest.fixture
 def tiny_sequence(tmp_path) -> Path:
     """A valid 4-frame 32x24 sequence with depth and commands.csv."""
