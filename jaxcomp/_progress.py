@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 
 from tqdm import tqdm as _tqdm
+
+from jaxcomp import interrupts
 
 __all__ = ["tqdm", "close_all"]
 
@@ -54,9 +57,15 @@ def _is_tty(f) -> bool:
 
 
 class tqdm(_tqdm):  # noqa: N801 (tqdm's own name, a drop-in)
-    """``tqdm.tqdm`` that writes plain lines every few seconds when not on a terminal."""
+    """``tqdm.tqdm`` that writes plain lines every few seconds when not on a terminal, and
+    whose every step is a safe point of :mod:`jaxcomp.interrupts` (named ``"progress"``), also
+    with the bar disabled: any loop with a bar stops there on Ctrl-C, in the main thread.
+    ``safe_point=False`` turns that off, for a loop that places its own (the training loop:
+    between a step and its log row).
+    """
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, safe_point: bool = True, **kwargs):
+        self._safe_point = safe_point
         f = kwargs.get("file") or sys.stderr
         if not _is_tty(f) and not kwargs.get("disable", False):
             kwargs["file"] = _Lines(f)
@@ -67,6 +76,20 @@ class tqdm(_tqdm):  # noqa: N801 (tqdm's own name, a drop-in)
             kwargs["ascii"] = True
             kwargs["leave"] = True  # a log keeps its last line
         super().__init__(*args, **kwargs)
+
+    def _safe(self) -> None:
+        if self._safe_point and threading.current_thread() is threading.main_thread():
+            interrupts.checkpoint("progress")
+
+    def update(self, n=1):
+        out = super().update(n)
+        self._safe()
+        return out
+
+    def __iter__(self):
+        for obj in super().__iter__():
+            yield obj
+            self._safe()
 
 
 def close_all() -> None:

@@ -47,6 +47,7 @@ POINTS = (
     "checkpoint",     # inside a training checkpoint save
     "writer",         # inside an output writer's construction
     "finalise",       # while outputs are closed and renamed into place
+    "progress",       # each step of a progress bar (jaxcomp._progress): every loop with one
 )
 
 _pending: int | None = None
@@ -124,7 +125,13 @@ def _hook(name: str) -> None:
             item, sig = item[: -len("@TERM")], signal.SIGTERM
         want, _, nth = item.partition(":")
         if want == name and n == (int(nth) if nth else 1):
-            os.kill(os.getpid(), sig)
+            # raise(3) in the main thread: delivered to it, so its Python handler runs at the
+            # next bytecode (a kill(2) may land in another thread, and the main thread then
+            # runs the handler only later, past the moment the test meant).
+            if threading.current_thread() is threading.main_thread():
+                signal.raise_signal(sig)
+            else:
+                os.kill(os.getpid(), sig)
 
 
 def point(name: str) -> None:

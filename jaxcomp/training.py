@@ -616,7 +616,8 @@ def fit(
             mgr.wait_until_finished()
 
     metrics_file = open(workdir / METRICS_NAME, "a") if lead else None  # noqa: SIM115
-    bar = tqdm(total=steps, initial=start, desc=desc, disable=not (progress and lead))
+    bar = tqdm(total=steps, initial=start, desc=desc, disable=not (progress and lead),
+               safe_point=False)  # the loop's own safe point comes after the step's log row
     t_last, last_logged = time.perf_counter(), start
     try:
         for step in range(start, steps):

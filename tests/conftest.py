@@ -37,10 +37,16 @@ def python_sigint():
     (the test hook of jaxcomp.interrupts sends a real SIGINT) would then see nothing."""
     import signal
 
+    from jaxcomp import interrupts
+
     old = signal.getsignal(signal.SIGINT)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    interrupts.clear()  # and no handlers, no pending signal, no hook counts left by another
+    interrupts._counts.clear()
+    interrupts._installed = False
     yield
     signal.signal(signal.SIGINT, old)
+    interrupts.clear()
 
 
 @pytest.fixture

@@ -217,3 +217,12 @@ def test_a_signal_during_the_final_rename_lets_the_run_finish(drives, tmp_path):
     assert "came after the work was complete" in r.stderr.strip().splitlines()[-1]
     assert json.loads((out / "r.json").read_text())["results"]
     _no_partials(out)
+
+
+def test_every_loop_with_a_progress_bar_is_a_safe_point(drives, tmp_path):
+    # A command without safe points of its own (check) stops at its bar's, also with
+    # --no-progress (the bar is disabled, its steps still count).
+    r = _run(["check", str(drives / "early"), str(drives / "middle"), "--no-progress"],
+             "progress:2", tmp_path)
+    _ended_cleanly(r)
+    assert "valid" not in r.stdout

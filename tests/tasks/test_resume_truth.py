@@ -55,6 +55,8 @@ def signal_at(request, monkeypatch):
     """Sets the test hook for an in-process fit; "installed" also puts the console script's
     flag-setting handlers in place (restored afterwards)."""
     monkeypatch.setattr(interrupts, "_counts", {})
+    # Recorded before install() sets it, so that monkeypatch's undo puts back False.
+    monkeypatch.setattr(interrupts, "_installed", False)
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     if request.param == "installed":
         interrupts.install()
@@ -65,7 +67,6 @@ def signal_at(request, monkeypatch):
     yield set_point
     for s, h in old.items():
         signal.signal(s, h)
-    monkeypatch.setattr(interrupts, "_installed", False)
     interrupts.clear()
 
 
