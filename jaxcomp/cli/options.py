@@ -62,3 +62,18 @@ PROGRESS_HELP = ("no progress bars (on a terminal they redraw in place; written 
 def add_progress(parser: argparse.ArgumentParser) -> None:
     """Adds ``--no-progress`` (dest ``no_progress``, default False), the same in every command."""
     parser.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
+
+
+def add_force_new(parser: argparse.ArgumentParser, outputs: str = "") -> None:
+    """Adds ``--force-new`` (dest ``force_new``) to a training command, the same in each.
+
+    Args:
+      parser: the command's parser.
+      outputs: the command's own outputs in the workdir beside the common ones, for the help
+        (e.g. ``"dynamics.json, dynamics.png, depth/"``).
+    """
+    removed = ", ".join(x for x in ("config.json, checkpoints/, metrics.jsonl", outputs) if x)
+    parser.add_argument("--force-new", dest="force_new", action="store_true",
+                        help=f"start afresh: delete the --out workdir's previous run ({removed}) "
+                             "instead of resuming it (needed when the settings or the data "
+                             "differ from that run's)")

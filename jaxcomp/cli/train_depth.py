@@ -23,7 +23,7 @@ def _defaults() -> dict:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from jaxcomp.cli.options import add_progress
+    from jaxcomp.cli.options import add_force_new, add_progress
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.tasks.depth import DepthTrainConfig
 
@@ -41,11 +41,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                                                        "required without --config")  # fmt: skip
     parser.add_argument("--out", required=True, metavar="WORKDIR",
                         help="training workdir, a folder (resumed if it holds a run)")
-    parser.add_argument("--force-new", dest="force_new", action="store_true",
-                        help="start afresh: delete the --out workdir's previous run "
-                             "(config.json, checkpoints/, metrics.jsonl) "
-                             "instead of resuming it (needed when the settings or the "
-                             "data differ from that run's)")
+    add_force_new(parser, "")
     parser.add_argument("--steps", type=t("steps"),
                         help=f"optimizer steps, {dom('steps')} (default {d['steps']})")
     parser.add_argument("--batch", type=t("batch"),

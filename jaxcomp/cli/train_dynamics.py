@@ -44,7 +44,7 @@ def _names(field: str):
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from jaxcomp.cli.options import add_progress, parse_size
+    from jaxcomp.cli.options import add_force_new, add_progress, parse_size
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.tasks.dynamics import DynamicsTrainConfig
 
@@ -59,12 +59,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "--config")  # fmt: skip
     parser.add_argument("--out", required=True, metavar="WORKDIR",
                         help="training workdir (resumed if it holds a run)")
-    parser.add_argument("--force-new", dest="force_new", action="store_true",
-                        help="start afresh: delete the --out workdir's previous run "
-                             "(config.json, checkpoints/, metrics.jsonl, dynamics.json, "
-                             "dynamics.png, depth/) "
-                             "instead of resuming it (needed when the settings or the "
-                             "data differ from that run's)")
+    add_force_new(parser, "dynamics.json, dynamics.png, depth/")
     parser.add_argument("--learn", type=_names("learn"),
                         help=f"comma-separated, from {','.join(dom('learn').choices)} "
                              "(default mu,eta)")  # fmt: skip

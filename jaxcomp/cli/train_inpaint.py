@@ -24,7 +24,7 @@ def _defaults() -> dict:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Adds the ``train inpaint`` arguments."""
-    from jaxcomp.cli.options import add_progress, parse_size
+    from jaxcomp.cli.options import add_force_new, add_progress, parse_size
     from jaxcomp.domains import arg_type, domain_of
     from jaxcomp.tasks.inpaint import InpaintTrainConfig
 
@@ -36,11 +36,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="sequence directories (or folders of them), with depth")
     parser.add_argument("--out", required=True, metavar="WORKDIR",
                         help="training workdir (resumed if it holds a run)")
-    parser.add_argument("--force-new", dest="force_new", action="store_true",
-                        help="start afresh: delete the --out workdir's previous run "
-                             "(config.json, checkpoints/, metrics.jsonl, curve.png) "
-                             "instead of resuming it (needed when the settings or the "
-                             "data differ from that run's)")
+    add_force_new(parser, "curve.png")
     parser.add_argument("--delays", nargs="+", type=t("delays"), metavar="K",
                         help="frame offsets of the training pairs, >= 1 (default 1 3 5 7)")
     parser.add_argument("--config", choices=dom("config").choices, metavar="NAME",
