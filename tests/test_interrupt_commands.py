@@ -81,7 +81,7 @@ def _not_a_sequence(path: Path) -> None:
     assert main(["check", str(path)]) != 0, f"{path} looks like a complete sequence"
 
 
-# (command line with DATA/BAG/OUT placeholders, the check of what it left, points, slow?)
+# The checks of what each command left (see CASES).
 def _eval(out: Path):
     _incomplete_or_absent(out / "r.json")
     assert not (out / "report").exists() or not (out / "report" / "index.html").exists()
@@ -115,6 +115,8 @@ def _synth(out: Path):
     _no_partials(out)
 
 
+# command -> (its command line, DATA/BAG/OUT standing for the drives, the bag and the output
+# folder; the check of what it left).
 CASES = {
     "eval offline": (["eval", "offline", "--data", "DATA", "--delays", "1", "3", "--methods",
                       "last,ours", "--out", "OUT/r.json", "--report", "OUT/report"], _eval),

@@ -235,7 +235,7 @@ def console() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):
+        except (OSError, ValueError):  # a closed pipe or a full disk: nothing more to say
             pass
     os._exit(int(code))
 

@@ -49,7 +49,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
 
 from jaxcomp import interrupts, metrics
-from jaxcomp._io import usual_mode
+from jaxcomp._io import remove_stale_partials, usual_mode
 from jaxcomp.data import rosbag_msgs as rm
 from jaxcomp.data.bag.write import BAG_FRAMES
 from jaxcomp.errors import BagError, JaxcompError
@@ -83,7 +83,7 @@ def _folder_bytes(folder: Path) -> int:
         for f in files:
             try:
                 total += os.lstat(os.path.join(root, f)).st_size
-            except OSError:
+            except OSError:  # removed meanwhile (a partial renamed into place)
                 pass
     return total
 
@@ -114,17 +114,12 @@ def _check_room(folder: Path, need: int, path: Path) -> None:
 
 def remove_partials(folder: str | os.PathLike, names: tuple[str, ...]) -> None:
     """Removes the temporary files of outputs ``names`` (file or folder names in ``folder``)
-    that an earlier run, killed or interrupted, left: ``.NAME.partial.EXT`` and the bag's
-    ``.NAME.partial-*`` folders."""
+    that an earlier run, killed or interrupted, left: the videos' ``.NAME.partial.EXT`` and
+    the ``.NAME.partial-*`` of :func:`jaxcomp._io.remove_stale_partials` (the bag's folders)."""
     folder = Path(folder)
     for name in names:
-        p = Path(name)
-        for left in (*folder.glob(f".{p.stem}.partial{p.suffix}"),
-                     *folder.glob(f".{name}.partial-*")):
-            if left.is_dir() and not left.is_symlink():
-                shutil.rmtree(left, ignore_errors=True)
-            else:
-                left.unlink(missing_ok=True)
+        remove_stale_partials(folder / name)
+        _partial(folder / name).unlink(missing_ok=True)
 
 
 class VideoSink:
